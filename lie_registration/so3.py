@@ -1,0 +1,155 @@
+"""
+The rotation group SO(3) and its Lie algebra so(3).
+
+Conventions (stated once for the whole package; everything else points here)
+---------------------------------------------------------------------------
+* A rotation vector ``w = Omega * l`` (unit axis ``l``, angle ``Omega`` in
+  radians) is the Lie-algebra coordinate of the rotation ``exp([w]x)``
+  (Kanatani, Eqs. (10.15)-(10.18)).
+* ``[w]x = hat(w)`` is the antisymmetric matrix of Eq. (10.27), so that
+  ``hat(w) @ v == cross(w, v)`` (Eq. (10.31)).
+* Updates are the papers' **left (world-frame) perturbation**::
+
+      R <- exp([w]x) R                         # Eq. (10.37), N&K Eq. (33)
+
+  A small change of R is ``dR = [w]x R`` (N&K Eq. (11)); gradients with
+  respect to rotation are gradients in ``w`` at ``w = 0``.
+* Errors between an estimate and the truth are measured on the same side:
+  ``log(R_est @ R_true.T)``.
+
+Every function accepts a single vector or matrix, or a stack of them
+(leading batch dimensions).  Small angles use Taylor branches below
+``SMALL_ANGLE``; angles near pi use the symmetric part of R, so ``log`` is
+accurate for every angle in [0, pi].
+"""
+
+from typing import Tuple
+
+import numpy as np
+
+# Below this angle (rad) exp and log use Taylor series; their truncation
+# error there is below 1e-24, far under double precision.
+SMALL_ANGLE = 1e-4
+
+
+def hat(w: np.ndarray) -> np.ndarray:
+    """
+    Return the antisymmetric matrix [w]x of Eq. (10.27).
+
+    Identities: ``hat(w) @ v == cross(w, v)``; ``vee(hat(w)) == w``;
+    ``hat(w).T == -hat(w)``.
+    """
+    w = np.asarray(w, dtype=float)
+    out = np.zeros(w.shape[:-1] + (3, 3))
+    out[..., 0, 1] = -w[..., 2]
+    out[..., 0, 2] = w[..., 1]
+    out[..., 1, 0] = w[..., 2]
+    out[..., 1, 2] = -w[..., 0]
+    out[..., 2, 0] = -w[..., 1]
+    out[..., 2, 1] = w[..., 0]
+    return out
+
+
+def vee(m: np.ndarray) -> np.ndarray:
+    """
+    Return the vector of the antisymmetric part of m; inverse of hat.
+
+    Identity: ``vee(hat(w)) == w``.  For a non-antisymmetric m the
+    antisymmetric part ``(m - m.T) / 2`` is used.
+    """
+    m = np.asarray(m, dtype=float)
+    return 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2],
+                           m[..., 0, 2] - m[..., 2, 0],
+                           m[..., 1, 0] - m[..., 0, 1]], axis=-1)
+
+
+def exp(w: np.ndarray) -> np.ndarray:
+    """
+    Return the rotation of the vector w by the Rodrigues formula (10.14).
+
+    ``exp(w) = I + a [w]x + b [w]x^2`` with ``a = sin(t)/t`` and
+    ``b = (1 - cos(t))/t^2 = 2 sin^2(t/2)/t^2`` (no cancellation),
+    ``t = |w|``.  Inverse: ``log``; identity ``log(exp(w)) == w`` for
+    ``|w| < pi``.
+    """
+    w = np.asarray(w, dtype=float)
+    theta2 = np.sum(w * w, axis=-1)
+    theta = np.sqrt(theta2)
+    small = theta < SMALL_ANGLE
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta2 / 6.0 + theta2 * theta2 / 120.0,
+                 np.sin(safe) / safe)
+    half = np.sin(0.5 * safe) / safe
+    b = np.where(small, 0.5 - theta2 / 24.0 + theta2 * theta2 / 720.0,
+                 2.0 * half * half)
+    k = hat(w)
+    eye = np.broadcast_to(np.eye(3), k.shape)
+    return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
+
+
+def log(r: np.ndarray) -> np.ndarray:
+    """
+    Return the rotation vector w with exp([w]x) == r, |w| in [0, pi].
+
+    The angle is ``atan2(|v|, (tr r - 1)/2)`` with ``v = vee(r)`` (that is
+    ``sin(angle) * axis``), accurate at every angle.  Away from pi,
+    ``w = angle / sin(angle) * v``.  When ``cos(angle) < 0`` the axis is read
+    from the symmetric part ``(r + r.T)/2 - cos I = (1 - cos) l l^T``, which
+    is well conditioned there, and its sign from v.  Inverse: ``exp``.
+    """
+    r = np.asarray(r, dtype=float)
+    v = vee(r)
+    sin_t = np.linalg.norm(v, axis=-1)
+    cos_t = 0.5 * (np.trace(r, axis1=-2, axis2=-1) - 1.0)
+    theta = np.arctan2(sin_t, cos_t)
+    small = theta < SMALL_ANGLE
+    t2 = theta * theta
+    # theta / sin(theta), with its Taylor series at small angles.
+    ratio = np.where(small, 1.0 + t2 / 6.0 + 7.0 * t2 * t2 / 360.0,
+                     theta / np.where(small, 1.0, sin_t + (sin_t == 0)))
+    w = ratio[..., None] * v
+    obtuse = cos_t < 0.0
+    if np.any(obtuse):
+        sym = 0.5 * (r + np.swapaxes(r, -1, -2))
+        sym = sym - cos_t[..., None, None] * np.eye(3)
+        diag = np.diagonal(sym, axis1=-2, axis2=-1)
+        k = np.argmax(diag, axis=-1)
+        col = np.take_along_axis(sym, k[..., None, None], axis=-1)[..., 0]
+        axis = col / np.linalg.norm(col, axis=-1, keepdims=True)
+        sign = np.where(np.sum(axis * v, axis=-1) < 0.0, -1.0, 1.0)
+        w_obtuse = (sign * theta)[..., None] * axis
+        w = np.where(obtuse[..., None], w_obtuse, w)
+    return w
+
+
+def axis_angle(r: np.ndarray) -> Tuple[np.ndarray, float]:
+    """
+    Return (unit axis, angle in rad) of a single rotation matrix.
+
+    The axis of the identity is reported as (0, 0, 1) with angle 0.
+    """
+    w = log(r)
+    angle = float(np.linalg.norm(w))
+    if angle == 0.0:
+        return np.array([0.0, 0.0, 1.0]), 0.0
+    return w / angle, angle
+
+
+def angle(r: np.ndarray) -> np.ndarray:
+    """Return the rotation angle |log(r)| in rad (batched)."""
+    return np.linalg.norm(log(r), axis=-1)
+
+
+def project(m: np.ndarray) -> np.ndarray:
+    """
+    Return the rotation nearest to m in the Frobenius norm (via SVD).
+
+    Used to clean up matrices that are rotations up to rounding (read from
+    files or messages); a reflection is mapped to the nearest rotation as
+    in N&K Eq. (48).
+    """
+    u, _, vt = np.linalg.svd(np.asarray(m, dtype=float))
+    d = np.sign(np.linalg.det(u @ vt))
+    return (u * np.concatenate([np.ones(np.shape(d) + (2,)),
+                                np.asarray(d)[..., None]], axis=-1)
+            [..., None, :]) @ vt
