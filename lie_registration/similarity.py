@@ -94,8 +94,10 @@ class SimilarityEstimate:
 
     def apply_covariances(self, covs: Covs) -> Covs:
         """Propagate (N, 3, 3) point covariances: s^2 R V R^T."""
-        r = self.rotation
-        return self.scale ** 2 * np.einsum("ij,njk,lk->nil", r, covs, r)
+        covs = np.asarray(covs, dtype=float)
+        k = (self.scale ** 2) * np.kron(self.rotation, self.rotation)
+        # vec(R V R^T) = (R kron R) vec(V): one (N, 9) x (9, 9) product.
+        return (covs.reshape(-1, 9) @ k.T).reshape(covs.shape)
 
     def axis_angle(self) -> Tuple[Vec3, float]:
         """Return (unit axis, angle in rad) of the rotation."""
@@ -401,6 +403,20 @@ def _inv_sym(v6: np.ndarray):
     return w * inv_det, det
 
 
+def mahalanobis2(residuals: Points, covs: Covs) -> np.ndarray:
+    """
+    Return ``e_a^T V_a^-1 e_a`` for (M, 3) residuals and (M, 3, 3) SPD V_a.
+
+    Vectorized with the cofactor inverse; a singular V_a gives inf.
+    """
+    n = len(residuals)
+    v6 = np.ascontiguousarray(np.asarray(covs).reshape(n, 9).T[_SYM6])
+    w6, det = _inv_sym(v6)
+    e = np.ascontiguousarray(np.asarray(residuals).T)
+    d2 = np.einsum("ij,ij->j", e, _sym_matvec(w6, e))
+    return np.where(det > 0, d2, np.inf)
+
+
 def _sym_matvec(m6: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Stacked symmetric (6, N) times (3, N) vectors."""
     a, b, c, d, e, f = m6
@@ -704,6 +720,7 @@ def estimate_similarity(source, target, source_cov=None, target_cov=None, *,
                         ftol: float = 1e-12,
                         xtol: float = 1e-12,
                         absolute_covariance: bool = False,
+                        validate: bool = True,
                         ) -> SimilarityEstimate:
     """
     Estimate the maximum-likelihood similarity ``target ~ s R source + t``.
@@ -725,6 +742,8 @@ def estimate_similarity(source, target, source_cov=None, target_cov=None, *,
     :param xtol: stop when the step in normalized coordinates is below it.
     :param absolute_covariance: the covariances are absolute (m^2); then
         ``covariance_absolute = H^-1`` is reported too.
+    :param validate: check the covariances (finite, symmetric, PSD); an
+        inner loop that passes the same checked arrays again may skip it.
     :returns: SimilarityEstimate in the conventions at the top of this
         module.
     :raises EstimationInputError: malformed shapes, N < 3, NaN/Inf,
@@ -736,8 +755,12 @@ def estimate_similarity(source, target, source_cov=None, target_cov=None, *,
     tgt = _as_points(target, "target")
     _check_pair(src, tgt)
     n = src.shape[0]
-    vs = _as_covariances(source_cov, n, "source_cov")
-    vt = _as_covariances(target_cov, n, "target_cov")
+    if validate:
+        vs = _as_covariances(source_cov, n, "source_cov")
+        vt = _as_covariances(target_cov, n, "target_cov")
+    else:
+        vs = None if source_cov is None else np.asarray(source_cov, float)
+        vt = None if target_cov is None else np.asarray(target_cov, float)
     if not (isinstance(max_iterations, (int, np.integer))
             and max_iterations >= 0):
         raise EstimationInputError(

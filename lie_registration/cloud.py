@@ -1,0 +1,449 @@
+"""
+Point clouds whose points carry their own 3x3 covariance matrices.
+
+A ``Cloud`` holds points (N, 3) and covariances (N, 3, 3) in float64, says
+whether the covariances are ``"absolute"`` (m^2, the default for sensor
+data) or ``"normalized"`` (known up to one common factor, as the estimator
+needs them; see similarity.py), and carries frame_id, stamp (integer
+nanoseconds) and any other per-point attributes (intensity, ring, time...).
+
+File I/O: PLY and PCD through Open3D's tensor API (covariances as the
+per-point properties cov_xx cov_xy cov_xz cov_yy cov_yz cov_zz, the same
+names as in PointCloud2), CSV and NPZ with columns
+``x y z cxx cxy cxz cyy cyz czz``.
+"""
+
+import csv
+import os
+from dataclasses import dataclass, field, replace
+from typing import Dict, Optional, Sequence
+
+import numpy as np
+
+from lie_registration.similarity import check_covariances
+
+COVARIANCE_KINDS = ("absolute", "normalized")
+# Upper-triangle entries in the PointCloud2 / PLY / PCD field order.
+COV_FIELDS = ("cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz")
+CSV_COLUMNS = ("x", "y", "z", "cxx", "cxy", "cxz", "cyy", "cyz", "czz")
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
+class CloudError(ValueError):
+    """A cloud or cloud file is malformed; the message names the problem."""
+
+
+class CloudFileError(CloudError):
+    """A cloud file cannot be read or written as asked."""
+
+
+def covariances_from_upper(upper: np.ndarray) -> np.ndarray:
+    """(N, 6) upper triangles (xx xy xz yy yz zz) to (N, 3, 3) matrices."""
+    upper = np.asarray(upper, dtype=np.float64)
+    idx = np.array([0, 1, 2, 1, 3, 4, 2, 4, 5])
+    return upper[:, idx].reshape(-1, 3, 3)
+
+
+def covariances_to_upper(covs: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) symmetric matrices to (N, 6) upper triangles."""
+    flat = np.asarray(covs).reshape(-1, 9)
+    return flat[:, [0, 1, 2, 4, 5, 8]]
+
+
+@dataclass
+class Cloud:
+    """
+    Points with per-point covariances, a frame and a stamp.
+
+    ``covariances`` may be None (a covariance model fills them before
+    registration).  ``stamp`` is integer nanoseconds (ROS time) or None.
+    ``attributes`` maps names to per-point arrays of length N.
+    """
+
+    points: np.ndarray
+    covariances: Optional[np.ndarray] = None
+    frame_id: str = ""
+    stamp: Optional[int] = None
+    covariance_kind: str = "absolute"
+    attributes: Dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self):
+        """Validate shapes and values and store float64 arrays."""
+        pts = np.asarray(self.points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            if pts.size == 0:
+                pts = pts.reshape(0, 3)
+            else:
+                raise CloudError(
+                    f"points must have shape (N, 3), got {pts.shape}")
+        if not np.all(np.isfinite(pts)):
+            bad = int(np.argmin(np.isfinite(pts).all(axis=1)))
+            raise CloudError(f"points has non-finite values (first in row "
+                             f"{bad})")
+        self.points = pts
+        n = len(pts)
+        if self.covariances is not None:
+            cov = np.asarray(self.covariances, dtype=np.float64)
+            if cov.shape != (n, 3, 3):
+                raise CloudError(f"covariances must have shape ({n}, 3, 3), "
+                                 f"got {cov.shape}")
+            check_covariances(cov, "covariances", error=CloudError)
+            # Stored exactly symmetric, so that the six-entry forms of files
+            # and messages round-trip exactly.
+            self.covariances = 0.5 * (cov + cov.transpose(0, 2, 1))
+        if self.covariance_kind not in COVARIANCE_KINDS:
+            raise CloudError(f"covariance_kind must be one of "
+                             f"{COVARIANCE_KINDS}, got "
+                             f"{self.covariance_kind!r}")
+        if self.stamp is not None:
+            self.stamp = int(self.stamp)
+        attrs = {}
+        for name, values in dict(self.attributes).items():
+            values = np.asarray(values)
+            if values.shape[:1] != (n,):
+                raise CloudError(f"attribute {name!r} has {values.shape[:1]} "
+                                 f"rows, the cloud {n} points")
+            attrs[name] = values
+        self.attributes = attrs
+
+    def __len__(self) -> int:
+        """Return the number of points."""
+        return len(self.points)
+
+    @property
+    def has_covariances(self) -> bool:
+        """Whether every point has a covariance."""
+        return self.covariances is not None
+
+    def select(self, which) -> "Cloud":
+        """Return the points picked by a boolean mask or an index array."""
+        which = np.asarray(which)
+        if which.dtype == bool and which.shape != (len(self),):
+            raise CloudError(f"mask has shape {which.shape}, the cloud "
+                             f"{len(self)} points")
+        return replace(
+            self, points=self.points[which],
+            covariances=(None if self.covariances is None
+                         else self.covariances[which]),
+            attributes={k: v[which] for k, v in self.attributes.items()})
+
+    def with_covariances(self, covariances,
+                         kind: Optional[str] = None) -> "Cloud":
+        """Return a copy with these covariances (and kind, if given)."""
+        return replace(self, covariances=covariances,
+                       covariance_kind=kind or self.covariance_kind)
+
+    def transformed(self, estimate, frame_id: Optional[str] = None
+                    ) -> "Cloud":
+        """
+        Map the cloud by a SimilarityEstimate: p -> s R p + t.
+
+        Covariances propagate as ``s^2 R V R^T`` (exact for a similarity).
+        The frame becomes ``frame_id`` when given (the target frame).
+        """
+        cov = None
+        if self.covariances is not None:
+            cov = estimate.apply_covariances(self.covariances)
+        return replace(self, points=estimate.apply(self.points),
+                       covariances=cov,
+                       frame_id=self.frame_id if frame_id is None
+                       else frame_id)
+
+    def voxel_indices(self, voxel_size: float) -> np.ndarray:
+        """
+        Return the index of the first point in each voxel, ascending.
+
+        The rule of KISS-ICP's voxel_down_sample (the first point inserted
+        into a voxel is kept), with indices so that covariances and
+        attributes follow the points.
+        """
+        if not (np.isfinite(voxel_size) and voxel_size > 0):
+            raise CloudError(f"voxel_size must be positive, got {voxel_size}")
+        if len(self) == 0:
+            return np.zeros(0, dtype=np.int64)
+        _, first = np.unique(_voxel_keys(self.points, voxel_size),
+                             return_index=True, axis=0)
+        return np.sort(first)
+
+    def voxel_downsample(self, voxel_size: float, method: str = "nearest",
+                         return_index: bool = False):
+        """
+        Keep one point per cubic voxel of edge ``voxel_size``.
+
+        ``"nearest"`` (default) keeps the measured point nearest to the
+        voxel's centroid with its own covariance and attributes: the noise
+        model stays exact.  ``"mean"`` keeps the centroid, with covariance
+        ``sum V_i / n^2`` (the covariance of a mean of n independent
+        measurements) and averaged float attributes.  ``"first"`` keeps the
+        first point (KISS-ICP's rule, see voxel_indices).  With
+        ``return_index`` also return, per kept voxel, the index of the point
+        kept (for "mean": the point nearest the centroid).
+        """
+        if method == "first":
+            first = self.voxel_indices(voxel_size)
+            out = self.select(first)
+            return (out, first) if return_index else out
+        if not (np.isfinite(voxel_size) and voxel_size > 0):
+            raise CloudError(f"voxel_size must be positive, got {voxel_size}")
+        if method not in ("nearest", "mean"):
+            raise CloudError(f"method must be 'nearest', 'mean' or 'first', "
+                             f"got {method!r}")
+        n = len(self)
+        if n == 0:
+            empty = np.zeros(0, dtype=np.int64)
+            return (self, empty) if return_index else self
+        _, inverse, counts = np.unique(_voxel_keys(self.points, voxel_size),
+                                       axis=0, return_inverse=True,
+                                       return_counts=True)
+        inverse = inverse.ravel()
+        m = len(counts)
+        centroid = _group_sum(inverse, self.points, m) / counts[:, None]
+        d2 = np.sum((self.points - centroid[inverse]) ** 2, axis=1)
+        order = np.lexsort((d2, inverse))
+        first = np.ones(n, dtype=bool)
+        first[1:] = inverse[order[1:]] != inverse[order[:-1]]
+        nearest = order[first]              # one per voxel, voxel order
+        if method == "nearest":
+            keep = np.sort(nearest)
+            out = self.select(keep)
+            return (out, keep) if return_index else out
+        cov = None
+        if self.covariances is not None:
+            cov = _group_sum(inverse, self.covariances.reshape(n, 9), m)
+            cov = (cov / (counts ** 2)[:, None]).reshape(m, 3, 3)
+        attrs = {}
+        for name, values in self.attributes.items():
+            if np.issubdtype(values.dtype, np.floating):
+                acc = _group_sum(inverse, values.reshape(n, -1), m)
+                attrs[name] = (acc / counts[:, None]).reshape(
+                    (m,) + values.shape[1:]).astype(values.dtype)
+            else:
+                attrs[name] = values[nearest]
+        out = replace(self, points=centroid, covariances=cov,
+                      attributes=attrs)
+        return (out, nearest) if return_index else out
+
+    @staticmethod
+    def concatenate(clouds: Sequence["Cloud"]) -> "Cloud":
+        """
+        Join clouds of one frame and covariance kind into one.
+
+        Covariances are kept when every cloud has them; attributes that
+        every cloud has are kept.  The stamp is the latest one.
+        """
+        clouds = list(clouds)
+        if not clouds:
+            raise CloudError("nothing to concatenate")
+        frames = {c.frame_id for c in clouds}
+        if len(frames) > 1:
+            raise CloudError(f"cannot concatenate clouds in different frames "
+                             f"{sorted(frames)}")
+        kinds = {c.covariance_kind for c in clouds}
+        if len(kinds) > 1:
+            raise CloudError("cannot concatenate absolute and normalized "
+                             "covariances")
+        with_cov = [c.covariances is not None for c in clouds]
+        if any(with_cov) and not all(with_cov):
+            raise CloudError("cannot concatenate clouds with and without "
+                             "covariances")
+        names = set.intersection(*(set(c.attributes) for c in clouds))
+        stamps = [c.stamp for c in clouds if c.stamp is not None]
+        return Cloud(
+            points=np.concatenate([c.points for c in clouds]),
+            covariances=(np.concatenate([c.covariances for c in clouds])
+                         if all(with_cov) else None),
+            frame_id=clouds[0].frame_id,
+            stamp=max(stamps) if stamps else None,
+            covariance_kind=clouds[0].covariance_kind,
+            attributes={k: np.concatenate([c.attributes[k] for c in clouds])
+                        for k in sorted(names)})
+
+
+def _group_sum(groups: np.ndarray, values: np.ndarray, m: int) -> np.ndarray:
+    """Sum the rows of (N, k) values per group id in [0, m) (bincount)."""
+    return np.stack([np.bincount(groups, weights=values[:, j], minlength=m)
+                     for j in range(values.shape[1])], axis=1)
+
+
+def _voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """
+    Integer voxel coordinates floor(p / v), packed into one int64 if possible.
+
+    Packing 21 bits per axis makes the unique() a 1-D sort (several times
+    faster than rows); clouds wider than 2^21 voxels keep (N, 3) rows.
+    """
+    keys = np.floor(points / voxel_size).astype(np.int64)
+    lo = keys.min(axis=0)
+    span = keys.max(axis=0) - lo
+    if np.all(span < 2 ** 21):
+        k = keys - lo
+        return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
+    return keys
+
+
+# ---------------------------------------------------------------------------
+# Files
+# ---------------------------------------------------------------------------
+
+def _extension(path: str) -> str:
+    ext = os.path.splitext(str(path))[1].lower().lstrip(".")
+    if ext not in ("ply", "pcd", "csv", "npz"):
+        raise CloudFileError(f"{path}: unknown cloud file type {ext!r} "
+                             "(expected .ply, .pcd, .csv or .npz)")
+    return ext
+
+
+def read_cloud(path, covariance_kind: str = "absolute",
+               frame_id: str = "") -> Cloud:
+    """
+    Read a cloud from PLY, PCD, CSV or NPZ.
+
+    Covariances are read when the file has all six of them (cov_xx ... in
+    PLY/PCD, cxx ... in CSV/NPZ); a file with only some of them is an
+    error, as is a CSV/NPZ without x, y, z.
+    """
+    path = str(path)
+    ext = _extension(path)
+    if not os.path.isfile(path):
+        raise CloudFileError(f"{path}: no such file")
+    try:
+        if ext in ("ply", "pcd"):
+            pts, upper, attrs = _read_open3d(path)
+        elif ext == "csv":
+            pts, upper, attrs = _columns_to_cloud(path, _read_csv(path))
+        else:
+            with np.load(path, allow_pickle=False) as data:
+                cols = {k: data[k] for k in data.files}
+            pts, upper, attrs = _columns_to_cloud(path, cols)
+    except CloudFileError:
+        raise
+    except (OSError, ValueError, KeyError) as err:
+        raise CloudFileError(f"{path}: cannot read: {err}") from None
+    cov = None if upper is None else covariances_from_upper(upper)
+    try:
+        return Cloud(pts, cov, frame_id=frame_id,
+                     covariance_kind=covariance_kind, attributes=attrs)
+    except CloudError as err:
+        raise CloudFileError(f"{path}: {err}") from None
+
+
+def write_cloud(cloud: Cloud, path) -> None:
+    """Write a cloud (binary PLY/PCD through Open3D, or CSV/NPZ)."""
+    path = str(path)
+    ext = _extension(path)
+    cols = {"x": cloud.points[:, 0], "y": cloud.points[:, 1],
+            "z": cloud.points[:, 2]}
+    if cloud.covariances is not None:
+        upper = covariances_to_upper(cloud.covariances)
+        names = COV_FIELDS if ext in ("ply", "pcd") else CSV_COLUMNS[3:]
+        cols.update({n: upper[:, k] for k, n in enumerate(names)})
+    if ext in ("ply", "pcd"):
+        _write_open3d(cloud, cols, path)
+    elif ext == "csv":
+        extra = {k: v for k, v in cloud.attributes.items() if v.ndim == 1}
+        cols.update(extra)
+        with open(path, "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(list(cols))
+            rows = np.column_stack([np.asarray(v, dtype=np.float64)
+                                    for v in cols.values()]) if cols else []
+            writer.writerows((repr(float(x)) for x in row) for row in rows)
+    else:
+        cols.update(cloud.attributes)
+        np.savez(path, **cols)
+
+
+def _read_csv(path: str) -> Dict[str, np.ndarray]:
+    with open(path, newline="") as f:
+        header = next(csv.reader(f), None)
+    if not header:
+        raise CloudFileError(f"{path}: empty CSV file (expected a header "
+                             f"{' '.join(CSV_COLUMNS)})")
+    header = [h.strip() for h in header]
+    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2,
+                      dtype=np.float64)
+    if data.size == 0:
+        data = np.zeros((0, len(header)))
+    if data.shape[1] != len(header):
+        raise CloudFileError(f"{path}: {data.shape[1]} values per row but "
+                             f"{len(header)} columns in the header")
+    return {name: data[:, k] for k, name in enumerate(header)}
+
+
+def _columns_to_cloud(path: str, cols: Dict[str, np.ndarray]):
+    missing = [c for c in CSV_COLUMNS[:3] if c not in cols]
+    if missing:
+        raise CloudFileError(
+            f"{path}: missing columns {missing}; expected "
+            f"{' '.join(CSV_COLUMNS)} (covariance columns optional)")
+    pts = np.column_stack([cols[c] for c in CSV_COLUMNS[:3]])
+    present = [c for c in CSV_COLUMNS[3:] if c in cols]
+    upper = None
+    if present and len(present) < 6:
+        lacking = [c for c in CSV_COLUMNS[3:] if c not in cols]
+        raise CloudFileError(f"{path}: covariance columns incomplete, "
+                             f"missing {lacking}")
+    if present:
+        upper = np.column_stack([cols[c] for c in CSV_COLUMNS[3:]])
+    attrs = {k: v for k, v in cols.items() if k not in CSV_COLUMNS}
+    return pts, upper, attrs
+
+
+def _read_open3d(path: str):
+    import open3d as o3d
+
+    pcd = o3d.t.io.read_point_cloud(path)
+    if "positions" not in pcd.point or len(pcd.point.positions) == 0:
+        if _declares_no_points(path):
+            return np.zeros((0, 3)), None, {}
+        raise CloudFileError(f"{path}: Open3D read no points (not a valid "
+                             "PLY/PCD file, or truncated)")
+    pts = pcd.point.positions.numpy().astype(np.float64)
+    names = [k for k in pcd.point if k != "positions"]
+    present = [k for k in COV_FIELDS if k in names]
+    if present and len(present) < 6:
+        lacking = [k for k in COV_FIELDS if k not in names]
+        raise CloudFileError(f"{path}: covariance properties incomplete, "
+                             f"missing {lacking}")
+    upper = None
+    if present:
+        upper = np.column_stack([pcd.point[k].numpy().reshape(-1)
+                                 for k in COV_FIELDS]).astype(np.float64)
+    attrs = {}
+    for k in names:
+        if k in COV_FIELDS:
+            continue
+        values = pcd.point[k].numpy()
+        if values.ndim == 2 and values.shape[1] == 1:
+            values = values[:, 0]
+        # Open3D names PLY scalar properties "scalar_<name>" on reading.
+        attrs[k[len("scalar_"):] if k.startswith("scalar_") else k] = values
+    return pts, upper, attrs
+
+
+def _declares_no_points(path: str) -> bool:
+    """Whether a PLY/PCD header states zero points (a valid empty file)."""
+    with open(path, "rb") as f:
+        head = f.read(4096).decode("ascii", errors="replace")
+    return ("element vertex 0\n" in head or "element vertex 0\r" in head
+            or "\nPOINTS 0" in head)
+
+
+def _write_open3d(cloud: Cloud, cols: Dict[str, np.ndarray],
+                  path: str) -> None:
+    import open3d as o3d
+
+    pcd = o3d.t.geometry.PointCloud()
+    pcd.point.positions = o3d.core.Tensor(
+        np.ascontiguousarray(cloud.points))
+    for name in COV_FIELDS:
+        if name in cols:
+            pcd.point[name] = o3d.core.Tensor(
+                np.ascontiguousarray(cols[name].reshape(-1, 1)))
+    for name, values in cloud.attributes.items():
+        arr = np.asarray(values)
+        if arr.ndim == 1:
+            arr = arr.reshape(-1, 1)
+        pcd.point[name] = o3d.core.Tensor(np.ascontiguousarray(arr))
+    if not o3d.t.io.write_point_cloud(path, pcd, write_ascii=False):
+        raise CloudFileError(f"{path}: Open3D could not write the file")
