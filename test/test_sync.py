@@ -1,0 +1,618 @@
+"""
+Tests of lie_registration.ros.sync, the message_filters-style pairing.
+
+The expected behaviour is that of message_filters' Python
+ApproximateTimeSynchronizer (ros2/message_filters, jazzy,
+src/message_filters/__init__.py), as summarised in the sync module
+docstring.  ``ModelSync`` below restates those rules as a brute-force
+search and is compared with the implementation on random arrivals.
+"""
+
+import itertools
+import random
+import threading
+from types import SimpleNamespace
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from lie_registration.ros.sync import (
+    ApproximateTimePairer, make_pair_callback, make_sequential_callback,
+    SequentialPairer, stamp_to_ns)
+import pytest
+
+MS = 1000 * 1000
+S = 1000 * MS
+
+
+class Msg:
+    """A stand-in message: a header with a stamp, and a name."""
+
+    def __init__(self, name, ns):
+        self.name = name
+        self.header = SimpleNamespace(stamp=SimpleNamespace(sec=ns // S, nanosec=ns % S))
+
+    def __repr__(self):
+        return "Msg(%r)" % (self.name,)
+
+
+class ModelSync:
+    """
+    Brute-force restatement of the message_filters approximate-time rules.
+
+    Queues are lists of [stamp, msg] in insertion order.  On an arrival,
+    every combination of one queued message per other input is examined;
+    the valid ones (each stamp within slop of the new one, spread < slop)
+    are ranked by (distance to the new stamp, insertion position) per other
+    input, lowest input first, and the best one is taken.
+    """
+
+    def __init__(self, num_inputs, queue_size, slop_ns):
+        self.queues = [[] for _ in range(num_inputs)]
+        self.queue_size = queue_size
+        self.slop_ns = slop_ns
+        self.dropped = [0] * num_inputs
+        self.matched = 0
+
+    def add(self, index, stamp, msg):
+        queue = self.queues[index]
+        for entry in queue:
+            if entry[0] == stamp:
+                entry[1] = msg
+                self.dropped[index] += 1
+                break
+        else:
+            queue.append([stamp, msg])
+        if len(queue) > self.queue_size:
+            smallest = min(queue, key=lambda e: e[0])
+            queue.remove(smallest)
+            self.dropped[index] += 1
+        if not any(e[0] == stamp for e in queue):
+            return None
+        others = [j for j in range(len(self.queues)) if j != index]
+        best_key, best = None, None
+        for positions in itertools.product(*[range(len(self.queues[j])) for j in others]):
+            stamps = {index: stamp}
+            key = []
+            for j, pos in zip(others, positions):
+                s = self.queues[j][pos][0]
+                stamps[j] = s
+                key.append((abs(s - stamp), pos))
+            values = list(stamps.values())
+            if any(abs(v - stamp) > self.slop_ns for v in values):
+                continue
+            if max(values) - min(values) >= self.slop_ns:
+                continue
+            if best_key is None or tuple(key) < best_key:
+                best_key, best = tuple(key), stamps
+        if best is None:
+            return None
+        out = []
+        for j in range(len(self.queues)):
+            entry = next(e for e in self.queues[j] if e[0] == best[j])
+            self.queues[j].remove(entry)
+            out.append(entry[1])
+        self.matched += 1
+        return tuple(out)
+
+    def pending(self):
+        return tuple(len(q) for q in self.queues)
+
+
+# ---------------------------------------------------------------- basics
+
+
+def test_pairs_equal_stamps_queue_size_one():
+    """Pair each (t, t) as the reference's first test does."""
+    pairer = ApproximateTimePairer(2, queue_size=1, slop=0.1)
+    for t in range(10):
+        a, b = Msg("a%d" % t, t * S), Msg("b%d" % t, t * S)
+        assert pairer.add(0, t * S, a) is None
+        assert pairer.add(1, t * S, b) == (a, b)
+    assert pairer.matched == 10
+    assert pairer.dropped == (0, 0)
+    assert pairer.pending() == (0, 0)
+
+
+def test_scrambled_sequences_recombine():
+    """Shuffle both inputs (out-of-order arrivals); every pair is found."""
+    rnd = random.Random(0)
+    for n in range(1, 10):
+        pairer = ApproximateTimePairer(2, queue_size=n, slop=0.1)
+        seq0 = [Msg("a%d" % t, t * S) for t in range(n)]
+        seq1 = [Msg("b%d" % t, t * S) for t in range(n)]
+        out = []
+        for m in rnd.sample(seq0, n):
+            assert pairer.add(0, stamp_to_ns(m.header.stamp), m) is None
+        for m in rnd.sample(seq1, n):
+            got = pairer.add(1, stamp_to_ns(m.header.stamp), m)
+            assert got is not None
+            out.append(got)
+        assert set(out) == set(zip(seq0, seq1))
+        assert pairer.dropped == (0, 0)
+
+
+def test_out_of_order_arrival_pairs_with_closest():
+    """A late, older message pairs with the nearest queued stamp."""
+    pairer = ApproximateTimePairer(2, queue_size=5, slop=0.1)
+    for t in (100, 200, 300):
+        assert pairer.add(1, t * MS, "t%d" % t) is None
+    assert pairer.add(0, 290 * MS, "s290") == ("s290", "t300")
+    assert pairer.add(0, 110 * MS, "s110") == ("s110", "t100")
+    assert pairer.add(0, 180 * MS, "s180") == ("s180", "t200")
+    assert pairer.pending() == (0, 0)
+
+
+def test_unmatched_messages_stay_queued_and_match_later():
+    """Only matched messages leave; an older unmatched one can still match."""
+    pairer = ApproximateTimePairer(2, queue_size=10, slop=0.1)
+    assert pairer.add(0, 0, "s0") is None
+    assert pairer.add(1, 1 * S, "t1") is None
+    assert pairer.pending() == (1, 1)
+    assert pairer.add(0, 1 * S + 50 * MS, "s1") == ("s1", "t1")
+    assert pairer.pending() == (1, 0)
+    assert pairer.add(1, 20 * MS, "t0") == ("s0", "t0")
+    assert pairer.pending() == (0, 0)
+    assert pairer.dropped == (0, 0)
+    assert pairer.matched == 2
+
+
+def test_one_set_per_arrival():
+    """An arrival matches one set; the other candidates keep waiting."""
+    pairer = ApproximateTimePairer(2, queue_size=10, slop=0.1)
+    pairer.add(1, 1000 * MS, "t-a")
+    pairer.add(1, 1030 * MS, "t-b")
+    assert pairer.add(0, 1020 * MS, "s") == ("s", "t-b")
+    assert pairer.pending() == (0, 1)
+
+
+# ---------------------------------------------------------------- slop
+
+
+@pytest.mark.parametrize("delta, matches", [
+    (100 * MS - 1, True),     # just inside
+    (100 * MS, False),        # exactly at slop: the spread test is strict
+    (100 * MS + 1, False),    # just outside
+    (0, True),
+])
+@pytest.mark.parametrize("sign", [1, -1])
+def test_slop_boundary_two_inputs(delta, matches, sign):
+    """Two inputs pair iff |t0 - t1| < slop (strictly)."""
+    pairer = ApproximateTimePairer(2, queue_size=3, slop=0.1)
+    t0 = 5 * S
+    assert pairer.slop_ns == 100 * MS
+    assert pairer.add(0, t0, "a") is None
+    got = pairer.add(1, t0 + sign * delta, "b")
+    assert got == (("a", "b") if matches else None)
+
+
+@pytest.mark.parametrize("spread, matches", [
+    (60 * MS - 1, True), (60 * MS, False), (60 * MS + 1, False)])
+def test_slop_boundary_three_inputs(spread, matches):
+    """Each stamp is within slop of the new one, yet the spread must be < slop."""
+    pairer = ApproximateTimePairer(3, queue_size=3, slop=0.06)
+    base = 7 * S
+    pairer.add(0, base, "a")
+    pairer.add(1, base + spread, "b")
+    got = pairer.add(2, base + spread // 2, "c")
+    assert got == (("a", "b", "c") if matches else None)
+
+
+def test_zero_slop_never_matches():
+    """slop=0: not even equal stamps match (max - min < 0 is never true)."""
+    pairer = ApproximateTimePairer(2, queue_size=3, slop=0.0)
+    assert pairer.add(0, 10, "a") is None
+    assert pairer.add(1, 10, "b") is None
+    assert pairer.pending() == (1, 1)
+    assert pairer.matched == 0
+
+
+def test_slop_conversion_matches_rclpy_duration():
+    """The slop becomes nanoseconds exactly as rclpy's Duration(seconds=...)."""
+    from rclpy.duration import Duration
+    values = [0, 1, 0.1, 0.05, 0.3, 0.7, 1.0 / 3.0, 1e-9, 2.5e-9, 0.123456789,
+              2.675, 1e-3 * 7, 12.34]
+    values += [k / 1000.0 for k in range(0, 2000, 7)]
+    for slop in values:
+        assert ApproximateTimePairer(slop=slop).slop_ns == Duration(seconds=slop).nanoseconds
+
+
+# ---------------------------------------------------------------- queues
+
+
+def test_overflow_evicts_smallest_stamp_not_oldest_arrival():
+    """queue_size overflow drops the smallest stamp and counts it."""
+    pairer = ApproximateTimePairer(2, queue_size=2, slop=0.01)
+    pairer.add(0, 3 * S, "s3")
+    pairer.add(0, 1 * S, "s1")
+    pairer.add(0, 2 * S, "s2")     # third: evicts stamp 1 (arrived second)
+    assert pairer.dropped == (1, 0)
+    assert pairer.pending() == (2, 0)
+    assert pairer.add(1, 1 * S, "t1") is None     # s1 is gone
+    assert pairer.add(1, 3 * S, "t3") == ("s3", "t3")
+    assert pairer.add(1, 2 * S, "t2") == ("s2", "t2")
+    assert pairer.dropped == (1, 0)
+    assert pairer.pending() == (0, 1)
+
+
+def test_new_message_evicted_at_once_cannot_match():
+    """A new message older than a full queue is evicted itself, unmatched."""
+    pairer = ApproximateTimePairer(2, queue_size=2, slop=0.1)
+    pairer.add(1, 0, "t0")
+    pairer.add(0, 5 * S, "s5")
+    pairer.add(0, 6 * S, "s6")
+    assert pairer.add(0, 0, "s0") is None          # would pair with t0
+    assert pairer.dropped == (1, 0)
+    assert pairer.pending() == (2, 1)
+
+
+def test_dropped_counts_per_input():
+    """Each input counts its own evictions."""
+    pairer = ApproximateTimePairer(2, queue_size=3, slop=0.001)
+    for k in range(10):
+        pairer.add(0, k * S, k)
+    for k in range(5):
+        pairer.add(1, k * S + 500 * MS, k)
+    assert pairer.dropped == (7, 2)
+    assert pairer.pending() == (3, 3)
+    assert pairer.matched == 0
+
+
+def test_duplicate_stamp_replaces_and_counts():
+    """A second message with a queued stamp replaces the first."""
+    pairer = ApproximateTimePairer(2, queue_size=3, slop=0.1)
+    pairer.add(0, S, "first")
+    assert pairer.add(0, S, "second") is None
+    assert pairer.dropped == (1, 0)
+    assert pairer.pending() == (1, 0)
+    assert pairer.add(1, S, "t") == ("second", "t")
+    assert pairer.pending() == (0, 0)
+
+
+def test_duplicate_full_queue_does_not_evict():
+    """Replacing a duplicate does not grow the queue, so nothing else goes."""
+    pairer = ApproximateTimePairer(2, queue_size=2, slop=0.1)
+    pairer.add(0, 1 * S, "a")
+    pairer.add(0, 2 * S, "b")
+    pairer.add(0, 1 * S, "a2")
+    assert pairer.dropped == (1, 0)
+    assert pairer.add(1, 1 * S, "t") == ("a2", "t")
+
+
+def test_equal_distance_tie_goes_to_earlier_insertion():
+    """Two candidates at the same distance: the first inserted wins."""
+    pairer = ApproximateTimePairer(2, queue_size=5, slop=0.1)
+    pairer.add(1, S + 30 * MS, "late")
+    pairer.add(1, S - 30 * MS, "early")
+    assert pairer.add(0, S, "s") == ("s", "late")
+
+    pairer = ApproximateTimePairer(2, queue_size=5, slop=0.1)
+    pairer.add(1, S - 30 * MS, "early")
+    pairer.add(1, S + 30 * MS, "late")
+    assert pairer.add(0, S, "s") == ("s", "early")
+
+
+def test_replaced_duplicate_keeps_its_insertion_place():
+    """A replaced stamp keeps its original place in the tie order (dict semantics)."""
+    pairer = ApproximateTimePairer(2, queue_size=5, slop=0.1)
+    pairer.add(1, S - 30 * MS, "early")
+    pairer.add(1, S + 30 * MS, "late")
+    pairer.add(1, S - 30 * MS, "early2")
+    assert pairer.add(0, S, "s") == ("s", "early2")
+
+
+def test_re_added_stamp_goes_to_the_end():
+    """A stamp matched (removed) and queued again counts as a new insertion."""
+    pairer = ApproximateTimePairer(2, queue_size=5, slop=0.1)
+    pairer.add(1, S - 30 * MS, "early")
+    pairer.add(1, S + 30 * MS, "late")
+    assert pairer.add(0, S - 30 * MS, "x") == ("x", "early")
+    pairer.add(1, S - 30 * MS, "early-again")
+    assert pairer.add(0, S, "s") == ("s", "late")
+
+
+# ---------------------------------------------------------------- 3 inputs
+
+
+def test_three_inputs_complete_in_any_order():
+    """A set forms only when the last input arrives; output is in input order."""
+    for order in itertools.permutations(range(3)):
+        pairer = ApproximateTimePairer(3, queue_size=4, slop=0.05)
+        stamps = {0: S, 1: S + 10 * MS, 2: S - 20 * MS}
+        results = [pairer.add(i, stamps[i], "m%d" % i) for i in order]
+        assert results[:2] == [None, None]
+        assert results[2] == ("m0", "m1", "m2")
+
+
+def test_first_product_combination_wins_not_smallest_spread():
+    """The winner follows product order over distance-sorted candidates."""
+    pairer = ApproximateTimePairer(3, queue_size=5, slop=10e-9)   # 10 ns
+    pairer.add(0, 101, "a+1")     # distance 1 to the new stamp 100
+    pairer.add(0, 95, "a-5")      # distance 5
+    pairer.add(1, 94, "b-6")      # distance 6
+    # (a+1, b-6, new): spread 7 < 10, tried first and taken, although
+    # (a-5, b-6, new) has the smaller spread 6.
+    assert pairer.add(2, 100, "c") == ("a+1", "b-6", "c")
+    assert pairer.pending() == (1, 0, 0)
+
+
+def test_first_combination_rejected_falls_through():
+    """If the closest candidates spread too far, later combinations are tried."""
+    pairer = ApproximateTimePairer(3, queue_size=5, slop=10e-9)
+    pairer.add(0, 104, "a+4")     # distance 4
+    pairer.add(0, 93, "a-7")      # distance 7
+    pairer.add(1, 93, "b-7")      # distance 7
+    # (a+4, b-7): spread 11, too wide; (a-7, b-7, new): spread 7.
+    assert pairer.add(2, 100, "c") == ("a-7", "b-7", "c")
+
+
+def test_three_inputs_missing_candidate_in_one_queue():
+    """No candidate within slop in one queue means no set."""
+    pairer = ApproximateTimePairer(3, queue_size=5, slop=0.01)
+    pairer.add(0, S, "a")
+    pairer.add(1, 2 * S, "b")
+    assert pairer.add(2, S, "c") is None
+    assert pairer.add(1, S, "b1") == ("a", "b1", "c")
+
+
+# ---------------------------------------------------------------- model
+
+
+@st.composite
+def scenarios(draw):
+    """Draw an input count, queue size, slop (ms) and an arrival sequence."""
+    num_inputs = draw(st.integers(2, 3))
+    queue_size = draw(st.integers(1, 4))
+    slop_ms = draw(st.integers(0, 6))
+    arrivals = draw(st.lists(
+        st.tuples(st.integers(0, num_inputs - 1), st.integers(0, 20)),
+        min_size=1, max_size=40))
+    return num_inputs, queue_size, slop_ms, arrivals
+
+
+@settings(max_examples=400, deadline=None)
+@given(scenarios())
+def test_matches_brute_force_model(scenario):
+    """Random arrivals: same sets, same counters, same queue sizes as the model."""
+    num_inputs, queue_size, slop_ms, arrivals = scenario
+    pairer = ApproximateTimePairer(num_inputs, queue_size, slop=slop_ms / 1000.0)
+    model = ModelSync(num_inputs, queue_size, slop_ms * MS)
+    for k, (index, t_ms) in enumerate(arrivals):
+        msg = (index, t_ms, k)
+        assert pairer.add(index, t_ms * MS, msg) == model.add(index, t_ms * MS, msg)
+        assert pairer.pending() == model.pending()
+    assert pairer.dropped == tuple(model.dropped)
+    assert pairer.matched == model.matched
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 1), st.integers(0, 10 ** 10)), max_size=60),
+       st.integers(1, 5), st.integers(0, 3 * 10 ** 9))
+def test_matches_model_on_nanosecond_stamps(arrivals, queue_size, slop_ns):
+    """Wide ns-resolution stamps and slops, two inputs, against the model."""
+    pairer = ApproximateTimePairer(2, queue_size, slop=slop_ns / 1e9)
+    model = ModelSync(2, queue_size, pairer.slop_ns)
+    for k, (index, stamp) in enumerate(arrivals):
+        got = pairer.add(index, stamp, k)
+        assert got == model.add(index, stamp, k)
+        if got is not None:
+            assert abs(stamp - arrivals[got[1 - index]][1]) < pairer.slop_ns
+    assert pairer.dropped == tuple(model.dropped)
+
+
+# ---------------------------------------------------------------- misc
+
+
+def test_reset():
+    """reset() empties the queues and, by default, the counters."""
+    pairer = ApproximateTimePairer(2, queue_size=1, slop=0.1)
+    pairer.add(0, 0, "a")
+    pairer.add(0, S, "b")
+    pairer.add(1, S, "c")
+    pairer.add(1, 5 * S, "d")
+    assert (pairer.dropped, pairer.matched, pairer.pending()) == ((1, 0), 1, (0, 1))
+    pairer.reset(clear_counters=False)
+    assert (pairer.dropped, pairer.matched, pairer.pending()) == ((1, 0), 1, (0, 0))
+    pairer.add(1, 5 * S, "d")
+    pairer.reset()
+    assert (pairer.dropped, pairer.matched, pairer.pending()) == ((0, 0), 0, (0, 0))
+    assert pairer.add(0, 5 * S, "e") is None
+
+
+@pytest.mark.parametrize("kwargs, name", [
+    ({"queue_size": 0}, "queue_size"),
+    ({"queue_size": -3}, "queue_size"),
+    ({"queue_size": 2.5}, "queue_size"),
+    ({"slop": -0.001}, "slop"),
+    ({"slop": float("nan")}, "slop"),
+    ({"slop": float("inf")}, "slop"),
+    ({"slop": "0.1"}, "slop"),
+    ({"num_inputs": 1}, "num_inputs"),
+])
+def test_invalid_parameters(kwargs, name):
+    """Bad constructor arguments raise ValueError naming the parameter."""
+    with pytest.raises(ValueError, match=name):
+        ApproximateTimePairer(**kwargs)
+
+
+def test_invalid_add_arguments():
+    """A bad index or a non-integer stamp raises ValueError naming it."""
+    pairer = ApproximateTimePairer(2)
+    with pytest.raises(ValueError, match="index"):
+        pairer.add(2, 0, "x")
+    with pytest.raises(ValueError, match="index"):
+        pairer.add(-1, 0, "x")
+    with pytest.raises(ValueError, match="stamp_ns"):
+        pairer.add(0, 1.5, "x")
+    with pytest.raises(ValueError, match="index"):
+        make_pair_callback(pairer, 2, print)
+    assert pairer.pending() == (0, 0)
+
+
+def test_concurrent_adds_keep_counts_consistent():
+    """Many threads: every message is matched, dropped or still queued."""
+    pairer = ApproximateTimePairer(2, queue_size=4, slop=0.002)
+    per_thread = 2000
+    matches = []
+    lock = threading.Lock()
+
+    def feed(index, seed):
+        rnd = random.Random(seed)
+        for k in range(per_thread):
+            stamp = k * MS + rnd.randint(0, 3 * MS)
+            got = pairer.add(index, stamp, (index, stamp, seed, k))
+            if got is not None:
+                with lock:
+                    matches.append(got)
+
+    threads = [threading.Thread(target=feed, args=(i % 2, i)) for i in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    total = 4 * per_thread
+    assert len(matches) == pairer.matched > 0
+    assert 2 * pairer.matched + sum(pairer.dropped) + sum(pairer.pending()) == total
+    for a, b in matches:
+        assert a[0] == 0 and b[0] == 1
+        assert abs(a[1] - b[1]) < pairer.slop_ns
+
+
+def test_callback_exception_leaves_pairer_usable():
+    """An exception in the user callback propagates but does not lock the pairer."""
+    pairer = ApproximateTimePairer(2, queue_size=3, slop=0.1)
+
+    def boom(a, b):
+        raise RuntimeError("boom")
+
+    cb0 = make_pair_callback(pairer, 0, boom)
+    cb1 = make_pair_callback(pairer, 1, boom)
+    cb0(Msg("a", S))
+    with pytest.raises(RuntimeError):
+        cb1(Msg("b", S))
+    assert pairer.matched == 1
+    assert pairer.add(0, 2 * S, "c") is None
+
+
+# ---------------------------------------------------------------- stamps / adapter
+
+
+def test_stamp_to_ns_duck_typing():
+    """sec/nanosec objects and nanoseconds objects both convert."""
+    assert stamp_to_ns(SimpleNamespace(sec=3, nanosec=25)) == 3 * S + 25
+    assert stamp_to_ns(SimpleNamespace(nanoseconds=42)) == 42
+    assert stamp_to_ns(SimpleNamespace(sec=0, nanosec=0)) == 0
+    for bad in (SimpleNamespace(sec=-1, nanosec=0), SimpleNamespace(sec=1, nanosec=-1),
+                SimpleNamespace(sec=1.5, nanosec=0), SimpleNamespace(nanoseconds=-5),
+                SimpleNamespace(sec=1), 12345, None):
+        with pytest.raises(ValueError, match="stamp"):
+            stamp_to_ns(bad)
+
+
+@pytest.mark.ros
+def test_stamp_to_ns_rclpy_types():
+    """builtin_interfaces Time and rclpy Time agree with rclpy's own conversion."""
+    from builtin_interfaces.msg import Time as TimeMsg
+    from rclpy.time import Time
+    msg = TimeMsg(sec=1700000000, nanosec=123456789)
+    assert stamp_to_ns(msg) == Time.from_msg(msg).nanoseconds == 1700000000123456789
+    assert stamp_to_ns(Time(seconds=2, nanoseconds=7)) == 2 * S + 7
+
+
+@pytest.mark.ros
+def test_adapter_with_rclpy_pointcloud2():
+    """Real PointCloud2 messages pair through make_pair_callback."""
+    from builtin_interfaces.msg import Time as TimeMsg
+    from sensor_msgs.msg import PointCloud2
+    from std_msgs.msg import Header, String
+
+    def cloud(frame, sec, nanosec):
+        return PointCloud2(header=Header(frame_id=frame,
+                                         stamp=TimeMsg(sec=sec, nanosec=nanosec)))
+
+    pairer = ApproximateTimePairer(2, queue_size=5, slop=0.1)
+    got = []
+    rejected = []
+    source_cb = make_pair_callback(pairer, 0, lambda s, t: got.append((s, t)),
+                                   on_reject=lambda m, e: rejected.append(e))
+    target_cb = make_pair_callback(pairer, 1, lambda s, t: got.append((s, t)))
+    s1 = cloud("lidar", 10, 0)
+    s2 = cloud("lidar", 11, 0)
+    t1 = cloud("map", 10, 40_000_000)
+    t2 = cloud("map", 10, 990_000_000)
+    source_cb(s1)
+    source_cb(s2)
+    assert got == []
+    target_cb(t2)
+    assert len(got) == 1 and got[0][0] is s2 and got[0][1] is t2
+    target_cb(t1)
+    assert len(got) == 2 and got[1][0] is s1 and got[1][1] is t1
+    source_cb(String(data="no header"))
+    assert source_cb.rejected == 1 and target_cb.rejected == 0
+    assert "header" in str(rejected[0])
+    assert pairer.pending() == (0, 0)
+
+
+def test_adapter_headerless_and_bad_stamps():
+    """Headerless messages are rejected unless allowed; then stamped by now_ns."""
+    pairer = ApproximateTimePairer(2, queue_size=5, slop=0.1)
+    got = []
+    clock = iter([5 * S, 9 * S])
+    headerless0 = make_pair_callback(pairer, 0, lambda *m: got.append(m),
+                                     allow_headerless=True, now_ns=lambda: next(clock))
+    plain1 = make_pair_callback(pairer, 1, lambda *m: got.append(m))
+    plain1(SimpleNamespace(header=SimpleNamespace()))                # no stamp
+    plain1(SimpleNamespace(name="nothing"))                          # no header
+    plain1(SimpleNamespace(header=SimpleNamespace(stamp=SimpleNamespace(sec=-2, nanosec=0))))
+    assert plain1.rejected == 3
+    assert pairer.pending() == (0, 0)
+    m = SimpleNamespace(name="m")
+    headerless0(m)
+    t = Msg("t", 5 * S + 10 * MS)
+    plain1(t)
+    assert got == [(m, t)]
+    headerless0(SimpleNamespace(header=SimpleNamespace(stamp=SimpleNamespace(sec=9, nanosec=0))))
+    assert headerless0.rejected == 0
+    assert pairer.pending() == (1, 0)
+
+
+# ---------------------------------------------------------------- sequential
+
+
+def test_sequential_pairs_previous_with_current():
+    """Each message pairs with its predecessor."""
+    pairer = SequentialPairer()
+    assert pairer.add(0, "a") is None
+    assert pairer.add(10, "b") == ("a", "b")
+    assert pairer.add(20, "c") == ("b", "c")
+    assert pairer.add(20, "c2") == ("c", "c2")          # equal stamp: paired
+    assert pairer.matched == 3 and pairer.dropped == 0
+
+
+def test_sequential_drops_out_of_order():
+    """An older stamp than the last is dropped and does not become 'previous'."""
+    pairer = SequentialPairer()
+    pairer.add(100, "a")
+    assert pairer.add(50, "old") is None
+    assert pairer.add(99, "older") is None
+    assert pairer.dropped == 2
+    assert pairer.add(150, "b") == ("a", "b")
+    pairer.reset(clear_counters=False)
+    assert (pairer.dropped, pairer.matched) == (2, 1)
+    assert pairer.add(10, "after-reset") is None       # first again, not out of order
+    assert pairer.add(20, "x") == ("after-reset", "x")
+    pairer.reset()
+    assert (pairer.dropped, pairer.matched) == (0, 0)
+    with pytest.raises(ValueError, match="stamp_ns"):
+        pairer.add("10", "bad")
+
+
+def test_sequential_callback_adapter():
+    """make_sequential_callback reads header stamps and calls back with pairs."""
+    pairer = SequentialPairer()
+    got = []
+    cb = make_sequential_callback(pairer, lambda prev, cur: got.append((prev.name, cur.name)))
+    for name, ns in [("a", S), ("b", 2 * S), ("late", S + 1), ("c", 3 * S)]:
+        cb(Msg(name, ns))
+    cb(SimpleNamespace(name="headerless"))
+    assert got == [("a", "b"), ("b", "c")]
+    assert pairer.dropped == 1 and cb.rejected == 1
