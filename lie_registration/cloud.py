@@ -15,7 +15,7 @@ names as in PointCloud2), CSV and NPZ with columns
 
 import csv
 import os
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Dict, Optional, Sequence
 
 import numpy as np
@@ -106,6 +106,38 @@ class Cloud:
             attrs[name] = values
         self.attributes = attrs
 
+    @classmethod
+    def trusted(cls, points: np.ndarray, covariances: Optional[np.ndarray],
+                frame_id: str = "", stamp: Optional[int] = None,
+                covariance_kind: str = "absolute",
+                attributes: Optional[Dict[str, np.ndarray]] = None
+                ) -> "Cloud":
+        """
+        Build a Cloud from arrays the caller has already checked.
+
+        No validation and no copies: points must be float64 (N, 3) and
+        finite, covariances float64 (N, 3, 3), symmetric and PSD (or None),
+        attributes of length N.  For readers that validate on their own
+        terms (pointcloud2.py) and for the operations below, whose results
+        are valid by construction.
+        """
+        obj = cls.__new__(cls)
+        obj.points = points
+        obj.covariances = covariances
+        obj.frame_id = frame_id
+        obj.stamp = None if stamp is None else int(stamp)
+        obj.covariance_kind = covariance_kind
+        obj.attributes = dict(attributes or {})
+        return obj
+
+    def _derive(self, **changes) -> "Cloud":
+        values = dict(points=self.points, covariances=self.covariances,
+                      frame_id=self.frame_id, stamp=self.stamp,
+                      covariance_kind=self.covariance_kind,
+                      attributes=self.attributes)
+        values.update(changes)
+        return Cloud.trusted(**values)
+
     def __len__(self) -> int:
         """Return the number of points."""
         return len(self.points)
@@ -121,8 +153,8 @@ class Cloud:
         if which.dtype == bool and which.shape != (len(self),):
             raise CloudError(f"mask has shape {which.shape}, the cloud "
                              f"{len(self)} points")
-        return replace(
-            self, points=self.points[which],
+        return self._derive(
+            points=self.points[which],
             covariances=(None if self.covariances is None
                          else self.covariances[which]),
             attributes={k: v[which] for k, v in self.attributes.items()})
@@ -130,8 +162,10 @@ class Cloud:
     def with_covariances(self, covariances,
                          kind: Optional[str] = None) -> "Cloud":
         """Return a copy with these covariances (and kind, if given)."""
-        return replace(self, covariances=covariances,
-                       covariance_kind=kind or self.covariance_kind)
+        return Cloud(self.points, covariances, frame_id=self.frame_id,
+                     stamp=self.stamp,
+                     covariance_kind=kind or self.covariance_kind,
+                     attributes=self.attributes)
 
     def transformed(self, estimate, frame_id: Optional[str] = None
                     ) -> "Cloud":
@@ -144,10 +178,10 @@ class Cloud:
         cov = None
         if self.covariances is not None:
             cov = estimate.apply_covariances(self.covariances)
-        return replace(self, points=estimate.apply(self.points),
-                       covariances=cov,
-                       frame_id=self.frame_id if frame_id is None
-                       else frame_id)
+        return self._derive(points=estimate.apply(self.points),
+                            covariances=cov,
+                            frame_id=self.frame_id if frame_id is None
+                            else frame_id)
 
     def voxel_indices(self, voxel_size: float) -> np.ndarray:
         """
@@ -219,8 +253,8 @@ class Cloud:
                     (m,) + values.shape[1:]).astype(values.dtype)
             else:
                 attrs[name] = values[nearest]
-        out = replace(self, points=centroid, covariances=cov,
-                      attributes=attrs)
+        out = self._derive(points=centroid, covariances=cov,
+                           attributes=attrs)
         return (out, nearest) if return_index else out
 
     @staticmethod

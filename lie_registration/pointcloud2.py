@@ -1,0 +1,738 @@
+"""
+Convert sensor_msgs/PointCloud2 messages to and from ``Cloud``.
+
+The functions are duck-typed: they read any object with the PointCloud2
+members (header.frame_id, header.stamp.sec/nanosec, height, width, fields,
+is_bigendian, point_step, row_step, data), so an rclpy message and a rosbags
+message (``get_typestore(Stores.ROS2_JAZZY).types[...]``) both work, and
+this module imports neither rclpy nor any message package.
+
+Reading (``from_pointcloud2``)
+    The field table becomes one numpy structured dtype (names, offsets,
+    formats in the message's byte order, itemsize = point_step) and the data
+    buffer is viewed through it without a copy, as a (height, width) array
+    with strides (row_step, point_step); row padding and padding inside a
+    point are skipped by the strides.  Then, column by column (in blocks of
+    8192 points, so that a block's bytes stay in cache while its columns
+    are copied; no Python loop runs per point):
+
+    * x, y, z (any numeric datatype, count 1) -> ``Cloud.points`` (N, 3)
+      float64, organized clouds flattened row by row (N = height * width);
+    * ``cov_xx cov_xy cov_xz cov_yy cov_yz cov_zz`` (count 1 each), or one
+      field ``covariance`` with count 6 (the same order) or 9 (row-major),
+      float32 or float64 -> ``Cloud.covariances`` (N, 3, 3) float64, or
+      None when the message has no covariance fields;
+    * every other field -> ``Cloud.attributes[name]``, a copy in native byte
+      order with the field's dtype, shape (N,) for count 1, (N, count) else;
+    * header.frame_id -> ``frame_id``; header.stamp -> ``stamp`` as integer
+      nanoseconds sec * 10**9 + nanosec.
+
+    Points with a NaN or infinite coordinate or covariance entry are
+    dropped (their attributes too); ``return_dropped=True`` says how many.
+    Covariances must be symmetric positive semi-definite (the check of
+    similarity.check_covariances).  A message that cannot be read in this
+    way raises ``CloudFormatError`` naming the field, size or point at fault.
+
+Writing (``to_pointcloud2``)
+    The reverse, as an unorganized cloud (height 1) in native byte order:
+    x y z, then the covariance (six ``cov_*`` fields by default), then the
+    attributes, each field at an offset aligned to its size.  The message,
+    its PointField list and its Header and Time are built from the classes
+    that belong to ``message_class``: for rclpy from the packages its member
+    types name (std_msgs, builtin_interfaces, sensor_msgs); for rosbags from
+    the dataclass annotations, resolved in the module that defines the class
+    or in ``typestore`` when one is given.  rclpy messages get their data as
+    an ``array.array('B')``, rosbags messages as a uint8 numpy array.
+"""
+
+import array
+import dataclasses
+import importlib
+import operator
+import sys
+import typing
+from typing import Optional, Tuple
+
+import numpy as np
+
+from lie_registration.cloud import (COV_FIELDS, COVARIANCE_KINDS, Cloud,
+                                    CloudError)
+from lie_registration.similarity import check_covariances
+
+# sensor_msgs/PointField datatypes.
+INT8, UINT8, INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64 = range(1, 9)
+_DATATYPES = {INT8: np.dtype("i1"), UINT8: np.dtype("u1"),
+              INT16: np.dtype("i2"), UINT16: np.dtype("u2"),
+              INT32: np.dtype("i4"), UINT32: np.dtype("u4"),
+              FLOAT32: np.dtype("f4"), FLOAT64: np.dtype("f8")}
+_DATATYPE_NAMES = ("INT8", "UINT8", "INT16", "UINT16", "INT32", "UINT32",
+                   "FLOAT32", "FLOAT64")
+_DATATYPE_OF = {dt.newbyteorder("<"): code for code, dt in _DATATYPES.items()}
+COVARIANCE_FIELD = "covariance"
+COVARIANCE_LAYOUTS = ("fields", "count6", "count9")
+_XYZ = ("x", "y", "z")
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+_UINT32_MAX = 2 ** 32 - 1
+_BLOCK = 8192                # points per cache-sized block
+
+
+class CloudFormatError(CloudError):
+    """A PointCloud2 message cannot be read (or built) as a Cloud."""
+
+
+# ---------------------------------------------------------------------------
+# Reading
+# ---------------------------------------------------------------------------
+
+def _integer(value, what: str, maximum: Optional[int] = _UINT32_MAX,
+             minimum: Optional[int] = 0) -> int:
+    """Return ``value`` as an int in [minimum, maximum] or raise."""
+    try:
+        number = operator.index(value)
+    except TypeError:
+        raise CloudFormatError(f"{what} must be an integer, got "
+                               f"{value!r:.60}") from None
+    if minimum is not None and number < minimum:
+        raise CloudFormatError(f"{what} must be >= {minimum}, got {number}")
+    if maximum is not None and number > maximum:
+        raise CloudFormatError(f"{what} must be <= {maximum}, got {number}")
+    return number
+
+
+def _member(obj, path: str):
+    """Return the attribute at a dotted ``path`` or raise CloudFormatError."""
+    for part in path.split("."):
+        try:
+            obj = getattr(obj, part)
+        except AttributeError:
+            raise CloudFormatError(
+                f"the message has no {path} (not a PointCloud2?)") from None
+    return obj
+
+
+def _field_table(msg):
+    """Return the checked (name, offset, datatype, count) rows of msg.fields."""
+    fields = _member(msg, "fields")
+    try:
+        fields = list(fields)
+    except TypeError:
+        raise CloudFormatError(f"fields must be a sequence of PointField, "
+                               f"got {type(fields).__name__}") from None
+    rows = []
+    seen = set()
+    for i, field in enumerate(fields):
+        try:
+            name, offset = field.name, field.offset
+            datatype, count = field.datatype, field.count
+        except AttributeError:
+            raise CloudFormatError(
+                f"fields[{i}] is not a PointField (it lacks name, offset, "
+                f"datatype or count)") from None
+        if not isinstance(name, str) or not name:
+            raise CloudFormatError(f"fields[{i}] has an invalid name "
+                                   f"{name!r:.60} (expected a non-empty "
+                                   f"string)")
+        if name in seen:
+            raise CloudFormatError(f"field {name!r} appears more than once")
+        seen.add(name)
+        offset = _integer(offset, f"field {name!r} offset")
+        datatype = _integer(datatype, f"field {name!r} datatype",
+                            maximum=None, minimum=None)
+        if datatype not in _DATATYPES:
+            raise CloudFormatError(
+                f"field {name!r} has unknown datatype {datatype} (expected "
+                f"1..8: {', '.join(_DATATYPE_NAMES)})")
+        count = _integer(count, f"field {name!r} count", minimum=1)
+        rows.append((name, offset, datatype, count))
+    return rows
+
+
+def pointcloud2_dtype(msg) -> np.dtype:
+    """
+    Return the structured dtype of one point of a PointCloud2 message.
+
+    Names, offsets and formats come from ``msg.fields`` (a field with count
+    > 1 is a sub-array), the byte order from ``msg.is_bigendian`` and the
+    itemsize is ``msg.point_step``.  Fields that overlap each other or
+    extend past point_step, unknown datatypes, zero counts and duplicate
+    names raise CloudFormatError.
+    """
+    rows = _field_table(msg)
+    point_step = _integer(_member(msg, "point_step"), "point_step")
+    bigendian = _member(msg, "is_bigendian")
+    if not isinstance(bigendian, (bool, int, np.bool_, np.integer)):
+        raise CloudFormatError(f"is_bigendian must be a bool, got "
+                               f"{bigendian!r:.60}")
+    order = ">" if bigendian else "<"
+    previous = None
+    for name, offset, datatype, count in sorted(rows, key=lambda r: r[1]):
+        end = offset + _DATATYPES[datatype].itemsize * count
+        if end > point_step:
+            raise CloudFormatError(
+                f"field {name!r} (offset {offset}, {count} x "
+                f"{_DATATYPE_NAMES[datatype - 1]}) ends at byte {end}, past "
+                f"point_step {point_step}")
+        if previous is not None and offset < previous[1]:
+            raise CloudFormatError(
+                f"fields {previous[0]!r} and {name!r} overlap ({previous[0]!r}"
+                f" ends at byte {previous[1]}, {name!r} starts at {offset})")
+        previous = (name, end)
+    formats = []
+    for _, _, datatype, count in rows:
+        base = _DATATYPES[datatype].newbyteorder(order)
+        formats.append(base if count == 1 else (base, (count,)))
+    try:
+        return np.dtype({"names": [r[0] for r in rows], "formats": formats,
+                         "offsets": [r[1] for r in rows],
+                         "itemsize": point_step})
+    except (ValueError, TypeError) as err:       # pragma: no cover
+        raise CloudFormatError(f"cannot build the point layout: {err}"
+                               ) from None
+
+
+def _data_bytes(data) -> np.ndarray:
+    """View msg.data (array.array, ndarray, bytes, ...) as 1-D uint8."""
+    if isinstance(data, np.ndarray):
+        if data.dtype not in (np.uint8, np.int8) or data.ndim != 1:
+            raise CloudFormatError(f"data must be a 1-D uint8 array, got "
+                                   f"{data.dtype} with shape {data.shape}")
+        return np.ascontiguousarray(data).view(np.uint8)
+    try:
+        view = memoryview(data)
+    except TypeError:
+        view = None
+    if view is not None:
+        if view.ndim != 1 or view.itemsize != 1:
+            raise CloudFormatError(
+                f"data must be a byte buffer, got a buffer of shape "
+                f"{view.shape} with items of {view.itemsize} bytes")
+        if not view.c_contiguous:
+            return np.frombuffer(view.tobytes(), dtype=np.uint8)
+        return np.frombuffer(view, dtype=np.uint8)
+    # A plain sequence of ints (e.g. a list in a hand-built message).
+    try:
+        values = np.asarray(data)
+    except (ValueError, TypeError, OverflowError):
+        values = None
+    if values is not None and values.ndim == 1 and values.size == 0:
+        return np.zeros(0, dtype=np.uint8)
+    if (values is None or values.ndim != 1 or values.dtype.kind not in "iu"
+            or values.min() < 0 or values.max() > 255):
+        raise CloudFormatError(f"data must be a sequence of bytes, got "
+                               f"{type(data).__name__}")
+    return values.astype(np.uint8)
+
+
+def pointcloud2_array(msg) -> np.ndarray:
+    """
+    Return the points of a PointCloud2 as a (height, width) structured array.
+
+    The array is a view of ``msg.data`` (no copy for array.array, bytes or
+    numpy data) with the dtype of ``pointcloud2_dtype(msg)`` and strides
+    (row_step, point_step).  A data length other than height * row_step, or
+    a row_step below width * point_step, raises CloudFormatError.
+    """
+    dtype = pointcloud2_dtype(msg)
+    height = _integer(_member(msg, "height"), "height")
+    width = _integer(_member(msg, "width"), "width")
+    row_step = _integer(_member(msg, "row_step"), "row_step")
+    point_step = dtype.itemsize
+    if row_step < width * point_step:
+        raise CloudFormatError(
+            f"row_step {row_step} is less than width * point_step = "
+            f"{width} * {point_step} = {width * point_step}")
+    data = _data_bytes(_member(msg, "data"))
+    if data.size != height * row_step:
+        raise CloudFormatError(
+            f"data has {data.size} bytes, but height * row_step = {height} * "
+            f"{row_step} = {height * row_step}")
+    try:
+        return np.ndarray((height, width), dtype=dtype, buffer=data,
+                          strides=(row_step, point_step))
+    except (ValueError, TypeError) as err:       # pragma: no cover
+        raise CloudFormatError(f"cannot view data as {height} x {width} "
+                               f"points: {err}") from None
+
+
+def _covariance_source(dtype: np.dtype) -> Optional[str]:
+    """Return "fields", "count6", "count9" or None; check the cov fields."""
+    names = dtype.names or ()
+    split = [n for n in COV_FIELDS if n in names]
+    if split and COVARIANCE_FIELD in names:
+        raise CloudFormatError(
+            f"the message has both a {COVARIANCE_FIELD!r} field and "
+            f"{', '.join(split)}: use one of the two forms")
+    if split:
+        if len(split) < len(COV_FIELDS):
+            missing = [n for n in COV_FIELDS if n not in names]
+            raise CloudFormatError(f"covariance fields incomplete: has "
+                                   f"{', '.join(split)}, lacks "
+                                   f"{', '.join(missing)}")
+        for name in COV_FIELDS:
+            sub, shape = dtype.fields[name][0], dtype.fields[name][0].shape
+            if shape:
+                raise CloudFormatError(f"field {name!r} has count "
+                                       f"{shape[0]}, expected 1")
+            _check_float(name, sub)
+        return "fields"
+    if COVARIANCE_FIELD in names:
+        sub = dtype.fields[COVARIANCE_FIELD][0]
+        count = sub.shape[0] if sub.shape else 1
+        if count not in (6, 9):
+            raise CloudFormatError(
+                f"field {COVARIANCE_FIELD!r} has count {count}, expected 6 "
+                f"(xx xy xz yy yz zz) or 9 (row-major 3x3)")
+        _check_float(COVARIANCE_FIELD, sub.base)
+        return f"count{count}"
+    return None
+
+
+def _check_float(name: str, dtype: np.dtype) -> None:
+    if dtype.base.kind != "f":
+        raise CloudFormatError(f"covariance field {name!r} has datatype "
+                               f"{dtype.base.name}, expected FLOAT32 or "
+                               f"FLOAT64")
+
+
+def _read_arrays(msg):
+    """
+    Decode the points, covariances and attributes of a message.
+
+    Return (points, covariances or None, attributes, keep, table shape);
+    ``keep`` is None when every point is finite, else the boolean mask of
+    finite points (not applied yet).  No validation beyond the layout.
+    """
+    table = pointcloud2_array(msg)
+    with np.errstate(all="ignore"):          # signalling NaNs in casts
+        return _decode(table)
+
+
+def _blocks(table: np.ndarray):
+    """
+    Yield (start, stop, block): views of consecutive points of ``table``.
+
+    Blocks of about _BLOCK points keep the message bytes and the output
+    rows of one block in cache while each column is copied.  ``block`` has
+    shape (stop - start,) or (rows, width) (organized, padded rows).
+    """
+    height, width = table.shape
+    if height <= 1 or table.strides[0] == width * table.strides[1]:
+        flat = table.reshape(-1)                  # a view in these cases
+        for start in range(0, flat.size, _BLOCK):
+            stop = min(start + _BLOCK, flat.size)
+            yield start, stop, flat[start:stop]
+        return
+    rows = max(1, _BLOCK // max(width, 1))
+    for r0 in range(0, height, rows):
+        block = table[r0:r0 + rows]
+        yield r0 * width, (r0 + len(block)) * width, block
+
+
+def _decode(table: np.ndarray):
+    names = table.dtype.names or ()
+    shape = table.shape
+    n = table.size
+    if not names and n == 0:
+        return np.zeros((0, 3)), None, {}, None, shape
+    missing = [c for c in _XYZ if c not in names]
+    if missing:
+        raise CloudFormatError(f"the message has no field "
+                               f"{' or '.join(map(repr, missing))} (fields: "
+                               f"{', '.join(names) or 'none'})")
+    for c in _XYZ:
+        if table.dtype.fields[c][0].shape:
+            raise CloudFormatError(f"field {c!r} has count "
+                                   f"{table.dtype.fields[c][0].shape[0]}, "
+                                   f"expected 1")
+    source = _covariance_source(table.dtype)
+    points = np.empty((n, 3))
+    cov = None if source is None else np.empty((n, 3, 3))
+    for start, stop, block in _blocks(table):
+        grid = points[start:stop].reshape(block.shape + (3,))
+        for k, c in enumerate(_XYZ):
+            grid[..., k] = block[c]
+        if cov is None:
+            continue
+        cgrid = cov[start:stop].reshape(block.shape + (3, 3))
+        if source == "count9":
+            cgrid.reshape(block.shape + (9,))[...] = block[COVARIANCE_FIELD]
+            continue
+        for k, (i, j) in enumerate(_UPPER):
+            column = (block[COV_FIELDS[k]] if source == "fields"
+                      else block[COVARIANCE_FIELD][..., k])
+            cgrid[..., i, j] = column
+            if i != j:
+                cgrid[..., j, i] = column
+    skip = set(_XYZ) | set(COV_FIELDS) | {COVARIANCE_FIELD}
+    attributes = {}
+    for name in names:
+        if name in skip:
+            continue
+        column = table[name]
+        native = column.dtype.newbyteorder("=")
+        attributes[name] = np.array(column, dtype=native, order="C").reshape(
+            (n,) + column.shape[2:])
+    keep = None
+    if not (np.isfinite(points).all()
+            and (cov is None or np.isfinite(cov).all())):
+        keep = np.isfinite(points).all(axis=1)
+        if cov is not None:
+            keep &= np.isfinite(cov.reshape(n, 9)).all(axis=1)
+    return points, cov, attributes, keep, shape
+
+
+def _header(msg) -> Tuple[str, int]:
+    frame_id = _member(msg, "header.frame_id")
+    if not isinstance(frame_id, str):
+        raise CloudFormatError(f"header.frame_id must be a string, got "
+                               f"{frame_id!r:.60}")
+    sec = _integer(_member(msg, "header.stamp.sec"), "header.stamp.sec",
+                   maximum=None, minimum=None)
+    nanosec = _integer(_member(msg, "header.stamp.nanosec"),
+                       "header.stamp.nanosec")
+    return frame_id, sec * 10 ** 9 + nanosec
+
+
+def _covariance_error(err, cov, keep, shape) -> CloudFormatError:
+    """Name the point of the message whose covariance failed the check."""
+    if cov is None:                                # pragma: no cover
+        return CloudFormatError(str(err))
+    full = cov
+    if keep is not None:                           # index the message's points
+        full = np.zeros((len(keep), 3, 3))
+        full[keep] = cov
+    try:
+        with np.errstate(all="ignore"):
+            check_covariances(full, "point covariance",
+                              error=CloudFormatError)
+    except CloudFormatError as found:
+        text = str(found)
+        index, _ = _split_index(text, "point covariance")
+        if index is not None and shape[0] > 1:
+            text += f" (row {index // shape[1]}, column {index % shape[1]})"
+        return CloudFormatError(text)
+    return CloudFormatError(str(err))              # pragma: no cover
+
+
+def from_pointcloud2(msg, *, covariance_kind: str = "absolute",
+                     return_dropped: bool = False):
+    """
+    Read a PointCloud2 message (rclpy or rosbags) into a Cloud.
+
+    See the module docstring for the mapping of fields.
+
+    :param msg: any object with the sensor_msgs/PointCloud2 members.
+    :param covariance_kind: ``"absolute"`` (m^2) or ``"normalized"``; how
+        the covariance fields are to be understood.
+    :param return_dropped: also return how many points were dropped for a
+        NaN or infinite coordinate or covariance entry.
+    :returns: the Cloud, or ``(cloud, n_dropped)``.
+    :raises CloudFormatError: the message is malformed (the text says how),
+        or a covariance is not symmetric positive semi-definite.
+    """
+    if covariance_kind not in COVARIANCE_KINDS:
+        raise CloudError(f"covariance_kind must be one of "
+                         f"{COVARIANCE_KINDS}, got {covariance_kind!r}")
+    frame_id, stamp = _header(msg)
+    points, cov, attributes, keep, shape = _read_arrays(msg)
+    dropped = 0
+    if keep is not None:
+        dropped = int(len(keep) - np.count_nonzero(keep))
+        points = points[keep]
+        attributes = {k: v[keep] for k, v in attributes.items()}
+    kept_cov = cov if keep is None or cov is None else cov[keep]
+    if kept_cov is not None:
+        try:
+            with np.errstate(all="ignore"):
+                check_covariances(kept_cov, "point covariance",
+                                  error=CloudFormatError)
+        except CloudFormatError as err:
+            raise _covariance_error(err, kept_cov, keep, shape) from None
+        if _covariance_source(pointcloud2_dtype(msg)) == "count9":
+            kept_cov = 0.5 * (kept_cov + kept_cov.transpose(0, 2, 1))
+    # Decoded, finite, checked: no second validation pass in Cloud.
+    cloud = Cloud.trusted(points, kept_cov, frame_id=frame_id, stamp=stamp,
+                          covariance_kind=covariance_kind,
+                          attributes=attributes)
+    return (cloud, dropped) if return_dropped else cloud
+
+
+# ---------------------------------------------------------------------------
+# Writing
+# ---------------------------------------------------------------------------
+
+def _annotated_class(annotation):
+    """Return the element class (or its name) of a dataclass annotation."""
+    if isinstance(annotation, str):
+        text = annotation.strip()
+        for prefix in ("list[", "List[", "typing.List[", "Sequence["):
+            if text.startswith(prefix) and text.endswith("]"):
+                return text[len(prefix):-1].strip()
+        return text
+    if typing.get_origin(annotation) in (list, tuple):
+        return typing.get_args(annotation)[0]
+    return annotation
+
+
+def _member_class(cls, name: str, typestore=None):
+    """
+    Return the message class of member ``name`` of message class ``cls``.
+
+    rclpy classes list their member types in ``get_fields_and_field_types``
+    (e.g. ``std_msgs/Header``, ``sequence<sensor_msgs/PointField>``), which
+    name the Python package to import.  rosbags classes are dataclasses
+    whose annotations name classes such as ``std_msgs__msg__Header``: taken
+    from ``typestore`` when given, else from the module defining ``cls``.
+    """
+    try:
+        if hasattr(cls, "get_fields_and_field_types"):
+            text = cls.get_fields_and_field_types()[name]
+            if text.startswith("sequence<") and text.endswith(">"):
+                text = text[len("sequence<"):-1]
+            package, _, type_name = text.partition("/")
+            type_name = type_name.rpartition("/")[2]      # pkg/msg/Name
+            return getattr(importlib.import_module(package + ".msg"),
+                           type_name)
+        if dataclasses.is_dataclass(cls):
+            target = _annotated_class(
+                {f.name: f.type for f in dataclasses.fields(cls)}[name])
+            if not isinstance(target, str):
+                return target
+            if typestore is not None:
+                return typestore.types[target.replace("__", "/")]
+            return getattr(sys.modules[cls.__module__], target)
+    except (KeyError, AttributeError, ImportError) as err:
+        raise TypeError(f"cannot find the class of {cls.__name__}.{name} "
+                        f"({err!r}); for a rosbags class pass its "
+                        f"typestore") from None
+    raise TypeError(f"{cls!r} is neither an rclpy message class nor a "
+                    f"rosbags message class")
+
+
+def _float_dtype(value, what: str) -> np.dtype:
+    try:
+        dtype = np.dtype(value)
+    except TypeError:
+        dtype = None
+    if (dtype is None or value is None
+            or dtype.name not in ("float32", "float64")):
+        raise CloudFormatError(f"{what} must be np.float32 or np.float64, "
+                               f"got {value!r}")
+    return dtype
+
+
+def _attribute_column(name: str, values: np.ndarray):
+    """Return (values in a PointField dtype, count) for one attribute."""
+    values = np.asarray(values)
+    if values.ndim not in (1, 2) or (values.ndim == 2 and values.shape[1] == 0):
+        raise CloudFormatError(f"attribute {name!r} has shape {values.shape};"
+                               f" only (N,) and (N, count) can be written")
+    count = 1 if values.ndim == 1 else values.shape[1]
+    if count == 1:
+        values = values.reshape(-1)           # (N, 1) is written as (N,)
+    kind, size = values.dtype.kind, values.dtype.itemsize
+    if kind == "b":
+        return values.astype(np.uint8), count
+    if kind in "iu" and size <= 4 or kind == "f" and size in (4, 8):
+        return values, count
+    if kind == "f" and size < 4:
+        return values.astype(np.float32), count
+    if kind in "iu" and size == 8:
+        target = np.dtype(np.int32 if kind == "i" else np.uint32)
+        info = np.iinfo(target)
+        if values.size == 0 or (values.min() >= info.min
+                                and values.max() <= info.max):
+            return values.astype(target), count
+        raise CloudFormatError(
+            f"attribute {name!r} ({values.dtype}) has values outside the "
+            f"{target} range; PointCloud2 has no 64-bit integer datatype")
+    raise CloudFormatError(f"attribute {name!r} has dtype {values.dtype}, "
+                           f"which no PointField datatype can hold")
+
+
+def _layout(columns):
+    """Return (offsets, point_step, has_gaps) for (name, dtype, count)."""
+    offsets = []
+    offset = 0
+    align = 1
+    for _, dtype, count in columns:
+        size = dtype.itemsize
+        align = max(align, size)
+        offset = -(-offset // size) * size
+        offsets.append(offset)
+        offset += size * count
+    point_step = -(-offset // align) * align
+    packed = sum(d.itemsize * c for _, d, c in columns)
+    return offsets, point_step, packed != point_step
+
+
+def to_pointcloud2(cloud: Cloud, message_class, *, with_covariance=True,
+                   dtype=np.float32, covariance_dtype=None,
+                   covariance_layout: str = "fields", attributes=True,
+                   typestore=None):
+    """
+    Build a PointCloud2 message of ``message_class`` from a Cloud.
+
+    The message is unorganized (height 1), dense and in native byte order;
+    ``from_pointcloud2`` reads it back to the same points, covariances and
+    attributes (exactly for float64, to float32 rounding for float32).
+
+    :param cloud: the Cloud to write.
+    :param message_class: the PointCloud2 class to build: rclpy's
+        ``sensor_msgs.msg.PointCloud2`` or a rosbags typestore class.
+    :param with_covariance: write the covariances (when the cloud has them).
+    :param dtype: np.float32 (default) or np.float64 for x, y, z.
+    :param covariance_dtype: the same for the covariance; default ``dtype``.
+        Rounding to float32 can make a (nearly) singular covariance
+        indefinite: that raises CloudFormatError, use np.float64 then.
+    :param covariance_layout: ``"fields"`` (cov_xx cov_xy cov_xz cov_yy
+        cov_yz cov_zz), ``"count6"`` or ``"count9"`` (one ``covariance``
+        field holding the upper triangle or the row-major matrix).
+    :param attributes: True for all attributes, False for none, or an
+        iterable of attribute names.
+    :param typestore: the rosbags typestore the class comes from; needed
+        only if its Header, Time and PointField cannot be found otherwise.
+    :returns: the message.
+    :raises CloudFormatError: the cloud cannot be written as asked.
+    """
+    if not isinstance(cloud, Cloud):
+        raise TypeError(f"cloud must be a Cloud, got {type(cloud).__name__}")
+    if not isinstance(message_class, type):
+        raise TypeError(f"message_class must be a message class, got "
+                        f"{message_class!r}")
+    xyz_dtype = _float_dtype(dtype, "dtype")
+    cov_dtype = _float_dtype(xyz_dtype if covariance_dtype is None
+                             else covariance_dtype, "covariance_dtype")
+    if covariance_layout not in COVARIANCE_LAYOUTS:
+        raise CloudFormatError(f"covariance_layout must be one of "
+                               f"{COVARIANCE_LAYOUTS}, got "
+                               f"{covariance_layout!r}")
+    n = len(cloud)
+    points = cloud.points
+    cov = cloud.covariances if with_covariance else None
+    columns = [(c, xyz_dtype, 1) for c in _XYZ]
+    if cov is not None:
+        if covariance_layout == "fields":
+            columns += [(c, cov_dtype, 1) for c in COV_FIELDS]
+        else:
+            columns.append((COVARIANCE_FIELD, cov_dtype,
+                            int(covariance_layout[-1])))
+    if attributes is True:
+        names = list(cloud.attributes)
+    elif not attributes:
+        names = []
+    else:
+        names = list(attributes)
+    reserved = set(_XYZ) | set(COV_FIELDS) | {COVARIANCE_FIELD}
+    extra = {}
+    for name in names:
+        if name not in cloud.attributes:
+            raise CloudFormatError(f"the cloud has no attribute {name!r}")
+        if name in reserved or not isinstance(name, str) or not name:
+            raise CloudFormatError(f"attribute name {name!r} cannot be a "
+                                   f"PointCloud2 field name here")
+        values, count = _attribute_column(name, cloud.attributes[name])
+        extra[name] = values
+        columns.append((name, values.dtype.newbyteorder("="), count))
+    offsets, point_step, gaps = _layout(columns)
+    if point_step * n > _UINT32_MAX:
+        raise CloudFormatError(f"{n} points of {point_step} bytes do not fit "
+                               f"one PointCloud2 (row_step is a uint32)")
+    sec, nanosec = _stamp_parts(cloud.stamp)
+    classes = (_member_class(message_class, "header", typestore),
+               _member_class(message_class, "fields", typestore))
+    classes += (_member_class(classes[0], "stamp", typestore),)
+    if xyz_dtype == np.float32:
+        _check_fits_float32(points, "points")
+    if cov is not None and cov_dtype == np.float32:
+        _check_fits_float32(cov, "covariances")
+    native = "<" if sys.byteorder == "little" else ">"
+    record = np.dtype({
+        "names": [c[0] for c in columns],
+        "formats": [d.newbyteorder(native) if c == 1
+                    else (d.newbyteorder(native), (c,))
+                    for _, d, c in columns],
+        "offsets": offsets, "itemsize": point_step})
+    # Fill the buffer the message will own: a uint8 array for rosbags; an
+    # array.array for rclpy, given to the data setter (the constructor
+    # would copy it twice; the setter keeps it as is when
+    # ROS_PYTHON_CHECK_FIELDS=1 and makes one memcpy copy otherwise).
+    rclpy_flavour = hasattr(message_class, "get_fields_and_field_types")
+    if rclpy_flavour:
+        data = array.array("B", [0]) * (point_step * n)
+        table = np.frombuffer(data, dtype=record)
+    else:
+        data = (np.zeros if gaps else np.empty)(point_step * n, np.uint8)
+        table = data.view(record)
+    _fill(table, points, cov, covariance_layout)
+    for name, values in extra.items():
+        table[name] = values
+    del table                                  # release the buffer export
+    header_class, field_class, time_class = classes
+    header = header_class(stamp=time_class(sec=sec, nanosec=nanosec),
+                          frame_id=cloud.frame_id)
+    members = dict(
+        header=header, height=1, width=n,
+        fields=[field_class(name=c[0], offset=off,
+                            datatype=_DATATYPE_OF[c[1].newbyteorder("<")],
+                            count=c[2])
+                for c, off in zip(columns, offsets)],
+        is_bigendian=native == ">", point_step=point_step,
+        row_step=point_step * n, is_dense=True)
+    if rclpy_flavour:           # the constructor would copy data
+        msg = message_class(**members)
+        msg.data = data
+        return msg
+    return message_class(data=data, **members)
+
+
+def _stamp_parts(stamp) -> Tuple[int, int]:
+    stamp = 0 if stamp is None else int(stamp)
+    sec, nanosec = divmod(stamp, 10 ** 9)
+    if not -2 ** 31 <= sec < 2 ** 31:
+        raise CloudFormatError(f"stamp {stamp} ns is outside the int32 "
+                               f"seconds of builtin_interfaces/Time")
+    return sec, nanosec
+
+
+def _check_fits_float32(values: np.ndarray, what: str) -> None:
+    limit = float(np.finfo(np.float32).max)
+    if values.size and np.abs(values).max() > limit:
+        raise CloudFormatError(f"{what} exceed the float32 range ({limit:.3g})"
+                               f"; write them as np.float64")
+
+
+def _fill(table, points, cov, layout: str) -> None:
+    """Copy points and covariances into ``table`` block by block."""
+    n = len(points)
+    for start in range(0, n, _BLOCK):
+        stop = min(n, start + _BLOCK)
+        block = table[start:stop]
+        for k, c in enumerate(_XYZ):
+            block[c] = points[start:stop, k]
+        if cov is None:
+            continue
+        part = cov[start:stop]
+        if layout == "count9":
+            block[COVARIANCE_FIELD] = part.reshape(-1, 9)
+        else:
+            for k, (i, j) in enumerate(_UPPER):
+                if layout == "count6":
+                    block[COVARIANCE_FIELD][:, k] = part[:, i, j]
+                else:
+                    block[COV_FIELDS[k]] = part[:, i, j]
+
+
+def _split_index(text: str, name: str):
+    """Split ``name[i] rest`` (a check_covariances message) into (i, rest)."""
+    if text.startswith(name + "["):
+        head, sep, rest = text[len(name) + 1:].partition("]")
+        if sep and head.isdigit():
+            return int(head), rest
+    return None, " " + text
+
+
+__all__ = ["CloudFormatError", "from_pointcloud2", "to_pointcloud2",
+           "pointcloud2_dtype", "pointcloud2_array", "COVARIANCE_LAYOUTS",
+           "INT8", "UINT8", "INT16", "UINT16", "INT32", "UINT32", "FLOAT32",
+           "FLOAT64"]
