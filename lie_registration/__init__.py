@@ -6,7 +6,9 @@ that ``import lie_registration.so3`` stays light and nothing here imports
 rclpy:
 
     from lie_registration import (estimate_similarity,
-                                  closed_form_similarity, SimilarityEstimate)
+                                  closed_form_similarity, SimilarityEstimate,
+                                  Cloud, register, RegistrationConfig,
+                                  RegistrationResult)
 """
 
 import importlib
@@ -19,6 +21,11 @@ _PUBLIC = {
     "SimilarityEstimate": "lie_registration.similarity",
     "EstimationInputError": "lie_registration.similarity",
     "kcr_bound": "lie_registration.similarity",
+    "Cloud": "lie_registration.cloud",
+    "register": "lie_registration.pipeline",
+    "RegistrationResult": "lie_registration.pipeline",
+    "RegistrationError": "lie_registration.pipeline",
+    "RegistrationConfig": "lie_registration.config",
 }
 
 __all__ = sorted(_PUBLIC)

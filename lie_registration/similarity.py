@@ -280,35 +280,57 @@ def _as_covariances(v, n: int, name: str) -> Optional[Covs]:
 
 
 def check_covariances(a: Covs, name: str, error=ValueError,
-                      rtol: float = 1e-9) -> None:
+                      rtol: float = 1e-9, psd_rtol: float = 1e-6) -> None:
     """
     Raise ``error`` unless every a[i] is finite, symmetric and PSD.
 
-    Vectorized: symmetry to ``rtol`` of the largest entry, and positive
-    semi-definiteness by the principal minors (all >= 0 up to rounding);
-    the offending index and its eigenvalues go in the message.
+    Vectorized (in blocks that stay in cache): symmetry to ``rtol`` of the
+    diagonal's size, and positive semi-definiteness by the principal minors,
+    each allowed to be negative by ``psd_rtol`` times the matching power of
+    the trace, which is float32 rounding of a singular (plane- or
+    line-shaped) covariance.  The offending index and its eigenvalues go in
+    the message.
     """
     a = np.asarray(a)
     n = a.shape[0]
-    if n == 0:
-        return
+    flat = a.reshape(n, 9)
+    for start in range(0, n, _CHECK_BLOCK):
+        bad, what = _check_block(flat[start:start + _CHECK_BLOCK], rtol,
+                                 psd_rtol)
+        if bad is None:
+            continue
+        i = start + bad
+        if what == "finite":
+            raise error(f"{name}[{i}] has non-finite entries: "
+                        f"{a[i].tolist()}")
+        if what == "symmetric":
+            asym = np.abs(a[i] - a[i].T).max()
+            raise error(f"{name}[{i}] is not symmetric (|V - V^T| = "
+                        f"{asym:.3g}): {a[i].tolist()}")
+        eig = np.linalg.eigvalsh(a[i])
+        raise error(f"{name}[{i}] is not positive semi-definite "
+                    f"(eigenvalues {eig.tolist()})")
+
+
+_CHECK_BLOCK = 8192
+
+
+def _check_block(flat: np.ndarray, rtol: float, psd_rtol: float):
+    """Return (index, what failed) of the first bad row, or (None, "")."""
     # Component-major copy: row-wise reductions over (N, 9) are slow.
-    comp = np.ascontiguousarray(a.reshape(n, 9).T)
+    comp = np.ascontiguousarray(flat.T)
     finite = np.isfinite(comp).all(axis=0)
     if not finite.all():
-        i = int(np.argmin(finite))
-        raise error(f"{name}[{i}] has non-finite entries: {a[i].tolist()}")
+        return int(np.argmin(finite)), "finite"
     xx, xy, xz, yx, yy, yz, zx, zy, zz = comp
     scale = np.abs(xx) + np.abs(yy) + np.abs(zz) + np.finfo(float).tiny
     asym = np.maximum(np.maximum(np.abs(xy - yx), np.abs(xz - zx)),
                       np.abs(yz - zy))
     bad = asym > rtol * scale
     if bad.any():
-        i = int(np.argmax(bad))
-        raise error(f"{name}[{i}] is not symmetric (|V - V^T| = "
-                    f"{asym[i]:.3g}): {a[i].tolist()}")
+        return int(np.argmax(bad)), "symmetric"
     tr = np.maximum(xx + yy + zz, 0.0)
-    tol = 1e-10 * tr
+    tol = psd_rtol * tr
     tol2 = tol * tr
     det = (xx * (yy * zz - yz * yz) - xy * (xy * zz - yz * xz)
            + xz * (xy * yz - yy * xz))
@@ -316,10 +338,8 @@ def check_covariances(a: Covs, name: str, error=ValueError,
           & (xx * yy - xy * xy >= -tol2) & (xx * zz - xz * xz >= -tol2)
           & (yy * zz - yz * yz >= -tol2) & (det >= -tol2 * tr))
     if not ok.all():
-        i = int(np.argmin(ok))
-        eig = np.linalg.eigvalsh(a[i])
-        raise error(f"{name}[{i}] is not positive semi-definite "
-                    f"(eigenvalues {eig.tolist()})")
+        return int(np.argmin(ok)), "psd"
+    return None, ""
 
 
 def _check_model(model: str) -> Tuple[int, ...]:

@@ -155,3 +155,25 @@ def test_bad_files(tmp_path):
     notpsd.write_text("x,y,z,cxx,cxy,cxz,cyy,cyz,czz\n0,0,0,1,0,0,-1,0,1\n")
     with pytest.raises(CloudFileError, match="not positive semi-definite"):
         read_cloud(notpsd)
+
+
+def test_public_api_and_no_ros_in_the_core():
+    """DESIGN.md's names import from the package; the core needs no rclpy."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "class Block:\n"
+            "    def find_spec(self, name, path=None, target=None):\n"
+            "        if name.split('.')[0] in ('rclpy', 'sensor_msgs'):\n"
+            "            raise ImportError('blocked ' + name)\n"
+            "sys.meta_path.insert(0, Block())\n"
+            "from lie_registration import (estimate_similarity,\n"
+            "    closed_form_similarity, SimilarityEstimate, Cloud, register,\n"
+            "    RegistrationConfig, RegistrationResult)\n"
+            "import lie_registration.pointcloud2, lie_registration.cli\n"
+            "import lie_registration.pipeline, lie_registration.correspondence\n"
+            "print('ok')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True,
+                         text=True)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr

@@ -1,0 +1,106 @@
+# lie_registration parameters: the node's ROS parameters
+#   ros2 run lie_registration registration_node --ros-args --params-file <this file>
+# and RegistrationConfig.from_yaml() / lie-registration --params-file.
+# Names are <section>.<field>. test/test_config.py keeps this file equal to the
+# defaults in lie_registration/config.py (regenerate with
+#   python -c "from lie_registration.config import RegistrationConfig as C; print(C().to_yaml())").
+/**:
+  ros__parameters:
+    preprocess:
+      # edge of the voxels both clouds are downsampled to for the ML stage; also the unit of the pair model's spread [m]
+      voxel_size: 0.5
+      # points closer to the sensor origin are dropped [m]
+      min_range: 0.0
+      # points farther from the sensor origin are dropped [m]
+      max_range: 100.0
+      # what a voxel keeps: mean (centroid, covariance sum V / n^2), first (the first point, KISS-ICP's rule) or nearest (the point nearest the centroid), the last two with their own covariance
+      downsample: mean
+    covariance:
+      # covariance model for clouds without covariance fields
+      model: range_bearing
+      # whether cloud covariances are absolute (m^2) or normalized (known up to scale)
+      kind: absolute
+      # isotropic model: standard deviation [m]
+      sigma: 0.02
+      # range_bearing model: range standard deviation [m]
+      sigma_range: 0.02
+      # range_bearing model: bearing standard deviation [rad]
+      sigma_angle: 0.002
+      # range_bearing model: sensor origin in the cloud frame [m]
+      origin: [0.0, 0.0, 0.0]
+      # rectified_stereo model: baseline [m]
+      baseline: 0.12
+      # rectified_stereo model: focal length [px]
+      focal_px: 600.0
+      # rectified_stereo model: disparity standard deviation [px]
+      sigma_disparity: 0.5
+      # rectified_stereo model: image coordinate standard deviation [px]
+      sigma_px: 0.5
+      # surface model: neighbours per point
+      surface_k: 20
+    correspondence:
+      # kiss-icp (find pairs) or index (clouds of equal size, pair i with i)
+      method: kiss-icp
+      # voxel of the KISS-ICP map and of its source downsampling (KISS-ICP's default for a 100 m range) [m]
+      kiss_voxel_size: 1.0
+      # KISS-ICP adaptive threshold before any motion is seen; pairs farther than 3x the threshold are not formed [m]
+      initial_threshold: 2.0
+      # KISS-ICP: motions smaller than this do not update the threshold [m]
+      min_motion_threshold: 0.1
+      # KISS-ICP voxel map capacity
+      max_points_per_voxel: 20
+      # KISS-ICP ICP iteration limit
+      kiss_max_iterations: 500
+      # KISS-ICP ICP convergence criterion
+      kiss_convergence: 0.0001
+      # pairs whose Mahalanobis distance exceeds this chi-square (3 d.o.f.) quantile are rejected
+      gating_probability: 0.99
+      # error of a nearest-neighbour pair: surface (an offset along the local surface added to every point's covariance) or none (measurement covariances alone)
+      pair_model: surface
+      # neighbours that define a point's local surface
+      pair_k: 10
+      # standard deviation of the along-surface offset of a pair, per cloud, in voxels [voxels]
+      surface_spread: 2.0
+      # the pair distance shrinks with the residuals (3 RMS) but not below this many voxels [voxels]
+      distance_floor: 2.0
+    estimation:
+      # similarity (R, t, s), rigid (s = 1) or rotation (t = 0, s = 1)
+      model: similarity
+      # Levenberg-Marquardt iteration limit per estimate
+      max_iterations: 100
+      # relative change of J that ends the iterations
+      ftol: 1.0e-10
+    outer:
+      # start: identity, or centroid (centroids and spreads, for two scans of one whole object)
+      initial: identity
+      # outer (associate + estimate) iteration limit
+      max_iterations: 50
+      # stop when the rotation changes less [rad]
+      rotation_tolerance: 1.0e-05
+      # stop when the translation changes less [m]
+      translation_tolerance: 0.0001
+      # stop when the scale changes less
+      scale_tolerance: 1.0e-06
+      # similarity model: KISS-ICP runs again on the rescaled source while the ML stage still changes the scale, at most this many times in all
+      kiss_rounds: 4
+      # outer iterations between KISS-ICP runs
+      round_iterations: 5
+      # relative scale change that sends the estimate back to KISS-ICP
+      rescale_threshold: 0.005
+      # worker threads for KISS-ICP and KD-tree queries (0: all cores)
+      threads: 0
+    node:
+      # pair: register source/points to target/points; sequential: each points cloud to the previous one
+      mode: pair
+      # approximate-time queue length per topic
+      queue_size: 10
+      # largest stamp difference of a pair [s]
+      slop: 0.05
+      # subscribe with reliable QoS instead of sensor-data (best effort)
+      reliable: false
+      # broadcast the transform on /tf (when tf2_ros is importable)
+      publish_tf: true
+      # publish the source cloud mapped into the target frame on ~/aligned
+      publish_aligned: false
+      # pairs waiting for the registration worker; newest win, older ones are dropped and counted
+      worker_queue: 2

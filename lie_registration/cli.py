@@ -1,0 +1,233 @@
+"""
+The ``lie-registration`` command.
+
+``lie-registration align SOURCE TARGET [options]`` registers two cloud
+files (PLY, PCD, CSV, NPZ), prints a short summary and writes the full
+result as JSON (with the configuration used, also written beside it as a
+parameter file the node and ``--params-file`` accept).  Bad files and
+options give one line on stderr and a non-zero exit status.
+"""
+
+import argparse
+import json
+import math
+import os
+import sys
+from typing import List, Optional
+
+import numpy as np
+
+EXIT_ERROR = 1
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit status 1."""
+
+
+def _config_from_args(args):
+    from lie_registration.config import ConfigError, RegistrationConfig
+
+    try:
+        cfg = (RegistrationConfig.from_yaml(args.params_file)
+               if args.params_file else RegistrationConfig())
+        options = {
+            "preprocess.voxel_size": args.voxel_size,
+            "preprocess.min_range": args.min_range,
+            "preprocess.max_range": args.max_range,
+            "estimation.model": args.model,
+            "correspondence.method": args.correspondences,
+            "covariance.model": args.covariance_model,
+            "covariance.kind": args.covariance_kind,
+            "covariance.sigma": args.sigma,
+            "covariance.sigma_range": args.sigma_range,
+            "covariance.sigma_angle": args.sigma_angle,
+            "covariance.origin": args.sensor_origin,
+        }
+        for name, value in options.items():
+            if value is not None:
+                cfg.set(name, value)
+        for item in args.set or []:
+            name, sep, text = item.partition("=")
+            if not sep:
+                raise CliError(f"--set expects NAME=VALUE, got {item!r}")
+            import yaml
+            cfg.set(name.strip(), yaml.safe_load(text))
+        cfg.validate()
+    except ConfigError as err:
+        raise CliError(str(err)) from None
+    return cfg
+
+
+def _initial(spec: str):
+    if spec in ("identity", "centroid"):
+        return spec
+    from lie_registration.similarity import (EstimationInputError,
+                                             SimilarityEstimate)
+
+    try:
+        with open(spec) as f:
+            data = json.load(f)
+        if isinstance(data, list):
+            return SimilarityEstimate.from_matrix(data)
+        return SimilarityEstimate.from_dict(data)
+    except OSError as err:
+        raise CliError(f"--initial {spec}: cannot read: {err.strerror}") \
+            from None
+    except (json.JSONDecodeError, TypeError, ValueError,
+            EstimationInputError) as err:
+        raise CliError(f"--initial {spec}: not a transform (JSON with "
+                       f"'matrix' or 'rotation'/'translation'/'scale'): "
+                       f"{err}") from None
+
+
+def summary(result, seconds: Optional[float] = None) -> str:
+    """Return the human summary of a RegistrationResult."""
+    est = result.estimate
+    axis, angle = est.axis_angle()
+    sd = np.sqrt(np.maximum(np.diag(est.covariance), 0.0))
+    lines = [
+        f"rotation     {math.degrees(angle):.4f} deg about "
+        f"[{axis[0]:+.4f} {axis[1]:+.4f} {axis[2]:+.4f}]  "
+        f"(sd {math.degrees(np.linalg.norm(sd[:3])):.2g} deg)",
+        "translation  [" + " ".join(f"{x:+.4f}" for x in est.translation)
+        + "] m  (sd " + " ".join(f"{x:.2g}" for x in sd[3:6]) + ")",
+        f"scale        {est.scale:.6f} +- {sd[6]:.2g}   (model "
+        f"{est.model})",
+        f"sigma_hat    {est.noise_level:.3g}   J = {est.cost:.6g}",
+        f"inliers      {result.num_inliers} of {result.num_source} "
+        f"({100 * result.inlier_ratio:.1f} %), "
+        f"{result.outer_iterations} outer iterations, converged="
+        f"{result.converged} ({result.stop_reason})",
+        f"time         {1e3 * result.timing['total']:.1f} ms  ("
+        + ", ".join(f"{k} {1e3 * v:.1f}" for k, v in result.timing.items()
+                    if k != "total") + ")",
+    ]
+    if est.degenerate:
+        lines.append(f"WARNING      {est.degeneracy}")
+    return "\n".join(lines)
+
+
+def cmd_align(args) -> int:
+    """Register two cloud files."""
+    from lie_registration.cloud import CloudError, read_cloud, write_cloud
+    from lie_registration.pipeline import register, RegistrationError
+
+    cfg = _config_from_args(args)
+    initial = _initial(args.initial) if args.initial else None
+    try:
+        source = read_cloud(args.source,
+                            covariance_kind=cfg.covariance.kind)
+        target = read_cloud(args.target,
+                            covariance_kind=cfg.covariance.kind)
+    except CloudError as err:
+        raise CliError(str(err)) from None
+    try:
+        result = register(source, target, cfg, initial=initial)
+    except (RegistrationError, ValueError) as err:
+        raise CliError(f"registration failed: {err}") from None
+    print(summary(result))
+    if args.json:
+        doc = result.to_dict()
+        doc.update({"source": os.path.abspath(args.source),
+                    "target": os.path.abspath(args.target),
+                    "pairs": result.pairs.tolist() if args.pairs else None})
+        _write(args.json, json.dumps(doc, indent=2))
+        params = os.path.splitext(args.json)[0] + ".params.yaml"
+        _write(params, cfg.to_yaml())
+        print(f"wrote {args.json} and {params}")
+    if args.aligned:
+        try:
+            write_cloud(source.transformed(result.estimate,
+                                           frame_id=target.frame_id),
+                        args.aligned)
+        except CloudError as err:
+            raise CliError(str(err)) from None
+        print(f"wrote {args.aligned}")
+    return 0
+
+
+def _write(path: str, text: str) -> None:
+    tmp = path + ".part"
+    try:
+        with open(tmp, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except OSError as err:
+        raise CliError(f"{path}: cannot write: {err.strerror}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the argument parser (all subcommands)."""
+    parser = argparse.ArgumentParser(
+        prog="lie-registration",
+        description="Maximum-likelihood similarity registration of point "
+        "clouds whose points carry covariances (Kanatani's Lie-algebra "
+        "Levenberg-Marquardt, KISS-ICP correspondences).")
+    sub = parser.add_subparsers(dest="command", required=True,
+                                metavar="COMMAND")
+    align = sub.add_parser(
+        "align", help="register SOURCE to TARGET (cloud files)",
+        description="Estimate target ~ s R source + t between two cloud "
+        "files (.ply, .pcd, .csv, .npz; covariances as cov_xx..cov_zz "
+        "properties or cxx..czz columns, else from --covariance-model).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    align.add_argument("source", help="cloud to map (PLY/PCD/CSV/NPZ)")
+    align.add_argument("target", help="reference cloud")
+    g = align.add_argument_group("registration")
+    g.add_argument("--params-file", help="ROS 2 parameter YAML "
+                   "(/**: ros__parameters:) with any RegistrationConfig "
+                   "values; options below override it")
+    g.add_argument("--model", choices=("similarity", "rigid", "rotation"),
+                   help="what to estimate (default: similarity)")
+    g.add_argument("--correspondences", choices=("kiss-icp", "index"),
+                   help="kiss-icp: find pairs; index: point i <-> point i "
+                   "(equal sizes)")
+    g.add_argument("--initial", help="identity, centroid, or a JSON file "
+                   "with a transform ('matrix', or rotation/translation/"
+                   "scale; a --json output works)")
+    g.add_argument("--voxel-size", type=float, help="downsampling voxel (m)")
+    g.add_argument("--min-range", type=float, help="drop nearer points (m)")
+    g.add_argument("--max-range", type=float, help="drop farther points (m)")
+    g.add_argument("--set", action="append", metavar="NAME=VALUE",
+                   help="any parameter, e.g. --set outer.max_iterations=80 "
+                   "(repeatable)")
+    c = align.add_argument_group("covariances for clouds that have none")
+    c.add_argument("--covariance-model", choices=(
+        "isotropic", "range_bearing", "rectified_stereo", "surface"))
+    c.add_argument("--covariance-kind", choices=("absolute", "normalized"),
+                   help="absolute (m^2) or normalized (up to scale)")
+    c.add_argument("--sigma", type=float, help="isotropic sigma (m)")
+    c.add_argument("--sigma-range", type=float,
+                   help="range_bearing range sigma (m)")
+    c.add_argument("--sigma-angle", type=float,
+                   help="range_bearing bearing sigma (rad)")
+    c.add_argument("--sensor-origin", type=float, nargs=3,
+                   metavar=("X", "Y", "Z"),
+                   help="range_bearing sensor position in the cloud (m)")
+    o = align.add_argument_group("output")
+    o.add_argument("--json", help="write the full result here (and the "
+                   "configuration used as <name>.params.yaml)")
+    o.add_argument("--pairs", action="store_true",
+                   help="include the index pairs in the JSON")
+    o.add_argument("--aligned", help="write the source mapped into the "
+                   "target frame (.ply/.pcd/.csv/.npz)")
+    align.set_defaults(func=cmd_align)
+    return parser
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Run the command line; return the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except CliError as err:
+        print(f"lie-registration: error: {err}", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print("lie-registration: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

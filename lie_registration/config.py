@@ -1,0 +1,403 @@
+"""
+Registration configuration: typed sections, documented defaults and units.
+
+``RegistrationConfig`` mirrors the node's ROS parameters 1:1: the parameter
+``<section>.<field>`` (for example ``preprocess.voxel_size``) is the field
+``config.<section>.<field>``.  Each field's metadata carries its description,
+unit and valid range or choices; the node declares its parameters from it,
+and ``validate`` gives the reason a value is refused.
+
+YAML: the same file the node reads with ``--params-file``::
+
+    /**:
+      ros__parameters:
+        preprocess:
+          voxel_size: 1.0
+        ...
+
+(a node-name key instead of ``/**`` works too, and so does a bare mapping
+of sections).  ``to_yaml`` writes that form, so the configuration actually
+used can be written next to results and fed back to the node.
+"""
+
+from dataclasses import dataclass, field, fields, is_dataclass
+from typing import Any, Dict, Iterator, List, Optional, Tuple
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A configuration value is refused; the message names it and says why."""
+
+
+def _f(default, description: str, unit: str = "", lo=None, hi=None,
+       choices: Optional[Tuple[str, ...]] = None, length: Optional[int] = None):
+    meta = {"description": description, "unit": unit, "range": (lo, hi),
+            "choices": choices, "length": length}
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass
+class PreprocessConfig:
+    """Range filtering and voxel downsampling of both clouds."""
+
+    voxel_size: float = _f(
+        0.5, "edge of the voxels both clouds are downsampled to for the ML "
+        "stage; also the unit of the pair model's spread", "m", 1e-3, 100.0)
+    min_range: float = _f(0.0, "points closer to the sensor origin are "
+                          "dropped", "m", 0.0, 1e4)
+    max_range: float = _f(100.0, "points farther from the sensor origin are "
+                          "dropped", "m", 1e-3, 1e5)
+    downsample: str = _f(
+        "mean", "what a voxel keeps: mean (centroid, covariance sum V / n^2), "
+        "first (the first point, KISS-ICP's rule) or nearest (the point "
+        "nearest the centroid), the last two with their own covariance",
+        choices=("mean", "first", "nearest"))
+
+
+@dataclass
+class CovarianceConfig:
+    """Where point covariances come from when a cloud has none."""
+
+    model: str = _f("range_bearing", "covariance model for clouds without "
+                    "covariance fields", choices=(
+                        "isotropic", "range_bearing", "rectified_stereo",
+                        "surface"))
+    kind: str = _f("absolute", "whether cloud covariances are absolute "
+                   "(m^2) or normalized (known up to scale)",
+                   choices=("absolute", "normalized"))
+    sigma: float = _f(0.02, "isotropic model: standard deviation", "m",
+                      1e-9, 1e3)
+    sigma_range: float = _f(0.02, "range_bearing model: range standard "
+                            "deviation", "m", 1e-9, 1e3)
+    sigma_angle: float = _f(0.002, "range_bearing model: bearing standard "
+                            "deviation", "rad", 1e-9, 1.0)
+    origin: List[float] = _f([0.0, 0.0, 0.0], "range_bearing model: sensor "
+                             "origin in the cloud frame", "m", length=3)
+    baseline: float = _f(0.12, "rectified_stereo model: baseline", "m",
+                         1e-6, 1e3)
+    focal_px: float = _f(600.0, "rectified_stereo model: focal length",
+                         "px", 1e-3, 1e6)
+    sigma_disparity: float = _f(0.5, "rectified_stereo model: disparity "
+                                "standard deviation", "px", 1e-9, 1e3)
+    sigma_px: float = _f(0.5, "rectified_stereo model: image coordinate "
+                         "standard deviation", "px", 1e-9, 1e3)
+    surface_k: int = _f(20, "surface model: neighbours per point", "",
+                        3, 1000)
+
+    def model_spec(self) -> Dict[str, Any]:
+        """Return the covariance.model_from_config spec of the chosen model."""
+        params = {
+            "isotropic": {"sigma": self.sigma},
+            "range_bearing": {"origin": list(self.origin),
+                              "sigma_range": self.sigma_range,
+                              "sigma_angle": self.sigma_angle},
+            "rectified_stereo": {"baseline": self.baseline,
+                                 "focal_px": self.focal_px,
+                                 "sigma_disparity": self.sigma_disparity,
+                                 "sigma_px": self.sigma_px},
+            "surface": {"k": self.surface_k},
+        }[self.model]
+        return dict(params, model=self.model)
+
+
+@dataclass
+class CorrespondenceConfig:
+    """Point pairs: KISS-ICP front end, nearest neighbours, gating."""
+
+    method: str = _f("kiss-icp", "kiss-icp (find pairs) or index (clouds "
+                     "of equal size, pair i with i)",
+                     choices=("kiss-icp", "index"))
+    kiss_voxel_size: float = _f(
+        1.0, "voxel of the KISS-ICP map and of its source downsampling "
+        "(KISS-ICP's default for a 100 m range)", "m", 1e-3, 100.0)
+    initial_threshold: float = _f(
+        2.0, "KISS-ICP adaptive threshold before any motion is seen; pairs "
+        "farther than 3x the threshold are not formed", "m", 1e-3, 1e3)
+    min_motion_threshold: float = _f(0.1, "KISS-ICP: motions smaller than "
+                                     "this do not update the threshold",
+                                     "m", 0.0, 1e3)
+    max_points_per_voxel: int = _f(20, "KISS-ICP voxel map capacity", "",
+                                   1, 1000)
+    kiss_max_iterations: int = _f(500, "KISS-ICP ICP iteration limit", "",
+                                  1, 100000)
+    kiss_convergence: float = _f(1e-4, "KISS-ICP ICP convergence "
+                                 "criterion", "", 1e-12, 1.0)
+    gating_probability: float = _f(
+        0.99, "pairs whose Mahalanobis distance exceeds this chi-square "
+        "(3 d.o.f.) quantile are rejected", "", 0.5, 0.999999)
+    pair_model: str = _f(
+        "surface", "error of a nearest-neighbour pair: surface (an offset "
+        "along the local surface added to every point's covariance) or none "
+        "(measurement covariances alone)", choices=("surface", "none"))
+    pair_k: int = _f(10, "neighbours that define a point's local surface",
+                     "", 3, 1000)
+    surface_spread: float = _f(
+        2.0, "standard deviation of the along-surface offset of a pair, per "
+        "cloud, in voxels", "voxels", 0.0, 100.0)
+    distance_floor: float = _f(
+        2.0, "the pair distance shrinks with the residuals (3 RMS) but not "
+        "below this many voxels", "voxels", 0.1, 1000.0)
+
+
+@dataclass
+class EstimationConfig:
+    """The maximum-likelihood estimator (similarity.py)."""
+
+    model: str = _f("similarity", "similarity (R, t, s), rigid (s = 1) or "
+                    "rotation (t = 0, s = 1)",
+                    choices=("similarity", "rigid", "rotation"))
+    max_iterations: int = _f(100, "Levenberg-Marquardt iteration limit per "
+                             "estimate", "", 1, 100000)
+    ftol: float = _f(1e-10, "relative change of J that ends the iterations",
+                     "", 0.0, 1.0)
+
+
+@dataclass
+class OuterLoopConfig:
+    """Re-association under the current estimate until stable."""
+
+    initial: str = _f("identity", "start: identity, or centroid (centroids "
+                      "and spreads, for two scans of one whole object)",
+                      choices=("identity", "centroid"))
+    max_iterations: int = _f(50, "outer (associate + estimate) iteration "
+                             "limit", "", 1, 10000)
+    rotation_tolerance: float = _f(1e-5, "stop when the rotation changes "
+                                   "less", "rad", 0.0, 1.0)
+    translation_tolerance: float = _f(1e-4, "stop when the translation "
+                                      "changes less", "m", 0.0, 1e3)
+    scale_tolerance: float = _f(1e-6, "stop when the scale changes less",
+                                "", 0.0, 1.0)
+    kiss_rounds: int = _f(
+        4, "similarity model: KISS-ICP runs again on the rescaled source "
+        "while the ML stage still changes the scale, at most this many "
+        "times in all", "", 1, 100)
+    round_iterations: int = _f(5, "outer iterations between KISS-ICP runs",
+                               "", 1, 1000)
+    rescale_threshold: float = _f(
+        0.005, "relative scale change that sends the estimate back to "
+        "KISS-ICP", "", 0.0, 1.0)
+    threads: int = _f(0, "worker threads for KISS-ICP and KD-tree queries "
+                      "(0: all cores)", "", 0, 256)
+
+
+@dataclass
+class NodeConfig:
+    """ROS node behaviour (used by ros/registration_node.py and bag.py)."""
+
+    mode: str = _f("pair", "pair: register source/points to target/points; "
+                   "sequential: each points cloud to the previous one",
+                   choices=("pair", "sequential"))
+    queue_size: int = _f(10, "approximate-time queue length per topic", "",
+                         1, 10000)
+    slop: float = _f(0.05, "largest stamp difference of a pair", "s", 0.0,
+                     3600.0)
+    reliable: bool = _f(False, "subscribe with reliable QoS instead of "
+                        "sensor-data (best effort)")
+    publish_tf: bool = _f(True, "broadcast the transform on /tf (when tf2_ros "
+                          "is importable)")
+    publish_aligned: bool = _f(False, "publish the source cloud mapped into "
+                               "the target frame on ~/aligned")
+    worker_queue: int = _f(2, "pairs waiting for the registration worker; "
+                           "newest win, older ones are dropped and counted",
+                           "", 1, 1000)
+
+
+SECTIONS = ("preprocess", "covariance", "correspondence", "estimation",
+            "outer", "node")
+
+
+@dataclass
+class RegistrationConfig:
+    """All settings, in sections named as the ROS parameters' prefixes."""
+
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+    covariance: CovarianceConfig = field(default_factory=CovarianceConfig)
+    correspondence: CorrespondenceConfig = field(
+        default_factory=CorrespondenceConfig)
+    estimation: EstimationConfig = field(default_factory=EstimationConfig)
+    outer: OuterLoopConfig = field(default_factory=OuterLoopConfig)
+    node: NodeConfig = field(default_factory=NodeConfig)
+
+    # -- introspection -------------------------------------------------
+    def parameters(self) -> Iterator[Tuple[str, Any, dict]]:
+        """Yield (ROS parameter name, value, metadata) for every field."""
+        for sec in SECTIONS:
+            part = getattr(self, sec)
+            for f in fields(part):
+                yield f"{sec}.{f.name}", getattr(part, f.name), dict(
+                    f.metadata, type=f.type)
+
+    def flat(self) -> Dict[str, Any]:
+        """Return {"section.field": value} (the node's parameter table)."""
+        return {name: value for name, value, _ in self.parameters()}
+
+    def to_dict(self) -> Dict[str, Dict[str, Any]]:
+        """Return the nested {section: {field: value}} form."""
+        out: Dict[str, Dict[str, Any]] = {}
+        for name, value, _ in self.parameters():
+            sec, key = name.split(".", 1)
+            out.setdefault(sec, {})[key] = (list(value) if isinstance(
+                value, list) else value)
+        return out
+
+    # -- construction --------------------------------------------------
+    @classmethod
+    def from_dict(cls, values: Dict[str, Any]) -> "RegistrationConfig":
+        """
+        Build from nested sections or flat "section.field" names.
+
+        Unknown names and invalid values raise ConfigError.
+        """
+        cfg = cls()
+        for name, value in _flatten(values).items():
+            cfg.set(name, value)
+        cfg.validate()
+        return cfg
+
+    @classmethod
+    def from_yaml(cls, path, node_name: Optional[str] = None
+                  ) -> "RegistrationConfig":
+        """Read a ROS 2 parameter file (``/**: ros__parameters:``)."""
+        try:
+            with open(path) as f:
+                doc = yaml.safe_load(f)
+        except OSError as err:
+            raise ConfigError(f"{path}: cannot read: {err}") from None
+        except yaml.YAMLError as err:
+            raise ConfigError(f"{path}: not valid YAML: {err}") from None
+        return cls.from_dict(_ros_parameters(doc or {}, path, node_name))
+
+    def to_yaml(self, path=None, node_name: str = "/**",
+                comments: bool = True) -> str:
+        """
+        Return (and write, when path is given) the parameter file.
+
+        With ``comments`` every parameter is preceded by its description
+        and unit, as in config/registration.yaml.
+        """
+        lines = [f"{node_name}:", "  ros__parameters:"]
+        for name, value, meta in self.parameters():
+            sec, key = name.split(".", 1)
+            if key == fields(getattr(self, sec))[0].name:
+                lines.append(f"    {sec}:")
+            if comments:
+                unit = f" [{meta['unit']}]" if meta.get("unit") else ""
+                lines.append(f"      # {meta['description']}{unit}")
+            text = yaml.safe_dump(value, default_flow_style=True)
+            text = text.replace("\n...\n", "").strip()
+            lines.append(f"      {key}: {text}")
+        out = "\n".join(lines) + "\n"
+        if path is not None:
+            with open(path, "w") as f:
+                f.write(out)
+        return out
+
+    # -- single values -------------------------------------------------
+    def set(self, name: str, value: Any) -> None:
+        """Set ``section.field`` after checking type and range."""
+        meta = self.metadata(name)
+        sec, key = name.split(".", 1)
+        setattr(getattr(self, sec), key, check_value(name, value, meta))
+
+    def metadata(self, name: str) -> dict:
+        """Return the metadata of one parameter; ConfigError if unknown."""
+        sec, _, key = name.partition(".")
+        part = getattr(self, sec, None) if sec in SECTIONS else None
+        if part is None or not is_dataclass(part):
+            raise ConfigError(f"unknown parameter {name!r} (sections: "
+                              f"{', '.join(SECTIONS)})")
+        for f in fields(part):
+            if f.name == key:
+                return dict(f.metadata, type=f.type)
+        raise ConfigError(f"unknown parameter {name!r}; {sec} has "
+                          f"{', '.join(x.name for x in fields(part))}")
+
+    def validate(self) -> None:
+        """Check every value and the relations between them."""
+        for name, value, meta in self.parameters():
+            check_value(name, value, meta)
+        if self.preprocess.min_range >= self.preprocess.max_range:
+            raise ConfigError(
+                f"preprocess.min_range ({self.preprocess.min_range}) must be "
+                f"below preprocess.max_range ({self.preprocess.max_range})")
+
+
+def check_value(name: str, value: Any, meta: dict) -> Any:
+    """Return value coerced to the field's type, or raise ConfigError."""
+    typ = meta["type"]
+    if typ in (float, "float"):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{name} must be a number, got {value!r}")
+        value = float(value)
+        if value != value:
+            raise ConfigError(f"{name} must not be NaN")
+    elif typ in (int, "int"):
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                value = int(value)
+            else:
+                raise ConfigError(f"{name} must be an integer, got "
+                                  f"{value!r}")
+    elif typ in (bool, "bool"):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name} must be true or false, got {value!r}")
+    elif typ in (str, "str"):
+        if not isinstance(value, str):
+            raise ConfigError(f"{name} must be a string, got {value!r}")
+    else:  # a list of numbers
+        if (not isinstance(value, (list, tuple))
+                or not all(isinstance(v, (int, float))
+                           and not isinstance(v, bool) for v in value)):
+            raise ConfigError(f"{name} must be a list of numbers, got "
+                              f"{value!r}")
+        value = [float(v) for v in value]
+        if meta.get("length") and len(value) != meta["length"]:
+            raise ConfigError(f"{name} must have {meta['length']} values, "
+                              f"got {len(value)}")
+    choices = meta.get("choices")
+    if choices and value not in choices:
+        raise ConfigError(f"{name} must be one of {', '.join(choices)}; got "
+                          f"{value!r}")
+    lo, hi = meta.get("range", (None, None))
+    if lo is not None and isinstance(value, (int, float)):
+        if not lo <= value <= hi:
+            unit = f" {meta['unit']}" if meta.get("unit") else ""
+            raise ConfigError(f"{name} = {value!r} is out of range "
+                              f"[{lo}, {hi}]{unit}")
+    return value
+
+
+def _flatten(values: Dict[str, Any], prefix: str = "") -> Dict[str, Any]:
+    out = {}
+    if not isinstance(values, dict):
+        raise ConfigError(f"expected a mapping of parameters, got "
+                          f"{type(values).__name__}")
+    for key, value in values.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(_flatten(value, name + "."))
+        else:
+            out[name] = value
+    return out
+
+
+def _ros_parameters(doc: dict, path, node_name: Optional[str]) -> dict:
+    """Pick the ros__parameters block for this node out of a params file."""
+    if not isinstance(doc, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    blocks = {k: v for k, v in doc.items()
+              if isinstance(v, dict) and "ros__parameters" in v}
+    if not blocks:
+        return doc          # a bare mapping of sections
+    merged: Dict[str, Any] = {}
+    for key in ("/**", node_name, f"/{node_name}" if node_name else None):
+        if key in blocks:
+            merged.update(_flatten(blocks[key]["ros__parameters"]))
+    if not merged and len(blocks) == 1:
+        merged = _flatten(next(iter(blocks.values()))["ros__parameters"])
+    # ROS parameters of the node that are not ours (use_sim_time, qos...).
+    return {k: v for k, v in merged.items()
+            if k.split(".", 1)[0] in SECTIONS}

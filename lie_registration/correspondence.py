@@ -1,0 +1,207 @@
+"""
+Correspondences from KISS-ICP: initial pose, threshold, index pairs, gating.
+
+KISS-ICP (``kiss-icp`` 1.x, its public Python API) does what it does well:
+its voxel hash map and robust point-to-point ICP give the initial rigid
+pose, and its adaptive threshold bounds the pair distance (3 sigma, as in
+KISS-ICP).  Its API returns poses, not pairs, so the pairs are formed here:
+the nearest target point (scipy's cKDTree) of every mapped source point
+within that distance, each pair keeping the covariances of both its points.
+
+A nearest-neighbour pair between two independent scans is not two
+measurements of one physical point: along the surface the two points are
+apart by up to the sampling spacing, which for a spinning LiDAR is the gap
+between rings (several voxels on the ground) rather than the voxel.
+``surface_covariances`` models that offset for every point of both clouds
+as a plane-shaped covariance, GICP's ``(eps, 1, 1)`` shape of the local
+k-neighbourhood, scaled to a standard deviation of ``spread * voxel``
+along the surface.  Across the surface it adds almost nothing, so there
+the measurement covariances decide: the estimate becomes a covariance-
+weighted plane-to-plane fit with the sensor's real depth/lateral noise.
+
+Pairs are gated by their Mahalanobis distance under the current W
+(chi-square with 3 d.o.f.); while the residuals still exceed the model
+(sigma_hat > 1 on absolute covariances) the gate widens by sigma_hat^2.
+"""
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.stats import chi2
+
+from lie_registration import covariance
+from lie_registration.config import RegistrationConfig
+from lie_registration.similarity import mahalanobis2, SimilarityEstimate
+
+
+def kiss_config(cfg: RegistrationConfig):
+    """Return the KISSConfig equivalent of our configuration."""
+    from kiss_icp.config.config import (AdaptiveThresholdConfig, DataConfig,
+                                        MappingConfig)
+    from kiss_icp.config.config import RegistrationConfig as KissRegistration
+    from kiss_icp.config.parser import KISSConfig
+
+    c = cfg.correspondence
+    return KISSConfig(
+        data=DataConfig(max_range=cfg.preprocess.max_range,
+                        min_range=cfg.preprocess.min_range, deskew=False),
+        mapping=MappingConfig(voxel_size=c.kiss_voxel_size,
+                              max_points_per_voxel=c.max_points_per_voxel),
+        registration=KissRegistration(
+            max_num_iterations=c.kiss_max_iterations,
+            convergence_criterion=c.kiss_convergence,
+            max_num_threads=cfg.outer.threads),
+        adaptive_threshold=AdaptiveThresholdConfig(
+            initial_threshold=c.initial_threshold,
+            min_motion_th=c.min_motion_threshold))
+
+
+class KissFrontEnd:
+    """
+    KISS-ICP's rigid alignment and adaptive threshold.
+
+    One instance per stream: in sequential mode the adaptive threshold
+    learns from the model deviation of every registration, as KISS-ICP's
+    odometry does; in pair mode it stays at its initial value.
+    """
+
+    def __init__(self, cfg: RegistrationConfig):
+        """Build the KISS-ICP pieces from the configuration."""
+        from kiss_icp.registration import get_registration
+        from kiss_icp.threshold import get_threshold_estimator
+
+        self.cfg = cfg
+        self._kiss = kiss_config(cfg)
+        self._threshold = get_threshold_estimator(self._kiss)
+        self._registration = get_registration(self._kiss)
+
+    @property
+    def sigma(self) -> float:
+        """Return KISS-ICP's current adaptive threshold (m)."""
+        return float(self._threshold.get_threshold())
+
+    def align(self, source_points: np.ndarray, target_points: np.ndarray,
+              initial: SimilarityEstimate) -> SimilarityEstimate:
+        """
+        Return the rigid KISS-ICP pose, keeping the initial scale.
+
+        The source is first scaled by the initial scale s0 about its own
+        origin, so the rigid ICP aligns ``s0 * source`` to the target and
+        the result is (R, t, s0).
+        """
+        from kiss_icp.mapping import get_voxel_hash_map
+        from kiss_icp.voxelization import voxel_down_sample
+
+        v = self.cfg.correspondence.kiss_voxel_size
+        s0 = initial.scale
+        source = voxel_down_sample(
+            np.ascontiguousarray(source_points * s0), v * 1.5)
+        vmap = get_voxel_hash_map(self._kiss)
+        vmap.add_points(np.ascontiguousarray(
+            voxel_down_sample(np.ascontiguousarray(target_points), v * 0.5)))
+        guess = np.eye(4)
+        guess[:3, :3] = initial.rotation
+        guess[:3, 3] = initial.translation
+        sigma = self.sigma
+        pose = self._registration.align_points_to_map(
+            points=source, voxel_map=vmap, initial_guess=guess,
+            max_correspondance_distance=3.0 * sigma, kernel=sigma)
+        return SimilarityEstimate(rotation=pose[:3, :3].copy(),
+                                  translation=pose[:3, 3].copy(), scale=s0,
+                                  model="rigid")
+
+    def update(self, predicted: SimilarityEstimate,
+               final: SimilarityEstimate) -> None:
+        """Feed the model deviation (prediction vs result) to the threshold."""
+        dev = np.linalg.inv(_rigid(predicted)) @ _rigid(final)
+        self._threshold.update_model_deviation(dev)
+
+
+def _rigid(est: SimilarityEstimate) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = est.rotation
+    m[:3, 3] = est.translation
+    return m
+
+
+def surface_covariances(points: np.ndarray, spacing: float, spread: float,
+                        k: int) -> np.ndarray:
+    """
+    Covariance of the along-surface offset of a nearest-neighbour pair.
+
+    GICP's plane shape of each point's k-neighbourhood (eigenvalues
+    ``(1e-3, 1, 1)``, covariance.surface with gicp=True) times
+    ``(spread * spacing)^2``.
+    """
+    shape = covariance.surface(points, k=min(k, len(points)),
+                               min_eigenvalue_ratio=1e-3, gicp=True)
+    return shape * (spread * spacing) ** 2
+
+
+@dataclass
+class Pairs:
+    """Index pairs (source, target) with their residual Mahalanobis terms."""
+
+    source: np.ndarray          # (M,) indices into the source
+    target: np.ndarray          # (M,) indices into the target
+    distance: np.ndarray        # (M,) Euclidean distance after mapping
+
+
+class Associator:
+    """Nearest-neighbour pairs into one target cloud (KD-tree built once)."""
+
+    # Below this many queries a thread pool costs more than it saves.
+    PARALLEL_QUERIES = 50000
+
+    def __init__(self, target_points: np.ndarray, workers: int = 0):
+        """Index the target points; workers 0 means all cores."""
+        self.points = np.asarray(target_points)
+        self.tree = cKDTree(self.points)
+        self.workers = workers if workers > 0 else -1
+
+    def nearest(self, mapped_source: np.ndarray, max_distance: float
+                ) -> Pairs:
+        """Return the pairs whose nearest target lies within max_distance."""
+        workers = (self.workers if len(mapped_source) >= self.PARALLEL_QUERIES
+                   else 1)
+        dist, idx = self.tree.query(mapped_source, k=1,
+                                    distance_upper_bound=max_distance,
+                                    workers=workers)
+        ok = np.isfinite(dist)
+        src = np.flatnonzero(ok)
+        return Pairs(src, idx[ok], dist[ok])
+
+
+def gate(pairs: Pairs, source_points, target_points, source_cov, target_cov,
+         estimate: SimilarityEstimate, probability: float,
+         inflation: float = 1.0) -> np.ndarray:
+    """
+    Return the mask of pairs that pass the chi-square gate.
+
+    ``d^2 = e^T (s^2 R V R^T + V')^-1 e <= inflation * chi2(p, 3)`` with
+    the target covariances as given (measurement plus pair term).
+    """
+    e = target_points[pairs.target] - estimate.apply(
+        source_points[pairs.source])
+    v = estimate.apply_covariances(source_cov[pairs.source]) + \
+        target_cov[pairs.target]
+    limit = inflation * chi2.ppf(probability, 3)
+    return mahalanobis2(e, v) <= limit
+
+
+def gate_inflation(estimate: Optional[SimilarityEstimate],
+                   absolute: bool) -> float:
+    """
+    How much wider than chi-square the gate must be for this estimate.
+
+    Absolute covariances: sigma_hat^2 when above 1 (residuals the model
+    does not yet explain: the alignment is still converging).  Normalized
+    covariances: sigma_hat^2 always (their scale is unknown).  No estimate
+    yet: no Mahalanobis gate (infinite).
+    """
+    if estimate is None or not np.isfinite(estimate.noise_level):
+        return np.inf
+    s2 = estimate.noise_level ** 2
+    return max(1.0, s2) if absolute else s2
