@@ -200,7 +200,8 @@ class Cloud:
         return np.sort(first)
 
     def voxel_downsample(self, voxel_size: float, method: str = "nearest",
-                         return_index: bool = False):
+                         return_index: bool = False,
+                         return_counts: bool = False):
         """
         Keep one point per cubic voxel of edge ``voxel_size``.
 
@@ -208,39 +209,41 @@ class Cloud:
         voxel's centroid with its own covariance and attributes: the noise
         model stays exact.  ``"mean"`` keeps the centroid, with covariance
         ``sum V_i / n^2`` (the covariance of a mean of n independent
-        measurements) and averaged float attributes.  ``"first"`` keeps the
-        first point (KISS-ICP's rule, see voxel_indices).  With
-        ``return_index`` also return, per kept voxel, the index of the point
-        kept (for "mean": the point nearest the centroid).
+        measurements), averaged float attributes and the other attributes
+        of the voxel's first point.  ``"first"`` keeps the first point
+        (KISS-ICP's rule, see voxel_indices).  ``return_index`` adds, per
+        kept voxel, the index of the point kept (for "mean": the first
+        point); ``return_counts`` the number of points in each voxel.
         """
-        if method == "first":
-            first = self.voxel_indices(voxel_size)
-            out = self.select(first)
-            return (out, first) if return_index else out
         if not (np.isfinite(voxel_size) and voxel_size > 0):
             raise CloudError(f"voxel_size must be positive, got {voxel_size}")
-        if method not in ("nearest", "mean"):
+        if method not in ("nearest", "mean", "first"):
             raise CloudError(f"method must be 'nearest', 'mean' or 'first', "
                              f"got {method!r}")
         n = len(self)
         if n == 0:
             empty = np.zeros(0, dtype=np.int64)
-            return (self, empty) if return_index else self
-        _, inverse, counts = np.unique(_voxel_keys(self.points, voxel_size),
-                                       axis=0, return_inverse=True,
-                                       return_counts=True)
+            return _with_extras(self, empty, empty, return_index,
+                                return_counts)
+        _, first, inverse, counts = np.unique(
+            _voxel_keys(self.points, voxel_size), axis=0, return_index=True,
+            return_inverse=True, return_counts=True)
         inverse = inverse.ravel()
+        if method == "first":
+            order = np.argsort(first)
+            return _with_extras(self.select(first[order]), first[order],
+                                counts[order], return_index, return_counts)
         m = len(counts)
         centroid = _group_sum(inverse, self.points, m) / counts[:, None]
-        d2 = np.sum((self.points - centroid[inverse]) ** 2, axis=1)
-        order = np.lexsort((d2, inverse))
-        first = np.ones(n, dtype=bool)
-        first[1:] = inverse[order[1:]] != inverse[order[:-1]]
-        nearest = order[first]              # one per voxel, voxel order
         if method == "nearest":
-            keep = np.sort(nearest)
-            out = self.select(keep)
-            return (out, keep) if return_index else out
+            d2 = np.sum((self.points - centroid[inverse]) ** 2, axis=1)
+            order = np.lexsort((d2, inverse))
+            head = np.ones(n, dtype=bool)
+            head[1:] = inverse[order[1:]] != inverse[order[:-1]]
+            nearest = order[head]           # one per voxel, voxel order
+            keep = np.argsort(nearest)
+            return _with_extras(self.select(nearest[keep]), nearest[keep],
+                                counts[keep], return_index, return_counts)
         cov = None
         if self.covariances is not None:
             cov = _group_sum(inverse, self.covariances.reshape(n, 9), m)
@@ -252,10 +255,10 @@ class Cloud:
                 attrs[name] = (acc / counts[:, None]).reshape(
                     (m,) + values.shape[1:]).astype(values.dtype)
             else:
-                attrs[name] = values[nearest]
+                attrs[name] = values[first]
         out = self._derive(points=centroid, covariances=cov,
                            attributes=attrs)
-        return (out, nearest) if return_index else out
+        return _with_extras(out, first, counts, return_index, return_counts)
 
     @staticmethod
     def concatenate(clouds: Sequence["Cloud"]) -> "Cloud":
@@ -291,6 +294,15 @@ class Cloud:
             covariance_kind=clouds[0].covariance_kind,
             attributes={k: np.concatenate([c.attributes[k] for c in clouds])
                         for k in sorted(names)})
+
+
+def _with_extras(cloud, index, counts, return_index, return_counts):
+    out = (cloud,)
+    if return_index:
+        out += (index,)
+    if return_counts:
+        out += (counts,)
+    return out if len(out) > 1 else cloud
 
 
 def _group_sum(groups: np.ndarray, values: np.ndarray, m: int) -> np.ndarray:

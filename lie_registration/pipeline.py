@@ -85,22 +85,32 @@ def preprocess(cloud: Cloud, cfg: RegistrationConfig, downsample: bool = True
     """
     Range-filter, fill covariances, voxel-downsample.
 
-    Returns the cloud and the indices of its points in the input cloud.
+    Returns the cloud and, per point, the index of a point of the input
+    cloud it stands for (itself, or its voxel's first point for "mean").
+    A cloud without covariances downsampled by "mean" gets the model's
+    covariance at the centroid divided by the voxel's count: the
+    covariance of a mean of n points whose model covariances are alike
+    (they vary slowly across a voxel), without evaluating the model at
+    every input point.
     """
     p = cfg.preprocess
     rng2 = np.einsum("ij,ij->i", cloud.points, cloud.points)
     keep = np.flatnonzero((rng2 >= p.min_range ** 2)
                           & (rng2 <= p.max_range ** 2))
-    out = fill_covariances(cloud.select(keep), cfg)
-    if downsample and len(out):
-        if p.downsample == "first":
-            first = out.voxel_indices(p.voxel_size)
-            out, keep = out.select(first), keep[first]
-        else:
-            out, kept = out.voxel_downsample(p.voxel_size, p.downsample,
-                                             return_index=True)
-            keep = keep[kept]
-    return out, keep
+    out = cloud.select(keep)
+    if not downsample or not len(out):
+        return fill_covariances(out, cfg), keep
+    if p.downsample == "mean" and out.covariances is None:
+        out, kept, counts = out.voxel_downsample(
+            p.voxel_size, "mean", return_index=True, return_counts=True)
+        model = covariance.model_from_config(cfg.covariance.model_spec())
+        covs = model(out.points) / counts[:, None, None]
+        return out.with_covariances(covs, kind=cfg.covariance.kind), \
+            keep[kept]
+    out = fill_covariances(out, cfg)
+    out, kept = out.voxel_downsample(p.voxel_size, p.downsample,
+                                     return_index=True)
+    return out, keep[kept]
 
 
 def resolve_initial(initial: InitialSpec, source: Cloud, target: Cloud,
@@ -301,7 +311,7 @@ def _associate_and_estimate(src, tgt, src_cov, tgt_cov, assoc, current,
         # One LM step per association (as ICP and GICP take one Gauss-
         # Newton step); the full ML solve runs once the pairs have settled.
         est = _estimate(src, tgt, pairs, src_cov, tgt_cov, cfg, current,
-                        absolute, max_iterations=1)
+                        absolute, max_iterations=1, statistics=False)
         timing["estimation"] += time.perf_counter() - t0
         change = _change(est, current)
         same = prev is not None and _same_pairs(prev, pairs)
@@ -329,14 +339,15 @@ def _associate_and_estimate(src, tgt, src_cov, tgt_cov, assoc, current,
 
 
 def _estimate(src, tgt, pairs, src_cov, tgt_cov, cfg, start, absolute,
-              max_iterations):
+              max_iterations, statistics=True):
     e = cfg.estimation
     si, ti = pairs.source, pairs.target
     try:
         return estimate_similarity(
             src.points[si], tgt.points[ti], src_cov[si], tgt_cov[ti],
             model=e.model, initial=start, max_iterations=max_iterations,
-            ftol=e.ftol, absolute_covariance=absolute, validate=False)
+            ftol=e.ftol, absolute_covariance=absolute, validate=False,
+            statistics=statistics)
     except EstimationInputError as err:
         raise RegistrationError(f"estimation failed: {err}") from None
 

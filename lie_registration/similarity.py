@@ -741,6 +741,7 @@ def estimate_similarity(source, target, source_cov=None, target_cov=None, *,
                         xtol: float = 1e-12,
                         absolute_covariance: bool = False,
                         validate: bool = True,
+                        statistics: bool = True,
                         ) -> SimilarityEstimate:
     """
     Estimate the maximum-likelihood similarity ``target ~ s R source + t``.
@@ -764,6 +765,9 @@ def estimate_similarity(source, target, source_cov=None, target_cov=None, *,
         ``covariance_absolute = H^-1`` is reported too.
     :param validate: check the covariances (finite, symmetric, PSD); an
         inner loop that passes the same checked arrays again may skip it.
+    :param statistics: compute H, the covariance and the degeneracy verdict
+        at the solution; an inner loop that needs only (R, t, s), J and
+        sigma_hat may skip it (covariance and hessian are then zero).
     :returns: SimilarityEstimate in the conventions at the top of this
         module.
     :raises EstimationInputError: malformed shapes, N < 3, NaN/Inf,
@@ -799,11 +803,12 @@ def estimate_similarity(source, target, source_cov=None, target_cov=None, *,
     if model != "rotation":
         tn = prob.best_translation(r, s, tn)
     return _levenberg_marquardt(prob, model, free, r, tn, s, max_iterations,
-                                ftol, xtol, absolute_covariance)
+                                ftol, xtol, absolute_covariance, statistics)
 
 
 def _levenberg_marquardt(prob: _Problem, model: str, free, r, tn, s,
-                         max_iterations, ftol, xtol, absolute):
+                         max_iterations, ftol, xtol, absolute,
+                         statistics=True):
     """N&K Sec. 5, Steps 1-7, with D[H] damping and C <- 10C / C/10."""
     idx = np.asarray(free)
     ev = prob.evaluate(r, tn, s)
@@ -853,6 +858,13 @@ def _levenberg_marquardt(prob: _Problem, model: str, free, r, tn, s,
             converged, reason = True, "step below xtol"
             break
         c_damp /= 10.0
+    if not statistics:
+        sigma2 = 2.0 * ev.cost / (3 * prob.n - len(idx))
+        return SimilarityEstimate(
+            rotation=r, translation=prob.from_normalized(r, tn, s),
+            scale=float(s), cost=ev.cost, noise_level=float(np.sqrt(sigma2)),
+            iterations=iterations, converged=bool(converged),
+            stop_reason=reason, model=model, num_points=prob.n)
     return _finish(prob, model, r, tn, s, iterations, converged, reason,
                    absolute, ev)
 
