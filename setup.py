@@ -47,6 +47,8 @@ setup(
     entry_points={
         "console_scripts": [
             "lie-registration = lie_registration.cli:main",
+            "registration_node = lie_registration.ros.registration_node:main",
+            "bag_replay = lie_registration.ros.replay:main",
         ],
     },
 )

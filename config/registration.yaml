@@ -102,5 +102,7 @@
       publish_tf: true
       # publish the source cloud mapped into the target frame on ~/aligned
       publish_aligned: false
+      # sequential mode: parent frame of the accumulated pose (the first cloud's pose)
+      odom_frame: odom
       # pairs waiting for the registration worker; newest win, older ones are dropped and counted
       worker_queue: 2

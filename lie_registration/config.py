@@ -200,6 +200,8 @@ class NodeConfig:
                           "is importable)")
     publish_aligned: bool = _f(False, "publish the source cloud mapped into "
                                "the target frame on ~/aligned")
+    odom_frame: str = _f("odom", "sequential mode: parent frame of the "
+                         "accumulated pose (the first cloud's pose)")
     worker_queue: int = _f(2, "pairs waiting for the registration worker; "
                            "newest win, older ones are dropped and counted",
                            "", 1, 1000)

@@ -46,17 +46,15 @@ Writing (``to_pointcloud2``)
 """
 
 import array
-import dataclasses
-import importlib
 import operator
 import sys
-import typing
 from typing import Optional, Tuple
 
 import numpy as np
 
 from lie_registration.cloud import (COV_FIELDS, COVARIANCE_KINDS, Cloud,
                                     CloudError)
+from lie_registration.msgtypes import member_class
 from lie_registration.similarity import check_covariances
 
 # sensor_msgs/PointField datatypes.
@@ -461,54 +459,6 @@ def from_pointcloud2(msg, *, covariance_kind: str = "absolute",
 # Writing
 # ---------------------------------------------------------------------------
 
-def _annotated_class(annotation):
-    """Return the element class (or its name) of a dataclass annotation."""
-    if isinstance(annotation, str):
-        text = annotation.strip()
-        for prefix in ("list[", "List[", "typing.List[", "Sequence["):
-            if text.startswith(prefix) and text.endswith("]"):
-                return text[len(prefix):-1].strip()
-        return text
-    if typing.get_origin(annotation) in (list, tuple):
-        return typing.get_args(annotation)[0]
-    return annotation
-
-
-def _member_class(cls, name: str, typestore=None):
-    """
-    Return the message class of member ``name`` of message class ``cls``.
-
-    rclpy classes list their member types in ``get_fields_and_field_types``
-    (e.g. ``std_msgs/Header``, ``sequence<sensor_msgs/PointField>``), which
-    name the Python package to import.  rosbags classes are dataclasses
-    whose annotations name classes such as ``std_msgs__msg__Header``: taken
-    from ``typestore`` when given, else from the module defining ``cls``.
-    """
-    try:
-        if hasattr(cls, "get_fields_and_field_types"):
-            text = cls.get_fields_and_field_types()[name]
-            if text.startswith("sequence<") and text.endswith(">"):
-                text = text[len("sequence<"):-1]
-            package, _, type_name = text.partition("/")
-            type_name = type_name.rpartition("/")[2]      # pkg/msg/Name
-            return getattr(importlib.import_module(package + ".msg"),
-                           type_name)
-        if dataclasses.is_dataclass(cls):
-            target = _annotated_class(
-                {f.name: f.type for f in dataclasses.fields(cls)}[name])
-            if not isinstance(target, str):
-                return target
-            if typestore is not None:
-                return typestore.types[target.replace("__", "/")]
-            return getattr(sys.modules[cls.__module__], target)
-    except (KeyError, AttributeError, ImportError) as err:
-        raise TypeError(f"cannot find the class of {cls.__name__}.{name} "
-                        f"({err!r}); for a rosbags class pass its "
-                        f"typestore") from None
-    raise TypeError(f"{cls!r} is neither an rclpy message class nor a "
-                    f"rosbags message class")
-
-
 def _float_dtype(value, what: str) -> np.dtype:
     try:
         dtype = np.dtype(value)
@@ -639,9 +589,9 @@ def to_pointcloud2(cloud: Cloud, message_class, *, with_covariance=True,
         raise CloudFormatError(f"{n} points of {point_step} bytes do not fit "
                                f"one PointCloud2 (row_step is a uint32)")
     sec, nanosec = _stamp_parts(cloud.stamp)
-    classes = (_member_class(message_class, "header", typestore),
-               _member_class(message_class, "fields", typestore))
-    classes += (_member_class(classes[0], "stamp", typestore),)
+    classes = (member_class(message_class, "header", typestore),
+               member_class(message_class, "fields", typestore))
+    classes += (member_class(classes[0], "stamp", typestore),)
     if xyz_dtype == np.float32:
         _check_fits_float32(points, "points")
     if cov is not None and cov_dtype == np.float32:

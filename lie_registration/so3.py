@@ -153,3 +153,41 @@ def project(m: np.ndarray) -> np.ndarray:
     return (u * np.concatenate([np.ones(np.shape(d) + (2,)),
                                 np.asarray(d)[..., None]], axis=-1)
             [..., None, :]) @ vt
+
+
+def to_quaternion(r: np.ndarray) -> np.ndarray:
+    """
+    Return the unit quaternion (x, y, z, w), w >= 0, of a rotation matrix.
+
+    Shepperd's method: the largest of the four squared components is taken
+    from the diagonal, the others from off-diagonal sums, so no branch
+    divides by a small number.  Inverse: ``from_quaternion``.
+    """
+    m = np.asarray(r, dtype=float)
+    tr = np.trace(m)
+    diag = np.array([m[0, 0], m[1, 1], m[2, 2], tr])
+    k = int(np.argmax(diag))
+    if k == 3:
+        w = 0.5 * np.sqrt(1.0 + tr)
+        q = np.array([(m[2, 1] - m[1, 2]) / (4 * w),
+                      (m[0, 2] - m[2, 0]) / (4 * w),
+                      (m[1, 0] - m[0, 1]) / (4 * w), w])
+    else:
+        i, j, h = k, (k + 1) % 3, (k + 2) % 3
+        v = np.zeros(3)
+        v[i] = 0.5 * np.sqrt(1.0 + 2 * m[i, i] - tr)
+        v[j] = (m[j, i] + m[i, j]) / (4 * v[i])
+        v[h] = (m[h, i] + m[i, h]) / (4 * v[i])
+        w = (m[h, j] - m[j, h]) / (4 * v[i])
+        q = np.array([v[0], v[1], v[2], w])
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q
+
+
+def from_quaternion(q) -> np.ndarray:
+    """Return the rotation matrix of a quaternion (x, y, z, w), normalized."""
+    x, y, z, w = np.asarray(q, dtype=float) / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])

@@ -25,7 +25,7 @@ def test_every_parameter_is_documented_with_type_and_range():
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             lo, hi = meta["range"]
             assert lo is not None and lo <= value <= hi, name
-        if isinstance(value, str):
+        if isinstance(value, str) and meta["choices"]:
             assert value in meta["choices"], name
 
 

@@ -131,3 +131,16 @@ def test_axis_angle_and_project(rng):
     np.testing.assert_allclose(clean.T @ clean, np.eye(3), atol=1e-15)
     flip = so3.project(-np.eye(3))
     assert np.linalg.det(flip) > 0
+
+
+def test_quaternion_round_trip_at_hard_angles(rng):
+    """from_quaternion(to_quaternion(R)) == R, w >= 0, every branch."""
+    for angle in HARD_ANGLES:
+        for axis in AXES:
+            r = so3.exp(angle * axis)
+            q = so3.to_quaternion(r)
+            assert q[3] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-15
+            np.testing.assert_allclose(so3.from_quaternion(q), r, atol=1e-15)
+            np.testing.assert_allclose(
+                q[:3], np.sin(angle / 2) * axis * np.sign(q[3] or 1),
+                atol=1e-15 if angle < np.pi else 1.0)

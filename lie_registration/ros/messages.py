@@ -1,0 +1,182 @@
+"""
+SimilarityEstimate -> ROS messages (and back), for rclpy and rosbags alike.
+
+Conventions (DESIGN.md): outputs carry the *source* cloud's stamp, the
+*target* frame as parent (header.frame_id) and the source frame as child.
+
+* ``TransformStamped``: R and t (the similarity's rotation and translation;
+  the scale goes separately, tf has none).
+* ``PoseWithCovarianceStamped``: R, t and the 6x6 covariance in ROS order
+  (x, y, z, rot x, rot y, rot z), row-major, m^2 and rad^2.  The rotation
+  part is the estimator's left (fixed-axis, parent-frame) perturbation w,
+  which is what ROS's "fixed-axis representation" asks for; the 7x7
+  (w, t, s) covariance is reordered to (t, w) and s is marginalized out.
+* ``Vector3Stamped``: (s, s, s).
+* ``DiagnosticArray``: one DiagnosticStatus with key/value pairs.
+
+Nothing here imports rclpy: message classes are passed in (``types``),
+and lie_registration.msgtypes builds members of either flavour.
+"""
+
+from dataclasses import dataclass
+from typing import Any, Dict, Optional, Sequence
+
+import numpy as np
+
+from lie_registration import so3
+from lie_registration.msgtypes import build, is_rclpy_class, time_values
+from lie_registration.similarity import SimilarityEstimate
+
+# (x, y, z, rot x, rot y, rot z) from the estimator's (w1, w2, w3, t, s).
+ROS_ORDER = np.array([3, 4, 5, 0, 1, 2])
+
+OK, WARN, ERROR, STALE = 0, 1, 2, 3
+
+
+@dataclass
+class MessageTypes:
+    """The message classes the conversions build (one flavour)."""
+
+    TransformStamped: Any
+    PoseWithCovarianceStamped: Any
+    Vector3Stamped: Any
+    DiagnosticArray: Any
+    PointCloud2: Any
+    typestore: Any = None
+
+
+def rclpy_types() -> MessageTypes:
+    """Return the rclpy message classes (imports the message packages)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import (PoseWithCovarianceStamped,
+                                   TransformStamped, Vector3Stamped)
+    from sensor_msgs.msg import PointCloud2
+
+    return MessageTypes(TransformStamped, PoseWithCovarianceStamped,
+                        Vector3Stamped, DiagnosticArray, PointCloud2)
+
+
+def rosbags_types(typestore) -> MessageTypes:
+    """Return the classes of a rosbags typestore."""
+    t = typestore.types
+    return MessageTypes(t["geometry_msgs/msg/TransformStamped"],
+                        t["geometry_msgs/msg/PoseWithCovarianceStamped"],
+                        t["geometry_msgs/msg/Vector3Stamped"],
+                        t["diagnostic_msgs/msg/DiagnosticArray"],
+                        t["sensor_msgs/msg/PointCloud2"], typestore)
+
+
+def _header(stamp_ns: int, frame_id: str) -> dict:
+    return {"stamp": time_values(stamp_ns), "frame_id": frame_id}
+
+
+def _vec(v) -> dict:
+    return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
+
+
+def _quat(r) -> dict:
+    x, y, z, w = so3.to_quaternion(r)
+    return {"x": float(x), "y": float(y), "z": float(z), "w": float(w)}
+
+
+def pose_covariance(estimate: SimilarityEstimate) -> np.ndarray:
+    """Return the 6x6 pose covariance in ROS order (x y z rx ry rz)."""
+    return estimate.covariance[np.ix_(ROS_ORDER, ROS_ORDER)]
+
+
+def transform_stamped(types: MessageTypes, estimate: SimilarityEstimate,
+                      stamp_ns: int, parent: str, child: str):
+    """Return geometry_msgs/TransformStamped parent <- child (R, t)."""
+    values = {"header": _header(stamp_ns, parent), "child_frame_id": child,
+              "transform": {"translation": _vec(estimate.translation),
+                            "rotation": _quat(estimate.rotation)}}
+    return build(types.TransformStamped, values, types.typestore)
+
+
+def pose_with_covariance(types: MessageTypes, estimate: SimilarityEstimate,
+                         stamp_ns: int, parent: str):
+    """Return geometry_msgs/PoseWithCovarianceStamped with the 6x6 covariance."""
+    cov = pose_covariance(estimate).reshape(36).astype(np.float64)
+    return build(types.PoseWithCovarianceStamped, {
+        "header": _header(stamp_ns, parent),
+        "pose": {"pose": {"position": _vec(estimate.translation),
+                          "orientation": _quat(estimate.rotation)},
+                 "covariance": cov}}, types.typestore)
+
+
+def scale_stamped(types: MessageTypes, estimate: SimilarityEstimate,
+                  stamp_ns: int, parent: str):
+    """Return geometry_msgs/Vector3Stamped (s, s, s)."""
+    s = float(estimate.scale)
+    return build(types.Vector3Stamped, {
+        "header": _header(stamp_ns, parent), "vector": _vec((s, s, s))},
+        types.typestore)
+
+
+def estimate_values(result) -> Dict[str, str]:
+    """Return the diagnostic key/values of a RegistrationResult."""
+    est = result.estimate
+    sd = np.sqrt(np.maximum(np.diag(est.covariance), 0.0))
+    return {
+        "cost_J": f"{est.cost:.6g}", "sigma_hat": f"{est.noise_level:.4g}",
+        "scale": f"{est.scale:.9f}", "scale_sd": f"{sd[6]:.3g}",
+        "rotation_sd_rad": f"{np.linalg.norm(sd[:3]):.3g}",
+        "translation_sd_m": f"{np.linalg.norm(sd[3:6]):.3g}",
+        "inliers": str(result.num_inliers),
+        "inlier_ratio": f"{result.inlier_ratio:.3f}",
+        "outer_iterations": str(result.outer_iterations),
+        "lm_iterations": str(est.iterations),
+        "converged": str(bool(result.converged)),
+        "stop_reason": result.stop_reason,
+        "degenerate": est.degeneracy or "no",
+        "registration_ms": f"{1e3 * result.timing['total']:.1f}",
+    }
+
+
+def diagnostic_array(types: MessageTypes, stamp_ns: int, name: str,
+                     level: int, message: str, values: Dict[str, str],
+                     hardware_id: str = ""):
+    """Return diagnostic_msgs/DiagnosticArray with one status."""
+    level_value = bytes([level]) if is_rclpy_class(
+        types.DiagnosticArray) else int(level)
+    status = {"level": level_value, "name": name, "message": message,
+              "hardware_id": hardware_id,
+              "values": [{"key": k, "value": str(v)}
+                         for k, v in values.items()]}
+    return build(types.DiagnosticArray, {"header": _header(stamp_ns, ""),
+                                         "status": [status]},
+                 types.typestore)
+
+
+def estimate_from_messages(transform, scale=None,
+                           pose=None) -> SimilarityEstimate:
+    """Read a SimilarityEstimate back from the node's output messages."""
+    tr = transform.transform
+    t = np.array([tr.translation.x, tr.translation.y, tr.translation.z])
+    q = [tr.rotation.x, tr.rotation.y, tr.rotation.z, tr.rotation.w]
+    est = SimilarityEstimate(rotation=so3.from_quaternion(q), translation=t,
+                             scale=1.0 if scale is None
+                             else float(scale.vector.x))
+    if pose is not None:
+        cov6 = np.asarray(pose.pose.covariance, dtype=float).reshape(6, 6)
+        est.covariance[np.ix_(ROS_ORDER, ROS_ORDER)] = cov6
+    return est
+
+
+def status_values(array_msg) -> Dict[str, str]:
+    """Return the key/values of the first status of a DiagnosticArray."""
+    status = array_msg.status[0]
+    return {kv.key: kv.value for kv in status.values}
+
+
+def status_level(array_msg) -> int:
+    """Return the level (0..3) of the first status, either flavour."""
+    level = array_msg.status[0].level
+    return level[0] if isinstance(level, (bytes, bytearray)) else int(level)
+
+
+def output_topics(names: Optional[Sequence[str]] = None) -> Dict[str, str]:
+    """Return the node's output topic suffixes (relative to ~/)."""
+    base = {"transform": "transform", "pose": "pose", "scale": "scale",
+            "aligned": "aligned"}
+    return {k: v for k, v in base.items() if names is None or k in names}

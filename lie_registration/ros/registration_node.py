@@ -1,0 +1,268 @@
+"""
+The ROS 2 node: pairs of clouds in, similarity with uncertainty out.
+
+``ros2 run lie_registration registration_node`` (node name
+``registration_node``).  Callbacks stay thin: a subscription callback only
+feeds the pairer of lie_registration.session; a matched pair goes into a
+bounded queue (newest pairs win, drops are counted) that one worker thread
+drains, so a slow registration never starves the executor.
+
+Topics (remappable):
+
+* in, ``node.mode:=pair``: ``source/points``, ``target/points``
+  (sensor_msgs/PointCloud2), paired by header.stamp (approximate time);
+* in, ``node.mode:=sequential``: ``points``, each cloud registered to the
+  previous one;
+* out: ``~/transform`` (geometry_msgs/TransformStamped), ``~/pose``
+  (PoseWithCovarianceStamped, 6x6 in ROS order), ``~/scale``
+  (Vector3Stamped (s, s, s)), ``~/aligned`` (PointCloud2, when
+  ``node.publish_aligned``), ``/diagnostics`` and, through tf2_ros when it
+  is importable and ``node.publish_tf`` is true, ``/tf``.
+
+Parameters: every RegistrationConfig field, named ``<section>.<field>``,
+declared with its description and range; the ``node.*`` ones that shape
+the node's wiring are read-only after start.
+"""
+
+import collections
+import threading
+import time
+from typing import Callable, Optional
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, KeyValue
+from geometry_msgs.msg import (PoseWithCovarianceStamped, TransformStamped,
+                               Vector3Stamped)
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange,
+                                ParameterDescriptor, SetParametersResult)
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import (qos_profile_sensor_data, QoSProfile,
+                       ReliabilityPolicy)
+from sensor_msgs.msg import PointCloud2
+
+from lie_registration.config import ConfigError, RegistrationConfig
+from lie_registration.ros import messages
+from lie_registration.session import DIAGNOSTIC_NAME, RegistrationSession
+
+# Parameters that shape subscriptions, publishers and queues.
+READ_ONLY = {"node.mode", "node.reliable", "node.queue_size", "node.slop",
+             "node.worker_queue", "node.publish_aligned", "node.publish_tf",
+             "node.odom_frame"}
+
+
+def default_tf_broadcaster(node: Node):
+    """Return a tf2_ros TransformBroadcaster, or None without tf2_ros."""
+    try:
+        from tf2_ros import TransformBroadcaster
+    except ImportError:
+        return None
+    return TransformBroadcaster(node)
+
+
+def _plain(value):
+    """Return a parameter value as the plain Python type config expects."""
+    if isinstance(value, (list, tuple)) or (hasattr(value, "tolist")
+                                            and not isinstance(value, str)):
+        return list(value)
+    return value
+
+
+def _descriptor(name: str, meta: dict) -> ParameterDescriptor:
+    unit = f" [{meta['unit']}]" if meta.get("unit") else ""
+    choices = meta.get("choices")
+    text = meta["description"] + unit
+    if choices:
+        text += f" (one of: {', '.join(choices)})"
+    desc = ParameterDescriptor(name=name, description=text,
+                               read_only=name in READ_ONLY)
+    lo, hi = meta.get("range", (None, None))
+    if lo is not None and meta["type"] is float:
+        desc.floating_point_range = [FloatingPointRange(
+            from_value=float(lo), to_value=float(hi), step=0.0)]
+    elif lo is not None and meta["type"] is int:
+        desc.integer_range = [IntegerRange(from_value=int(lo),
+                                           to_value=int(hi), step=1)]
+    return desc
+
+
+class RegistrationNode(Node):
+    """Register pairs (or a sequence) of PointCloud2 and publish S, cov."""
+
+    def __init__(self, *, tf_broadcaster_factory: Optional[Callable] = None,
+                 **kwargs):
+        """
+        Create the node; ``kwargs`` go to rclpy's Node (context, ...).
+
+        ``tf_broadcaster_factory(node)`` returns an object with
+        ``sendTransform``; by default tf2_ros's TransformBroadcaster when
+        importable.
+        """
+        super().__init__("registration_node", **kwargs)
+        self._config = RegistrationConfig()
+        for name, value, meta in self._config.parameters():
+            value = self.declare_parameter(
+                name, value, _descriptor(name, meta)).value
+            try:
+                self._config.set(name, _plain(value))
+            except ConfigError as err:
+                raise ValueError(f"parameter {err}") from None
+        self._config.validate()
+        cfg = self._config
+        self._session = RegistrationSession(
+            cfg, messages.rclpy_types(), self.get_fully_qualified_name())
+        self._lock = threading.Lock()
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        qos = qos_profile_sensor_data
+        if cfg.node.reliable:
+            qos = QoSProfile(depth=cfg.node.queue_size,
+                             reliability=ReliabilityPolicy.RELIABLE)
+        self._subs = []
+        if cfg.node.mode == "pair":
+            for index, topic in enumerate(("source/points", "target/points")):
+                self._subs.append(self.create_subscription(
+                    PointCloud2, topic,
+                    lambda msg, i=index: self._on_cloud(i, msg), qos))
+        else:
+            self._subs.append(self.create_subscription(
+                PointCloud2, "points", lambda msg: self._on_cloud(0, msg),
+                qos))
+        self._pub = {
+            "transform": self.create_publisher(TransformStamped,
+                                               "~/transform", 10),
+            "pose": self.create_publisher(PoseWithCovarianceStamped,
+                                          "~/pose", 10),
+            "scale": self.create_publisher(Vector3Stamped, "~/scale", 10),
+            "diagnostics": self.create_publisher(DiagnosticArray,
+                                                 "/diagnostics", 10),
+        }
+        if cfg.node.publish_aligned:
+            self._pub["aligned"] = self.create_publisher(
+                PointCloud2, "~/aligned", qos_profile_sensor_data)
+        self._tf = None
+        if cfg.node.publish_tf:
+            factory = tf_broadcaster_factory or default_tf_broadcaster
+            self._tf = factory(self)
+            if self._tf is None:
+                self.get_logger().info(
+                    "tf2_ros is not importable: /tf is not published "
+                    "(~/transform is)")
+        self.pairs_dropped = 0
+        self._queue = collections.deque()
+        self._cond = threading.Condition()
+        self._stop = False
+        self._worker = threading.Thread(target=self._work,
+                                        name="registration_worker",
+                                        daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f"ready: mode={cfg.node.mode}, model={cfg.estimation.model}, "
+            f"voxel={cfg.preprocess.voxel_size} m")
+
+    # -- callbacks (thin) --------------------------------------------------
+    def _on_cloud(self, index: int, msg: PointCloud2) -> None:
+        received = time.perf_counter()
+        try:
+            with self._lock:
+                pair = self._session.add(index, msg)
+        except ValueError as err:
+            self._report_error(f"cloud without a usable stamp: {err}")
+            return
+        if pair is None:
+            return
+        with self._cond:
+            if len(self._queue) >= self._config.node.worker_queue:
+                self._queue.popleft()
+                self.pairs_dropped += 1
+            self._queue.append((pair, received))
+            self._cond.notify()
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        staged = RegistrationConfig.from_dict(self._config.to_dict())
+        for p in params:
+            if p.name == "use_sim_time":
+                continue
+            try:
+                staged.set(p.name, _plain(p.value))
+            except ConfigError as err:
+                return SetParametersResult(successful=False, reason=str(err))
+        try:
+            staged.validate()
+        except ConfigError as err:
+            return SetParametersResult(successful=False, reason=str(err))
+        with self._lock:
+            self._config = staged
+            self._session.config = staged
+        return SetParametersResult(successful=True)
+
+    # -- worker ------------------------------------------------------------
+    def _work(self) -> None:
+        while True:
+            with self._cond:
+                while not self._queue and not self._stop:
+                    self._cond.wait(timeout=0.5)
+                if self._stop:
+                    return
+                pair, received = self._queue.pop()
+            try:
+                with self._lock:
+                    session = self._session
+                out = session.process(pair, received)
+                self._publish(out)
+            except Exception as err:    # the node must not die on a pair
+                self._report_error(f"unexpected failure: {err!r}")
+
+    def _publish(self, out) -> None:
+        if not rclpy.ok(context=self.context):
+            return
+        if not out.ok:
+            self.get_logger().error(f"pair at {out.stamp_ns} ns: "
+                                    f"{out.error}")
+        diag = out.messages.pop("diagnostics")
+        diag.header.stamp = self.get_clock().now().to_msg()
+        diag.status[0].values.append(KeyValue(
+            key="pairs_dropped_by_worker", value=str(self.pairs_dropped)))
+        for key, msg in out.messages.items():
+            self._pub[key].publish(msg)
+        if self._tf is not None and "transform" in out.messages:
+            self._tf.sendTransform(out.messages["transform"])
+        self._pub["diagnostics"].publish(diag)
+
+    def _report_error(self, reason: str) -> None:
+        self.get_logger().error(reason)
+        if not rclpy.ok(context=self.context):
+            return
+        values = dict(self._session.counters(), error=reason)
+        msg = messages.diagnostic_array(
+            self._session.types, self.get_clock().now().nanoseconds,
+            DIAGNOSTIC_NAME, messages.ERROR, reason, values,
+            self.get_fully_qualified_name())
+        self._pub["diagnostics"].publish(msg)
+
+    def destroy_node(self) -> None:
+        """Stop the worker (finishing the pair in hand), then the node."""
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        if self._worker.is_alive():
+            self._worker.join()
+        super().destroy_node()
+
+
+def main(args=None) -> None:
+    """Entry point of ``ros2 run lie_registration registration_node``."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = RegistrationNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()
