@@ -76,11 +76,11 @@
       # outer (associate + estimate) iteration limit
       max_iterations: 50
       # stop when the rotation changes less [rad]
-      rotation_tolerance: 1.0e-05
+      rotation_tolerance: 0.0001
       # stop when the translation changes less [m]
-      translation_tolerance: 0.0001
+      translation_tolerance: 0.001
       # stop when the scale changes less
-      scale_tolerance: 1.0e-06
+      scale_tolerance: 1.0e-05
       # similarity model: KISS-ICP runs again on the rescaled source while the ML stage still changes the scale, at most this many times in all
       kiss_rounds: 4
       # outer iterations between KISS-ICP runs

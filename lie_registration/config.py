@@ -164,11 +164,11 @@ class OuterLoopConfig:
                       choices=("identity", "centroid"))
     max_iterations: int = _f(50, "outer (associate + estimate) iteration "
                              "limit", "", 1, 10000)
-    rotation_tolerance: float = _f(1e-5, "stop when the rotation changes "
+    rotation_tolerance: float = _f(1e-4, "stop when the rotation changes "
                                    "less", "rad", 0.0, 1.0)
-    translation_tolerance: float = _f(1e-4, "stop when the translation "
+    translation_tolerance: float = _f(1e-3, "stop when the translation "
                                       "changes less", "m", 0.0, 1e3)
-    scale_tolerance: float = _f(1e-6, "stop when the scale changes less",
+    scale_tolerance: float = _f(1e-5, "stop when the scale changes less",
                                 "", 0.0, 1.0)
     kiss_rounds: int = _f(
         4, "similarity model: KISS-ICP runs again on the rescaled source "
