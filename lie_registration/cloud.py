@@ -195,9 +195,7 @@ class Cloud:
             raise CloudError(f"voxel_size must be positive, got {voxel_size}")
         if len(self) == 0:
             return np.zeros(0, dtype=np.int64)
-        _, first = np.unique(_voxel_keys(self.points, voxel_size),
-                             return_index=True, axis=0)
-        return np.sort(first)
+        return np.sort(_VoxelGroups(self.points, voxel_size).first)
 
     def voxel_downsample(self, voxel_size: float, method: str = "nearest",
                          return_index: bool = False,
@@ -225,17 +223,15 @@ class Cloud:
             empty = np.zeros(0, dtype=np.int64)
             return _with_extras(self, empty, empty, return_index,
                                 return_counts)
-        _, first, inverse, counts = np.unique(
-            _voxel_keys(self.points, voxel_size), axis=0, return_index=True,
-            return_inverse=True, return_counts=True)
-        inverse = inverse.ravel()
+        groups = _VoxelGroups(self.points, voxel_size)
+        first, counts, m = groups.first, groups.counts, groups.m
         if method == "first":
             order = np.argsort(first)
             return _with_extras(self.select(first[order]), first[order],
                                 counts[order], return_index, return_counts)
-        m = len(counts)
-        centroid = _group_sum(inverse, self.points, m) / counts[:, None]
+        centroid = groups.sum(self.points) / counts[:, None]
         if method == "nearest":
+            inverse = groups.inverse()
             d2 = np.sum((self.points - centroid[inverse]) ** 2, axis=1)
             order = np.lexsort((d2, inverse))
             head = np.ones(n, dtype=bool)
@@ -246,12 +242,12 @@ class Cloud:
                                 counts[keep], return_index, return_counts)
         cov = None
         if self.covariances is not None:
-            cov = _group_sum(inverse, self.covariances.reshape(n, 9), m)
+            cov = groups.sum(self.covariances.reshape(n, 9))
             cov = (cov / (counts ** 2)[:, None]).reshape(m, 3, 3)
         attrs = {}
         for name, values in self.attributes.items():
             if np.issubdtype(values.dtype, np.floating):
-                acc = _group_sum(inverse, values.reshape(n, -1), m)
+                acc = groups.sum(values.reshape(n, -1).astype(np.float64))
                 attrs[name] = (acc / counts[:, None]).reshape(
                     (m,) + values.shape[1:]).astype(values.dtype)
             else:
@@ -305,25 +301,59 @@ def _with_extras(cloud, index, counts, return_index, return_counts):
     return out if len(out) > 1 else cloud
 
 
-def _group_sum(groups: np.ndarray, values: np.ndarray, m: int) -> np.ndarray:
-    """Sum the rows of (N, k) values per group id in [0, m) (bincount)."""
-    return np.stack([np.bincount(groups, weights=values[:, j], minlength=m)
-                     for j in range(values.shape[1])], axis=1)
+class _VoxelGroups:
+    """
+    Points grouped by voxel with one stable sort (no per-point loop).
+
+    Groups come in voxel-key order; ``first`` is each group's first point
+    in input order (the stable sort keeps it first), ``counts`` its size,
+    ``sum(values)`` adds rows per group with np.add.reduceat.
+    """
+
+    def __init__(self, points: np.ndarray, voxel_size: float):
+        keys = _voxel_keys(points, voxel_size)
+        n = len(points)
+        head = np.empty(n, dtype=bool)
+        head[0] = True
+        if keys.ndim == 1:
+            self.perm = np.argsort(keys, kind="stable")
+            k = keys[self.perm]
+            head[1:] = k[1:] != k[:-1]
+        else:
+            self.perm = np.lexsort(keys.T[::-1])
+            k = keys[self.perm]
+            head[1:] = np.any(k[1:] != k[:-1], axis=1)
+        self.starts = np.flatnonzero(head)
+        self.counts = np.diff(np.append(self.starts, n))
+        self.first = self.perm[self.starts]
+        self.m = len(self.starts)
+        self.n = n
+
+    def sum(self, values: np.ndarray) -> np.ndarray:
+        """Return the per-group sums of the rows of (N, k) values."""
+        return np.add.reduceat(values[self.perm], self.starts, axis=0)
+
+    def inverse(self) -> np.ndarray:
+        """Return each point's group index."""
+        inv = np.empty(self.n, dtype=np.int64)
+        inv[self.perm] = np.repeat(np.arange(self.m), self.counts)
+        return inv
 
 
 def _voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """
     Integer voxel coordinates floor(p / v), packed into one int64 if possible.
 
-    Packing 21 bits per axis makes the unique() a 1-D sort (several times
+    Packing 21 bits per axis makes the grouping a 1-D sort (several times
     faster than rows); clouds wider than 2^21 voxels keep (N, 3) rows.
+    Per-column reductions: min(axis=0) over (N, 3) is 10x slower.
     """
-    keys = np.floor(points / voxel_size).astype(np.int64)
-    lo = keys.min(axis=0)
-    span = keys.max(axis=0) - lo
-    if np.all(span < 2 ** 21):
-        k = keys - lo
-        return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
+    keys = np.floor(points * (1.0 / voxel_size)).astype(np.int64)
+    cols = [keys[:, j] for j in range(3)]
+    lo = [c.min() for c in cols]
+    if all(c.max() - m < 2 ** 21 for c, m in zip(cols, lo)):
+        return (((cols[0] - lo[0]) << 42) | ((cols[1] - lo[1]) << 21)
+                | (cols[2] - lo[2]))
     return keys
 
 

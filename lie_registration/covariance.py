@@ -569,6 +569,16 @@ def surface(points, k: int = 20, min_eigenvalue_ratio: float = 1e-3,
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     pcd.estimate_covariances(o3d.geometry.KDTreeSearchParamKNN(k))
     covs = np.array(pcd.covariances, dtype=np.float64)
+    if gicp:
+        # Eigenvalues (eps, 1, 1): only the normal (smallest eigenvector)
+        # matters, I - (1 - eps) n n^T, so no full eigen-decomposition.
+        normal, spread = _smallest_eigenvector(covs)
+        if not np.any(spread > 0):
+            raise CovarianceError("the surface model needs points that are "
+                                  "not all identical")
+        out = _EYE - (1.0 - ratio) * normal[:, :, None] * normal[:, None, :]
+        out[spread <= 1e-12 * np.median(spread[spread > 0])] = _EYE
+        return out
     values, vectors = np.linalg.eigh(covs)          # ascending
     largest = values[:, 2]
     positive = largest[largest > 0]
@@ -577,15 +587,55 @@ def surface(points, k: int = 20, min_eigenvalue_ratio: float = 1e-3,
                               "all identical")
     typical = float(np.median(positive))
     flat = largest <= 1e-12 * typical
-    if gicp:
-        # Eigenvalues (eps, 1, 1) in ascending order: the normal gets eps.
-        gicp_values = np.broadcast_to([ratio, 1.0, 1.0], values.shape)
-        out = _eigen_clamp(gicp_values, vectors, np.zeros(len(values)))
-        out[flat] = _EYE
-        return out
     out = _eigen_clamp(values, vectors, ratio * largest)
     out[flat] = typical * _EYE
     return out
+
+
+def _smallest_eigenvector(covs: np.ndarray):
+    """
+    Return (unit eigenvector of the smallest eigenvalue, trace) per matrix.
+
+    Vectorized closed form for symmetric 3x3: the smallest eigenvalue by
+    the trigonometric solution of the characteristic cubic, the vector as
+    the largest cross product of two rows of ``C - lambda I`` (which span
+    the plane orthogonal to it).  Where the two smallest eigenvalues
+    coincide (a line, or isotropic spread) any vector orthogonal to the
+    dominant row is an eigenvector, and one such is returned.
+    """
+    a = covs
+    q = np.trace(a, axis1=1, axis2=2) / 3.0
+    off = a[:, 0, 1] ** 2 + a[:, 0, 2] ** 2 + a[:, 1, 2] ** 2
+    diag = ((a[:, 0, 0] - q) ** 2 + (a[:, 1, 1] - q) ** 2
+            + (a[:, 2, 2] - q) ** 2)
+    p = np.sqrt((diag + 2.0 * off) / 6.0)
+    safe = np.where(p > 0, p, 1.0)
+    b = (a - q[:, None, None] * _EYE) / safe[:, None, None]
+    r = np.clip(np.linalg.det(b) / 2.0, -1.0, 1.0)
+    smallest = q + 2.0 * p * np.cos(np.arccos(r) / 3.0 + 2.0 * np.pi / 3.0)
+    m = a - smallest[:, None, None] * _EYE
+    rows = (m[:, 0], m[:, 1], m[:, 2])
+    cands = np.stack([np.cross(rows[0], rows[1]), np.cross(rows[0], rows[2]),
+                      np.cross(rows[1], rows[2])], axis=1)
+    norms = np.linalg.norm(cands, axis=2)
+    best = np.argmax(norms, axis=1)
+    vec = cands[np.arange(len(a)), best]
+    size = norms[np.arange(len(a)), best]
+    scale = np.max(np.abs(m.reshape(-1, 9)), axis=1)
+    weak = ~(size > 1e-10 * np.maximum(scale, 1e-300) ** 2)
+    if np.any(weak):
+        # rank(C - lambda I) <= 1: orthogonal to its dominant row.
+        mw = m[weak]
+        row = mw[np.arange(len(mw)), np.argmax(np.linalg.norm(mw, axis=2),
+                                               axis=1)]
+        helper = np.where(np.abs(row[:, :1]) < 0.9, [[1.0, 0.0, 0.0]],
+                          [[0.0, 1.0, 0.0]])
+        alt = np.cross(row, helper)
+        alt_norm = np.linalg.norm(alt, axis=1)
+        alt = np.where(alt_norm[:, None] > 0, alt, [[0.0, 0.0, 1.0]])
+        vec[weak] = alt
+    vec /= np.linalg.norm(vec, axis=1, keepdims=True)
+    return vec, 3.0 * q
 
 
 # ---------------------------------------------------------------------------
