@@ -142,6 +142,7 @@ class RegistrationSession:
             out.messages["aligned"] = to_pointcloud2(
                 aligned, t.PointCloud2, typestore=t.typestore)
         values = messages.estimate_values(result)
+        values["source_stamp_ns"] = str(stamp)
         values["latency_ms"] = f"{1e3 * (time.perf_counter() - received):.1f}"
         values.update(self.counters())
         level = messages.OK if result.converged and not est.degenerate \
@@ -161,7 +162,7 @@ class RegistrationSession:
             raise CloudError(f"{which} cloud: {err}") from None
 
     def _failure(self, stamp: int, reason: str) -> Outcome:
-        values = {"error": reason}
+        values = {"error": reason, "source_stamp_ns": str(stamp)}
         values.update(self.counters())
         msg = messages.diagnostic_array(self.types, stamp, DIAGNOSTIC_NAME,
                                         messages.ERROR, reason, values,
