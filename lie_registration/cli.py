@@ -4,8 +4,17 @@ The ``lie-registration`` command.
 ``lie-registration align SOURCE TARGET [options]`` registers two cloud
 files (PLY, PCD, CSV, NPZ), prints a short summary and writes the full
 result as JSON (with the configuration used, also written beside it as a
-parameter file the node and ``--params-file`` accept).  Bad files and
-options give one line on stderr and a non-zero exit status.
+parameter file the node and ``--params-file`` accept).
+
+``lie-registration bag INPUT_BAG --output OUTPUT_BAG [--csv FILE]``
+registers the point clouds of a rosbag2 bag offline, as the node would,
+and writes the node's outputs into a new bag (lie_registration.bag).
+
+``lie-registration demo`` generates the demo bag, runs the node on it
+through DDS and prints estimated against true transforms
+(lie_registration.demo).
+
+Bad files and options give one line on stderr and a non-zero exit status.
 """
 
 import argparse
@@ -46,16 +55,21 @@ def _config_from_args(args):
         for name, value in options.items():
             if value is not None:
                 cfg.set(name, value)
-        for item in args.set or []:
-            name, sep, text = item.partition("=")
-            if not sep:
-                raise CliError(f"--set expects NAME=VALUE, got {item!r}")
-            import yaml
-            cfg.set(name.strip(), yaml.safe_load(text))
+        _apply_sets(cfg, args.set)
         cfg.validate()
     except ConfigError as err:
         raise CliError(str(err)) from None
     return cfg
+
+
+def _apply_sets(cfg, items) -> None:
+    """Apply ``--set NAME=VALUE`` items (YAML values) to a config."""
+    for item in items or []:
+        name, sep, text = item.partition("=")
+        if not sep:
+            raise CliError(f"--set expects NAME=VALUE, got {item!r}")
+        import yaml
+        cfg.set(name.strip(), yaml.safe_load(text))
 
 
 def _initial(spec: str):
@@ -146,6 +160,55 @@ def cmd_align(args) -> int:
     return 0
 
 
+def cmd_bag(args) -> int:
+    """Register the clouds of a bag offline; write the outputs."""
+    from lie_registration.bag import BagError, process_bag
+    from lie_registration.config import ConfigError, RegistrationConfig
+
+    try:
+        cfg = (RegistrationConfig.from_yaml(args.params_file)
+               if args.params_file else RegistrationConfig())
+        if args.mode is not None:
+            cfg.set("node.mode", args.mode)
+        _apply_sets(cfg, args.set)
+        cfg.validate()
+    except ConfigError as err:
+        raise CliError(str(err)) from None
+    try:
+        s = process_bag(args.input, args.output, config=cfg,
+                        csv_path=args.csv, source_topic=args.source_topic,
+                        target_topic=args.target_topic, topic=args.topic,
+                        storage=args.storage, overwrite=args.overwrite,
+                        progress=False if args.no_progress else None)
+    except BagError as err:
+        raise CliError(str(err)) from None
+    print(f"{s.pairs} pairs from {s.clouds} clouds on "
+          f"{', '.join(s.topics)} ({cfg.node.mode} mode): {s.ok} "
+          f"registered, {s.failed} failed; {s.seconds:.1f} s")
+    if s.unpaired or s.bad_stamps:
+        print(f"{s.unpaired} clouds left unpaired, {s.bad_stamps} without a "
+              f"usable stamp")
+    written = ", ".join(f"{t} {n}" for t, n in s.written.items())
+    print(f"wrote {s.output} ({written})")
+    print(f"wrote {s.params}" + (f" and {s.csv}" if s.csv else ""))
+    if s.failed:
+        print(f"warning: {s.failed} of {s.pairs} pairs failed (see "
+              f"/diagnostics{' and the CSV' if s.csv else ''})",
+              file=sys.stderr)
+    return 0
+
+
+def cmd_demo(args) -> int:
+    """Generate the demo bag, run the node on it, print the table."""
+    from lie_registration.bag import BagError
+    from lie_registration.demo import run_from_args
+
+    try:
+        return run_from_args(args)
+    except (BagError, ValueError) as err:
+        raise CliError(str(err)) from None
+
+
 def _write(path: str, text: str) -> None:
     tmp = path + ".part"
     try:
@@ -212,7 +275,71 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--aligned", help="write the source mapped into the "
                    "target frame (.ply/.pcd/.csv/.npz)")
     align.set_defaults(func=cmd_align)
+    _add_bag_parser(sub)
+    _add_demo_parser(sub)
     return parser
+
+
+BAG_TOPIC_RULE = (
+    "Topics: in pair mode (node.mode, --mode) the source clouds are the "
+    "PointCloud2 topic named source/points or ending in /source/points, the "
+    "target clouds the one ending in target/points, unless --source-topic / "
+    "--target-topic name them; in sequential mode --topic, by default the "
+    "only PointCloud2 topic, or else the only one whose last name component "
+    "is points.")
+
+
+def _add_bag_parser(sub) -> None:
+    from lie_registration.bag import STORAGES
+
+    bag = sub.add_parser(
+        "bag", help="register the point clouds of a rosbag2 bag offline",
+        description="Read the PointCloud2 topics of a rosbag2 bag (sqlite3 "
+        "or mcap), pair them by the node's rules (approximate time, or "
+        "sequential), register each pair as the node does and write the "
+        "node's outputs (/registration_node/transform, pose, scale, "
+        "/diagnostics, /tf) with the source stamps into a new bag, plus one "
+        "CSV row per pair and OUTPUT_BAG.params.yaml (the configuration "
+        "used). " + BAG_TOPIC_RULE + " The output appears only when "
+        "complete.")
+    bag.add_argument("input", metavar="INPUT_BAG",
+                     help="rosbag2 directory, or a .db3 / .mcap file")
+    bag.add_argument("--output", "-o", required=True, metavar="OUTPUT_BAG",
+                     help="the bag to write (a new directory)")
+    bag.add_argument("--csv", metavar="RESULTS.csv",
+                     help="write one row per pair here")
+    bag.add_argument("--params-file", help="ROS 2 parameter YAML "
+                     "(/**: ros__parameters:), as for the node")
+    bag.add_argument("--mode", choices=("pair", "sequential"),
+                     help="override node.mode")
+    bag.add_argument("--set", action="append", metavar="NAME=VALUE",
+                     help="any parameter, e.g. --set node.slop=0.1 "
+                     "(repeatable)")
+    bag.add_argument("--source-topic", help="pair mode: the source clouds")
+    bag.add_argument("--target-topic", help="pair mode: the target clouds")
+    bag.add_argument("--topic", help="sequential mode: the cloud stream")
+    bag.add_argument("--storage", choices=STORAGES,
+                     help="output storage (default: as the input)")
+    bag.add_argument("--overwrite", action="store_true",
+                     help="replace an existing OUTPUT_BAG / CSV")
+    bag.add_argument("--no-progress", action="store_true",
+                     help="no progress bar (it shows only on a terminal)")
+    bag.set_defaults(func=cmd_bag)
+
+
+def _add_demo_parser(sub) -> None:
+    from lie_registration.demo import add_arguments
+
+    demo = sub.add_parser(
+        "demo", help="run the node on a generated bag and compare with the "
+        "truth",
+        description="Generate the demo bag (a simulated street seen by a "
+        "LiDAR and a stereo rig, known similarities), start the node in this "
+        "process, replay the bag through DDS, print estimated against true "
+        "rotation, translation and scale with sigma_hat and latency, then "
+        "the GPS Istanbul example.")
+    add_arguments(demo)
+    demo.set_defaults(func=cmd_demo)
 
 
 def main(argv: Optional[List[str]] = None) -> int:

@@ -11,28 +11,30 @@ the same numbers:
   registered source -> target; outputs have the target frame as parent,
   the source frame as child and the source stamp.
 * sequential mode: one stream; each cloud (source) is registered to the
-  previous one (target), starting from the previous motion (constant
-  velocity, as KISS-ICP does) with KISS-ICP's adaptive threshold carried
-  along; the outputs are the accumulated pose ``odom_frame <- sensor``
+  last cloud processed (target), starting from the previous motion
+  stretched to the time gap (constant velocity, as KISS-ICP does) with
+  KISS-ICP's adaptive threshold carried along; clouds older than the last
+  one are dropped and counted; the outputs are the accumulated pose ``odom_frame <- sensor``
   at the current stamp, with its covariance propagated through the
   compositions (and the scale accumulated, for sensors that drift in
   scale).
 
-``process(pair)`` returns an ``Outcome``: the result or the error, and the
-output messages of the given MessageTypes (rclpy or rosbags).
+``add(index, msg)`` returns jobs; ``process(job)`` returns an ``Outcome``:
+the result or the error, and the output messages of the given
+MessageTypes (rclpy or rosbags).
 """
 
 import time
 from dataclasses import dataclass, field
 from typing import Any, Dict, Optional, Tuple
 
+from lie_registration import so3
 from lie_registration.cloud import Cloud, CloudError
 from lie_registration.config import RegistrationConfig
 from lie_registration.pipeline import register, RegistrationError
 from lie_registration.pointcloud2 import from_pointcloud2, to_pointcloud2
 from lie_registration.ros import messages
-from lie_registration.ros.sync import (ApproximateTimePairer,
-                                       SequentialPairer, stamp_to_ns)
+from lie_registration.ros.sync import ApproximateTimePairer, stamp_to_ns
 from lie_registration.similarity import SimilarityEstimate
 
 DIAGNOSTIC_NAME = "registration_node: registration"
@@ -66,81 +68,118 @@ class RegistrationSession:
         self.types = types
         self.node_name = node_name
         n = config.node
-        self.pairer = (ApproximateTimePairer(2, n.queue_size, n.slop)
-                       if n.mode == "pair" else SequentialPairer())
+        self.pairer = ApproximateTimePairer(2, n.queue_size, n.slop)
         self.front_end = None           # sequential: KISS-ICP state
         self.odometry: Optional[SimilarityEstimate] = None
         self.motion = SimilarityEstimate()
+        self._previous: Optional[Tuple[int, Cloud]] = None
+        self._last_dt = 0
         self.processed = 0
         self.failed = 0
+        self.out_of_order = 0
 
     # -- pairing ---------------------------------------------------------
-    def add(self, index: int, msg) -> Optional[Tuple[Any, Any]]:
+    def add(self, index: int, msg) -> Optional[Tuple[Any, ...]]:
         """
-        Add a cloud message; return a (source, target) pair when complete.
+        Add a cloud message; return a job for ``process`` when one is ready.
 
-        Pair mode: index 0 is the source topic, 1 the target topic.
-        Sequential mode: index is ignored; the pair is (current,
-        previous).  Raises ValueError for a message without a usable
-        stamp.
+        Pair mode: index 0 is the source topic, 1 the target topic, and the
+        job is the (source, target) pair once the approximate-time rules
+        match one.  Sequential mode: every cloud is a job ``(msg,)``; it is
+        paired with the last cloud processed when it is processed, so that
+        clouds skipped by a busy worker never break the odometry chain.
+        Raises ValueError for a message without a usable stamp.
         """
         stamp = stamp_to_ns(msg.header.stamp)
         if self.config.node.mode == "pair":
             return self.pairer.add(index, stamp, msg)
-        got = self.pairer.add(stamp, msg)
-        return None if got is None else (got[1], got[0])
+        return (msg,)
 
     # -- registration ------------------------------------------------------
-    def process(self, pair: Tuple[Any, Any],
-                received: Optional[float] = None) -> Outcome:
+    def process(self, job: Tuple[Any, ...],
+                received: Optional[float] = None) -> Optional[Outcome]:
         """
-        Register one (source msg, target msg) pair and build the outputs.
+        Register one job from ``add`` and build the outputs.
 
+        Returns None when a sequential job only starts the chain (the
+        first cloud) or is older than the last one (dropped and counted).
         Never raises for bad data: a malformed cloud or a failed
         registration comes back as ``Outcome.error`` with an ERROR
-        diagnostic, and the session goes on with the next pair.
+        diagnostic, and the session goes on with the next job.
         """
-        source_msg, target_msg = pair
-        stamp = stamp_to_ns(source_msg.header.stamp)
         received = time.perf_counter() if received is None else received
-        cfg = self.config
+        if len(job) == 1:
+            return self._process_sequential(job[0], received)
+        source_msg, target_msg = job
+        stamp = stamp_to_ns(source_msg.header.stamp)
         try:
             source = self._cloud(source_msg, "source")
             target = self._cloud(target_msg, "target")
-            sequential = cfg.node.mode == "sequential"
-            if sequential and self.front_end is None:
-                from lie_registration.correspondence import KissFrontEnd
-                self.front_end = KissFrontEnd(cfg)
-            result = register(source, target, cfg,
-                              initial=self.motion if sequential else None,
-                              front_end=self.front_end)
+            result = register(source, target, self.config)
         except (CloudError, RegistrationError, ValueError) as err:
             self.failed += 1
             return self._failure(stamp, str(err))
-        self.processed += 1
-        out = Outcome(stamp, result=result)
+        return self._outcome(stamp, result, result.estimate, target.frame_id,
+                             source, target, received)
+
+    def _process_sequential(self, msg, received) -> Optional[Outcome]:
+        stamp = stamp_to_ns(msg.header.stamp)
+        if self._previous is not None and stamp < self._previous[0]:
+            self.out_of_order += 1
+            return None
+        try:
+            cloud = self._cloud(msg, "source")
+        except CloudError as err:
+            self.failed += 1
+            return self._failure(stamp, str(err))
+        if self._previous is None:
+            self._previous = (stamp, cloud)
+            return None
+        from lie_registration.correspondence import KissFrontEnd
+
+        if self.front_end is None:
+            self.front_end = KissFrontEnd(self.config)
+        prev_stamp, target = self._previous
+        guess = scaled_motion(self.motion, (stamp - prev_stamp)
+                              / self._last_dt if self._last_dt else 1.0)
+        try:
+            result = register(cloud, target, self.config, initial=guess,
+                              front_end=self.front_end)
+        except (RegistrationError, ValueError) as err:
+            self.failed += 1
+            return self._failure(stamp, str(err))
         est = result.estimate
-        if cfg.node.mode == "sequential":
-            self.front_end.update(self.motion, est)
-            self.motion = est
-            out.relative = est
-            self.odometry = est if self.odometry is None \
-                else self.odometry @ est
-            est, parent = self.odometry, cfg.node.odom_frame
-        else:
-            parent = target.frame_id
+        self.front_end.update(guess, est)
+        self.motion = est
+        self._last_dt = stamp - prev_stamp
+        self._previous = (stamp, cloud)
+        self.odometry = est if self.odometry is None else self.odometry @ est
+        out = self._outcome(stamp, result, self.odometry,
+                            self.config.node.odom_frame, cloud, target,
+                            received)
+        out.relative = est
+        return out
+
+    def _outcome(self, stamp, result, published, parent, source, target,
+                 received) -> Outcome:
+        """Build the output messages of a successful registration."""
+        self.processed += 1
+        cfg = self.config
+        out = Outcome(stamp, result=result)
         child = source.frame_id
         t = self.types
         out.messages["transform"] = messages.transform_stamped(
-            t, est, stamp, parent, child)
+            t, published, stamp, parent, child)
         out.messages["pose"] = messages.pose_with_covariance(
-            t, est, stamp, parent)
-        out.messages["scale"] = messages.scale_stamped(t, est, stamp, parent)
+            t, published, stamp, parent)
+        out.messages["scale"] = messages.scale_stamped(t, published, stamp,
+                                                       parent)
         if cfg.node.publish_aligned:
             aligned = source.transformed(result.estimate,
                                          frame_id=target.frame_id)
             out.messages["aligned"] = to_pointcloud2(
                 aligned, t.PointCloud2, typestore=t.typestore)
+        est = result.estimate
         values = messages.estimate_values(result)
         values["source_stamp_ns"] = str(stamp)
         values["latency_ms"] = f"{1e3 * (time.perf_counter() - received):.1f}"
@@ -153,6 +192,23 @@ class RegistrationSession:
         out.messages["diagnostics"] = messages.diagnostic_array(
             t, stamp, DIAGNOSTIC_NAME, level, text, values, self.node_name)
         return out
+
+    def warm_up(self) -> None:
+        """
+        Register two small synthetic scans and forget them.
+
+        The first registration of a process pays for imports and start-up
+        (Open3D, KISS-ICP: about 0.4 s); a node calls this before its first
+        real pair.  Nothing of the session's state changes.
+        """
+        from lie_registration import simulate
+
+        src, tgt, _ = simulate.lidar_pair(0, beams=8, azimuth_steps=180,
+                                          outlier_fraction=0.0)
+        try:
+            register(src, tgt, self.config)
+        except (RegistrationError, ValueError):
+            pass
 
     def _cloud(self, msg, which: str) -> Cloud:
         try:
@@ -171,12 +227,10 @@ class RegistrationSession:
 
     def counters(self) -> Dict[str, str]:
         """Return the pairing and processing counters for diagnostics."""
-        dropped = self.pairer.dropped
-        if isinstance(dropped, tuple):
-            dropped = sum(dropped)
         return {"pairs_registered": str(self.processed),
                 "pairs_failed": str(self.failed),
-                "clouds_unpaired_dropped": str(dropped)}
+                "clouds_unpaired_dropped": str(sum(self.pairer.dropped)),
+                "clouds_out_of_order": str(self.out_of_order)}
 
     def reset(self) -> None:
         """Forget queued clouds and sequential state (e.g. a time jump)."""
@@ -184,3 +238,21 @@ class RegistrationSession:
         self.front_end = None
         self.odometry = None
         self.motion = SimilarityEstimate()
+        self._previous = None
+        self._last_dt = 0
+
+
+def scaled_motion(motion: SimilarityEstimate,
+                  factor: float) -> SimilarityEstimate:
+    """
+    Return the constant-velocity prediction of a motion over factor x time.
+
+    ``exp(factor log R)``, ``factor t``, ``s^factor``: the previous motion
+    stretched to the new time gap (a busy worker may skip clouds).
+    """
+    if factor == 1.0:
+        return motion
+    return SimilarityEstimate(
+        rotation=so3.exp(factor * so3.log(motion.rotation)),
+        translation=factor * motion.translation,
+        scale=float(motion.scale ** factor))

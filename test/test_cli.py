@@ -109,3 +109,38 @@ def test_help_is_complete():
                           "align", "a", "b", "--model", "affine"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "invalid choice" in bad.stderr
+
+
+def test_bag_and_demo_help():
+    """The bag and demo subcommands document their options and the rule."""
+    out = subprocess.run([sys.executable, "-m", "lie_registration.cli",
+                          "bag", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0
+    text = " ".join(out.stdout.split())
+    for opt in ("INPUT_BAG", "--output", "--csv", "--params-file", "--mode",
+                "--source-topic", "--target-topic", "--topic", "--storage",
+                "--overwrite", "--set", "--no-progress"):
+        assert opt in text
+    assert "ending in /source/points" in text
+    assert "only one whose last name component is points" in text
+    out = subprocess.run([sys.executable, "-m", "lie_registration.cli",
+                          "demo", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0
+    for opt in ("--bag", "--rate", "--generate-only", "--no-gps"):
+        assert opt in out.stdout
+    bad = subprocess.run([sys.executable, "-m", "lie_registration.cli",
+                          "bag", "in_bag"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "--output" in bad.stderr
+
+
+def test_bag_bad_parameters_are_one_line(tmp_path, capsys):
+    """A bad --set or --params-file for bag: one line, exit 1."""
+    rc = main(["bag", str(tmp_path), "-o", str(tmp_path / "o"), "--set",
+               "node.slop=-1"])
+    assert rc == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "node.slop" in err
+    rc = main(["bag", str(tmp_path), "-o", str(tmp_path / "o"),
+               "--params-file", str(tmp_path / "none.yaml")])
+    assert rc == 1
+    assert "none.yaml: cannot read" in capsys.readouterr().err

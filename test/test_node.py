@@ -308,6 +308,7 @@ def test_worker_queue_keeps_the_newest_pairs_and_counts_drops():
             return original(pair, received)
 
         h.node._session.process = slow
+        assert h.node.wait_ready(30)            # start-up registration done
         src, tgt, _ = simulate.lidar_pair(0, **SMALL)
         for sec in range(1, 7):                 # 6 pairs, straight in
             h.node._on_cloud(0, _msg(src, sec * 10 ** 9))
@@ -317,7 +318,37 @@ def test_worker_queue_keeps_the_newest_pairs_and_counts_drops():
         h.wait_for("transform", 3)
         time.sleep(0.3)
         assert seen[0] == 1                     # in hand when the rest came
-        assert seen[1:] == [6, 5]               # newest first, then the next
+        assert seen[1:] == [5, 6]               # the newest two, in order
         assert h.node.pairs_dropped == 3        # 2, 3, 4
     finally:
         h.close()
+
+
+@pytest.mark.params([("node.mode", "sequential"), ("node.worker_queue", 1)])
+def test_sequential_burst_skips_clouds_without_breaking_the_chain(harness):
+    """A busy worker drops clouds; the odometry still ends where it should."""
+    scene = simulate.urban_scene(4)
+    rng = np.random.default_rng(4)
+    poses = [simulate.pose(0.01 * k, (0.5 * k, 0.02 * k, 1.8))
+             for k in range(6)]
+    scans = [simulate.lidar_scan(scene, p, rng, outlier_fraction=0.05,
+                                 frame_id="lidar", **SMALL) for p in poses]
+    h = harness
+    h.wait_matched(["points"])
+    assert h.node.wait_ready(30)
+    for k, scan in enumerate(scans):            # as fast as DDS takes them
+        h.pubs["points"].publish(_msg(scan, (20 + k) * 10 ** 9))
+    end = time.monotonic() + 30
+    while time.monotonic() < end and not (
+            h.got["transform"]
+            and h.got["transform"][-1].header.stamp.sec == 25):
+        time.sleep(0.05)
+    last = h.got["transform"][-1]
+    assert last.header.stamp.sec == 25
+    stamps = [t.header.stamp.sec for t in h.got["transform"]]
+    assert stamps == sorted(stamps) and len(stamps) < 5
+    assert h.node.pairs_dropped >= 1            # the chain skipped clouds
+    est = _estimate(h, len(stamps) - 1)
+    true = np.linalg.inv(poses[0]) @ poses[5]
+    assert np.linalg.norm(est.translation - true[:3, 3]) < 0.1
+    assert so3.angle(est.rotation @ true[:3, :3].T) < 0.01

@@ -16,8 +16,7 @@ from types import SimpleNamespace
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from lie_registration.ros.sync import (
-    ApproximateTimePairer, make_pair_callback, make_sequential_callback,
-    SequentialPairer, stamp_to_ns)
+    ApproximateTimePairer, stamp_to_ns)
 import pytest
 
 MS = 1000 * 1000
@@ -443,8 +442,6 @@ def test_invalid_add_arguments():
         pairer.add(-1, 0, "x")
     with pytest.raises(ValueError, match="stamp_ns"):
         pairer.add(0, 1.5, "x")
-    with pytest.raises(ValueError, match="index"):
-        make_pair_callback(pairer, 2, print)
     assert pairer.pending() == (0, 0)
 
 
@@ -477,25 +474,6 @@ def test_concurrent_adds_keep_counts_consistent():
         assert abs(a[1] - b[1]) < pairer.slop_ns
 
 
-def test_callback_exception_leaves_pairer_usable():
-    """An exception in the user callback propagates but does not lock the pairer."""
-    pairer = ApproximateTimePairer(2, queue_size=3, slop=0.1)
-
-    def boom(a, b):
-        raise RuntimeError("boom")
-
-    cb0 = make_pair_callback(pairer, 0, boom)
-    cb1 = make_pair_callback(pairer, 1, boom)
-    cb0(Msg("a", S))
-    with pytest.raises(RuntimeError):
-        cb1(Msg("b", S))
-    assert pairer.matched == 1
-    assert pairer.add(0, 2 * S, "c") is None
-
-
-# ---------------------------------------------------------------- stamps / adapter
-
-
 def test_stamp_to_ns_duck_typing():
     """sec/nanosec objects and nanoseconds objects both convert."""
     assert stamp_to_ns(SimpleNamespace(sec=3, nanosec=25)) == 3 * S + 25
@@ -516,103 +494,3 @@ def test_stamp_to_ns_rclpy_types():
     msg = TimeMsg(sec=1700000000, nanosec=123456789)
     assert stamp_to_ns(msg) == Time.from_msg(msg).nanoseconds == 1700000000123456789
     assert stamp_to_ns(Time(seconds=2, nanoseconds=7)) == 2 * S + 7
-
-
-@pytest.mark.ros
-def test_adapter_with_rclpy_pointcloud2():
-    """Real PointCloud2 messages pair through make_pair_callback."""
-    from builtin_interfaces.msg import Time as TimeMsg
-    from sensor_msgs.msg import PointCloud2
-    from std_msgs.msg import Header, String
-
-    def cloud(frame, sec, nanosec):
-        return PointCloud2(header=Header(frame_id=frame,
-                                         stamp=TimeMsg(sec=sec, nanosec=nanosec)))
-
-    pairer = ApproximateTimePairer(2, queue_size=5, slop=0.1)
-    got = []
-    rejected = []
-    source_cb = make_pair_callback(pairer, 0, lambda s, t: got.append((s, t)),
-                                   on_reject=lambda m, e: rejected.append(e))
-    target_cb = make_pair_callback(pairer, 1, lambda s, t: got.append((s, t)))
-    s1 = cloud("lidar", 10, 0)
-    s2 = cloud("lidar", 11, 0)
-    t1 = cloud("map", 10, 40_000_000)
-    t2 = cloud("map", 10, 990_000_000)
-    source_cb(s1)
-    source_cb(s2)
-    assert got == []
-    target_cb(t2)
-    assert len(got) == 1 and got[0][0] is s2 and got[0][1] is t2
-    target_cb(t1)
-    assert len(got) == 2 and got[1][0] is s1 and got[1][1] is t1
-    source_cb(String(data="no header"))
-    assert source_cb.rejected == 1 and target_cb.rejected == 0
-    assert "header" in str(rejected[0])
-    assert pairer.pending() == (0, 0)
-
-
-def test_adapter_headerless_and_bad_stamps():
-    """Headerless messages are rejected unless allowed; then stamped by now_ns."""
-    pairer = ApproximateTimePairer(2, queue_size=5, slop=0.1)
-    got = []
-    clock = iter([5 * S, 9 * S])
-    headerless0 = make_pair_callback(pairer, 0, lambda *m: got.append(m),
-                                     allow_headerless=True, now_ns=lambda: next(clock))
-    plain1 = make_pair_callback(pairer, 1, lambda *m: got.append(m))
-    plain1(SimpleNamespace(header=SimpleNamespace()))                # no stamp
-    plain1(SimpleNamespace(name="nothing"))                          # no header
-    plain1(SimpleNamespace(header=SimpleNamespace(stamp=SimpleNamespace(sec=-2, nanosec=0))))
-    assert plain1.rejected == 3
-    assert pairer.pending() == (0, 0)
-    m = SimpleNamespace(name="m")
-    headerless0(m)
-    t = Msg("t", 5 * S + 10 * MS)
-    plain1(t)
-    assert got == [(m, t)]
-    headerless0(SimpleNamespace(header=SimpleNamespace(stamp=SimpleNamespace(sec=9, nanosec=0))))
-    assert headerless0.rejected == 0
-    assert pairer.pending() == (1, 0)
-
-
-# ---------------------------------------------------------------- sequential
-
-
-def test_sequential_pairs_previous_with_current():
-    """Each message pairs with its predecessor."""
-    pairer = SequentialPairer()
-    assert pairer.add(0, "a") is None
-    assert pairer.add(10, "b") == ("a", "b")
-    assert pairer.add(20, "c") == ("b", "c")
-    assert pairer.add(20, "c2") == ("c", "c2")          # equal stamp: paired
-    assert pairer.matched == 3 and pairer.dropped == 0
-
-
-def test_sequential_drops_out_of_order():
-    """An older stamp than the last is dropped and does not become 'previous'."""
-    pairer = SequentialPairer()
-    pairer.add(100, "a")
-    assert pairer.add(50, "old") is None
-    assert pairer.add(99, "older") is None
-    assert pairer.dropped == 2
-    assert pairer.add(150, "b") == ("a", "b")
-    pairer.reset(clear_counters=False)
-    assert (pairer.dropped, pairer.matched) == (2, 1)
-    assert pairer.add(10, "after-reset") is None       # first again, not out of order
-    assert pairer.add(20, "x") == ("after-reset", "x")
-    pairer.reset()
-    assert (pairer.dropped, pairer.matched) == (0, 0)
-    with pytest.raises(ValueError, match="stamp_ns"):
-        pairer.add("10", "bad")
-
-
-def test_sequential_callback_adapter():
-    """make_sequential_callback reads header stamps and calls back with pairs."""
-    pairer = SequentialPairer()
-    got = []
-    cb = make_sequential_callback(pairer, lambda prev, cur: got.append((prev.name, cur.name)))
-    for name, ns in [("a", S), ("b", 2 * S), ("late", S + 1), ("c", 3 * S)]:
-        cb(Msg(name, ns))
-    cb(SimpleNamespace(name="headerless"))
-    assert got == [("a", "b"), ("b", "c")]
-    assert pairer.dropped == 1 and cb.rejected == 1

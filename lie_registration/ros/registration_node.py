@@ -5,7 +5,11 @@ The ROS 2 node: pairs of clouds in, similarity with uncertainty out.
 ``registration_node``).  Callbacks stay thin: a subscription callback only
 feeds the pairer of lie_registration.session; a matched pair goes into a
 bounded queue (newest pairs win, drops are counted) that one worker thread
-drains, so a slow registration never starves the executor.
+drains oldest first, so a slow registration never starves the executor.
+In sequential mode a job is a cloud, paired with the last cloud processed
+when it is processed, so dropped clouds only lengthen a step of the
+odometry.  The worker warms up (one small registration) before the first
+job, so the first real pair does not pay the start-up cost.
 
 Topics (remappable):
 
@@ -151,6 +155,7 @@ class RegistrationNode(Node):
         self._queue = collections.deque()
         self._cond = threading.Condition()
         self._stop = False
+        self._warm = threading.Event()      # set once warm_up has run
         self._worker = threading.Thread(target=self._work,
                                         name="registration_worker",
                                         daemon=True)
@@ -164,17 +169,18 @@ class RegistrationNode(Node):
         received = time.perf_counter()
         try:
             with self._lock:
-                pair = self._session.add(index, msg)
+                job = self._session.add(index, msg)
         except ValueError as err:
             self._report_error(f"cloud without a usable stamp: {err}")
             return
-        if pair is None:
+        if job is None:
             return
         with self._cond:
+            # Keep the newest jobs: the oldest waiting one makes room.
             if len(self._queue) >= self._config.node.worker_queue:
                 self._queue.popleft()
                 self.pairs_dropped += 1
-            self._queue.append((pair, received))
+            self._queue.append((job, received))
             self._cond.notify()
 
     def _on_set_parameters(self, params) -> SetParametersResult:
@@ -197,23 +203,25 @@ class RegistrationNode(Node):
 
     # -- worker ------------------------------------------------------------
     def _work(self) -> None:
+        self._session.warm_up()
+        self._warm.set()
         while True:
             with self._cond:
                 while not self._queue and not self._stop:
                     self._cond.wait(timeout=0.5)
                 if self._stop:
                     return
-                pair, received = self._queue.pop()
+                job, received = self._queue.popleft()
             try:
                 with self._lock:
                     session = self._session
-                out = session.process(pair, received)
+                out = session.process(job, received)
                 self._publish(out)
             except Exception as err:    # the node must not die on a pair
                 self._report_error(f"unexpected failure: {err!r}")
 
     def _publish(self, out) -> None:
-        if not rclpy.ok(context=self.context):
+        if out is None or not rclpy.ok(context=self.context):
             return
         if not out.ok:
             self.get_logger().error(f"pair at {out.stamp_ns} ns: "
@@ -238,6 +246,10 @@ class RegistrationNode(Node):
             DIAGNOSTIC_NAME, messages.ERROR, reason, values,
             self.get_fully_qualified_name())
         self._pub["diagnostics"].publish(msg)
+
+    def wait_ready(self, timeout: Optional[float] = None) -> bool:
+        """Wait until the worker has warmed up; return whether it has."""
+        return self._warm.wait(timeout)
 
     def destroy_node(self) -> None:
         """Stop the worker (finishing the pair in hand), then the node."""

@@ -6,7 +6,7 @@ the behaviour of its Python ``ApproximateTimeSynchronizer`` (ROS 2 Jazzy,
 ros2/message_filters branch ``jazzy`` at d3eecd6e,
 ``src/message_filters/__init__.py``, last changed in 360fd3b8; the
 ``rolling`` branch at 361e42c7 has the same algorithm).  Nothing here
-imports rclpy; the node feeds messages in through :func:`make_pair_callback`.
+imports rclpy; lie_registration.session feeds it the node's messages.
 
 Approximate-time semantics (what :class:`ApproximateTimePairer` does)
 ---------------------------------------------------------------------
@@ -40,35 +40,27 @@ with the closest queued stamp of the other input if it is strictly closer
 than ``slop``.  With ``slop == 0`` nothing ever matches, not even equal
 stamps (the reference behaves the same way).
 
-Headerless messages (no ``header.stamp``): message_filters drops them with
-a warning unless ``allow_headerless=True``, in which case it stamps them
-with the current time of an unattached ``ROSClock`` (system time).  The
-adapter does the same with ``time.time_ns``.
+A message without a usable ``header.stamp`` is the caller's to reject
+(``stamp_to_ns`` raises ``ValueError``); message_filters drops headerless
+messages unless ``allow_headerless``, which the node does not offer.
 
 Deliberate differences from the reference (none changes which sets match):
 
-* The caller's callback runs after the lock is released (the reference
-  calls it while holding the lock, and an exception in the callback leaves
-  that lock held for good).
-* A stamp that cannot be read (negative, not a time) is rejected and
-  counted by the adapter instead of raising out of the subscription
-  callback; ``Time.from_msg`` would raise ``ValueError`` there.
+* ``add`` returns the matched set instead of calling a callback with the
+  lock held (in the reference an exception in the callback leaves that
+  lock held for good); the caller acts on the set after the lock is gone.
 * Counters for diagnostics: messages dropped per input (evicted or
   replaced by a duplicate stamp) and sets matched.
 
 message_filters is not used even where it is importable: the behaviour
 would be the same, without the counters.
-
-:class:`SequentialPairer` is the node's sequential mode: one topic, each
-message paired with the one before it.
 """
 
 import itertools
 import math
 import operator
 import threading
-import time
-from typing import Any, Callable, List, Optional, Tuple
+from typing import Any, List, Optional, Tuple
 
 NS_PER_S = 1000 * 1000 * 1000
 
@@ -218,130 +210,3 @@ class ApproximateTimePairer:
                 self._matched += 1
                 return tuple(q.pop(s) for q, s in zip(self._queues, stamps))
         return None
-
-
-class SequentialPairer:
-    """
-    Pair each message of one input with the message before it.
-
-    ``add`` returns ``(previous, current)``.  A message stamped earlier than
-    the last accepted one is dropped and counted; an equal stamp is paired.
-    Safe to call from several threads.
-    """
-
-    def __init__(self):
-        """Create a pairer that has seen nothing."""
-        self._lock = threading.Lock()
-        self._last: Optional[Tuple[int, Any]] = None
-        self._dropped = 0
-        self._matched = 0
-
-    @property
-    def dropped(self) -> int:
-        """Return the number of out-of-order messages dropped."""
-        with self._lock:
-            return self._dropped
-
-    @property
-    def matched(self) -> int:
-        """Return the number of pairs produced."""
-        with self._lock:
-            return self._matched
-
-    def reset(self, clear_counters: bool = True) -> None:
-        """Forget the previous message; zero the counters."""
-        with self._lock:
-            self._last = None
-            if clear_counters:
-                self._dropped = 0
-                self._matched = 0
-
-    def add(self, stamp_ns: int, msg: Any) -> Optional[tuple]:
-        """Return ``(previous, msg)``, or None for the first or an out-of-order message."""
-        stamp_ns = _as_int(stamp_ns, "stamp_ns")
-        with self._lock:
-            last = self._last
-            if last is not None and stamp_ns < last[0]:
-                self._dropped += 1
-                return None
-            self._last = (stamp_ns, msg)
-            if last is None:
-                return None
-            self._matched += 1
-            return (last[1], msg)
-
-
-class StampedCallback:
-    """
-    Subscription callback: read ``msg.header.stamp``, feed a pairer.
-
-    Calls ``callback(*msgs)`` when the pairer returns a set.  Messages
-    without a usable stamp are counted in ``rejected`` and passed to
-    ``on_reject(msg, error)`` if given; with ``allow_headerless`` a message
-    without a header is stamped with ``now_ns()`` instead.
-    """
-
-    def __init__(self, add: Callable[[int, Any], Optional[tuple]],
-                 callback: Callable[..., Any], *, allow_headerless: bool = False,
-                 now_ns: Callable[[], int] = time.time_ns,
-                 on_reject: Optional[Callable[[Any, ValueError], Any]] = None):
-        """Wrap ``add(stamp_ns, msg) -> Optional[tuple]`` of a pairer."""
-        self._add = add
-        self._callback = callback
-        self._allow_headerless = allow_headerless
-        self._now_ns = now_ns
-        self._on_reject = on_reject
-        self._lock = threading.Lock()
-        self._rejected = 0
-
-    @property
-    def rejected(self) -> int:
-        """Return the number of messages refused for want of a usable stamp."""
-        with self._lock:
-            return self._rejected
-
-    def __call__(self, msg: Any) -> None:
-        """Handle one message."""
-        header = getattr(msg, "header", None)
-        try:
-            if header is None or not hasattr(header, "stamp"):
-                if not self._allow_headerless:
-                    raise ValueError(
-                        "message has no header.stamp (allow_headerless is off)")
-                stamp_ns = self._now_ns()
-            else:
-                stamp_ns = stamp_to_ns(header.stamp)
-        except ValueError as error:
-            with self._lock:
-                self._rejected += 1
-            if self._on_reject is not None:
-                self._on_reject(msg, error)
-            return
-        msgs = self._add(stamp_ns, msg)
-        if msgs is not None:
-            self._callback(*msgs)
-
-
-def make_pair_callback(pairer: ApproximateTimePairer, index: int,
-                       callback: Callable[..., Any], **options) -> StampedCallback:
-    """
-    Return a subscription callback for input ``index`` of ``pairer``.
-
-    ``callback(*msgs)`` receives the matched messages in input order.
-    ``options``: ``allow_headerless``, ``now_ns``, ``on_reject`` (see
-    :class:`StampedCallback`).
-    """
-    index = _as_int(index, "index")
-    if not 0 <= index < pairer.num_inputs:
-        raise ValueError("index must be in [0, %d), got %d" % (pairer.num_inputs, index))
-
-    def add(stamp_ns, msg):
-        return pairer.add(index, stamp_ns, msg)
-
-    return StampedCallback(add, callback, **options)
-
-
-def make_sequential_callback(pairer: SequentialPairer, callback: Callable[..., Any],
-                             **options) -> StampedCallback:
-    """Return a subscription callback that calls ``callback(previous, current)``."""
-    return StampedCallback(pairer.add, callback, **options)

@@ -1,0 +1,576 @@
+"""
+Replay a rosbag2 bag onto live topics, with /clock, as ``ros2 bag play``.
+
+``ros2 run lie_registration bag_replay BAG [--rate R] [--clock [HZ]]
+[--loop] [--topics T ...]`` (also the ``bag_replay`` console script)
+publishes the bag's messages on their topics, through rclpy and DDS, on
+the bag's time schedule: a message recorded (received) at time ``t`` is
+published at wall time ``start + (t - t_first) / rate``, where
+``t_first`` is the receive time of the first message played.  The bag is
+read with rosbags (no rosbag2 needed) and the recorded CDR bytes are
+published as they are (rclpy publishes serialized messages), so what
+arrives is byte for byte what was recorded; each topic's message class
+(``sensor_msgs/msg/PointCloud2`` -> ``sensor_msgs.msg.PointCloud2``)
+must be importable, topics of other types are skipped with a warning.
+
+``--clock [HZ]`` also publishes rosgraph_msgs/Clock on ``/clock`` at HZ
+(default 100) per wall second, with bag time ``t_first + elapsed *
+rate``; the first tick, ``t_first``, goes out before the first message,
+so a node with ``use_sim_time`` follows bag time.  ``--loop`` starts
+over at the end (bag time jumps back, as with ``ros2 bag play
+--loop``).  QoS: reliable, volatile, keep last ``--qos-depth`` (default
+10), except that a topic whose recorded publishers all offered
+best-effort or transient-local gets that (ros2 bag play adapts the same
+way); reliable publishers also serve best-effort subscribers such as
+the node's sensor-data subscriptions.  Options beyond ros2 bag play:
+``--wait-for-subscribers [S]`` waits up to S seconds until every topic
+played has a subscriber (the first messages are not lost to discovery),
+``--delay S`` sleeps before playing, and at the end the command waits up
+to ``--wait-for-all-acked S`` (default 5) seconds until reliable
+subscribers acknowledged everything (ros2 bag play's option of that name,
+on by default here) so the last messages are not lost as it exits.
+Large clouds between processes need Fast DDS's bigger shared-memory
+segment: tools/ros_env.sh sets FASTRTPS_DEFAULT_PROFILES_FILE to
+config/fastdds_large_data.xml.
+
+``replay_through_node`` runs RegistrationNode in-process with a given
+RegistrationConfig, replays a bag into it and collects its outputs: the
+online half of "the same bag through the node and through ``lie-
+registration bag`` gives the same numbers", and the demo's engine.
+"""
+
+import argparse
+import importlib
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional, Sequence
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,
+                       ReliabilityPolicy)
+
+from lie_registration.bag import BagError, iter_raw, open_reader
+
+NS = 1_000_000_000
+DEFAULT_CLOCK_HZ = 100.0
+
+
+def message_class(msgtype: str):
+    """Return the rclpy class of ``pkg/msg/Name`` (ImportError if absent)."""
+    package, _, name = msgtype.partition("/")
+    kind, _, name = name.rpartition("/")
+    module = importlib.import_module(f"{package}.{kind or 'msg'}")
+    try:
+        return getattr(module, name)
+    except AttributeError:
+        raise ImportError(f"{package}.{kind or 'msg'} has no {name}") from None
+
+
+def _recorded_qos(connections, depth: int) -> QoSProfile:
+    """Return the QoS to offer: the default, adapted to what was recorded."""
+    from rosbags.interfaces import QosDurability, QosReliability
+
+    profiles = [q for c in connections
+                for q in getattr(c.ext, "offered_qos_profiles", None) or ()]
+    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                     reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.VOLATILE)
+    if profiles:
+        if all(p.reliability == QosReliability.BEST_EFFORT
+               for p in profiles):
+            qos.reliability = ReliabilityPolicy.BEST_EFFORT
+        if all(p.durability == QosDurability.TRANSIENT_LOCAL
+               for p in profiles):
+            qos.durability = DurabilityPolicy.TRANSIENT_LOCAL
+    return qos
+
+
+@dataclass
+class ReplayStats:
+    """What one ``play`` did."""
+
+    messages: int = 0
+    per_topic: Dict[str, int] = field(default_factory=dict)
+    clock_ticks: int = 0
+    loops: int = 0
+    seconds: float = 0.0
+    first_ns: Optional[int] = None
+    last_ns: Optional[int] = None
+    stopped: bool = False
+
+
+class BagReplayer:
+    """
+    Publish a bag's messages on the bag's schedule (see the module doc).
+
+    Creates its own rclpy node (``node_name``) in ``context``; nothing
+    needs to spin it.  ``play`` blocks the calling thread until the bag
+    is played (forever with ``loop``) or ``stop`` is set.
+    """
+
+    def __init__(self, bag, *, context=None, rate: float = 1.0,
+                 clock_hz: Optional[float] = None, loop: bool = False,
+                 topics: Optional[Sequence[str]] = None,
+                 node_name: str = "bag_replay", qos_depth: int = 10):
+        """
+        Open the bag, pick the topics and create the publishers.
+
+        Raises BagError for an unreadable bag, unknown ``topics`` or a
+        bag with nothing to play, and ValueError for a bad rate.
+        """
+        if not (rate > 0 and rate < float("inf")):
+            raise ValueError(f"rate must be a finite number > 0, got {rate!r}")
+        if clock_hz is not None and not (0 < clock_hz < float("inf")):
+            raise ValueError(f"clock rate must be a finite number of Hz > 0,"
+                             f" got {clock_hz!r}")
+        self.bag = bag
+        self.rate = float(rate)
+        self.clock_hz = clock_hz
+        self.loop = loop
+        reader = open_reader(bag)
+        try:
+            connections = list(reader.connections)
+        finally:
+            reader.close()
+        recorded = sorted({c.topic for c in connections})
+        if topics:
+            unknown = sorted(set(topics) - set(recorded))
+            if unknown:
+                raise BagError(f"{bag}: no topic {', '.join(unknown)} in the "
+                               f"bag (topics: {', '.join(recorded)})")
+            wanted = set(topics)
+        else:
+            wanted = set(recorded)
+        self.node = Node(node_name, context=context)
+        self.skipped: Dict[str, str] = {}
+        self._pubs: Dict[str, Any] = {}
+        for topic in sorted(wanted):
+            conns = [c for c in connections if c.topic == topic]
+            msgtype = conns[0].msgtype
+            try:
+                cls = message_class(msgtype)
+            except ImportError as err:
+                self.skipped[topic] = f"{msgtype} is not importable ({err})"
+                self.node.get_logger().warning(
+                    f"skipping {topic}: {self.skipped[topic]}")
+                continue
+            self._pubs[topic] = self.node.create_publisher(
+                cls, topic, _recorded_qos(conns, qos_depth))
+        if not self._pubs:
+            self.node.destroy_node()
+            raise BagError(f"{bag}: nothing to play (topics: "
+                           f"{', '.join(sorted(wanted)) or 'none'}"
+                           f"{'; skipped: ' if self.skipped else ''}"
+                           f"{', '.join(self.skipped)})")
+        self.topics = tuple(sorted(self._pubs))
+        self._clock_pub = None
+        if clock_hz is not None:
+            from rosgraph_msgs.msg import Clock
+            self._clock_cls = Clock
+            self._clock_pub = self.node.create_publisher(
+                Clock, "/clock", QoSProfile(depth=10))
+
+    def wait_for_subscribers(self, topics: Optional[Sequence[str]] = None,
+                             timeout: float = 10.0) -> bool:
+        """Wait until each of ``topics`` (default: all played) has a subscriber."""
+        pubs = [self._pubs[t] for t in (topics or self.topics)
+                if t in self._pubs]
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if all(p.get_subscription_count() > 0 for p in pubs):
+                return True
+            time.sleep(0.01)
+        return all(p.get_subscription_count() > 0 for p in pubs)
+
+    def wait_for_all_acked(self, timeout: float = 5.0) -> bool:
+        """
+        Wait until reliable subscribers acknowledged everything published.
+
+        As ``ros2 bag play --wait-for-all-acked``: without it the last
+        messages can be lost when the process exits right after playing.
+        """
+        from rclpy.duration import Duration
+
+        end = time.monotonic() + timeout
+        ok = True
+        for pub in self._pubs.values():
+            left = max(0.0, end - time.monotonic())
+            ok &= pub.wait_for_all_acked(Duration(nanoseconds=int(left * NS)))
+        return ok
+
+    def subscription_counts(self) -> Dict[str, int]:
+        """Return the number of subscribers per played topic."""
+        return {t: p.get_subscription_count() for t, p in self._pubs.items()}
+
+    # -- playing -----------------------------------------------------------
+    def play(self, stop: Optional[threading.Event] = None) -> ReplayStats:
+        """Play the bag (loops with ``loop``); return what was published."""
+        stop = stop or threading.Event()
+        stats = ReplayStats(per_topic=dict.fromkeys(self.topics, 0))
+        t_start = time.monotonic()
+        while not self._stopped(stop):
+            self._play_once(stop, stats)
+            stats.loops += 1
+            if not self.loop or stats.messages == 0:
+                break
+        stats.stopped = self._stopped(stop)
+        stats.seconds = time.monotonic() - t_start
+        return stats
+
+    def _stopped(self, stop: threading.Event) -> bool:
+        """Whether to stop: asked to, or the context was shut down (SIGINT)."""
+        return stop.is_set() or not self.node.context.ok()
+
+    def _sleep_until(self, when: float, stop: threading.Event) -> bool:
+        """Sleep until monotonic ``when``; True if told to stop meanwhile."""
+        while True:
+            left = when - time.monotonic()
+            if self._stopped(stop):
+                return True
+            if left <= 0:
+                return False
+            stop.wait(min(left, 0.05))
+
+    def _play_once(self, stop: threading.Event, stats: ReplayStats) -> None:
+        reader = open_reader(self.bag)
+        try:
+            start = first = None
+            next_tick = None
+            period = None if self.clock_hz is None else 1.0 / self.clock_hz
+            for conn, t_ns, raw in iter_raw(reader, list(self._pubs)):
+                if self._stopped(stop):
+                    return
+                if first is None:
+                    start, first = time.monotonic(), t_ns
+                    if stats.first_ns is None:
+                        stats.first_ns = t_ns
+                    if period is not None:
+                        self._tick(first, stats)
+                        next_tick = start + period
+                due = start + (t_ns - first) / NS / self.rate
+                while period is not None and next_tick <= due:
+                    if self._sleep_until(next_tick, stop):
+                        return
+                    self._tick(first + int(round((next_tick - start)
+                                                 * self.rate * NS)), stats)
+                    next_tick += period
+                if self._sleep_until(due, stop):
+                    return
+                try:
+                    self._pubs[conn.topic].publish(bytes(raw))
+                except Exception:
+                    if self._stopped(stop):     # shut down meanwhile
+                        return
+                    raise
+                stats.messages += 1
+                stats.per_topic[conn.topic] += 1
+                stats.last_ns = t_ns
+        finally:
+            reader.close()
+
+    def _tick(self, bag_ns: int, stats: ReplayStats) -> None:
+        from builtin_interfaces.msg import Time
+        sec, nanosec = divmod(int(bag_ns), NS)
+        try:
+            self._clock_pub.publish(self._clock_cls(
+                clock=Time(sec=sec, nanosec=nanosec)))
+        except Exception:
+            if self.node.context.ok():
+                raise
+            return
+        stats.clock_ticks += 1
+
+    def destroy(self) -> None:
+        """Destroy the node and its publishers."""
+        self.node.destroy_node()
+
+
+# ---------------------------------------------------------------------------
+# The node on a bag, in-process
+# ---------------------------------------------------------------------------
+
+@dataclass
+class OnlineOutput:
+    """One pair's outputs as the node published them."""
+
+    stamp_ns: int
+    transform: Any
+    pose: Any = None
+    scale: Any = None
+    diagnostics: Dict[str, str] = field(default_factory=dict)
+    received: float = 0.0             # time.monotonic() of the transform
+
+    def estimate(self):
+        """Return the SimilarityEstimate the messages carry."""
+        from lie_registration.ros import messages
+        return messages.estimate_from_messages(self.transform, self.scale,
+                                               self.pose)
+
+
+@dataclass
+class OnlineRun:
+    """What ``replay_through_node`` collected."""
+
+    outputs: List[OnlineOutput]
+    errors: List[Dict[str, str]]      # values of ERROR diagnostics
+    diagnostic_stamps: List[int]      # header stamps (node clock), ns
+    replay: ReplayStats
+
+
+def node_parameters(config) -> list:
+    """Return rclpy Parameters that give RegistrationNode ``config``."""
+    from rclpy.parameter import Parameter
+    return [Parameter(name, value=list(value) if isinstance(value, list)
+                      else value)
+            for name, value in config.flat().items()]
+
+
+def replay_through_node(bag, config, *, rate: float = 1.0,
+                        clock_hz: Optional[float] = None,
+                        use_sim_time: bool = False,
+                        expected: Optional[int] = None,
+                        idle_timeout: float = 5.0, timeout: float = 120.0,
+                        source_topic: Optional[str] = None,
+                        target_topic: Optional[str] = None,
+                        topic: Optional[str] = None,
+                        context=None) -> OnlineRun:
+    """
+    Run RegistrationNode on ``bag`` through DDS, in this process.
+
+    The node gets every ``config`` value as a parameter (and
+    ``use_sim_time``); its cloud topics are remapped to the bag's, chosen
+    by the rule of lie_registration.bag.select_cloud_topics.  The bag is
+    replayed at ``rate`` (with /clock at ``clock_hz`` if given) once the
+    node subscribes; collection ends when ``expected`` pairs have come
+    out, or ``idle_timeout`` s after the replay with no new output, or at
+    ``timeout``.  A context is created (and shut down) unless given.
+
+    Outputs are matched by the transform's header stamp (the source
+    stamp), diagnostics by their ``source_stamp_ns`` value (or, from a
+    node that does not report it, by order: the node's worker publishes
+    a pair's transform and then its diagnostics).
+    """
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import (PoseWithCovarianceStamped,
+                                   TransformStamped, Vector3Stamped)
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from lie_registration.bag import bag_topics, select_cloud_topics
+    from lie_registration.ros import messages
+    from lie_registration.ros.registration_node import RegistrationNode
+    from lie_registration.ros.sync import stamp_to_ns
+
+    reader = open_reader(bag)
+    try:
+        topics = bag_topics(reader)
+    finally:
+        reader.close()
+    selected = select_cloud_topics(topics, config.node.mode,
+                                   source_topic=source_topic,
+                                   target_topic=target_topic, topic=topic,
+                                   bag=str(bag))
+    inputs = (("source/points", "target/points")
+              if config.node.mode == "pair" else ("points",))
+    remaps = []
+    for name, actual in zip(inputs, selected):
+        remaps += ["-r", f"{name}:={actual}"]
+    own = context is None
+    if own:
+        context = rclpy.Context()
+        rclpy.init(context=context)
+    lock = threading.Lock()
+    got: Dict[str, List] = {"transform": [], "pose": {}, "scale": {},
+                            "diag": [], "errors": [], "diag_stamps": []}
+    executor = node = collector = replayer = thread = None
+    try:
+        params = node_parameters(config)
+        params.append(Parameter("use_sim_time", value=use_sim_time))
+        node = RegistrationNode(context=context, parameter_overrides=params,
+                                cli_args=["--ros-args"] + remaps)
+        collector = Node("registration_collector", context=context)
+        out = "/registration_node/"
+
+        def on_transform(msg):
+            with lock:
+                got["transform"].append((msg, time.monotonic()))
+
+        def keyed(key):
+            def store(msg):
+                with lock:
+                    got[key][stamp_to_ns(msg.header.stamp)] = msg
+            return store
+
+        def on_diag(msg):
+            with lock:
+                got["diag_stamps"].append(stamp_to_ns(msg.header.stamp))
+                if messages.status_level(msg) == messages.ERROR:
+                    got["errors"].append(messages.status_values(msg))
+                else:
+                    got["diag"].append(messages.status_values(msg))
+
+        depth = QoSProfile(depth=1000)
+        collector.create_subscription(TransformStamped, out + "transform",
+                                      on_transform, depth)
+        collector.create_subscription(PoseWithCovarianceStamped,
+                                      out + "pose", keyed("pose"), depth)
+        collector.create_subscription(Vector3Stamped, out + "scale",
+                                      keyed("scale"), depth)
+        collector.create_subscription(DiagnosticArray, "/diagnostics",
+                                      on_diag, depth)
+        replayer = BagReplayer(bag, context=context, rate=rate,
+                               clock_hz=clock_hz, topics=list(selected))
+        executor = MultiThreadedExecutor(num_threads=3, context=context)
+        for n in (node, collector):
+            executor.add_node(n)
+        thread = threading.Thread(target=executor.spin, daemon=True,
+                                  name="replay_executor")
+        thread.start()
+        if not replayer.wait_for_subscribers(timeout=10.0):
+            raise BagError(f"the node did not subscribe to "
+                           f"{', '.join(selected)} within 10 s")
+        node.wait_ready(timeout=30.0)   # start-up registration done
+        end = time.monotonic() + timeout
+        stats = replayer.play()
+        last_count, last_change = -1, time.monotonic()
+        while time.monotonic() < end:
+            with lock:
+                count = len(got["transform"]) + len(got["errors"])
+            if expected is not None and count >= expected:
+                break
+            if count != last_count:
+                last_count, last_change = count, time.monotonic()
+            elif time.monotonic() - last_change > idle_timeout:
+                break
+            time.sleep(0.02)
+        tail = time.monotonic() + 2.0   # pose, scale, diagnostics follow
+        while time.monotonic() < tail:
+            with lock:
+                stamps = [stamp_to_ns(tf.header.stamp)
+                          for tf, _ in got["transform"]]
+                if (len(got["diag"]) >= len(stamps)
+                        and all(s in got["pose"] and s in got["scale"]
+                                for s in stamps)):
+                    break
+            time.sleep(0.02)
+        with lock:
+            by_stamp = {int(d["source_stamp_ns"]): d for d in got["diag"]
+                        if "source_stamp_ns" in d}
+            outputs = []
+            for k, (tf, arrival) in enumerate(got["transform"]):
+                stamp = stamp_to_ns(tf.header.stamp)
+                diag = by_stamp.get(stamp) if by_stamp else (
+                    got["diag"][k] if k < len(got["diag"]) else None)
+                outputs.append(OnlineOutput(
+                    stamp, tf, got["pose"].get(stamp),
+                    got["scale"].get(stamp), diag or {}, arrival))
+            run = OnlineRun(sorted(outputs, key=lambda o: o.stamp_ns),
+                            list(got["errors"]), list(got["diag_stamps"]),
+                            stats)
+        return run
+    finally:
+        if executor is not None:
+            executor.shutdown()
+        if thread is not None:
+            thread.join(timeout=10)
+        if replayer is not None:
+            replayer.destroy()
+        for n in (node, collector):
+            if n is not None:
+                n.destroy_node()
+        if own:
+            context.try_shutdown()
+
+
+# ---------------------------------------------------------------------------
+# Command line
+# ---------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the bag_replay argument parser."""
+    p = argparse.ArgumentParser(
+        prog="bag_replay",
+        description="Publish a rosbag2 bag's messages on their topics on the "
+        "bag's time schedule (receive timestamps), like ros2 bag play, "
+        "without rosbag2 (the bag is read with rosbags).")
+    p.add_argument("bag", help="rosbag2 directory, or a .db3 / .mcap file")
+    p.add_argument("--rate", "-r", type=float, default=1.0,
+                   help="playback speed factor (default 1.0)")
+    p.add_argument("--clock", nargs="?", type=float, const=DEFAULT_CLOCK_HZ,
+                   default=None, metavar="HZ",
+                   help="publish /clock (bag time) at HZ per wall second "
+                   f"(default {DEFAULT_CLOCK_HZ:g}), for nodes with "
+                   "use_sim_time")
+    p.add_argument("--loop", "-l", action="store_true",
+                   help="start over at the end, until interrupted")
+    p.add_argument("--topics", nargs="+", metavar="TOPIC",
+                   help="play only these topics (default: all)")
+    p.add_argument("--qos-depth", type=int, default=10,
+                   help="publisher history depth (default 10)")
+    p.add_argument("--delay", type=float, default=0.0, metavar="S",
+                   help="sleep S seconds before playing")
+    p.add_argument("--wait-for-subscribers", nargs="?", type=float,
+                   const=10.0, default=None, metavar="S",
+                   help="before playing, wait up to S seconds (default 10) "
+                   "until every played topic has a subscriber")
+    p.add_argument("--wait-for-all-acked", type=float, default=5.0,
+                   metavar="S", help="at the end, wait up to S seconds "
+                   "(default 5) until reliable subscribers acknowledged "
+                   "every message")
+    return p
+
+
+def main(args: Optional[List[str]] = None) -> int:
+    """Entry point of ``ros2 run lie_registration bag_replay``."""
+    from rclpy.utilities import remove_ros_args
+
+    argv = sys.argv if args is None else ["bag_replay"] + list(args)
+    opts = build_parser().parse_args(remove_ros_args(argv)[1:])
+    if opts.qos_depth < 1:
+        print("bag_replay: error: --qos-depth must be >= 1", file=sys.stderr)
+        return 1
+    rclpy.init(args=argv)
+    replayer = None
+    try:
+        replayer = BagReplayer(opts.bag, rate=opts.rate, clock_hz=opts.clock,
+                               loop=opts.loop, topics=opts.topics,
+                               qos_depth=opts.qos_depth)
+        log = replayer.node.get_logger()
+        if opts.wait_for_subscribers is not None:
+            if not replayer.wait_for_subscribers(
+                    timeout=opts.wait_for_subscribers):
+                missing = [t for t, n in replayer.subscription_counts()
+                           .items() if n == 0]
+                log.warning(f"no subscriber on {', '.join(missing)} after "
+                            f"{opts.wait_for_subscribers:g} s; playing "
+                            f"anyway")
+        if opts.delay > 0:
+            time.sleep(opts.delay)
+        log.info(f"playing {opts.bag} ({len(replayer.topics)} topics) at "
+                 f"rate {opts.rate:g}"
+                 + (f", /clock at {opts.clock:g} Hz" if opts.clock else ""))
+        stats = replayer.play()
+        if replayer.node.context.ok():
+            if not replayer.wait_for_all_acked(opts.wait_for_all_acked):
+                log.warning("not every subscriber acknowledged the last "
+                            f"messages within {opts.wait_for_all_acked:g} s")
+            log.info(f"done: {stats.messages} messages in "
+                     f"{stats.seconds:.2f} s")
+        return 0
+    except (BagError, ValueError) as err:
+        print(f"bag_replay: error: {err}", file=sys.stderr)
+        return 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    finally:
+        if replayer is not None:
+            replayer.destroy()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
