@@ -232,16 +232,16 @@ def _register_unpaired(source, target, src, tgt, src_idx, tgt_idx, cfg,
         timing["kiss_icp"] += time.perf_counter() - t0
         return pose
 
-    def loop(guess, max_iterations, max_distance=None):
+    def loop(guess, max_iterations, max_distance=None, gated=False):
         return _associate_and_estimate(
             src, tgt, src_cov, tgt_cov, assoc, guess,
             3.0 * front.sigma if max_distance is None else max_distance,
-            cfg, absolute, max_iterations, timing)
+            cfg, absolute, max_iterations, timing, gated)
 
     current = kiss(start)
     kiss_pose = current
     total_iterations = 0
-    distance = None
+    state = None
     # KISS-ICP is rigid: when the ML stage finds a scale change, KISS-ICP
     # runs again on the rescaled source, and so on until the scale settles
     # (a scale error of 20 % moves points 30 m away by 6 m, beyond the
@@ -253,12 +253,21 @@ def _register_unpaired(source, target, src, tgt, src_idx, tgt_idx, cfg,
         total_iterations += trial.iterations
         moved = abs(trial.estimate.scale - current.scale)
         if moved <= cfg.outer.rescale_threshold * current.scale:
-            current, distance = trial.estimate, trial.max_distance
+            state = trial
             break
         current = kiss(trial.estimate)
-    state = loop(current, max(1, cfg.outer.max_iterations - total_iterations),
-                 distance)
-    total_iterations += state.iterations
+    if state is None:
+        state = loop(current, max(1, cfg.outer.max_iterations
+                                  - total_iterations))
+        total_iterations += state.iterations
+    elif not state.converged:
+        # The scale has settled: go on where the trial round stopped, with
+        # its pair distance and its gate (no fresh ungated association).
+        more = loop(state.estimate, max(1, cfg.outer.max_iterations
+                                        - total_iterations),
+                    state.max_distance, gated=True)
+        total_iterations += more.iterations
+        state = more
     t0 = time.perf_counter()
     final = _estimate(src, tgt, state.pairs, src_cov, tgt_cov, cfg,
                       state.estimate, absolute,
@@ -278,18 +287,20 @@ def _register_unpaired(source, target, src, tgt, src_idx, tgt_idx, cfg,
 
 def _associate_and_estimate(src, tgt, src_cov, tgt_cov, assoc, current,
                             max_distance, cfg, absolute, max_iterations,
-                            timing) -> _Loop:
+                            timing, gated=False) -> _Loop:
     """
     Alternate nearest-neighbour pairs, gating and one LM step.
 
     The pair distance starts at KISS-ICP's 3 sigma and follows 3x the RMS
-    residual down to ``distance_floor`` voxels.  Stops when the pair set
-    and the estimate stop changing (or the estimate twice in a row).
+    residual down to ``distance_floor`` voxels.  The first association is
+    not gated unless ``gated`` (``current`` then carries sigma_hat).  Stops
+    when the pair set and the estimate stop changing (or the estimate twice
+    in a row).
     """
     c = cfg.correspondence
     outer = cfg.outer
     floor = c.distance_floor * cfg.preprocess.voxel_size
-    est = None
+    est = current if gated else None
     prev = None
     stable = 0
     state = _Loop(current, None, 0, False, "outer iteration limit",
