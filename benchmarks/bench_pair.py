@@ -55,11 +55,15 @@ from lie_registration import simulate, so3
 from lie_registration.cloud import Cloud, read_cloud
 from lie_registration.config import RegistrationConfig
 from lie_registration.correspondence import KissFrontEnd
+from lie_registration.datasets import shared_data_dir
 from lie_registration.pipeline import register
 from lie_registration.similarity import MODELS, SimilarityEstimate
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-KITTI = os.path.join(HERE, "..", "..", "shared", "data", "kitti_pair")
+try:
+    KITTI = os.path.join(shared_data_dir(), "kitti_pair")
+except FileNotFoundError:
+    KITTI = os.path.join(HERE, "..", "..", "shared", "data", "kitti_pair")
 SUCCESS = {"rotation": 0.01, "translation": 0.1, "scale": 1e-3}
 GROUPS = ("kitti", "synthetic s=1", "synthetic s!=1")
 

@@ -77,3 +77,39 @@ def gps_istanbul(covariance_unit: float = 1.0,
     return (np.array(_OCT_1997), np.array(_MAR_1998),
             _sym(_COV_1997) * covariance_unit,
             _sym(_COV_1998) * covariance_unit)
+
+
+def shared_data_dir() -> str:
+    """
+    Return the project's shared test-data directory (``../shared/data``).
+
+    It lives beside the repository, not in it.  Looked for, in order: the
+    environment variable ``LIE_REGISTRATION_SHARED_DATA``; ``../shared/data``
+    from the repository root; the same beside the repository this one was
+    cloned from (a local ``git clone``, as CI makes).  Raises
+    FileNotFoundError naming every place tried.
+    """
+    import os
+    import subprocess
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    tried = []
+    env = os.environ.get("LIE_REGISTRATION_SHARED_DATA")
+    if env:
+        tried.append(env)
+    tried.append(os.path.join(root, "..", "shared", "data"))
+    try:
+        origin = subprocess.run(
+            ["git", "-C", root, "config", "--get", "remote.origin.url"],
+            capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        origin = ""
+    if origin and os.path.isdir(origin):
+        tried.append(os.path.join(origin, "..", "shared", "data"))
+    for path in tried:
+        if os.path.isdir(path):
+            return os.path.normpath(path)
+    raise FileNotFoundError(
+        "the shared test data (../shared/data) is not beside this checkout; "
+        "tried " + ", ".join(os.path.normpath(p) for p in tried)
+        + " (set LIE_REGISTRATION_SHARED_DATA)")

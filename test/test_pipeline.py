@@ -1,6 +1,7 @@
 """register(): synthetic scenes, the real KITTI pair, scale, robustness."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -8,10 +9,11 @@ import pytest
 from lie_registration import simulate, so3
 from lie_registration.cloud import Cloud, read_cloud
 from lie_registration.config import RegistrationConfig
+from lie_registration.datasets import shared_data_dir
 from lie_registration.pipeline import register, RegistrationError
 from lie_registration.similarity import estimate_similarity, SimilarityEstimate
 
-KITTI = "../shared/data/kitti_pair"
+KITTI = os.path.join(shared_data_dir(), "kitti_pair")
 SIGMA_RANGE = 0.02          # simulate.lidar_scan's default
 
 
