@@ -142,11 +142,6 @@ class Cloud:
         """Return the number of points."""
         return len(self.points)
 
-    @property
-    def has_covariances(self) -> bool:
-        """Whether every point has a covariance."""
-        return self.covariances is not None
-
     def select(self, which) -> "Cloud":
         """Return the points picked by a boolean mask or an index array."""
         which = np.asarray(which)

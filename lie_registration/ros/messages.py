@@ -19,7 +19,7 @@ and lie_registration.msgtypes builds members of either flavour.
 """
 
 from dataclasses import dataclass
-from typing import Any, Dict, Optional, Sequence
+from typing import Any, Dict
 
 import numpy as np
 
@@ -173,10 +173,3 @@ def status_level(array_msg) -> int:
     """Return the level (0..3) of the first status, either flavour."""
     level = array_msg.status[0].level
     return level[0] if isinstance(level, (bytes, bytearray)) else int(level)
-
-
-def output_topics(names: Optional[Sequence[str]] = None) -> Dict[str, str]:
-    """Return the node's output topic suffixes (relative to ~/)."""
-    base = {"transform": "transform", "pose": "pose", "scale": "scale",
-            "aligned": "aligned"}
-    return {k: v for k, v in base.items() if names is None or k in names}
