@@ -190,9 +190,8 @@ def register(source: Cloud, target: Cloud,
         return RegistrationResult(
             est, pairs, len(src), 1.0, 1, est.converged, est.stop_reason,
             timing, len(src), len(tgt), start, cfg)
-    return _register_unpaired(source, target, src, tgt, src_idx, tgt_idx,
-                              cfg, start, absolute, front_end, timing,
-                              t_start)
+    return _register_unpaired(src, tgt, src_idx, tgt_idx, cfg, start,
+                              absolute, front_end, timing, t_start)
 
 
 @dataclass
@@ -207,8 +206,8 @@ class _Loop:
     max_distance: float
 
 
-def _register_unpaired(source, target, src, tgt, src_idx, tgt_idx, cfg,
-                       start, absolute, front_end, timing, t_start):
+def _register_unpaired(src, tgt, src_idx, tgt_idx, cfg, start, absolute,
+                       front_end, timing, t_start):
     t0 = time.perf_counter()
     c = cfg.correspondence
     voxel = cfg.preprocess.voxel_size
