@@ -45,7 +45,6 @@ setup(
     description=("Maximum-likelihood similarity registration of point "
                  "clouds with per-point covariances (ROS 2 Jazzy)."),
     license="BSD-3-Clause",
-    tests_require=["pytest"],
     entry_points={
         "console_scripts": [
             "lie-registration = lie_registration.cli:main",
