@@ -142,11 +142,14 @@ def surface_covariances(points: np.ndarray, spacing: float, spread: float,
 
 @dataclass
 class Pairs:
-    """Index pairs (source, target) with their residual Mahalanobis terms."""
+    """Index pairs (source, target)."""
 
     source: np.ndarray          # (M,) indices into the source
     target: np.ndarray          # (M,) indices into the target
-    distance: np.ndarray        # (M,) Euclidean distance after mapping
+
+    def select(self, mask: np.ndarray) -> "Pairs":
+        """Return the pairs where ``mask`` is true."""
+        return Pairs(self.source[mask], self.target[mask])
 
 
 class Associator:
@@ -170,21 +173,20 @@ class Associator:
                                     distance_upper_bound=max_distance,
                                     workers=workers)
         ok = np.isfinite(dist)
-        src = np.flatnonzero(ok)
-        return Pairs(src, idx[ok], dist[ok])
+        return Pairs(np.flatnonzero(ok), idx[ok])
 
 
-def gate(pairs: Pairs, source_points, target_points, source_cov, target_cov,
-         estimate: SimilarityEstimate, probability: float,
+def gate(pairs: Pairs, mapped_source, target_points, source_cov,
+         target_cov, estimate: SimilarityEstimate, probability: float,
          inflation: float = 1.0) -> np.ndarray:
     """
     Return the mask of pairs that pass the chi-square gate.
 
     ``d^2 = e^T (s^2 R V R^T + V')^-1 e <= inflation * chi2(p, 3)`` with
-    the target covariances as given (measurement plus pair term).
+    the target covariances as given (measurement plus pair term);
+    ``mapped_source`` is the source already mapped by ``estimate``.
     """
-    e = target_points[pairs.target] - estimate.apply(
-        source_points[pairs.source])
+    e = target_points[pairs.target] - mapped_source[pairs.source]
     v = estimate.apply_covariances(source_cov[pairs.source]) + \
         target_cov[pairs.target]
     limit = inflation * chi2.ppf(probability, 3)

@@ -749,5 +749,13 @@ def apply_model(cloud, spec_or_callable: Union[Mapping, Callable],
                               f"callable, got {type(spec_or_callable).__name__}")
     covs = validate(model(cloud.points), "model covariances", n=len(cloud))
     if kind is None:
-        kind = getattr(model, "covariance_kind", None)
-    return cloud.with_covariances(covs, kind)
+        kind = getattr(model, "covariance_kind", None) or \
+            cloud.covariance_kind
+    if kind not in ("absolute", "normalized"):
+        raise CovarianceError(f"kind must be 'absolute' or 'normalized', got "
+                              f"{kind!r}")
+    # Checked above: build the cloud without a second validation pass.
+    return type(cloud).trusted(
+        cloud.points, 0.5 * (covs + covs.transpose(0, 2, 1)),
+        frame_id=cloud.frame_id, stamp=cloud.stamp, covariance_kind=kind,
+        attributes=cloud.attributes)

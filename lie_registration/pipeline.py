@@ -180,7 +180,7 @@ def register(source: Cloud, target: Cloud,
     timing["preprocess"] = time.perf_counter() - t_start
     if index_mode:
         every = np.arange(len(src))
-        est = _estimate(src, tgt, Pairs(every, every, np.zeros(len(src))),
+        est = _estimate(src, tgt, Pairs(every, every),
                         src.covariances, tgt.covariances, cfg, start,
                         absolute, cfg.estimation.max_iterations)
         timing["estimation"] = time.perf_counter() - t_start - timing[
@@ -304,15 +304,15 @@ def _associate_and_estimate(src, tgt, src_cov, tgt_cov, assoc, current,
     stable = 0
     state = _Loop(current, None, 0, False, "outer iteration limit",
                   max_distance)
+    mapped = current.apply(src.points)
     for iteration in range(1, max_iterations + 1):
         t0 = time.perf_counter()
-        pairs = assoc.nearest(current.apply(src.points), max_distance)
+        pairs = assoc.nearest(mapped, max_distance)
         inflation = gate_inflation(est, absolute)
         if np.isfinite(inflation) and len(pairs.source):
-            ok = gate(pairs, src.points, tgt.points, src_cov, tgt_cov,
-                      current, c.gating_probability, inflation)
-            pairs = Pairs(pairs.source[ok], pairs.target[ok],
-                          pairs.distance[ok])
+            pairs = pairs.select(gate(pairs, mapped, tgt.points, src_cov,
+                                      tgt_cov, current, c.gating_probability,
+                                      inflation))
         timing["association"] += time.perf_counter() - t0
         if len(pairs.source) < _min_pairs(cfg):
             raise RegistrationError(
@@ -328,8 +328,9 @@ def _associate_and_estimate(src, tgt, src_cov, tgt_cov, assoc, current,
         change = _change(est, current)
         same = prev is not None and _same_pairs(prev, pairs)
         prev, current = pairs, est
-        residual = np.linalg.norm(tgt.points[pairs.target] - est.apply(
-            src.points[pairs.source]), axis=1)
+        mapped = est.apply(src.points)      # also the next association's
+        residual = np.linalg.norm(tgt.points[pairs.target]
+                                  - mapped[pairs.source], axis=1)
         max_distance = float(np.clip(3.0 * np.sqrt(np.mean(residual ** 2)),
                                      floor, max_distance))
         state = _Loop(est, pairs, iteration, False, "outer iteration limit",
