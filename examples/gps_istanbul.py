@@ -52,7 +52,7 @@ def main() -> None:
                          f"{fmt.format(printed):>16s}")
         print(f"{label:12s}" + "".join(f"{c:>34s}" for c in cells))
     ml = methods["Method 3"]
-    sd = np.sqrt(np.diag(ml.covariance))
+    sd = ml.standard_deviations
     print(f"\nMethod 3: {ml.iterations} LM iterations, converged="
           f"{ml.converged} ({ml.stop_reason}); sigma_hat = "
           f"{ml.noise_level:.4g} (covariances as printed, x1e-8 m^2)")

@@ -425,16 +425,13 @@ class BagSummary:
     seconds: float = 0.0
 
 
-def _sd(est) -> np.ndarray:
-    return np.sqrt(np.maximum(np.diag(est.covariance), 0.0))
-
-
-def csv_row(outcome, published) -> Dict[str, Any]:
+def csv_row(outcome) -> Dict[str, Any]:
     """
     Return the CSV row of one Outcome of RegistrationSession.process.
 
-    ``published``: the estimate the output topics carry (the pair's
-    estimate, or in sequential mode the accumulated pose).
+    The pose columns are the estimate the output topics carry
+    (``outcome.published``: the pair's estimate, or in sequential mode the
+    accumulated pose); the statistics are the pair's.
     """
     row = dict.fromkeys(CSV_COLUMNS, "")
     row["stamp_ns"] = outcome.stamp_ns
@@ -444,7 +441,8 @@ def csv_row(outcome, published) -> Dict[str, Any]:
     result = outcome.result
     tf = outcome.messages["transform"]
     est = result.estimate
-    sd = _sd(published)
+    published = outcome.published
+    sd = published.standard_deviations
     qx, qy, qz, qw = so3.to_quaternion(published.rotation)
     angle = so3.axis_angle(published.rotation)[1]
     good = result.converged and not est.degenerate
@@ -577,11 +575,7 @@ def process_bag(input_bag, output_bag, *,
                     bar.set_postfix(ok=summary.ok, failed=summary.failed,
                                     refresh=False)
                     if writer is not None:
-                        published = (session.odometry
-                                     if cfg.node.mode == "sequential"
-                                     else outcome.result.estimate
-                                     if outcome.ok else None)
-                        writer.writerow(csv_row(outcome, published))
+                        writer.writerow(csv_row(outcome))
                 if summary.pairs == 0:
                     raise BagError(
                         f"{input_bag}: no pair formed from {summary.clouds} "

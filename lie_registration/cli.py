@@ -98,7 +98,7 @@ def summary(result, seconds: Optional[float] = None) -> str:
     """Return the human summary of a RegistrationResult."""
     est = result.estimate
     axis, angle = est.axis_angle()
-    sd = np.sqrt(np.maximum(np.diag(est.covariance), 0.0))
+    sd = est.standard_deviations
     lines = [
         f"rotation     {math.degrees(angle):.4f} deg about "
         f"[{axis[0]:+.4f} {axis[1]:+.4f} {axis[2]:+.4f}]  "

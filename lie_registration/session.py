@@ -49,6 +49,9 @@ class Outcome:
     result: Any = None                  # RegistrationResult on success
     error: Optional[str] = None
     relative: Optional[SimilarityEstimate] = None   # sequential: S_prev_cur
+    # What transform/pose/scale carry: the pair's estimate, or in
+    # sequential mode the accumulated pose.
+    published: Optional[SimilarityEstimate] = None
 
     @property
     def ok(self) -> bool:
@@ -165,7 +168,7 @@ class RegistrationSession:
         """Build the output messages of a successful registration."""
         self.processed += 1
         cfg = self.config
-        out = Outcome(stamp, result=result)
+        out = Outcome(stamp, result=result, published=published)
         child = source.frame_id
         t = self.types
         out.messages["transform"] = messages.transform_stamped(

@@ -99,6 +99,11 @@ class SimilarityEstimate:
         # vec(R V R^T) = (R kron R) vec(V): one (N, 9) x (9, 9) product.
         return (covs.reshape(-1, 9) @ k.T).reshape(covs.shape)
 
+    @property
+    def standard_deviations(self) -> np.ndarray:
+        """Return the 7 standard deviations of (w, t, s): sqrt(diag cov)."""
+        return np.sqrt(np.maximum(np.diag(self.covariance), 0.0))
+
     def axis_angle(self) -> Tuple[Vec3, float]:
         """Return (unit axis, angle in rad) of the rotation."""
         return so3.axis_angle(self.rotation)

@@ -116,7 +116,7 @@ def scale_stamped(types: MessageTypes, estimate: SimilarityEstimate,
 def estimate_values(result) -> Dict[str, str]:
     """Return the diagnostic key/values of a RegistrationResult."""
     est = result.estimate
-    sd = np.sqrt(np.maximum(np.diag(est.covariance), 0.0))
+    sd = est.standard_deviations
     return {
         "cost_J": f"{est.cost:.6g}", "sigma_hat": f"{est.noise_level:.4g}",
         "scale": f"{est.scale:.9f}", "scale_sd": f"{sd[6]:.3g}",
