@@ -10,8 +10,6 @@ differ in their last digits.
 
 import math
 
-import numpy as np
-
 from lie_registration import similarity as sim
 from lie_registration.datasets import GPS_TABLE2, gps_istanbul
 
