@@ -39,7 +39,7 @@ test: venv
 	$(RUN) $(PY) -m pytest test
 
 demo: venv
-	$(RUN) $(PY) -m lie_registration.demo
+	$(RUN) $(PY) -m lie_registration.apps.demo
 
 $(BENCH_STAMP): $(STAMP)
 	$(PY) -m pip install --quiet -e '.[ros,test,bench]'

@@ -47,7 +47,7 @@ setup(
     license="BSD-3-Clause",
     entry_points={
         "console_scripts": [
-            "lie-registration = lie_registration.cli:main",
+            "lie-registration = lie_registration.apps.cli:main",
             "registration_node = lie_registration.ros.registration_node:main",
             "bag_replay = lie_registration.ros.replay:main",
         ],

@@ -73,13 +73,16 @@ import time
 
 import numpy as np
 
-from lie_registration import simulate, so3
-from lie_registration.config import RegistrationConfig
-from lie_registration.correspondence import Associator, surface_covariances
-from lie_registration.pipeline import preprocess, register
-from lie_registration.pointcloud2 import from_pointcloud2, to_pointcloud2
-from lie_registration.ros.messages import estimate_from_messages
-from lie_registration.similarity import SimilarityEstimate
+from lie_registration.clouds import simulate
+from lie_registration.estimation import so3
+from lie_registration.registration.config import RegistrationConfig
+from lie_registration.registration.correspondence import (Associator,
+                                                          surface_covariances)
+from lie_registration.registration.pipeline import preprocess, register
+from lie_registration.rosmsg.pointcloud2 import (from_pointcloud2,
+                                                 to_pointcloud2)
+from lie_registration.rosmsg.messages import estimate_from_messages
+from lie_registration.estimation.estimate import SimilarityEstimate
 
 # Cloud sizes: (beams, azimuth steps) of the simulated LiDAR.
 SIZES = {"20k": (32, 690), "100k": (64, 1730)}

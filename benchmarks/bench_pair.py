@@ -51,13 +51,16 @@ from typing import Callable, Dict, List, Optional
 import numpy as np
 from scipy.stats import chi2
 
-from lie_registration import simulate, so3
-from lie_registration.cloud import Cloud, read_cloud
-from lie_registration.config import RegistrationConfig
-from lie_registration.correspondence import KissFrontEnd
-from lie_registration.datasets import shared_data_dir
-from lie_registration.pipeline import register
-from lie_registration.similarity import MODELS, SimilarityEstimate
+from lie_registration.clouds import simulate
+from lie_registration.estimation import so3
+from lie_registration.clouds.cloud import Cloud
+from lie_registration.clouds.files import read_cloud
+from lie_registration.registration.config import RegistrationConfig
+from lie_registration.registration.correspondence import KissFrontEnd
+from lie_registration.apps.datasets import shared_data_dir
+from lie_registration.registration.pipeline import register
+from lie_registration.estimation.checks import MODELS
+from lie_registration.estimation.estimate import SimilarityEstimate
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 try:

@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """
-PointCloud2 throughput: lie_registration.pointcloud2 beside a naive reader.
+PointCloud2 throughput: lie_registration.rosmsg.pointcloud2 beside a naive reader.
 
 One cloud of 1,000,000 points with x y z and the six cov_* fields, all
 float32 (36 bytes a point, 36 MB of message data), as an rclpy and as a
@@ -32,9 +32,9 @@ import time
 
 import numpy as np
 
-from lie_registration import pointcloud2 as pc2
-from lie_registration.cloud import Cloud, covariances_from_upper
-from lie_registration.similarity import check_covariances
+from lie_registration.rosmsg import pointcloud2 as pc2
+from lie_registration.clouds.cloud import Cloud, covariances_from_upper
+from lie_registration.estimation.checks import check_covariances
 
 _CODES = {1: "b", 2: "B", 3: "h", 4: "H", 5: "i", 6: "I", 7: "f", 8: "d"}
 

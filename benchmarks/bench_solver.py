@@ -21,8 +21,8 @@ import time
 
 import numpy as np
 
-from lie_registration import similarity as sim
-from lie_registration import so3
+from lie_registration import estimation as sim
+from lie_registration.estimation import so3
 
 
 def _problem(n, rng):

@@ -2,8 +2,8 @@
 #   ros2 run lie_registration registration_node --ros-args --params-file <this file>
 # and RegistrationConfig.from_yaml() / lie-registration --params-file.
 # Names are <section>.<field>. test/test_config.py keeps this file equal to the
-# defaults in lie_registration/config.py (regenerate with
-#   python -c "from lie_registration.config import RegistrationConfig as C; print(C().to_yaml())").
+# defaults in lie_registration/registration/config.py (regenerate with
+#   python -c "from lie_registration import RegistrationConfig as C; print(C().to_yaml())").
 /**:
   ros__parameters:
     preprocess:

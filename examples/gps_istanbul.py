@@ -10,8 +10,8 @@ differ in their last digits.
 
 import math
 
-from lie_registration import similarity as sim
-from lie_registration.datasets import GPS_TABLE2, gps_istanbul
+from lie_registration import estimation as sim
+from lie_registration.apps.datasets import GPS_TABLE2, gps_istanbul
 
 
 def _row_values(est, cost):

@@ -17,7 +17,7 @@ os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", os.path.join(
     os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "config",
     "fastdds_large_data.xml"))
 
-from lie_registration import so3  # noqa: E402
+from lie_registration.estimation import so3  # noqa: E402
 
 
 def random_rotation(rng: np.random.Generator, angle=None) -> np.ndarray:

@@ -18,11 +18,13 @@ import numpy as np
 import pytest
 import yaml
 
-from lie_registration import bag, demo, simulate
-from lie_registration.cli import main
-from lie_registration.config import RegistrationConfig
-from lie_registration.pointcloud2 import to_pointcloud2
-from lie_registration.ros.sync import stamp_to_ns
+from lie_registration.apps import bag, demo
+from lie_registration.rosmsg import bags
+from lie_registration.clouds import simulate
+from lie_registration.apps.cli import main
+from lie_registration.registration.config import RegistrationConfig
+from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
+from lie_registration.rosmsg.sync import stamp_to_ns
 
 STRING = "std_msgs/msg/String"
 SMALL = {"beams": 16, "azimuth_steps": 450}
@@ -47,7 +49,7 @@ def processed(demo_bag, tmp_path_factory):
 
 def write_bag(path, items, storage="sqlite3"):
     """Write (topic, msgtype, log_ns, rosbags message) items to a new bag."""
-    with bag.AtomicBagWriter(path, storage) as out:
+    with bags.AtomicBagWriter(path, storage) as out:
         for topic, msgtype, log_ns, msg in items:
             out.write(topic, msgtype, log_ns, msg)
     return path
@@ -55,9 +57,9 @@ def write_bag(path, items, storage="sqlite3"):
 
 def cloud_msg(cloud, stamp_ns):
     """Return a rosbags PointCloud2 of ``cloud`` stamped ``stamp_ns``."""
-    store = bag.typestore()
+    store = bags.typestore()
     cloud.stamp = stamp_ns
-    return to_pointcloud2(cloud, store.types[bag.POINTCLOUD2],
+    return to_pointcloud2(cloud, store.types[bags.POINTCLOUD2],
                           typestore=store)
 
 
@@ -67,10 +69,10 @@ def copy_bag(src, dst, storage):
 
     plugin = {"sqlite3": StoragePlugin.SQLITE3,
               "mcap": StoragePlugin.MCAP}[storage]
-    reader = bag.open_reader(src)
+    reader = bags.open_reader(src)
     with Writer(dst, version=9, storage_plugin=plugin) as writer:
         conns = {c.id: writer.add_connection(c.topic, c.msgtype,
-                                             typestore=bag.typestore())
+                                             typestore=bags.typestore())
                  for c in reader.connections}
         for conn, stamp, raw in reader.messages():
             writer.write(conns[conn.id], stamp, raw)
@@ -100,13 +102,13 @@ def test_round_trip_matches_the_generators_truth(demo_bag, processed):
 
 def test_output_topics_types_and_log_times_are_the_source_stamps(processed):
     """Each output is logged at its header stamp, with the node's types."""
-    reader = bag.open_reader(processed.output)
-    types = bag.bag_topics(reader)
+    reader = bags.open_reader(processed.output)
+    types = bags.bag_topics(reader)
     expected = {bag.OUTPUT_TOPICS[k][0]: bag.OUTPUT_TOPICS[k][1]
                 for k in ("transform", "pose", "scale", "diagnostics", "tf")}
     assert types == expected
     count = 0
-    for topic, log_ns, msg in bag.iter_messages(reader, list(types)):
+    for topic, log_ns, msg in bags.iter_messages(reader, list(types)):
         header = msg.transforms[0].header if topic == "/tf" else msg.header
         assert stamp_to_ns(header.stamp) == log_ns
         count += 1
@@ -168,7 +170,7 @@ def sequential_bag(tmp_path_factory):
     items = []
     for k, p in enumerate(poses):
         scan = simulate.lidar_scan(scene, p, rng, frame_id="lidar", **SMALL)
-        items.append(("/lidar/points", bag.POINTCLOUD2, stamp0 + k * 10 ** 8,
+        items.append(("/lidar/points", bags.POINTCLOUD2, stamp0 + k * 10 ** 8,
                       cloud_msg(scan, stamp0 + k * 10 ** 8)))
     path = tmp_path_factory.mktemp("seq") / "seq_bag"
     write_bag(path, items)
@@ -196,30 +198,30 @@ def test_sequential_mode_accumulates_the_pose(sequential_bag, tmp_path):
 
 
 @pytest.mark.parametrize("topics,mode,kw,result", [
-    ({"/a/source/points": bag.POINTCLOUD2, "/a/target/points":
-      bag.POINTCLOUD2, "/b": STRING}, "pair", {},
+    ({"/a/source/points": bags.POINTCLOUD2, "/a/target/points":
+      bags.POINTCLOUD2, "/b": STRING}, "pair", {},
      ("/a/source/points", "/a/target/points")),
-    ({"source/points": bag.POINTCLOUD2, "target/points": bag.POINTCLOUD2},
+    ({"source/points": bags.POINTCLOUD2, "target/points": bags.POINTCLOUD2},
      "pair", {}, ("source/points", "target/points")),
-    ({"/x": bag.POINTCLOUD2, "/y": bag.POINTCLOUD2}, "pair",
+    ({"/x": bags.POINTCLOUD2, "/y": bags.POINTCLOUD2}, "pair",
      {"source_topic": "/y", "target_topic": "/x"}, ("/y", "/x")),
-    ({"/x": bag.POINTCLOUD2, "/y": bag.POINTCLOUD2}, "pair", {},
+    ({"/x": bags.POINTCLOUD2, "/y": bags.POINTCLOUD2}, "pair", {},
      "no PointCloud2 topic ends in source/points .*--source-topic"),
-    ({"/l/source/points": bag.POINTCLOUD2, "/r/source/points":
-      bag.POINTCLOUD2, "/target/points": bag.POINTCLOUD2}, "pair", {},
+    ({"/l/source/points": bags.POINTCLOUD2, "/r/source/points":
+      bags.POINTCLOUD2, "/target/points": bags.POINTCLOUD2}, "pair", {},
      "more than one PointCloud2 topic ends in source/points"),
-    ({"/x": bag.POINTCLOUD2}, "pair", {"source_topic": "/x",
-                                       "target_topic": "/x"},
+    ({"/x": bags.POINTCLOUD2}, "pair", {"source_topic": "/x",
+                                        "target_topic": "/x"},
      "source and target are the same topic"),
-    ({"/scan": bag.POINTCLOUD2, "/b": STRING}, "sequential", {},
+    ({"/scan": bags.POINTCLOUD2, "/b": STRING}, "sequential", {},
      ("/scan",)),
-    ({"/velodyne/points": bag.POINTCLOUD2, "/filtered": bag.POINTCLOUD2},
+    ({"/velodyne/points": bags.POINTCLOUD2, "/filtered": bags.POINTCLOUD2},
      "sequential", {}, ("/velodyne/points",)),
-    ({"/x": bag.POINTCLOUD2, "/y": bag.POINTCLOUD2}, "sequential",
+    ({"/x": bags.POINTCLOUD2, "/y": bags.POINTCLOUD2}, "sequential",
      {"topic": "/y"}, ("/y",)),
-    ({"/x": bag.POINTCLOUD2, "/y": bag.POINTCLOUD2}, "sequential", {},
+    ({"/x": bags.POINTCLOUD2, "/y": bags.POINTCLOUD2}, "sequential", {},
      "several .*--topic"),
-    ({"/x": bag.POINTCLOUD2}, "sequential", {"topic": "/z"},
+    ({"/x": bags.POINTCLOUD2}, "sequential", {"topic": "/z"},
      "--topic /z is not a PointCloud2 topic"),
     ({"/b": STRING}, "pair", {}, "no sensor_msgs/msg/PointCloud2 topic "
      r"\(topics: /b \(std_msgs/msg/String\)\)"),
@@ -227,10 +229,10 @@ def test_sequential_mode_accumulates_the_pose(sequential_bag, tmp_path):
 def test_topic_rule(topics, mode, kw, result):
     """The documented source/target/stream rule, and its errors."""
     if isinstance(result, tuple):
-        assert bag.select_cloud_topics(topics, mode, **kw) == result
+        assert bags.select_cloud_topics(topics, mode, **kw) == result
     else:
-        with pytest.raises(bag.BagError, match=result):
-            bag.select_cloud_topics(topics, mode, **kw)
+        with pytest.raises(bags.BagError, match=result):
+            bags.select_cloud_topics(topics, mode, **kw)
 
 
 def test_a_bad_cloud_fails_its_pair_and_processing_goes_on(tmp_path):
@@ -242,11 +244,11 @@ def test_a_bad_cloud_fails_its_pair_and_processing_goes_on(tmp_path):
         s_msg, t_msg = cloud_msg(src, stamp), cloud_msg(tgt, stamp)
         if k == 1:
             s_msg = dataclasses.replace(s_msg, data=s_msg.data[:-7])
-        items += [("/source/points", bag.POINTCLOUD2, stamp, s_msg),
-                  ("/target/points", bag.POINTCLOUD2, stamp + 1, t_msg)]
+        items += [("/source/points", bags.POINTCLOUD2, stamp, s_msg),
+                  ("/target/points", bags.POINTCLOUD2, stamp + 1, t_msg)]
     bad_stamp = cloud_msg(src, 0)
     bad_stamp.header.stamp.sec = -5
-    items.append(("/source/points", bag.POINTCLOUD2, 60 * 10 ** 9,
+    items.append(("/source/points", bags.POINTCLOUD2, 60 * 10 ** 9,
                   bad_stamp))
     write_bag(tmp_path / "in", items)
     rc = main(["bag", str(tmp_path / "in"), "--output",
@@ -255,9 +257,9 @@ def test_a_bad_cloud_fails_its_pair_and_processing_goes_on(tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "r.csv")))
     assert [r["status"] for r in rows] == ["ok", "error", "ok"]
     assert "source cloud: data has" in rows[1]["error"]
-    reader = bag.open_reader(tmp_path / "out")
+    reader = bags.open_reader(tmp_path / "out")
     levels = [msg.status[0].level for _, _, msg in
-              bag.iter_messages(reader, ["/diagnostics"])]
+              bags.iter_messages(reader, ["/diagnostics"])]
     reader.close()
     assert levels == [0, 2, 0, 2]              # the last: the bad stamp
     assert len(bag.read_outputs(tmp_path / "out")) == 2
@@ -287,7 +289,7 @@ def test_existing_output_needs_overwrite(processed, demo_bag, tmp_path,
 
 def test_an_interrupted_run_leaves_nothing(demo_bag, tmp_path, monkeypatch):
     """Ctrl-C part-way: no bag, no CSV, no temporary directory remain."""
-    from lie_registration import session
+    from lie_registration.rosmsg import session
 
     calls = []
     real = session.RegistrationSession.process
@@ -309,8 +311,8 @@ def _small_pair_bag(path, storage):
     src, tgt, _ = simulate.lidar_pair(2, beams=4, azimuth_steps=90)
     stamp = 7 * 10 ** 9
     return write_bag(path, [
-        ("/source/points", bag.POINTCLOUD2, stamp, cloud_msg(src, stamp)),
-        ("/target/points", bag.POINTCLOUD2, stamp + 1,
+        ("/source/points", bags.POINTCLOUD2, stamp, cloud_msg(src, stamp)),
+        ("/target/points", bags.POINTCLOUD2, stamp + 1,
          cloud_msg(tgt, stamp))], storage)
 
 
@@ -335,19 +337,19 @@ def _bad_bag(kind, d):
         (b / "metadata.yaml").unlink()
         return b
     if kind == "no clouds":
-        store = bag.typestore()
+        store = bags.typestore()
         return write_bag(d / "b", [("/chatter", STRING, 1, store.types[
             STRING](data="hi"))])
     if kind == "truncated message":
         from rosbags.rosbag2 import Writer
-        raw = bag.typestore().serialize_cdr(cloud_msg(
+        raw = bags.typestore().serialize_cdr(cloud_msg(
             simulate.lidar_pair(2, beams=4, azimuth_steps=90)[0], 5),
-            bag.POINTCLOUD2)
+            bags.POINTCLOUD2)
         with Writer(d / "b", version=9) as w:
-            c = w.add_connection("/source/points", bag.POINTCLOUD2,
-                                 typestore=bag.typestore())
-            t = w.add_connection("/target/points", bag.POINTCLOUD2,
-                                 typestore=bag.typestore())
+            c = w.add_connection("/source/points", bags.POINTCLOUD2,
+                                 typestore=bags.typestore())
+            t = w.add_connection("/target/points", bags.POINTCLOUD2,
+                                 typestore=bags.typestore())
             w.write(c, 5, raw)
             w.write(t, 6, raw[:len(raw) // 3])
         return d / "b"
@@ -408,9 +410,9 @@ def test_unreadable_bag(tmp_path, capsys):
 
 def test_atomic_writer_removes_a_failed_bag(tmp_path):
     """An exception inside the writer leaves neither bag nor temp dir."""
-    store = bag.typestore()
+    store = bags.typestore()
     with pytest.raises(RuntimeError):
-        with bag.AtomicBagWriter(tmp_path / "x", "mcap") as out:
+        with bags.AtomicBagWriter(tmp_path / "x", "mcap") as out:
             out.write("/c", STRING, 1, store.types[STRING](data="a"))
             assert len(os.listdir(tmp_path)) == 1       # the hidden temp
             assert not (tmp_path / "x").exists()

@@ -7,11 +7,11 @@ import sys
 import numpy as np
 import pytest
 
-from lie_registration import simulate
-from lie_registration.cli import main
-from lie_registration.cloud import read_cloud, write_cloud
-from lie_registration.config import RegistrationConfig
-from lie_registration.similarity import SimilarityEstimate
+from lie_registration.clouds import simulate
+from lie_registration.apps.cli import main
+from lie_registration.clouds.files import read_cloud, write_cloud
+from lie_registration.registration.config import RegistrationConfig
+from lie_registration.estimation.estimate import SimilarityEstimate
 
 
 @pytest.fixture(scope="module")
@@ -98,14 +98,14 @@ def test_bad_files_and_options_give_one_line_and_exit_1(pair_files, capsys,
 
 def test_help_is_complete():
     """--help lists every option; a bad option is argparse's exit 2."""
-    out = subprocess.run([sys.executable, "-m", "lie_registration.cli",
+    out = subprocess.run([sys.executable, "-m", "lie_registration.apps.cli",
                           "align", "--help"], capture_output=True, text=True)
     assert out.returncode == 0
     for opt in ("--params-file", "--model", "--correspondences", "--initial",
                 "--voxel-size", "--covariance-model", "--sigma-range",
                 "--sensor-origin", "--json", "--aligned", "--set"):
         assert opt in out.stdout
-    bad = subprocess.run([sys.executable, "-m", "lie_registration.cli",
+    bad = subprocess.run([sys.executable, "-m", "lie_registration.apps.cli",
                           "align", "a", "b", "--model", "affine"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "invalid choice" in bad.stderr
@@ -113,7 +113,7 @@ def test_help_is_complete():
 
 def test_bag_and_demo_help():
     """The bag and demo subcommands document their options and the rule."""
-    out = subprocess.run([sys.executable, "-m", "lie_registration.cli",
+    out = subprocess.run([sys.executable, "-m", "lie_registration.apps.cli",
                           "bag", "--help"], capture_output=True, text=True)
     assert out.returncode == 0
     text = " ".join(out.stdout.split())
@@ -123,12 +123,12 @@ def test_bag_and_demo_help():
         assert opt in text
     assert "ending in /source/points" in text
     assert "only one whose last name component is points" in text
-    out = subprocess.run([sys.executable, "-m", "lie_registration.cli",
+    out = subprocess.run([sys.executable, "-m", "lie_registration.apps.cli",
                           "demo", "--help"], capture_output=True, text=True)
     assert out.returncode == 0
     for opt in ("--bag", "--rate", "--generate-only", "--no-gps"):
         assert opt in out.stdout
-    bad = subprocess.run([sys.executable, "-m", "lie_registration.cli",
+    bad = subprocess.run([sys.executable, "-m", "lie_registration.apps.cli",
                           "bag", "in_bag"], capture_output=True, text=True)
     assert bad.returncode == 2 and "--output" in bad.stderr
 

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from lie_registration import SimilarityEstimate
-from lie_registration.cloud import (Cloud, CloudError, CloudFileError,
-                                    read_cloud, write_cloud)
+from lie_registration.clouds.cloud import Cloud, CloudError
+from lie_registration.clouds.files import (CloudFileError, read_cloud,
+                                           write_cloud)
 
 from conftest import random_covariances, random_rotation, sample_noise
 
@@ -124,7 +125,7 @@ def test_file_round_trip(tmp_path, cloud, ext):
 
 def test_reads_the_shared_kitti_scan():
     """The real PLY of ../shared/data reads with its intensity."""
-    from lie_registration.datasets import shared_data_dir
+    from lie_registration.apps.datasets import shared_data_dir
 
     scan = read_cloud(f"{shared_data_dir()}/kitti_pair/source.ply")
     assert len(scan) == 69792 and scan.covariances is None
@@ -173,8 +174,9 @@ def test_public_api_and_no_ros_in_the_core():
             "from lie_registration import (estimate_similarity,\n"
             "    closed_form_similarity, SimilarityEstimate, Cloud, register,\n"
             "    RegistrationConfig, RegistrationResult)\n"
-            "import lie_registration.pointcloud2, lie_registration.cli\n"
-            "import lie_registration.pipeline, lie_registration.correspondence\n"
+            "import lie_registration.rosmsg.pointcloud2, lie_registration.apps.cli\n"
+            "import lie_registration.registration.pipeline\n"
+            "import lie_registration.registration.correspondence\n"
             "print('ok')\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True,
                          text=True)

@@ -3,7 +3,8 @@
 import pytest
 import yaml
 
-from lie_registration.config import ConfigError, RegistrationConfig
+from lie_registration.registration.config import (ConfigError,
+                                                  RegistrationConfig)
 
 INSTALLED_YAML = "config/registration.yaml"
 

@@ -17,10 +17,12 @@ from hypothesis import given, settings, strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.optimize import least_squares
 
-from lie_registration import covariance as cov
-from lie_registration import so3
-from lie_registration.cloud import Cloud
-from lie_registration.covariance import CovarianceError
+from lie_registration.clouds import covariance as cov
+from lie_registration.clouds import covariance_checks as checks
+from lie_registration.clouds import stereo as two_view
+from lie_registration.clouds.cloud import Cloud
+from lie_registration.clouds.covariance_checks import CovarianceError
+from lie_registration.estimation import so3
 
 N_SAMPLES = 20000
 
@@ -170,7 +172,7 @@ def _paper_cameras(distance=4.0, parallax_deg=10.0, focal=600.0, f0=600.0):
     for sign in (1.0, -1.0):
         centre = distance * np.array([-sign * np.sin(half), 0.0, -np.cos(half)])
         # Optical axis R e3 = (sign sin, 0, cos) points from the centre to O.
-        cams.append(cov.camera_matrix(_rot_y(sign * half), centre, focal, f0))
+        cams.append(two_view.camera_matrix(_rot_y(sign * half), centre, focal, f0))
     return cams
 
 
@@ -187,14 +189,14 @@ STEREO_POINTS = np.array([[0.0, 0.0, 0.0], [0.5, -0.3, 0.4],
 def test_stereo_monte_carlo(rng, sigma_px):
     """Noisy image pairs, optimally corrected and triangulated, give Eq. (45)."""
     left, right = _paper_cameras()
-    model = cov.stereo(STEREO_POINTS, left, right, sigma_px=sigma_px)
+    model = two_view.stereo(STEREO_POINTS, left, right, sigma_px=sigma_px)
     u1, u2 = _pixels(left, STEREO_POINTS), _pixels(right, STEREO_POINTS)
     m = len(STEREO_POINTS)
     noisy1 = np.repeat(u1, N_SAMPLES, axis=0) + sigma_px * rng.normal(
         size=(m * N_SAMPLES, 2))
     noisy2 = np.repeat(u2, N_SAMPLES, axis=0) + sigma_px * rng.normal(
         size=(m * N_SAMPLES, 2))
-    recon = cov.triangulate(left, right, noisy1, noisy2).reshape(m, N_SAMPLES, 3)
+    recon = two_view.triangulate(left, right, noisy1, noisy2).reshape(m, N_SAMPLES, 3)
     for i in range(m):
         err, se = _agreement(recon[i], model[i])
         assert err < 4 * se, (i, err, se)
@@ -203,18 +205,18 @@ def test_stereo_monte_carlo(rng, sigma_px):
 def test_corrected_image_covariance_monte_carlo(rng):
     """Optimally corrected image points have the covariance of Eq. (38)."""
     left, right = _paper_cameras()
-    fmat = cov.fundamental_matrix(left, right)
+    fmat = two_view.fundamental_from_cameras(left, right)
     sigma_px, f0 = 0.5, 600.0
     for p in STEREO_POINTS:
         u1, u2 = _pixels(left, p[None]) / f0, _pixels(right, p[None]) / f0
         true1, true2 = np.append(u1, 1.0), np.append(u2, 1.0)
         noise = sigma_px / f0 * rng.normal(size=(N_SAMPLES, 4))
         ones = np.ones((N_SAMPLES, 1))
-        hat1, hat2 = cov._optimal_correction(
+        hat1, hat2 = two_view._optimal_correction(
             fmat, np.hstack([u1 + noise[:, :2], ones]),
             np.hstack([u2 + noise[:, 2:], ones]))
         assert np.max(np.abs(np.einsum("ni,ij,nj->n", hat1, fmat, hat2))) < 1e-15
-        v0 = cov._corrected_covariance(fmat, true1[None], true2[None], f0)[0]
+        v0 = two_view._corrected_covariance(fmat, true1[None], true2[None], f0)[0]
         keep = [0, 1, 3, 4]                      # the third components are 1
         model = sigma_px ** 2 * v0[np.ix_(keep, keep)]
         assert np.linalg.matrix_rank(model, tol=1e-12 * np.abs(model).max()) == 3
@@ -225,8 +227,8 @@ def test_corrected_image_covariance_monte_carlo(rng):
 def test_stereo_unit_noise_is_v0():
     """sigma_px scales the covariance as sigma_px^2 (V0 at sigma_px = 1)."""
     left, right = _paper_cameras()
-    v0 = cov.stereo(STEREO_POINTS, left, right)
-    np.testing.assert_allclose(cov.stereo(STEREO_POINTS, left, right, 0.3),
+    v0 = two_view.stereo(STEREO_POINTS, left, right)
+    np.testing.assert_allclose(two_view.stereo(STEREO_POINTS, left, right, 0.3),
                                0.09 * v0, rtol=1e-12)
     # At O, the lateral standard deviation is about (distance / f) / sqrt(2)
     # per pixel: two views of 4 m at 600 px, each 6.7 mm per pixel.
@@ -238,7 +240,7 @@ def test_stereo_elongated_along_depth():
     """The error ellipsoid's long axis is the viewing direction (N&K Sec. 6)."""
     left, right = _paper_cameras()
     pts = np.array([[0.0, 0.0, 0.0], [0.8, -0.5, 0.5], [-0.6, 0.4, 2.0]])
-    out = cov.stereo(pts, left, right)
+    out = two_view.stereo(pts, left, right)
     values, vectors = np.linalg.eigh(out)
     midpoint = np.array([0.0, 0.0, -4.0 * np.cos(np.radians(5.0))])
     for i, p in enumerate(pts):
@@ -251,8 +253,8 @@ def test_stereo_invariances():
     """The principal point and the choice of f0 do not change Eq. (45)."""
     rot, centre = _rot_y(0.1), np.array([-0.4, 0.1, -4.0])
     rot2, centre2 = _rot_y(-0.1), np.array([0.4, 0.0, -4.0])
-    ref = cov.stereo(STEREO_POINTS, cov.camera_matrix(rot, centre, 700.0),
-                     cov.camera_matrix(rot2, centre2, 650.0))
+    ref = two_view.stereo(STEREO_POINTS, two_view.camera_matrix(rot, centre, 700.0),
+                          two_view.camera_matrix(rot2, centre2, 650.0))
     # Pixel-unit cameras with principal points, converted as documented.
     f0 = 1000.0
     cams = []
@@ -261,22 +263,22 @@ def test_stereo_invariances():
         k = np.array([[f, 0.0, pp[0]], [0.0, f, pp[1]], [0.0, 0.0, 1.0]])
         p_px = k @ np.hstack([r.T, (-r.T @ c)[:, None]])
         cams.append(np.diag([1 / f0, 1 / f0, 1.0]) @ p_px)
-    np.testing.assert_allclose(cov.stereo(STEREO_POINTS, *cams, f0=f0), ref,
+    np.testing.assert_allclose(two_view.stereo(STEREO_POINTS, *cams, f0=f0), ref,
                                rtol=1e-8)
     # The same cameras as paper-form matrices with another f0.
-    other = cov.stereo(STEREO_POINTS, cov.camera_matrix(rot, centre, 700.0, f0),
-                       cov.camera_matrix(rot2, centre2, 650.0, f0), f0=f0)
+    other = two_view.stereo(STEREO_POINTS, two_view.camera_matrix(rot, centre, 700.0, f0),
+                            two_view.camera_matrix(rot2, centre2, 650.0, f0), f0=f0)
     np.testing.assert_allclose(other, ref, rtol=1e-8)
     # Swapping the cameras gives the same covariance.
-    swapped = cov.stereo(STEREO_POINTS, cov.camera_matrix(rot2, centre2, 650.0),
-                         cov.camera_matrix(rot, centre, 700.0))
+    swapped = two_view.stereo(STEREO_POINTS, two_view.camera_matrix(rot2, centre2, 650.0),
+                              two_view.camera_matrix(rot, centre, 700.0))
     np.testing.assert_allclose(swapped, ref, rtol=1e-8)
 
 
 def test_fundamental_matrix_epipolar_constraint(rng):
     """(x, F x') = 0 for the projections of any point."""
     left, right = _paper_cameras()
-    fmat = cov.fundamental_matrix(left, right)
+    fmat = two_view.fundamental_from_cameras(left, right)
     pts = rng.normal(size=(50, 3))
     x1 = np.column_stack([_pixels(left, pts) / 600.0, np.ones(50)])
     x2 = np.column_stack([_pixels(right, pts) / 600.0, np.ones(50)])
@@ -289,11 +291,11 @@ def test_triangulate_is_the_reprojection_minimum(rng):
     """Triangulation equals a brute-force minimum of the reprojection error."""
     left, right = _paper_cameras()
     u1, u2 = _pixels(left, STEREO_POINTS), _pixels(right, STEREO_POINTS)
-    np.testing.assert_allclose(cov.triangulate(left, right, u1, u2),
+    np.testing.assert_allclose(two_view.triangulate(left, right, u1, u2),
                                STEREO_POINTS, atol=1e-9)
     noisy1 = u1 + 2.0 * rng.normal(size=u1.shape)
     noisy2 = u2 + 2.0 * rng.normal(size=u2.shape)
-    recon = cov.triangulate(left, right, noisy1, noisy2)
+    recon = two_view.triangulate(left, right, noisy1, noisy2)
     for i, p in enumerate(STEREO_POINTS):
         def residual(r):
             return np.concatenate([_pixels(left, r[None])[0] - noisy1[i],
@@ -306,26 +308,26 @@ def test_stereo_errors():
     """Bad cameras and points that cannot be triangulated are named."""
     left, right = _paper_cameras()
     with pytest.raises(CovarianceError, match=r"camera_left must be a finite 3x4"):
-        cov.stereo(STEREO_POINTS, left[:, :3], right)
+        two_view.stereo(STEREO_POINTS, left[:, :3], right)
     with pytest.raises(CovarianceError, match="camera_right is not a finite camera"):
-        cov.stereo(STEREO_POINTS, left, np.zeros((3, 4)))
+        two_view.stereo(STEREO_POINTS, left, np.zeros((3, 4)))
     with pytest.raises(CovarianceError, match="same centre"):
-        cov.stereo(STEREO_POINTS, left, left)
+        two_view.stereo(STEREO_POINTS, left, left)
     behind = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -10.0]])
     with pytest.raises(CovarianceError, match=r"points\[1\] .* not in front of"):
-        cov.stereo(behind, left, right)
+        two_view.stereo(behind, left, right)
     # A point on the line through both centres, in front of both cameras.
     c1 = -np.linalg.solve(left[:, :3], left[:, 3])
     c2 = -np.linalg.solve(right[:, :3], right[:, 3])
-    cams = [cov.camera_matrix(np.eye(3), c1, 600.0),
-            cov.camera_matrix(np.eye(3), c1 + [0.0, 0.0, 1.0], 600.0)]
+    cams = [two_view.camera_matrix(np.eye(3), c1, 600.0),
+            two_view.camera_matrix(np.eye(3), c1 + [0.0, 0.0, 1.0], 600.0)]
     with pytest.raises(CovarianceError, match=r"points\[0\] .* baseline"):
-        cov.stereo([c1 + [0.0, 0.0, 5.0]], *cams)
-    assert np.all(np.isfinite(cov.stereo([c2 + [0.0, 0.0, 1.0]], left, right)))
+        two_view.stereo([c1 + [0.0, 0.0, 5.0]], *cams)
+    assert np.all(np.isfinite(two_view.stereo([c2 + [0.0, 0.0, 1.0]], left, right)))
     with pytest.raises(CovarianceError, match="rotation must be a 3x3 rotation"):
-        cov.camera_matrix(2 * np.eye(3), [0, 0, 0], 600.0)
+        two_view.camera_matrix(2 * np.eye(3), [0, 0, 0], 600.0)
     with pytest.raises(CovarianceError, match="focal must be"):
-        cov.camera_matrix(np.eye(3), [0, 0, 0], -600.0)
+        two_view.camera_matrix(np.eye(3), [0, 0, 0], -600.0)
 
 
 # ---------------------------------------------------------------------------
@@ -347,7 +349,7 @@ def test_surface_plane(rng):
     assert np.all(np.abs(vectors[:, :, 0] @ normal) > 1 - 1e-9)
     np.testing.assert_allclose(values[:, 0], 1e-3 * values[:, 2], rtol=1e-6)
     np.linalg.cholesky(out)                      # positive definite
-    cov.validate(out)
+    checks.validate(out)
 
 
 def test_surface_metric_is_neighbourhood_spread(rng):
@@ -407,23 +409,23 @@ def test_regularize():
     raw = np.stack([rot @ np.diag(d) @ rot.T for d in
                     ([4.0, 1.0, -1e-12], [4.0, 0.0, 0.0], [1.0, 1.0, 1.0])])
     raw[0, 0, 1] += 1e-9                                  # slightly asymmetric
-    out = cov.regularize(raw, min_eigenvalue=0.01, min_eigenvalue_ratio=0.1)
+    out = checks.regularize(raw, min_eigenvalue=0.01, min_eigenvalue_ratio=0.1)
     np.testing.assert_array_equal(out, out.transpose(0, 2, 1))
     np.testing.assert_allclose(np.linalg.eigvalsh(out),
                                [[0.4, 1.0, 4.0], [0.4, 0.4, 4.0], [1.0, 1.0, 1.0]],
                                atol=1e-8)
-    psd = cov.regularize(raw)
+    psd = checks.regularize(raw)
     assert np.linalg.eigvalsh(psd).min() >= -1e-15 * 4.0   # rounding only
-    cov.validate(psd)
-    assert cov.regularize(np.zeros((0, 3, 3))).shape == (0, 3, 3)
+    checks.validate(psd)
+    assert checks.regularize(np.zeros((0, 3, 3))).shape == (0, 3, 3)
     with pytest.raises(CovarianceError, match="min_eigenvalue must be"):
-        cov.regularize(raw, min_eigenvalue=-1.0)
+        checks.regularize(raw, min_eigenvalue=-1.0)
     with pytest.raises(CovarianceError, match="min_eigenvalue_ratio must be at most 1"):
-        cov.regularize(raw, min_eigenvalue_ratio=2.0)
+        checks.regularize(raw, min_eigenvalue_ratio=2.0)
     with pytest.raises(CovarianceError, match=r"covariances\[1\] has non-finite"):
-        cov.regularize(np.stack([np.eye(3), np.full((3, 3), np.inf)]))
+        checks.regularize(np.stack([np.eye(3), np.full((3, 3), np.inf)]))
     with pytest.raises(CovarianceError, match=r"shape \(N, 3, 3\), got \(2, 3\)"):
-        cov.regularize(np.ones((2, 3)))
+        checks.regularize(np.ones((2, 3)))
 
 
 @settings(max_examples=40, deadline=None)
@@ -431,8 +433,8 @@ def test_regularize():
        st.floats(0.0, 1.0), st.floats(0.0, 2.0))
 def test_regularize_properties(raw, ratio, floor):
     """Any finite matrices become valid ones whose eigenvalues obey the floor."""
-    out = cov.regularize(raw, min_eigenvalue=floor, min_eigenvalue_ratio=ratio)
-    cov.validate(out)
+    out = checks.regularize(raw, min_eigenvalue=floor, min_eigenvalue_ratio=ratio)
+    checks.validate(out)
     values = np.linalg.eigvalsh(out)
     bound = np.maximum(floor, ratio * np.maximum(values[:, 2], 0.0))
     assert np.all(values >= bound[:, None] - 1e-9 * (1 + np.abs(values).max()))
@@ -441,27 +443,27 @@ def test_regularize_properties(raw, ratio, floor):
 def test_validate_messages():
     """Validation names the field, the shape or the offending index."""
     good = np.stack([np.eye(3)] * 4)
-    assert cov.validate(good.astype(np.float32)).dtype == np.float64
+    assert checks.validate(good.astype(np.float32)).dtype == np.float64
     with pytest.raises(CovarianceError, match=r"source_cov must have shape "
                        r"\(N, 3, 3\), got \(4, 9\)"):
-        cov.validate(good.reshape(4, 9), "source_cov")
+        checks.validate(good.reshape(4, 9), "source_cov")
     with pytest.raises(CovarianceError, match="has 4 matrices for 5 points"):
-        cov.validate(good, n=5)
+        checks.validate(good, n=5)
     bad = good.copy()
     bad[2, 1, 1] = np.nan
     with pytest.raises(CovarianceError, match=r"covariances\[2\] has non-finite"):
-        cov.validate(bad)
+        checks.validate(bad)
     bad = good.copy()
     bad[1, 0, 2] = 0.5
     with pytest.raises(CovarianceError, match=r"covariances\[1\] is not symmetric"):
-        cov.validate(bad)
+        checks.validate(bad)
     bad = good.copy()
     bad[3] = np.diag([1.0, -1.0, 1.0])
     with pytest.raises(CovarianceError, match=r"covariances\[3\] is not positive "
                        r"semi-definite \(eigenvalues"):
-        cov.validate(bad)
+        checks.validate(bad)
     with pytest.raises(CovarianceError, match="not a numeric array"):
-        cov.validate([["a"] * 3] * 3)
+        checks.validate([["a"] * 3] * 3)
 
 
 # ---------------------------------------------------------------------------
@@ -482,7 +484,7 @@ def test_model_from_config_matches_functions(rng):
          cov.rectified_stereo(pts, 0.1, 400.0)),
         ({"model": "stereo", "camera_left": left.tolist(),
           "camera_right": right.tolist(), "sigma_px": 0.5},
-         cov.stereo(pts, left, right, 0.5)),
+         two_view.stereo(pts, left, right, 0.5)),
         ({"model": "surface", "k": 10, "gicp": True},
          cov.surface(pts, k=10, gicp=True)),
         ({"model": "surface", "k": 10.0}, cov.surface(pts, k=10)),
@@ -566,7 +568,7 @@ def test_apply_model(rng):
 
 def test_no_rclpy_or_open3d_on_import():
     """The module imports without rclpy, and open3d only when surface runs."""
-    code = ("import sys, lie_registration.covariance; "
+    code = ("import sys, lie_registration.clouds.covariance; "
             "assert 'rclpy' not in sys.modules; "
             "assert 'open3d' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -14,8 +14,9 @@ import time
 import numpy as np
 import pytest
 
-from lie_registration import bag, demo
-from lie_registration.cli import main
+from lie_registration.apps import demo
+from lie_registration.apps.cli import main
+from lie_registration.rosmsg import bags
 
 
 @pytest.fixture(scope="module")
@@ -65,12 +66,12 @@ def test_demo_bag_content(tmp_path, pairs):
     demo.write_demo_bag(path)
     size = sum(f.stat().st_size for f in path.iterdir())
     assert size < 10e6
-    reader = bag.open_reader(path)
-    assert bag.bag_topics(reader) == {
-        demo.SOURCE_TOPIC: bag.POINTCLOUD2, demo.TARGET_TOPIC: bag.POINTCLOUD2,
+    reader = bags.open_reader(path)
+    assert bags.bag_topics(reader) == {
+        demo.SOURCE_TOPIC: bags.POINTCLOUD2, demo.TARGET_TOPIC: bags.POINTCLOUD2,
         demo.TRUTH_TOPIC: "std_msgs/msg/String"}
     n = 0
-    for topic, log_ns, msg in bag.iter_messages(
+    for topic, log_ns, msg in bags.iter_messages(
             reader, [demo.SOURCE_TOPIC, demo.TARGET_TOPIC]):
         names = [f.name for f in msg.fields]
         assert names[:3] == ["x", "y", "z"]
@@ -118,7 +119,7 @@ def test_make_demo_runs_end_to_end():
     """The demo as make runs it: exit 0, every pair, the table, GPS, < 60 s."""
     env = dict(os.environ)
     t0 = time.monotonic()
-    proc = subprocess.run([sys.executable, "-m", "lie_registration.demo",
+    proc = subprocess.run([sys.executable, "-m", "lie_registration.apps.demo",
                            "--rate", "2"], capture_output=True, text=True,
                           timeout=120, env=env)
     wall = time.monotonic() - t0

@@ -30,9 +30,9 @@ import math
 import numpy as np
 import pytest
 
-from lie_registration import similarity as sim
-from lie_registration import so3
-from lie_registration.datasets import GPS_TABLE2, gps_istanbul
+from lie_registration import estimation as sim
+from lie_registration.estimation import so3
+from lie_registration.apps.datasets import GPS_TABLE2, gps_istanbul
 
 
 def _method1():
@@ -122,7 +122,7 @@ def test_translation_digits_are_float64_noise():
     from decimal import Decimal, getcontext
     from fractions import Fraction
 
-    from lie_registration.datasets import _MAR_1998, _OCT_1997
+    from lie_registration.apps.datasets import _MAR_1998, _OCT_1997
 
     a, b, _, _ = gps_istanbul()
     c, cp = a.mean(axis=0), b.mean(axis=0)

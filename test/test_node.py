@@ -20,12 +20,13 @@ from rosgraph_msgs.msg import Clock
 from scipy.stats import chi2
 from sensor_msgs.msg import PointCloud2
 
-from lie_registration import simulate, so3
-from lie_registration.cloud import Cloud
-from lie_registration.pointcloud2 import to_pointcloud2
-from lie_registration.ros import messages
+from lie_registration.clouds import simulate
+from lie_registration.estimation import so3
+from lie_registration.clouds.cloud import Cloud
+from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
+from lie_registration.rosmsg import messages
 from lie_registration.ros.registration_node import RegistrationNode
-from lie_registration.similarity import SimilarityEstimate
+from lie_registration.estimation.estimate import SimilarityEstimate
 
 pytestmark = pytest.mark.ros
 OUT = "/registration_node/"

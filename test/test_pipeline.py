@@ -6,12 +6,15 @@ import os
 import numpy as np
 import pytest
 
-from lie_registration import simulate, so3
-from lie_registration.cloud import Cloud, read_cloud
-from lie_registration.config import RegistrationConfig
-from lie_registration.datasets import shared_data_dir
-from lie_registration.pipeline import register, RegistrationError
-from lie_registration.similarity import estimate_similarity, SimilarityEstimate
+from lie_registration.clouds import simulate
+from lie_registration.estimation import so3
+from lie_registration.clouds.cloud import Cloud
+from lie_registration.clouds.files import read_cloud
+from lie_registration.registration.config import RegistrationConfig
+from lie_registration.apps.datasets import shared_data_dir
+from lie_registration.registration.pipeline import register, RegistrationError
+from lie_registration.estimation.estimate import SimilarityEstimate
+from lie_registration.estimation.similarity import estimate_similarity
 
 KITTI = os.path.join(shared_data_dir(), "kitti_pair")
 SIGMA_RANGE = 0.02          # simulate.lidar_scan's default

@@ -1,5 +1,5 @@
 """
-Tests of lie_registration.pointcloud2 (PointCloud2 <-> Cloud).
+Tests of lie_registration.rosmsg.pointcloud2 (PointCloud2 <-> Cloud).
 
 Messages are packed and unpacked here with ``struct``, field by field and
 point by point, independently of the module under test; both rclpy and
@@ -16,11 +16,13 @@ import typing
 
 from builtin_interfaces.msg import Time
 from hypothesis import HealthCheck, given, settings, strategies as st
-from lie_registration import pointcloud2 as pc2
-from lie_registration.cloud import Cloud, CloudError, COV_FIELDS
-from lie_registration.pointcloud2 import (
-    CloudFormatError, from_pointcloud2, pointcloud2_array, pointcloud2_dtype,
-    to_pointcloud2)
+from lie_registration.clouds.cloud import Cloud, CloudError, COV_FIELDS
+from lie_registration.rosmsg import pointcloud2 as pc2
+from lie_registration.rosmsg.pointcloud2 import (from_pointcloud2,
+                                                 to_pointcloud2)
+from lie_registration.rosmsg.pointfields import (BLOCK, CloudFormatError,
+                                                 pointcloud2_array,
+                                                 pointcloud2_dtype)
 import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
@@ -44,17 +46,17 @@ NUMPY_TYPE = {1: np.int8, 2: np.uint8, 3: np.int16, 4: np.uint16,
 UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 # Block sizes to run the module's cache blocking with: tiny ones put block
 # boundaries inside the small test clouds (and inside organized rows).
-BLOCKS = (1, 2, 3, 5, 8, pc2._BLOCK)
+BLOCKS = (1, 2, 3, 5, 8, BLOCK)
 
 
 @contextlib.contextmanager
 def block_size(points):
     """Run the module with blocks of ``points`` points."""
-    saved, pc2._BLOCK = pc2._BLOCK, points
+    saved, pc2.BLOCK = pc2.BLOCK, points
     try:
         yield
     finally:
-        pc2._BLOCK = saved
+        pc2.BLOCK = saved
 
 
 def size_of(datatype):
@@ -788,7 +790,7 @@ def test_plain_dataclass_flavour(rng):
 
 
 def test_write_size_limit(monkeypatch):
-    monkeypatch.setattr(pc2, "_UINT32_MAX", 100)
+    monkeypatch.setattr(pc2, "UINT32_MAX", 100)
     with pytest.raises(CloudFormatError, match="row_step is a uint32"):
         to_pointcloud2(Cloud(np.zeros((9, 3))), RB_CLOUD)
     assert to_pointcloud2(Cloud(np.zeros((8, 3))), RB_CLOUD).row_step == 96
@@ -872,7 +874,7 @@ def test_module_imports_without_ros():
         "for m in ('rclpy', 'sensor_msgs', 'std_msgs', 'builtin_interfaces',"
         " 'rosbags'):\n"
         "    sys.modules[m] = None\n"
-        "import lie_registration.pointcloud2 as p\n"
+        "import lie_registration.rosmsg.pointcloud2 as p\n"
         "assert p.from_pointcloud2 and p.to_pointcloud2\n")
     subprocess.run([sys.executable, "-c", code], check=True)
 

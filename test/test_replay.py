@@ -4,7 +4,7 @@ Bag replay through DDS: the schedule, /clock, and offline == online.
 Every test creates its own rclpy context (the domain and LOCALHOST
 discovery come from conftest.py), spins its executor in a thread and
 shuts everything down.  The node under test is RegistrationNode fed by
-BagReplayer; the offline half is lie_registration.bag.process_bag.
+BagReplayer; the offline half is lie_registration.apps.bag.process_bag.
 """
 
 import subprocess
@@ -20,10 +20,13 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from std_msgs.msg import String
 
-from lie_registration import bag, demo, simulate
-from lie_registration.config import RegistrationConfig
-from lie_registration.pointcloud2 import to_pointcloud2
-from lie_registration.ros.replay import BagReplayer, replay_through_node
+from lie_registration.apps import bag, demo
+from lie_registration.rosmsg import bags
+from lie_registration.clouds import simulate
+from lie_registration.registration.config import RegistrationConfig
+from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
+from lie_registration.ros.online import replay_through_node
+from lie_registration.ros.replay import BagReplayer
 
 pytestmark = pytest.mark.ros
 T0_NS = 1_000_000_000 * 10 ** 9          # 2001: far from the wall clock
@@ -34,9 +37,9 @@ COUNT = 11
 @pytest.fixture(scope="module")
 def chatter_bag(tmp_path_factory):
     """Write COUNT std_msgs/String on /chatter, received 0.2 s apart."""
-    store = bag.typestore()
+    store = bags.typestore()
     path = tmp_path_factory.mktemp("chatter") / "chatter"
-    with bag.AtomicBagWriter(path, "sqlite3") as out:
+    with bags.AtomicBagWriter(path, "sqlite3") as out:
         for k in range(COUNT):
             out.write("/chatter", "std_msgs/msg/String", T0_NS + k * STEP_NS,
                       store.types["std_msgs/msg/String"](data=str(k)))
@@ -198,15 +201,15 @@ def test_offline_and_online_agree_in_sequential_mode(tmp_path):
     """A scan sequence: the accumulated poses agree to 1e-9 as well."""
     scene = simulate.urban_scene(4)
     rng = np.random.default_rng(9)
-    store = bag.typestore()
-    with bag.AtomicBagWriter(tmp_path / "seq", "mcap") as out:
+    store = bags.typestore()
+    with bags.AtomicBagWriter(tmp_path / "seq", "mcap") as out:
         for k in range(4):
             scan = simulate.lidar_scan(
                 scene, simulate.pose(0.02 * k, (k * 1.0, 0.0, 1.8)), rng,
                 beams=16, azimuth_steps=450, frame_id="lidar",
                 stamp=T0_NS + k * 5 * STEP_NS)
-            out.write("/velodyne/points", bag.POINTCLOUD2, scan.stamp + 10,
-                      to_pointcloud2(scan, store.types[bag.POINTCLOUD2],
+            out.write("/velodyne/points", bags.POINTCLOUD2, scan.stamp + 10,
+                      to_pointcloud2(scan, store.types[bags.POINTCLOUD2],
                                      typestore=store))
     cfg = RegistrationConfig()
     cfg.set("node.mode", "sequential")

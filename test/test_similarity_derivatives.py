@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from lie_registration import similarity as sim
-from lie_registration import so3
+from lie_registration import estimation as sim
+from lie_registration.estimation.problem import Problem
+from lie_registration.estimation import so3
 
 from conftest import random_covariances, random_rotation
 
@@ -60,7 +61,7 @@ def test_scale_derivative_needs_the_dW_ds_term():
     src, tgt, vs, vt, r, t, s = _random_state(rng)
     _, g = sim.cost_and_gradient(src, tgt, vs, vt, rotation=r,
                                  translation=t, scale=s)
-    prob = sim._Problem(src, tgt, vs, vt, centre=False)
+    prob = Problem(src, tgt, vs, vt, centre=False)
     ev = prob.evaluate(r, prob.to_normalized(r, t, s), s)
     printed = -np.einsum("ij,ij->", ev.q, ev.u)          # Eq. (21) as printed
     num = _numeric_gradient(src, tgt, vs, vt, r, t, s)[6]

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from lie_registration import EstimationInputError, estimate_similarity
-from lie_registration import similarity as sim
+from lie_registration import estimation as sim
 
 
 @pytest.fixture

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from lie_registration import estimate_similarity, SimilarityEstimate
-from lie_registration import similarity as sim
+from lie_registration import estimation as sim
 
 from conftest import random_covariances, random_rotation, sample_noise
 
@@ -46,7 +46,7 @@ def test_inverse_covariance_matches_finite_differences(rng):
     est = _estimate(rng)
     g = np.zeros((7, 7))
     h = 1e-7
-    from lie_registration import so3
+    from lie_registration.estimation import so3
 
     def params_of_inverse(delta):
         pert = SimilarityEstimate(

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from lie_registration import similarity as sim
-from lie_registration import so3
+from lie_registration import estimation as sim
+from lie_registration.estimation import so3
 
 from conftest import random_covariances, random_rotation, sample_noise
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from lie_registration import estimate_similarity, SimilarityEstimate
-from lie_registration import so3
+from lie_registration.estimation import so3
 
 from conftest import random_covariances, random_rotation
 

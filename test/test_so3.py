@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from lie_registration import so3
+from lie_registration.estimation import so3
 
 # Angles where naive formulas fail: zero, tiny, the Taylor switch-over,
 # ordinary, just below pi and pi itself.

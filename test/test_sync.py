@@ -1,5 +1,5 @@
 """
-Tests of lie_registration.ros.sync, the message_filters-style pairing.
+Tests of lie_registration.rosmsg.sync, the message_filters-style pairing.
 
 The expected behaviour is that of message_filters' Python
 ApproximateTimeSynchronizer (ros2/message_filters, jazzy,
@@ -15,8 +15,7 @@ from types import SimpleNamespace
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from lie_registration.ros.sync import (
-    ApproximateTimePairer, stamp_to_ns)
+from lie_registration.rosmsg.sync import ApproximateTimePairer, stamp_to_ns
 import pytest
 
 MS = 1000 * 1000

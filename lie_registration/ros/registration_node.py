@@ -3,7 +3,7 @@ The ROS 2 node: pairs of clouds in, similarity with uncertainty out.
 
 ``ros2 run lie_registration registration_node`` (node name
 ``registration_node``).  Callbacks stay thin: a subscription callback only
-feeds the pairer of lie_registration.session; a matched pair goes into a
+feeds the pairer of lie_registration.rosmsg.session; a matched pair goes into a
 bounded queue (newest pairs win, drops are counted) that one worker thread
 drains oldest first, so a slow registration never starves the executor.
 In sequential mode a job is a cloud, paired with the last cloud processed
@@ -45,9 +45,11 @@ from rclpy.qos import (qos_profile_sensor_data, QoSProfile,
                        ReliabilityPolicy)
 from sensor_msgs.msg import PointCloud2
 
-from lie_registration.config import ConfigError, RegistrationConfig
-from lie_registration.ros import messages
-from lie_registration.session import DIAGNOSTIC_NAME, RegistrationSession
+from lie_registration.registration.config import (ConfigError,
+                                                  RegistrationConfig)
+from lie_registration.rosmsg import messages
+from lie_registration.rosmsg.session import (DIAGNOSTIC_NAME,
+                                             RegistrationSession)
 
 # Parameters that shape subscriptions, publishers and queues.
 READ_ONLY = {"node.mode", "node.reliable", "node.queue_size", "node.slop",

@@ -33,10 +33,11 @@ Large clouds between processes need Fast DDS's bigger shared-memory
 segment: tools/ros_env.sh sets FASTRTPS_DEFAULT_PROFILES_FILE to
 config/fastdds_large_data.xml.
 
-``replay_through_node`` runs RegistrationNode in-process with a given
-RegistrationConfig, replays a bag into it and collects its outputs: the
-online half of "the same bag through the node and through ``lie-
-registration bag`` gives the same numbers", and the demo's engine.
+``replay_through_node`` (ros/online.py) runs RegistrationNode in-process
+with a given RegistrationConfig, replays a bag into it with this class and
+collects its outputs: the online half of "the same bag through the node
+and through ``lie-registration bag`` gives the same numbers", and the
+demo's engine.
 """
 
 import argparse
@@ -53,9 +54,11 @@ from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,
                        ReliabilityPolicy)
 
-from lie_registration.bag import BagError, iter_raw, open_reader
+from lie_registration.rosmsg.bags import BagError, iter_raw, open_reader
 
 NS = 1_000_000_000
+
+
 DEFAULT_CLOCK_HZ = 100.0
 
 
@@ -288,207 +291,6 @@ class BagReplayer:
         """Destroy the node and its publishers."""
         self.node.destroy_node()
 
-
-# ---------------------------------------------------------------------------
-# The node on a bag, in-process
-# ---------------------------------------------------------------------------
-
-@dataclass
-class OnlineOutput:
-    """One pair's outputs as the node published them."""
-
-    stamp_ns: int
-    transform: Any
-    pose: Any = None
-    scale: Any = None
-    diagnostics: Dict[str, str] = field(default_factory=dict)
-    received: float = 0.0             # time.monotonic() of the transform
-
-    def estimate(self):
-        """Return the SimilarityEstimate the messages carry."""
-        from lie_registration.ros import messages
-        return messages.estimate_from_messages(self.transform, self.scale,
-                                               self.pose)
-
-
-@dataclass
-class OnlineRun:
-    """What ``replay_through_node`` collected."""
-
-    outputs: List[OnlineOutput]
-    errors: List[Dict[str, str]]      # values of ERROR diagnostics
-    diagnostic_stamps: List[int]      # header stamps (node clock), ns
-    replay: ReplayStats
-
-
-def node_parameters(config) -> list:
-    """Return rclpy Parameters that give RegistrationNode ``config``."""
-    from rclpy.parameter import Parameter
-    return [Parameter(name, value=list(value) if isinstance(value, list)
-                      else value)
-            for name, value in config.flat().items()]
-
-
-def replay_through_node(bag, config, *, rate: float = 1.0,
-                        clock_hz: Optional[float] = None,
-                        use_sim_time: bool = False,
-                        expected: Optional[int] = None,
-                        idle_timeout: float = 5.0, timeout: float = 120.0,
-                        source_topic: Optional[str] = None,
-                        target_topic: Optional[str] = None,
-                        topic: Optional[str] = None,
-                        context=None) -> OnlineRun:
-    """
-    Run RegistrationNode on ``bag`` through DDS, in this process.
-
-    The node gets every ``config`` value as a parameter (and
-    ``use_sim_time``); its cloud topics are remapped to the bag's, chosen
-    by the rule of lie_registration.bag.select_cloud_topics.  The bag is
-    replayed at ``rate`` (with /clock at ``clock_hz`` if given) once the
-    node subscribes; collection ends when ``expected`` pairs have come
-    out, or ``idle_timeout`` s after the replay with no new output, or at
-    ``timeout``.  A context is created (and shut down) unless given.
-
-    Outputs are matched by the transform's header stamp (the source
-    stamp), diagnostics by their ``source_stamp_ns`` value (or, from a
-    node that does not report it, by order: the node's worker publishes
-    a pair's transform and then its diagnostics).
-    """
-    from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import (PoseWithCovarianceStamped,
-                                   TransformStamped, Vector3Stamped)
-    from rclpy.executors import MultiThreadedExecutor
-    from rclpy.parameter import Parameter
-
-    from lie_registration.bag import bag_topics, select_cloud_topics
-    from lie_registration.ros import messages
-    from lie_registration.ros.registration_node import RegistrationNode
-    from lie_registration.ros.sync import stamp_to_ns
-
-    reader = open_reader(bag)
-    try:
-        topics = bag_topics(reader)
-    finally:
-        reader.close()
-    selected = select_cloud_topics(topics, config.node.mode,
-                                   source_topic=source_topic,
-                                   target_topic=target_topic, topic=topic,
-                                   bag=str(bag))
-    inputs = (("source/points", "target/points")
-              if config.node.mode == "pair" else ("points",))
-    remaps = []
-    for name, actual in zip(inputs, selected):
-        remaps += ["-r", f"{name}:={actual}"]
-    own = context is None
-    if own:
-        context = rclpy.Context()
-        rclpy.init(context=context)
-    lock = threading.Lock()
-    got: Dict[str, List] = {"transform": [], "pose": {}, "scale": {},
-                            "diag": [], "errors": [], "diag_stamps": []}
-    executor = node = collector = replayer = thread = None
-    try:
-        params = node_parameters(config)
-        params.append(Parameter("use_sim_time", value=use_sim_time))
-        node = RegistrationNode(context=context, parameter_overrides=params,
-                                cli_args=["--ros-args"] + remaps)
-        collector = Node("registration_collector", context=context)
-        out = "/registration_node/"
-
-        def on_transform(msg):
-            with lock:
-                got["transform"].append((msg, time.monotonic()))
-
-        def keyed(key):
-            def store(msg):
-                with lock:
-                    got[key][stamp_to_ns(msg.header.stamp)] = msg
-            return store
-
-        def on_diag(msg):
-            with lock:
-                got["diag_stamps"].append(stamp_to_ns(msg.header.stamp))
-                if messages.status_level(msg) == messages.ERROR:
-                    got["errors"].append(messages.status_values(msg))
-                else:
-                    got["diag"].append(messages.status_values(msg))
-
-        depth = QoSProfile(depth=1000)
-        collector.create_subscription(TransformStamped, out + "transform",
-                                      on_transform, depth)
-        collector.create_subscription(PoseWithCovarianceStamped,
-                                      out + "pose", keyed("pose"), depth)
-        collector.create_subscription(Vector3Stamped, out + "scale",
-                                      keyed("scale"), depth)
-        collector.create_subscription(DiagnosticArray, "/diagnostics",
-                                      on_diag, depth)
-        replayer = BagReplayer(bag, context=context, rate=rate,
-                               clock_hz=clock_hz, topics=list(selected))
-        executor = MultiThreadedExecutor(num_threads=3, context=context)
-        for n in (node, collector):
-            executor.add_node(n)
-        thread = threading.Thread(target=executor.spin, daemon=True,
-                                  name="replay_executor")
-        thread.start()
-        if not replayer.wait_for_subscribers(timeout=10.0):
-            raise BagError(f"the node did not subscribe to "
-                           f"{', '.join(selected)} within 10 s")
-        node.wait_ready(timeout=30.0)   # start-up registration done
-        end = time.monotonic() + timeout
-        stats = replayer.play()
-        last_count, last_change = -1, time.monotonic()
-        while time.monotonic() < end:
-            with lock:
-                count = len(got["transform"]) + len(got["errors"])
-            if expected is not None and count >= expected:
-                break
-            if count != last_count:
-                last_count, last_change = count, time.monotonic()
-            elif time.monotonic() - last_change > idle_timeout:
-                break
-            time.sleep(0.02)
-        tail = time.monotonic() + 2.0   # pose, scale, diagnostics follow
-        while time.monotonic() < tail:
-            with lock:
-                stamps = [stamp_to_ns(tf.header.stamp)
-                          for tf, _ in got["transform"]]
-                if (len(got["diag"]) >= len(stamps)
-                        and all(s in got["pose"] and s in got["scale"]
-                                for s in stamps)):
-                    break
-            time.sleep(0.02)
-        with lock:
-            by_stamp = {int(d["source_stamp_ns"]): d for d in got["diag"]
-                        if "source_stamp_ns" in d}
-            outputs = []
-            for k, (tf, arrival) in enumerate(got["transform"]):
-                stamp = stamp_to_ns(tf.header.stamp)
-                diag = by_stamp.get(stamp) if by_stamp else (
-                    got["diag"][k] if k < len(got["diag"]) else None)
-                outputs.append(OnlineOutput(
-                    stamp, tf, got["pose"].get(stamp),
-                    got["scale"].get(stamp), diag or {}, arrival))
-            run = OnlineRun(sorted(outputs, key=lambda o: o.stamp_ns),
-                            list(got["errors"]), list(got["diag_stamps"]),
-                            stats)
-        return run
-    finally:
-        if executor is not None:
-            executor.shutdown()
-        if thread is not None:
-            thread.join(timeout=10)
-        if replayer is not None:
-            replayer.destroy()
-        for n in (node, collector):
-            if n is not None:
-                n.destroy_node()
-        if own:
-            context.try_shutdown()
-
-
-# ---------------------------------------------------------------------------
-# Command line
-# ---------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
     """Return the bag_replay argument parser."""

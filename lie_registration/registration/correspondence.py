@@ -31,9 +31,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
-from lie_registration import covariance
-from lie_registration.config import RegistrationConfig
-from lie_registration.similarity import mahalanobis2, SimilarityEstimate
+from lie_registration.clouds import covariance
+from lie_registration.registration.config import RegistrationConfig
+from lie_registration.estimation.estimate import SimilarityEstimate
+from lie_registration.estimation.sym3 import mahalanobis2
 
 
 def kiss_config(cfg: RegistrationConfig):

@@ -16,9 +16,10 @@ from typing import List, Optional, Tuple
 
 import numpy as np
 
-from lie_registration import covariance, so3
-from lie_registration.cloud import Cloud
-from lie_registration.similarity import SimilarityEstimate
+from lie_registration.clouds import covariance
+from lie_registration.estimation import so3
+from lie_registration.clouds.cloud import Cloud
+from lie_registration.estimation.estimate import SimilarityEstimate
 
 
 @dataclass

@@ -5,7 +5,7 @@ rosbag2 bags through the registration, offline, without ROS or DDS.
 command) reads the PointCloud2 topics of a rosbag2 bag (a directory with
 metadata.yaml, or a single ``.db3`` / ``.mcap`` storage file), pairs the
 clouds by exactly the node's rules and registers every pair with the
-same core (lie_registration.session.RegistrationSession, which the node
+same core (lie_registration.rosmsg.session.RegistrationSession, which the node
 runs too), and writes the node's output topics into a new bag:
 
 * ``/registration_node/transform`` (geometry_msgs/msg/TransformStamped),
@@ -46,22 +46,26 @@ fails (diagnostics ERROR, CSV status ``error``) and processing goes on.
 import csv
 import math
 import os
-import shutil
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import (Any, Dict, Iterator, List, Mapping, Optional, Sequence,
-                    Tuple)
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
-from lie_registration import so3
-from lie_registration.config import RegistrationConfig
+from lie_registration.estimation import so3
+from lie_registration.registration.config import RegistrationConfig
+from lie_registration.rosmsg.bags import (AtomicBagWriter, AtomicText,
+                                          bag_storage, bag_topics, BagError,
+                                          check_output, iter_messages,
+                                          open_reader, POINTCLOUD2,
+                                          select_cloud_topics, STORAGES,
+                                          typestore)
 
-POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 NODE_NAME = "/registration_node"
+
+
 OUTPUT_TOPICS = {
     "transform": (NODE_NAME + "/transform",
                   "geometry_msgs/msg/TransformStamped"),
@@ -72,7 +76,8 @@ OUTPUT_TOPICS = {
     "diagnostics": ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray"),
     "tf": ("/tf", "tf2_msgs/msg/TFMessage"),
 }
-STORAGES = ("sqlite3", "mcap")
+
+
 CSV_COLUMNS = (
     "stamp_ns", "parent_frame", "child_frame", "status",
     "rotation_qx", "rotation_qy", "rotation_qz", "rotation_qw",
@@ -81,331 +86,7 @@ CSV_COLUMNS = (
     "noise_level", "cost", "num_inliers", "inlier_ratio", "iterations",
     "outer_iterations", "converged", "degenerate", "registration_ms",
     "error")
-_SUFFIX_STORAGE = {".db3": "sqlite3", ".mcap": "mcap"}
-_TYPESTORE = None
 
-
-class BagError(ValueError):
-    """A bag cannot be read or written; the one-line message says why."""
-
-
-def _line(err: BaseException) -> str:
-    """Return an exception's text on one line."""
-    text = " ".join(str(err).split())
-    return text or type(err).__name__
-
-
-def typestore():
-    """Return the rosbags typestore of ROS 2 Jazzy (built once)."""
-    global _TYPESTORE
-    if _TYPESTORE is None:
-        from rosbags.typesys import get_typestore, Stores
-        _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
-    return _TYPESTORE
-
-
-# ---------------------------------------------------------------------------
-# Reading
-# ---------------------------------------------------------------------------
-
-def bag_storage(path) -> str:
-    """Return ``sqlite3`` or ``mcap``: the storage of a bag (dir or file)."""
-    path = Path(path)
-    if path.is_file():
-        return _SUFFIX_STORAGE.get(path.suffix, "sqlite3")
-    names = [p.suffix for p in path.iterdir()] if path.is_dir() else []
-    return "mcap" if ".mcap" in names else "sqlite3"
-
-
-def open_reader(path):
-    """
-    Open a rosbag2 bag for reading; return the opened rosbags Reader.
-
-    ``path`` is a bag directory (with metadata.yaml) or one ``.db3`` or
-    ``.mcap`` storage file.  Every failure is a BagError naming the bag:
-    missing, not a bag, truncated or corrupt, not readable.
-    """
-    from rosbags.rosbag2 import Reader
-
-    path = Path(path)
-    if not path.exists():
-        raise BagError(f"{path}: no such bag (expected a rosbag2 directory "
-                       f"or a .db3 / .mcap file)")
-    if path.is_dir() and not (path / "metadata.yaml").is_file():
-        storage = sorted(p.name for p in path.iterdir()
-                         if p.suffix in _SUFFIX_STORAGE)
-        hint = (f"; an interrupted recording? its storage file "
-                f"{path / storage[0]} can be read directly" if storage
-                else "")
-        raise BagError(f"{path}: not a rosbag2 bag (no metadata.yaml"
-                       f"{hint})")
-    if path.is_file() and path.suffix not in _SUFFIX_STORAGE:
-        raise BagError(f"{path}: not a rosbag2 bag (expected a directory "
-                       f"with metadata.yaml, or a .db3 or .mcap file)")
-    try:
-        reader = Reader(path)
-        reader.open()
-    except PermissionError as err:
-        raise BagError(f"{path}: cannot read the bag: permission denied "
-                       f"({err.filename})") from None
-    except Exception as err:            # rosbags, sqlite, yaml, OS errors
-        raise BagError(f"{path}: cannot read the bag (truncated or "
-                       f"corrupt?): {_line(err)}") from None
-    return reader
-
-
-def bag_topics(reader) -> Dict[str, str]:
-    """Return {topic: message type} of an opened reader."""
-    return {c.topic: c.msgtype for c in reader.connections}
-
-
-def _suffix_match(clouds: Sequence[str], suffix: str) -> List[str]:
-    return [t for t in clouds
-            if t.lstrip("/") == suffix or t.endswith("/" + suffix)]
-
-
-def select_cloud_topics(topics: Mapping[str, str], mode: str, *,
-                        source_topic: Optional[str] = None,
-                        target_topic: Optional[str] = None,
-                        topic: Optional[str] = None,
-                        bag: str = "the bag") -> Tuple[str, ...]:
-    """
-    Return the cloud topics to register: (source, target) or (stream,).
-
-    The rule (module docstring): pair mode takes the PointCloud2 topics
-    ending in ``source/points`` and ``target/points`` unless named;
-    sequential mode the only PointCloud2 topic, or the only one whose last
-    component is ``points``, unless named.  Raises BagError naming the
-    PointCloud2 topics the bag has when the rule finds none or several.
-    """
-    clouds = sorted(t for t, ty in topics.items() if ty == POINTCLOUD2)
-    if not clouds:
-        listed = ", ".join(f"{t} ({ty})" for t, ty in sorted(topics.items()))
-        raise BagError(f"{bag}: no {POINTCLOUD2} topic (topics: "
-                       f"{listed or 'none'})")
-    have = ", ".join(clouds)
-
-    def given(name, option):
-        if name not in clouds:
-            raise BagError(f"{bag}: {option} {name} is not a PointCloud2 "
-                           f"topic of the bag (PointCloud2 topics: {have})")
-        return name
-
-    def pick(name, suffix, option):
-        if name is not None:
-            return given(name, option)
-        found = _suffix_match(clouds, suffix)
-        if len(found) != 1:
-            what = "no" if not found else "more than one"
-            raise BagError(f"{bag}: {what} PointCloud2 topic ends in "
-                           f"{suffix} (PointCloud2 topics: {have}); name "
-                           f"it with {option}")
-        return found[0]
-
-    if mode == "pair":
-        source = pick(source_topic, "source/points", "--source-topic")
-        target = pick(target_topic, "target/points", "--target-topic")
-        if source == target:
-            raise BagError(f"{bag}: source and target are the same topic "
-                           f"{source}")
-        return source, target
-    if topic is not None:
-        return (given(topic, "--topic"),)
-    if len(clouds) == 1:
-        return (clouds[0],)
-    found = [t for t in clouds if t.rsplit("/", 1)[-1] == "points"]
-    if len(found) == 1:
-        return (found[0],)
-    raise BagError(f"{bag}: sequential mode registers one cloud topic, and "
-                   f"the bag has several (PointCloud2 topics: {have}); name "
-                   f"it with --topic")
-
-
-def iter_raw(reader, topics: Sequence[str]
-             ) -> Iterator[Tuple[Any, int, bytes]]:
-    """
-    Yield (connection, log time ns, CDR bytes) of these topics in log order.
-
-    A storage failure part-way (a truncated or corrupt bag) raises BagError
-    naming where it happened, instead of the storage plugin's exception.
-    """
-    wanted = set(topics)
-    conns = [c for c in reader.connections if c.topic in wanted]
-    if not conns:
-        return
-    stream = reader.messages(connections=conns)
-    last = "the first message"
-    path = getattr(reader, "path", "the bag")
-    while True:
-        try:
-            conn, stamp, raw = next(stream)
-        except StopIteration:
-            return
-        except Exception as err:
-            raise BagError(f"{path}: cannot read the bag after {last} "
-                           f"(truncated or corrupt?): {_line(err)}") from None
-        last = f"{conn.topic} at {stamp} ns"
-        yield conn, stamp, raw
-
-
-def iter_messages(reader, topics: Sequence[str], store=None
-                  ) -> Iterator[Tuple[str, int, Any]]:
-    """
-    Yield (topic, log time ns, deserialized rosbags message) in log order.
-
-    A storage or CDR failure part-way (a truncated or corrupt bag) raises
-    BagError naming the topic and time where it happened.
-    """
-    store = store or typestore()
-    path = getattr(reader, "path", "the bag")
-    for conn, stamp, raw in iter_raw(reader, topics):
-        try:
-            msg = store.deserialize_cdr(raw, conn.msgtype)
-        except Exception as err:
-            raise BagError(f"{path}: message on {conn.topic} at {stamp} ns "
-                           f"is not a valid {conn.msgtype} (truncated or "
-                           f"corrupt?): {_line(err)}") from None
-        yield conn.topic, stamp, msg
-
-
-# ---------------------------------------------------------------------------
-# Writing
-# ---------------------------------------------------------------------------
-
-def _check_output(path: Path, overwrite: bool, what: str = "output") -> None:
-    parent = path.parent
-    if not parent.is_dir():
-        raise BagError(f"{path}: cannot write the {what}: directory {parent} "
-                       f"does not exist")
-    if (path.exists() or path.is_symlink()) and not overwrite:
-        raise BagError(f"{path}: the {what} exists already (use "
-                       f"--overwrite to replace it)")
-
-
-class AtomicBagWriter:
-    """
-    Write a rosbag2 bag that appears under its name only when complete.
-
-    Use as a context manager: the bag is written into a hidden temporary
-    directory beside ``path``; a clean exit closes it and renames it to
-    ``path`` (replacing an existing one only with ``overwrite``), an
-    exception removes it.  ``write(topic, msgtype, log_ns, msg)``
-    serializes a rosbags message with the typestore.
-    """
-
-    def __init__(self, path, storage: str = "sqlite3", *,
-                 overwrite: bool = False, store=None):
-        """Prepare (nothing is created before ``__enter__``)."""
-        if storage not in STORAGES:
-            raise BagError(f"storage must be one of {', '.join(STORAGES)}, "
-                           f"got {storage!r}")
-        self.path = Path(path)
-        self.storage = storage
-        self.overwrite = overwrite
-        self.store = store or typestore()
-        self.counts: Dict[str, int] = {}
-        self._conns: Dict[str, Any] = {}
-        self._tmp: Optional[Path] = None
-        self._writer = None
-
-    def __enter__(self) -> "AtomicBagWriter":
-        """Create the temporary bag."""
-        from rosbags.rosbag2 import StoragePlugin, Writer
-
-        _check_output(self.path, self.overwrite, "output bag")
-        try:
-            self._tmp = Path(tempfile.mkdtemp(
-                prefix=f".{self.path.name}.", suffix=".partial",
-                dir=self.path.parent))
-            plugin = (StoragePlugin.MCAP if self.storage == "mcap"
-                      else StoragePlugin.SQLITE3)
-            self._writer = Writer(self._tmp / self.path.name, version=9,
-                                  storage_plugin=plugin)
-            self._writer.open()
-        except Exception as err:
-            self._cleanup()
-            raise BagError(f"{self.path}: cannot write the bag: "
-                           f"{_line(err)}") from None
-        return self
-
-    def set_custom_data(self, key: str, value: str) -> None:
-        """Store a string in the bag's metadata (custom_data)."""
-        self._writer.set_custom_data(key, value)
-
-    def write(self, topic: str, msgtype: str, log_ns: int, msg) -> None:
-        """Serialize ``msg`` (a rosbags message) and write it."""
-        conn = self._conns.get(topic)
-        if conn is None:
-            conn = self._writer.add_connection(topic, msgtype,
-                                               typestore=self.store)
-            self._conns[topic] = conn
-            self.counts[topic] = 0
-        data = self.store.serialize_cdr(msg, msgtype)
-        self._writer.write(conn, int(log_ns), data)
-        self.counts[topic] += 1
-
-    def __exit__(self, exc_type, exc, tb) -> bool:
-        """Commit the bag on success, remove it on failure."""
-        if exc_type is not None:
-            try:
-                self._writer.abort()
-            finally:
-                self._cleanup()
-            return False
-        try:
-            self._writer.close()
-            old = None
-            if self.path.exists() or self.path.is_symlink():
-                old = self._tmp / ".replaced"
-                os.rename(self.path, old)
-            os.rename(self._tmp / self.path.name, self.path)
-        except Exception as err:
-            self._cleanup()
-            raise BagError(f"{self.path}: cannot write the bag: "
-                           f"{_line(err)}") from None
-        self._cleanup()
-        return False
-
-    def _cleanup(self) -> None:
-        if self._tmp is not None:
-            shutil.rmtree(self._tmp, ignore_errors=True)
-            self._tmp = None
-
-
-class _AtomicText:
-    """A text file written as ``path.part`` and renamed when complete."""
-
-    def __init__(self, path, overwrite: bool):
-        self.path = None if path is None else Path(path)
-        self.overwrite = overwrite
-        self.file = None
-
-    def __enter__(self):
-        if self.path is None:
-            return None
-        _check_output(self.path, self.overwrite, "file")
-        self._part = self.path.with_name(self.path.name + ".part")
-        try:
-            self.file = open(self._part, "w", newline="")
-        except OSError as err:
-            raise BagError(f"{self.path}: cannot write: {err.strerror}"
-                           ) from None
-        return self.file
-
-    def __exit__(self, exc_type, exc, tb) -> bool:
-        if self.file is None:
-            return False
-        self.file.close()
-        if exc_type is not None:
-            self._part.unlink(missing_ok=True)
-            return False
-        os.replace(self._part, self.path)
-        return False
-
-
-# ---------------------------------------------------------------------------
-# Offline processing
-# ---------------------------------------------------------------------------
 
 @dataclass
 class BagSummary:
@@ -499,8 +180,9 @@ def process_bag(input_bag, output_bag, *,
         the output cannot be written.  Nothing is left under the output
         names then.
     """
-    from lie_registration.ros import messages
-    from lie_registration.session import DIAGNOSTIC_NAME, RegistrationSession
+    from lie_registration.rosmsg import messages
+    from lie_registration.rosmsg.session import (DIAGNOSTIC_NAME,
+                                                 RegistrationSession)
 
     t0 = time.perf_counter()
     cfg = config or RegistrationConfig()
@@ -513,9 +195,9 @@ def process_bag(input_bag, output_bag, *,
     if storage is not None and storage not in STORAGES:
         raise BagError(f"storage must be one of {', '.join(STORAGES)}, got "
                        f"{storage!r}")
-    _check_output(output_bag, overwrite, "output bag")
+    check_output(output_bag, overwrite, "output bag")
     if csv_path is not None:
-        _check_output(Path(csv_path), overwrite, "CSV file")
+        check_output(Path(csv_path), overwrite, "CSV file")
     params = params_path(output_bag)
     reader = open_reader(input_bag)
     try:
@@ -534,7 +216,7 @@ def process_bag(input_bag, output_bag, *,
         try:
             with AtomicBagWriter(output_bag, storage or bag_storage(input_bag),
                                  overwrite=overwrite, store=store) as out, \
-                    _AtomicText(csv_path, overwrite) as table:
+                    AtomicText(csv_path, overwrite) as table:
                 writer = None
                 if table is not None:
                     writer = csv.DictWriter(table, fieldnames=CSV_COLUMNS)
@@ -628,10 +310,6 @@ def _progress_bar(total: int, show: Optional[bool]):
                 file=sys.stderr, dynamic_ncols=True)
 
 
-# ---------------------------------------------------------------------------
-# Reading results back
-# ---------------------------------------------------------------------------
-
 @dataclass
 class BagOutput:
     """One pair's outputs read back from a bag (offline or recorded)."""
@@ -650,8 +328,8 @@ def read_outputs(path, node_name: str = NODE_NAME) -> List[BagOutput]:
     Messages are matched by header stamp; the diagnostics are attached
     when their stamp is the pair's (as ``process_bag`` writes them).
     """
-    from lie_registration.ros import messages
-    from lie_registration.ros.sync import stamp_to_ns
+    from lie_registration.rosmsg import messages
+    from lie_registration.rosmsg.sync import stamp_to_ns
 
     names = {node_name + "/transform": "transform",
              node_name + "/pose": "pose", node_name + "/scale": "scale",

@@ -15,7 +15,7 @@ Conventions (DESIGN.md): outputs carry the *source* cloud's stamp, the
 * ``DiagnosticArray``: one DiagnosticStatus with key/value pairs.
 
 Nothing here imports rclpy: message classes are passed in (``types``),
-and lie_registration.msgtypes builds members of either flavour.
+and lie_registration.rosmsg.msgtypes builds members of either flavour.
 """
 
 from dataclasses import dataclass
@@ -23,9 +23,9 @@ from typing import Any, Dict
 
 import numpy as np
 
-from lie_registration import so3
-from lie_registration.msgtypes import build, is_rclpy_class, time_values
-from lie_registration.similarity import SimilarityEstimate
+from lie_registration.estimation import so3
+from lie_registration.rosmsg.msgtypes import build, is_rclpy_class, time_values
+from lie_registration.estimation.estimate import SimilarityEstimate
 
 # (x, y, z, rot x, rot y, rot z) from the estimator's (w1, w2, w3, t, s).
 ROS_ORDER = np.array([3, 4, 5, 0, 1, 2])

@@ -2,12 +2,12 @@
 The registration node's behaviour without ROS: pairing, registration, outputs.
 
 ``RegistrationSession`` is what ros/registration_node.py runs inside its
-callbacks and worker, and what bag.py runs over a recorded bag, so that
+callbacks and worker, and what apps/bag.py runs over a recorded bag, so
 the same bag through the node and through ``lie-registration bag`` gives
 the same numbers:
 
 * pair mode: source and target clouds are paired by header stamp with the
-  approximate-time rules of ros/sync.py (queue_size, slop); each pair is
+  approximate-time rules of rosmsg/sync.py (queue_size, slop); each pair is
   registered source -> target; outputs have the target frame as parent,
   the source frame as child and the source stamp.
 * sequential mode: one stream; each cloud (source) is registered to the
@@ -28,14 +28,15 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Dict, Optional, Tuple
 
-from lie_registration import so3
-from lie_registration.cloud import Cloud, CloudError
-from lie_registration.config import RegistrationConfig
-from lie_registration.pipeline import register, RegistrationError
-from lie_registration.pointcloud2 import from_pointcloud2, to_pointcloud2
-from lie_registration.ros import messages
-from lie_registration.ros.sync import ApproximateTimePairer, stamp_to_ns
-from lie_registration.similarity import SimilarityEstimate
+from lie_registration.estimation import so3
+from lie_registration.clouds.cloud import Cloud, CloudError
+from lie_registration.registration.config import RegistrationConfig
+from lie_registration.registration.pipeline import register, RegistrationError
+from lie_registration.rosmsg.pointcloud2 import (from_pointcloud2,
+                                                 to_pointcloud2)
+from lie_registration.rosmsg import messages
+from lie_registration.rosmsg.sync import ApproximateTimePairer, stamp_to_ns
+from lie_registration.estimation.estimate import SimilarityEstimate
 
 DIAGNOSTIC_NAME = "registration_node: registration"
 
@@ -138,7 +139,7 @@ class RegistrationSession:
         if self._previous is None:
             self._previous = (stamp, cloud)
             return None
-        from lie_registration.correspondence import KissFrontEnd
+        from lie_registration.registration.correspondence import KissFrontEnd
 
         if self.front_end is None:
             self.front_end = KissFrontEnd(self.config)
@@ -204,7 +205,7 @@ class RegistrationSession:
         (Open3D, KISS-ICP: about 0.4 s); a node calls this before its first
         real pair.  Nothing of the session's state changes.
         """
-        from lie_registration import simulate
+        from lie_registration.clouds import simulate
 
         src, tgt, _ = simulate.lidar_pair(0, beams=8, azimuth_steps=180,
                                           outlier_fraction=0.0)

@@ -92,7 +92,9 @@ def shared_data_dir() -> str:
     import os
     import subprocess
 
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    # lie_registration/apps/datasets.py -> the repository root
+    root = os.path.dirname(os.path.dirname(os.path.dirname(
+        os.path.abspath(__file__))))
     tried = []
     env = os.environ.get("LIE_REGISTRATION_SHARED_DATA")
     if env:

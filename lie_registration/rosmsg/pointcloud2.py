@@ -30,7 +30,7 @@ Reading (``from_pointcloud2``)
     Points with a NaN or infinite coordinate or covariance entry are
     dropped (their attributes too); ``return_dropped=True`` says how many.
     Covariances must be symmetric positive semi-definite (the check of
-    similarity.check_covariances).  A message that cannot be read in this
+    estimation.checks.check_covariances).  A message that cannot be read in this
     way raises ``CloudFormatError`` naming the field, size or point at fault.
 
 Writing (``to_pointcloud2``)
@@ -46,250 +46,28 @@ Writing (``to_pointcloud2``)
 """
 
 import array
-import operator
 import sys
-from typing import Optional, Tuple
+from typing import Tuple
 
 import numpy as np
 
-from lie_registration.cloud import (COV_FIELDS, COVARIANCE_KINDS, Cloud,
-                                    CloudError)
-from lie_registration.msgtypes import member_class
-from lie_registration.similarity import check_covariances
-
-# sensor_msgs/PointField datatypes.
-INT8, UINT8, INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64 = range(1, 9)
-_DATATYPES = {INT8: np.dtype("i1"), UINT8: np.dtype("u1"),
-              INT16: np.dtype("i2"), UINT16: np.dtype("u2"),
-              INT32: np.dtype("i4"), UINT32: np.dtype("u4"),
-              FLOAT32: np.dtype("f4"), FLOAT64: np.dtype("f8")}
-_DATATYPE_NAMES = ("INT8", "UINT8", "INT16", "UINT16", "INT32", "UINT32",
-                   "FLOAT32", "FLOAT64")
-_DATATYPE_OF = {dt.newbyteorder("<"): code for code, dt in _DATATYPES.items()}
-COVARIANCE_FIELD = "covariance"
-COVARIANCE_LAYOUTS = ("fields", "count6", "count9")
-_XYZ = ("x", "y", "z")
-_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
-_UINT32_MAX = 2 ** 32 - 1
-_BLOCK = 8192                # points per cache-sized block
-
-
-class CloudFormatError(CloudError):
-    """A PointCloud2 message cannot be read (or built) as a Cloud."""
-
+from lie_registration.clouds.cloud import (COV_FIELDS, COVARIANCE_KINDS, Cloud,
+                                           CloudError)
+from lie_registration.estimation.checks import check_covariances
+from lie_registration.rosmsg.msgtypes import member_class
+from lie_registration.rosmsg.pointfields import (BLOCK, CloudFormatError,
+                                                 COVARIANCE_FIELD,
+                                                 COVARIANCE_LAYOUTS,
+                                                 covariance_source,
+                                                 DATATYPE_OF, integer, member,
+                                                 pointcloud2_array,
+                                                 pointcloud2_dtype,
+                                                 split_index, UINT32_MAX, UPPER,
+                                                 XYZ)
 
 # ---------------------------------------------------------------------------
 # Reading
 # ---------------------------------------------------------------------------
-
-def _integer(value, what: str, maximum: Optional[int] = _UINT32_MAX,
-             minimum: Optional[int] = 0) -> int:
-    """Return ``value`` as an int in [minimum, maximum] or raise."""
-    try:
-        number = operator.index(value)
-    except TypeError:
-        raise CloudFormatError(f"{what} must be an integer, got "
-                               f"{value!r:.60}") from None
-    if minimum is not None and number < minimum:
-        raise CloudFormatError(f"{what} must be >= {minimum}, got {number}")
-    if maximum is not None and number > maximum:
-        raise CloudFormatError(f"{what} must be <= {maximum}, got {number}")
-    return number
-
-
-def _member(obj, path: str):
-    """Return the attribute at a dotted ``path`` or raise CloudFormatError."""
-    for part in path.split("."):
-        try:
-            obj = getattr(obj, part)
-        except AttributeError:
-            raise CloudFormatError(
-                f"the message has no {path} (not a PointCloud2?)") from None
-    return obj
-
-
-def _field_table(msg):
-    """Return the checked (name, offset, datatype, count) rows of msg.fields."""
-    fields = _member(msg, "fields")
-    try:
-        fields = list(fields)
-    except TypeError:
-        raise CloudFormatError(f"fields must be a sequence of PointField, "
-                               f"got {type(fields).__name__}") from None
-    rows = []
-    seen = set()
-    for i, field in enumerate(fields):
-        try:
-            name, offset = field.name, field.offset
-            datatype, count = field.datatype, field.count
-        except AttributeError:
-            raise CloudFormatError(
-                f"fields[{i}] is not a PointField (it lacks name, offset, "
-                f"datatype or count)") from None
-        if not isinstance(name, str) or not name:
-            raise CloudFormatError(f"fields[{i}] has an invalid name "
-                                   f"{name!r:.60} (expected a non-empty "
-                                   f"string)")
-        if name in seen:
-            raise CloudFormatError(f"field {name!r} appears more than once")
-        seen.add(name)
-        offset = _integer(offset, f"field {name!r} offset")
-        datatype = _integer(datatype, f"field {name!r} datatype",
-                            maximum=None, minimum=None)
-        if datatype not in _DATATYPES:
-            raise CloudFormatError(
-                f"field {name!r} has unknown datatype {datatype} (expected "
-                f"1..8: {', '.join(_DATATYPE_NAMES)})")
-        count = _integer(count, f"field {name!r} count", minimum=1)
-        rows.append((name, offset, datatype, count))
-    return rows
-
-
-def pointcloud2_dtype(msg) -> np.dtype:
-    """
-    Return the structured dtype of one point of a PointCloud2 message.
-
-    Names, offsets and formats come from ``msg.fields`` (a field with count
-    > 1 is a sub-array), the byte order from ``msg.is_bigendian`` and the
-    itemsize is ``msg.point_step``.  Fields that overlap each other or
-    extend past point_step, unknown datatypes, zero counts and duplicate
-    names raise CloudFormatError.
-    """
-    rows = _field_table(msg)
-    point_step = _integer(_member(msg, "point_step"), "point_step")
-    bigendian = _member(msg, "is_bigendian")
-    if not isinstance(bigendian, (bool, int, np.bool_, np.integer)):
-        raise CloudFormatError(f"is_bigendian must be a bool, got "
-                               f"{bigendian!r:.60}")
-    order = ">" if bigendian else "<"
-    previous = None
-    for name, offset, datatype, count in sorted(rows, key=lambda r: r[1]):
-        end = offset + _DATATYPES[datatype].itemsize * count
-        if end > point_step:
-            raise CloudFormatError(
-                f"field {name!r} (offset {offset}, {count} x "
-                f"{_DATATYPE_NAMES[datatype - 1]}) ends at byte {end}, past "
-                f"point_step {point_step}")
-        if previous is not None and offset < previous[1]:
-            raise CloudFormatError(
-                f"fields {previous[0]!r} and {name!r} overlap ({previous[0]!r}"
-                f" ends at byte {previous[1]}, {name!r} starts at {offset})")
-        previous = (name, end)
-    formats = []
-    for _, _, datatype, count in rows:
-        base = _DATATYPES[datatype].newbyteorder(order)
-        formats.append(base if count == 1 else (base, (count,)))
-    try:
-        return np.dtype({"names": [r[0] for r in rows], "formats": formats,
-                         "offsets": [r[1] for r in rows],
-                         "itemsize": point_step})
-    except (ValueError, TypeError) as err:       # pragma: no cover
-        raise CloudFormatError(f"cannot build the point layout: {err}"
-                               ) from None
-
-
-def _data_bytes(data) -> np.ndarray:
-    """View msg.data (array.array, ndarray, bytes, ...) as 1-D uint8."""
-    if isinstance(data, np.ndarray):
-        if data.dtype not in (np.uint8, np.int8) or data.ndim != 1:
-            raise CloudFormatError(f"data must be a 1-D uint8 array, got "
-                                   f"{data.dtype} with shape {data.shape}")
-        return np.ascontiguousarray(data).view(np.uint8)
-    try:
-        view = memoryview(data)
-    except TypeError:
-        view = None
-    if view is not None:
-        if view.ndim != 1 or view.itemsize != 1:
-            raise CloudFormatError(
-                f"data must be a byte buffer, got a buffer of shape "
-                f"{view.shape} with items of {view.itemsize} bytes")
-        if not view.c_contiguous:
-            return np.frombuffer(view.tobytes(), dtype=np.uint8)
-        return np.frombuffer(view, dtype=np.uint8)
-    # A plain sequence of ints (e.g. a list in a hand-built message).
-    try:
-        values = np.asarray(data)
-    except (ValueError, TypeError, OverflowError):
-        values = None
-    if values is not None and values.ndim == 1 and values.size == 0:
-        return np.zeros(0, dtype=np.uint8)
-    if (values is None or values.ndim != 1 or values.dtype.kind not in "iu"
-            or values.min() < 0 or values.max() > 255):
-        raise CloudFormatError(f"data must be a sequence of bytes, got "
-                               f"{type(data).__name__}")
-    return values.astype(np.uint8)
-
-
-def pointcloud2_array(msg) -> np.ndarray:
-    """
-    Return the points of a PointCloud2 as a (height, width) structured array.
-
-    The array is a view of ``msg.data`` (no copy for array.array, bytes or
-    numpy data) with the dtype of ``pointcloud2_dtype(msg)`` and strides
-    (row_step, point_step).  A data length other than height * row_step, or
-    a row_step below width * point_step, raises CloudFormatError.
-    """
-    dtype = pointcloud2_dtype(msg)
-    height = _integer(_member(msg, "height"), "height")
-    width = _integer(_member(msg, "width"), "width")
-    row_step = _integer(_member(msg, "row_step"), "row_step")
-    point_step = dtype.itemsize
-    if row_step < width * point_step:
-        raise CloudFormatError(
-            f"row_step {row_step} is less than width * point_step = "
-            f"{width} * {point_step} = {width * point_step}")
-    data = _data_bytes(_member(msg, "data"))
-    if data.size != height * row_step:
-        raise CloudFormatError(
-            f"data has {data.size} bytes, but height * row_step = {height} * "
-            f"{row_step} = {height * row_step}")
-    try:
-        return np.ndarray((height, width), dtype=dtype, buffer=data,
-                          strides=(row_step, point_step))
-    except (ValueError, TypeError) as err:       # pragma: no cover
-        raise CloudFormatError(f"cannot view data as {height} x {width} "
-                               f"points: {err}") from None
-
-
-def _covariance_source(dtype: np.dtype) -> Optional[str]:
-    """Return "fields", "count6", "count9" or None; check the cov fields."""
-    names = dtype.names or ()
-    split = [n for n in COV_FIELDS if n in names]
-    if split and COVARIANCE_FIELD in names:
-        raise CloudFormatError(
-            f"the message has both a {COVARIANCE_FIELD!r} field and "
-            f"{', '.join(split)}: use one of the two forms")
-    if split:
-        if len(split) < len(COV_FIELDS):
-            missing = [n for n in COV_FIELDS if n not in names]
-            raise CloudFormatError(f"covariance fields incomplete: has "
-                                   f"{', '.join(split)}, lacks "
-                                   f"{', '.join(missing)}")
-        for name in COV_FIELDS:
-            sub, shape = dtype.fields[name][0], dtype.fields[name][0].shape
-            if shape:
-                raise CloudFormatError(f"field {name!r} has count "
-                                       f"{shape[0]}, expected 1")
-            _check_float(name, sub)
-        return "fields"
-    if COVARIANCE_FIELD in names:
-        sub = dtype.fields[COVARIANCE_FIELD][0]
-        count = sub.shape[0] if sub.shape else 1
-        if count not in (6, 9):
-            raise CloudFormatError(
-                f"field {COVARIANCE_FIELD!r} has count {count}, expected 6 "
-                f"(xx xy xz yy yz zz) or 9 (row-major 3x3)")
-        _check_float(COVARIANCE_FIELD, sub.base)
-        return f"count{count}"
-    return None
-
-
-def _check_float(name: str, dtype: np.dtype) -> None:
-    if dtype.base.kind != "f":
-        raise CloudFormatError(f"covariance field {name!r} has datatype "
-                               f"{dtype.base.name}, expected FLOAT32 or "
-                               f"FLOAT64")
 
 
 def _read_arrays(msg):
@@ -309,18 +87,18 @@ def _blocks(table: np.ndarray):
     """
     Yield (start, stop, block): views of consecutive points of ``table``.
 
-    Blocks of about _BLOCK points keep the message bytes and the output
+    Blocks of about BLOCK points keep the message bytes and the output
     rows of one block in cache while each column is copied.  ``block`` has
     shape (stop - start,) or (rows, width) (organized, padded rows).
     """
     height, width = table.shape
     if height <= 1 or table.strides[0] == width * table.strides[1]:
         flat = table.reshape(-1)                  # a view in these cases
-        for start in range(0, flat.size, _BLOCK):
-            stop = min(start + _BLOCK, flat.size)
+        for start in range(0, flat.size, BLOCK):
+            stop = min(start + BLOCK, flat.size)
             yield start, stop, flat[start:stop]
         return
-    rows = max(1, _BLOCK // max(width, 1))
+    rows = max(1, BLOCK // max(width, 1))
     for r0 in range(0, height, rows):
         block = table[r0:r0 + rows]
         yield r0 * width, (r0 + len(block)) * width, block
@@ -332,22 +110,22 @@ def _decode(table: np.ndarray):
     n = table.size
     if not names and n == 0:
         return np.zeros((0, 3)), None, {}, None, shape
-    missing = [c for c in _XYZ if c not in names]
+    missing = [c for c in XYZ if c not in names]
     if missing:
         raise CloudFormatError(f"the message has no field "
                                f"{' or '.join(map(repr, missing))} (fields: "
                                f"{', '.join(names) or 'none'})")
-    for c in _XYZ:
+    for c in XYZ:
         if table.dtype.fields[c][0].shape:
             raise CloudFormatError(f"field {c!r} has count "
                                    f"{table.dtype.fields[c][0].shape[0]}, "
                                    f"expected 1")
-    source = _covariance_source(table.dtype)
+    source = covariance_source(table.dtype)
     points = np.empty((n, 3))
     cov = None if source is None else np.empty((n, 3, 3))
     for start, stop, block in _blocks(table):
         grid = points[start:stop].reshape(block.shape + (3,))
-        for k, c in enumerate(_XYZ):
+        for k, c in enumerate(XYZ):
             grid[..., k] = block[c]
         if cov is None:
             continue
@@ -355,13 +133,13 @@ def _decode(table: np.ndarray):
         if source == "count9":
             cgrid.reshape(block.shape + (9,))[...] = block[COVARIANCE_FIELD]
             continue
-        for k, (i, j) in enumerate(_UPPER):
+        for k, (i, j) in enumerate(UPPER):
             column = (block[COV_FIELDS[k]] if source == "fields"
                       else block[COVARIANCE_FIELD][..., k])
             cgrid[..., i, j] = column
             if i != j:
                 cgrid[..., j, i] = column
-    skip = set(_XYZ) | set(COV_FIELDS) | {COVARIANCE_FIELD}
+    skip = set(XYZ) | set(COV_FIELDS) | {COVARIANCE_FIELD}
     attributes = {}
     for name in names:
         if name in skip:
@@ -380,14 +158,14 @@ def _decode(table: np.ndarray):
 
 
 def _header(msg) -> Tuple[str, int]:
-    frame_id = _member(msg, "header.frame_id")
+    frame_id = member(msg, "header.frame_id")
     if not isinstance(frame_id, str):
         raise CloudFormatError(f"header.frame_id must be a string, got "
                                f"{frame_id!r:.60}")
-    sec = _integer(_member(msg, "header.stamp.sec"), "header.stamp.sec",
-                   maximum=None, minimum=None)
-    nanosec = _integer(_member(msg, "header.stamp.nanosec"),
-                       "header.stamp.nanosec")
+    sec = integer(member(msg, "header.stamp.sec"), "header.stamp.sec",
+                  maximum=None, minimum=None)
+    nanosec = integer(member(msg, "header.stamp.nanosec"),
+                      "header.stamp.nanosec")
     return frame_id, sec * 10 ** 9 + nanosec
 
 
@@ -405,7 +183,7 @@ def _covariance_error(err, cov, keep, shape) -> CloudFormatError:
                               error=CloudFormatError)
     except CloudFormatError as found:
         text = str(found)
-        index, _ = _split_index(text, "point covariance")
+        index, _ = split_index(text, "point covariance")
         if index is not None and shape[0] > 1:
             text += f" (row {index // shape[1]}, column {index % shape[1]})"
         return CloudFormatError(text)
@@ -446,7 +224,7 @@ def from_pointcloud2(msg, *, covariance_kind: str = "absolute",
                                   error=CloudFormatError)
         except CloudFormatError as err:
             raise _covariance_error(err, kept_cov, keep, shape) from None
-        if _covariance_source(pointcloud2_dtype(msg)) == "count9":
+        if covariance_source(pointcloud2_dtype(msg)) == "count9":
             kept_cov = 0.5 * (kept_cov + kept_cov.transpose(0, 2, 1))
     # Decoded, finite, checked: no second validation pass in Cloud.
     cloud = Cloud.trusted(points, kept_cov, frame_id=frame_id, stamp=stamp,
@@ -560,7 +338,7 @@ def to_pointcloud2(cloud: Cloud, message_class, *, with_covariance=True,
     n = len(cloud)
     points = cloud.points
     cov = cloud.covariances if with_covariance else None
-    columns = [(c, xyz_dtype, 1) for c in _XYZ]
+    columns = [(c, xyz_dtype, 1) for c in XYZ]
     if cov is not None:
         if covariance_layout == "fields":
             columns += [(c, cov_dtype, 1) for c in COV_FIELDS]
@@ -573,7 +351,7 @@ def to_pointcloud2(cloud: Cloud, message_class, *, with_covariance=True,
         names = []
     else:
         names = list(attributes)
-    reserved = set(_XYZ) | set(COV_FIELDS) | {COVARIANCE_FIELD}
+    reserved = set(XYZ) | set(COV_FIELDS) | {COVARIANCE_FIELD}
     extra = {}
     for name in names:
         if name not in cloud.attributes:
@@ -585,7 +363,7 @@ def to_pointcloud2(cloud: Cloud, message_class, *, with_covariance=True,
         extra[name] = values
         columns.append((name, values.dtype.newbyteorder("="), count))
     offsets, point_step, gaps = _layout(columns)
-    if point_step * n > _UINT32_MAX:
+    if point_step * n > UINT32_MAX:
         raise CloudFormatError(f"{n} points of {point_step} bytes do not fit "
                                f"one PointCloud2 (row_step is a uint32)")
     sec, nanosec = _stamp_parts(cloud.stamp)
@@ -624,7 +402,7 @@ def to_pointcloud2(cloud: Cloud, message_class, *, with_covariance=True,
     members = dict(
         header=header, height=1, width=n,
         fields=[field_class(name=c[0], offset=off,
-                            datatype=_DATATYPE_OF[c[1].newbyteorder("<")],
+                            datatype=DATATYPE_OF[c[1].newbyteorder("<")],
                             count=c[2])
                 for c, off in zip(columns, offsets)],
         is_bigendian=native == ">", point_step=point_step,
@@ -655,10 +433,10 @@ def _check_fits_float32(values: np.ndarray, what: str) -> None:
 def _fill(table, points, cov, layout: str) -> None:
     """Copy points and covariances into ``table`` block by block."""
     n = len(points)
-    for start in range(0, n, _BLOCK):
-        stop = min(n, start + _BLOCK)
+    for start in range(0, n, BLOCK):
+        stop = min(n, start + BLOCK)
         block = table[start:stop]
-        for k, c in enumerate(_XYZ):
+        for k, c in enumerate(XYZ):
             block[c] = points[start:stop, k]
         if cov is None:
             continue
@@ -666,23 +444,12 @@ def _fill(table, points, cov, layout: str) -> None:
         if layout == "count9":
             block[COVARIANCE_FIELD] = part.reshape(-1, 9)
         else:
-            for k, (i, j) in enumerate(_UPPER):
+            for k, (i, j) in enumerate(UPPER):
                 if layout == "count6":
                     block[COVARIANCE_FIELD][:, k] = part[:, i, j]
                 else:
                     block[COV_FIELDS[k]] = part[:, i, j]
 
 
-def _split_index(text: str, name: str):
-    """Split ``name[i] rest`` (a check_covariances message) into (i, rest)."""
-    if text.startswith(name + "["):
-        head, sep, rest = text[len(name) + 1:].partition("]")
-        if sep and head.isdigit():
-            return int(head), rest
-    return None, " " + text
-
-
 __all__ = ["CloudFormatError", "from_pointcloud2", "to_pointcloud2",
-           "pointcloud2_dtype", "pointcloud2_array", "COVARIANCE_LAYOUTS",
-           "INT8", "UINT8", "INT16", "UINT16", "INT32", "UINT32", "FLOAT32",
-           "FLOAT64"]
+           "pointcloud2_dtype", "pointcloud2_array", "COVARIANCE_LAYOUTS"]

@@ -2,7 +2,7 @@
 The demo: a generated bag through the node, over DDS, and a table of results.
 
 ``make demo`` / ``lie-registration demo`` / ``python -m
-lie_registration.demo``:
+lie_registration.apps.demo``:
 
 1. ``write_demo_bag`` generates a rosbag2 bag (mcap) deterministically
    (fixed seeds, nothing downloaded): one simulated street (simulate.py's
@@ -16,8 +16,8 @@ lie_registration.demo``:
    * a calibrated stereo rig (two cameras, ``StereoRig``): the scene's
      points are projected into both images, the pixels get Gaussian
      noise, and the points are triangulated optimally
-     (covariance.triangulate) with their first-order covariances
-     (covariance.stereo, N&K Appendix A): strongly anisotropic, long
+     (stereo.triangulate) with their first-order covariances
+     (stereo.stereo, N&K Appendix A): strongly anisotropic, long
      along the viewing ray.  The two reconstructions of each pair differ
      by the rig's motion and by a scale, as two monocular-like
      reconstructions do.
@@ -52,9 +52,10 @@ from typing import List, Optional, Sequence
 
 import numpy as np
 
-from lie_registration import covariance, simulate, so3
-from lie_registration.cloud import Cloud
-from lie_registration.similarity import SimilarityEstimate
+from lie_registration.clouds import simulate, stereo
+from lie_registration.estimation import so3
+from lie_registration.clouds.cloud import Cloud
+from lie_registration.estimation.estimate import SimilarityEstimate
 
 DEMO_SEED = 2026
 SCENE_SEED = 7
@@ -97,7 +98,7 @@ class StereoRig:
 
     The cloud frame is the left camera's (x right, y down, z forward).
     Pixel noise is isotropic Gaussian with ``sigma_px``; ``f0`` is the
-    image scale constant of covariance.camera_matrix.
+    image scale constant of stereo.camera_matrix.
     """
 
     focal_px: float = 800.0
@@ -111,10 +112,10 @@ class StereoRig:
 
     def cameras(self):
         """Return the 3x4 projection matrices (left, right), N&K Eq. (37)."""
-        left = covariance.camera_matrix(np.eye(3), np.zeros(3),
-                                        self.focal_px, self.f0)
-        right = covariance.camera_matrix(np.eye(3), [self.baseline, 0, 0],
-                                         self.focal_px, self.f0)
+        left = stereo.camera_matrix(np.eye(3), np.zeros(3),
+                                    self.focal_px, self.f0)
+        right = stereo.camera_matrix(np.eye(3), [self.baseline, 0, 0],
+                                     self.focal_px, self.f0)
         return left, right
 
     def observe(self, scene, world_from_camera: np.ndarray,
@@ -144,10 +145,10 @@ class StereoRig:
         left = left + rng.normal(scale=self.sigma_px, size=left.shape)
         right = right + rng.normal(scale=self.sigma_px, size=right.shape)
         cam_left, cam_right = self.cameras()
-        points = covariance.triangulate(cam_left, cam_right, left, right,
-                                        self.f0)
-        covs = covariance.stereo(points, cam_left, cam_right, self.sigma_px,
-                                 self.f0)
+        points = stereo.triangulate(cam_left, cam_right, left, right,
+                                    self.f0)
+        covs = stereo.stereo(points, cam_left, cam_right, self.sigma_px,
+                             self.f0)
         return Cloud(points, covs, frame_id=frame_id,
                      covariance_kind="absolute")
 
@@ -243,8 +244,9 @@ def write_demo_bag(path, *, storage: str = "mcap", seed: int = DEMO_SEED,
 
     The bag appears only when complete (bag.AtomicBagWriter).
     """
-    from lie_registration.bag import AtomicBagWriter, POINTCLOUD2, typestore
-    from lie_registration.pointcloud2 import to_pointcloud2
+    from lie_registration.rosmsg.bags import (AtomicBagWriter, POINTCLOUD2,
+                                              typestore)
+    from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
 
     store = typestore()
     cloud_class = store.types[POINTCLOUD2]
@@ -267,7 +269,7 @@ def write_demo_bag(path, *, storage: str = "mcap", seed: int = DEMO_SEED,
 
 def read_truth(path) -> List[dict]:
     """Return the truth records of a demo bag (``/demo/truth``), by stamp."""
-    from lie_registration.bag import iter_messages, open_reader
+    from lie_registration.rosmsg.bags import iter_messages, open_reader
 
     reader = open_reader(path)
     try:
@@ -364,7 +366,7 @@ def isolate_dds() -> None:
 
 def gps_example() -> Optional[Path]:
     """Return examples/gps_istanbul.py of the source tree, if present."""
-    path = Path(__file__).resolve().parents[1] / "examples" / "gps_istanbul.py"
+    path = Path(__file__).resolve().parents[2] / "examples" / "gps_istanbul.py"
     return path if path.is_file() else None
 
 
@@ -413,8 +415,8 @@ def run_demo(bag: Optional[str] = None, *, rate: float = 1.0,
         if generate_only:
             return 0
         isolate_dds()
-        from lie_registration.config import RegistrationConfig
-        from lie_registration.ros.replay import replay_through_node
+        from lie_registration.registration.config import RegistrationConfig
+        from lie_registration.ros.online import replay_through_node
 
         # The defaults, except that a slow machine must not drop pairs
         # while the first registration warms up (newest pairs win).
@@ -472,14 +474,14 @@ def run_from_args(args) -> int:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    """Entry point of ``python -m lie_registration.demo`` (make demo)."""
+    """Entry point of ``python -m lie_registration.apps.demo`` (make demo)."""
     parser = argparse.ArgumentParser(
-        prog="python -m lie_registration.demo",
+        prog="python -m lie_registration.apps.demo",
         description="Generate the demo bag, run the node on it through DDS "
         "and print estimated against true transforms; then the GPS example.")
     add_arguments(parser)
     args = parser.parse_args(argv)
-    from lie_registration.bag import BagError
+    from lie_registration.rosmsg.bags import BagError
     try:
         return run_from_args(args)
     except (BagError, ValueError) as err:

@@ -8,11 +8,11 @@ parameter file the node and ``--params-file`` accept).
 
 ``lie-registration bag INPUT_BAG --output OUTPUT_BAG [--csv FILE]``
 registers the point clouds of a rosbag2 bag offline, as the node would,
-and writes the node's outputs into a new bag (lie_registration.bag).
+and writes the node's outputs into a new bag (lie_registration.apps.bag).
 
 ``lie-registration demo`` generates the demo bag, runs the node on it
 through DDS and prints estimated against true transforms
-(lie_registration.demo).
+(lie_registration.apps.demo).
 
 Bad files and options give one line on stderr and a non-zero exit status.
 """
@@ -34,7 +34,8 @@ class CliError(Exception):
 
 
 def _config_from_args(args):
-    from lie_registration.config import ConfigError, RegistrationConfig
+    from lie_registration.registration.config import (ConfigError,
+                                                      RegistrationConfig)
 
     try:
         cfg = (RegistrationConfig.from_yaml(args.params_file)
@@ -75,8 +76,8 @@ def _apply_sets(cfg, items) -> None:
 def _initial(spec: str):
     if spec in ("identity", "centroid"):
         return spec
-    from lie_registration.similarity import (EstimationInputError,
-                                             SimilarityEstimate)
+    from lie_registration.estimation.checks import EstimationInputError
+    from lie_registration.estimation.estimate import SimilarityEstimate
 
     try:
         with open(spec) as f:
@@ -123,8 +124,10 @@ def summary(result, seconds: Optional[float] = None) -> str:
 
 def cmd_align(args) -> int:
     """Register two cloud files."""
-    from lie_registration.cloud import CloudError, read_cloud, write_cloud
-    from lie_registration.pipeline import register, RegistrationError
+    from lie_registration.clouds.cloud import CloudError
+    from lie_registration.clouds.files import read_cloud, write_cloud
+    from lie_registration.registration.pipeline import (register,
+                                                        RegistrationError)
 
     cfg = _config_from_args(args)
     initial = _initial(args.initial) if args.initial else None
@@ -162,8 +165,10 @@ def cmd_align(args) -> int:
 
 def cmd_bag(args) -> int:
     """Register the clouds of a bag offline; write the outputs."""
-    from lie_registration.bag import BagError, process_bag
-    from lie_registration.config import ConfigError, RegistrationConfig
+    from lie_registration.apps.bag import process_bag
+    from lie_registration.rosmsg.bags import BagError
+    from lie_registration.registration.config import (ConfigError,
+                                                      RegistrationConfig)
 
     try:
         cfg = (RegistrationConfig.from_yaml(args.params_file)
@@ -200,8 +205,8 @@ def cmd_bag(args) -> int:
 
 def cmd_demo(args) -> int:
     """Generate the demo bag, run the node on it, print the table."""
-    from lie_registration.bag import BagError
-    from lie_registration.demo import run_from_args
+    from lie_registration.rosmsg.bags import BagError
+    from lie_registration.apps.demo import run_from_args
 
     try:
         return run_from_args(args)
@@ -290,7 +295,7 @@ BAG_TOPIC_RULE = (
 
 
 def _add_bag_parser(sub) -> None:
-    from lie_registration.bag import STORAGES
+    from lie_registration.rosmsg.bags import STORAGES
 
     bag = sub.add_parser(
         "bag", help="register the point clouds of a rosbag2 bag offline",
@@ -328,7 +333,7 @@ def _add_bag_parser(sub) -> None:
 
 
 def _add_demo_parser(sub) -> None:
-    from lie_registration.demo import add_arguments
+    from lie_registration.apps.demo import add_arguments
 
     demo = sub.add_parser(
         "demo", help="run the node on a generated bag and compare with the "

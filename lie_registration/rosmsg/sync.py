@@ -6,7 +6,7 @@ the behaviour of its Python ``ApproximateTimeSynchronizer`` (ROS 2 Jazzy,
 ros2/message_filters branch ``jazzy`` at d3eecd6e,
 ``src/message_filters/__init__.py``, last changed in 360fd3b8; the
 ``rolling`` branch at 361e42c7 has the same algorithm).  Nothing here
-imports rclpy; lie_registration.session feeds it the node's messages.
+imports rclpy; lie_registration.rosmsg.session feeds it the node's messages.
 
 Approximate-time semantics (what :class:`ApproximateTimePairer` does)
 ---------------------------------------------------------------------

@@ -23,15 +23,17 @@ from typing import Dict, Optional, Tuple, Union
 
 import numpy as np
 
-from lie_registration import covariance, so3
-from lie_registration.cloud import Cloud
-from lie_registration.config import RegistrationConfig
-from lie_registration.correspondence import (Associator, gate, gate_inflation,
-                                             KissFrontEnd, Pairs,
-                                             surface_covariances)
-from lie_registration.similarity import (EstimationInputError,
-                                         estimate_similarity, MODELS,
-                                         SimilarityEstimate)
+from lie_registration.clouds import covariance
+from lie_registration.estimation import so3
+from lie_registration.clouds.cloud import Cloud
+from lie_registration.registration.config import RegistrationConfig
+from lie_registration.registration.correspondence import (Associator, gate,
+                                                          gate_inflation,
+                                                          KissFrontEnd, Pairs,
+                                                          surface_covariances)
+from lie_registration.estimation.checks import EstimationInputError, MODELS
+from lie_registration.estimation.estimate import SimilarityEstimate
+from lie_registration.estimation.similarity import estimate_similarity
 
 
 class RegistrationError(RuntimeError):

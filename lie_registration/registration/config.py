@@ -144,7 +144,7 @@ class CorrespondenceConfig:
 
 @dataclass
 class EstimationConfig:
-    """The maximum-likelihood estimator (similarity.py)."""
+    """The maximum-likelihood estimator (estimation/similarity.py)."""
 
     model: str = _f("similarity", "similarity (R, t, s), rigid (s = 1) or "
                     "rotation (t = 0, s = 1)",
@@ -185,7 +185,7 @@ class OuterLoopConfig:
 
 @dataclass
 class NodeConfig:
-    """ROS node behaviour (used by ros/registration_node.py and bag.py)."""
+    """ROS node behaviour (ros/registration_node.py, rosmsg/session.py)."""
 
     mode: str = _f("pair", "pair: register source/points to target/points; "
                    "sequential: each points cloud to the previous one",

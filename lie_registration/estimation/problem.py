@@ -1,0 +1,263 @@
+"""
+The estimation problem in normalized coordinates: J, its gradient, H.
+
+``Problem`` holds the point pairs centred and scaled, with the covariances
+as component-major arrays; ``evaluate`` gives J of N&K Eq. (9) and its
+pieces, ``gradient`` the exact gradient (Eqs. (19)-(21), with the dW/ds
+term Eq. (21) omits), ``gauss_newton_hessian`` H (Eqs. (23)-(31)), and
+``finish`` the statistics at a solution: sigma_hat, the covariance
+sigma_hat^2 H^-1 mapped back to original coordinates and the degeneracy
+verdict.  The solvers (similarity.py, closed_form.py, kcr.py) share it.
+"""
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from lie_registration.estimation import so3
+from lie_registration.estimation.checks import MODELS
+from lie_registration.estimation.estimate import (pull_back_hessian,
+                                                  SimilarityEstimate)
+from lie_registration.estimation.sym3 import (centroid, cross, FULL9, inv_sym,
+                                              kron6, SYM6, sym_matvec)
+
+Mat3 = np.ndarray     # (3, 3)
+Vec3 = np.ndarray     # (3,)
+Points = np.ndarray   # (N, 3)
+Covs = np.ndarray     # (N, 3, 3)
+
+
+def _jacobian_basis() -> np.ndarray:
+    """
+    Constant tensor T with H = S . T for S_{mnij} = sum q~m q~n W_ij.
+
+    The Jacobian of e_a = r'_a - s R r_a - t w.r.t. (w, t, s), with the s
+    of the rotation columns taken out, is linear in q~ = (R r_a, 1):
+    ``de/dtheta = sum_m q~_m E_m``, ``E_k = [hat(e_k), 0, -e_k]`` (k < 3),
+    ``E_3 = [0, -I, 0]``.  Then ``J^T W J = sum q~m q~n E_m^T W E_n``.
+    """
+    e = np.zeros((4, 3, 7))
+    for k in range(3):
+        unit = np.zeros(3)
+        unit[k] = 1.0
+        e[k, :, :3] = so3.hat(unit)
+        e[k, k, 6] = -1.0
+    e[3, :, 3:6] = -np.eye(3)
+    t = np.einsum("mip,njq->mnijpq", e, e)
+    return e, t.reshape(16, 3, 3, 49)
+
+
+_E_BASIS, _T_BASIS = _jacobian_basis()
+_T_BASIS6 = np.zeros((16, 6, 49))
+for _i in range(3):
+    for _j in range(3):
+        _T_BASIS6[:, FULL9[3 * _i + _j]] += _T_BASIS[:, _i, _j]
+_T_BASIS6 = _T_BASIS6.reshape(96, 49)
+
+
+def gauss_newton_hessian(q: np.ndarray, w6: np.ndarray,
+                         s: float) -> np.ndarray:
+    """
+    Gauss-Newton Hessian of J, N&K Eqs. (23)-(31), as one small gemm.
+
+    ``H = sum_a J_a^T W_a J_a`` with ``J_a = [s [q_a]x, -I, -q_a]``,
+    ``q_a = R r_a``.  Written as sums of ``q~_m q~_n W_ij`` over the points
+    (one (16, N) x (N, 6) product) contracted with a constant tensor.
+    (N&K Eq. (30) prints ``s sum W R r``; the derivative of Eq. (20) with
+    respect to s is ``sum W R r``, which is what this computes.)
+    """
+    n = q.shape[1]
+    qt = np.empty((4, n))
+    qt[:3] = q
+    qt[3] = 1.0
+    if w6.shape[1] == 1:                    # one W for all points
+        s_mat = (qt @ qt.T).reshape(16, 1) * w6[:, 0][None, :]
+    else:
+        q2 = (qt[:, None, :] * qt[None, :, :]).reshape(16, n)
+        s_mat = q2 @ w6.T                   # (16, 6)
+    h = (s_mat.reshape(96) @ _T_BASIS6).reshape(7, 7)
+    d = np.array([s, s, s, 1.0, 1.0, 1.0, 1.0])
+    return h * d[:, None] * d[None, :]
+
+
+@dataclass
+class Evaluation:
+    cost: float
+    q: np.ndarray       # (3, N) R r_a
+    e: np.ndarray       # (3, N) residuals e_a
+    m6: np.ndarray      # (6, N) R V0[r_a] R^T
+    w6: np.ndarray      # (6, N) W_a
+    u: np.ndarray       # (3, N) W_a e_a
+
+
+class Problem:
+    """
+    The estimation problem in centred, scaled coordinates.
+
+    ``r^ = (r - c) / L`` and ``r'^ = (r' - c') / L``; then
+    ``r'^ = s R r^ + t^`` with ``t^ = (t + s R c - c') / L``.  J, R and s
+    are unchanged; this keeps the GPS data (6,000 km from the origin) as
+    well conditioned as data at the origin.  Covariances are held as
+    component-major (9, N) / (6, N) arrays; when both are None (identity)
+    they are single columns that broadcast over the points.
+    """
+
+    def __init__(self, src: Points, tgt: Points, vs: Optional[Covs],
+                 vt: Optional[Covs], centre: bool):
+        n = src.shape[0]
+        if centre:
+            self.c = centroid(src)
+            self.cp = centroid(tgt)
+        else:
+            self.c = np.zeros(3)
+            self.cp = np.zeros(3)
+        a = src - self.c
+        spread = float(np.sqrt(np.einsum("ij,ij->", a, a) / n))
+        self.length = spread if spread > 0 else 1.0
+        inv_l = 1.0 / self.length
+        self.r = np.ascontiguousarray((a * inv_l).T)
+        self.rp = np.ascontiguousarray(((tgt - self.cp) * inv_l).T)
+        l2 = inv_l * inv_l
+        eye9 = np.eye(3).reshape(9, 1)
+        if vs is None and vt is None:
+            self.v9 = eye9 * l2
+            self.vp6 = eye9[SYM6] * l2
+        else:
+            vs = np.broadcast_to(np.eye(3), (n, 3, 3)) if vs is None else vs
+            vt = np.broadcast_to(np.eye(3), (n, 3, 3)) if vt is None else vt
+            self.v9 = np.ascontiguousarray(vs.reshape(n, 9).T) * l2
+            self.vp6 = vt.reshape(n, 9).T[SYM6] * l2
+        self.n = n
+
+    def to_normalized(self, r: Mat3, t: Vec3, s: float) -> Vec3:
+        return (t + s * r @ self.c - self.cp) / self.length
+
+    def from_normalized(self, r: Mat3, tn: Vec3, s: float) -> Vec3:
+        return self.length * tn - s * r @ self.c + self.cp
+
+    def parameter_jacobian(self, r: Mat3, s: float) -> np.ndarray:
+        """d(w, t, s) / d(w, t^, s) at (r, s): the covariance map back."""
+        rc = r @ self.c
+        g = np.eye(7)
+        g[3:6, :3] = s * so3.hat(rc)
+        g[3:6, 3:6] = self.length * np.eye(3)
+        g[3:6, 6] = -rc
+        return g
+
+    def evaluate(self, r: Mat3, tn: Vec3, s: float) -> Optional[Evaluation]:
+        """J and its pieces at (R, t^, s); None where some W_a is singular."""
+        q = r @ self.r
+        e = self.rp - s * q - tn[:, None]
+        m6 = kron6(r) @ self.v9
+        v6 = (s * s) * m6 + self.vp6          # Eq. (8), before inversion
+        w6, det = inv_sym(v6)
+        tr = v6[0] + v6[3] + v6[5]
+        if not np.all(det > 1e-15 * tr ** 3):
+            return None
+        u = sym_matvec(w6, e)
+        cost = 0.5 * float(np.einsum("ij,ij->", e, u))   # Eq. (9)
+        return Evaluation(cost, q, e, m6, w6, u)
+
+    def best_translation(self, r: Mat3, s: float, tn: Vec3) -> Vec3:
+        """
+        Return the t^ minimising J at fixed (R, s); tn where W is singular.
+
+        W does not depend on t, so ``t^ = (sum W)^-1 sum W (r'^ - s R r^)``
+        exactly.  Starting LM there keeps a rotation error in the initial
+        guess from turning into a large offset of data far from the origin.
+        """
+        v6 = (s * s) * (kron6(r) @ self.v9) + self.vp6
+        w6, det = inv_sym(v6)
+        if not np.all(det > 0):
+            return tn
+        d = self.rp - s * (r @ self.r)
+        if w6.shape[1] == 1:
+            return d.mean(axis=1)
+        wsum = w6.sum(axis=1)[FULL9].reshape(3, 3)
+        return np.linalg.solve(wsum, sym_matvec(w6, d).sum(axis=1))
+
+    def singular_point(self, r: Mat3, s: float) -> int:
+        """Index of the first point whose s^2 R V R^T + V' is singular."""
+        v6 = (s * s) * (kron6(r) @ self.v9) + self.vp6
+        _, det = inv_sym(v6)
+        tr = v6[0] + v6[3] + v6[5]
+        return int(np.argmin(det > 1e-15 * tr ** 3))
+
+    @staticmethod
+    def gradient(ev: Evaluation, s: float) -> np.ndarray:
+        """
+        Exact gradient of J in (w, t^, s): Eqs. (19), (20), (21)+dW/ds.
+
+        With ``u = W e`` and ``m = R V0[r] R^T u``:
+        ``grad_w = s sum u x (R r + s m)``   (Eq. (19), W term included),
+        ``grad_t = -sum u``                   (Eq. (20)),
+        ``dJ/ds = -sum (R r, u) - s sum (u, m)``.  The second term of
+        dJ/ds is ``1/2 e^T (dW/ds) e`` with ``dW/ds = -2 s W R V0 R^T W``;
+        N&K Eq. (21) as printed omits it.
+        """
+        m = sym_matvec(ev.m6, ev.u)
+        g = np.empty(7)
+        g[:3] = s * cross(ev.u, ev.q + s * m).sum(axis=1)
+        g[3:6] = -ev.u.sum(axis=1)
+        g[6] = -np.einsum("ij,ij->", ev.q, ev.u) - s * np.einsum(
+            "ij,ij->", ev.u, m)
+        return g
+
+
+def finish(prob: Problem, model, r, tn, s, iterations, converged, reason,
+           absolute, ev: Optional[Evaluation] = None) -> SimilarityEstimate:
+    """Map the solution back and attach J, sigma_hat, H, covariance."""
+    if ev is None:
+        ev = prob.evaluate(r, tn, s)
+    idx = np.asarray(MODELS[model])
+    p = len(idx)
+    h_norm = gauss_newton_hessian(ev.q, ev.w6, s)
+    cov_norm, degenerate, why = inverse_on(h_norm, idx, prob, r)
+    dof = 3 * prob.n - p
+    sigma2 = 2.0 * ev.cost / dof
+    g = prob.parameter_jacobian(r, s)
+    h_full = np.zeros((7, 7))
+    sub = np.ix_(idx, idx)
+    h_full[sub] = h_norm[sub]
+    cov = g @ cov_norm @ g.T
+    est = SimilarityEstimate(
+        rotation=r, translation=prob.from_normalized(r, tn, s),
+        scale=float(s), cost=ev.cost, covariance=sigma2 * cov,
+        noise_level=float(np.sqrt(sigma2)), iterations=iterations,
+        converged=bool(converged), stop_reason=reason, model=model,
+        num_points=prob.n, hessian=pull_back_hessian(h_full, g),
+        degenerate=degenerate, degeneracy=why)
+    if absolute:
+        est.covariance_absolute = cov
+    return est
+
+
+def inverse_on(h: np.ndarray, idx: np.ndarray, prob: Problem, r: Mat3):
+    """
+    Inverse of H on the free parameters, with a degeneracy verdict.
+
+    H is scaled to unit diagonal first; a relative eigenvalue below 1e-10
+    counts as rank deficiency, and the pseudo-inverse is returned instead
+    of NaN or inf.
+    """
+    sub = h[np.ix_(idx, idx)]
+    d = np.sqrt(np.maximum(np.diag(sub), 0.0))
+    d = np.where(d > 0, d, 1.0)
+    scaled = sub / d[:, None] / d[None, :]
+    eig, vec = np.linalg.eigh(scaled)
+    keep = eig > 1e-10 * max(eig.max(), np.finfo(float).tiny)
+    inv = (vec[:, keep] / eig[keep]) @ vec[:, keep].T
+    out = np.zeros((7, 7))
+    out[np.ix_(idx, idx)] = inv / d[:, None] / d[None, :]
+    rank = int(keep.sum())
+    if rank == len(idx):
+        return out, False, ""
+    sv = np.linalg.svd(prob.r, compute_uv=False)
+    if sv[1] <= 1e-8 * sv[0]:
+        shape = "the points are collinear: rotation about their line is " \
+                "unobservable"
+    else:
+        shape = "the geometry does not determine every parameter"
+    return out, True, (f"rank-deficient Hessian (rank {rank} of "
+                       f"{len(idx)}): {shape}")

@@ -1,0 +1,22 @@
+"""
+Registration of two clouds without given correspondences.
+
+* config.py: RegistrationConfig, the typed sections that are also the
+  node's ROS parameters.
+* correspondence.py: KISS-ICP start and threshold, nearest-neighbour pairs,
+  the pair model, chi-square gating.
+* pipeline.py: register(), the outer associate-and-estimate loop.
+"""
+
+from lie_registration._lazy import exports
+
+_PUBLIC = {
+    "register": __name__ + ".pipeline",
+    "RegistrationResult": __name__ + ".pipeline",
+    "RegistrationError": __name__ + ".pipeline",
+    "RegistrationConfig": __name__ + ".config",
+    "ConfigError": __name__ + ".config",
+}
+
+__all__ = sorted(_PUBLIC)
+__getattr__, __dir__ = exports(__name__, _PUBLIC, globals())

@@ -1,0 +1,136 @@
+"""
+The package's rooms: the core needs no ROS, and imports point down only.
+
+Rooms and their rank (README "Layout", DESIGN.md): a module may import from
+its own room and from rooms of lower rank, never from a room above it or
+beside it (registration and vision are peers and stay apart).  Imports
+inside functions count too: a lazy import that runs upward is still an
+arrow running back up.
+"""
+
+import ast
+import pathlib
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+PACKAGE = pathlib.Path(__file__).resolve().parents[1] / "lie_registration"
+RANK = {"_lazy": -1, "estimation": 0, "clouds": 1, "registration": 2,
+        "vision": 2, "rosmsg": 3, "ros": 4, "apps": 5}
+# ROS client library and the rosidl-generated message packages: what the
+# core must not need (rosbags' own message classes are not ROS 2).
+ROS_ONLY = ("rclpy", "rpyutils", "rosidl_runtime_py", "builtin_interfaces",
+            "std_msgs", "sensor_msgs", "geometry_msgs", "diagnostic_msgs",
+            "rcl_interfaces", "rosgraph_msgs", "nav_msgs", "stereo_msgs",
+            "tf2_msgs", "tf2_ros")
+MAX_LINES = 600
+
+
+def _modules():
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(PACKAGE.parent).with_suffix("")
+        parts = list(rel.parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        yield ".".join(parts), path
+
+
+def _room(module: str):
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else None
+
+
+def _imports(path: pathlib.Path):
+    """Yield (line, imported module) for every import of lie_registration."""
+    tree = ast.parse(path.read_text(), str(path))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                yield node.lineno, alias.name
+        elif isinstance(node, ast.ImportFrom) and node.module and \
+                node.level == 0:
+            if node.module == "lie_registration":
+                for alias in node.names:     # from lie_registration import X
+                    yield node.lineno, f"lie_registration.{alias.name}"
+            else:
+                yield node.lineno, node.module
+
+
+def test_every_module_is_in_a_room():
+    """No module sits loose beside the rooms (the public __init__ aside)."""
+    loose = [m for m, _ in _modules()
+             if m != "lie_registration" and _room(m) not in RANK]
+    assert not loose, f"modules outside the rooms {sorted(RANK)}: {loose}"
+
+
+def test_imports_point_down():
+    """No module imports from a room above it or from a peer room."""
+    wrong = []
+    for module, path in _modules():
+        room = _room(module)
+        if room is None:            # lie_registration/__init__: the API table
+            continue
+        for line, target in _imports(path):
+            if not target.startswith("lie_registration."):
+                continue
+            other = _room(target)
+            if other == room or other == "_lazy":
+                continue
+            if other not in RANK or RANK[other] >= RANK[room]:
+                wrong.append(f"{path.relative_to(PACKAGE.parent)}:{line}: "
+                             f"{room} imports {target}")
+    assert not wrong, "imports running up or sideways:\n" + "\n".join(wrong)
+
+
+def test_only_ros_imports_rclpy():
+    """The ROS client library and message packages appear in ros/ only."""
+    wrong = []
+    for module, path in _modules():
+        if _room(module) == "ros":
+            continue
+        for line, target in _imports(path):
+            if target.split(".")[0] in ROS_ONLY:
+                wrong.append(f"{path.relative_to(PACKAGE.parent)}:{line}: "
+                             f"{target}")
+    # rosmsg builds messages of either family from classes it is *given*
+    # (messages.rclpy_types() imports them on request, for the node).
+    allowed = {"lie_registration/rosmsg/messages.py"}
+    wrong = [w for w in wrong if w.split(":")[0] not in allowed]
+    assert not wrong, "ROS imports outside ros/:\n" + "\n".join(wrong)
+
+
+def test_core_imports_with_rclpy_unimportable():
+    """Every module outside ros/ imports while rclpy cannot be imported."""
+    core = [m for m, _ in _modules() if _room(m) != "ros"]
+    code = textwrap.dedent(f"""
+        import importlib, sys
+        BLOCKED = {ROS_ONLY!r}
+
+        class Refuse:
+            def find_spec(self, name, path=None, target=None):
+                if name.split(".")[0] in BLOCKED:
+                    raise ImportError(f"{{name}} is blocked for this test")
+                return None
+
+        sys.meta_path.insert(0, Refuse())
+        for name in {core!r}:
+            importlib.import_module(name)
+        loaded = sorted(m for m in sys.modules
+                        if m.split(".")[0] in BLOCKED)
+        assert not loaded, loaded
+        print(len({core!r}))
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert int(proc.stdout.split()[-1]) == len(core) >= 25
+
+
+@pytest.mark.parametrize("module,path", list(_modules()),
+                         ids=[m for m, _ in _modules()])
+def test_modules_read_in_one_sitting(module, path):
+    """No module grows past one sitting (a sign it holds two ideas)."""
+    lines = path.read_text().count("\n")
+    assert lines <= MAX_LINES, f"{module}: {lines} lines"
