@@ -7,8 +7,8 @@
 /**:
   ros__parameters:
     preprocess:
-      # edge of the voxels both clouds are downsampled to for the ML stage; also the unit of the pair model's spread [m]
-      voxel_size: 0.5
+      # edge of the voxels both clouds are downsampled to for the ML stage; also the unit of the pair model's spread and of the pair distances; 0: derived from the target cloud (its extent / 300, at least twice its point spacing) [m]
+      voxel_size: 0.0
       # points closer to the sensor origin are dropped [m]
       min_range: 0.0
       # points farther from the sensor origin are dropped [m]
@@ -41,12 +41,12 @@
     correspondence:
       # kiss-icp (find pairs) or index (clouds of equal size, pair i with i)
       method: kiss-icp
-      # voxel of the KISS-ICP map and of its source downsampling (KISS-ICP's default for a 100 m range) [m]
-      kiss_voxel_size: 1.0
-      # KISS-ICP adaptive threshold before any motion is seen; pairs farther than 3x the threshold are not formed [m]
-      initial_threshold: 2.0
-      # KISS-ICP: motions smaller than this do not update the threshold [m]
-      min_motion_threshold: 0.1
+      # voxel of the KISS-ICP map and of its source downsampling; 0: twice preprocess.voxel_size (KISS-ICP's 1 m for a 100 m street) [m]
+      kiss_voxel_size: 0.0
+      # KISS-ICP adaptive threshold before any motion is seen; pairs farther than 3x the threshold are not formed; 0: the larger of 4 voxels and a 20th of the target's extent [m]
+      initial_threshold: 0.0
+      # KISS-ICP: motions smaller than this do not update the threshold; 0: 0.2 voxels [m]
+      min_motion_threshold: 0.0
       # KISS-ICP voxel map capacity
       max_points_per_voxel: 20
       # KISS-ICP ICP iteration limit
@@ -77,10 +77,12 @@
       max_iterations: 50
       # stop when the rotation changes less [rad]
       rotation_tolerance: 0.0001
-      # stop when the translation changes less [m]
-      translation_tolerance: 0.001
+      # stop when the translation changes less; 0: a hundredth of a voxel [m]
+      translation_tolerance: 0.0
       # stop when the scale changes less
       scale_tolerance: 1.0e-05
+      # also stop when the estimate changes by less than this many of its standard deviations (given its pairs, a lower bound of the real ones): iterating further moves it less than its error [sd]
+      precision_tolerance: 1.0
       # similarity model: KISS-ICP runs again on the rescaled source while the ML stage still changes the scale, at most this many times in all
       kiss_rounds: 4
       # outer iterations between KISS-ICP runs

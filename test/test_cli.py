@@ -47,9 +47,12 @@ def test_align_writes_json_params_and_aligned_cloud(pair_files, capsys):
     assert params.preprocess.voxel_size == 0.5
     aligned = read_cloud(d / "aligned.ply")
     assert len(aligned) == len(read_cloud(d / "source.ply"))
-    # The JSON is a valid --initial for the next run.
+    # The JSON is a valid --initial for the next run.  (A rigid model on
+    # these clouds, 1.1 apart in scale, fails its verdict: exit 3.)
     assert main(["align", str(d / "source.ply"), str(d / "target.ply"),
-                 "--initial", str(out), "--model", "rigid"]) == 0
+                 "--initial", str(out)]) == 0
+    assert main(["align", str(d / "source.ply"), str(d / "target.ply"),
+                 "--initial", str(out), "--model", "rigid"]) == 3
 
 
 def test_covariance_model_options_for_clouds_without_covariances(

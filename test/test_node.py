@@ -270,7 +270,7 @@ def test_parameters_validated_with_a_reason(harness):
     assert node._session.config.preprocess.voxel_size == 0.3
     desc = node.describe_parameter("preprocess.voxel_size")
     assert "downsampled" in desc.description and "[m]" in desc.description
-    assert desc.floating_point_range[0].from_value == pytest.approx(1e-3)
+    assert desc.floating_point_range[0].from_value == 0.0     # 0: derived
     assert len(node.get_parameters_by_prefix("correspondence")) >= 10
 
 

@@ -84,11 +84,12 @@ def test_large_scale_change_with_centroid_start(scale):
     res = register(src, tgt, cfg)
     rot, trans, rel_scale = _errors(res.estimate, truth)
     assert rel_scale < 2e-3 and rot < 5e-3 and trans < 0.01 * scale
-    # From identity the same pair is out of reach.
+    # From identity the same pair is out of reach, or nearly: what comes
+    # back is right or its verdict says not to use it.
     cfg.outer.initial = "identity"
     try:
         far = register(src, tgt, cfg)
-        assert _errors(far.estimate, truth)[2] > 1e-2
+        assert _errors(far.estimate, truth)[2] < 2e-3 or far.status != "ok"
     except RegistrationError:
         pass
 

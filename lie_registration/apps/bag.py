@@ -85,7 +85,7 @@ CSV_COLUMNS = (
     "scale", "scale_sd", "rotation_sd_rad", "translation_sd_m",
     "noise_level", "cost", "num_inliers", "inlier_ratio", "iterations",
     "outer_iterations", "converged", "degenerate", "registration_ms",
-    "error")
+    "reasons", "error")
 
 
 @dataclass
@@ -112,24 +112,28 @@ def csv_row(outcome) -> Dict[str, Any]:
 
     The pose columns are the estimate the output topics carry
     (``outcome.published``: the pair's estimate, or in sequential mode the
-    accumulated pose); the statistics are the pair's.
+    accumulated pose); the statistics are the pair's.  ``status`` is the
+    verdict ("ok", "suspect", "failed"; a "failed" pair publishes nothing
+    but its row keeps the estimate) or "error" (no estimate at all);
+    ``reasons`` says why a pair is not "ok".
     """
     row = dict.fromkeys(CSV_COLUMNS, "")
     row["stamp_ns"] = outcome.stamp_ns
-    if not outcome.ok:
+    result = outcome.result
+    if result is None:
         row.update(status="error", error=outcome.error)
         return row
-    result = outcome.result
-    tf = outcome.messages["transform"]
     est = result.estimate
-    published = outcome.published
+    published = outcome.published or est
+    tf = outcome.messages.get("transform")
     sd = published.standard_deviations
     qx, qy, qz, qw = so3.to_quaternion(published.rotation)
     angle = so3.axis_angle(published.rotation)[1]
-    good = result.converged and not est.degenerate
     row.update(
-        parent_frame=tf.header.frame_id, child_frame=tf.child_frame_id,
-        status="ok" if good else "warn",
+        parent_frame=tf.header.frame_id if tf is not None else "",
+        child_frame=tf.child_frame_id if tf is not None else "",
+        status=result.status, reasons="; ".join(result.reasons),
+        error=outcome.error or "",
         rotation_qx=repr(float(qx)), rotation_qy=repr(float(qy)),
         rotation_qz=repr(float(qz)), rotation_qw=repr(float(qw)),
         rotation_angle_deg=repr(math.degrees(angle)),

@@ -14,7 +14,11 @@ and writes the node's outputs into a new bag (lie_registration.apps.bag).
 through DDS and prints estimated against true transforms
 (lie_registration.apps.demo).
 
-Bad files and options give one line on stderr and a non-zero exit status.
+Exit status: 0 when the registration's verdict is "ok" or "suspect" (the
+summary prints the verdict and its reasons), 3 when it is "failed" (the
+JSON is still written, with status and reasons; ``--aligned`` is not),
+1 for bad files, options or a registration that could not run, 2 for
+usage errors (argparse).  Errors are one line on stderr.
 """
 
 import argparse
@@ -27,6 +31,8 @@ from typing import List, Optional
 import numpy as np
 
 EXIT_ERROR = 1
+# The registration ran but its verdict is "failed" (argparse uses 2).
+EXIT_FAILED = 3
 
 
 class CliError(Exception):
@@ -117,8 +123,8 @@ def summary(result, seconds: Optional[float] = None) -> str:
         + ", ".join(f"{k} {1e3 * v:.1f}" for k, v in result.timing.items()
                     if k != "total") + ")",
     ]
-    if est.degenerate:
-        lines.append(f"WARNING      {est.degeneracy}")
+    lines.append(f"verdict      {result.status}")
+    lines.extend(f"  - {reason}" for reason in result.reasons)
     return "\n".join(lines)
 
 
@@ -152,6 +158,12 @@ def cmd_align(args) -> int:
         params = os.path.splitext(args.json)[0] + ".params.yaml"
         _write(params, cfg.to_yaml())
         print(f"wrote {args.json} and {params}")
+    if result.status == "failed":
+        if args.aligned:
+            print(f"not writing {args.aligned}: the verdict is failed")
+        print("lie-registration: the registration failed its verdict "
+              "(reasons above)", file=sys.stderr)
+        return EXIT_FAILED
     if args.aligned:
         try:
             write_cloud(source.transformed(result.estimate,

@@ -44,8 +44,10 @@ class PreprocessConfig:
     """Range filtering and voxel downsampling of both clouds."""
 
     voxel_size: float = _f(
-        0.5, "edge of the voxels both clouds are downsampled to for the ML "
-        "stage; also the unit of the pair model's spread", "m", 1e-3, 100.0)
+        0.0, "edge of the voxels both clouds are downsampled to for the ML "
+        "stage; also the unit of the pair model's spread and of the pair "
+        "distances; 0: derived from the target cloud (its extent / 300, at "
+        "least twice its point spacing)", "m", 0.0, 100.0)
     min_range: float = _f(0.0, "points closer to the sensor origin are "
                           "dropped", "m", 0.0, 1e4)
     max_range: float = _f(100.0, "points farther from the sensor origin are "
@@ -111,14 +113,17 @@ class CorrespondenceConfig:
                      "of equal size, pair i with i)",
                      choices=("kiss-icp", "index"))
     kiss_voxel_size: float = _f(
-        1.0, "voxel of the KISS-ICP map and of its source downsampling "
-        "(KISS-ICP's default for a 100 m range)", "m", 1e-3, 100.0)
+        0.0, "voxel of the KISS-ICP map and of its source downsampling; 0: "
+        "twice preprocess.voxel_size (KISS-ICP's 1 m for a 100 m street)",
+        "m", 0.0, 100.0)
     initial_threshold: float = _f(
-        2.0, "KISS-ICP adaptive threshold before any motion is seen; pairs "
-        "farther than 3x the threshold are not formed", "m", 1e-3, 1e3)
-    min_motion_threshold: float = _f(0.1, "KISS-ICP: motions smaller than "
-                                     "this do not update the threshold",
-                                     "m", 0.0, 1e3)
+        0.0, "KISS-ICP adaptive threshold before any motion is seen; pairs "
+        "farther than 3x the threshold are not formed; 0: the larger of 4 "
+        "voxels and a 20th of the target's extent", "m",
+        0.0, 1e3)
+    min_motion_threshold: float = _f(
+        0.0, "KISS-ICP: motions smaller than this do not update the "
+        "threshold; 0: 0.2 voxels", "m", 0.0, 1e3)
     max_points_per_voxel: int = _f(20, "KISS-ICP voxel map capacity", "",
                                    1, 1000)
     kiss_max_iterations: int = _f(500, "KISS-ICP ICP iteration limit", "",
@@ -166,10 +171,16 @@ class OuterLoopConfig:
                              "limit", "", 1, 10000)
     rotation_tolerance: float = _f(1e-4, "stop when the rotation changes "
                                    "less", "rad", 0.0, 1.0)
-    translation_tolerance: float = _f(1e-3, "stop when the translation "
-                                      "changes less", "m", 0.0, 1e3)
+    translation_tolerance: float = _f(
+        0.0, "stop when the translation changes less; 0: a hundredth of a "
+        "voxel", "m", 0.0, 1e3)
     scale_tolerance: float = _f(1e-5, "stop when the scale changes less",
                                 "", 0.0, 1.0)
+    precision_tolerance: float = _f(
+        1.0, "also stop when the estimate changes by less than this many "
+        "of its standard deviations (given its pairs, a lower bound of the "
+        "real ones): iterating further moves it less than its error",
+        "sd", 0.0, 10.0)
     kiss_rounds: int = _f(
         4, "similarity model: KISS-ICP runs again on the rescaled source "
         "while the ML stage still changes the scale, at most this many "
@@ -206,6 +217,12 @@ class NodeConfig:
                            "newest win, older ones are dropped and counted",
                            "", 1, 1000)
 
+
+# Lengths whose default 0 means "derived from the cloud"
+# (registration/defaults.py).
+AUTO = ("preprocess.voxel_size", "correspondence.kiss_voxel_size",
+        "correspondence.initial_threshold",
+        "correspondence.min_motion_threshold", "outer.translation_tolerance")
 
 SECTIONS = ("preprocess", "covariance", "correspondence", "estimation",
             "outer", "node")
@@ -298,6 +315,12 @@ class RegistrationConfig:
         return out
 
     # -- single values -------------------------------------------------
+    def get(self, name: str) -> Any:
+        """Return the value of ``section.field``."""
+        self.metadata(name)
+        sec, key = name.split(".", 1)
+        return getattr(getattr(self, sec), key)
+
     def set(self, name: str, value: Any) -> None:
         """Set ``section.field`` after checking type and range."""
         meta = self.metadata(name)

@@ -19,6 +19,15 @@ along the surface.  Across the surface it adds almost nothing, so there
 the measurement covariances decide: the estimate becomes a covariance-
 weighted plane-to-plane fit with the sensor's real depth/lateral noise.
 
+Pairs are formed in both directions (``SymmetricAssociator``): every
+mapped source point with its nearest target point and every target point
+with its nearest source point.  One-sided nearest neighbours on noisy
+curved surfaces are biased: the nearest of the noisy target points lies
+on the denser, concave side, which shrinks the target towards the source
+(measured: scale -0.45 % from source to target, +0.41 % from target to
+source, at noise 1 % of a 0.35 m object); pooled, the two biases cancel
+to first order (-0.02 %).
+
 Pairs are gated by their Mahalanobis distance under the current W
 (chi-square with 3 d.o.f.); while the residuals still exceed the model
 (sigma_hat > 1 on absolute covariances) the gate widens by sigma_hat^2.
@@ -128,17 +137,42 @@ def _rigid(est: SimilarityEstimate) -> np.ndarray:
 
 
 def surface_covariances(points: np.ndarray, spacing: float, spread: float,
-                        k: int) -> np.ndarray:
+                        k: int, adaptive: bool = True) -> np.ndarray:
     """
     Covariance of the along-surface offset of a nearest-neighbour pair.
 
     GICP's plane shape of each point's k-neighbourhood (eigenvalues
-    ``(1e-3, 1, 1)``, covariance.surface with gicp=True) times
-    ``(spread * spacing)^2``.
+    ``(1e-3, 1, 1)``) times ``sd^2`` with ``sd = spread * spacing``.
+    With ``adaptive`` the local sampling decides where it is coarser than
+    the voxels: ``sd = max(spread * spacing, sqrt(l1))`` with l1 the
+    largest eigenvalue of the neighbourhood's own covariance (the far,
+    sparse part of a LiDAR or stereo cloud), and a neighbourhood that is a
+    line rather than a patch (``l2 < LINE_RATIO l1``: one ring of a
+    spinning LiDAR, whose neighbours on the next ring are out of reach)
+    gets ``sd^2 I``, since its surface orientation is unknown: GICP's plane
+    through a line has an arbitrary normal, which biased the street scans'
+    pitch by 0.9 of its standard deviation.
     """
-    shape = covariance.surface(points, k=min(k, len(points)),
-                               min_eigenvalue_ratio=1e-3, gicp=True)
-    return shape * (spread * spacing) ** 2
+    base = spread * spacing
+    if not adaptive:
+        shape = covariance.surface(points, k=min(k, len(points)),
+                                   min_eigenvalue_ratio=1e-3, gicp=True)
+        return shape * base ** 2
+    local = covariance.surface(points, k=min(k, len(points)),
+                               min_eigenvalue_ratio=1e-6)
+    values, vectors = np.linalg.eigh(local)            # ascending
+    l1, l2 = values[:, 2], values[:, 1]
+    sd2 = np.maximum(base ** 2, l1)
+    normal = vectors[:, :, 0]
+    plane = np.eye(3) - (1.0 - 1e-3) * normal[:, :, None] * normal[:, None, :]
+    line = l2 < LINE_RATIO * l1
+    plane[line] = np.eye(3)
+    return plane * sd2[:, None, None]
+
+
+# A neighbourhood whose second spread is below this fraction of its first
+# is a line (its surface orientation unknown).
+LINE_RATIO = 0.05
 
 
 @dataclass
@@ -175,6 +209,55 @@ class Associator:
                                     workers=workers)
         ok = np.isfinite(dist)
         return Pairs(np.flatnonzero(ok), idx[ok])
+
+
+class SymmetricAssociator:
+    """
+    Nearest-neighbour pairs in both directions, pooled (module doc).
+
+    ``pairs(estimate, max_distance)``: the forward pairs (mapped source ->
+    nearest target within max_distance) and the reverse pairs (target ->
+    nearest source within max_distance / s in the source frame, the same
+    distance in the target frame), without duplicates, sorted by source
+    index.  ``mapped`` is the source already mapped by ``estimate`` when
+    the caller has it.
+    """
+
+    def __init__(self, source_points: np.ndarray, target_points: np.ndarray,
+                 workers: int = 0):
+        """Index both clouds (two KD-trees, built once)."""
+        self.forward = Associator(target_points, workers)
+        self.reverse = Associator(source_points, workers)
+        self.num_target = len(target_points)
+
+    def pairs(self, estimate: SimilarityEstimate, max_distance: float,
+              mapped: Optional[np.ndarray] = None, source_subset=None,
+              target_subset=None) -> Pairs:
+        """
+        Return the pooled pairs under ``estimate``.
+
+        ``source_subset`` / ``target_subset`` (index arrays) restrict the
+        queries of each direction to those points (a random subsample for
+        a cheaper estimate of how the pairs move, uncertainty.py).
+        """
+        src_pts = self.reverse.points
+        tgt_pts = self.forward.points
+        src_q = (np.arange(len(src_pts)) if source_subset is None
+                 else np.asarray(source_subset))
+        tgt_q = (np.arange(len(tgt_pts)) if target_subset is None
+                 else np.asarray(target_subset))
+        if mapped is None:
+            mapped = estimate.apply(src_pts[src_q])
+        elif source_subset is not None:
+            mapped = mapped[src_q]
+        fwd = self.forward.nearest(mapped, max_distance)
+        back = estimate.inverse().apply(tgt_pts[tgt_q])
+        rev = self.reverse.nearest(back, max_distance / estimate.scale)
+        width = np.int64(self.num_target)
+        keys = np.unique(np.concatenate([
+            src_q[fwd.source].astype(np.int64) * width + fwd.target,
+            rev.target.astype(np.int64) * width + tgt_q[rev.source]]))
+        return Pairs(keys // width, keys % width)
 
 
 def gate(pairs: Pairs, mapped_source, target_points, source_cov,

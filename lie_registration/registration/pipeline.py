@@ -3,37 +3,54 @@ Registration of two clouds without given correspondences.
 
 ``register(source, target, config, initial)``:
 
-1. preprocess both clouds: range filter, covariances from the configured
-   model where the cloud has none, voxel downsampling that keeps the first
-   point of each voxel (KISS-ICP's rule) with its own covariance;
-2. start from ``initial`` (identity, centroid, or a given transform) and
+1. settings: lengths left at 0 are derived from the target cloud
+   (defaults.py: voxel from extent and spacing, KISS-ICP distances);
+2. preprocess both clouds (preprocess.py: range filter, covariances from
+   the configured model where the cloud has none, voxel downsampling that
+   keeps a covariance per point);
+3. start from ``initial`` (identity, centroid, or a given transform) and
    refine it rigidly with KISS-ICP (correspondence.KissFrontEnd);
-3. outer loop: nearest-neighbour pairs under the current estimate within
-   KISS-ICP's 3-sigma distance, chi-square gating, ML estimate
-   (similarity.estimate_similarity) with measurement plus pair covariances;
-   repeat until the estimate and the pair set stop changing.
+4. outer loop: nearest-neighbour pairs in both directions under the
+   current estimate (correspondence.SymmetricAssociator) within KISS-ICP's
+   3-sigma distance, chi-square gating, one ML step with measurement plus
+   pair covariances; repeat until the estimate and the pair set stop
+   changing.  While the scale moves, KISS-ICP runs again on the rescaled
+   source; once it has settled, the source is voxelized again at
+   ``voxel / s`` so that both clouds are sampled alike relative to the
+   scene (a fixed metric voxel on a target scaled by 2 would sample it
+   twice as finely as the source and bias the scale);
+5. the full ML solve on the settled pairs, the covariance of a fixed point
+   of association (uncertainty.py) and the verdict (verdict.py).
 
 With ``correspondence.method = "index"`` the clouds must have equal size and
-point i pairs with point i: one ML estimate, nothing else.
+point i pairs with point i: one ML estimate, its covariance given the
+pairs (which are then the true ones), and a verdict from its residuals.
 """
 
 import time
 from dataclasses import dataclass, field
-from typing import Dict, Optional, Tuple, Union
+from typing import Dict, List, Optional, Union
 
 import numpy as np
 
-from lie_registration.clouds import covariance
-from lie_registration.estimation import so3
 from lie_registration.clouds.cloud import Cloud
-from lie_registration.registration.config import RegistrationConfig
-from lie_registration.registration.correspondence import (Associator, gate,
-                                                          gate_inflation,
-                                                          KissFrontEnd, Pairs,
-                                                          surface_covariances)
+from lie_registration.estimation import so3
 from lie_registration.estimation.checks import EstimationInputError, MODELS
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.similarity import estimate_similarity
+from lie_registration.registration import defaults, verdict
+from lie_registration.registration.anderson import Anderson
+from lie_registration.registration.config import RegistrationConfig
+from lie_registration.registration.correspondence import (
+    gate, gate_inflation, KissFrontEnd, Pairs, surface_covariances,
+    SymmetricAssociator)
+from lie_registration.registration.preprocess import preprocess
+from lie_registration.registration.uncertainty import (association_covariance,
+                                                       perturbed)
+
+# A Newton step to the fixed point longer than this many standard
+# deviations is taken before the result is reported.
+NEWTON_POLISH = 0.5
 
 
 class RegistrationError(RuntimeError):
@@ -42,12 +59,12 @@ class RegistrationError(RuntimeError):
 
 @dataclass
 class RegistrationResult:
-    """An estimate with the pairs that produced it and how it went."""
+    """An estimate with the pairs that produced it, how it went, a verdict."""
 
     estimate: SimilarityEstimate
     pairs: np.ndarray                 # (M, 2) indices into the input clouds
-    num_inliers: int
-    inlier_ratio: float               # inliers / preprocessed source points
+    num_inliers: int                  # pairs (both directions, gated)
+    inlier_ratio: float               # paired / preprocessed source points
     outer_iterations: int
     converged: bool
     stop_reason: str
@@ -56,11 +73,24 @@ class RegistrationResult:
     num_target: int
     initial: SimilarityEstimate       # where the ML stage started
     config: RegistrationConfig = field(default_factory=RegistrationConfig)
+    status: str = "ok"                # "ok" | "suspect" | "failed"
+    reasons: List[str] = field(default_factory=list)
+    evidence: Dict[str, float] = field(default_factory=dict)
+    derived: Dict[str, float] = field(default_factory=dict)
+    # The ML covariance as if the pairs were true correspondences.
+    covariance_given_pairs: Optional[np.ndarray] = None
+
+    @property
+    def ok(self) -> bool:
+        """Whether the verdict is "ok"."""
+        return self.status == "ok"
 
     def to_dict(self) -> dict:
         """Return a JSON-ready dict: estimate fields plus pipeline fields."""
         d = self.estimate.to_dict()
-        d.update({"num_inliers": int(self.num_inliers),
+        d.update({"status": self.status, "reasons": list(self.reasons),
+                  "evidence": {k: float(v) for k, v in self.evidence.items()},
+                  "num_inliers": int(self.num_inliers),
                   "inlier_ratio": float(self.inlier_ratio),
                   "outer_iterations": int(self.outer_iterations),
                   "pipeline_converged": bool(self.converged),
@@ -69,50 +99,14 @@ class RegistrationResult:
                   "num_source": int(self.num_source),
                   "num_target": int(self.num_target),
                   "initial_matrix": self.initial.matrix().tolist(),
+                  "derived": {k: float(v) for k, v in self.derived.items()},
                   "config": self.config.to_dict()})
+        if self.covariance_given_pairs is not None:
+            d["covariance_given_pairs"] = self.covariance_given_pairs.tolist()
         return d
 
 
 InitialSpec = Union[None, str, SimilarityEstimate, np.ndarray]
-
-
-def fill_covariances(cloud: Cloud, cfg: RegistrationConfig) -> Cloud:
-    """Return the cloud with covariances, from the model if it has none."""
-    return covariance.apply_model(cloud, cfg.covariance.model_spec(),
-                                  kind=cfg.covariance.kind)
-
-
-def preprocess(cloud: Cloud, cfg: RegistrationConfig, downsample: bool = True
-               ) -> Tuple[Cloud, np.ndarray]:
-    """
-    Range-filter, fill covariances, voxel-downsample.
-
-    Returns the cloud and, per point, the index of a point of the input
-    cloud it stands for (itself, or its voxel's first point for "mean").
-    A cloud without covariances downsampled by "mean" gets the model's
-    covariance at the centroid divided by the voxel's count: the
-    covariance of a mean of n points whose model covariances are alike
-    (they vary slowly across a voxel), without evaluating the model at
-    every input point.
-    """
-    p = cfg.preprocess
-    rng2 = np.einsum("ij,ij->i", cloud.points, cloud.points)
-    inside = (rng2 >= p.min_range ** 2) & (rng2 <= p.max_range ** 2)
-    keep = np.flatnonzero(inside)
-    out = cloud if len(keep) == len(cloud) else cloud.select(keep)
-    if not downsample or not len(out):
-        return fill_covariances(out, cfg), keep
-    if p.downsample == "mean" and out.covariances is None:
-        out, kept, counts = out.voxel_downsample(
-            p.voxel_size, "mean", return_index=True, return_counts=True)
-        model = covariance.model_from_config(cfg.covariance.model_spec())
-        covs = model(out.points) / counts[:, None, None]
-        return out.with_covariances(covs, kind=cfg.covariance.kind), \
-            keep[kept]
-    out = fill_covariances(out, cfg)
-    out, kept = out.voxel_downsample(p.voxel_size, p.downsample,
-                                     return_index=True)
-    return out, keep[kept]
 
 
 def resolve_initial(initial: InitialSpec, source: Cloud, target: Cloud,
@@ -155,45 +149,127 @@ def register(source: Cloud, target: Cloud,
         matrix; None takes config.outer.initial.
     :param front_end: a KissFrontEnd to reuse (sequential mode keeps its
         adaptive threshold); None builds one.
-    :returns: RegistrationResult.
+    :returns: RegistrationResult; its ``status`` says whether to use it.
     :raises RegistrationError: too few points or pairs, or no estimate.
     """
     cfg = config or RegistrationConfig()
     cfg.validate()
     t_start = time.perf_counter()
     timing: Dict[str, float] = {}
-    index_mode = cfg.correspondence.method == "index"
-    if index_mode and len(source) != len(target):
+    if cfg.correspondence.method == "index":
+        return _register_index(source, target, cfg, initial, timing,
+                               t_start)
+    cfg, derived = defaults.derive(cfg, target)
+    voxel = cfg.preprocess.voxel_size
+    src, src_idx = preprocess(source, cfg, voxel)
+    tgt, tgt_idx = preprocess(target, cfg, voxel)
+    _check_size(src, "source")
+    _check_size(tgt, "target")
+    start = resolve_initial(initial, src, tgt, cfg)
+    timing["preprocess"] = time.perf_counter() - t_start
+    problem = _Problem(source, src, src_idx, tgt, tgt_idx, cfg, voxel,
+                       timing)
+    result = _register_unpaired(problem, start, front_end, t_start)
+    result.derived = derived
+    return result
+
+
+def _register_index(source, target, cfg, initial, timing, t_start):
+    if len(source) != len(target):
         raise RegistrationError(
             f"index correspondences need clouds of equal size, got "
             f"{len(source)} and {len(target)} points")
-    src, src_idx = preprocess(source, cfg, downsample=not index_mode)
-    tgt, tgt_idx = preprocess(target, cfg, downsample=not index_mode)
-    if index_mode:
-        common = np.intersect1d(src_idx, tgt_idx)
-        src = src.select(np.searchsorted(src_idx, common))
-        tgt = tgt.select(np.searchsorted(tgt_idx, common))
-        src_idx = tgt_idx = common
+    src, src_idx = preprocess(source, cfg, 0.0, downsample=False)
+    tgt, tgt_idx = preprocess(target, cfg, 0.0, downsample=False)
+    common = np.intersect1d(src_idx, tgt_idx)
+    src = src.select(np.searchsorted(src_idx, common))
+    tgt = tgt.select(np.searchsorted(tgt_idx, common))
     _check_size(src, "source")
     _check_size(tgt, "target")
-    absolute = (src.covariance_kind == "absolute"
-                and tgt.covariance_kind == "absolute")
+    absolute = _absolute(src, tgt)
     start = resolve_initial(initial, src, tgt, cfg)
     timing["preprocess"] = time.perf_counter() - t_start
-    if index_mode:
-        every = np.arange(len(src))
-        est = _estimate(src, tgt, Pairs(every, every),
-                        src.covariances, tgt.covariances, cfg, start,
-                        absolute, cfg.estimation.max_iterations)
-        timing["estimation"] = time.perf_counter() - t_start - timing[
-            "preprocess"]
-        timing["total"] = time.perf_counter() - t_start
-        pairs = np.stack([src_idx, tgt_idx], axis=1)
-        return RegistrationResult(
-            est, pairs, len(src), 1.0, 1, est.converged, est.stop_reason,
-            timing, len(src), len(tgt), start, cfg)
-    return _register_unpaired(src, tgt, src_idx, tgt_idx, cfg, start,
-                              absolute, front_end, timing, t_start)
+    t0 = time.perf_counter()
+    est = _estimate(src.points, tgt.points, src.covariances,
+                    tgt.covariances, cfg, start, absolute,
+                    cfg.estimation.max_iterations)
+    timing["estimation"] = time.perf_counter() - t0
+    status, reasons, evidence = verdict.judge_known_pairs(est, absolute, cfg)
+    timing["total"] = time.perf_counter() - t_start
+    pairs = np.stack([common, common], axis=1)
+    return RegistrationResult(
+        est, pairs, len(src), 1.0, 1, est.converged, est.stop_reason,
+        timing, len(src), len(tgt), start, cfg, status, reasons, evidence,
+        covariance_given_pairs=est.covariance.copy())
+
+
+def _absolute(src: Cloud, tgt: Cloud) -> bool:
+    return (src.covariance_kind == "absolute"
+            and tgt.covariance_kind == "absolute")
+
+
+class _Problem:
+    """The preprocessed pair: clouds, covariances with the pair model, trees."""
+
+    def __init__(self, source_raw, src, src_idx, tgt, tgt_idx, cfg, voxel,
+                 timing):
+        t0 = time.perf_counter()
+        self.source_raw = source_raw
+        self.cfg = cfg
+        self.voxel = voxel
+        self.timing = timing
+        self.absolute = _absolute(src, tgt)
+        self.tgt, self.tgt_idx = tgt, tgt_idx
+        self.tgt_cov = self._pair_model(tgt, voxel)
+        self.source_voxel_scale = 1.0
+        self._set_source(src, src_idx)
+        timing["association"] = time.perf_counter() - t0
+        timing["estimation"] = 0.0
+        timing["kiss_icp"] = 0.0
+
+    def _pair_model(self, cloud: Cloud, spacing: float) -> np.ndarray:
+        c = self.cfg.correspondence
+        if c.pair_model != "surface":
+            return cloud.covariances
+        return cloud.covariances + surface_covariances(
+            cloud.points, spacing, c.surface_spread, c.pair_k)
+
+    def _set_source(self, src, src_idx):
+        self.src, self.src_idx = src, src_idx
+        self.src_cov = self._pair_model(
+            src, self.voxel / self.source_voxel_scale)
+        self.assoc = SymmetricAssociator(src.points, self.tgt.points,
+                                         self.cfg.outer.threads)
+
+    def revoxelize_source(self, scale: float) -> bool:
+        """Voxelize the source at voxel / scale; False if nothing changed."""
+        if abs(scale / self.source_voxel_scale - 1.0) < 0.02:
+            return False
+        t0 = time.perf_counter()
+        self.source_voxel_scale = scale
+        src, idx = preprocess(self.source_raw, self.cfg, self.voxel / scale)
+        _check_size(src, "source")
+        self._set_source(src, idx)
+        self.timing["association"] += time.perf_counter() - t0
+        return True
+
+    def associate(self, est: SimilarityEstimate, max_distance: float,
+                  inflation: float, mapped=None, subsets=(None, None)
+                  ) -> Pairs:
+        """
+        Symmetric pairs within max_distance, gated (inflation inf: none).
+
+        ``subsets``: (source, target) index arrays that restrict the
+        queries of each direction (SymmetricAssociator.pairs).
+        """
+        if mapped is None:
+            mapped = est.apply(self.src.points)
+        pairs = self.assoc.pairs(est, max_distance, mapped, *subsets)
+        if np.isfinite(inflation) and len(pairs.source):
+            pairs = pairs.select(gate(
+                pairs, mapped, self.tgt.points, self.src_cov, self.tgt_cov,
+                est, self.cfg.correspondence.gating_probability, inflation))
+        return pairs
 
 
 @dataclass
@@ -208,48 +284,35 @@ class _Loop:
     max_distance: float
 
 
-def _register_unpaired(src, tgt, src_idx, tgt_idx, cfg, start, absolute,
-                       front_end, timing, t_start):
-    t0 = time.perf_counter()
-    c = cfg.correspondence
-    voxel = cfg.preprocess.voxel_size
-    assoc = Associator(tgt.points, cfg.outer.threads)
-    src_cov, tgt_cov = src.covariances, tgt.covariances
-    if c.pair_model == "surface":
-        src_cov = src_cov + surface_covariances(src.points, voxel,
-                                                c.surface_spread, c.pair_k)
-        tgt_cov = tgt_cov + surface_covariances(tgt.points, voxel,
-                                                c.surface_spread, c.pair_k)
-    timing["association"] = time.perf_counter() - t0
-    timing["estimation"] = 0.0
-    timing["kiss_icp"] = 0.0
+def _register_unpaired(prob: _Problem, start, front_end, t_start):
+    cfg, timing = prob.cfg, prob.timing
     front = front_end or KissFrontEnd(cfg)
 
     def kiss(guess):
         # KISS-ICP downsamples again (1.5 and 0.5 of its voxel), so the
         # preprocessed clouds serve as well as the raw ones, 2x faster.
         t0 = time.perf_counter()
-        pose = front.align(src.points, tgt.points, guess)
+        pose = front.align(prob.src.points, prob.tgt.points, guess)
         timing["kiss_icp"] += time.perf_counter() - t0
         return pose
 
     def loop(guess, max_iterations, max_distance=None, gated=False):
         return _associate_and_estimate(
-            src, tgt, src_cov, tgt_cov, assoc, guess,
+            prob, guess,
             3.0 * front.sigma if max_distance is None else max_distance,
-            cfg, absolute, max_iterations, timing, gated)
+            max_iterations, gated)
 
     current = kiss(start)
     kiss_pose = current
     total_iterations = 0
     state = None
+    rounds_left = cfg.outer.kiss_rounds - 1
     # KISS-ICP is rigid: when the ML stage finds a scale change, KISS-ICP
     # runs again on the rescaled source, and so on until the scale settles
     # (a scale error of 20 % moves points 30 m away by 6 m, beyond the
     # nearest-neighbour basin of a single rigid start).
-    for _ in range(cfg.outer.kiss_rounds - 1):
-        if cfg.estimation.model != "similarity":
-            break
+    while rounds_left > 0 and cfg.estimation.model == "similarity":
+        rounds_left -= 1
         trial = loop(current, cfg.outer.round_iterations)
         total_iterations += trial.iterations
         moved = abs(trial.estimate.scale - current.scale)
@@ -257,6 +320,9 @@ def _register_unpaired(src, tgt, src_idx, tgt_idx, cfg, start, absolute,
             state = trial
             break
         current = kiss(trial.estimate)
+    scale_settled = state is not None or cfg.estimation.model != "similarity"
+    if state is not None and prob.revoxelize_source(state.estimate.scale):
+        current, state = state.estimate, None   # new source: associate anew
     if state is None:
         state = loop(current, max(1, cfg.outer.max_iterations
                                   - total_iterations))
@@ -270,27 +336,89 @@ def _register_unpaired(src, tgt, src_idx, tgt_idx, cfg, start, absolute,
         total_iterations += more.iterations
         state = more
     t0 = time.perf_counter()
-    final = _estimate(src, tgt, state.pairs, src_cov, tgt_cov, cfg,
-                      state.estimate, absolute,
-                      max_iterations=cfg.estimation.max_iterations)
+    final = _estimate_on(prob, state.pairs, state.estimate)
     timing["estimation"] += time.perf_counter() - t0
+    return _finish(prob, state, final, kiss_pose, total_iterations,
+                   scale_settled, t_start)
+
+
+def _estimate_on(prob: _Problem, pairs: Pairs, start) -> SimilarityEstimate:
+    """Solve the full ML estimate on the given pairs."""
+    si, ti = pairs.source, pairs.target
+    return _estimate(prob.src.points[si], prob.tgt.points[ti],
+                     prob.src_cov[si], prob.tgt_cov[ti], prob.cfg, start,
+                     prob.absolute, prob.cfg.estimation.max_iterations)
+
+
+def _uncertainty(prob, est, associate, cell, stiffness=None):
+    try:
+        return association_covariance(
+            prob.src.points, prob.tgt.points, prob.src_cov, prob.tgt_cov,
+            est, associate, voxel=prob.voxel, cell=cell,
+            hessian=est.hessian, stiffness=stiffness)
+    except EstimationInputError:
+        return None
+
+
+def _sd_units(step: np.ndarray, cov: np.ndarray) -> float:
+    """Return sqrt(step^T cov^+ step): a step in standard deviations."""
+    return float(np.sqrt(max(step @ np.linalg.pinv(cov) @ step, 0.0)))
+
+
+def _finish(prob, state, final, kiss_pose, total_iterations, scale_settled,
+            t_start):
+    """Covariance by association, verdict, and the result."""
+    cfg, timing = prob.cfg, prob.timing
+    t0 = time.perf_counter()
+    inflation = gate_inflation(final, prob.absolute)
+
+    def associate(est, subsets=(None, None), gated=True):
+        p = prob.associate(est, state.max_distance,
+                           inflation if gated else np.inf, subsets=subsets)
+        return p.source, p.target
+
+    cell = verdict.cell_size(prob.tgt.points, prob.voxel)
+    unc = _uncertainty(prob, final, associate, cell)
+    if unc is not None and _sd_units(unc.newton_step, unc.covariance) > \
+            NEWTON_POLISH:
+        # The loop stopped short of the fixed point (it creeps where the
+        # association absorbs motion): one Newton step with the measured
+        # stiffness, the pairs there, and the ML estimate on them.
+        step = perturbed(final, unc.newton_step)
+        pairs = prob.associate(step, state.max_distance, inflation)
+        if len(pairs.source) >= _min_pairs(cfg):
+            state.pairs = pairs
+            final = _estimate_on(prob, pairs, step)
+            unc = _uncertainty(prob, final, associate, cell, unc.stiffness)
+    given_pairs = final.covariance.copy()
+    if unc is not None:
+        final.covariance = unc.covariance
+        final.covariance_absolute = None
+    timing["uncertainty"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    status, reasons, evidence = verdict.judge(
+        prob, final, state, unc, scale_settled, total_iterations,
+        kiss_pose.scale)
+    timing["verdict"] = time.perf_counter() - t0
     timing["total"] = time.perf_counter() - t_start
-    pairs_out = np.stack([src_idx[state.pairs.source],
-                          tgt_idx[state.pairs.target]], axis=1)
+    pairs = state.pairs
+    pairs_out = np.stack([prob.src_idx[pairs.source],
+                          prob.tgt_idx[pairs.target]], axis=1)
     return RegistrationResult(
         estimate=final, pairs=pairs_out, num_inliers=len(pairs_out),
-        inlier_ratio=len(pairs_out) / len(src),
+        inlier_ratio=len(np.unique(pairs.source)) / len(prob.src),
         outer_iterations=total_iterations,
         converged=state.converged and final.converged,
-        stop_reason=state.reason, timing=timing, num_source=len(src),
-        num_target=len(tgt), initial=kiss_pose, config=cfg)
+        stop_reason=state.reason, timing=timing, num_source=len(prob.src),
+        num_target=len(prob.tgt), initial=kiss_pose, config=cfg,
+        status=status, reasons=reasons, evidence=evidence,
+        covariance_given_pairs=given_pairs)
 
 
-def _associate_and_estimate(src, tgt, src_cov, tgt_cov, assoc, current,
-                            max_distance, cfg, absolute, max_iterations,
-                            timing, gated=False) -> _Loop:
+def _associate_and_estimate(prob: _Problem, current, max_distance,
+                            max_iterations, gated=False) -> _Loop:
     """
-    Alternate nearest-neighbour pairs, gating and one LM step.
+    Alternate symmetric nearest-neighbour pairs, gating and one LM step.
 
     The pair distance starts at KISS-ICP's 3 sigma and follows 3x the RMS
     residual down to ``distance_floor`` voxels.  The first association is
@@ -298,23 +426,21 @@ def _associate_and_estimate(src, tgt, src_cov, tgt_cov, assoc, current,
     when the pair set and the estimate stop changing (or the estimate twice
     in a row).
     """
-    c = cfg.correspondence
+    cfg, timing = prob.cfg, prob.timing
     outer = cfg.outer
-    floor = c.distance_floor * cfg.preprocess.voxel_size
+    floor = cfg.correspondence.distance_floor * prob.voxel
     est = current if gated else None
     prev = None
     stable = 0
+    radius = float(np.sqrt(np.mean(np.sum(prob.src.points ** 2, axis=1))))
+    accel = Anderson(current, radius * current.scale)
     state = _Loop(current, None, 0, False, "outer iteration limit",
                   max_distance)
-    mapped = current.apply(src.points)
+    mapped = current.apply(prob.src.points)
     for iteration in range(1, max_iterations + 1):
         t0 = time.perf_counter()
-        pairs = assoc.nearest(mapped, max_distance)
-        inflation = gate_inflation(est, absolute)
-        if np.isfinite(inflation) and len(pairs.source):
-            pairs = pairs.select(gate(pairs, mapped, tgt.points, src_cov,
-                                      tgt_cov, current, c.gating_probability,
-                                      inflation))
+        pairs = prob.associate(current, max_distance,
+                               gate_inflation(est, prob.absolute), mapped)
         timing["association"] += time.perf_counter() - t0
         if len(pairs.source) < _min_pairs(cfg):
             raise RegistrationError(
@@ -324,22 +450,29 @@ def _associate_and_estimate(src, tgt, src_cov, tgt_cov, assoc, current,
         t0 = time.perf_counter()
         # One LM step per association (as ICP and GICP take one Gauss-
         # Newton step); the full ML solve runs once the pairs have settled.
-        est = _estimate(src, tgt, pairs, src_cov, tgt_cov, cfg, current,
-                        absolute, max_iterations=1, statistics=False)
+        si, ti = pairs.source, pairs.target
+        est = _estimate(prob.src.points[si], prob.tgt.points[ti],
+                        prob.src_cov[si], prob.tgt_cov[ti], cfg, current,
+                        prob.absolute, max_iterations=1)
         timing["estimation"] += time.perf_counter() - t0
         change = _change(est, current)
+        within = _in_sd(est, current) <= outer.precision_tolerance
         same = prev is not None and _same_pairs(prev, pairs)
-        prev, current = pairs, est
-        mapped = est.apply(src.points)      # also the next association's
-        residual = np.linalg.norm(tgt.points[pairs.target]
-                                  - mapped[pairs.source], axis=1)
+        prev = pairs
+        # The next estimate: Anderson's extrapolation of the plain steps
+        # (anderson.py), the plain step where it is refused.
+        current = accel.step(current, est) or est
+        mapped = est.apply(prob.src.points)
+        residual = np.linalg.norm(prob.tgt.points[ti] - mapped[si], axis=1)
+        if current is not est:
+            mapped = current.apply(prob.src.points)
         max_distance = float(np.clip(3.0 * np.sqrt(np.mean(residual ** 2)),
                                      floor, max_distance))
         state = _Loop(est, pairs, iteration, False, "outer iteration limit",
                       max_distance)
-        small = (change[0] <= outer.rotation_tolerance
-                 and change[1] <= outer.translation_tolerance
-                 and change[2] <= outer.scale_tolerance)
+        small = within or (change[0] <= outer.rotation_tolerance
+                           and change[1] <= outer.translation_tolerance
+                           and change[2] <= outer.scale_tolerance)
         stable = stable + 1 if small else 0
         if small and same:
             state.converged, state.reason = True, ("pairs and estimate "
@@ -353,15 +486,14 @@ def _associate_and_estimate(src, tgt, src_cov, tgt_cov, assoc, current,
     return state
 
 
-def _estimate(src, tgt, pairs, src_cov, tgt_cov, cfg, start, absolute,
+def _estimate(src, tgt, src_cov, tgt_cov, cfg, start, absolute,
               max_iterations, statistics=True):
     e = cfg.estimation
-    si, ti = pairs.source, pairs.target
     try:
         return estimate_similarity(
-            src.points[si], tgt.points[ti], src_cov[si], tgt_cov[ti],
-            model=e.model, initial=start, max_iterations=max_iterations,
-            ftol=e.ftol, absolute_covariance=absolute, validate=False,
+            src, tgt, src_cov, tgt_cov, model=e.model, initial=start,
+            max_iterations=max_iterations, ftol=e.ftol,
+            absolute_covariance=absolute, validate=False,
             statistics=statistics)
     except EstimationInputError as err:
         raise RegistrationError(f"estimation failed: {err}") from None
@@ -382,6 +514,22 @@ def _change(a: SimilarityEstimate, b: SimilarityEstimate):
     return (float(so3.angle(a.rotation @ b.rotation.T)),
             float(np.linalg.norm(a.translation - b.translation)),
             abs(a.scale - b.scale))
+
+
+def _in_sd(est: SimilarityEstimate, previous: SimilarityEstimate) -> float:
+    """
+    Return the change from ``previous`` in standard deviations of ``est``.
+
+    ``sqrt(d^T H d) / sigma_hat`` with d = (w, t, s) of the change and H
+    the Gauss-Newton Hessian at est: the Mahalanobis length of the change
+    under the covariance given the pairs.
+    """
+    if est.noise_level <= 0:
+        return np.inf
+    d = np.concatenate([so3.log(est.rotation @ previous.rotation.T),
+                        est.translation - previous.translation,
+                        [est.scale - previous.scale]])
+    return float(np.sqrt(max(d @ est.hessian @ d, 0.0)) / est.noise_level)
 
 
 def _same_pairs(a, b) -> bool:

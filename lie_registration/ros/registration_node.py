@@ -223,11 +223,20 @@ class RegistrationNode(Node):
                 self._report_error(f"unexpected failure: {err!r}")
 
     def _publish(self, out) -> None:
+        derived = self._session.derived_changed
+        if derived:
+            self._session.derived_changed = None
+            self.get_logger().info("derived from the cloud: " + ", ".join(
+                f"{k} = {v:.4g} m" for k, v in derived.items()))
         if out is None or not rclpy.ok(context=self.context):
             return
         if not out.ok:
             self.get_logger().error(f"pair at {out.stamp_ns} ns: "
                                     f"{out.error}")
+        elif out.result is not None and out.result.status == "suspect":
+            self.get_logger().warning(
+                f"pair at {out.stamp_ns} ns is suspect: "
+                + "; ".join(out.result.reasons))
         diag = out.messages.pop("diagnostics")
         diag.header.stamp = self.get_clock().now().to_msg()
         diag.status[0].values.append(KeyValue(

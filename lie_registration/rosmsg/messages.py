@@ -130,7 +130,13 @@ def estimate_values(result) -> Dict[str, str]:
         "stop_reason": result.stop_reason,
         "degenerate": est.degeneracy or "no",
         "registration_ms": f"{1e3 * result.timing['total']:.1f}",
+        "status": result.status,
+        "reasons": "; ".join(result.reasons) or "none",
     }
+
+
+# Diagnostic level of each verdict (RegistrationResult.status).
+VERDICT_LEVEL = {"ok": 0, "suspect": 1, "failed": 2}
 
 
 def diagnostic_array(types: MessageTypes, stamp_ns: int, name: str,

@@ -30,6 +30,7 @@ from typing import Any, Dict, Optional, Tuple
 
 from lie_registration.estimation import so3
 from lie_registration.clouds.cloud import Cloud, CloudError
+from lie_registration.registration import defaults
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.pipeline import register, RegistrationError
 from lie_registration.rosmsg.pointcloud2 import (from_pointcloud2,
@@ -81,6 +82,12 @@ class RegistrationSession:
         self.processed = 0
         self.failed = 0
         self.out_of_order = 0
+        # Settings derived from the clouds (registration/defaults.py): the
+        # node logs them when they first appear or change by over 10 %.
+        self.derived_changed: Optional[Dict[str, float]] = None
+        self._last_derived: Optional[Dict[str, float]] = None
+        self._derived_for: Optional[RegistrationConfig] = None
+        self._derived_config: Optional[RegistrationConfig] = None
 
     # -- pairing ---------------------------------------------------------
     def add(self, index: int, msg) -> Optional[Tuple[Any, ...]]:
@@ -123,6 +130,8 @@ class RegistrationSession:
         except (CloudError, RegistrationError, ValueError) as err:
             self.failed += 1
             return self._failure(stamp, str(err))
+        if result.status == "failed":
+            return self._rejected(stamp, result)
         return self._outcome(stamp, result, result.estimate, target.frame_id,
                              source, target, received)
 
@@ -141,17 +150,21 @@ class RegistrationSession:
             return None
         from lie_registration.registration.correspondence import KissFrontEnd
 
+        config = self._sequence_config(cloud)
         if self.front_end is None:
-            self.front_end = KissFrontEnd(self.config)
+            self.front_end = KissFrontEnd(config)
         prev_stamp, target = self._previous
         guess = scaled_motion(self.motion, (stamp - prev_stamp)
                               / self._last_dt if self._last_dt else 1.0)
         try:
-            result = register(cloud, target, self.config, initial=guess,
+            result = register(cloud, target, config, initial=guess,
                               front_end=self.front_end)
         except (RegistrationError, ValueError) as err:
             self.failed += 1
             return self._failure(stamp, str(err))
+        if result.status == "failed":
+            # Not chained: the next cloud registers to the last good one.
+            return self._rejected(stamp, result)
         est = result.estimate
         self.front_end.update(guess, est)
         self.motion = est
@@ -164,10 +177,38 @@ class RegistrationSession:
         out.relative = est
         return out
 
+    def _sequence_config(self, cloud: Cloud) -> RegistrationConfig:
+        """
+        Return the configuration of a sequence, lengths derived once.
+
+        Settings left at 0 are derived from the first cloud registered (one
+        sensor, one voxel for the whole odometry, and one KISS-ICP map
+        voxel for the adaptive threshold it keeps), again after a reset or
+        a parameter change.
+        """
+        if self._derived_for is not self.config:
+            self._derived_config, chosen = defaults.derive(self.config,
+                                                           cloud)
+            self._derived_for = self.config
+            self.derived_changed = chosen or None
+        return self._derived_config
+
+    def _note_derived(self, result) -> None:
+        """Remember what register() derived; flag it when it changed."""
+        if not result.derived:
+            return
+        old = self._last_derived
+        if old is None or any(abs(result.derived[k] - old.get(k, 0.0))
+                              > 0.1 * abs(result.derived[k])
+                              for k in result.derived):
+            self.derived_changed = dict(result.derived)
+        self._last_derived = dict(result.derived)
+
     def _outcome(self, stamp, result, published, parent, source, target,
                  received) -> Outcome:
         """Build the output messages of a successful registration."""
         self.processed += 1
+        self._note_derived(result)
         cfg = self.config
         out = Outcome(stamp, result=result, published=published)
         child = source.frame_id
@@ -183,16 +224,13 @@ class RegistrationSession:
                                          frame_id=target.frame_id)
             out.messages["aligned"] = to_pointcloud2(
                 aligned, t.PointCloud2, typestore=t.typestore)
-        est = result.estimate
         values = messages.estimate_values(result)
         values["source_stamp_ns"] = str(stamp)
         values["latency_ms"] = f"{1e3 * (time.perf_counter() - received):.1f}"
         values.update(self.counters())
-        level = messages.OK if result.converged and not est.degenerate \
-            else messages.WARN
+        level = messages.VERDICT_LEVEL[result.status]
         text = "registered" if level == messages.OK else (
-            "registered, not converged" if not result.converged
-            else f"registered, degenerate: {est.degeneracy}")
+            "registered, suspect: " + "; ".join(result.reasons))
         out.messages["diagnostics"] = messages.diagnostic_array(
             t, stamp, DIAGNOSTIC_NAME, level, text, values, self.node_name)
         return out
@@ -221,8 +259,18 @@ class RegistrationSession:
         except CloudError as err:
             raise CloudError(f"{which} cloud: {err}") from None
 
-    def _failure(self, stamp: int, reason: str) -> Outcome:
-        values = {"error": reason, "source_stamp_ns": str(stamp)}
+    def _rejected(self, stamp: int, result) -> Outcome:
+        """Report a registration the verdict failed: diagnostics, no pose."""
+        self.failed += 1
+        reason = "registration failed the verdict: " + "; ".join(
+            result.reasons)
+        out = self._failure(stamp, reason, messages.estimate_values(result))
+        out.result = result
+        return out
+
+    def _failure(self, stamp: int, reason: str,
+                 values: Optional[Dict[str, str]] = None) -> Outcome:
+        values = dict(values or {}, error=reason, source_stamp_ns=str(stamp))
         values.update(self.counters())
         msg = messages.diagnostic_array(self.types, stamp, DIAGNOSTIC_NAME,
                                         messages.ERROR, reason, values,
@@ -244,6 +292,7 @@ class RegistrationSession:
         self.motion = SimilarityEstimate()
         self._previous = None
         self._last_dt = 0
+        self._derived_for = None
 
 
 def scaled_motion(motion: SimilarityEstimate,

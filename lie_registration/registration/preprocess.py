@@ -1,0 +1,65 @@
+"""
+Preprocessing of a cloud for registration: range, covariances, voxels.
+
+``preprocess(cloud, cfg, voxel)``: the range filter about the sensor
+origin (``preprocess.min_range`` / ``max_range``), covariances from the
+configured model where the cloud has none (clouds/covariance.py), and
+voxel downsampling that keeps a covariance for every kept point
+(clouds/cloud.py: the mean's covariance is sum V / n^2).  The voxel is an
+argument because the source is voxelized at ``voxel / s`` once the scale
+is known (pipeline.py), so that both clouds are sampled alike relative to
+the scene.
+"""
+
+from typing import Tuple
+
+import numpy as np
+
+from lie_registration.clouds import covariance
+from lie_registration.clouds.cloud import Cloud
+from lie_registration.registration.config import RegistrationConfig
+
+
+def fill_covariances(cloud: Cloud, cfg: RegistrationConfig) -> Cloud:
+    """Return the cloud with covariances, from the model if it has none."""
+    return covariance.apply_model(cloud, cfg.covariance.model_spec(),
+                                  kind=cfg.covariance.kind)
+
+
+def range_filter(cloud: Cloud, cfg: RegistrationConfig
+                 ) -> Tuple[Cloud, np.ndarray]:
+    """Return the points within [min_range, max_range] and their indices."""
+    p = cfg.preprocess
+    rng2 = np.einsum("ij,ij->i", cloud.points, cloud.points)
+    keep = np.flatnonzero((rng2 >= p.min_range ** 2)
+                          & (rng2 <= p.max_range ** 2))
+    return (cloud if len(keep) == len(cloud) else cloud.select(keep)), keep
+
+
+def preprocess(cloud: Cloud, cfg: RegistrationConfig, voxel: float,
+               downsample: bool = True) -> Tuple[Cloud, np.ndarray]:
+    """
+    Range-filter, fill covariances, voxel-downsample (``voxel`` in m).
+
+    Returns the cloud and, per point, the index of a point of the input
+    cloud it stands for (itself, or its voxel's first point for "mean").
+    A cloud without covariances downsampled by "mean" gets the model's
+    covariance at the centroid divided by the voxel's count: the
+    covariance of a mean of n points whose model covariances are alike
+    (they vary slowly across a voxel), without evaluating the model at
+    every input point.
+    """
+    out, keep = range_filter(cloud, cfg)
+    if not downsample or not len(out):
+        return fill_covariances(out, cfg), keep
+    mode = cfg.preprocess.downsample
+    if mode == "mean" and out.covariances is None:
+        out, kept, counts = out.voxel_downsample(
+            voxel, "mean", return_index=True, return_counts=True)
+        model = covariance.model_from_config(cfg.covariance.model_spec())
+        covs = model(out.points) / counts[:, None, None]
+        return out.with_covariances(covs, kind=cfg.covariance.kind), \
+            keep[kept]
+    out = fill_covariances(out, cfg)
+    out, kept = out.voxel_downsample(voxel, mode, return_index=True)
+    return out, keep[kept]

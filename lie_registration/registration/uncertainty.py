@@ -1,0 +1,201 @@
+"""
+The uncertainty of a registration whose pairs were found by association.
+
+With pairs found by nearest neighbours the estimate is not the solution of
+one fixed least-squares problem but a fixed point: theta = argmin
+J(theta; P(theta)), the pairs P depending on theta itself.  Two things then
+make ``sigma_hat^2 H^-1`` (the ML covariance *given the pairs*) too small,
+by 4-50x on sampled surfaces (measured: benchmarks/bench_trust.py):
+
+1. **Re-association lowers the restoring force.**  Move the source by
+   delta and the nearest neighbours move with it wherever the surface is
+   sampled more densely than its noise (the closest of the noisy target
+   points is the one displaced towards the query), so the gradient with
+   re-associated pairs grows by A delta with A much smaller than H: 0.1-0.4
+   H here when the noise is comparable to the voxel.  The linearised
+   estimator is theta_hat - theta = -A^-1 sum_a psi_a, not -H^-1 sum psi.
+   A is measured as a central difference of the gradient over
+   re-associated pairs, ``A[:, k] = (g(theta + h e_k) - g(theta - h e_k))
+   / 2h``, with steps of half a voxel (the association is piecewise
+   constant: the secant spans several pair changes); this is Censi's
+   point (ICP covariance must differentiate through the correspondences)
+   carried to our cost.
+2. **Residuals are correlated.**  Neighbouring pairs share a stretch of
+   surface and its sampling; the spread of ``sum_a psi_a`` is measured by
+   grouping the pairs in cells of a coarse grid over the target and taking
+   ``B = C/(C-1) sum_c G_c G_c^T`` (estimation/sandwich.py).
+
+The covariance is ``A^-1 B A^-T``: the sandwich of an M-estimator with the
+association inside its estimating equation.  It is what ``estimate.
+covariance`` and the node's PoseWithCovariance carry; the ML covariance
+given the pairs stays in ``RegistrationResult.covariance_given_pairs``.
+When A is not positive definite the estimate is not a stable fixed point
+of the association (a slope of the cost, not a basin): reported for the
+verdict.
+"""
+
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import numpy as np
+
+from lie_registration.estimation import so3
+from lie_registration.estimation.checks import MODELS
+from lie_registration.estimation.estimate import SimilarityEstimate
+from lie_registration.estimation.sandwich import pair_gradients
+
+# Stiffness left by re-association is floored at this fraction of H's.
+MIN_STIFFNESS = 0.01
+
+
+@dataclass
+class Uncertainty:
+    """The covariance of a registration and what went into it."""
+
+    covariance: np.ndarray           # (7, 7) A^-1 B A^-T of (w, t, s)
+    stiffness: np.ndarray            # (7, 7) A, re-associated
+    groups: int                      # cells the pairs fell into
+    stable: bool                     # A's symmetric part positive definite
+    stiffness_ratio: float           # min eig of L^-1 A L^-T, H = L L^T
+    newton_step: np.ndarray          # (7,) -A^-1 g: to the fixed point
+
+
+def grid_groups(points: np.ndarray, cell: float) -> np.ndarray:
+    """Return an integer label per point: its cell of a grid of ``cell`` m."""
+    keys = np.floor(np.asarray(points) / cell).astype(np.int64)
+    _, labels = np.unique(keys, axis=0, return_inverse=True)
+    return labels.ravel()
+
+
+def perturbed(est: SimilarityEstimate, step: np.ndarray
+              ) -> SimilarityEstimate:
+    """Move an estimate by a (w, t, s) step: exp([w]x) R, t + dt, s + ds."""
+    return SimilarityEstimate(rotation=so3.exp(step[:3]) @ est.rotation,
+                              translation=est.translation + step[3:6],
+                              scale=est.scale + step[6], model=est.model)
+
+
+def association_covariance(source: np.ndarray, target: np.ndarray,
+                           source_cov: np.ndarray, target_cov: np.ndarray,
+                           estimate: SimilarityEstimate,
+                           associate: Callable, *, voxel: float,
+                           cell: float, hessian: np.ndarray,
+                           queries: int = 4000, seed: int = 0,
+                           stiffness: Optional[np.ndarray] = None
+                           ) -> Uncertainty:
+    """
+    Return the covariance of a fixed point of association (module doc).
+
+    :param source: (N, 3) source points (all of them, not only paired).
+    :param target: (M, 3) target points.
+    :param source_cov: (N, 3, 3) the covariances the estimate used (pair
+        model included); any common scale.
+    :param target_cov: (M, 3, 3) likewise.
+    :param estimate: the final estimate.
+    :param associate: ``associate(estimate, subsets=(src_idx, tgt_idx),
+        gated=True) -> (source_idx, target_idx)``: the pipeline's
+        association rule (distance, symmetry, gate) frozen at its final
+        settings, the queries of each direction restricted to the subsets
+        (None: all), the chi-square gate applied or not.
+    :param voxel: the voxel size (m, target units): sets the steps.
+    :param cell: edge of the grid cells that group pairs (m, target units).
+    :param hessian: the Gauss-Newton H of J at the estimate (7, 7, zero rows
+        for fixed parameters) on all pairs.
+    :param queries: A is measured with at most this many queries per
+        direction (a random subsample): A = H (H_sub^-1 A_sub), the loss of
+        stiffness measured on the subsample and applied to all pairs.
+    :param stiffness: A measured before (at an estimate this one is a
+        Newton step from); None measures it here.
+    :returns: Uncertainty.
+    """
+    idx = np.asarray(MODELS[estimate.model])
+
+    def gradient(est, pairs, per_pair=False):
+        si, ti = pairs
+        g = pair_gradients(source[si], target[ti], source_cov[si],
+                           target_cov[ti], est)
+        return g if per_pair else g.sum(axis=1)
+
+    pairs = associate(estimate, (None, None))
+    psi = gradient(estimate, pairs, per_pair=True)[idx]
+    labels = grid_groups(target[pairs[1]], cell)
+    count = int(labels.max()) + 1 if len(labels) else 0
+    sums = np.stack([np.bincount(labels, weights=row, minlength=count)
+                     for row in psi])
+    meat = (sums @ sums.T) * (count / max(count - 1.0, 1.0))
+    stiff = stiffness if stiffness is not None else _stiffness(
+        source, target, estimate, associate, gradient, idx, voxel, hessian,
+        queries, seed)
+    h = hessian[np.ix_(idx, idx)]
+    a, ratio = _regularized(stiff[np.ix_(idx, idx)], h)
+    stable = ratio > 0
+    a_inv = np.linalg.inv(a)
+    cov = np.zeros((7, 7))
+    sub = a_inv @ meat @ a_inv
+    cov[np.ix_(idx, idx)] = 0.5 * (sub + sub.T)
+    newton = np.zeros(7)
+    newton[idx] = -a_inv @ psi.sum(axis=1)
+    return Uncertainty(cov, stiff, count, stable, ratio, newton)
+
+
+def _stiffness(source, target, estimate, associate, gradient, idx, voxel,
+               hessian, queries, seed) -> np.ndarray:
+    """Measure A = H (H_sub^-1 A_sub) by central differences (subsample)."""
+    rng = np.random.default_rng(seed)
+    subsets = tuple(None if len(p) <= queries else
+                    np.sort(rng.choice(len(p), queries, replace=False))
+                    for p in (source, target))
+    # The chi-square gate is left out here: pairs crossing a hard gate make
+    # the gradient jump (measured: a stiffness of -0.9 H where the
+    # distance-bounded pairs give 0.9 H), which is no slope of the fit.
+    # The loss of stiffness is a ratio on the ungated subsample, applied to
+    # the H of the gated pairs.
+    base = associate(estimate, subsets, False)
+    # Steps: half a voxel of motion at the source's RMS radius.
+    radius = float(np.sqrt(np.mean(np.sum(source ** 2, axis=1))))
+    radius = max(radius * estimate.scale, voxel)
+    steps = np.array([0.5 * voxel / radius] * 3 + [0.5 * voxel] * 3
+                     + [0.5 * voxel * estimate.scale / radius])
+    a_sub = np.zeros((7, 7))
+    h_sub = np.zeros((7, 7))
+    for k in idx:
+        step = np.zeros(7)
+        step[k] = steps[k]
+        plus, minus = perturbed(estimate, step), perturbed(estimate, -step)
+        a_sub[:, k] = (gradient(plus, associate(plus, subsets, False))
+                       - gradient(minus, associate(minus, subsets, False))
+                       ) / (2.0 * steps[k])
+        h_sub[:, k] = (gradient(plus, base) - gradient(minus, base)
+                       ) / (2.0 * steps[k])
+    sub = np.ix_(idx, idx)
+    stiff = np.zeros((7, 7))
+    try:
+        loss = np.linalg.solve(h_sub[sub], a_sub[sub])
+    except np.linalg.LinAlgError:
+        loss = np.linalg.lstsq(h_sub[sub], a_sub[sub], rcond=None)[0]
+    stiff[sub] = hessian[sub] @ loss
+    return stiff
+
+
+def _regularized(a: np.ndarray, h: np.ndarray):
+    """
+    Return (A symmetrized and floored, its smallest stiffness ratio).
+
+    In H's metric (whitened by the Cholesky factor L of H) the eigenvalues
+    of the symmetric part of A are the fractions of H's stiffness that
+    re-association leaves in each direction.  Where a direction is nearly
+    free (sliding along a corridor, a plane) the finite difference measures
+    mostly noise and may come out negative; such fractions are floored at
+    MIN_STIFFNESS, which caps the widening of the covariance there at
+    1 / MIN_STIFFNESS in variance.  The smallest fraction before the floor
+    is returned as evidence for the verdict.
+    """
+    sym = 0.5 * (a + a.T)
+    try:
+        chol = np.linalg.cholesky(h)
+    except np.linalg.LinAlgError:
+        return sym + 1e-12 * np.eye(len(sym)) * np.trace(sym), float("nan")
+    inv = np.linalg.inv(chol)
+    ratios, vec = np.linalg.eigh(inv @ sym @ inv.T)
+    floored = (vec * np.maximum(ratios, MIN_STIFFNESS)) @ vec.T
+    return chol @ floored @ chol.T, float(ratios.min())
