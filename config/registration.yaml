@@ -11,7 +11,7 @@
       voxel_size: 0.5
       # points closer to the sensor origin are dropped [m]
       min_range: 0.0
-      # points farther from the sensor origin are dropped [m]
+      # points farther from the sensor origin are dropped (not with index correspondences; map or geodetic coordinates: up to 1e8) [m]
       max_range: 100.0
       # what a voxel keeps: mean (centroid, covariance sum V / n^2), first (the first point, KISS-ICP's rule) or nearest (the point nearest the centroid), the last two with their own covariance
       downsample: mean
@@ -106,3 +106,15 @@
       odom_frame: odom
       # pairs waiting for the registration worker; newest win, older ones are dropped and counted
       worker_queue: 2
+      # largest total size of the clouds waiting to be paired; beyond it the oldest are dropped and counted [MB]
+      queue_megabytes: 256.0
+      # period of the steady /diagnostics status with the counters (each pair also gets its own) [s]
+      diagnostics_period: 1.0
+      # sequential mode: child frame of ~/odom and of the odometry on /tf (empty: the cloud's frame)
+      base_frame: ''
+      # sequential mode: pose of the sensor in base_frame, x y z qx qy qz qw (m, unit quaternion)
+      sensor_to_base: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+      # sequential mode: broadcast odom_frame -> base_frame on /tf
+      publish_odom_tf: true
+      # sequential mode: broadcast sensor_to_base on /tf_static (base_frame -> cloud frame), for set-ups without robot_state_publisher
+      publish_extrinsic_tf: false

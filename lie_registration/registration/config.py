@@ -20,6 +20,7 @@ of sections).  ``to_yaml`` writes that form, so the configuration actually
 used can be written next to results and fed back to the node.
 """
 
+import math
 from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any, Dict, Iterator, List, Optional, Tuple
 
@@ -49,7 +50,8 @@ class PreprocessConfig:
     min_range: float = _f(0.0, "points closer to the sensor origin are "
                           "dropped", "m", 0.0, 1e4)
     max_range: float = _f(100.0, "points farther from the sensor origin are "
-                          "dropped", "m", 1e-3, 1e5)
+                          "dropped (not with index correspondences; map or "
+                          "geodetic coordinates: up to 1e8)", "m", 1e-3, 1e8)
     downsample: str = _f(
         "mean", "what a voxel keeps: mean (centroid, covariance sum V / n^2), "
         "first (the first point, KISS-ICP's rule) or nearest (the point "
@@ -75,7 +77,8 @@ class CovarianceConfig:
     sigma_angle: float = _f(0.002, "range_bearing model: bearing standard "
                             "deviation", "rad", 1e-9, 1.0)
     origin: List[float] = _f([0.0, 0.0, 0.0], "range_bearing model: sensor "
-                             "origin in the cloud frame", "m", length=3)
+                             "origin in the cloud frame", "m", -1e8, 1e8,
+                             length=3)
     baseline: float = _f(0.12, "rectified_stereo model: baseline", "m",
                          1e-6, 1e3)
     focal_px: float = _f(600.0, "rectified_stereo model: focal length",
@@ -205,6 +208,24 @@ class NodeConfig:
     worker_queue: int = _f(2, "pairs waiting for the registration worker; "
                            "newest win, older ones are dropped and counted",
                            "", 1, 1000)
+    queue_megabytes: float = _f(
+        256.0, "largest total size of the clouds waiting to be paired; "
+        "beyond it the oldest are dropped and counted", "MB", 1.0, 1e5)
+    diagnostics_period: float = _f(
+        1.0, "period of the steady /diagnostics status with the counters "
+        "(each pair also gets its own)", "s", 0.05, 3600.0)
+    base_frame: str = _f("", "sequential mode: child frame of ~/odom and of "
+                         "the odometry on /tf (empty: the cloud's frame)")
+    sensor_to_base: List[float] = _f(
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0], "sequential mode: pose of the "
+        "sensor in base_frame, x y z qx qy qz qw (m, unit quaternion)", "",
+        -1e8, 1e8, length=7)
+    publish_odom_tf: bool = _f(True, "sequential mode: broadcast "
+                               "odom_frame -> base_frame on /tf")
+    publish_extrinsic_tf: bool = _f(
+        False, "sequential mode: broadcast sensor_to_base on /tf_static "
+        "(base_frame -> cloud frame), for set-ups without "
+        "robot_state_publisher")
 
 
 SECTIONS = ("preprocess", "covariance", "correspondence", "estimation",
@@ -321,6 +342,12 @@ class RegistrationConfig:
         """Check every value and the relations between them."""
         for name, value, meta in self.parameters():
             check_value(name, value, meta)
+        q = self.node.sensor_to_base[3:]
+        norm = math.sqrt(sum(v * v for v in q))
+        if abs(norm - 1.0) > 1e-3:
+            raise ConfigError(
+                f"node.sensor_to_base: the quaternion {q} has norm {norm:.9g}"
+                f", not 1 (within 1e-3)")
         if self.preprocess.min_range >= self.preprocess.max_range:
             raise ConfigError(
                 f"preprocess.min_range ({self.preprocess.min_range}) must be "
@@ -359,11 +386,20 @@ def check_value(name: str, value: Any, meta: dict) -> Any:
         if meta.get("length") and len(value) != meta["length"]:
             raise ConfigError(f"{name} must have {meta['length']} values, "
                               f"got {len(value)}")
+        for k, v in enumerate(value):
+            if not math.isfinite(v):
+                raise ConfigError(f"{name}[{k}] must be finite, got {v!r}")
     choices = meta.get("choices")
     if choices and value not in choices:
         raise ConfigError(f"{name} must be one of {', '.join(choices)}; got "
                           f"{value!r}")
     lo, hi = meta.get("range", (None, None))
+    if lo is not None and isinstance(value, list):
+        for k, v in enumerate(value):
+            if not lo <= v <= hi:
+                unit = f" {meta['unit']}" if meta.get("unit") else ""
+                raise ConfigError(f"{name}[{k}] = {v!r} is out of range "
+                                  f"[{lo}, {hi}]{unit}")
     if lo is not None and isinstance(value, (int, float)):
         if not lo <= value <= hi:
             unit = f" {meta['unit']}" if meta.get("unit") else ""

@@ -82,8 +82,8 @@ def fill_covariances(cloud: Cloud, cfg: RegistrationConfig) -> Cloud:
                                   kind=cfg.covariance.kind)
 
 
-def preprocess(cloud: Cloud, cfg: RegistrationConfig, downsample: bool = True
-               ) -> Tuple[Cloud, np.ndarray]:
+def preprocess(cloud: Cloud, cfg: RegistrationConfig, downsample: bool = True,
+               range_filter: bool = True) -> Tuple[Cloud, np.ndarray]:
     """
     Range-filter, fill covariances, voxel-downsample.
 
@@ -96,9 +96,20 @@ def preprocess(cloud: Cloud, cfg: RegistrationConfig, downsample: bool = True
     every input point.
     """
     p = cfg.preprocess
-    rng2 = np.einsum("ij,ij->i", cloud.points, cloud.points)
-    inside = (rng2 >= p.min_range ** 2) & (rng2 <= p.max_range ** 2)
-    keep = np.flatnonzero(inside)
+    if range_filter:
+        rng2 = np.einsum("ij,ij->i", cloud.points, cloud.points)
+        inside = (rng2 >= p.min_range ** 2) & (rng2 <= p.max_range ** 2)
+        keep = np.flatnonzero(inside)
+        if len(cloud) and not len(keep):
+            near = float(np.sqrt(rng2.min()))
+            raise RegistrationError(
+                f"all {len(cloud)} points lie outside preprocess.min_range.."
+                f"max_range = {p.min_range:g}..{p.max_range:g} m from the "
+                f"sensor origin (nearest at {near:.4g} m); for map or "
+                f"geodetic coordinates raise preprocess.max_range (up to "
+                f"1e8 m)")
+    else:
+        keep = np.arange(len(cloud))
     out = cloud if len(keep) == len(cloud) else cloud.select(keep)
     if not downsample or not len(out):
         return fill_covariances(out, cfg), keep
@@ -167,13 +178,11 @@ def register(source: Cloud, target: Cloud,
         raise RegistrationError(
             f"index correspondences need clouds of equal size, got "
             f"{len(source)} and {len(target)} points")
-    src, src_idx = preprocess(source, cfg, downsample=not index_mode)
-    tgt, tgt_idx = preprocess(target, cfg, downsample=not index_mode)
-    if index_mode:
-        common = np.intersect1d(src_idx, tgt_idx)
-        src = src.select(np.searchsorted(src_idx, common))
-        tgt = tgt.select(np.searchsorted(tgt_idx, common))
-        src_idx = tgt_idx = common
+    # Given correspondences are not sensor returns: no range filter.
+    src, src_idx = preprocess(source, cfg, downsample=not index_mode,
+                              range_filter=not index_mode)
+    tgt, tgt_idx = preprocess(target, cfg, downsample=not index_mode,
+                              range_filter=not index_mode)
     _check_size(src, "source")
     _check_size(tgt, "target")
     absolute = (src.covariance_kind == "absolute"
