@@ -98,7 +98,7 @@
       slop: 0.05
       # subscribe with reliable QoS instead of sensor-data (best effort)
       reliable: false
-      # broadcast the transform on /tf (when tf2_ros is importable)
+      # pair mode: broadcast target <- source on /tf (tf2_ros, or the tf2_msgs make venv builds)
       publish_tf: true
       # publish the source cloud mapped into the target frame on ~/aligned
       publish_aligned: false

@@ -103,3 +103,25 @@ def test_covariance_model_spec_follows_the_chosen_model():
                                            "sigma": 0.02}
     cfg.set("covariance.model", "surface")
     assert cfg.covariance.model_spec() == {"model": "surface", "k": 20}
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf"),
+                                 1e308])
+def test_origin_refuses_nan_inf_and_absurd_values(bad):
+    """covariance.origin and node.sensor_to_base elements are checked."""
+    cfg = RegistrationConfig()
+    with pytest.raises(ConfigError, match=r"covariance.origin\[1\]"):
+        cfg.set("covariance.origin", [0.0, bad, 0.0])
+    with pytest.raises(ConfigError, match=r"node.sensor_to_base\[0\]"):
+        cfg.set("node.sensor_to_base", [bad, 0, 0, 0, 0, 0, 1])
+    cfg.set("covariance.origin", [4.2e6, 2.3e6, 4.16e6])    # ECEF is fine
+
+
+def test_sensor_to_base_needs_a_unit_quaternion():
+    """A quaternion of norm 2 is refused by validate, with its norm."""
+    cfg = RegistrationConfig()
+    cfg.set("node.sensor_to_base", [0.1, 0, 0.3, 0, 0, 0, 2.0])
+    with pytest.raises(ConfigError, match="norm 2"):
+        cfg.validate()
+    cfg.set("node.sensor_to_base", [0.1, 0, 0.3, 0, 0, 0.7071068, 0.7071068])
+    cfg.validate()

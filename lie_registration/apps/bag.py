@@ -73,8 +73,10 @@ OUTPUT_TOPICS = {
              "geometry_msgs/msg/PoseWithCovarianceStamped"),
     "scale": (NODE_NAME + "/scale", "geometry_msgs/msg/Vector3Stamped"),
     "aligned": (NODE_NAME + "/aligned", POINTCLOUD2),
+    "odom": (NODE_NAME + "/odom", "nav_msgs/msg/Odometry"),
     "diagnostics": ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray"),
     "tf": ("/tf", "tf2_msgs/msg/TFMessage"),
+    "tf_static": ("/tf_static", "tf2_msgs/msg/TFMessage"),
 }
 
 
@@ -246,6 +248,11 @@ def process_bag(input_bag, output_bag, *,
                     if pair is None:
                         continue
                     outcome = session.process(pair)
+                    if session.static_tf is not None:
+                        out.write(*OUTPUT_TOPICS["tf_static"], log_ns,
+                                  store.types[OUTPUT_TOPICS["tf_static"][1]](
+                                      transforms=[session.static_tf]))
+                        session.static_tf = None
                     if outcome is None:         # the first cloud of a chain
                         continue
                     _write_outcome(out, outcome, cfg, store)
@@ -282,13 +289,13 @@ def process_bag(input_bag, output_bag, *,
 
 def _write_outcome(out: AtomicBagWriter, outcome, cfg, store) -> None:
     stamp = outcome.stamp_ns
-    for key in ("transform", "pose", "scale", "aligned", "diagnostics"):
+    for key in ("transform", "pose", "scale", "odom", "tf", "aligned",
+                "diagnostics"):
         msg = outcome.messages.get(key)
+        if msg is not None and key == "tf":
+            msg = store.types[OUTPUT_TOPICS["tf"][1]](transforms=[msg])
         if msg is not None:
             out.write(*OUTPUT_TOPICS[key], stamp, msg)
-        if key == "transform" and msg is not None and cfg.node.publish_tf:
-            tf = store.types[OUTPUT_TOPICS["tf"][1]](transforms=[msg])
-            out.write(*OUTPUT_TOPICS["tf"], stamp, tf)
 
 
 class _NoBar:

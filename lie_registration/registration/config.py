@@ -199,8 +199,8 @@ class NodeConfig:
                      3600.0)
     reliable: bool = _f(False, "subscribe with reliable QoS instead of "
                         "sensor-data (best effort)")
-    publish_tf: bool = _f(True, "broadcast the transform on /tf (when tf2_ros "
-                          "is importable)")
+    publish_tf: bool = _f(True, "pair mode: broadcast target <- source on "
+                          "/tf (tf2_ros, or the tf2_msgs make venv builds)")
     publish_aligned: bool = _f(False, "publish the source cloud mapped into "
                                "the target frame on ~/aligned")
     odom_frame: str = _f("odom", "sequential mode: parent frame of the "

@@ -20,21 +20,30 @@ Topics (remappable):
 * out: ``~/transform`` (geometry_msgs/TransformStamped), ``~/pose``
   (PoseWithCovarianceStamped, 6x6 in ROS order), ``~/scale``
   (Vector3Stamped (s, s, s)), ``~/aligned`` (PointCloud2, when
-  ``node.publish_aligned``), ``/diagnostics`` and, through tf2_ros when it
-  is importable and ``node.publish_tf`` is true, ``/tf``.
+  ``node.publish_aligned``), in sequential mode ``~/odom``
+  (nav_msgs/Odometry of ``node.base_frame``), ``/diagnostics`` (per pair,
+  and every ``node.diagnostics_period`` the steady status with counters,
+  rosmsg/status.py), ``/tf`` (pair mode: target <- source with
+  ``node.publish_tf``; sequential: odom <- base with
+  ``node.publish_odom_tf``) and ``/tf_static`` (``node.sensor_to_base``
+  with ``node.publish_extrinsic_tf``), through tf2_ros or tf2_msgs
+  (ros/tf.py).
 
 Parameters: every RegistrationConfig field, named ``<section>.<field>``,
 declared with its description and range; the ``node.*`` ones that shape
-the node's wiring are read-only after start.
+the node's wiring are read-only after start; every accepted change is
+logged.  ``registration_node --help`` prints them and exits before rclpy
+starts (no DDS).
 """
 
 import collections
+import sys
 import threading
 import time
-from typing import Callable, Optional
+from typing import Callable, List, Optional
 
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import (PoseWithCovarianceStamped, TransformStamped,
                                Vector3Stamped)
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange,
@@ -43,27 +52,30 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import (qos_profile_sensor_data, QoSProfile,
                        ReliabilityPolicy)
+from nav_msgs.msg import Odometry
 from sensor_msgs.msg import PointCloud2
 
 from lie_registration.registration.config import (ConfigError,
                                                   RegistrationConfig)
+from lie_registration.ros.tf import tf_broadcaster
 from lie_registration.rosmsg import messages
 from lie_registration.rosmsg.session import (DIAGNOSTIC_NAME,
                                              RegistrationSession)
+from lie_registration.rosmsg.status import StatusReport
+from lie_registration.rosmsg.usage import node_usage, wants_help
 
-# Parameters that shape subscriptions, publishers and queues.
+# Parameters that shape subscriptions, publishers, queues and frames.
 READ_ONLY = {"node.mode", "node.reliable", "node.queue_size", "node.slop",
              "node.worker_queue", "node.publish_aligned", "node.publish_tf",
-             "node.odom_frame"}
+             "node.odom_frame", "node.queue_megabytes",
+             "node.diagnostics_period", "node.base_frame",
+             "node.sensor_to_base", "node.publish_odom_tf",
+             "node.publish_extrinsic_tf"}
 
 
 def default_tf_broadcaster(node: Node):
-    """Return a tf2_ros TransformBroadcaster, or None without tf2_ros."""
-    try:
-        from tf2_ros import TransformBroadcaster
-    except ImportError:
-        return None
-    return TransformBroadcaster(node)
+    """Return a /tf broadcaster (tf2_ros, else tf2_msgs), or None."""
+    return tf_broadcaster(node)
 
 
 def _plain(value):
@@ -102,7 +114,7 @@ class RegistrationNode(Node):
 
         ``tf_broadcaster_factory(node)`` returns an object with
         ``sendTransform``; by default tf2_ros's TransformBroadcaster when
-        importable.
+        importable, else a TFMessage publisher (ros/tf.py).
         """
         super().__init__("registration_node", **kwargs)
         self._config = RegistrationConfig()
@@ -145,14 +157,24 @@ class RegistrationNode(Node):
         if cfg.node.publish_aligned:
             self._pub["aligned"] = self.create_publisher(
                 PointCloud2, "~/aligned", qos_profile_sensor_data)
-        self._tf = None
-        if cfg.node.publish_tf:
+        sequential = cfg.node.mode == "sequential"
+        if sequential:
+            self._pub["odom"] = self.create_publisher(Odometry, "~/odom", 10)
+        self._tf = self._static_tf = None
+        if cfg.node.publish_odom_tf if sequential else cfg.node.publish_tf:
             factory = tf_broadcaster_factory or default_tf_broadcaster
             self._tf = factory(self)
             if self._tf is None:
-                self.get_logger().info(
-                    "tf2_ros is not importable: /tf is not published "
-                    "(~/transform is)")
+                self.get_logger().warning(
+                    "neither tf2_ros nor tf2_msgs is importable: /tf is not "
+                    "published (~/transform is)")
+        if sequential and cfg.node.publish_extrinsic_tf:
+            self._static_tf = tf_broadcaster(self, static=True)
+        self._status = StatusReport(
+            self._session, [sub.topic_name
+                            for sub in self._subs])
+        self._timer = self.create_timer(cfg.node.diagnostics_period,
+                                        self._publish_status)
         self.pairs_dropped = 0
         self._queue = collections.deque()
         self._cond = threading.Condition()
@@ -182,25 +204,35 @@ class RegistrationNode(Node):
             if len(self._queue) >= self._config.node.worker_queue:
                 self._queue.popleft()
                 self.pairs_dropped += 1
+                self._session.worker_dropped = self.pairs_dropped
             self._queue.append((job, received))
             self._cond.notify()
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         staged = RegistrationConfig.from_dict(self._config.to_dict())
+        changes = []
         for p in params:
             if p.name == "use_sim_time":
                 continue
             try:
+                old = staged.flat()[p.name] if p.name in staged.flat() \
+                    else None
                 staged.set(p.name, _plain(p.value))
+                changes.append(f"{p.name}: {old!r} -> "
+                               f"{staged.flat()[p.name]!r}")
             except ConfigError as err:
+                self.get_logger().warning(f"parameter refused: {err}")
                 return SetParametersResult(successful=False, reason=str(err))
         try:
             staged.validate()
         except ConfigError as err:
+            self.get_logger().warning(f"parameters refused: {err}")
             return SetParametersResult(successful=False, reason=str(err))
         with self._lock:
             self._config = staged
             self._session.config = staged
+        for text in changes:
+            self.get_logger().info(f"parameter {text} (from the next pair)")
         return SetParametersResult(successful=True)
 
     # -- worker ------------------------------------------------------------
@@ -223,20 +255,41 @@ class RegistrationNode(Node):
                 self._report_error(f"unexpected failure: {err!r}")
 
     def _publish(self, out) -> None:
-        if out is None or not rclpy.ok(context=self.context):
+        if out is None:
+            with self._lock:
+                static = self._session.static_tf
+                self._session.static_tf = None
+            if self._static_tf is not None and static is not None:
+                self._static_tf.sendTransform(static)
+            return
+        if not rclpy.ok(context=self.context):
             return
         if not out.ok:
             self.get_logger().error(f"pair at {out.stamp_ns} ns: "
                                     f"{out.error}")
+        with self._lock:
+            self._status.pair_done(out)
+            static = self._session.static_tf
+            self._session.static_tf = None
         diag = out.messages.pop("diagnostics")
         diag.header.stamp = self.get_clock().now().to_msg()
-        diag.status[0].values.append(KeyValue(
-            key="pairs_dropped_by_worker", value=str(self.pairs_dropped)))
+        tf = out.messages.pop("tf", None)
         for key, msg in out.messages.items():
             self._pub[key].publish(msg)
-        if self._tf is not None and "transform" in out.messages:
-            self._tf.sendTransform(out.messages["transform"])
+        if self._tf is not None and tf is not None:
+            self._tf.sendTransform(tf)
+        if self._static_tf is not None and static is not None:
+            self._static_tf.sendTransform(static)
         self._pub["diagnostics"].publish(diag)
+
+    def _publish_status(self) -> None:
+        """Publish the steady status (every node.diagnostics_period)."""
+        if not rclpy.ok(context=self.context):
+            return
+        with self._lock:
+            msg = self._status.message(self.get_clock().now().nanoseconds,
+                                       self.get_fully_qualified_name())
+        self._pub["diagnostics"].publish(msg)
 
     def _report_error(self, reason: str) -> None:
         self.get_logger().error(reason)
@@ -263,8 +316,22 @@ class RegistrationNode(Node):
         super().destroy_node()
 
 
-def main(args=None) -> None:
+USAGE = ("Register pairs (or a sequence) of sensor_msgs/PointCloud2 whose "
+         "points may carry covariances; publish the similarity with its "
+         "uncertainty.")
+TOPICS = """topics (remap with -r NAME:=TOPIC):
+  in  source/points, target/points  (node.mode:=pair)
+  in  points                        (node.mode:=sequential)
+  out ~/transform ~/pose ~/scale ~/aligned ~/odom /diagnostics /tf /tf_static"""
+
+
+def main(args: Optional[List[str]] = None) -> int:
     """Entry point of ``ros2 run lie_registration registration_node``."""
+    argv = sys.argv if args is None else args
+    if wants_help(argv[1:]):
+        print(node_usage("registration_node", USAGE, RegistrationConfig(),
+                         READ_ONLY, TOPICS))
+        return 0
     rclpy.init(args=args)
     node = None
     try:
@@ -276,7 +343,8 @@ def main(args=None) -> None:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

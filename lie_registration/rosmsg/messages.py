@@ -12,6 +12,8 @@ Conventions (DESIGN.md): outputs carry the *source* cloud's stamp, the
   which is what ROS's "fixed-axis representation" asks for; the 7x7
   (w, t, s) covariance is reordered to (t, w) and s is marginalized out.
 * ``Vector3Stamped``: (s, s, s).
+* ``nav_msgs/Odometry`` (sequential mode): the pose (R, t) with the same
+  6x6 covariance, and a twist from the last step, in the child frame.
 * ``DiagnosticArray``: one DiagnosticStatus with key/value pairs.
 
 Nothing here imports rclpy: message classes are passed in (``types``),
@@ -43,6 +45,7 @@ class MessageTypes:
     DiagnosticArray: Any
     PointCloud2: Any
     typestore: Any = None
+    Odometry: Any = None
 
 
 def rclpy_types() -> MessageTypes:
@@ -50,10 +53,12 @@ def rclpy_types() -> MessageTypes:
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import (PoseWithCovarianceStamped,
                                    TransformStamped, Vector3Stamped)
+    from nav_msgs.msg import Odometry
     from sensor_msgs.msg import PointCloud2
 
     return MessageTypes(TransformStamped, PoseWithCovarianceStamped,
-                        Vector3Stamped, DiagnosticArray, PointCloud2)
+                        Vector3Stamped, DiagnosticArray, PointCloud2,
+                        Odometry=Odometry)
 
 
 def rosbags_types(typestore) -> MessageTypes:
@@ -63,7 +68,8 @@ def rosbags_types(typestore) -> MessageTypes:
                         t["geometry_msgs/msg/PoseWithCovarianceStamped"],
                         t["geometry_msgs/msg/Vector3Stamped"],
                         t["diagnostic_msgs/msg/DiagnosticArray"],
-                        t["sensor_msgs/msg/PointCloud2"], typestore)
+                        t["sensor_msgs/msg/PointCloud2"], typestore,
+                        Odometry=t["nav_msgs/msg/Odometry"])
 
 
 def _header(stamp_ns: int, frame_id: str) -> dict:
@@ -102,6 +108,44 @@ def pose_with_covariance(types: MessageTypes, estimate: SimilarityEstimate,
         "pose": {"pose": {"position": _vec(estimate.translation),
                           "orientation": _quat(estimate.rotation)},
                  "covariance": cov}}, types.typestore)
+
+
+def twist_of_step(step: SimilarityEstimate, dt_s: float):
+    """
+    Return (linear, angular, 6x6 covariance) of one step over ``dt_s``.
+
+    ``step`` is the motion ``previous <- current`` of the child frame: the
+    linear velocity in the current child frame is ``R^T t / dt``, the
+    angular one ``log(R) / dt`` (the same axis in both frames); the
+    covariance is the step's, mapped likewise and divided by dt^2, in ROS
+    order (vx vy vz wx wy wz).
+    """
+    r = step.rotation
+    g = np.zeros((6, 7))
+    g[0:3, 3:6] = r.T
+    g[3:6, 0:3] = np.eye(3)
+    cov = g @ step.covariance @ g.T / dt_s ** 2
+    return (r.T @ step.translation / dt_s, so3.log(r) / dt_s, cov)
+
+
+def odometry(types: MessageTypes, pose: SimilarityEstimate, stamp_ns: int,
+             parent: str, child: str, step: SimilarityEstimate = None,
+             dt_s: float = 0.0):
+    """Return nav_msgs/Odometry parent <- child, with a twist from ``step``."""
+    linear = angular = np.zeros(3)
+    twist_cov = np.zeros(36)
+    if step is not None and dt_s > 0:
+        linear, angular, cov = twist_of_step(step, dt_s)
+        twist_cov = cov.reshape(36)
+    values = {
+        "header": _header(stamp_ns, parent), "child_frame_id": child,
+        "pose": {"pose": {"position": _vec(pose.translation),
+                          "orientation": _quat(pose.rotation)},
+                 "covariance": pose_covariance(pose).reshape(36).astype(
+                     np.float64)},
+        "twist": {"twist": {"linear": _vec(linear), "angular": _vec(angular)},
+                  "covariance": np.asarray(twist_cov, dtype=np.float64)}}
+    return build(types.Odometry, values, types.typestore)
 
 
 def scale_stamped(types: MessageTypes, estimate: SimilarityEstimate,

@@ -21,7 +21,25 @@ the same numbers:
 
 ``add(index, msg)`` returns jobs; ``process(job)`` returns an ``Outcome``:
 the result or the error, and the output messages of the given
-MessageTypes (rclpy or rosbags).
+MessageTypes (rclpy or rosbags).  Its ``level`` and ``reasons`` are what
+the pair's diagnostics say (OK, WARN with the reasons, ERROR: nothing
+else published); ``messages["tf"]``, when present, is the transform to
+broadcast on /tf (pair mode: target <- source when ``node.publish_tf``;
+sequential mode: ``odom_frame <- base_frame`` when
+``node.publish_odom_tf``).
+
+Sequential mode also gives ``messages["odom"]`` (nav_msgs/Odometry of
+``base_frame``, the cloud's frame when empty, through the extrinsic
+``node.sensor_to_base``: ``odom <- base = E S E^-1``, so the odom frame is
+the base's pose at the first cloud) and, with
+``node.publish_extrinsic_tf``, ``static_tf`` (base <- sensor) once the
+sensor frame is known.
+
+Rough input is counted, not silent (``counters()``): NaN/Inf points
+dropped, clouds with an empty ``frame_id`` (their frame is named
+``unnamed_source`` / ``unnamed_target`` / ``unnamed_sensor`` and the pair
+is WARN: tf has no empty frame), clouds evicted unpaired, by the
+approximate-time rules or by the byte bound ``node.queue_megabytes``.
 """
 
 import time
@@ -39,6 +57,14 @@ from lie_registration.rosmsg.sync import ApproximateTimePairer, stamp_to_ns
 from lie_registration.estimation.estimate import SimilarityEstimate
 
 DIAGNOSTIC_NAME = "registration_node: registration"
+UNNAMED = {"source": "unnamed_source", "target": "unnamed_target",
+           "sensor": "unnamed_sensor"}
+
+
+def message_bytes(msg) -> int:
+    """Return the size of a PointCloud2's data (what a queue holds)."""
+    data = getattr(msg, "data", b"")
+    return len(data) * getattr(data, "itemsize", 1)
 
 
 @dataclass
@@ -53,6 +79,8 @@ class Outcome:
     # What transform/pose/scale carry: the pair's estimate, or in
     # sequential mode the accumulated pose.
     published: Optional[SimilarityEstimate] = None
+    level: int = 0                      # messages.OK, WARN or ERROR
+    reasons: Tuple[str, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -72,7 +100,9 @@ class RegistrationSession:
         self.types = types
         self.node_name = node_name
         n = config.node
-        self.pairer = ApproximateTimePairer(2, n.queue_size, n.slop)
+        self.pairer = ApproximateTimePairer(
+            2, n.queue_size, n.slop, max_bytes=int(n.queue_megabytes * 1e6),
+            size_of=message_bytes)
         self.front_end = None           # sequential: KISS-ICP state
         self.odometry: Optional[SimilarityEstimate] = None
         self.motion = SimilarityEstimate()
@@ -81,6 +111,13 @@ class RegistrationSession:
         self.processed = 0
         self.failed = 0
         self.out_of_order = 0
+        self.received = [0, 0]
+        self.last_stamp: list = [None, None]
+        self.nonfinite_dropped = 0
+        self.unnamed_frames = 0
+        self.worker_dropped = 0         # the node's worker queue
+        self.static_tf = None           # sequential: base <- sensor, once
+        self._warnings: list = []
 
     # -- pairing ---------------------------------------------------------
     def add(self, index: int, msg) -> Optional[Tuple[Any, ...]]:
@@ -95,6 +132,8 @@ class RegistrationSession:
         Raises ValueError for a message without a usable stamp.
         """
         stamp = stamp_to_ns(msg.header.stamp)
+        self.received[index] += 1
+        self.last_stamp[index] = stamp
         if self.config.node.mode == "pair":
             return self.pairer.add(index, stamp, msg)
         return (msg,)
@@ -112,6 +151,7 @@ class RegistrationSession:
         diagnostic, and the session goes on with the next job.
         """
         received = time.perf_counter() if received is None else received
+        self._warnings = []
         if len(job) == 1:
             return self._process_sequential(job[0], received)
         source_msg, target_msg = job
@@ -132,12 +172,16 @@ class RegistrationSession:
             self.out_of_order += 1
             return None
         try:
-            cloud = self._cloud(msg, "source")
+            cloud = self._cloud(msg, "sensor")
         except CloudError as err:
             self.failed += 1
             return self._failure(stamp, str(err))
         if self._previous is None:
             self._previous = (stamp, cloud)
+            if self.config.node.publish_extrinsic_tf:
+                self.static_tf = messages.transform_stamped(
+                    self.types, self.extrinsic(), stamp,
+                    self._base_frame(cloud), cloud.frame_id)
             return None
         from lie_registration.registration.correspondence import KissFrontEnd
 
@@ -158,11 +202,30 @@ class RegistrationSession:
         self._last_dt = stamp - prev_stamp
         self._previous = (stamp, cloud)
         self.odometry = est if self.odometry is None else self.odometry @ est
-        out = self._outcome(stamp, result, self.odometry,
-                            self.config.node.odom_frame, cloud, target,
-                            received)
+        n = self.config.node
+        out = self._outcome(stamp, result, self.odometry, n.odom_frame, cloud,
+                            target, received)
         out.relative = est
+        e = self.extrinsic()
+        base = self._base_frame(cloud)
+        pose = e @ self.odometry @ e.inverse()
+        out.messages["odom"] = messages.odometry(
+            self.types, pose, stamp, n.odom_frame, base,
+            step=e @ est @ e.inverse(), dt_s=(stamp - prev_stamp) * 1e-9)
+        out.messages.pop("tf", None)
+        if n.publish_odom_tf:
+            out.messages["tf"] = messages.transform_stamped(
+                self.types, pose, stamp, n.odom_frame, base)
         return out
+
+    def extrinsic(self) -> SimilarityEstimate:
+        """Return node.sensor_to_base as the rigid motion base <- sensor."""
+        v = self.config.node.sensor_to_base
+        return SimilarityEstimate(rotation=so3.from_quaternion(v[3:]),
+                                  translation=list(v[:3]), model="rigid")
+
+    def _base_frame(self, cloud: Cloud) -> str:
+        return self.config.node.base_frame or cloud.frame_id
 
     def _outcome(self, stamp, result, published, parent, source, target,
                  received) -> Outcome:
@@ -178,6 +241,8 @@ class RegistrationSession:
             t, published, stamp, parent)
         out.messages["scale"] = messages.scale_stamped(t, published, stamp,
                                                        parent)
+        if cfg.node.publish_tf:
+            out.messages["tf"] = out.messages["transform"]
         if cfg.node.publish_aligned:
             aligned = source.transformed(result.estimate,
                                          frame_id=target.frame_id)
@@ -188,13 +253,19 @@ class RegistrationSession:
         values["source_stamp_ns"] = str(stamp)
         values["latency_ms"] = f"{1e3 * (time.perf_counter() - received):.1f}"
         values.update(self.counters())
-        level = messages.OK if result.converged and not est.degenerate \
-            else messages.WARN
-        text = "registered" if level == messages.OK else (
-            "registered, not converged" if not result.converged
-            else f"registered, degenerate: {est.degeneracy}")
+        reasons = list(self._warnings)
+        if not result.converged:
+            reasons.insert(0, "not converged")
+        if est.degenerate:
+            reasons.insert(0, f"degenerate: {est.degeneracy}")
+        out.level = messages.WARN if reasons else messages.OK
+        out.reasons = tuple(reasons)
+        text = "registered" + "".join(f", {r}" for r in reasons)
+        if reasons:
+            values["reasons"] = "; ".join(reasons)
         out.messages["diagnostics"] = messages.diagnostic_array(
-            t, stamp, DIAGNOSTIC_NAME, level, text, values, self.node_name)
+            t, stamp, DIAGNOSTIC_NAME, out.level, text, values,
+            self.node_name)
         return out
 
     def warm_up(self) -> None:
@@ -216,10 +287,21 @@ class RegistrationSession:
 
     def _cloud(self, msg, which: str) -> Cloud:
         try:
-            return from_pointcloud2(msg,
-                                    covariance_kind=self.config.covariance.kind)
+            cloud, dropped = from_pointcloud2(
+                msg, covariance_kind=self.config.covariance.kind,
+                return_dropped=True)
         except CloudError as err:
             raise CloudError(f"{which} cloud: {err}") from None
+        if dropped:
+            self.nonfinite_dropped += dropped
+            self._warnings.append(f"{which} cloud: {dropped} NaN/Inf points "
+                                  f"dropped")
+        if not cloud.frame_id:
+            self.unnamed_frames += 1
+            cloud.frame_id = UNNAMED[which]
+            self._warnings.append(f"{which} cloud has an empty "
+                                  f"header.frame_id (named {cloud.frame_id})")
+        return cloud
 
     def _failure(self, stamp: int, reason: str) -> Outcome:
         values = {"error": reason, "source_stamp_ns": str(stamp)}
@@ -227,14 +309,21 @@ class RegistrationSession:
         msg = messages.diagnostic_array(self.types, stamp, DIAGNOSTIC_NAME,
                                         messages.ERROR, reason, values,
                                         self.node_name)
-        return Outcome(stamp, {"diagnostics": msg}, error=reason)
+        return Outcome(stamp, {"diagnostics": msg}, error=reason,
+                       level=messages.ERROR, reasons=(reason,))
 
     def counters(self) -> Dict[str, str]:
         """Return the pairing and processing counters for diagnostics."""
         return {"pairs_registered": str(self.processed),
                 "pairs_failed": str(self.failed),
+                "clouds_received": str(sum(self.received)),
                 "clouds_unpaired_dropped": str(sum(self.pairer.dropped)),
-                "clouds_out_of_order": str(self.out_of_order)}
+                "clouds_dropped_for_memory": str(
+                    self.pairer.dropped_for_memory),
+                "clouds_out_of_order": str(self.out_of_order),
+                "clouds_without_frame_id": str(self.unnamed_frames),
+                "points_dropped_nonfinite": str(self.nonfinite_dropped),
+                "pairs_dropped_by_worker": str(self.worker_dropped)}
 
     def reset(self) -> None:
         """Forget queued clouds and sequential state (e.g. a time jump)."""

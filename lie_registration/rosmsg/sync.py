@@ -51,6 +51,11 @@ Deliberate differences from the reference (none changes which sets match):
   lock held for good); the caller acts on the set after the lock is gone.
 * Counters for diagnostics: messages dropped per input (evicted or
   replaced by a duplicate stamp) and sets matched.
+* An optional bound on the bytes queued over all inputs (``max_bytes``,
+  with ``size_of(msg)``): past it the message with the smallest stamp of
+  all queues is evicted, as rule 2 does per queue, and counted in
+  ``dropped`` and ``dropped_for_memory``.  ``queue_size`` alone bounds
+  messages, not memory: ten 100 MB clouds are 1 GB.
 
 message_filters is not used even where it is importable: the behaviour
 would be the same, without the counters.
@@ -60,7 +65,7 @@ import itertools
 import math
 import operator
 import threading
-from typing import Any, List, Optional, Tuple
+from typing import Any, Callable, List, Optional, Tuple
 
 NS_PER_S = 1000 * 1000 * 1000
 
@@ -118,13 +123,18 @@ class ApproximateTimePairer:
     see the module docstring.  Safe to call from several threads.
     """
 
-    def __init__(self, num_inputs: int = 2, queue_size: int = 10, slop: float = 0.1):
+    def __init__(self, num_inputs: int = 2, queue_size: int = 10, slop: float = 0.1,
+                 max_bytes: Optional[int] = None,
+                 size_of: Optional[Callable[[Any], int]] = None):
         """
         Create a pairer.
 
         :param num_inputs: number of inputs (topics), at least 2.
         :param queue_size: messages kept per input while waiting, >= 1.
         :param slop: seconds; a set matches if ``max - min < slop``.
+        :param max_bytes: bound on the bytes queued over all inputs (None:
+            no bound); needs ``size_of``.
+        :param size_of: the size of a message in bytes.
         """
         num_inputs = _as_int(num_inputs, "num_inputs")
         if num_inputs < 2:
@@ -140,6 +150,20 @@ class ApproximateTimePairer:
         self._queues: List[dict] = [{} for _ in range(num_inputs)]
         self._dropped = [0] * num_inputs
         self._matched = 0
+        if max_bytes is not None and (size_of is None or max_bytes < 1):
+            raise ValueError("max_bytes needs size_of and must be >= 1, got "
+                             "%r" % (max_bytes,))
+        self.max_bytes = max_bytes
+        self._size_of = size_of
+        self._sizes: List[dict] = [{} for _ in range(num_inputs)]
+        self._bytes = 0
+        self.dropped_for_memory = 0
+
+    @property
+    def queued_bytes(self) -> int:
+        """Return the bytes queued over all inputs (0 without ``size_of``)."""
+        with self._lock:
+            return self._bytes
 
     @property
     def dropped(self) -> Tuple[int, ...]:
@@ -161,8 +185,10 @@ class ApproximateTimePairer:
     def reset(self, clear_counters: bool = True) -> None:
         """Discard all queued messages (not counted as dropped); zero the counters."""
         with self._lock:
-            for queue in self._queues:
+            for queue, sizes in zip(self._queues, self._sizes):
                 queue.clear()
+                sizes.clear()
+            self._bytes = 0
             if clear_counters:
                 self._dropped = [0] * self.num_inputs
                 self._matched = 0
@@ -182,17 +208,28 @@ class ApproximateTimePairer:
         with self._lock:
             return self._add_locked(index, stamp_ns, msg)
 
+    def _remove(self, index: int, stamp_ns: int) -> Any:
+        self._bytes -= self._sizes[index].pop(stamp_ns, 0)
+        return self._queues[index].pop(stamp_ns)
+
     def _add_locked(self, index: int, stamp_ns: int, msg: Any) -> Optional[tuple]:
         queue = self._queues[index]
         if stamp_ns in queue:
             self._dropped[index] += 1  # replaced; keeps its insertion place
+            self._bytes -= self._sizes[index].pop(stamp_ns, 0)
         queue[stamp_ns] = msg
+        if self._size_of is not None:
+            size = int(self._size_of(msg))
+            self._sizes[index][stamp_ns] = size
+            self._bytes += size
         if len(queue) > self.queue_size:
             oldest = min(queue)
-            del queue[oldest]
+            self._remove(index, oldest)
             self._dropped[index] += 1
             if oldest == stamp_ns:
                 return None
+        if self.max_bytes is not None and self._evict_for_memory(index, stamp_ns):
+            return None
         slop_ns = self.slop_ns
         candidates = []
         for other, other_queue in enumerate(self._queues):
@@ -208,5 +245,19 @@ class ApproximateTimePairer:
             stamps.insert(index, stamp_ns)
             if max(stamps) - min(stamps) < slop_ns:
                 self._matched += 1
-                return tuple(q.pop(s) for q, s in zip(self._queues, stamps))
+                return tuple(self._remove(i, s) for i, s in enumerate(stamps))
         return None
+
+    def _evict_for_memory(self, index: int, stamp_ns: int) -> bool:
+        """Evict the oldest messages past max_bytes; True if the new one went."""
+        gone = False
+        while self._bytes > self.max_bytes:
+            queued = [(s, i) for i, q in enumerate(self._queues) for s in q]
+            if len(queued) <= 1 and not gone and queued == [(stamp_ns, index)]:
+                break           # a single message larger than the bound stays
+            s, i = min(queued)
+            self._remove(i, s)
+            self._dropped[i] += 1
+            self.dropped_for_memory += 1
+            gone = gone or (i, s) == (index, stamp_ns)
+        return gone

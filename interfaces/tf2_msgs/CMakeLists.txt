@@ -1,0 +1,22 @@
+# tf2_msgs/msg/TFMessage for the PyPI-wheel environment (see package.xml).
+# Built by the Makefile with the ros-jazzy-* rosidl generators and
+# ament_cmake wheels into the virtual environment's prefix.
+cmake_minimum_required(VERSION 3.16)
+project(tf2_msgs)
+find_package(ament_cmake REQUIRED)
+find_package(rosidl_default_generators REQUIRED)
+find_package(geometry_msgs REQUIRED)
+find_package(Python3 REQUIRED COMPONENTS Interpreter Development NumPy)
+# The wheels' exported Python targets name the include directories of the
+# machine that built them (/opt/python/...): use this interpreter's.
+foreach(dep geometry_msgs std_msgs builtin_interfaces)
+  if(TARGET ${dep}::${dep}__rosidl_generator_py)
+    set_property(TARGET ${dep}::${dep}__rosidl_generator_py PROPERTY
+      INTERFACE_INCLUDE_DIRECTORIES
+      "${Python3_INCLUDE_DIRS};${Python3_NumPy_INCLUDE_DIRS}")
+  endif()
+endforeach()
+rosidl_generate_interfaces(${PROJECT_NAME} "msg/TFMessage.msg"
+  DEPENDENCIES geometry_msgs)
+ament_export_dependencies(rosidl_default_runtime)
+ament_package()
