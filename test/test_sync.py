@@ -493,3 +493,29 @@ def test_stamp_to_ns_rclpy_types():
     msg = TimeMsg(sec=1700000000, nanosec=123456789)
     assert stamp_to_ns(msg) == Time.from_msg(msg).nanoseconds == 1700000000123456789
     assert stamp_to_ns(Time(seconds=2, nanoseconds=7)) == 2 * S + 7
+
+
+def test_byte_bound_evicts_the_oldest_clouds_over_all_inputs():
+    """max_bytes bounds memory: the smallest stamps go first, counted."""
+    NS = 10 ** 9
+    p = ApproximateTimePairer(2, queue_size=100, slop=0.01, max_bytes=350,
+                              size_of=len)
+    for k in range(5):                      # 5 x 100 bytes, never matching
+        assert p.add(0, k * NS, b"x" * 100) is None
+    assert p.queued_bytes == 300 and p.pending() == (3, 0)
+    assert p.dropped_for_memory == 2 and p.dropped == (2, 0)
+    assert p.add(1, 10 * NS, b"y" * 100) is None     # evicts stamp 2 of 0
+    assert p.pending() == (2, 1) and p.queued_bytes == 300
+    # Stamp 3 makes room for it, then the match frees both of its bytes.
+    assert p.add(1, 4 * NS, b"z" * 100) is not None
+    assert p.queued_bytes == 100 and p.dropped_for_memory == 4
+    p.reset()
+    assert p.queued_bytes == 0
+
+
+def test_a_single_cloud_larger_than_the_bound_stays_queued():
+    """The bound never evicts the only message queued."""
+    p = ApproximateTimePairer(2, queue_size=10, slop=0.01, max_bytes=10,
+                              size_of=len)
+    assert p.add(0, 10 ** 9, b"x" * 100) is None
+    assert p.pending() == (1, 0) and p.dropped_for_memory == 0
