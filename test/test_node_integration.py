@@ -104,8 +104,8 @@ def test_stamps_that_never_match_are_a_warning_not_silence(make_harness):
     src, tgt, _ = simulate.lidar_pair(0, beams=8, azimuth_steps=90)
     for k in range(4):
         h.pubs["source/points"].publish(_msg(src, (10 + k) * 10 ** 9))
-        h.pubs["target/points"].publish(_msg(tgt, (10 + k) * 10 ** 9
-                                         + 500_000_000))
+        later = (10 + k) * 10 ** 9 + 500_000_000
+        h.pubs["target/points"].publish(_msg(tgt, later))
         time.sleep(0.1)
 
     def warned():
@@ -210,7 +210,7 @@ def test_sequential_odometry_with_base_frame_extrinsic_and_real_tf(
 
 def test_pair_mode_tf_is_a_real_tfmessage_and_parameter_changes_log(
         make_harness, capfd):
-    """target <- source on /tf; set_parameters is logged old -> new."""
+    """Pair mode: target <- source on /tf; parameter changes are logged."""
     from rclpy.parameter import Parameter
     h = make_harness(tf_broadcaster_factory=None)
     tfs = []

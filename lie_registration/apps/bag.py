@@ -201,6 +201,7 @@ def process_bag(input_bag, output_bag, *,
     if csv_path is not None:
         check_output(Path(csv_path), overwrite, "CSV file")
     params = params_path(output_bag)
+    check_output(params, overwrite, "parameter file")
     reader = open_reader(input_bag)
     try:
         selected = select_cloud_topics(

@@ -14,19 +14,41 @@ and writes the node's outputs into a new bag (lie_registration.apps.bag).
 through DDS and prints estimated against true transforms
 (lie_registration.apps.demo).
 
-Bad files and options give one line on stderr and a non-zero exit status.
+Bad files and options give one line on stderr and a non-zero exit status
+(1; 130 on Ctrl-C, 143 on SIGTERM, with partial outputs removed; a closed
+stdout, as with ``| head``, ends quietly).  Output paths are checked before
+any work, and the outputs of ``align`` are written together at the end: a
+failure leaves none of them behind.
 """
 
 import argparse
 import json
 import math
 import os
+import signal
 import sys
 from typing import List, Optional
 
-import numpy as np
-
 EXIT_ERROR = 1
+EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143
+EXIT_BROKEN_PIPE = 141
+
+
+# align's options that set a configuration value: argparse dest -> name.
+CONFIG_OPTIONS = {
+    "voxel_size": "preprocess.voxel_size",
+    "min_range": "preprocess.min_range",
+    "max_range": "preprocess.max_range",
+    "model": "estimation.model",
+    "correspondences": "correspondence.method",
+    "covariance_model": "covariance.model",
+    "covariance_kind": "covariance.kind",
+    "sigma": "covariance.sigma",
+    "sigma_range": "covariance.sigma_range",
+    "sigma_angle": "covariance.sigma_angle",
+    "sensor_origin": "covariance.origin",
+}
 
 
 class CliError(Exception):
@@ -40,19 +62,8 @@ def _config_from_args(args):
     try:
         cfg = (RegistrationConfig.from_yaml(args.params_file)
                if args.params_file else RegistrationConfig())
-        options = {
-            "preprocess.voxel_size": args.voxel_size,
-            "preprocess.min_range": args.min_range,
-            "preprocess.max_range": args.max_range,
-            "estimation.model": args.model,
-            "correspondence.method": args.correspondences,
-            "covariance.model": args.covariance_model,
-            "covariance.kind": args.covariance_kind,
-            "covariance.sigma": args.sigma,
-            "covariance.sigma_range": args.sigma_range,
-            "covariance.sigma_angle": args.sigma_angle,
-            "covariance.origin": args.sensor_origin,
-        }
+        options = {name: getattr(args, dest)
+                   for dest, name in CONFIG_OPTIONS.items()}
         for name, value in options.items():
             if value is not None:
                 cfg.set(name, value)
@@ -65,12 +76,19 @@ def _config_from_args(args):
 
 def _apply_sets(cfg, items) -> None:
     """Apply ``--set NAME=VALUE`` items (YAML values) to a config."""
+    import yaml
+
     for item in items or []:
         name, sep, text = item.partition("=")
-        if not sep:
+        if not sep or not name.strip():
             raise CliError(f"--set expects NAME=VALUE, got {item!r}")
-        import yaml
-        cfg.set(name.strip(), yaml.safe_load(text))
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError as err:
+            problem = str(err).splitlines()[0]
+            raise CliError(f"--set {item}: the value is not valid YAML "
+                           f"({problem})") from None
+        cfg.set(name.strip(), value)
 
 
 def _initial(spec: str):
@@ -97,6 +115,8 @@ def _initial(spec: str):
 
 def summary(result, seconds: Optional[float] = None) -> str:
     """Return the human summary of a RegistrationResult."""
+    import numpy as np
+
     est = result.estimate
     axis, angle = est.axis_angle()
     sd = est.standard_deviations
@@ -131,36 +151,105 @@ def cmd_align(args) -> int:
 
     cfg = _config_from_args(args)
     initial = _initial(args.initial) if args.initial else None
+    outputs = []
+    if args.json:
+        outputs += [args.json, os.path.splitext(args.json)[0]
+                    + ".params.yaml"]
+    if args.aligned:
+        _cloud_extension(args.aligned)
+        outputs.append(args.aligned)
+    for path in outputs:
+        _check_writable(path)
     try:
-        source = read_cloud(args.source,
-                            covariance_kind=cfg.covariance.kind)
-        target = read_cloud(args.target,
-                            covariance_kind=cfg.covariance.kind)
+        source, dropped_s = read_cloud(
+            args.source, covariance_kind=cfg.covariance.kind,
+            return_dropped=True)
+        target, dropped_t = read_cloud(
+            args.target, covariance_kind=cfg.covariance.kind,
+            return_dropped=True)
     except CloudError as err:
         raise CliError(str(err)) from None
+    for name, n in ((args.source, dropped_s), (args.target, dropped_t)):
+        if n:
+            print(f"{name}: dropped {n} points with NaN/Inf values",
+                  file=sys.stderr)
     try:
         result = register(source, target, cfg, initial=initial)
     except (RegistrationError, ValueError) as err:
         raise CliError(f"registration failed: {err}") from None
     print(summary(result))
-    if args.json:
-        doc = result.to_dict()
-        doc.update({"source": os.path.abspath(args.source),
-                    "target": os.path.abspath(args.target),
-                    "pairs": result.pairs.tolist() if args.pairs else None})
-        _write(args.json, json.dumps(doc, indent=2))
-        params = os.path.splitext(args.json)[0] + ".params.yaml"
-        _write(params, cfg.to_yaml())
-        print(f"wrote {args.json} and {params}")
-    if args.aligned:
-        try:
+    written = []
+    try:
+        if args.aligned:
+            tmp = _part(args.aligned)
+            written.append((tmp, args.aligned))
             write_cloud(source.transformed(result.estimate,
-                                           frame_id=target.frame_id),
-                        args.aligned)
-        except CloudError as err:
-            raise CliError(str(err)) from None
-        print(f"wrote {args.aligned}")
+                                           frame_id=target.frame_id), tmp)
+        if args.json:
+            doc = result.to_dict()
+            doc.update({"source": os.path.abspath(args.source),
+                        "target": os.path.abspath(args.target),
+                        "pairs": result.pairs.tolist() if args.pairs
+                        else None})
+            for path, text in ((outputs[0], json.dumps(doc, indent=2)),
+                               (outputs[1], cfg.to_yaml())):
+                written.append((_part(path), path))
+                with open(written[-1][0], "w") as f:
+                    f.write(text)
+    except (OSError, CloudError) as err:
+        for tmp, _ in written:
+            _remove(tmp)
+        text = err.strerror if isinstance(err, OSError) else str(err)
+        raise CliError(f"cannot write the outputs: {text}") from None
+    except BaseException:
+        for tmp, _ in written:
+            _remove(tmp)
+        raise
+    for tmp, path in written:
+        os.replace(tmp, path)
+    for path in outputs:
+        print(f"wrote {path}")
     return 0
+
+
+def _part(path: str) -> str:
+    """Return a hidden temporary name beside ``path`` (same extension)."""
+    head, tail = os.path.split(path)
+    return os.path.join(head, f".{tail}.part{os.getpid()}"
+                        + os.path.splitext(tail)[1])
+
+
+def _remove(path: str) -> None:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+def _cloud_extension(path: str) -> None:
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in (".ply", ".pcd", ".csv", ".npz"):
+        raise CliError(f"--aligned {path}: unknown cloud file type "
+                       f"{ext or '(none)'!r} (expected .ply, .pcd, .csv or "
+                       f".npz)")
+
+
+def _check_writable(path: str) -> None:
+    """Fail now, before any work, if ``path`` cannot be written."""
+    if os.path.isdir(path):
+        raise CliError(f"{path}: is a directory, not a file to write")
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise CliError(f"{path}: cannot write: directory {folder} does not "
+                       f"exist")
+    probe = os.path.join(folder, f".{os.path.basename(path)}.probe"
+                         f"{os.getpid()}")
+    try:
+        with open(probe, "w"):
+            pass
+        os.unlink(probe)
+    except OSError as err:
+        raise CliError(f"{path}: cannot write: {err.strerror}") from None
 
 
 def cmd_bag(args) -> int:
@@ -197,8 +286,12 @@ def cmd_bag(args) -> int:
     print(f"wrote {s.output} ({written})")
     print(f"wrote {s.params}" + (f" and {s.csv}" if s.csv else ""))
     if s.failed:
-        print(f"warning: {s.failed} of {s.pairs} pairs failed (see "
-              f"/diagnostics{' and the CSV' if s.csv else ''})",
+        where = f"/diagnostics{' and the CSV' if s.csv else ''}"
+        if s.failed == s.pairs:
+            print(f"lie-registration: error: every pair failed ({s.failed} "
+                  f"of {s.pairs}; see {where})", file=sys.stderr)
+            return EXIT_ERROR
+        print(f"warning: {s.failed} of {s.pairs} pairs failed (see {where})",
               file=sys.stderr)
     return 0
 
@@ -214,14 +307,25 @@ def cmd_demo(args) -> int:
         raise CliError(str(err)) from None
 
 
-def _write(path: str, text: str) -> None:
-    tmp = path + ".part"
+class HelpFormatter(argparse.HelpFormatter):
+    """Show an option's default only when it has one (no "default: None")."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "%(default)" in text or action.default in (None, False,
+                                                      argparse.SUPPRESS):
+            return text
+        if action.option_strings or action.nargs in ("?", "*"):
+            text += " (default: %(default)s)"
+        return text
+
+
+def _version() -> str:
     try:
-        with open(tmp, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except OSError as err:
-        raise CliError(f"{path}: cannot write: {err.strerror}") from None
+        from importlib.metadata import version
+        return version("lie_registration")
+    except Exception:               # not installed: the source tree
+        return "unknown"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -231,14 +335,19 @@ def build_parser() -> argparse.ArgumentParser:
         description="Maximum-likelihood similarity registration of point "
         "clouds whose points carry covariances (Kanatani's Lie-algebra "
         "Levenberg-Marquardt, KISS-ICP correspondences).")
+    parser.add_argument("--version", action="version",
+                        version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", required=True,
                                 metavar="COMMAND")
     align = sub.add_parser(
         "align", help="register SOURCE to TARGET (cloud files)",
         description="Estimate target ~ s R source + t between two cloud "
         "files (.ply, .pcd, .csv, .npz; covariances as cov_xx..cov_zz "
-        "properties or cxx..czz columns, else from --covariance-model).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        "properties or cxx..czz columns, else from --covariance-model). "
+        "Points with a NaN or infinite coordinate or covariance are dropped "
+        "and counted, as from PointCloud2. In brackets: the "
+        "configuration's default and its parameter name.",
+        formatter_class=HelpFormatter)
     align.add_argument("source", help="cloud to map (PLY/PCD/CSV/NPZ)")
     align.add_argument("target", help="reference cloud")
     g = align.add_argument_group("registration")
@@ -246,7 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(/**: ros__parameters:) with any RegistrationConfig "
                    "values; options below override it")
     g.add_argument("--model", choices=("similarity", "rigid", "rotation"),
-                   help="what to estimate (default: similarity)")
+                   help="what to estimate")
     g.add_argument("--correspondences", choices=("kiss-icp", "index"),
                    help="kiss-icp: find pairs; index: point i <-> point i "
                    "(equal sizes)")
@@ -279,10 +388,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="include the index pairs in the JSON")
     o.add_argument("--aligned", help="write the source mapped into the "
                    "target frame (.ply/.pcd/.csv/.npz)")
+    _show_config_defaults(align)
     align.set_defaults(func=cmd_align)
     _add_bag_parser(sub)
     _add_demo_parser(sub)
     return parser
+
+
+def _show_config_defaults(parser) -> None:
+    """Append ``[value, section.field]`` to the help of config options."""
+    from lie_registration.registration.config import RegistrationConfig
+
+    flat = RegistrationConfig().flat()
+    for action in parser._actions:
+        name = CONFIG_OPTIONS.get(action.dest)
+        if name is not None:
+            value = flat[name]
+            text = " ".join(f"{v:g}" for v in value) if isinstance(
+                value, list) else value
+            action.help = f"{action.help or ''} [{text}; {name}]".strip()
 
 
 BAG_TOPIC_RULE = (
@@ -347,18 +471,43 @@ def _add_demo_parser(sub) -> None:
     demo.set_defaults(func=cmd_demo)
 
 
+def _terminate(signum, frame):
+    """SIGTERM: unwind like Ctrl-C, so partial outputs are removed."""
+    raise SystemExit(EXIT_TERMINATED)
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     """Run the command line; return the exit status."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    previous = signal.signal(signal.SIGTERM, _terminate) \
+        if _main_thread() else None
     try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
         return args.func(args)
     except CliError as err:
         print(f"lie-registration: error: {err}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:
         print("lie-registration: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except SystemExit as err:
+        if err.code == EXIT_TERMINATED:
+            print("lie-registration: terminated", file=sys.stderr)
+        raise
+    except BrokenPipeError:
+        # The reader went away (| head): no traceback, no second error
+        # when Python flushes stdout at exit.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _main_thread() -> bool:
+    import threading
+    return threading.current_thread() is threading.main_thread()
 
 
 if __name__ == "__main__":

@@ -5,10 +5,15 @@ PLY and PCD use Open3D's tensor API, with the covariances as the per-point
 properties ``cov_xx cov_xy cov_xz cov_yy cov_yz cov_zz`` (the names of the
 PointCloud2 fields); CSV and NPZ have the columns
 ``x y z cxx cxy cxz cyy cyz czz``.  No hand-written parser.
+
+Rows with a NaN or infinite coordinate or covariance entry are dropped and
+counted, as ``from_pointcloud2`` does (``return_dropped=True`` returns the
+count); an empty, truncated or corrupt file is a ``CloudFileError``.
 """
 
 import csv
 import os
+import zipfile
 from typing import Dict
 
 import numpy as np
@@ -33,18 +38,21 @@ def _extension(path: str) -> str:
 
 
 def read_cloud(path, covariance_kind: str = "absolute",
-               frame_id: str = "") -> Cloud:
+               frame_id: str = "", return_dropped: bool = False):
     """
     Read a cloud from PLY, PCD, CSV or NPZ.
 
     Covariances are read when the file has all six of them (cov_xx ... in
     PLY/PCD, cxx ... in CSV/NPZ); a file with only some of them is an
-    error, as is a CSV/NPZ without x, y, z.
+    error, as is a CSV/NPZ without x, y, z.  Rows with a NaN or infinite
+    value are dropped; with ``return_dropped`` returns ``(cloud, count)``.
     """
     path = str(path)
     ext = _extension(path)
     if not os.path.isfile(path):
         raise CloudFileError(f"{path}: no such file")
+    if os.path.getsize(path) == 0:
+        raise CloudFileError(f"{path}: empty file")
     try:
         if ext in ("ply", "pcd"):
             pts, upper, attrs = _read_open3d(path)
@@ -56,18 +64,35 @@ def read_cloud(path, covariance_kind: str = "absolute",
             pts, upper, attrs = _columns_to_cloud(path, cols)
     except CloudFileError:
         raise
-    except (OSError, ValueError, KeyError) as err:
-        raise CloudFileError(f"{path}: cannot read: {err}") from None
+    except (OSError, ValueError, KeyError, EOFError,
+            zipfile.BadZipFile) as err:
+        raise CloudFileError(f"{path}: cannot read (truncated or not a "
+                             f"{ext.upper()} file?): {err}") from None
+    finite = np.isfinite(pts).all(axis=1)
+    if upper is not None:
+        finite &= np.isfinite(upper).all(axis=1)
+    dropped = int(len(finite) - np.count_nonzero(finite))
+    if dropped:
+        pts = pts[finite]
+        upper = None if upper is None else upper[finite]
+        attrs = {k: np.asarray(v)[finite] for k, v in attrs.items()}
     cov = None if upper is None else covariances_from_upper(upper)
     try:
-        return Cloud(pts, cov, frame_id=frame_id,
-                     covariance_kind=covariance_kind, attributes=attrs)
+        cloud = Cloud(pts, cov, frame_id=frame_id,
+                      covariance_kind=covariance_kind, attributes=attrs)
     except CloudError as err:
         raise CloudFileError(f"{path}: {err}") from None
+    return (cloud, dropped) if return_dropped else cloud
 
 
 def write_cloud(cloud: Cloud, path) -> None:
     """Write a cloud (binary PLY/PCD through Open3D, or CSV/NPZ)."""
+    if isinstance(cloud, (str, os.PathLike)) and isinstance(path, Cloud):
+        raise CloudFileError("write_cloud(cloud, path): the arguments are "
+                             "swapped (got a path first and a Cloud second)")
+    if not isinstance(cloud, Cloud):
+        raise CloudFileError(f"write_cloud(cloud, path): cloud must be a "
+                             f"Cloud, got {type(cloud).__name__}")
     path = str(path)
     ext = _extension(path)
     cols = {"x": cloud.points[:, 0], "y": cloud.points[:, 1],

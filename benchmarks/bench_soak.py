@@ -1,0 +1,154 @@
+#!/usr/bin/env python3
+"""
+Soak: registration_node fed 100k-point pairs at 10 Hz for ten minutes.
+
+Memory must stay flat.  The node runs as a process of its own (default
+parameters: pair mode, best-effort QoS, worker queue 2, pairing queues
+bounded by ``node.queue_megabytes``); the driver (this process, through
+benchmarks/bench_node.py's Harness) first sends a burst of ``--burst``
+pairs as fast as DDS takes them (what raised the RSS from 451 to 567 MB
+and left it there before the byte bound), then pairs at 10 Hz for
+``--minutes``.  Every ``--sample`` seconds it reads the node's RSS from
+/proc/<pid>/status; the steady /diagnostics status gives the node's
+counters.
+
+Flat means: the RSS of the last fifth of the run is within 5 % of the
+RSS after the burst, and the least-squares slope over the second half is
+below 1 MB/min.  Prints a table, writes benchmarks/results/bench_soak.json
+and bench_soak.png (RSS against time).  Run through tools/ros_env.sh.
+"""
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_node import Harness, Pairs, SIZES, start_process, stop_process  # noqa: E402,E501
+
+RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+
+
+def rss_mb(pid: int) -> float:
+    """Return the resident set size of a process in MB."""
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    raise RuntimeError(f"no VmRSS for {pid}")
+
+
+def main() -> int:
+    """Run the soak; print and store the results."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[1])
+    parser.add_argument("--minutes", type=float, default=10.0)
+    parser.add_argument("--burst", type=int, default=200)
+    parser.add_argument("--rate", type=float, default=10.0)
+    parser.add_argument("--sample", type=float, default=5.0)
+    parser.add_argument("--size", choices=sorted(SIZES), default="100k")
+    parser.add_argument("--frames", type=int, default=6)
+    args = parser.parse_args()
+    pairs = Pairs(*SIZES[args.size], args.frames)
+    log = tempfile.NamedTemporaryFile("w+", prefix="soak_node_",
+                                      suffix=".log", delete=False)
+    node = start_process(["-m", "lie_registration.ros.registration_node"],
+                         log)
+    harness = Harness()
+    samples, diag = [], []
+    try:
+        harness.listen("/registration_node", ("transform",), True)
+        if not harness.wait_matched(60):
+            raise SystemExit("the node never subscribed")
+        time.sleep(3.0)                     # the worker's warm-up
+        t0 = time.monotonic()
+
+        def sample(phase):
+            samples.append({"t": time.monotonic() - t0, "phase": phase,
+                            "rss_mb": rss_mb(node.pid),
+                            "outputs": len(harness.done)})
+
+        sample("start")
+        stamp = 1_000 * 10 ** 9
+        for k in range(args.burst):         # as fast as publish() goes
+            harness.publish(pairs, k, stamp)
+            stamp += 10 ** 8
+        time.sleep(5.0)
+        sample("after burst")
+        end = time.monotonic() + 60.0 * args.minutes
+        next_pub = next_sample = time.monotonic()
+        k = args.burst
+        sent = args.burst
+        while time.monotonic() < end:
+            now = time.monotonic()
+            if now >= next_pub:
+                harness.publish(pairs, k, stamp)
+                k, sent, stamp = k + 1, sent + 1, stamp + 10 ** 8
+                next_pub += 1.0 / args.rate
+            if now >= next_sample:
+                sample("10 Hz")
+                next_sample += args.sample
+            time.sleep(max(0.0, min(next_pub, next_sample)
+                           - time.monotonic()))
+        time.sleep(3.0)
+        sample("end")
+        with harness.cond:
+            diag = [d for d in harness.diag if "clouds_waiting" in d]
+    finally:
+        harness.close()
+        code = stop_process(node)
+    t = np.array([s["t"] for s in samples])
+    rss = np.array([s["rss_mb"] for s in samples])
+    steady = t >= t[1]
+    half = t >= (t[1] + t[-1]) / 2
+    slope = float(np.polyfit(t[half] / 60.0, rss[half], 1)[0])
+    last_fifth = rss[t >= t[-1] - (t[-1] - t[1]) / 5]
+    after_burst = float(rss[1])
+    counters = diag[-1] if diag else {}
+    result = {
+        "size": args.size, "points": pairs.points[0],
+        "cloud_mb": pairs.bytes / 1e6, "minutes": args.minutes,
+        "burst": args.burst, "rate_hz": args.rate, "pairs_sent": sent,
+        "outputs": len(harness.done), "node_exit": code,
+        "rss_start_mb": float(rss[0]), "rss_after_burst_mb": after_burst,
+        "rss_peak_mb": float(rss[steady].max()),
+        "rss_end_mb": float(rss[-1]),
+        "rss_last_fifth_max_mb": float(last_fifth.max()),
+        "slope_mb_per_min_second_half": slope,
+        "flat": bool(abs(last_fifth.max() - after_burst) < 0.05 * after_burst
+                     and abs(slope) < 1.0),
+        "node_counters": counters, "samples": samples,
+        "load_average": os.getloadavg(),
+    }
+    os.makedirs(RESULTS, exist_ok=True)
+    with open(os.path.join(RESULTS, "bench_soak.json"), "w") as f:
+        json.dump(result, f, indent=1)
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        ax.plot(t / 60.0, rss, ".-")
+        ax.set_xlabel("minutes")
+        ax.set_ylabel("node RSS (MB)")
+        ax.set_title(f"registration_node, {args.size} pairs: burst of "
+                     f"{args.burst}, then {args.rate:g} Hz")
+        fig.tight_layout()
+        fig.savefig(os.path.join(RESULTS, "bench_soak.png"), dpi=100)
+    except ImportError:
+        pass
+    print(f"{'pairs sent':>24} {sent}\n{'outputs':>24} {len(harness.done)}")
+    for key in ("rss_start_mb", "rss_after_burst_mb", "rss_peak_mb",
+                "rss_end_mb", "slope_mb_per_min_second_half", "flat"):
+        print(f"{key:>32} {result[key]}")
+    for key in ("pairs_registered", "pairs_failed", "clouds_unpaired_dropped",
+                "clouds_dropped_for_memory", "pairs_dropped_by_worker"):
+        print(f"{key:>32} {counters.get(key)}")
+    return 0 if result["flat"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
