@@ -62,6 +62,7 @@ setup(
             "lie-registration = lie_registration.apps.cli:main",
             "registration_node = lie_registration.ros.registration_node:main",
             "bag_replay = lie_registration.ros.replay:main",
+            "disparity_node = lie_registration.ros.disparity_node:main",
         ],
     },
 )

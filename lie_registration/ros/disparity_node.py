@@ -1,0 +1,150 @@
+"""
+disparity_node: stereo_msgs/DisparityImage -> PointCloud2 with covariances.
+
+``ros2 run lie_registration disparity_node --ros-args -r
+disparity:=/stereo/disparity -r camera_info:=/stereo/left/camera_info -r
+points:=/registration_node/points``: each disparity image becomes a
+PointCloud2 (x y z and the six float32 ``cov_*`` fields, in the
+disparity's frame and stamp) through the rectified-stereo model of
+lie_registration.rosmsg.disparity, so stereo_image_proc's disparity feeds
+registration_node (sequential mode: stereo odometry; pair mode: two rigs)
+with per-point covariances.  The latest CameraInfo is used (a disparity
+before any is counted and skipped).  Parameters: ``sigma_disparity``,
+``sigma_px``, ``max_relative_error``, ``stride`` (``--help`` lists them);
+``/diagnostics`` every second with the counters.
+"""
+
+import sys
+from typing import List, Optional
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange,
+                                ParameterDescriptor)
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import CameraInfo, PointCloud2
+from stereo_msgs.msg import DisparityImage
+
+from lie_registration.clouds.cloud import CloudError
+from lie_registration.rosmsg import messages
+from lie_registration.rosmsg.disparity import (DisparityConfig,
+                                               disparity_to_cloud)
+from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
+from lie_registration.rosmsg.usage import node_usage, wants_help
+
+NAME = "disparity_node"
+
+
+class DisparityNode(Node):
+    """Turn disparity images into clouds with covariances (module doc)."""
+
+    def __init__(self, **kwargs):
+        """Declare the parameters, subscribe and advertise."""
+        super().__init__(NAME, **kwargs)
+        self.config = DisparityConfig()
+        for name, value, meta in self.config.parameters():
+            lo, hi = meta["range"]
+            desc = ParameterDescriptor(
+                name=name, description=meta["description"]
+                + (f" [{meta['unit']}]" if meta["unit"] else ""))
+            if meta["type"] is float:
+                desc.floating_point_range = [FloatingPointRange(
+                    from_value=float(lo), to_value=float(hi), step=0.0)]
+            else:
+                desc.integer_range = [IntegerRange(
+                    from_value=int(lo), to_value=int(hi), step=1)]
+            setattr(self.config, name,
+                    self.declare_parameter(name, value, desc).value)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.info = None
+        self.counts = {"disparities": 0, "clouds_published": 0,
+                       "points_published": 0, "pixels_dropped": 0,
+                       "without_camera_info": 0, "malformed": 0}
+        self.last_error = ""
+        self.create_subscription(CameraInfo, "camera_info",
+                                 self._on_info, qos_profile_sensor_data)
+        self.create_subscription(DisparityImage, "disparity",
+                                 self._on_disparity, qos_profile_sensor_data)
+        self.pub = self.create_publisher(PointCloud2, "points",
+                                         qos_profile_sensor_data)
+        self.diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_timer(1.0, self._status)
+        self.get_logger().info("ready")
+
+    def _on_set_parameters(self, params):
+        from rcl_interfaces.msg import SetParametersResult
+        for p in params:
+            if hasattr(self.config, p.name):
+                self.get_logger().info(f"parameter {p.name}: "
+                                       f"{getattr(self.config, p.name)!r} "
+                                       f"-> {p.value!r}")
+                setattr(self.config, p.name, p.value)
+        return SetParametersResult(successful=True)
+
+    def _on_info(self, msg: CameraInfo) -> None:
+        self.info = msg
+
+    def _on_disparity(self, msg: DisparityImage) -> None:
+        self.counts["disparities"] += 1
+        if self.info is None:
+            self.counts["without_camera_info"] += 1
+            return
+        try:
+            cloud, dropped = disparity_to_cloud(msg, self.info, self.config)
+        except (CloudError, ValueError) as err:
+            self.counts["malformed"] += 1
+            self.last_error = str(err)
+            self.get_logger().error(f"disparity: {err}")
+            return
+        self.counts["pixels_dropped"] += dropped
+        self.counts["points_published"] += len(cloud)
+        self.counts["clouds_published"] += 1
+        self.pub.publish(to_pointcloud2(cloud, PointCloud2))
+
+    def _status(self) -> None:
+        if not rclpy.ok(context=self.context):
+            return
+        c = self.counts
+        level, text = messages.OK, "converting"
+        if c["disparities"] == 0:
+            text = "waiting for disparity images"
+        elif self.info is None:
+            level, text = messages.WARN, "no camera_info yet"
+        elif self.last_error:
+            level, text = messages.WARN, f"last error: {self.last_error}"
+        self.diag.publish(messages.diagnostic_array(
+            messages.rclpy_types(), self.get_clock().now().nanoseconds,
+            f"{NAME}: status", level, text, c,
+            self.get_fully_qualified_name()))
+
+
+def main(args: Optional[List[str]] = None) -> int:
+    """Entry point of ``ros2 run lie_registration disparity_node``."""
+    argv = sys.argv if args is None else args
+    if wants_help(argv[1:]):
+        print(node_usage(
+            NAME, "Turn stereo_msgs/DisparityImage (with the left "
+            "CameraInfo) into PointCloud2 with per-point covariances "
+            "(cov_xx..cov_zz) of the rectified-stereo model.",
+            DisparityConfig(), (),
+            "topics (remap with -r NAME:=TOPIC):\n  in  disparity, "
+            "camera_info\n  out points, /diagnostics"))
+        return 0
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = DisparityNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,219 @@
+"""
+DisparityImage + CameraInfo -> PointCloud2 with covariances (disparity_node).
+
+A disparity image rendered from known points gives those points back (to
+float32 rounding of the disparity) with the rectified-stereo covariance;
+invalid, out-of-window and too-far pixels are dropped and counted; the node
+publishes it through DDS and registration_node registers two such clouds.
+"""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from lie_registration.clouds import covariance
+from lie_registration.estimation import so3
+from lie_registration.rosmsg.disparity import (DisparityConfig,
+                                               disparity_array,
+                                               disparity_to_cloud)
+from lie_registration.rosmsg.pointfields import CloudFormatError
+
+W, H, F, B, CX, CY = 160, 120, 200.0, 0.12, 80.5, 60.5
+
+stereo_msgs = pytest.importorskip("stereo_msgs.msg")
+sensor_msgs = pytest.importorskip("sensor_msgs.msg")
+
+
+def render(depth_of, pose=np.eye(4)):
+    """Return a disparity array of the scene ``depth_of(u, v, pose)``."""
+    v, u = np.mgrid[0:H, 0:W].astype(float)
+    z = depth_of(u, v, pose)
+    return np.where(np.isfinite(z), F * B / z, np.nan).astype(np.float32)
+
+
+def wall(u, v, pose):
+    """Depth of a tilted wall 3-6 m ahead, seen from ``pose``."""
+    return 3.0 + 3.0 * (u / W) + 0.5 * np.sin(v / 9.0)
+
+
+def messages_for(disp, stamp_ns=5 * 10 ** 9, frame="left_optical",
+                 bigendian=False, pad=0):
+    """Return (DisparityImage, CameraInfo) rclpy messages for an array."""
+    msg = stereo_msgs.DisparityImage()
+    msg.header.frame_id = frame
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 10 ** 9)
+    img = msg.image
+    img.height, img.width, img.encoding = H, W, "32FC1"
+    img.is_bigendian = bigendian
+    rows = disp.astype(">f4" if bigendian else "<f4").view(np.uint8)
+    rows = np.hstack([rows, np.zeros((H, pad), np.uint8)])
+    img.step = 4 * W + pad
+    img.data = rows.tobytes()
+    msg.f, msg.t = F, B
+    msg.min_disparity, msg.max_disparity = 0.5, 200.0
+    info = sensor_msgs.CameraInfo()
+    info.height, info.width = H, W
+    info.p = [F, 0.0, CX, 0.0, 0.0, F, CY, 0.0, 0.0, 0.0, 1.0, 0.0]
+    return msg, info
+
+
+@pytest.mark.parametrize("bigendian, pad", [(False, 0), (True, 12)])
+def test_points_and_covariances_come_back(bigendian, pad):
+    """Noise-free disparity: exact points, rectified-stereo covariances."""
+    disp = render(wall)
+    disp[10, 20] = np.nan                   # invalid pixels
+    disp[11, 20] = -1.0
+    msg, info = messages_for(disp, bigendian=bigendian, pad=pad)
+    cloud, dropped = disparity_to_cloud(msg, info)
+    assert dropped == 2 and len(cloud) == W * H - 2
+    assert cloud.frame_id == "left_optical" and cloud.stamp == 5 * 10 ** 9
+    v, u = np.mgrid[0:H, 0:W].astype(float)
+    keep = np.isfinite(disp) & (disp > 0)
+    z = wall(u, v, None)[keep]
+    truth = np.column_stack([(u[keep] - CX) * z / F, (v[keep] - CY) * z / F,
+                             z])
+    np.testing.assert_allclose(cloud.points, truth, rtol=2e-7, atol=1e-9)
+    expected = covariance.rectified_stereo(cloud.points, B, F, 0.25, 0.5)
+    np.testing.assert_allclose(cloud.covariances, expected, rtol=1e-12)
+    # The depth variance grows as Z^4: sigma_Z = Z^2 sigma_d / (f b).
+    k = np.argmax(cloud.points[:, 2])
+    zmax = cloud.points[k, 2]
+    assert np.sqrt(cloud.covariances[k, 2, 2]) == pytest.approx(
+        zmax ** 2 * 0.25 / (F * B))
+
+
+def test_window_range_stride_and_first_order_limit():
+    """valid_window, min/max disparity, stride and far pixels are honoured."""
+    disp = render(wall)
+    msg, info = messages_for(disp)
+    msg.valid_window.x_offset, msg.valid_window.width = 10, 100
+    msg.valid_window.y_offset, msg.valid_window.height = 5, 50
+    cloud, dropped = disparity_to_cloud(msg, info,
+                                        DisparityConfig(stride=2))
+    assert len(cloud) + dropped == (H // 2) * (W // 2)
+    assert len(cloud) == 50 * 25           # even u in 10..109, v in 6..54
+    cfg = DisparityConfig(max_relative_error=0.05)       # d >= 5 px only
+    cloud, dropped = disparity_to_cloud(messages_for(disp)[0], info, cfg)
+    assert cloud.points[:, 2].max() <= F * B / 5.0 + 1e-9
+    assert dropped == int(np.count_nonzero(disp < 5.0))
+
+
+@pytest.mark.parametrize("change, text", [
+    (lambda m, i: setattr(m.image, "encoding", "16UC1"), "32FC1"),
+    (lambda m, i: setattr(m.image, "step", 8), "step"),
+    (lambda m, i: setattr(m.image, "data", b"\0" * 10), "bytes"),
+    (lambda m, i: setattr(m, "t", 0.0), "positive"),
+    (lambda m, i: setattr(i, "p", [0.0] * 12), "focal"),
+])
+def test_malformed_messages_raise_with_the_reason(change, text):
+    """Each malformed message names its problem (a ValueError)."""
+    msg, info = messages_for(render(wall))
+    change(msg, info)
+    with pytest.raises(CloudFormatError, match=text):
+        disparity_to_cloud(msg, info)
+    assert issubclass(CloudFormatError, ValueError)
+
+
+def test_disparity_array_reads_padded_rows():
+    """Row padding (step > 4 width) is skipped."""
+    disp = render(wall)
+    msg, _ = messages_for(disp, pad=8)
+    np.testing.assert_array_equal(disparity_array(msg.image), disp)
+
+
+@pytest.mark.ros
+def test_node_feeds_the_registration_node_through_dds():
+    """disparity_node -> points -> registration_node (sequential) -> motion."""
+    import rclpy
+    from geometry_msgs.msg import TransformStamped
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.parameter import Parameter
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import PointCloud2
+
+    from lie_registration.ros.disparity_node import DisparityNode
+    from lie_registration.ros.registration_node import RegistrationNode
+    from lie_registration.rosmsg.pointcloud2 import from_pointcloud2
+
+    # A box room seen from two camera positions 0.2 m apart (x).
+    def room(u, v, pose):
+        x = (u - CX) / F
+        y = (v - CY) / F
+        shift = pose[0, 3]
+        # Walls: z = 5 (back), x = +-2 (sides, relative to the camera).
+        t = np.full_like(x, 5.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for wall_x in (-2.0 - shift, 2.0 - shift):
+                tz = wall_x / x
+                t = np.where((tz > 0) & (tz < t), tz, t)
+            floor = 1.0 / y
+            t = np.where((floor > 0) & (floor < t), floor, t)
+            back = t == 5.0
+            # Relief on the back wall, fixed in the world (x_world, y).
+            bump = 0.3 * np.sin(3.0 * (5.0 * x + shift)) * np.cos(2.5 * y * 5)
+        return np.where(back, t + bump, t)
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        remap = ["--ros-args", "-r", "points:=/stereo/points"]
+        disp_node = DisparityNode(context=ctx, cli_args=remap)
+        reg = RegistrationNode(context=ctx, parameter_overrides=[
+            Parameter("node.mode", value="sequential"),
+            Parameter("preprocess.voxel_size", value=0.1),
+            Parameter("correspondence.kiss_voxel_size", value=0.2),
+            Parameter("estimation.model", value="rigid")],
+            cli_args=remap)
+        helper = rclpy.create_node("helper", context=ctx)
+        clouds, outs = [], []
+        helper.create_subscription(PointCloud2, "/stereo/points",
+                                   clouds.append, qos_profile_sensor_data)
+        helper.create_subscription(TransformStamped,
+                                   "/registration_node/transform",
+                                   outs.append, 5)
+        pub_d = helper.create_publisher(stereo_msgs.DisparityImage,
+                                        "disparity", 5)
+        pub_i = helper.create_publisher(sensor_msgs.CameraInfo,
+                                        "camera_info", 5)
+        ex = MultiThreadedExecutor(context=ctx)
+        for n in (disp_node, reg, helper):
+            ex.add_node(n)
+        thread = threading.Thread(target=ex.spin, daemon=True)
+        thread.start()
+        end = time.monotonic() + 20
+        while time.monotonic() < end and not (
+                pub_d.get_subscription_count()
+                and disp_node.pub.get_subscription_count() >= 2):
+            time.sleep(0.05)
+        assert reg.wait_ready(30)
+        for k in range(2):
+            pose = np.eye(4)
+            pose[0, 3] = 0.2 * k
+            msg, info = messages_for(render(room, pose),
+                                     stamp_ns=(10 + k) * 10 ** 9)
+            pub_i.publish(info)
+            time.sleep(0.2)
+            pub_d.publish(msg)
+            end = time.monotonic() + 20
+            while time.monotonic() < end and len(clouds) <= k:
+                time.sleep(0.05)
+        end = time.monotonic() + 30
+        while time.monotonic() < end and not any(
+                o.child_frame_id == "left_optical" for o in outs):
+            time.sleep(0.05)
+        cloud = from_pointcloud2(clouds[0])
+        assert cloud.covariances is not None and len(cloud) > 1000
+        mine = [o for o in outs if o.child_frame_id == "left_optical"]
+        assert mine and mine[0].header.stamp.sec == 11
+        tr = mine[0].transform
+        # The second camera is 0.2 m along +x of the first.
+        assert tr.translation.x == pytest.approx(0.2, abs=0.03)
+        q = [tr.rotation.x, tr.rotation.y, tr.rotation.z, tr.rotation.w]
+        assert so3.angle(so3.from_quaternion(q)) < 0.01
+    finally:
+        ex.shutdown()
+        for n in (disp_node, reg, helper):
+            n.destroy_node()
+        ctx.try_shutdown()
