@@ -15,7 +15,9 @@ setup(
          ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
         ("share/" + PACKAGE + "/config",
-         glob("config/*.yaml") + glob("config/*.xml")),
+         glob("config/*.yaml") + glob("config/*.xml")
+         + glob("config/*.rviz")),
+        ("share/" + PACKAGE + "/launch", glob("launch/*.launch.py")),
     ],
     python_requires=">=3.10",
     install_requires=[

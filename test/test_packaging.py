@@ -101,15 +101,18 @@ def test_ros2_run_finds_the_installed_files(workspace, installed_env,
     lib = prefix / "lib" / PACKAGE
     node = lib / "registration_node"
     assert node.is_file() and os.access(node, os.X_OK)
-    for name in ("bag_replay", "lie-registration"):
+    for name in ("bag_replay", "lie-registration", "disparity_node"):
         exe = lib / name
         assert not exe.exists() or os.access(exe, os.X_OK), exe
     share = prefix / "share" / PACKAGE
     with open(os.path.join(REPO, "package.xml"), "rb") as f:
         assert (share / "package.xml").read_bytes() == f.read()
-    with open(os.path.join(REPO, "config", "registration.yaml"), "rb") as f:
-        assert (share / "config" / "registration.yaml").read_bytes() \
-            == f.read()
+    for rel in ("config/registration.yaml", "config/registration.rviz",
+                "launch/registration.launch.py"):
+        with open(os.path.join(REPO, rel), "rb") as f:
+            assert (share / rel).read_bytes() == f.read(), rel
+    # interfaces/tf2_msgs (for the wheel venv only) is not built by colcon.
+    assert not (workspace / "install" / "tf2_msgs").exists()
     # The look-up of ros2run / ros2pkg, through ament_index_python.
     ament_index_python = pytest.importorskip("ament_index_python")
     monkeypatch.setenv("AMENT_PREFIX_PATH",
