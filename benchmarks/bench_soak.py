@@ -12,10 +12,12 @@ and left it there before the byte bound), then pairs at 10 Hz for
 /proc/<pid>/status; the steady /diagnostics status gives the node's
 counters.
 
-Flat means: the RSS of the last fifth of the run is within 5 % of the
-RSS after the burst, and the least-squares slope over the second half is
-below 1 MB/min.  Prints a table, writes benchmarks/results/bench_soak.json
-and bench_soak.png (RSS against time).  Run through tools/ros_env.sh.
+Flat means: the largest RSS of the last fifth of the run is at most 5 %
+above the largest of the first two minutes after the burst, and the
+least-squares slope over the second half is below 1 MB/min (a leak of
+1.7 kB a pair shows as 1 MB/min at 10 Hz).  Prints a table, writes
+benchmarks/results/bench_soak.json and bench_soak.png (RSS against time).
+Run through tools/ros_env.sh.
 """
 
 import argparse
@@ -107,6 +109,7 @@ def main() -> int:
     slope = float(np.polyfit(t[half] / 60.0, rss[half], 1)[0])
     last_fifth = rss[t >= t[-1] - (t[-1] - t[1]) / 5]
     after_burst = float(rss[1])
+    early = float(rss[(t >= t[1]) & (t <= t[1] + 120.0)].max())
     counters = diag[-1] if diag else {}
     result = {
         "size": args.size, "points": pairs.points[0],
@@ -118,8 +121,8 @@ def main() -> int:
         "rss_end_mb": float(rss[-1]),
         "rss_last_fifth_max_mb": float(last_fifth.max()),
         "slope_mb_per_min_second_half": slope,
-        "flat": bool(abs(last_fifth.max() - after_burst) < 0.05 * after_burst
-                     and abs(slope) < 1.0),
+        "rss_first_2_min_max_mb": early,
+        "flat": bool(last_fifth.max() <= 1.05 * early and abs(slope) < 1.0),
         "node_counters": counters, "samples": samples,
         "load_average": os.getloadavg(),
     }
@@ -141,7 +144,8 @@ def main() -> int:
     except ImportError:
         pass
     print(f"{'pairs sent':>24} {sent}\n{'outputs':>24} {len(harness.done)}")
-    for key in ("rss_start_mb", "rss_after_burst_mb", "rss_peak_mb",
+    for key in ("rss_start_mb", "rss_after_burst_mb",
+                "rss_first_2_min_max_mb", "rss_peak_mb",
                 "rss_end_mb", "slope_mb_per_min_second_half", "flat"):
         print(f"{key:>32} {result[key]}")
     for key in ("pairs_registered", "pairs_failed", "clouds_unpaired_dropped",

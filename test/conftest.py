@@ -51,6 +51,20 @@ def sample_noise(rng: np.random.Generator, covs: np.ndarray) -> np.ndarray:
     return np.einsum("nij,nj->ni", chol, rng.normal(size=covs.shape[:-1]))
 
 
+def shared_data(*parts: str) -> str:
+    """
+    Return a path in ../shared/data, or skip the test saying why.
+
+    A clone without ../shared beside it runs everything else.
+    """
+    from lie_registration.apps.datasets import shared_data_dir
+
+    try:
+        return os.path.join(shared_data_dir(), *parts)
+    except FileNotFoundError as err:
+        pytest.skip(f"needs ../shared/data: {err}")
+
+
 @pytest.fixture
 def rng():
     """Return a deterministic random generator."""

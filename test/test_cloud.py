@@ -125,9 +125,9 @@ def test_file_round_trip(tmp_path, cloud, ext):
 
 def test_reads_the_shared_kitti_scan():
     """The real PLY of ../shared/data reads with its intensity."""
-    from lie_registration.apps.datasets import shared_data_dir
+    from conftest import shared_data
 
-    scan = read_cloud(f"{shared_data_dir()}/kitti_pair/source.ply")
+    scan = read_cloud(shared_data("kitti_pair", "source.ply"))
     assert len(scan) == 69792 and scan.covariances is None
     assert scan.attributes["intensity"].shape == (69792,)
 

@@ -1,7 +1,6 @@
 """register(): synthetic scenes, the real KITTI pair, scale, robustness."""
 
 import json
-import os
 
 import numpy as np
 import pytest
@@ -11,12 +10,10 @@ from lie_registration.estimation import so3
 from lie_registration.clouds.cloud import Cloud
 from lie_registration.clouds.files import read_cloud
 from lie_registration.registration.config import RegistrationConfig
-from lie_registration.apps.datasets import shared_data_dir
 from lie_registration.registration.pipeline import register, RegistrationError
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.similarity import estimate_similarity
 
-KITTI = os.path.join(shared_data_dir(), "kitti_pair")
 SIGMA_RANGE = 0.02          # simulate.lidar_scan's default
 
 
@@ -96,10 +93,13 @@ def test_large_scale_change_with_centroid_start(scale):
 @pytest.mark.parametrize("model", ["rigid", "similarity"])
 def test_real_kitti_pair_within_the_peer_tolerance(model):
     """../shared/data/kitti_pair within 0.05 m and 0.05 rad of the reference."""
-    src = read_cloud(f"{KITTI}/source.ply")
-    tgt = read_cloud(f"{KITTI}/target.ply")
+    from conftest import shared_data
+
+    kitti = shared_data("kitti_pair")      # skips without ../shared
+    src = read_cloud(f"{kitti}/source.ply")
+    tgt = read_cloud(f"{kitti}/target.ply")
     ref = SimilarityEstimate.from_matrix(
-        np.loadtxt(f"{KITTI}/T_target_source.txt"))
+        np.loadtxt(f"{kitti}/T_target_source.txt"))
     res = register(src, tgt, _config(estimation__model=model))
     rot, trans, scale = _errors(res.estimate, ref)
     assert rot < 0.05 and trans < 0.05

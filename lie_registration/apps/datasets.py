@@ -83,11 +83,12 @@ def shared_data_dir() -> str:
     """
     Return the project's shared test-data directory (``../shared/data``).
 
-    It lives beside the repository, not in it.  Looked for, in order: the
-    environment variable ``LIE_REGISTRATION_SHARED_DATA``; ``../shared/data``
-    from the repository root; the same beside the repository this one was
-    cloned from (a local ``git clone``, as CI makes).  Raises
-    FileNotFoundError naming every place tried.
+    It lives beside the repository, not in it.  The environment variable
+    ``LIE_REGISTRATION_SHARED_DATA``, when set, is the only place looked
+    at; otherwise ``../shared/data`` from the repository root, then the
+    same beside the repository this one was cloned from (a local ``git
+    clone``, as CI makes).  Raises FileNotFoundError naming every place
+    tried (tests skip with that reason: test/conftest.py).
     """
     import os
     import subprocess
@@ -99,14 +100,15 @@ def shared_data_dir() -> str:
     env = os.environ.get("LIE_REGISTRATION_SHARED_DATA")
     if env:
         tried.append(env)
-    tried.append(os.path.join(root, "..", "shared", "data"))
+    else:
+        tried.append(os.path.join(root, "..", "shared", "data"))
     try:
         origin = subprocess.run(
             ["git", "-C", root, "config", "--get", "remote.origin.url"],
             capture_output=True, text=True, timeout=5).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         origin = ""
-    if origin and os.path.isdir(origin):
+    if origin and os.path.isdir(origin) and not env:
         tried.append(os.path.join(origin, "..", "shared", "data"))
     for path in tried:
         if os.path.isdir(path):

@@ -73,6 +73,18 @@ READ_ONLY = {"node.mode", "node.reliable", "node.queue_size", "node.slop",
              "node.publish_extrinsic_tf"}
 
 
+def _malloc_trim():
+    """Return glibc's malloc_trim (gives freed heap back), or None."""
+    try:
+        import ctypes
+        return ctypes.CDLL("libc.so.6").malloc_trim
+    except (OSError, AttributeError):
+        return None
+
+
+MALLOC_TRIM = _malloc_trim()
+
+
 def default_tf_broadcaster(node: Node):
     """Return a /tf broadcaster (tf2_ros, else tf2_msgs), or None."""
     return tf_broadcaster(node)
@@ -290,6 +302,11 @@ class RegistrationNode(Node):
             msg = self._status.message(self.get_clock().now().nanoseconds,
                                        self.get_fully_qualified_name())
         self._pub["diagnostics"].publish(msg)
+        if MALLOC_TRIM is not None:
+            # Freed clouds stay in glibc's arenas otherwise: after a burst
+            # the RSS would stay at its peak (measured: benchmarks/
+            # bench_soak.py).
+            MALLOC_TRIM(0)
 
     def _report_error(self, reason: str) -> None:
         self.get_logger().error(reason)

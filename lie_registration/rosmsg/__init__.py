@@ -10,7 +10,9 @@ and the offline bag tools (apps/) share it:
   diagnostics... for either message family.
 * sync.py: message_filters' approximate-time pairing rules.
 * bags.py: rosbag2 bags through rosbags (read, choose topics, write).
-* session.py: RegistrationSession, what the node does with each message.
+* session.py: RegistrationSession, what the node does with each message;
+  status.py: its steady 1 Hz status; usage.py: the nodes' ``--help``.
+* disparity.py: DisparityImage + CameraInfo -> Cloud with covariances.
 """
 
 from lie_registration._lazy import exports
@@ -21,6 +23,7 @@ _PUBLIC = {
     "CloudFormatError": __name__ + ".pointfields",
     "ApproximateTimePairer": __name__ + ".sync",
     "RegistrationSession": __name__ + ".session",
+    "disparity_to_cloud": __name__ + ".disparity",
 }
 
 __all__ = sorted(_PUBLIC)
