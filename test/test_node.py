@@ -337,7 +337,13 @@ def test_sequential_burst_skips_clouds_without_breaking_the_chain(harness):
     h = harness
     h.wait_matched(["points"])
     assert h.node.wait_ready(30)
-    for k, scan in enumerate(scans):            # as fast as DDS takes them
+    # The first cloud starts the chain (the truth is relative to it): let
+    # the worker take it before the burst, which may otherwise drop it too.
+    h.pubs["points"].publish(_msg(scans[0], 20 * 10 ** 9))
+    end = time.monotonic() + 10
+    while time.monotonic() < end and h.node._session._previous is None:
+        time.sleep(0.01)
+    for k, scan in enumerate(scans[1:], start=1):   # as fast as DDS goes
         h.pubs["points"].publish(_msg(scan, (20 + k) * 10 ** 9))
     end = time.monotonic() + 30
     while time.monotonic() < end and not (

@@ -174,10 +174,14 @@ def test_sigint_at_any_time_is_one_line(pair, tmp_path, delay):
                          signal.SIGINT, lambda p: time.sleep(delay),
                          tmp_path)
     assert "Traceback" not in err, err
-    assert rc in (0, 130), (rc, err)
+    # 130, or killed by SIGINT once the message is out (-2): a shell says
+    # 130 for both.
+    assert rc in (0, 130, -signal.SIGINT), (rc, err)
     if rc == 130:
         assert "interrupted" in err
         assert not any(tmp_path.iterdir())
+    if rc == -signal.SIGINT:
+        assert "interrupted" in err
 
 
 @pytest.fixture
@@ -205,7 +209,8 @@ def test_sigterm_during_bag_leaves_nothing(slow_bag, tmp_path):
     rc, err = _interrupt(["bag", str(slow_bag), "-o", str(tmp_path / "out"),
                           "--csv", str(tmp_path / "r.csv")],
                          signal.SIGTERM, started, tmp_path)
-    assert rc == 143 and "terminated" in err and "Traceback" not in err
+    assert rc == 143 and "terminated" in err and "Traceback" not in err, \
+        (rc, err)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in"]
 
 

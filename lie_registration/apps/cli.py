@@ -473,6 +473,7 @@ def _add_demo_parser(sub) -> None:
 
 def _terminate(signum, frame):
     """SIGTERM: unwind like Ctrl-C, so partial outputs are removed."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)   # once: let cleanup run
     raise SystemExit(EXIT_TERMINATED)
 
 

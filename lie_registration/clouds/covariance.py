@@ -109,16 +109,17 @@ def rectified_stereo(points, baseline, focal_px, sigma_disparity: float = 0.5,
                               f"front of the camera (Z must be > 0)")
     # With d = f b / Z: dX/dx = dY/dy = b / d = Z / f,
     # dX/dd = -x b / d^2 = -X Z / (f b), likewise Y, dZ/dd = -Z^2 / (f b).
-    lateral = z / f
-    along = -z / (f * b)
-    jac = np.zeros((len(pts), 3, 3))
-    jac[:, 0, 0] = lateral
-    jac[:, 1, 1] = lateral
-    jac[:, 0, 2] = along * x
-    jac[:, 1, 2] = along * y
-    jac[:, 2, 2] = along * z
-    noise = np.array([sp ** 2, sp ** 2, sd ** 2])
-    return (jac * noise) @ jac.transpose(0, 2, 1)
+    # J diag(p, p, q) J^T written out (a batched 3x3 product is 10x slower):
+    # the lateral part a^2 p on xx and yy, plus q c^2 (X, Y, Z)(X, Y, Z)^T.
+    lateral = (z / f) ** 2 * sp ** 2
+    k = (z / (f * b)) ** 2 * sd ** 2
+    out = np.empty((len(pts), 3, 3))
+    for i, u in enumerate((x, y, z)):
+        for j in range(i, 3):
+            out[:, i, j] = out[:, j, i] = k * u * (x, y, z)[j]
+    out[:, 0, 0] += lateral
+    out[:, 1, 1] += lateral
+    return out
 
 
 def surface(points, k: int = 20, min_eigenvalue_ratio: float = 1e-3,

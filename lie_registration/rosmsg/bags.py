@@ -284,8 +284,12 @@ class AtomicBagWriter:
     def __exit__(self, exc_type, exc, tb) -> bool:
         """Commit the bag on success, remove it on failure."""
         if exc_type is not None:
+            # The bag is discarded: a failing abort (a signal can land in
+            # the middle of a write) must not replace the exception in hand.
             try:
                 self._writer.abort()
+            except Exception:
+                pass
             finally:
                 self._cleanup()
             return False
