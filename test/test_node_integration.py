@@ -99,7 +99,7 @@ def test_steady_status_at_1_hz_with_counters(make_harness):
 def test_stamps_that_never_match_are_a_warning_not_silence(make_harness):
     """Clouds 1 s apart with 0.05 s slop: WARN naming the gap and the slop."""
     h = make_harness([("node.diagnostics_period", 0.2),
-                      ("node.queue_size", 2)])
+                      ("node.queue_size", 2), ("node.reliable", True)])
     h.wait_matched(["source/points", "target/points"])
     src, tgt, _ = simulate.lidar_pair(0, beams=8, azimuth_steps=90)
     for k in range(4):
@@ -111,20 +111,23 @@ def test_stamps_that_never_match_are_a_warning_not_silence(make_harness):
     def warned():
         return [d for d in _statuses(h)
                 if "stamps never matched" in d.status[0].message]
-    assert _wait(lambda: warned(), 5)
+    assert _wait(lambda: warned(), 15)
     d = warned()[-1]
     assert messages.status_level(d) == messages.WARN
     assert "0.5 s" in d.status[0].message and "0.05 s" in \
         d.status[0].message
+    assert _wait(lambda: messages.status_values(_statuses(h)[-1])[
+        "clouds_received"] == "8", 15)
     values = messages.status_values(_statuses(h)[-1])
-    assert int(values["clouds_unpaired_dropped"]) >= 4      # 8 sent, 2 kept
+    assert values["clouds_unpaired_dropped"] == "4"     # 8 sent, 2 + 2 kept
+    assert values["clouds_waiting"] == "/source/points=2 /target/points=2"
     assert not h.got["transform"]
 
 
 @pytest.mark.filterwarnings("ignore")
 def test_nan_points_and_empty_frame_ids_are_counted_and_warned(make_harness):
     """A pair with NaN rows and no frame_id: registered, WARN, counted."""
-    h = make_harness(tf_broadcaster_factory=None)
+    h = make_harness([("node.reliable", True)], tf_broadcaster_factory=None)
     h.wait_matched(["source/points", "target/points"])
     src, tgt, truth = simulate.lidar_pair(0, **SMALL)
     src = Cloud(src.points, src.covariances, frame_id="")
@@ -163,7 +166,8 @@ def test_sequential_odometry_with_base_frame_extrinsic_and_real_tf(
                       ("node.base_frame", "base_link"),
                       ("node.sensor_to_base",
                        [0.3, -0.1, 1.2] + [float(v) for v in q]),
-                      ("node.publish_extrinsic_tf", True)],
+                      ("node.publish_extrinsic_tf", True),
+                      ("node.reliable", True)],
                      tf_broadcaster_factory=None)
     odoms, tfs, statics = [], [], []
     h.helper.create_subscription(Odometry, OUT + "odom", odoms.append, 10)
@@ -212,7 +216,7 @@ def test_pair_mode_tf_is_a_real_tfmessage_and_parameter_changes_log(
         make_harness, capfd):
     """Pair mode: target <- source on /tf; parameter changes are logged."""
     from rclpy.parameter import Parameter
-    h = make_harness(tf_broadcaster_factory=None)
+    h = make_harness([("node.reliable", True)], tf_broadcaster_factory=None)
     tfs = []
     h.helper.create_subscription(tf2_msgs.TFMessage, "/tf", tfs.append,
                                  QoSProfile(depth=100))
