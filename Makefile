@@ -49,7 +49,7 @@ $(TF2_STAMP): $(STAMP) $(TF2_SRC)
 	  echo "tf2_msgs is importable: not built"; \
 	else \
 	  echo "building tf2_msgs (TFMessage) into $(VENV)"; \
-	  prefix="$$(cd $(VENV) && pwd)"; rm -rf $(TF2_BUILD); \
+	  prefix="$$(cd $(VENV) && pwd)"; rm -rf $(TF2_BUILD); mkdir -p $(dir $(TF2_BUILD)); \
 	  PATH="$$prefix/bin:$$PATH" AMENT_PREFIX_PATH="$$prefix" \
 	    cmake -S interfaces/tf2_msgs -B $(TF2_BUILD) -DCMAKE_BUILD_TYPE=Release \
 	    -DCMAKE_PREFIX_PATH="$$prefix" -DCMAKE_INSTALL_PREFIX="$$prefix" \
