@@ -44,6 +44,8 @@ from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.correspondence import (
     gate, gate_inflation, KissFrontEnd, Pairs, surface_covariances,
     SymmetricAssociator)
+from lie_registration.registration.errors import RegistrationError
+from lie_registration.registration.frames import LocalFrame
 from lie_registration.registration.preprocess import preprocess
 from lie_registration.registration.uncertainty import (association_covariance,
                                                        perturbed)
@@ -51,10 +53,6 @@ from lie_registration.registration.uncertainty import (association_covariance,
 # A Newton step to the fixed point longer than this many standard
 # deviations is taken before the result is reported.
 NEWTON_POLISH = 0.5
-
-
-class RegistrationError(RuntimeError):
-    """Registration could not produce an estimate; the message says why."""
 
 
 @dataclass
@@ -166,11 +164,19 @@ def register(source: Cloud, target: Cloud,
     _check_size(src, "source")
     _check_size(tgt, "target")
     start = resolve_initial(initial, src, tgt, cfg)
+    frame = LocalFrame.for_clouds(src, tgt)
     timing["preprocess"] = time.perf_counter() - t_start
-    problem = _Problem(source, src, src_idx, tgt, tgt_idx, cfg, voxel,
-                       timing)
-    result = _register_unpaired(problem, start, front_end, t_start)
+    problem = _Problem(source, frame.cloud(src, "source"), src_idx,
+                       frame.cloud(tgt, "target"), tgt_idx, cfg, voxel,
+                       timing, frame)
+    result = _register_unpaired(problem, frame.to_local(start), front_end,
+                                t_start)
     result.derived = derived
+    if not frame.identity:
+        result.covariance_given_pairs = frame.covariance(
+            result.estimate, result.covariance_given_pairs)
+        frame.from_local(result.estimate)
+        frame.from_local(result.initial)
     return result
 
 
@@ -179,8 +185,11 @@ def _register_index(source, target, cfg, initial, timing, t_start):
         raise RegistrationError(
             f"index correspondences need clouds of equal size, got "
             f"{len(source)} and {len(target)} points")
-    src, src_idx = preprocess(source, cfg, 0.0, downsample=False)
-    tgt, tgt_idx = preprocess(target, cfg, 0.0, downsample=False)
+    # Given correspondences are not sensor returns: no range filter.
+    src, src_idx = preprocess(source, cfg, 0.0, downsample=False,
+                              range_filter_=False)
+    tgt, tgt_idx = preprocess(target, cfg, 0.0, downsample=False,
+                              range_filter_=False)
     common = np.intersect1d(src_idx, tgt_idx)
     src = src.select(np.searchsorted(src_idx, common))
     tgt = tgt.select(np.searchsorted(tgt_idx, common))
@@ -212,9 +221,10 @@ class _Problem:
     """The preprocessed pair: clouds, covariances with the pair model, trees."""
 
     def __init__(self, source_raw, src, src_idx, tgt, tgt_idx, cfg, voxel,
-                 timing):
+                 timing, frame: LocalFrame):
         t0 = time.perf_counter()
         self.source_raw = source_raw
+        self.frame = frame
         self.cfg = cfg
         self.voxel = voxel
         self.timing = timing
@@ -249,7 +259,7 @@ class _Problem:
         self.source_voxel_scale = scale
         src, idx = preprocess(self.source_raw, self.cfg, self.voxel / scale)
         _check_size(src, "source")
-        self._set_source(src, idx)
+        self._set_source(self.frame.cloud(src, "source"), idx)
         self.timing["association"] += time.perf_counter() - t0
         return True
 

@@ -18,6 +18,7 @@ import numpy as np
 from lie_registration.clouds import covariance
 from lie_registration.clouds.cloud import Cloud
 from lie_registration.registration.config import RegistrationConfig
+from lie_registration.registration.errors import RegistrationError
 
 
 def fill_covariances(cloud: Cloud, cfg: RegistrationConfig) -> Cloud:
@@ -28,18 +29,35 @@ def fill_covariances(cloud: Cloud, cfg: RegistrationConfig) -> Cloud:
 
 def range_filter(cloud: Cloud, cfg: RegistrationConfig
                  ) -> Tuple[Cloud, np.ndarray]:
-    """Return the points within [min_range, max_range] and their indices."""
+    """
+    Return the points within [min_range, max_range] and their indices.
+
+    Raises RegistrationError naming the limits and the nearest distance
+    when no point is left (map or geodetic coordinates far from the
+    origin need a larger max_range).
+    """
     p = cfg.preprocess
     rng2 = np.einsum("ij,ij->i", cloud.points, cloud.points)
     keep = np.flatnonzero((rng2 >= p.min_range ** 2)
                           & (rng2 <= p.max_range ** 2))
+    if len(cloud) and not len(keep):
+        near = float(np.sqrt(rng2.min()))
+        raise RegistrationError(
+            f"all {len(cloud)} points lie outside preprocess.min_range.."
+            f"max_range = {p.min_range:g}..{p.max_range:g} m from the "
+            f"sensor origin (nearest at {near:.4g} m); for map or geodetic "
+            f"coordinates raise preprocess.max_range (up to 1e8 m)")
     return (cloud if len(keep) == len(cloud) else cloud.select(keep)), keep
 
 
 def preprocess(cloud: Cloud, cfg: RegistrationConfig, voxel: float,
-               downsample: bool = True) -> Tuple[Cloud, np.ndarray]:
+               downsample: bool = True, range_filter_: bool = True
+               ) -> Tuple[Cloud, np.ndarray]:
     """
     Range-filter, fill covariances, voxel-downsample (``voxel`` in m).
+
+    ``range_filter_=False`` keeps every point (given correspondences are
+    not sensor returns).
 
     Returns the cloud and, per point, the index of a point of the input
     cloud it stands for (itself, or its voxel's first point for "mean").
@@ -49,7 +67,10 @@ def preprocess(cloud: Cloud, cfg: RegistrationConfig, voxel: float,
     (they vary slowly across a voxel), without evaluating the model at
     every input point.
     """
-    out, keep = range_filter(cloud, cfg)
+    if range_filter_:
+        out, keep = range_filter(cloud, cfg)
+    else:
+        out, keep = cloud, np.arange(len(cloud))
     if not downsample or not len(out):
         return fill_covariances(out, cfg), keep
     mode = cfg.preprocess.downsample
