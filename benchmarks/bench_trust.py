@@ -87,7 +87,7 @@ def street_pair(rng, seed: int):
 
 def make_case(kind: str, rng, truth_motion: SimilarityEstimate,
               noise: float, kitti: Kitti = None, seed: int = 0,
-              n_points: int = 30000):
+              n_points: int = 30000, keep_covariances: bool = False):
     """
     Return (source, target, truth, extent, start).
 
@@ -98,7 +98,8 @@ def make_case(kind: str, rng, truth_motion: SimilarityEstimate,
     points are not moved), and the start is off from their truth by
     ``truth_motion``: ``start = truth o truth_motion^-1``.  Covariances are
     dropped: the pipeline's model gives them, as for a user's clouds
-    without covariance fields.
+    without covariance fields; ``keep_covariances`` keeps the mesh clouds'
+    own (each in its own units, as two sensors of different scale give).
     """
     if kind in meshes.KINDS:
         mesh = _MESHES.setdefault(kind, meshes.mesh(kind))
@@ -106,8 +107,9 @@ def make_case(kind: str, rng, truth_motion: SimilarityEstimate,
                                     n_points=n_points, noise=noise,
                                     mesh_=mesh)
         extent = meshes.extent(mesh)
-        return (Cloud(src.points), Cloud(tgt.points), truth_motion, extent,
-                SimilarityEstimate())
+        if not keep_covariances:
+            src, tgt = Cloud(src.points), Cloud(tgt.points)
+        return src, tgt, truth_motion, extent, SimilarityEstimate()
     if kind == "street":
         src, tgt, truth = street_pair(rng, seed)
         src, tgt = Cloud(src.points), Cloud(tgt.points)
@@ -270,7 +272,10 @@ def scale_study(runs: int, seed: int = 300) -> dict:
             for i in range(runs):
                 motion = meshes.random_similarity(rng, np.radians(5.0),
                                                   0.02 * ext, s)
-                src, tgt, truth, _, _ = make_case(kind, rng, motion, 0.01)
+                # Each cloud with its own covariances: a model of one
+                # sigma for both would be wrong by s for one of them.
+                src, tgt, truth, _, _ = make_case(kind, rng, motion, 0.01,
+                                                  keep_covariances=True)
                 rec = run(kind, src, tgt, truth, ext,
                           config_for(kind, 0.01, ext))
                 if "result" in rec:
@@ -356,6 +361,9 @@ def main(argv=None) -> int:
                         default=["basin", "calibration", "scale", "accuracy"])
     parser.add_argument("--runs", type=int, default=None)
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--seed", type=int, default=500,
+                        help="basin seed (100 chose the verdict's "
+                        "thresholds; the default 500 checks them)")
     args = parser.parse_args(argv)
     os.makedirs(RESULTS, exist_ok=True)
     kitti = Kitti()
@@ -365,7 +373,7 @@ def main(argv=None) -> int:
         with threadpool_limits(1):
             t0 = time.perf_counter()
             if study == "basin":
-                data = basin(runs, kitti)
+                data = basin(runs, kitti, seed=args.seed)
                 print(json.dumps(data["summary"], indent=1))
             elif study == "calibration":
                 data = calibration(runs, kitti)
