@@ -4,6 +4,11 @@ Cameras to clouds: multi-view problems, bundle adjustment (Sec. 10.8).
 * formats.py: BundleProblem (cameras, points, observations; projection
   conventions), StereoTracks, and the readers read_bal, read_bundler,
   read_stereo_tracks / read_kitti_vo (the gtsam wheel's data).
+* cameras.py: the camera models' projections and Jacobians (Eq. (10.88)).
+* schur.py: Gauss-Newton normal equations and the Schur complement on the
+  point blocks; bundle.py: bundle_adjust (LM on the Lie algebra, gauge,
+  bad-input screening); bundle_covariance.py: camera and point
+  covariances in the chosen gauge.
 """
 
 from lie_registration._lazy import exports
@@ -17,6 +22,9 @@ _PUBLIC = {
     "read_stereo_tracks": __name__ + ".formats",
     "read_kitti_vo": __name__ + ".formats",
     "gtsam_data_path": __name__ + ".formats",
+    "bundle_adjust": __name__ + ".bundle",
+    "BundleResult": __name__ + ".bundle",
+    "BundleInputError": __name__ + ".bundle",
 }
 
 __all__ = sorted(_PUBLIC)

@@ -1,0 +1,336 @@
+"""Bundle adjustment (Sec. 10.8): derivatives, recovery, covariances, input."""
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from lie_registration.estimation import so3
+from lie_registration.vision import BundleProblem, cameras
+from lie_registration.vision.bundle import (BundleInputError, _Model,
+                                            _screen, _State, bundle_adjust)
+from lie_registration.vision.bundle_covariance import _gauge_null_space
+
+
+def make_problem(rng, n_cam=4, n_pts=30, model="pinhole", sigma=0.0,
+                 k=(0.0, 0.0)):
+    """Return (problem with noisy observations, true problem)."""
+    pts = rng.uniform(-1, 1, (n_pts, 3)) + [0, 0, 6]
+    if model == "bal":
+        pts[:, 2] *= -1
+    rot, trans = [], []
+    for i in range(n_cam):
+        centre = np.array([i * 0.5 - 0.75, 0.1 * i, 0.0])
+        r = so3.exp(rng.normal(scale=0.05, size=3))        # world->camera
+        rot.append(r)
+        trans.append(-r @ centre)
+    cam = np.repeat(np.arange(n_cam), n_pts)
+    pt = np.tile(np.arange(n_pts), n_cam)
+    pp = [320.0, 240.0] if model == "pinhole" else 0.0
+    truth = BundleProblem(np.array(rot), np.array(trans), 500.0, pts, cam,
+                          pt, np.zeros((len(cam), 2)), k1=k[0], k2=k[1],
+                          principal_point=pp, camera_model=model)
+    truth.observations = truth.predicted()
+    noisy = truth.with_parameters()
+    noisy.observations = truth.observations + rng.normal(
+        scale=sigma, size=truth.observations.shape)
+    return noisy, truth
+
+
+def perturbed(prob, rng, angle=0.01, shift=0.02, keep_gauge=True):
+    """Return a start: cameras and points moved, the gauge kept."""
+    rot = prob.rotations @ so3.exp(rng.normal(scale=angle,
+                                              size=(prob.n_cameras, 3)))
+    centres = prob.camera_centers() + rng.normal(scale=shift,
+                                                 size=(prob.n_cameras, 3))
+    if keep_gauge:
+        rot[0] = prob.rotations[0]
+        centres[0] = prob.camera_centers()[0]
+        base = centres[1] - centres[0]
+        true_d = np.linalg.norm(prob.camera_centers()[1] - centres[0])
+        centres[1] = centres[0] + base * true_d / np.linalg.norm(base)
+    trans = -np.einsum("cij,cj->ci", rot, centres)
+    pts = prob.points + rng.normal(scale=shift, size=prob.points.shape)
+    return prob.with_parameters(rotations=rot, translations=trans,
+                                points=pts)
+
+
+def test_printed_eq_10_88_against_central_differences(rng):
+    """
+    Eq. (10.88): dP = K R^T (A(dw)^T | -A(dw)^T t) for R <- exp(A(dw)) R.
+
+    The middle expression is printed with A(w_k) where A(dw_k) is meant;
+    the final matrix is right.
+    """
+    k = np.array([[600.0, 0, 300], [0, 600, 200], [0, 0, 600]])
+    r = so3.exp(rng.normal(size=3))
+    t = rng.normal(size=3)
+
+    def camera(rot):
+        return k @ rot.T @ np.column_stack([np.eye(3), -t])
+
+    h = 1e-6
+    for i in range(3):
+        dw = np.zeros(3)
+        dw[i] = h
+        num = (camera(so3.exp(dw) @ r) - camera(so3.exp(-dw) @ r)) / (2 * h)
+        w1, w2, w3 = np.eye(3)[i]
+        t1, t2, t3 = t
+        printed = k @ r.T @ np.array([
+            [0, w3, -w2, w2 * t3 - w3 * t2],
+            [-w3, 0, w1, w3 * t1 - w1 * t3],
+            [w2, -w1, 0, w1 * t2 - w2 * t1]])
+        np.testing.assert_allclose(num, printed, atol=1e-6 * 600)
+
+
+def _jacobians(model, state):
+    res, parts = model.residuals(state)
+    c = model.cam
+    return res, cameras.jacobians(state.rw[c], state.intr[c, 0],
+                                  state.intr[c, 1], state.intr[c, 2],
+                                  model.sign, parts, model.intrinsics)
+
+
+@pytest.mark.parametrize("camera_model,intrinsics", [
+    ("bal", ("focal", "k1", "k2")),
+    ("pinhole", ("focal", "k1", "k2", "principal_point"))])
+def test_jacobians_against_central_differences(rng, camera_model,
+                                               intrinsics):
+    """Every camera and point column against a central difference."""
+    prob, _ = make_problem(rng, 3, 8, camera_model, 0.5, k=(0.05, -0.01))
+    model = _Model(prob, intrinsics, "free")
+    state = _State(prob)
+    _, (j_cam, j_pt) = _jacobians(model, state)
+    h = 1e-6
+    for cam in range(3):
+        for col in range(model.nc):
+            d = np.zeros((3, model.nc))
+            d[cam, col] = h
+            zero = np.zeros_like(state.points)
+            plus, _ = model.residuals(model.update(state, d, zero))
+            minus, _ = model.residuals(model.update(state, -d, zero))
+            sel = model.cam == cam
+            np.testing.assert_allclose((plus - minus)[sel] / (2 * h),
+                                       j_cam[sel][:, :, col], rtol=1e-5,
+                                       atol=1e-5)
+    for axis in range(3):
+        d = np.zeros_like(state.points)
+        d[:, axis] = h
+        zero = np.zeros((3, model.nc))
+        plus, _ = model.residuals(model.update(state, zero, d))
+        minus, _ = model.residuals(model.update(state, zero, -d))
+        np.testing.assert_allclose((plus - minus) / (2 * h),
+                                   j_pt[:, :, axis], rtol=1e-5, atol=1e-5)
+
+
+def test_pinhole_jacobian_is_eq_10_86_bracket(rng):
+    """For the paper's K, dx/dw is f0 (r dp - p dr) / r^2 with (10.88)."""
+    prob, _ = make_problem(rng, 2, 5, "pinhole", 0.0)
+    model = _Model(prob, (), "free")
+    state = _State(prob)
+    _, (j_cam, _) = _jacobians(model, state)
+    f0 = 500.0                            # K = diag(f, f, f0) with u0, v0
+    kmat = np.array([[500.0, 0, 320 * f0 / f0], [0, 500, 240], [0, 0, 1]])
+    m = 3
+    c = prob.camera_index[m]
+    r_cw = state.rw[c].T
+    t = state.center[c]
+    xh = np.append(prob.points[prob.point_index[m]], 1.0)
+    pqr = kmat @ r_cw.T @ np.column_stack([np.eye(3), -t]) @ xh
+    for i in range(3):
+        dw = np.eye(3)[i]
+        dcam = kmat @ r_cw.T @ np.column_stack(
+            [so3.hat(dw).T, -so3.hat(dw).T @ t])          # Eq. (10.88)
+        dp = dcam @ xh
+        bracket = (pqr[2] * dp[:2] - pqr[:2] * dp[2]) / pqr[2] ** 2
+        np.testing.assert_allclose(j_cam[m, :, i], bracket, rtol=1e-9)
+
+
+def test_gradient_and_gauss_newton_matrix(rng):
+    """J^T e is half the gradient of E (Eq. (10.86)) along every unknown."""
+    prob, _ = make_problem(rng, 3, 6, "bal", 1.0, k=(0.05, 0.0))
+    res, parts = None, None
+    model = _Model(prob, ("focal", "k1"), "free")
+    state = _State(prob)
+    res, parts = model.residuals(state)
+    normal = model.linearize(state, res, parts)
+    h = 1e-6
+    d = np.zeros((3, model.nc))
+    d[2, 4] = h
+    zero = np.zeros_like(state.points)
+
+    def cost(delta_c, delta_p):
+        r, _ = model.residuals(model.update(state, delta_c, delta_p))
+        return 0.5 * np.sum(r * r)
+
+    assert (cost(d, zero) - cost(-d, zero)) / (2 * h) == pytest.approx(
+        normal.g_c[2, 4], rel=1e-6)
+    dp = np.zeros_like(state.points)
+    dp[4, 1] = h
+    zc = np.zeros_like(d)
+    assert (cost(zc, dp) - cost(zc, -dp)) / (2 * h) == pytest.approx(
+        normal.g_p[4, 1], rel=1e-6)
+    assert np.all(np.linalg.eigvalsh(normal.v) > 0)
+
+
+@pytest.mark.parametrize("camera_model", ["bal", "pinhole"])
+def test_noise_free_recovery(rng, camera_model):
+    """From a perturbed start, noise-free data are fitted exactly."""
+    _, truth = make_problem(rng, 5, 25, camera_model, 0.0)
+    start = perturbed(truth, rng)
+    ba = bundle_adjust(start, intrinsics=("focal",) if camera_model == "bal"
+                       else ())
+    assert ba.converged
+    assert ba.initial_rms > 1.0
+    assert ba.rms_reprojection_error < 1e-6
+    np.testing.assert_allclose(ba.problem.points, truth.points, atol=1e-7)
+    np.testing.assert_allclose(ba.problem.camera_centers(),
+                               truth.camera_centers(), atol=1e-7)
+    free = bundle_adjust(start, gauge="free", intrinsics=("focal",)
+                         if camera_model == "bal" else ())
+    assert free.rms_reprojection_error < 1e-6
+
+
+def _dense_covariance(ba, gauge):
+    """Invert the full J^T J (or its bordered free form): the reference."""
+    model, state = ba._model, ba._state
+    res, (j_cam, j_pt) = _jacobians(model, state)
+    cams, pts, nc = ba.problem.n_cameras, ba.problem.n_points, model.nc
+    jac = np.zeros((2 * len(res), cams * nc + 3 * pts))
+    for m, (c, p) in enumerate(zip(model.cam, model.pt)):
+        jac[2 * m:2 * m + 2, c * nc:(c + 1) * nc] = j_cam[m]
+        jac[2 * m:2 * m + 2, cams * nc + 3 * p:cams * nc + 3 * p + 3] = \
+            j_pt[m]
+    n = jac.shape[1]
+    if gauge == "paper":
+        basis = np.eye(n)
+        basis[nc + 3:nc + 6, nc + 3:nc + 6] = model.basis
+        keep = [i for i in range(n) if not (i < 6 or i == nc + 5)]
+        jg = (jac @ basis)[:, keep]
+        sig = np.zeros((n, n))
+        sig[np.ix_(keep, keep)] = np.linalg.inv(jg.T @ jg)
+        return basis @ sig @ basis.T
+    n_c, n_p = _gauge_null_space(state, cams, nc, pts)
+    null = np.vstack([n_c.reshape(-1, 7), n_p.reshape(-1, 7)])
+    assert np.abs(jac @ null).max() < 1e-9 * np.abs(jac).max()
+    a = null.copy()
+    a[:cams * nc] = 0.0
+    bordered = np.block([[jac.T @ jac, a], [a.T, np.zeros((7, 7))]])
+    return np.linalg.inv(bordered)[:n, :n]
+
+
+@pytest.mark.parametrize("gauge", ["paper", "free"])
+def test_covariances_match_dense_inverse(rng, gauge):
+    """Schur-complement blocks equal the blocks of the dense inverse."""
+    prob, _ = make_problem(rng, 4, 20, "pinhole", 0.5)
+    ba = bundle_adjust(prob, gauge=gauge, intrinsics=("focal",))
+    sig = _dense_covariance(ba, gauge) * ba.noise_level ** 2
+    cams, nc = ba.problem.n_cameras, ba._model.nc
+    off = cams * nc
+    for p in range(0, 20, 7):
+        np.testing.assert_allclose(
+            ba.point_covariances[p],
+            sig[off + 3 * p:off + 3 * p + 3, off + 3 * p:off + 3 * p + 3],
+            rtol=1e-7, atol=1e-14)
+    for c in range(cams):
+        np.testing.assert_allclose(
+            ba.camera_covariances[c],
+            sig[c * nc:(c + 1) * nc, c * nc:(c + 1) * nc], rtol=1e-7,
+            atol=1e-14)
+    if gauge == "paper":
+        assert np.all(ba.camera_covariances[0][:6, :6] == 0)
+    cloud = ba.cloud()
+    assert cloud.covariances.shape == (20, 3, 3)
+    assert np.all(np.linalg.eigvalsh(cloud.covariances) > 0)
+
+
+def test_point_covariance_monte_carlo(rng):
+    """Point errors against the reported covariance (small Monte Carlo)."""
+    _, truth = make_problem(rng, 4, 15, "pinhole", 0.0)
+    d2 = []
+    for _ in range(40):
+        noisy = truth.with_parameters()
+        noisy.observations = truth.observations + rng.normal(
+            scale=0.5, size=truth.observations.shape)
+        ba = bundle_adjust(noisy)
+        err = ba.problem.points - truth.points
+        d2.append(np.einsum("pi,pij,pj->p", err,
+                            np.linalg.inv(ba.point_covariances), err))
+    ratio = np.median(np.concatenate(d2)) / stats.chi2.median(3)
+    assert 0.75 < ratio < 1.33
+
+
+def test_real_bundler_problem():
+    """Balbianello (Bundler, real photographs): a better, stable minimum."""
+    from lie_registration.vision import gtsam_data_path, read_bundler
+    try:
+        prob = read_bundler(gtsam_data_path("Balbianello.out"))
+    except FileNotFoundError as err:
+        pytest.skip(str(err))
+    ba = bundle_adjust(prob)
+    assert ba.converged and ba.iterations <= 20
+    assert ba.rms_reprojection_error < ba.initial_rms
+    assert ba.rms_reprojection_error == pytest.approx(0.420319, abs=1e-6)
+    assert np.all(np.diff(ba.history) <= 0)
+    free = bundle_adjust(prob, gauge="free")
+    assert free.rms_reprojection_error == pytest.approx(
+        ba.rms_reprojection_error, rel=1e-9)
+
+
+def test_bad_input_dropped_and_counted(rng):
+    """Drop NaN observations, single-view points and empty cameras."""
+    prob, _ = make_problem(rng, 4, 10, "pinhole", 0.3)
+    obs = prob.observations.copy()
+    obs[3] = np.nan
+    # Point 9 is seen by camera 0 only; camera 3 sees nothing else.
+    keep = ~((prob.point_index == 9) & (prob.camera_index != 0)) & \
+        ~((prob.camera_index == 3) & (prob.point_index != 9))
+    bad = BundleProblem(prob.rotations, prob.translations, prob.focal,
+                        prob.points, prob.camera_index[keep],
+                        prob.point_index[keep], obs[keep],
+                        principal_point=prob.principal_point,
+                        camera_model="pinhole")
+    ba = bundle_adjust(bad)
+    assert ba.dropped == dict(nonfinite_observations=1, behind_camera=0,
+                              points_fewer_than_two_views=1,
+                              cameras_without_views=1)
+    assert ba.camera_ids.tolist() == [0, 1, 2]
+    assert ba.point_ids.tolist() == list(range(9))
+    assert ba.problem.n_observations == 3 * 9 - 1
+
+
+def test_bad_input_raises(rng):
+    """Points behind a camera, disconnected views, bad options: errors."""
+    prob, _ = make_problem(rng, 4, 10, "pinhole", 0.3)
+    behind = prob.with_parameters(points=prob.points * [1, 1, -1])
+    with pytest.raises(BundleInputError, match="behind camera"):
+        bundle_adjust(behind)
+    pts = prob.points.copy()
+    pts[2] = [0, 0, -5]
+    moved = prob.with_parameters(points=pts)
+    ba = bundle_adjust(moved, behind="drop")
+    assert ba.dropped["behind_camera"] == 4
+    assert ba.dropped["points_fewer_than_two_views"] == 1
+    sel = ((prob.camera_index < 2) & (prob.point_index < 5)) | \
+        ((prob.camera_index >= 2) & (prob.point_index >= 5))
+    split = BundleProblem(prob.rotations, prob.translations, prob.focal,
+                          prob.points, prob.camera_index[sel],
+                          prob.point_index[sel], prob.observations[sel],
+                          principal_point=prob.principal_point,
+                          camera_model="pinhole")
+    with pytest.raises(BundleInputError, match="disconnected.*camera 2"):
+        bundle_adjust(split)
+    with pytest.raises(BundleInputError, match="gauge"):
+        bundle_adjust(prob, gauge="world")
+    with pytest.raises(BundleInputError, match="intrinsics"):
+        bundle_adjust(prob, intrinsics=("skew",))
+    with pytest.raises(BundleInputError, match="focal"):
+        bundle_adjust(prob.with_parameters(focal=np.array([500, 0, 500,
+                                                           500.0])))
+    with pytest.raises(BundleInputError, match="BundleProblem"):
+        bundle_adjust({"points": []})
+    prob2, _ = make_problem(rng, 2, 10, "pinhole", 0.3)
+    same = prob2.with_parameters(translations=prob2.translations[[0, 0]],
+                                 rotations=prob2.rotations[[0, 0]])
+    with pytest.raises(BundleInputError, match="distinct centres"):
+        bundle_adjust(same)
+    _screen(prob, "raise")
