@@ -19,6 +19,7 @@ _PUBLIC = {
     "FormatError": __name__ + ".formats",
     "read_bal": __name__ + ".formats",
     "read_bundler": __name__ + ".formats",
+    "write_bal": __name__ + ".formats",
     "read_stereo_tracks": __name__ + ".formats",
     "read_kitti_vo": __name__ + ".formats",
     "gtsam_data_path": __name__ + ".formats",

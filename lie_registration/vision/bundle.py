@@ -356,6 +356,9 @@ def _adjust(problem, intrinsics, gauge, max_iterations, function_tolerance,
         state, res, parts, cost = trial, t_res, t_parts, t_cost
         model.moved_basis(state)
         history.append(cost)
+        # Step 6's c <- c / 10.  (More's gain-ratio rule, c kept for a
+        # fair prediction, was measured: 9 against 5 iterations on
+        # Balbianello, 52 against 13 on dubrovnik-3-7-18.)
         damping = max(damping / 10.0, 1e-12)
         if change <= function_tolerance * max(cost, 1e-300):
             converged = True

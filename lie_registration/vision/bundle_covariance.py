@@ -98,22 +98,18 @@ def covariances(model, state, sigma2: float
     return sigma2 * cam_cov, sigma2 * pt_cov
 
 
-def _t_columns(system, lo: int, hi: int) -> np.ndarray:
-    """Return the dense columns of T for points lo..hi-1, (C nc, 3 k)."""
-    t = system.t_sp[:, 3 * lo:3 * hi]
-    return t if isinstance(t, np.ndarray) else t.toarray()
-
-
 def _point_blocks(pattern, system, s_inv: np.ndarray) -> np.ndarray:
     """Return the point blocks V^-1 + T^T S^-1 T, (P, 3, 3)."""
     out = system.v_inv.copy()
     n_cam, nc = pattern.n_cam, pattern.nc
     for lo in range(0, pattern.n_pts, CHUNK):
         hi = min(lo + CHUNK, pattern.n_pts)
-        y = s_inv @ _t_columns(system, lo, hi)
         obs = pattern.by_pt[pattern.pt_starts[lo]:
                             pattern.pt_starts[hi] if hi < pattern.n_pts
                             else len(pattern.pt)]
+        t_cols = pattern.scatter(system.t[obs], n_cam, hi - lo,
+                                 pattern.cam[obs], pattern.pt[obs] - lo)
+        y = s_inv @ t_cols
         y = y.reshape(n_cam, nc, hi - lo, 3)[pattern.cam[obs], :,
                                              pattern.pt[obs] - lo, :]
         contrib = np.einsum("mip,miq->mpq", system.t[obs], y)
@@ -128,11 +124,11 @@ def _free_gauge(paper, system, s_inv, maps, state, cam_cov, pt_cov):
     n_cam, n_pts, nc = pattern.n_cam, pattern.n_pts, pattern.nc
     n_c, n_p = _gauge_null_space(state, n_cam, nc, n_pts)
     # M = Sigma A with A = N's point rows: solve H x = (0; A_p) by Schur.
-    r_p = n_p.reshape(-1, 7)
-    x_c = s_inv @ (-(system.t_sp @ r_p))
-    back = r_p - system.w_sp.T @ x_c
-    x_p = np.einsum("pij,pjk->pik", system.v_inv, back.reshape(n_pts, 3, 7))
-    m_c = maps @ x_c.reshape(n_cam, nc, 7)
+    x_c = (s_inv @ -pattern.times_w(system.t, n_p).reshape(-1, 7)
+           ).reshape(n_cam, nc, 7)
+    back = n_p - pattern.times_wt(system.normal.w, x_c)
+    x_p = np.einsum("pij,pjk->pik", system.v_inv, back)
+    m_c = maps @ x_c
     k = np.linalg.inv(np.einsum("pia,pib->ab", n_p, n_p))
     g = np.einsum("pia,pib->ab", n_p, x_p)
     kgk = k @ g @ k.T

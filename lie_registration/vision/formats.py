@@ -45,7 +45,7 @@ class FormatError(ValueError):
 
 def _array(name: str, value, shape: Tuple, dtype=np.float64) -> np.ndarray:
     """Return value as an array of the given shape (-1 = any length)."""
-    arr = np.asarray(value, dtype=dtype)
+    arr = np.array(value, dtype=dtype)
     ok = arr.ndim == len(shape) and all(
         want in (-1, got) for want, got in zip(shape, arr.shape))
     if not ok:
@@ -364,6 +364,28 @@ def read_bal(path) -> BundleProblem:
         camera_index=obs[:, 0], point_index=obs[:, 1],
         observations=obs[:, 2:4], camera_model="bal",
         name=os.path.basename(path))
+
+
+def write_bal(problem: BundleProblem, path) -> None:
+    """
+    Write a "bal" problem as a BAL file (read_bal's inverse, 17 digits).
+
+    Principal points must be zero (the format has none).
+    """
+    if problem.camera_model != "bal" or np.any(problem.principal_point):
+        raise FormatError("write_bal needs camera_model 'bal' and zero "
+                          "principal points")
+    cams = np.column_stack([so3.log(problem.rotations), problem.translations,
+                            problem.focal, problem.k1, problem.k2])
+    with open(os.fspath(path), "w", encoding="ascii") as fh:
+        fh.write(f"{problem.n_cameras} {problem.n_points} "
+                 f"{problem.n_observations}\n")
+        rows = np.column_stack([problem.camera_index, problem.point_index,
+                                problem.observations])
+        np.savetxt(fh, rows, fmt=["%d", "%d", "%.17g", "%.17g"])
+        np.savetxt(fh, np.concatenate([cams.ravel(),
+                                       problem.points.ravel()]),
+                   fmt="%.17g")
 
 
 def _check_index_columns(path, table, numbers, n_cameras, n_points,
