@@ -32,6 +32,8 @@ setup(
         # BLAS thread limits in the bundle adjustment's small products
         # (OpenBLAS busy-waiting on 2 threads made them 20x slower).
         "threadpoolctl>=3",
+        # compiled loops of the robust estimator (estimation/robust_kernels)
+        "numba>=0.59",
     ],
     extras_require={
         # The ROS 2 Jazzy client library and messages as PyPI wheels (a

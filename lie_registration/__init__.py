@@ -6,8 +6,9 @@ that ``import lie_registration.estimation.so3`` stays light and nothing
 here imports rclpy::
 
     from lie_registration import (estimate_similarity, closed_form_similarity,
-                                  SimilarityEstimate, Cloud, register,
-                                  RegistrationConfig, RegistrationResult)
+                                  robust_similarity, SimilarityEstimate,
+                                  Cloud, register, RegistrationConfig,
+                                  RegistrationResult)
 
 The package's rooms, imports pointing down only (test/test_layout.py):
 apps -> ros -> rosmsg -> registration, vision -> clouds -> estimation.
@@ -21,6 +22,7 @@ _E = "lie_registration.estimation."
 _PUBLIC = {
     "estimate_similarity": _E + "similarity",
     "closed_form_similarity": _E + "closed_form",
+    "robust_similarity": _E + "robust",
     "SimilarityEstimate": _E + "estimate",
     "EstimationInputError": _E + "checks",
     "kcr_bound": _E + "kcr",

@@ -11,6 +11,10 @@ perturbation) and similarity.py (parameter order, normalized covariances).
   the statistics at a solution in normalized coordinates.
 * similarity.py: the LM estimator (and Method 2); closed_form.py: Method 1
   and the SVD rotation; kcr.py: the KCR lower bound.
+* robust.py: robust_similarity, outliers among given pairs: pruning by
+  invariants.py (pair lengths, consistency graph, scale votes) and
+  cliques.py, then gnc.py (GNC-TLS in the Mahalanobis metric) and ML on
+  the inliers; robust_kernels.py: their compiled loops (numba).
 """
 
 from lie_registration._lazy import exports
@@ -22,6 +26,9 @@ _PUBLIC = {
     "closed_form_similarity": __name__ + ".closed_form",
     "svd_rotation": __name__ + ".closed_form",
     "kcr_bound": __name__ + ".kcr",
+    "robust_similarity": __name__ + ".robust",
+    "robust_estimate": __name__ + ".robust",
+    "TooFewInliersError": __name__ + ".robust",
     "SimilarityEstimate": __name__ + ".estimate",
     "EstimationInputError": __name__ + ".checks",
     "MODELS": __name__ + ".checks",

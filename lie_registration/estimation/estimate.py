@@ -50,6 +50,7 @@ class SimilarityEstimate:
     degenerate: bool = False
     degeneracy: str = ""
     covariance_absolute: Optional[np.ndarray] = None
+    inliers: Optional[np.ndarray] = None    # (N,) bool: robust estimates
 
     def matrix(self) -> np.ndarray:
         """Return the 4x4 homogeneous matrix [[s R, t], [0, 1]]."""
@@ -179,6 +180,10 @@ class SimilarityEstimate:
         }
         if self.covariance_absolute is not None:
             d["covariance_absolute"] = self.covariance_absolute.tolist()
+        if self.inliers is not None:
+            # Indices (compact) and the number of pairs they index into.
+            d["inliers"] = np.flatnonzero(self.inliers).tolist()
+            d["num_correspondences"] = int(len(self.inliers))
         return d
 
     @classmethod
@@ -196,6 +201,10 @@ class SimilarityEstimate:
                 f"'matrix'); missing {err}") from None
         if "covariance" in d:
             est.covariance = np.asarray(d["covariance"], dtype=float)
+        if "inliers" in d and "num_correspondences" in d:
+            mask = np.zeros(int(d["num_correspondences"]), bool)
+            mask[np.asarray(d["inliers"], dtype=int)] = True
+            est.inliers = mask
         check_transform(est.rotation, est.translation, est.scale)
         return est
 
