@@ -334,3 +334,59 @@ def test_bad_input_raises(rng):
     with pytest.raises(BundleInputError, match="distinct centres"):
         bundle_adjust(same)
     _screen(prob, "raise")
+
+
+def test_stereo_rig_offsets_and_camera0_gauge(rng):
+    """A rig's second camera as offsets: scale observed, camera 0 held."""
+    _, truth = make_problem(rng, 4, 20, "pinhole", 0.0)
+    m = truth.n_observations
+    offsets = np.concatenate([np.zeros((m, 3)),
+                              np.tile([-0.5, 0.0, 0.0], (m, 1))])
+    rig = BundleProblem(truth.rotations, truth.translations, truth.focal,
+                        truth.points, np.tile(truth.camera_index, 2),
+                        np.tile(truth.point_index, 2), np.zeros((2 * m, 2)),
+                        principal_point=truth.principal_point,
+                        camera_model="pinhole", offsets=offsets)
+    exact = rig.predicted()
+    # The right image of point P is the left one of P - (b, 0, 0).
+    assert np.all(exact[m:, 0] < exact[:m, 0])
+    start = perturbed(rig, rng, keep_gauge=False)
+    start.rotations[0] = rig.rotations[0]
+    start.translations[0] = rig.translations[0]
+    start.observations = exact
+    ba = bundle_adjust(start, intrinsics=(), gauge="camera0")
+    assert ba.rms_reprojection_error < 1e-6      # scale from the baseline
+    np.testing.assert_allclose(ba.problem.points, truth.points, atol=1e-7)
+    noisy = rig.with_parameters()
+    noisy.observations = exact + rng.normal(scale=0.5, size=exact.shape)
+    for gauge in ("camera0", "free"):
+        ba = bundle_adjust(noisy, intrinsics=(), gauge=gauge)
+        res, (j_cam, j_pt) = _jacobians(ba._model, ba._state)
+        nc = ba._model.nc
+        jac = np.zeros((2 * len(res), 4 * nc + 60))
+        for k, (c, p) in enumerate(zip(ba._model.cam, ba._model.pt)):
+            jac[2 * k:2 * k + 2, c * nc:(c + 1) * nc] = j_cam[k]
+            jac[2 * k:2 * k + 2, 4 * nc + 3 * p:4 * nc + 3 * p + 3] = j_pt[k]
+        if gauge == "camera0":
+            keep = np.arange(6, jac.shape[1])
+            sig = np.zeros((jac.shape[1],) * 2)
+            sig[np.ix_(keep, keep)] = np.linalg.inv(jac[:, keep].T @
+                                                    jac[:, keep])
+        else:
+            n_c, n_p = _gauge_null_space(ba._state, 4, nc, 20)
+            null = np.vstack([n_c.reshape(-1, 7), n_p.reshape(-1, 7)])[:, :6]
+            a = null.copy()
+            a[:4 * nc] = 0.0
+            sig = np.linalg.inv(np.block([[jac.T @ jac, a],
+                                          [a.T, np.zeros((6, 6))]])
+                                )[:jac.shape[1], :jac.shape[1]]
+        sig *= ba.noise_level ** 2
+        np.testing.assert_allclose(ba.camera_covariances[2],
+                                   sig[2 * nc:3 * nc, 2 * nc:3 * nc],
+                                   rtol=1e-6, atol=1e-14)
+        np.testing.assert_allclose(ba.point_covariances[5],
+                                   sig[4 * nc + 15:4 * nc + 18,
+                                       4 * nc + 15:4 * nc + 18],
+                                   rtol=1e-6, atol=1e-14)
+    with pytest.raises(BundleInputError, match="camera0"):
+        bundle_adjust(truth, gauge="camera0")

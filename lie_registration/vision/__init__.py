@@ -8,7 +8,9 @@ Cameras to clouds: multi-view problems, bundle adjustment (Sec. 10.8).
 * schur.py: Gauss-Newton normal equations and the Schur complement on the
   point blocks; bundle.py: bundle_adjust (LM on the Lie algebra, gauge,
   bad-input screening); bundle_covariance.py: camera and point
-  covariances in the chosen gauge.
+  covariances in the chosen gauge.  simulate.py: synthetic streets.
+* odometry.py: stereo_odometry, rectified stereo tracks -> clouds with covariances
+  -> frame-to-frame ML (robust) registration, optional windowed BA.
 """
 
 from lie_registration._lazy import exports
@@ -26,6 +28,9 @@ _PUBLIC = {
     "bundle_adjust": __name__ + ".bundle",
     "BundleResult": __name__ + ".bundle",
     "BundleInputError": __name__ + ".bundle",
+    "stereo_odometry": __name__ + ".odometry",
+    "triangulate_frame": __name__ + ".odometry",
+    "trajectory_errors": __name__ + ".odometry",
 }
 
 __all__ = sorted(_PUBLIC)

@@ -16,6 +16,9 @@ Gauge (the world frame and scale are not observable; a stated choice):
   at its starting value (the paper's unit distance, in the problem's own
   units; the result stays in the input frame).  Camera 1's centre moves on
   that sphere (two unknowns in its tangent plane).
+* ``"camera0"``: the first camera alone is held, for problems whose
+  scale is observed: stereo rigs, whose second camera is an observation
+  offset (formats.py's ``offsets``).
 * ``"free"``: every unknown is free; the LM damping keeps the steps
   finite.  Covariances are then reported in the inner-constraint gauge of
   the points (their centroid, orientation and scale held: the similarity
@@ -41,7 +44,7 @@ from lie_registration.vision.formats import BundleProblem
 from lie_registration.vision.schur import (Normal, Pattern, ReducedSystem,
                                            normal_equations)
 
-GAUGES = ("paper", "free")
+GAUGES = ("paper", "free", "camera0")
 
 
 class BundleInputError(ValueError):
@@ -108,7 +111,8 @@ def _screen(problem: BundleProblem, behind: str):
         problem.focal[used_cams], problem.points[used_pts], c_idx, p_idx,
         problem.observations[keep], k1=problem.k1[used_cams],
         k2=problem.k2[used_cams], principal_point=pp,
-        camera_model=problem.camera_model, name=problem.name)
+        camera_model=problem.camera_model, name=problem.name,
+        offsets=None if problem.offsets is None else problem.offsets[keep])
     return clean, used_cams, used_pts, dropped
 
 
@@ -158,6 +162,7 @@ class _Model:
     def __init__(self, prob: BundleProblem, intrinsics, gauge: str):
         """Fix the layout: intrinsic columns, gauge, sparsity."""
         self.source = prob
+        self.offsets = prob.offsets
         self.cam, self.pt = prob.camera_index, prob.point_index
         self.obs = prob.observations
         self.sign = cameras.model_sign(prob.camera_model)
@@ -169,6 +174,14 @@ class _Model:
                                prob.n_points, self.nc)
         self.fixed = np.zeros((prob.n_cameras, self.nc))
         self.basis = None
+        self.rig = prob.offsets is not None and bool(np.any(prob.offsets))
+        if gauge == "camera0":
+            if not self.rig:
+                raise BundleInputError(
+                    "gauge 'camera0' leaves the scale free: it is for "
+                    "problems whose offsets (a stereo rig) fix the scale; "
+                    "use 'paper' or 'free'")
+            self.fixed[0, :6] = 1.0
         if gauge == "paper":
             self.fixed[0, :6] = 1.0
             self.fixed[1, 5] = 1.0
@@ -191,7 +204,7 @@ class _Model:
         c = self.cam
         x, parts = cameras.project(
             s.rw[c], s.center[c], s.intr[c, 0], s.intr[c, 1], s.intr[c, 2],
-            s.intr[c, 3:5], s.points[self.pt], self.sign)
+            s.intr[c, 3:5], s.points[self.pt], self.sign, self.offsets)
         return x - self.obs, parts
 
     def linearize(self, s: _State, res, parts) -> Normal:
@@ -203,6 +216,7 @@ class _Model:
         if self.gauge == "paper":
             one = c == 1
             j_cam[one, :, 3:6] = j_cam[one, :, 3:6] @ self.basis
+        if self.gauge != "free":
             j_cam *= 1.0 - self.fixed[c][:, None, :]
         return normal_equations(self.pattern, res, j_cam, j_pt, self.fixed)
 
@@ -365,7 +379,8 @@ def _adjust(problem, intrinsics, gauge, max_iterations, function_tolerance,
             break
     m = len(res)
     n_free = m * 2 - (model.nc * prob.n_cameras - int(model.fixed.sum()) +
-                      3 * prob.n_points - (7 if gauge == "free" else 0))
+                      3 * prob.n_points -
+                      ((6 if model.rig else 7) if gauge == "free" else 0))
     refined = model.problem(state, prob)
     return BundleResult(
         problem=refined, rms_reprojection_error=float(np.sqrt(cost / m)),

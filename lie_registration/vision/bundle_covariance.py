@@ -14,7 +14,8 @@ of schur.py, with ``T = W V^-1`` and ``S = U - W V^-1 W^T``::
 distance of cameras 0-1 held; their rows are zero).
 
 For ``gauge="free"`` the same matrix is projected onto the inner-constraint
-gauge of the points: with N the 7 infinitesimal similarities of the world
+gauge of the points: with N the 7 infinitesimal similarities (6 motions
+when a stereo rig's offsets fix the scale) of the world
 (rotation, translation, scale) acting on every unknown and A their point
 rows, ``P = I - N (A^T N)^-1 A^T`` removes the gauge null space so that the
 reported errors keep the points' centroid, orientation and scale.  Any
@@ -73,7 +74,11 @@ def covariances(model, state, sigma2: float
     """
     from lie_registration.vision.bundle import _Model
     prob = model.problem(state, model.source)
-    paper = _Model(prob, model.intrinsics, "paper")
+    # A fixed gauge to invert in: the model's own, or for "free" the
+    # paper's (the stereo rig's camera0 when offsets fix the scale).
+    fixed_gauge = model.gauge if model.gauge != "free" else \
+        ("camera0" if model.rig else "paper")
+    paper = _Model(prob, model.intrinsics, fixed_gauge)
     n_cam, nc = prob.n_cameras, paper.nc
     if n_cam * nc > MAX_CAMERA_UNKNOWNS:
         raise CovarianceSizeError(
@@ -123,9 +128,12 @@ def _free_gauge(paper, system, s_inv, maps, state, cam_cov, pt_cov):
     pattern = paper.pattern
     n_cam, n_pts, nc = pattern.n_cam, pattern.n_pts, pattern.nc
     n_c, n_p = _gauge_null_space(state, n_cam, nc, n_pts)
+    if paper.rig:                        # the rig's baseline fixes scale
+        n_c, n_p = n_c[..., :6], n_p[..., :6]
     # M = Sigma A with A = N's point rows: solve H x = (0; A_p) by Schur.
-    x_c = (s_inv @ -pattern.times_w(system.t, n_p).reshape(-1, 7)
-           ).reshape(n_cam, nc, 7)
+    k_dim = n_p.shape[2]
+    x_c = (s_inv @ -pattern.times_w(system.t, n_p).reshape(-1, k_dim)
+           ).reshape(n_cam, nc, k_dim)
     back = n_p - pattern.times_wt(system.normal.w, x_c)
     x_p = np.einsum("pij,pjk->pik", system.v_inv, back)
     m_c = maps @ x_c

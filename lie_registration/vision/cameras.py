@@ -47,16 +47,21 @@ def model_sign(camera_model: str) -> float:
 
 def project(rw: np.ndarray, center: np.ndarray, focal: np.ndarray,
             k1: np.ndarray, k2: np.ndarray, pp: np.ndarray,
-            points: np.ndarray, sign: float) -> Tuple[np.ndarray, dict]:
+            points: np.ndarray, sign: float, offsets=None
+            ) -> Tuple[np.ndarray, dict]:
     """
     Return the image points (M, 2) and the intermediates for Jacobians.
 
     Every argument is per observation: ``rw`` (M, 3, 3) world to camera,
     ``center`` (M, 3), ``focal``, ``k1``, ``k2`` (M,), ``pp`` (M, 2),
-    ``points`` (M, 3).
+    ``points`` (M, 3); ``offsets`` (M, 3) or None: a rigidly attached
+    camera's offset in the camera frame (``P = Rw (X - t) + offset``; the
+    derivatives above are unchanged).
     """
     d = points - center
     cam = np.einsum("mij,mj->mi", rw, d)
+    if offsets is not None:
+        cam = cam + offsets
     inv_z = 1.0 / cam[:, 2]
     p = sign * cam[:, :2] * inv_z[:, None]
     r2 = np.einsum("mi,mi->m", p, p)

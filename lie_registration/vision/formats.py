@@ -66,8 +66,11 @@ class BundleProblem:
     has none); ``points`` (P, 3) are world points; observation m says that
     camera ``camera_index[m]`` sees point ``point_index[m]`` at
     ``observations[m]`` (pixels, (M, 2)).  ``camera_model`` is "bal" or
-    "pinhole".  Arrays are copied to float64 / int64 and checked for shape
-    and index range (not for geometry: bundle.py does that).
+    "pinhole".  ``offsets`` (M, 3), optional: observation m is made by a
+    camera rigidly attached to camera ``camera_index[m]``, ``P = R X + t +
+    offsets[m]`` (a stereo rig's right camera: ``(-baseline, 0, 0)``).
+    Arrays are copied to float64 / int64 and checked for shape and index
+    range (not for geometry: bundle.py does that).
     """
 
     rotations: np.ndarray
@@ -83,6 +86,7 @@ class BundleProblem:
     camera_model: str = "bal"
     name: str = ""
     attributes: Dict[str, np.ndarray] = field(default_factory=dict)
+    offsets: Optional[np.ndarray] = None
 
     def __post_init__(self):
         """Check shapes, index ranges and the camera model; store copies."""
@@ -118,6 +122,8 @@ class BundleProblem:
                                   f"[0, {count})")
             setattr(self, name, idx)
         self.attributes = dict(self.attributes)
+        if self.offsets is not None:
+            self.offsets = _array("offsets", self.offsets, (m, 3))
 
     @property
     def n_cameras(self) -> int:
@@ -142,8 +148,9 @@ class BundleProblem:
         """Return each observed point in its camera's frame, (M, 3)."""
         r = self.rotations[self.camera_index]
         x = self.points[self.point_index]
-        return np.einsum("mij,mj->mi", r, x) + \
+        cam = np.einsum("mij,mj->mi", r, x) + \
             self.translations[self.camera_index]
+        return cam if self.offsets is None else cam + self.offsets
 
     def predicted(self) -> np.ndarray:
         """Return the projections of the observed points, pixels (M, 2)."""
