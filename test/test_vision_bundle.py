@@ -390,3 +390,18 @@ def test_stereo_rig_offsets_and_camera0_gauge(rng):
                                    rtol=1e-6, atol=1e-14)
     with pytest.raises(BundleInputError, match="camera0"):
         bundle_adjust(truth, gauge="camera0")
+
+
+def test_sparse_reduced_system_equals_dense(rng, monkeypatch):
+    """Take the dense Cholesky's steps with SuperLU on the sparse S."""
+    from lie_registration.vision import schur
+    from lie_registration.vision.simulate import street_views
+    start, _ = street_views(12, rng, points_per_camera=8)
+    dense = bundle_adjust(start, max_iterations=3)
+    monkeypatch.setattr(schur, "DENSE_LIMIT", 20)
+    monkeypatch.setattr(schur, "CHUNK_OBSERVATIONS", 50)
+    sparse = bundle_adjust(start, max_iterations=3)
+    assert sparse._model.pattern.slot is not None
+    np.testing.assert_allclose(sparse.history, dense.history, rtol=1e-9)
+    np.testing.assert_allclose(sparse.problem.points, dense.problem.points,
+                               atol=1e-8)

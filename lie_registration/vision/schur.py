@@ -28,10 +28,11 @@ import scipy.linalg
 import scipy.sparse
 import scipy.sparse.linalg
 
-# Up to this many camera unknowns S is a dense matrix (3000: 72 MB).
-DENSE_LIMIT = 3000
+# Up to this many camera unknowns S is a dense matrix (2000: 32 MB);
+# beyond, sparse (a 300-camera street: 1.5x faster with SuperLU).
+DENSE_LIMIT = 2000
 # Observations per chunk of points in the product W V^-1 W^T.
-CHUNK_OBSERVATIONS = 6000
+CHUNK_OBSERVATIONS = 2000
 
 
 def inv3(m: np.ndarray) -> np.ndarray:
@@ -92,6 +93,24 @@ class Pattern:
             self.chunks.append((obs, np.searchsorted(cams, cam[obs]),
                                 rank[pt[obs]] - lo, len(cams), hi - lo,
                                 rows))
+        if n_cam * nc > DENSE_LIMIT:
+            self._sparse_structure()
+
+    def _sparse_structure(self) -> None:
+        """Map every chunk entry of S to its slot in one CSC structure."""
+        n, nc = self.n_cam * self.nc, self.nc
+        idx = np.arange(self.n_cam)[:, None] * nc + np.arange(nc)
+        rows = [np.repeat(idx, nc, axis=1).ravel()]
+        cols = [np.tile(idx, (1, nc)).ravel()]
+        for chunk in self.chunks:
+            r = chunk[5]
+            rows.append(np.repeat(r, len(r)))
+            cols.append(np.tile(r, len(r)))
+        key = np.concatenate(cols) * n + np.concatenate(rows)   # CSC order
+        uniq, self.slot = np.unique(key, return_inverse=True)
+        self.csc_indices = (uniq % n).astype(np.int32)
+        self.csc_indptr = np.searchsorted(uniq // n, np.arange(n + 1)
+                                          ).astype(np.int32)
 
     @staticmethod
     def _groups(index: np.ndarray, count: int):
@@ -124,27 +143,23 @@ class Pattern:
         n = self.n_cam * self.nc
         dense = n <= DENSE_LIMIT
         s = np.zeros((n, n)) if dense else None
-        parts = []
+        vals = [] if dense else [u.ravel()]
         for obs, loc, col, n_rows, n_cols, rows in self.chunks:
             prod = self.scatter(t[obs], n_rows, n_cols, loc, col) @ \
                 self.scatter(w[obs], n_rows, n_cols, loc, col).T
             if dense:
                 s[np.ix_(rows, rows)] -= prod
             else:
-                parts.append(scipy.sparse.coo_matrix(
-                    (-prod.ravel(), (np.repeat(rows, len(rows)),
-                                     np.tile(rows, len(rows)))),
-                    shape=(n, n)).tocsr())
+                vals.append(-prod.ravel())
         c = np.arange(self.n_cam)
         if dense:
             view = s.reshape(self.n_cam, self.nc, self.n_cam, self.nc)
             view[c, :, c, :] += u
             return s
-        idx = (c[:, None] * self.nc + np.arange(self.nc))
-        diag = scipy.sparse.coo_matrix(
-            (u.ravel(), (np.repeat(idx, self.nc, axis=1).ravel(),
-                         np.tile(idx, (1, self.nc)).ravel())), shape=(n, n))
-        return (sum(parts, diag.tocsr())).tocsc()
+        data = np.bincount(self.slot, weights=np.concatenate(vals),
+                           minlength=len(self.csc_indices))
+        return scipy.sparse.csc_matrix(
+            (data, self.csc_indices, self.csc_indptr), shape=(n, n))
 
     def times_w(self, blocks: np.ndarray, x_pt: np.ndarray) -> np.ndarray:
         """Return ``B x`` for per-observation blocks B (W or T): (C, nc)."""
@@ -184,15 +199,13 @@ def normal_equations(pattern: Pattern, res: np.ndarray, j_cam: np.ndarray,
     ``res`` (M, 2), ``j_cam`` (M, 2, nc), ``j_pt`` (M, 2, 3); columns of
     fixed unknowns must already be zero in ``j_cam``.
     """
-    a0, a1 = j_cam[:, 0, :], j_cam[:, 1, :]
-    b0, b1 = j_pt[:, 0, :], j_pt[:, 1, :]
-    u_obs = a0[:, :, None] * a0[:, None, :] + a1[:, :, None] * a1[:, None, :]
-    v_obs = b0[:, :, None] * b0[:, None, :] + b1[:, :, None] * b1[:, None, :]
-    w = a0[:, :, None] * b0[:, None, :] + a1[:, :, None] * b1[:, None, :]
-    u = pattern.sum_cameras(u_obs)
-    v = pattern.sum_points(v_obs)
-    g_c = pattern.sum_cameras(a0 * res[:, 0:1] + a1 * res[:, 1:2])
-    g_p = pattern.sum_points(b0 * res[:, 0:1] + b1 * res[:, 1:2])
+    jt_cam = np.ascontiguousarray(j_cam.transpose(0, 2, 1))
+    jt_pt = np.ascontiguousarray(j_pt.transpose(0, 2, 1))
+    w = jt_cam @ j_pt
+    u = pattern.sum_cameras(jt_cam @ j_cam)
+    v = pattern.sum_points(jt_pt @ j_pt)
+    g_c = pattern.sum_cameras(np.einsum("mik,mk->mi", jt_cam, res))
+    g_p = pattern.sum_points(np.einsum("mik,mk->mi", jt_pt, res))
     return Normal(u, v, w, g_c, g_p, fixed)
 
 
