@@ -6,7 +6,8 @@ Three parts, all in one process (machine noise hits every method alike):
 
 * ``real``: gtsam's BAL (dubrovnik-*) and Bundler (Balbianello) problems
   from real photographs, no robust loss: initial / final RMS reprojection
-  error (px), iterations, time (median of interleaved runs).  Peers: GTSAM's
+  error (px), iterations, time (median of interleaved runs), and the time
+  ours needs to reach GTSAM's final RMS.  Peers: GTSAM's
   LevenbergMarquardtOptimizer on GeneralSFMFactor2Cal3Bundler (the same
   f, k1, k2 model, the same gauge as ours: a prior on camera 0's pose and a
   range factor on the distance of cameras 0-1, sigma 1e-4) and SciPy's
@@ -177,6 +178,20 @@ def real_problems(rounds: int):
                 row[key] = dict(initial_rms=float(out[0]),
                                 final_rms=float(out[1]),
                                 iterations=int(out[2]), seconds=t)
+        # Time for ours to reach GTSAM's final RMS (where GTSAM stops on a
+        # long creep, e.g. on the underdetermined dubrovnik problems).
+        hist = np.sqrt(runs["ours"][-1][1].history / prob.n_observations)
+        reach = np.flatnonzero(hist <= row["gtsam"]["final_rms"] *
+                               (1 + 1e-9))
+        if len(reach):
+            k = int(reach[0])
+            times = []
+            for _ in range(rounds):
+                t0 = time.perf_counter()
+                bundle_adjust(prob, max_iterations=k)
+                times.append(time.perf_counter() - t0)
+            row["ours_to_gtsam_rms"] = dict(iterations=k, seconds=float(
+                np.median(times)))
         rows.append(row)
     return rows
 
@@ -288,6 +303,11 @@ def main() -> None:
             print(f"{row['problem']:26s} {key:10s} {r['initial_rms']:8.3f} "
                   f"{r['final_rms']:12.9f} {r['iterations']:5d} "
                   f"{r['seconds'] * 1e3:8.2f}")
+        if "ours_to_gtsam_rms" in row:
+            r = row["ours_to_gtsam_rms"]
+            print(f"{row['problem']:26s} ours to GTSAM's RMS: "
+                  f"{r['iterations']} iterations, "
+                  f"{r['seconds'] * 1e3:.2f} ms")
     print("scaling (5 iterations each):")
     scale = scaling(args.sizes, rng)
     print("Monte Carlo of point covariances:")

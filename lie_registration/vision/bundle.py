@@ -196,8 +196,11 @@ class _Model:
 
     def _set_basis(self, base: np.ndarray) -> None:
         """Camera 1's translation unknowns: two tangent directions, 0."""
-        u, _, _ = np.linalg.svd((base / np.linalg.norm(base))[:, None])
-        self.basis = np.column_stack([u[:, 1], u[:, 2], np.zeros(3)])
+        n = base / np.linalg.norm(base)
+        a = np.eye(3)[int(np.argmin(np.abs(n)))]     # least aligned axis
+        u1 = np.cross(n, a)
+        u1 /= np.linalg.norm(u1)
+        self.basis = np.column_stack([u1, np.cross(n, u1), np.zeros(3)])
 
     def residuals(self, s: _State):
         """Return predicted minus observed pixels (M, 2), and intermediates."""

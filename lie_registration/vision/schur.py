@@ -25,6 +25,7 @@ from typing import List, Optional
 
 import numpy as np
 import scipy.linalg
+import scipy.linalg.lapack
 import scipy.sparse
 import scipy.sparse.linalg
 
@@ -248,8 +249,13 @@ class ReducedSystem:
         self.dense: Optional[tuple] = None
         self.lu = None
         if isinstance(s, np.ndarray):
-            self.dense = scipy.linalg.cho_factor(s, lower=True,
-                                                 check_finite=False)
+            factor, info = scipy.linalg.lapack.dpotrf(s, lower=1,
+                                                      overwrite_a=1)
+            if info != 0:
+                raise np.linalg.LinAlgError(
+                    f"reduced camera system not positive definite "
+                    f"(minor {info})")
+            self.dense = factor
         else:
             self.lu = scipy.sparse.linalg.splu(
                 s, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
@@ -258,8 +264,8 @@ class ReducedSystem:
     def solve_cameras(self, rhs: np.ndarray) -> np.ndarray:
         """Return S^-1 rhs for (n,) or (n, k) right-hand sides."""
         if self.dense is not None:
-            return scipy.linalg.cho_solve(self.dense, rhs,
-                                          check_finite=False)
+            out, info = scipy.linalg.lapack.dpotrs(self.dense, rhs, lower=1)
+            return out
         return self.lu.solve(np.asarray(rhs, dtype=np.float64))
 
     def step(self):
