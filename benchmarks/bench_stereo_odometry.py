@@ -71,6 +71,11 @@ def main() -> None:
                        [s["inliers"] / s["pairs"] for s in res.steps])),
                    median_sigma_hat=float(np.median(
                        [s["sigma_hat"] for s in res.steps])))
+        if method == "ml_ba":
+            err.update(median_ba_initial_rms=float(np.median(
+                [s["ba_initial"] for s in res.steps])),
+                median_ba_final_rms=float(np.median(
+                    [s["ba_rms"] for s in res.steps])))
         rows.append(err)
     print(f"{'method':12s} {'APE m':>8s} {'RPE m':>8s} {'RPE deg':>8s} "
           f"{'drift m/100m':>12s} {'end m/100m':>10s} {'s':>6s}")
@@ -80,6 +85,10 @@ def main() -> None:
               f"{r['rpe_rotation_rmse_deg']:8.4f} "
               f"{r.get('drift_m_per_100m', float('nan')):12.4f} "
               f"{r['end_error_per_100m']:10.4f} {r['seconds']:6.1f}")
+    ba = rows[-1]
+    print(f"windowed BA: median RMS reprojection error "
+          f"{ba['median_ba_initial_rms']:.3f} px before, "
+          f"{ba['median_ba_final_rms']:.3f} px after")
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as fh:
         json.dump(dict(machine=platform.platform(), window=args.window,

@@ -5,8 +5,8 @@ Stereo odometry on real KITTI 00 features (the gtsam wheel's VO_* files).
 Triangulates every frame's rectified stereo tracks with their covariances,
 registers consecutive frames on their common landmarks (closed form, ML,
 or ML + sliding-window bundle adjustment; lie_registration/vision/
-stereo_odometry.py) and prints evo's APE / RPE against the file's poses.
-Needs gtsam (data) and evo (metrics): pip install -e '.[test,bench]'.
+odometry.py) and prints evo's APE / RPE against the file's poses.
+Needs gtsam (data) and evo (metrics), both in the test extra.
 
     python examples/stereo_odometry.py [--method ml_ba] [--frames 40]
 """

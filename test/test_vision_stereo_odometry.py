@@ -62,8 +62,6 @@ def test_windowed_bundle_adjustment(tracks):
     assert all(s["ba_rms"] < 1.0 for s in ba.steps)
     err = np.linalg.norm(ba.poses[:, :3, 3] - reference[:, :3, 3], axis=1)
     assert err.max() < 0.02
-    evo = pytest.importorskip("evo")
-    assert evo
     out = trajectory_errors(ba, reference)
     assert out["ape_translation_rmse_m"] < 0.02
     assert out["rpe_rotation_rmse_deg"] < 0.05

@@ -218,7 +218,7 @@ def trajectory_errors(result: OdometryResult, reference: np.ndarray
     pose).  RPE per frame step: translation RMSE (m) and rotation RMSE
     (deg).  Drift: the mean translation error of the 100 m segments (evo
     RPE, delta 100 m), in m per 100 m, and the end-point error over the
-    path length.  Needs evo (the bench extra).  The reference's rotations
+    path length.  Needs evo (the test extra).  The reference's rotations
     are orthonormalized first (the VO files print 6 digits).
     """
     from evo.core import metrics, trajectory
