@@ -390,6 +390,17 @@ def test_stereo_rig_offsets_and_camera0_gauge(rng):
                                    rtol=1e-6, atol=1e-14)
     with pytest.raises(BundleInputError, match="camera0"):
         bundle_adjust(truth, gauge="camera0")
+    # A point seen by one rig only (its left and right images) is kept.
+    one = (np.tile(truth.point_index, 2) != 7) | \
+        (np.tile(truth.camera_index, 2) == 2)
+    single = BundleProblem(rig.rotations, rig.translations, rig.focal,
+                           rig.points, rig.camera_index[one],
+                           rig.point_index[one], noisy.observations[one],
+                           principal_point=rig.principal_point,
+                           camera_model="pinhole", offsets=offsets[one])
+    ba = bundle_adjust(single, intrinsics=(), gauge="camera0")
+    assert ba.dropped["points_fewer_than_two_views"] == 0
+    assert ba.problem.n_points == 20
 
 
 def test_sparse_reduced_system_equals_dense(rng, monkeypatch):

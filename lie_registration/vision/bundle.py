@@ -26,9 +26,10 @@ Gauge (the world frame and scale are not observable; a stated choice):
 
 Bad input (``BundleInputError`` unless dropped; ``result.dropped`` counts):
 NaN / Inf observations are dropped; points seen by fewer than two cameras
-are dropped with their observations; cameras left with no observation are
-dropped; a point behind a camera raises (``behind="drop"`` drops those
-observations instead); a view graph in several pieces raises, naming them.
+(a rig's offset camera counts as one) are dropped with their observations;
+cameras left with no observation are dropped; a point behind a camera
+raises (``behind="drop"`` drops those observations instead); a view graph
+in several pieces raises, naming them.
 """
 
 import time
@@ -84,8 +85,12 @@ def _screen(problem: BundleProblem, behind: str):
     dropped["behind_camera"] = int((keep & ~front).sum())
     keep &= front
     cam, pt = problem.camera_index, problem.point_index
+    view = cam            # a rig's offset cameras are views of their own
+    if problem.offsets is not None:
+        _, group = np.unique(problem.offsets, axis=0, return_inverse=True)
+        view = cam * (int(group.max()) + 1) + group.ravel()
     while True:           # dropping points can empty a camera, and back
-        pairs = np.unique(np.column_stack([pt[keep], cam[keep]]), axis=0)
+        pairs = np.unique(np.column_stack([pt[keep], view[keep]]), axis=0)
         views = np.bincount(pairs[:, 0], minlength=problem.n_points)
         few = keep & (views[pt] < 2)
         if not few.any():
