@@ -281,6 +281,10 @@ def cmd_bag(args) -> int:
         cfg.validate()
     except ConfigError as err:
         raise CliError(str(err)) from None
+    # Open3D (which registration needs) before any output exists: a signal
+    # inside its initialization leaves the process exiting 1 whatever the
+    # handler says.
+    import open3d  # noqa: F401
     try:
         s = process_bag(args.input, args.output, config=cfg,
                         csv_path=args.csv, source_topic=args.source_topic,
@@ -508,6 +512,18 @@ def main(argv: Optional[List[str]] = None) -> int:
         if err.code == EXIT_TERMINATED:
             print("lie-registration: terminated", file=sys.stderr)
         raise
+    except ImportError as err:
+        # A signal during a lazy import of a compiled module (Open3D):
+        # pybind11 reports it as "initialization failed", the signal's
+        # exception as the cause.  Unwind as the signal would have.
+        cause = _signal_cause(err)
+        if cause is None:
+            raise
+        if isinstance(cause, KeyboardInterrupt):
+            print("lie-registration: interrupted", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        print("lie-registration: terminated", file=sys.stderr)
+        raise SystemExit(EXIT_TERMINATED) from None
     except BrokenPipeError:
         # The reader went away (| head): no traceback, no second error
         # when Python flushes stdout at exit.
@@ -517,6 +533,18 @@ def main(argv: Optional[List[str]] = None) -> int:
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+def _signal_cause(err: BaseException):
+    """Return the KeyboardInterrupt or SIGTERM exit in a chain, or None."""
+    seen = set()
+    while err is not None and id(err) not in seen:
+        seen.add(id(err))
+        if isinstance(err, KeyboardInterrupt) or (
+                isinstance(err, SystemExit) and err.code == EXIT_TERMINATED):
+            return err
+        err = err.__cause__ or err.__context__
+    return None
 
 
 def _main_thread() -> bool:
