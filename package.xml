@@ -33,6 +33,7 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-open3d-pip</exec_depend>
+  <exec_depend>python3-opencv</exec_depend>
   <!-- kiss-icp and rosbags have no rosdep keys: `pip install kiss-icp rosbags`
        (README, "In a ROS 2 workspace"). -->
 

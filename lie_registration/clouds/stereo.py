@@ -37,6 +37,11 @@ def camera_matrix(rotation, translation, focal, f0: float = 600.0
     centre, m); ``focal`` f is in pixels.  A world point r projects to
     ``x ~ P (r, 1)`` with ``x = (x/f0, y/f0, 1)``, x and y in pixels from
     the principal point, Eq. (36).  Use the same ``f0`` in ``stereo``.
+
+    ``focal`` may instead be a 3x3 intrinsic matrix K (pixels: focal
+    lengths, skew, principal point; ``K[2] = (0, 0, 1)``); then
+    ``P = diag(1/f0, 1/f0, 1) K (R^T, -R^T t)`` and x, y are the pixel
+    coordinates of K's image frame (e.g. from the top-left corner).
     """
     try:
         rot = np.asarray(rotation, dtype=np.float64)
@@ -49,10 +54,30 @@ def camera_matrix(rotation, translation, focal, f0: float = 600.0
         raise CovarianceError(f"rotation must be a 3x3 rotation matrix, got "
                               f"{shown!r}")
     t = vector3_arg("translation", translation)
-    f = positive_arg("focal", focal)
     f0 = positive_arg("f0", f0)
-    return np.diag([f / f0, f / f0, 1.0]) @ np.hstack(
+    if np.ndim(focal) == 2:
+        k = intrinsics_arg("focal", focal)
+    else:
+        f = positive_arg("focal", focal)
+        k = np.diag([f, f, 1.0])
+    return np.diag([1.0 / f0, 1.0 / f0, 1.0]) @ k @ np.hstack(
         [rot.T, (-rot.T @ t)[:, None]])
+
+
+def intrinsics_arg(name: str, value) -> np.ndarray:
+    """Return a checked 3x3 intrinsic matrix K (pixels) or raise."""
+    try:
+        k = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        k = None
+    if (k is None or k.shape != (3, 3) or not np.all(np.isfinite(k))
+            or not np.allclose(k[2], [0.0, 0.0, 1.0]) or k[1, 0] != 0
+            or not (k[0, 0] > 0 and k[1, 1] > 0)):
+        shown = value if k is None else k.tolist()
+        raise CovarianceError(f"{name} must be an intrinsic matrix "
+                              f"[[fx, s, cx], [0, fy, cy], [0, 0, 1]] with "
+                              f"fx, fy > 0, got {shown!r}")
+    return k
 
 
 def fundamental_from_cameras(camera_left, camera_right) -> np.ndarray:

@@ -1,0 +1,110 @@
+"""
+Simulated two-view scenes: a curved surface seen by two calibrated cameras.
+
+For tests, benchmarks and examples (Kanatani's experiments use such
+scenes: f = 600 px, sigma = 1 px).  Camera 1 is the world frame (centre at
+the origin, optical axis +Z, image x right and y down); camera 2 sits on a
+circle around the surface's centre, turned to look at it.  Pixels are
+measured from the image's top-left corner (principal point at its centre),
+as a real camera gives them.
+"""
+
+from dataclasses import dataclass
+from typing import Optional, Tuple
+
+import numpy as np
+
+from lie_registration.clouds.stereo import camera_matrix
+from lie_registration.estimation import so3
+
+
+@dataclass
+class TwoViewScene:
+    """
+    A scene and its two images, noise-free.
+
+    ``rotation`` and ``translation`` are camera 2's orientation and centre
+    in camera 1's frame (the camera maps ``r -> R^T (r - t)``);
+    ``fundamental`` is the true F in pixels, ``x1^T F x2 = 0``, unit norm.
+    """
+
+    points: np.ndarray
+    rotation: np.ndarray
+    translation: np.ndarray
+    intrinsics: np.ndarray
+    x1: np.ndarray
+    x2: np.ndarray
+    fundamental: np.ndarray
+    image_size: Tuple[int, int]
+
+    def noisy(self, rng: np.random.Generator, sigma: float = 1.0):
+        """Return x1, x2 with independent Gaussian noise of sigma px."""
+        return (self.x1 + sigma * rng.normal(size=self.x1.shape),
+                self.x2 + sigma * rng.normal(size=self.x2.shape))
+
+    def cameras(self, f0: float = 600.0):
+        """Return the two 3x4 projection matrices of stereo.camera_matrix."""
+        return (camera_matrix(np.eye(3), np.zeros(3), self.intrinsics, f0),
+                camera_matrix(self.rotation, self.translation,
+                              self.intrinsics, f0))
+
+
+def project(camera: np.ndarray, points: np.ndarray,
+            f0: float = 600.0) -> np.ndarray:
+    """Return the pixels (N, 2) of points under a camera_matrix camera."""
+    q = points @ camera[:, :3].T + camera[:, 3]
+    return f0 * q[:, :2] / q[:, 2:3]
+
+
+def two_view_scene(rng: Optional[np.random.Generator] = None, n: int = 100,
+                   focal: float = 600.0,
+                   image_size: Tuple[int, int] = (640, 480),
+                   distance: float = 10.0, angle_deg: float = 30.0,
+                   elevation_deg: float = 5.0, depth: float = 8.0,
+                   ) -> TwoViewScene:
+    """
+    Return n points of a curved surface and their images in two views.
+
+    The surface is ``z = distance - depth (1/2 - (x^2 + y^2) / w^2)``
+    with w the half-diagonal of the region image 1 sees at ``distance``
+    (a dome bulging towards camera 1: its centre ``depth / 2`` nearer
+    than ``distance``, its corners as much farther), sampled uniformly in
+    (x, y); points are kept where both images see them.  Camera 2 is
+    turned by ``angle_deg`` about the vertical and ``elevation_deg`` about
+    the horizontal axis through the surface's centre (0, 0, distance), so
+    the baseline is about
+    ``distance * angle`` long.
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
+    width, height = image_size
+    k = np.array([[focal, 0.0, width / 2.0], [0.0, focal, height / 2.0],
+                  [0.0, 0.0, 1.0]])
+    turn = so3.exp([0.0, -np.radians(angle_deg), 0.0]) @ so3.exp(
+        [np.radians(elevation_deg), 0.0, 0.0])
+    centre = np.array([0.0, 0.0, distance])
+    t = centre - turn @ centre
+    half_w = 0.45 * width / focal * distance
+    half_h = 0.45 * height / focal * distance
+    cams = (camera_matrix(np.eye(3), np.zeros(3), k),
+            camera_matrix(turn, t, k))
+    kept = np.zeros((0, 3))
+    while len(kept) < n:
+        xy = rng.uniform([-half_w, -half_h], [half_w, half_h],
+                         size=(4 * n, 2))
+        rho2 = ((xy[:, 0] ** 2 + xy[:, 1] ** 2)
+                / (half_w ** 2 + half_h ** 2))
+        z = distance - depth * (0.5 - rho2)
+        pts = np.column_stack([xy, z])
+        seen = np.ones(len(pts), dtype=bool)
+        for cam in cams:
+            px = project(cam, pts)
+            seen &= ((px[:, 0] > 0) & (px[:, 0] < width)
+                     & (px[:, 1] > 0) & (px[:, 1] < height))
+        kept = np.vstack([kept, pts[seen]])
+    pts = kept[:n]
+    f = np.linalg.inv(k).T @ so3.hat(t) @ turn @ np.linalg.inv(k)
+    return TwoViewScene(points=pts, rotation=turn, translation=t,
+                        intrinsics=k, x1=project(cams[0], pts),
+                        x2=project(cams[1], pts),
+                        fundamental=f / np.linalg.norm(f),
+                        image_size=(width, height))
