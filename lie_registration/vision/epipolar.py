@@ -41,13 +41,22 @@ from lie_registration.vision.eight_point import (compose,
                                                  normalized, rank_two)
 from lie_registration.vision.epipolar_covariance import pixel_covariance
 from lie_registration.vision.epipolar_robust import (homography_preferred,
-                                                     magsac_inliers)
+                                                     magsac_inliers,
+                                                     studentized_residuals)
 from lie_registration.vision.matches import (check_matches, check_matrix,
                                              EpipolarInputError, ImageFrame,
                                              MIN_MATCHES)
 from lie_registration.vision.sampson import residuals, sampson
 
 DEGREES_OF_FREEDOM = 7
+# robust=True: a match is an inlier when its studentized Sampson residual
+# is within INLIER_SIGMAS robust standard deviations (two-sided 99.9 %)
+# and its leverage is at most MAX_LEVERAGE.  A wrong match that happens to
+# lie near its epipolar line can still pull F in a direction the others
+# leave weak; its leverage then says it alone decides that direction, and
+# no other match can confirm it (benchmarks/bench_fundamental.py).
+INLIER_SIGMAS = 3.29
+MAX_LEVERAGE = 0.5
 
 
 @dataclass
@@ -139,8 +148,9 @@ def fundamental_matrix(x1, x2, *, robust: bool = False,
     :param x2: (N, 2) the matching pixels in image 2.
     :param robust: first find the inliers with OpenCV's USAC_MAGSAC
         (``threshold`` px), then run LM on them and re-select the inliers
-        as the matches within 3 robust standard deviations (1.4826 times
-        the median |residual|) of the refined F, until that set is stable.
+        as the matches whose studentized residual is within 3.29 robust
+        standard deviations (1.4826 times the median) of the refined F
+        and whose leverage is at most 0.5, until that set is stable.
     :param initial: a 3x3 F in pixels (our convention) to start from
         instead of the 8-point method.
     :param max_iterations: limit on accepted LM steps.
@@ -148,8 +158,8 @@ def fundamental_matrix(x1, x2, *, robust: bool = False,
     :param xtol: stop when the change of F (internal frame) is below it.
     :returns: FundamentalEstimate.  Matches that leave F undetermined
         (fewer than 8 independent epipolar equations: points on a line, a
-        plane seen by a pure rotation) or that a homography explains as
-        well (GRIC) give ``degenerate=True`` with the reason.
+        plane seen by a pure rotation) or that a homography explains
+        within the noise give ``degenerate=True`` with the reason.
     :raises EpipolarInputError: fewer than 8 matches, NaN/Inf pixels,
         shapes other than (N, 2) or different lengths, a bad ``initial``.
     """
@@ -173,8 +183,11 @@ def fundamental_matrix(x1, x2, *, robust: bool = False,
     if not robust or fe.degenerate:
         return fe
     for _ in range(5):
-        scale = 1.4826 * np.median(np.abs(fe.residuals[fe.inliers]))
-        new = np.abs(fe.residuals) <= 3.0 * max(scale, 1e-12)
+        stud, lev = studentized_residuals(fe.matrix, x1, x2, fe.inliers)
+        stud = np.abs(stud)
+        scale = 1.4826 * np.median(stud[fe.inliers])
+        new = stud <= INLIER_SIGMAS * max(scale, 1e-12)
+        new &= lev <= MAX_LEVERAGE
         if np.array_equal(new, fe.inliers) or new.sum() < MIN_MATCHES:
             break
         fe = _fit(x1, x2, new, fe.matrix, max_iterations, ftol, xtol)
@@ -207,9 +220,9 @@ def _fit(x1, x2, inliers, start, max_iterations, ftol, xtol,
     dof = int(inliers.sum()) - DEGREES_OF_FREEDOM
     sigma = float(np.sqrt(2.0 * cost / dof)) if dof > 0 else 0.0
     if not reasons and homography_preferred(x1[inliers], x2[inliers],
-                                            res[inliers], sigma):
-        reasons.append("a homography explains the matches as well as F "
-                       "(GRIC): a planar scene or a pure rotation, F is "
+                                            sigma):
+        reasons.append("a homography explains the matches within the "
+                       "noise (a planar scene or a pure rotation): F is "
                        "poorly determined")
     jac = sampson(f_int, z1, z2, frame.f0).jacobian
     fpix, cov = pixel_covariance(frame, f_int, jac, sigma)

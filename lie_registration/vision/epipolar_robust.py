@@ -3,15 +3,18 @@ Outliers among image matches, and when a homography explains them instead.
 
 ``magsac_inliers`` asks OpenCV's USAC framework (MAGSAC++ scoring) which
 matches agree with one fundamental matrix; the LM of epipolar.py then runs
-on those.  ``homography_preferred`` is Torr's GRIC model selection between
-F and a homography H: when the matches are explained by H within the noise
-(a plane, or a camera that only rotated), F is not determined by them and
-the estimate says so (a degeneracy verdict, not an error).
+on those.  ``homography_preferred`` says when a homography H explains the
+matches within the noise (a plane, or a camera that only rotated): F is
+then not determined by them and the estimate says so (a degeneracy
+verdict, not an error).
 """
 
 import numpy as np
 
-from lie_registration.vision.matches import EpipolarInputError
+from lie_registration.vision.epipolar_covariance import (
+    covariance_from_jacobian)
+from lie_registration.vision.matches import EpipolarInputError, ImageFrame
+from lie_registration.vision.sampson import sampson
 
 
 def magsac_inliers(x1: np.ndarray, x2: np.ndarray, threshold: float,
@@ -36,6 +39,28 @@ def magsac_inliers(x1: np.ndarray, x2: np.ndarray, threshold: float,
     if mask is None:
         return np.zeros(len(x1), dtype=bool)
     return mask.ravel().astype(bool)
+
+
+def studentized_residuals(fmat: np.ndarray, x1: np.ndarray, x2: np.ndarray,
+                          fitted: np.ndarray):
+    """
+    Return each match's Sampson residual over its own sd, and its leverage.
+
+    A match F was fitted to has residual variance ``sigma^2 (1 - h_a)``,
+    one it was not fitted to ``sigma^2 (1 + h_a)``, with the leverage
+    ``h_a = j_a^T W j_a`` (W the fit's normalized covariance of F,
+    epipolar_covariance.py).  A wrong match far from the others pulls F
+    towards itself (h_a near 1) and so hides in a small residual; divided
+    by ``sqrt(1 - h_a)`` it shows again (the deletion residual's test).
+    """
+    frame = ImageFrame.of(x1[fitted], x2[fitted])
+    f_int = frame.fundamental_to_internal(fmat)
+    f_int /= np.linalg.norm(f_int)
+    s = sampson(f_int, *frame.to_internal(x1, x2), frame.f0)
+    w = covariance_from_jacobian(f_int, s.jacobian[fitted], 1.0)
+    h = np.einsum("ni,ij,nj->n", s.jacobian, w, s.jacobian)
+    var = np.where(fitted, 1.0 - np.minimum(h, 1.0 - 1e-12), 1.0 + h)
+    return s.residuals / np.sqrt(var), h
 
 
 def homography_errors(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
@@ -70,23 +95,18 @@ def homography_errors(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
 
 
 def homography_preferred(x1: np.ndarray, x2: np.ndarray,
-                         f_residuals: np.ndarray, sigma: float) -> bool:
+                         sigma: float) -> bool:
     """
-    Return True when GRIC prefers a homography to F (F poorly determined).
+    Return True when a homography explains the matches within the noise.
 
-    Torr's GRIC for 4-dimensional data (two image points), robust kernel
-    ``rho(e2) = min(e2 / sigma^2, 2 (4 - d))``::
-
-        GRIC = sum rho + ln(4) d n + ln(4 n) k
-
-    with d = 3, k = 7 for F (``f_residuals``: the Sampson residuals) and
-    d = 2, k = 8 for H.  A plane or a pure rotation gives a homography as
-    good as F at 2 parameters' fewer penalty per point.
+    Under noise of sigma px per coordinate, matches that a homography H
+    relates exactly have ``E[e_H] = 2 sigma^2`` (homography_errors, 2
+    degrees of freedom).  The test is ``mean e_H < 2 (2 sigma^2)`` with
+    the F fit's sigma_hat: a plane or a pure rotation gives a ratio of
+    1.1-1.3 (sigma_hat of F is then below the true sigma, F over-fits),
+    a scene with depth 10-300 (test/test_fundamental.py).  Torr's GRIC
+    needs the true sigma and with the F fit's it missed planes.
     """
-    n = len(x1)
-    s2 = max(float(sigma), 1e-9) ** 2
-    e_f = np.minimum(f_residuals ** 2 / s2, 2.0)
-    e_h = np.minimum(homography_errors(x1, x2) / s2, 4.0)
-    gric_f = e_f.sum() + np.log(4.0) * 3 * n + np.log(4.0 * n) * 7
-    gric_h = e_h.sum() + np.log(4.0) * 2 * n + np.log(4.0 * n) * 8
-    return bool(gric_h < gric_f)
+    ratio = np.mean(homography_errors(x1, x2)) / (
+        2.0 * max(float(sigma), 1e-9) ** 2)
+    return bool(ratio < 2.0)

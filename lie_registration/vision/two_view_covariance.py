@@ -82,6 +82,27 @@ def pose_from_fundamental(fmat: np.ndarray, k1: np.ndarray, k2: np.ndarray,
     return np.linalg.lstsq(jac, d_ess, rcond=None)[0]
 
 
+def point_pose_jacobian(points, rotation, t, k1, k2) -> np.ndarray:
+    """
+    Return Q (N, 3, 5): d r_a / d theta of the ML triangulation.
+
+    ``Q = -(A^T A)^-1 A^T B`` with A (N, 4, 3) the Jacobian of both
+    projections with respect to the point and B (N, 4, 5) that of camera
+    2's projection with respect to the pose: ``X2 = R^T (r - t)`` moves by
+    ``R^T [r - t]x w`` for ``R <- exp([w]x) R`` and by ``-R^T B beta``.
+    """
+    x2cam = (points - t) @ rotation                             # R^T (r - t)
+    d1 = projection_jacobian(k1, points)
+    d2 = projection_jacobian(k2, x2cam) @ rotation.T            # d pi2 / d r
+    a = np.concatenate([d1, d2], axis=1)                        # (N, 4, 3)
+    _, basis = essential_jacobian(rotation, t)
+    b = np.zeros((len(points), 4, 5))
+    b[:, 2:, :3] = d2 @ so3.hat(points - t)                     # d/dw
+    b[:, 2:, 3:] = -(d2 @ basis)                                # d/dbeta
+    at = a.transpose(0, 2, 1)
+    return -np.linalg.solve(at @ a, at @ b)
+
+
 def pose_covariance_terms(points, rotation, t, k1, k2, fmat, x1_fit, x2_fit,
                           sigma: float) -> np.ndarray:
     """
@@ -100,16 +121,6 @@ def pose_covariance_terms(points, rotation, t, k1, k2, fmat, x1_fit, x2_fit,
     # Work with F in the internal frame: E = (t1 K1)^T F_int (t2 K2).
     lmap = pose_from_fundamental(f_int, frame.t1 @ k1, frame.t2 @ k2,
                                  rotation, t)                   # (5, 9)
-    x2cam = (points - t) @ rotation                             # R^T (r - t)
-    d1 = projection_jacobian(k1, points)
-    d2 = projection_jacobian(k2, x2cam)
-    a = np.concatenate([d1, d2 @ rotation.T], axis=1)           # (N, 4, 3)
-    _, basis = essential_jacobian(rotation, t)
-    b = np.zeros((len(points), 4, 5))
-    b[:, 2:, :3] = d2 @ rotation.T @ so3.hat(points - t)        # d/dw
-    b[:, 2:, 3:] = -(d2 @ rotation.T @ basis)                   # d/dbeta
-    ata_inv = np.linalg.inv(a.transpose(0, 2, 1) @ a)
-    q = -ata_inv @ a.transpose(0, 2, 1) @ b                     # (N, 3, 5)
-    ql = q @ lmap                                               # (N, 3, 9)
+    ql = point_pose_jacobian(points, rotation, t, k1, k2) @ lmap   # (N, 3, 9)
     out = sigma ** 2 * (ql @ w_mat @ ql.transpose(0, 2, 1))
     return 0.5 * (out + out.transpose(0, 2, 1))
