@@ -147,7 +147,7 @@ def test_covariances_match_the_monte_carlo_spread(rng):
     scene = two_view_scene(np.random.default_rng(4), n=30, depth=6.0,
                            angle_deg=20.0)
     base = np.linalg.norm(scene.translation)
-    errs, covs, given = [], [], []
+    errs, covs = [], []
     for _ in range(150):
         y1, y2 = scene.noisy(rng, 1.0)
         rec = reconstruct_two_view(y1, y2, scene.intrinsics, sigma_px=1.0)
