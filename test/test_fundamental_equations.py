@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from lie_registration.estimation import so3
-from lie_registration.vision.eight_point import compose, rank_two
+from lie_registration.vision.hartley import compose, rank_two
 from lie_registration.vision.epipolar import svd_jacobian
 from lie_registration.vision.matches import ImageFrame
 from lie_registration.vision.sampson import epipolar_values, sampson

@@ -405,6 +405,8 @@ def build_parser() -> argparse.ArgumentParser:
     align.set_defaults(func=cmd_align)
     _add_bag_parser(sub)
     _add_demo_parser(sub)
+    from lie_registration.apps import reconstruct
+    reconstruct.add_parser(sub)
     return parser
 
 

@@ -4,7 +4,7 @@ Cameras to clouds: the fundamental matrix (Sec. 10.7), two-view clouds.
 * matches.py: checks of pixel matches, EpipolarInputError, the internal
   image frame (centroids, the scale f0).
 * sampson.py: the Sampson error of Eq. (10.62) as residuals with their
-  exact Jacobian; eight_point.py: Hartley's normalized 8-point start.
+  exact Jacobian; hartley.py: Hartley's normalized 8-point start.
 * epipolar.py: fundamental_matrix, LM on the Lie algebra (Eqs. (10.64)-
   (10.80)), FundamentalEstimate; epipolar_covariance.py: the covariance of
   F, its KCR bound, F under coordinate changes; epipolar_robust.py: USAC
@@ -20,7 +20,7 @@ _PUBLIC = {
     "fundamental_matrix": __name__ + ".epipolar",
     "FundamentalEstimate": __name__ + ".epipolar",
     "sampson_rms": __name__ + ".epipolar",
-    "eight_point": __name__ + ".eight_point",
+    "eight_point": __name__ + ".hartley",
     "EpipolarInputError": __name__ + ".matches",
     "fundamental_kcr_bound": __name__ + ".epipolar_covariance",
     "fundamental_error": __name__ + ".epipolar_covariance",

@@ -10,7 +10,7 @@ Method: minimize the Sampson error J of Eq. (10.62) (sampson.py) over
 ``F = U diag(cos phi, sin phi, 0) V^T`` (Eqs. (10.64)-(10.65)), U and V
 orthogonal and updated on the Lie algebra, ``U <- exp([w_U]x) U``,
 ``V <- exp([w_V]x) V`` (Eq. (10.79)), phi additively; Hartley's normalized
-8-point start (eight_point.py); the LM of Steps 1-10.  Computed in the
+8-point start (hartley.py); the LM of Steps 1-10.  Computed in the
 internal frame of matches.py (centred, common scale f0), where the pixel
 Sampson error is f0 times the internal one.
 
@@ -36,19 +36,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lie_registration.estimation import so3
-from lie_registration.vision.eight_point import (compose,
-                                                 eight_point_internal,
-                                                 normalized, rank_two)
 from lie_registration.vision.epipolar_covariance import pixel_covariance
 from lie_registration.vision.epipolar_robust import (homography_preferred,
                                                      magsac_inliers,
                                                      studentized_residuals)
+from lie_registration.vision.hartley import (compose, eight_point_internal,
+                                             normalized, rank_two)
 from lie_registration.vision.matches import (check_matches, check_matrix,
                                              EpipolarInputError, ImageFrame,
                                              MIN_MATCHES)
 from lie_registration.vision.sampson import residuals, sampson
 
 DEGREES_OF_FREEDOM = 7
+UNDETERMINED = "F undetermined"     # stop_reason when the 8-point rank < 8
 # robust=True: a match is an inlier when its studentized Sampson residual
 # is within INLIER_SIGMAS robust standard deviations (two-sided 99.9 %)
 # and its leverage is at most MAX_LEVERAGE.  A wrong match that happens to
@@ -71,7 +71,8 @@ class FundamentalEstimate:
     robust).  ``noise_level``: sigma_hat = sqrt(2 J / (n - 7)) px.
     ``covariance`` (9, 9): of the row-major vec(matrix), rank 7,
     sigma_hat^2 times the first-order covariance of epipolar_covariance.py
-    (its KCR form evaluated at the estimate).  ``initial_cost``: J of the
+    (its KCR form evaluated at the estimate; NaN when F is undetermined).
+    ``initial_cost``: J of the
     8-point start.  ``degenerate`` and ``degeneracy``: F is not (or poorly)
     determined by the matches, and why.
     """
@@ -212,7 +213,7 @@ def _fit(x1, x2, inliers, start, max_iterations, ftol, xtol,
                        "equations (points on a line or a conic, or a "
                        "plane seen by a pure rotation): F is not unique")
         f_int, cost, it, conv, why = (f_int, initial_cost, 0, False,
-                                      "F undetermined")
+                                      UNDETERMINED)
     else:
         f_int, cost, it, conv, why = _levenberg_marquardt(
             z1, z2, frame.f0, f_int, max_iterations, ftol, xtol)
@@ -224,8 +225,12 @@ def _fit(x1, x2, inliers, start, max_iterations, ftol, xtol,
         reasons.append("a homography explains the matches within the "
                        "noise (a planar scene or a pure rotation): F is "
                        "poorly determined")
-    jac = sampson(f_int, z1, z2, frame.f0).jacobian
-    fpix, cov = pixel_covariance(frame, f_int, jac, sigma)
+    if eight.underdetermined:      # no covariance: F is not determined
+        fpix = frame.fundamental_to_pixels(f_int)
+        cov = np.full((9, 9), np.nan)
+    else:
+        jac = sampson(f_int, z1, z2, frame.f0).jacobian
+        fpix, cov = pixel_covariance(frame, f_int, jac, sigma)
     out = normalized(fpix)
     sign = float(np.sign(np.sum(out * fpix)))
     return FundamentalEstimate(

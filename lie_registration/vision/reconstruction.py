@@ -35,7 +35,8 @@ from lie_registration.clouds.stereo import (camera_matrix, intrinsics_arg,
 from lie_registration.clouds.covariance_checks import CovarianceError
 from lie_registration.estimation import so3
 from lie_registration.vision.epipolar import (fundamental_matrix,
-                                              FundamentalEstimate)
+                                              FundamentalEstimate,
+                                              UNDETERMINED)
 from lie_registration.vision.matches import check_matches, EpipolarInputError
 from lie_registration.vision.two_view_covariance import pose_covariance_terms
 
@@ -154,6 +155,30 @@ def reconstruct_two_view(x1, x2, intrinsics, intrinsics2=None, *,
     if not (np.isfinite(sigma) and sigma >= 0):
         raise EpipolarInputError(f"sigma_px must be a number >= 0, got "
                                  f"{sigma_px!r}")
+    if fe.stop_reason == UNDETERMINED:
+        return _failed(fe, sigma, k1, k2, f0, fe.degeneracy)
+    try:
+        return _reconstruct(x1, x2, k1, k2, fe, sigma, pose_uncertainty, f0)
+    except CovarianceError as err:       # a match at the epipoles
+        return _failed(fe, sigma, k1, k2, f0, str(err))
+
+
+def _failed(fe, sigma, k1, k2, f0, reason) -> TwoViewReconstruction:
+    """Return an empty reconstruction (status "failed") with the reason."""
+    scale = np.diag([f0, f0, 1.0])
+    cam = scale @ camera_matrix(np.eye(3), np.zeros(3), k1, f0)
+    return TwoViewReconstruction(
+        cloud=Cloud(np.zeros((0, 3)), np.zeros((0, 3, 3)),
+                    frame_id="camera1",
+                    attributes={"match_index": np.zeros(0, np.int32)}),
+        rotation=np.eye(3), translation=np.zeros(3),
+        essential=np.zeros((3, 3)), fundamental=fe, cameras=(cam, cam),
+        valid=np.zeros(len(fe.inliers), dtype=bool), sigma_px=sigma,
+        reasons=[reason])
+
+
+def _reconstruct(x1, x2, k1, k2, fe, sigma, pose_uncertainty, f0):
+    """E, the pose by cheirality, points and covariances."""
     ess = essential_from_fundamental(fe.matrix, k1, k2)
     idx = np.flatnonzero(fe.inliers)
     best = None
@@ -179,7 +204,7 @@ def reconstruct_two_view(x1, x2, intrinsics, intrinsics2=None, *,
     valid = np.zeros(len(x1), dtype=bool)
     valid[idx[keep]] = True
     cloud = Cloud(pts, covs, frame_id="camera1", covariance_kind="absolute",
-                  attributes={"match_index": idx[keep]})
+                  attributes={"match_index": idx[keep].astype(np.int32)})
     scale = np.diag([f0, f0, 1.0])
     return TwoViewReconstruction(
         cloud=cloud, rotation=rot, translation=t,

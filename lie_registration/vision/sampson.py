@@ -69,9 +69,10 @@ def sampson(fmat: np.ndarray, x1: np.ndarray, x2: np.ndarray,
     """
     e, n1, n2, denom = epipolar_values(fmat, x1, x2)
     root = np.sqrt(denom)
+    with np.errstate(over="ignore", invalid="ignore"):
+        slope = np.nan_to_num(0.5 * e / (denom * root))
     xi = (x1[:, :, None] * x2[:, None, :]).reshape(-1, 9)
     dd = 2.0 * (n1[:, :, None] * x2[:, None, :]
                 + x1[:, :, None] * n2[:, None, :]).reshape(-1, 9)
-    jac = f0 * (xi / root[:, None]
-                - (0.5 * e / (denom * root))[:, None] * dd)
+    jac = f0 * (xi / root[:, None] - slope[:, None] * dd)
     return Sampson(f0 * e / root, jac, denom)

@@ -32,7 +32,7 @@ class EightPoint:
 
     @property
     def underdetermined(self) -> bool:
-        """True when the matches leave F undetermined (rank <= 7)."""
+        """Return True when the matches leave F undetermined (rank <= 7)."""
         s = self.singular_values
         return not s[7] > RANK_TOLERANCE * s[0]
 

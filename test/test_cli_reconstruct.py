@@ -1,0 +1,78 @@
+"""``lie-registration reconstruct``: matches CSV + intrinsics -> PLY."""
+
+import json
+
+import numpy as np
+import pytest
+
+from lie_registration.apps.cli import main
+from lie_registration.clouds.files import read_cloud
+from lie_registration.vision.simulate import two_view_scene
+
+
+@pytest.fixture(scope="module")
+def matches(tmp_path_factory):
+    """Write noisy matches with and without a header, and the truth."""
+    d = tmp_path_factory.mktemp("matches")
+    scene = two_view_scene(np.random.default_rng(3), n=60)
+    y1, y2 = scene.noisy(np.random.default_rng(4), 0.5)
+    rows = np.column_stack([y1, y2])
+    np.savetxt(d / "m.csv", rows, delimiter=",", header="x1,y1,x2,y2",
+               comments="")
+    np.savetxt(d / "bare.csv", rows, delimiter=",")
+    (d / "camera.yaml").write_text(
+        "image_width: 640\nimage_height: 480\ncamera_matrix:\n  rows: 3\n"
+        "  cols: 3\n  data: [600.0, 0.0, 320.0, 0.0, 600.0, 240.0, 0.0, "
+        "0.0, 1.0]\n")
+    return d, scene
+
+
+def test_reconstruct_writes_a_cloud_with_covariances(matches, capsys):
+    """PLY with cov_* properties in the |t| = 1 gauge, JSON beside it."""
+    d, scene = matches
+    rc = main(["reconstruct", str(d / "m.csv"), "--intrinsics", "600",
+               "320", "240", "-o", str(d / "out.ply"), "--json",
+               str(d / "out.json")])
+    assert rc == 0
+    out = capsys.readouterr().out
+    for word in ("Sampson RMS", "rotation", "baseline", "points", "wrote"):
+        assert word in out
+    cloud = read_cloud(d / "out.ply")
+    assert len(cloud) == 60 and cloud.covariances is not None
+    base = np.linalg.norm(scene.translation)
+    err = np.linalg.norm(cloud.points - scene.points / base, axis=1)
+    assert np.median(err) < 0.05
+    doc = json.loads((d / "out.json").read_text())
+    assert doc["status"] == "ok"
+    assert np.linalg.norm(doc["translation"]) == pytest.approx(1.0)
+    assert np.array(doc["fundamental"]["covariance"]).shape == (9, 9)
+
+
+def test_reconstruct_reads_camera_info_yaml_and_bare_csv(matches, capsys):
+    """Intrinsics as ROS camera_info YAML; a CSV without header."""
+    d, _ = matches
+    rc = main(["reconstruct", str(d / "bare.csv"), "--intrinsics",
+               str(d / "camera.yaml"), "-o", str(d / "bare.npz"),
+               "--robust", "--no-pose-uncertainty"])
+    assert rc == 0
+    assert len(read_cloud(d / "bare.npz")) >= 55
+
+
+@pytest.mark.parametrize("content,args,message", [
+    ("x1,y1,x2,y2\n1,2,3\n", ["600", "320", "240"], "row 1 is not 4"),
+    ("a,b,c,d\n1,2,3,4\n", ["600", "320", "240"], "lacks columns"),
+    ("1,2,3,4\n" * 5, ["600", "320", "240"], "at least 8 are needed"),
+    ("1,2,3,4\n" * 9, ["600", "320"], "expects 3"),
+    ("1,2,3,4\n" * 9, ["-600", "320", "240"], "intrinsic matrix"),
+    ("1,2,3,4\n" * 9, ["missing.yaml"], "cannot read"),
+])
+def test_reconstruct_errors_are_one_line(tmp_path, capsys, content, args,
+                                         message):
+    """Bad matches or intrinsics: exit 1 and the cause on stderr."""
+    path = tmp_path / "m.csv"
+    path.write_text(content)
+    rc = main(["reconstruct", str(path), "--intrinsics", *args, "-o",
+               str(tmp_path / "o.ply")])
+    err = capsys.readouterr().err
+    assert rc == 1 and message in err, err
+    assert err.count("\n") == 1
