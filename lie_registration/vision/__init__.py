@@ -1,5 +1,6 @@
 """
-Cameras to clouds: the fundamental matrix (Sec. 10.7), two-view clouds.
+Cameras to clouds: the fundamental matrix (Sec. 10.7), two-view clouds,
+multi-view problems and bundle adjustment (Sec. 10.8).
 
 * matches.py: checks of pixel matches, EpipolarInputError, the internal
   image frame (centroids, the scale f0).
@@ -8,10 +9,13 @@ Cameras to clouds: the fundamental matrix (Sec. 10.7), two-view clouds.
 * epipolar.py: fundamental_matrix, LM on the Lie algebra (Eqs. (10.64)-
   (10.80)), FundamentalEstimate; epipolar_covariance.py: the covariance of
   F, its KCR bound, F under coordinate changes; epipolar_robust.py: USAC
-  inliers (OpenCV) and the homography test (GRIC).
+  inliers (OpenCV) and the homography test.
 * reconstruction.py: two views + intrinsics -> essential matrix, relative
   pose, triangulated points with N&K Appendix A covariances -> Cloud.
 * simulate.py: simulated two-view scenes for tests, benchmarks, examples.
+* formats.py: BundleProblem (cameras, points, observations; projection
+  conventions), StereoTracks, and the readers read_bal, read_bundler,
+  read_stereo_tracks / read_kitti_vo (the gtsam wheel's data).
 """
 
 from lie_registration._lazy import exports
@@ -25,6 +29,16 @@ _PUBLIC = {
     "fundamental_kcr_bound": __name__ + ".epipolar_covariance",
     "fundamental_error": __name__ + ".epipolar_covariance",
     "transform_fundamental": __name__ + ".epipolar_covariance",
+    "reconstruct_two_view": __name__ + ".reconstruction",
+    "TwoViewReconstruction": __name__ + ".reconstruction",
+    "BundleProblem": __name__ + ".formats",
+    "StereoTracks": __name__ + ".formats",
+    "FormatError": __name__ + ".formats",
+    "read_bal": __name__ + ".formats",
+    "read_bundler": __name__ + ".formats",
+    "read_stereo_tracks": __name__ + ".formats",
+    "read_kitti_vo": __name__ + ".formats",
+    "gtsam_data_path": __name__ + ".formats",
 }
 
 __all__ = sorted(_PUBLIC)
