@@ -212,3 +212,29 @@ def test_bad_input(rng):
     doc = reconstruct_two_view(scene.x1, scene.x2, scene.intrinsics,
                                sigma_px=1.0).to_dict()
     assert doc["status"] == "ok" and doc["num_points"] == 20
+
+
+def test_registration_covariance_holds_the_common_pose_error(rng):
+    """Two-view cloud -> metric target: the scale error against its sd."""
+    from lie_registration import estimate_similarity
+    from lie_registration.vision.simulate import measured_in_map
+
+    scene = two_view_scene(np.random.default_rng(5), n=60, depth=6.0,
+                           angle_deg=20.0)
+    base = np.linalg.norm(scene.translation)
+    z_full, z_own = [], []
+    for _ in range(100):
+        y1, y2 = scene.noisy(rng, 1.0)
+        rec = reconstruct_two_view(y1, y2, scene.intrinsics, sigma_px=1.0)
+        target, tcov, _, _ = measured_in_map(scene, rng)
+        rows = rec.cloud.attributes["match_index"]
+        est = estimate_similarity(rec.cloud.points, target[rows],
+                                  rec.cloud.covariances, tcov[rows],
+                                  absolute_covariance=True)
+        full = rec.registration_covariance(est, rec.cloud.covariances,
+                                           tcov[rows])
+        err = est.scale - base
+        z_full.append(err ** 2 / full[6, 6])
+        z_own.append(err ** 2 / est.covariance_absolute[6, 6])
+    assert 0.7 < np.mean(z_full) < 1.4, np.mean(z_full)
+    assert np.mean(z_own) > 5.0       # the estimator alone cannot know

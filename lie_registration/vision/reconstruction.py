@@ -38,7 +38,8 @@ from lie_registration.vision.epipolar import (fundamental_matrix,
                                               FundamentalEstimate,
                                               UNDETERMINED)
 from lie_registration.vision.matches import check_matches, EpipolarInputError
-from lie_registration.vision.two_view_covariance import pose_covariance_terms
+from lie_registration.vision.two_view_covariance import (
+    pose_covariance_terms, similarity_covariance)
 
 # Parallax (rad) below which a point is taken to be at infinity: its
 # depth is unobservable and it is left out of the cloud.
@@ -60,7 +61,27 @@ class TwoViewReconstruction:
     the matches that became points (F inliers, in front of both cameras,
     with parallax).  ``sigma_px``: the pixel noise the covariances assume.
     ``reasons``: why the result may not be usable (empty when ok).
+    ``independent_covariances`` (M, 3, 3): Appendix A's part of each
+    point's error; ``pose_jacobians`` (M, 3, 5): how each point moves with
+    the pose (rotation ``R <- exp([w]x) R``, then the two directions of t);
+    ``pose_covariance`` (5, 5): the pose's.  The cloud's covariance is
+    ``independent + Q V[theta] Q^T`` (with pose_uncertainty).
     """
+
+    def registration_covariance(self, estimate, source_cov,
+                                target_cov) -> np.ndarray:
+        """
+        Return the 7x7 covariance of (w, t, s) of registering this cloud.
+
+        ``estimate`` maps ``cloud.points`` (given with ``source_cov``) onto
+        a target measured with ``target_cov`` (both absolute).  Unlike
+        the estimator's own covariance it holds the relative pose's error,
+        common to all points (two_view_covariance.similarity_covariance).
+        """
+        return similarity_covariance(
+            estimate, self.cloud.points, np.asarray(source_cov, float),
+            np.asarray(target_cov, float), self.independent_covariances,
+            self.pose_jacobians, self.pose_covariance)
 
     cloud: Cloud
     rotation: np.ndarray
@@ -71,6 +92,9 @@ class TwoViewReconstruction:
     valid: np.ndarray
     sigma_px: float
     reasons: List[str] = field(default_factory=list)
+    independent_covariances: Optional[np.ndarray] = None
+    pose_jacobians: Optional[np.ndarray] = None
+    pose_covariance: Optional[np.ndarray] = None
 
     @property
     def status(self) -> str:
@@ -174,7 +198,8 @@ def _failed(fe, sigma, k1, k2, f0, reason) -> TwoViewReconstruction:
         rotation=np.eye(3), translation=np.zeros(3),
         essential=np.zeros((3, 3)), fundamental=fe, cameras=(cam, cam),
         valid=np.zeros(len(fe.inliers), dtype=bool), sigma_px=sigma,
-        reasons=[reason])
+        reasons=[reason], independent_covariances=np.zeros((0, 3, 3)),
+        pose_jacobians=np.zeros((0, 3, 5)), pose_covariance=np.zeros((5, 5)))
 
 
 def _reconstruct(x1, x2, k1, k2, fe, sigma, pose_uncertainty, f0):
@@ -198,9 +223,13 @@ def _reconstruct(x1, x2, k1, k2, fe, sigma, pose_uncertainty, f0):
     pts = pts[keep]
     covs = (stereo(pts, *cams, sigma_px=sigma, f0=f0) if len(pts)
             else np.zeros((0, 3, 3)))
-    if pose_uncertainty and len(pts):
-        covs = covs + pose_covariance_terms(
+    q, v_pose = np.zeros((len(pts), 3, 5)), np.zeros((5, 5))
+    independent = covs
+    if len(pts):
+        share, q, v_pose = pose_covariance_terms(
             pts, rot, t, k1, k2, fe.matrix, x1[idx], x2[idx], sigma)
+        if pose_uncertainty:
+            covs = covs + share
     valid = np.zeros(len(x1), dtype=bool)
     valid[idx[keep]] = True
     cloud = Cloud(pts, covs, frame_id="camera1", covariance_kind="absolute",
@@ -210,7 +239,9 @@ def _reconstruct(x1, x2, k1, k2, fe, sigma, pose_uncertainty, f0):
         cloud=cloud, rotation=rot, translation=t,
         essential=so3.hat(t) @ rot,
         fundamental=fe, cameras=(scale @ cams[0], scale @ cams[1]),
-        valid=valid, sigma_px=sigma, reasons=reasons)
+        valid=valid, sigma_px=sigma, reasons=reasons,
+        independent_covariances=independent, pose_jacobians=q,
+        pose_covariance=v_pose)
 
 
 def _parallax(points: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -108,3 +108,28 @@ def two_view_scene(rng: Optional[np.random.Generator] = None, n: int = 100,
                         x2=project(cams[1], pts),
                         fundamental=f / np.linalg.norm(f),
                         image_size=(width, height))
+
+
+def measured_in_map(scene: TwoViewScene, rng: np.random.Generator,
+                    rotation=None, translation=(20.0, -5.0, 1.5),
+                    sensor=(0.0, 0.0, 0.0), sigma_range: float = 0.02,
+                    sigma_angle: float = 0.002):
+    """
+    Return the scene's points as a LiDAR in a metric map frame measures them.
+
+    The map frame is camera 1's frame moved by ``rotation`` (default: 40
+    deg about the vertical) and ``translation`` (m): ``r_map = R r + t``.
+    Each point gets independent range-bearing noise from a sensor at
+    ``sensor`` (map frame; clouds.covariance.range_bearing).  Returns
+    (points (N, 3), covariances (N, 3, 3) in m^2, R, t).
+    """
+    from lie_registration.clouds.covariance import range_bearing
+
+    rot = (so3.exp([0.0, np.radians(40.0), 0.0]) if rotation is None
+           else np.asarray(rotation, dtype=float))
+    t = np.asarray(translation, dtype=float)
+    truth = scene.points @ rot.T + t
+    covs = range_bearing(truth, sensor, sigma_range, sigma_angle)
+    noise = np.einsum("nij,nj->ni", np.linalg.cholesky(covs),
+                      rng.normal(size=truth.shape))
+    return truth + noise, covs, rot, t

@@ -104,13 +104,13 @@ def point_pose_jacobian(points, rotation, t, k1, k2) -> np.ndarray:
 
 
 def pose_covariance_terms(points, rotation, t, k1, k2, fmat, x1_fit, x2_fit,
-                          sigma: float) -> np.ndarray:
+                          sigma: float):
     """
-    Return the pose's share of V[r_a] (N, 3, 3), the module's formula.
+    Return the pose's share of V[r_a] (N, 3, 3), Q (N, 3, 5) and V[theta].
 
     ``points`` (N, 3) are the triangulated points in camera 1's frame,
     ``fmat`` F in pixels fitted to the matches ``x1_fit``, ``x2_fit`` (M,
-    2), which determine V[F].
+    2), which determine V[F]; V[theta] = sigma^2 L W L^T (5x5).
     """
     frame = ImageFrame.of(x1_fit, x2_fit)
     z1, z2 = frame.to_internal(x1_fit, x2_fit)
@@ -121,6 +121,47 @@ def pose_covariance_terms(points, rotation, t, k1, k2, fmat, x1_fit, x2_fit,
     # Work with F in the internal frame: E = (t1 K1)^T F_int (t2 K2).
     lmap = pose_from_fundamental(f_int, frame.t1 @ k1, frame.t2 @ k2,
                                  rotation, t)                   # (5, 9)
-    ql = point_pose_jacobian(points, rotation, t, k1, k2) @ lmap   # (N, 3, 9)
-    out = sigma ** 2 * (ql @ w_mat @ ql.transpose(0, 2, 1))
-    return 0.5 * (out + out.transpose(0, 2, 1))
+    q = point_pose_jacobian(points, rotation, t, k1, k2)        # (N, 3, 5)
+    v_pose = sigma ** 2 * lmap @ w_mat @ lmap.T
+    v_pose = 0.5 * (v_pose + v_pose.T)
+    out = q @ v_pose @ q.transpose(0, 2, 1)
+    return 0.5 * (out + out.transpose(0, 2, 1)), q, v_pose
+
+
+def similarity_covariance(estimate, points, source_cov, target_cov,
+                          independent_cov, pose_jacobians,
+                          pose_covariance) -> np.ndarray:
+    """
+    Return the 7x7 covariance of (w, t, s) of a two-view cloud's registration.
+
+    ``estimate`` (a SimilarityEstimate) maps the two-view ``points`` (N, 3),
+    given to the estimator with ``source_cov``, onto a target measured with
+    ``target_cov`` (absolute covariances).  The cloud's real errors are
+    ``dr_a = (independent, covariance independent_cov[a]) + Q_a dtheta``,
+    with the relative pose's error dtheta (``pose_covariance``, 5x5) common
+    to all points and ``Q_a = pose_jacobians[a]``.  To first order, with
+    ``e_a = r'_a - s R r_a - t``, ``B_a = de_a / d(w, t, s) = (s [R r_a]x,
+    -I, -R r_a)``, the estimator's weights ``W_a = (s^2 R V0[r_a] R^T +
+    V0[r'_a])^-1`` and ``H = sum B^T W B``::
+
+        V = H^-1 (sum_a B_a^T W_a (s^2 R V_a R^T + V'_a) W_a B_a) H^-1
+            + A V[theta] A^T,        A = H^-1 sum_a B_a^T W_a s R Q_a
+
+    The first term is the estimator's own H^-1 when its weights match the
+    independent errors; the second is what the common pose error adds,
+    which no per-point covariance can express.
+    """
+    rot, s = estimate.rotation, estimate.scale
+    rr = points @ rot.T
+    b = np.zeros((len(points), 3, 7))
+    b[:, :, :3] = s * so3.hat(rr)
+    b[:, :, 3:6] = -np.eye(3)
+    b[:, :, 6] = -rr
+    w = np.linalg.inv(s * s * rot @ source_cov @ rot.T + target_cov)
+    bt_w = b.transpose(0, 2, 1) @ w
+    h_inv = np.linalg.inv(np.sum(bt_w @ b, axis=0))
+    real = s * s * rot @ independent_cov @ rot.T + target_cov
+    meat = np.sum(bt_w @ real @ bt_w.transpose(0, 2, 1), axis=0)
+    a = h_inv @ np.sum(bt_w @ (s * rot @ pose_jacobians), axis=0)
+    out = h_inv @ meat @ h_inv + a @ pose_covariance @ a.T
+    return 0.5 * (out + out.T)
