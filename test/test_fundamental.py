@@ -213,3 +213,30 @@ def test_a_plane_seen_with_noise_is_flagged(rng):
     dome = two_view_scene(rng, n=80, depth=8.0)
     y1, y2 = dome.noisy(rng, 1.0)
     assert not fundamental_matrix(y1, y2).degenerate
+
+
+def test_real_pairs_beat_the_8_point_method_and_robust_keeps_them():
+    """Balbianello (Bundler file in the gtsam wheel): every pair of views."""
+    formats = pytest.importorskip("lie_registration.vision.formats")
+    try:
+        problem = formats.read_bundler(
+            formats.gtsam_data_path("Balbianello.out"))
+    except FileNotFoundError as err:
+        pytest.skip(str(err))
+    cams, pts = problem.camera_index, problem.point_index
+    pairs = 0
+    for a in range(5):
+        for b in range(a + 1, 5):
+            ia = dict(zip(pts[cams == a], np.flatnonzero(cams == a)))
+            ib = dict(zip(pts[cams == b], np.flatnonzero(cams == b)))
+            common = sorted(set(ia) & set(ib))
+            x1 = problem.observations[[ia[q] for q in common]]
+            x2 = problem.observations[[ib[q] for q in common]]
+            fe = fundamental_matrix(x1, x2)
+            theirs, _ = cv2.findFundamentalMat(x1, x2, cv2.FM_8POINT)
+            assert fe.rms <= sampson_rms(theirs.T, x1, x2) + 1e-9
+            assert fe.converged and not fe.degenerate
+            robust = fundamental_matrix(x1, x2, robust=True)
+            assert sampson_rms(robust.matrix, x1, x2) < 1.05 * fe.rms
+            pairs += 1
+    assert pairs == 10

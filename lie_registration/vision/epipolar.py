@@ -29,7 +29,10 @@ Checked against central differences (test/test_fundamental_equations.py):
 Decisions where the section is silent: the damping is ``c`` times the
 mean diagonal of the Gauss-Newton matrix (c = 1e-4 at Step 1, x10 / /10 as
 printed), so that it does not depend on units; "F~ ~ F" is a step below
-``xtol`` in the internal frame or a relative change of J below ``ftol``.
+``xtol`` in the internal frame or a relative change of J below ``ftol``;
+U, V, phi parameterize F times a fixed matrix chosen at the start so that
+phi starts at pi/8, away from the form's singular point phi = pi/4
+(``_levenberg_marquardt`` says why).
 """
 
 from dataclasses import dataclass, field
@@ -51,12 +54,16 @@ DEGREES_OF_FREEDOM = 7
 UNDETERMINED = "F undetermined"     # stop_reason when the 8-point rank < 8
 # robust=True: a match is an inlier when its studentized Sampson residual
 # is within INLIER_SIGMAS robust standard deviations (two-sided 99.9 %)
-# and its leverage is at most MAX_LEVERAGE.  A wrong match that happens to
-# lie near its epipolar line can still pull F in a direction the others
-# leave weak; its leverage then says it alone decides that direction, and
-# no other match can confirm it (benchmarks/bench_fundamental.py).
+# and its leverage h is at most max(MAX_LEVERAGE, LEVERAGE_RATIO times
+# the mean leverage 7/n).  A wrong match that happens to lie near its
+# epipolar line can still pull F in a direction the others leave weak; its
+# leverage then says it alone decides that direction, and no other match
+# can confirm it.  On real pairs of 19-47 matches true matches have h up to
+# 0.97, so the cap only applies where such leverage is anomalous (n >~ 100;
+# benchmarks/bench_fundamental.py measured both).
 INLIER_SIGMAS = 3.29
 MAX_LEVERAGE = 0.5
+LEVERAGE_RATIO = 7.0
 
 
 @dataclass
@@ -140,7 +147,7 @@ def fundamental_matrix(x1, x2, *, robust: bool = False,
                        threshold: float = 2.0,
                        initial=None,
                        max_iterations: int = 100,
-                       ftol: float = 1e-12,
+                       ftol: float = 1e-10,
                        xtol: float = 1e-12) -> FundamentalEstimate:
     """
     Estimate F from pixel matches by minimizing the Sampson error.
@@ -151,11 +158,13 @@ def fundamental_matrix(x1, x2, *, robust: bool = False,
         (``threshold`` px), then run LM on them and re-select the inliers
         as the matches whose studentized residual is within 3.29 robust
         standard deviations (1.4826 times the median) of the refined F
-        and whose leverage is at most 0.5, until that set is stable.
+        and whose leverage is at most max(0.5, 49 / n), until that set is
+        stable.
     :param initial: a 3x3 F in pixels (our convention) to start from
         instead of the 8-point method.
     :param max_iterations: limit on accepted LM steps.
-    :param ftol: stop when ``|J~ - J| <= ftol * J``.
+    :param ftol: stop when ``|J~ - J| <= ftol * J`` (1e-10: F is then
+        within about 1e-4 of its standard deviation of the minimum).
     :param xtol: stop when the change of F (internal frame) is below it.
     :returns: FundamentalEstimate.  Matches that leave F undetermined
         (fewer than 8 independent epipolar equations: points on a line, a
@@ -188,7 +197,8 @@ def fundamental_matrix(x1, x2, *, robust: bool = False,
         stud = np.abs(stud)
         scale = 1.4826 * np.median(stud[fe.inliers])
         new = stud <= INLIER_SIGMAS * max(scale, 1e-12)
-        new &= lev <= MAX_LEVERAGE
+        new &= lev <= max(MAX_LEVERAGE, LEVERAGE_RATIO * DEGREES_OF_FREEDOM
+                          / fe.num_inliers)
         if np.array_equal(new, fe.inliers) or new.sum() < MIN_MATCHES:
             break
         fe = _fit(x1, x2, new, fe.matrix, max_iterations, ftol, xtol)
@@ -241,16 +251,38 @@ def _fit(x1, x2, inliers, start, max_iterations, ftol, xtol,
 
 
 def _levenberg_marquardt(x1, x2, f0, f_start, max_iterations, ftol, xtol):
-    """Sec. 10.7, Steps 1-10; returns (F, J, iterations, converged, why)."""
-    u, phi, v = rank_two(f_start)                    # Step 1
-    fmat = compose(u, phi, v)
-    cur = sampson(fmat, x1, x2, f0)
+    """
+    Sec. 10.7, Steps 1-10; returns (F, J, iterations, converged, why).
+
+    The SVD form loses a direction at equal singular values (phi = pi/4),
+    and a sideways camera motion gives nearly equal ones in any isotropic
+    image frame; there LM crawled (30 iterations at a ratio of 0.57 on a
+    real pair).  So U, V and phi parameterize ``F_p = F N`` with the fixed
+    ``N = V0 diag(1, rho, 1) V0^T`` of the start ``U0 diag(s1, s2, 0)
+    V0^T``, ``rho = tan(pi/8) s1 / s2``: the start has phi = pi/8, as far
+    from pi/4 as from the rank-1 end phi = 0.  J is evaluated at
+    ``F = F_p N^-1`` (the Sampson error does not depend on F's scale).
+    """
+    u0, s0, v0t = np.linalg.svd(f_start)
+    rho = np.tan(np.pi / 8) * s0[0] / max(s0[1], 1e-300)
+    n_inv = v0t.T @ np.diag([1.0, 1.0 / rho, 1.0]) @ v0t
+    chain = np.kron(np.eye(3), n_inv.T)         # vec(F_p N^-1) = chain vec
+    u, phi, v = rank_two(f_start @ np.linalg.inv(n_inv))         # Step 1
+
+    def evaluate(u, phi, v):
+        raw = compose(u, phi, v) @ n_inv
+        norm = np.linalg.norm(raw)
+        fmat = raw / norm
+        return fmat, sampson(fmat, x1, x2, f0), chain / norm
+
+    fmat, cur, dchain = evaluate(u, phi, v)
     floor = 1e-28 * len(x1) * f0 ** 2
     c_rel = 1e-4
     iterations, converged, reason = 0, False, "iteration limit"
     while iterations < max_iterations:
-        grad9 = cur.jacobian.T @ cur.residuals     # Step 2 (exact gradient)
-        gn9 = cur.jacobian.T @ cur.jacobian
+        jac = cur.jacobian @ dchain                # dr / dvec(F_p)
+        grad9 = jac.T @ cur.residuals              # Step 2 (exact gradient)
+        gn9 = jac.T @ jac
         g_mat = svd_jacobian(u, v, phi)            # Step 3
         grad = g_mat.T @ grad9                     # Step 4, Eq. (10.73)
         hess = g_mat.T @ gn9 @ g_mat               # Eq. (10.77)
@@ -260,8 +292,7 @@ def _levenberg_marquardt(x1, x2, f0, f_start, max_iterations, ftol, xtol):
             u_new = so3.exp(step[:3]) @ u                          # Step 6
             v_new = so3.exp(step[3:6]) @ v
             phi_new = phi + step[6]
-            f_new = compose(u_new, phi_new, v_new)                 # Step 7
-            new = sampson(f_new, x1, x2, f0)                       # Step 8
+            f_new, new, d_new = evaluate(u_new, phi_new, v_new)    # Steps 7-8
             same = abs(new.cost - cur.cost) <= ftol * cur.cost + floor
             if new.cost < cur.cost or same:
                 break
@@ -275,7 +306,8 @@ def _levenberg_marquardt(x1, x2, f0, f_start, max_iterations, ftol, xtol):
             reason = "no decrease of J at any damping"
             break
         moved = float(np.linalg.norm(f_new - fmat))
-        u, v, phi, fmat, cur = u_new, v_new, phi_new, f_new, new   # Step 10
+        u, v, phi, fmat, cur, dchain = (u_new, v_new, phi_new, f_new, new,
+                                        d_new)                     # Step 10
         iterations += 1
         if same:
             converged, reason = True, "relative change of J below ftol"
