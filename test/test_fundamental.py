@@ -179,6 +179,12 @@ def test_bad_options_raise(rng):
         fundamental_matrix(scene.x1, scene.x2, max_iterations=-1)
     with pytest.raises(EpipolarInputError, match="threshold"):
         fundamental_matrix(scene.x1, scene.x2, robust=True, threshold=0.0)
+    with pytest.raises(EpipolarInputError, match="threshold"):
+        fundamental_matrix(scene.x1, scene.x2, robust=True, threshold="2")
+    with pytest.raises(EpipolarInputError, match="sigma"):
+        fundamental_kcr_bound(scene.fundamental, scene.x1, scene.x2, -1.0)
+    with pytest.raises(EpipolarInputError, match="fmat"):
+        fundamental_kcr_bound(np.ones(3), scene.x1, scene.x2)
 
 
 def test_points_on_a_line_are_degenerate(rng):

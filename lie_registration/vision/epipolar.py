@@ -41,7 +41,7 @@ import numpy as np
 from lie_registration.estimation import so3
 from lie_registration.vision.epipolar_covariance import pixel_covariance
 from lie_registration.vision.epipolar_robust import (homography_preferred,
-                                                     magsac_inliers,
+                                                     magsac,
                                                      studentized_residuals)
 from lie_registration.vision.hartley import (compose, eight_point_internal,
                                              normalized, rank_two)
@@ -183,7 +183,7 @@ def fundamental_matrix(x1, x2, *, robust: bool = False,
     n = len(x1)
     inliers = np.ones(n, dtype=bool)
     if robust:
-        inliers = magsac_inliers(x1, x2, threshold)
+        inliers = magsac(x1, x2, threshold)[1]
         if inliers.sum() < MIN_MATCHES:
             inliers = np.ones(n, dtype=bool)
             return _fit(x1, x2, inliers, start, max_iterations, ftol,
@@ -227,6 +227,10 @@ def _fit(x1, x2, inliers, start, max_iterations, ftol, xtol,
     else:
         f_int, cost, it, conv, why = _levenberg_marquardt(
             z1, z2, frame.f0, f_int, max_iterations, ftol, xtol)
+        if start is None:
+            f_int, cost, it, conv, why = _second_start(
+                x1[inliers], x2[inliers], frame, z1, z2,
+                (f_int, cost, it, conv, why), max_iterations, ftol, xtol)
     res = residuals(f_int, y1, y2, frame.f0)
     dof = int(inliers.sum()) - DEGREES_OF_FREEDOM
     sigma = float(np.sqrt(2.0 * cost / dof)) if dof > 0 else 0.0
@@ -248,6 +252,31 @@ def _fit(x1, x2, inliers, start, max_iterations, ftol, xtol,
         iterations=it, converged=conv, stop_reason=why, noise_level=sigma,
         covariance=cov, initial_cost=initial_cost,
         degenerate=bool(reasons), degeneracy="; ".join(reasons))
+
+
+def _second_start(x1, x2, frame, z1, z2, first, max_iterations, ftol,
+                  xtol):
+    """
+    Return the better of LM from the 8-point start and from USAC's F.
+
+    The 8-point start's rank-2 projection can be far off when the scene
+    leaves F weak; LM from it then ended in a local minimum with 6 times
+    the Sampson error in 2 of 400 trials of a shallow scene
+    (benchmarks/bench_fundamental.py).  USAC's F (a minimal-sample start,
+    0.6 ms) is a second start; LM runs from it unless it starts at more
+    than 1.5 times the first minimum.  The iterations of both are counted.
+    """
+    fmat, _ = magsac(x1, x2, 2.0)
+    if fmat is None:
+        return first
+    f_int = frame.fundamental_to_internal(fmat)
+    f_int /= np.linalg.norm(f_int)
+    if not sampson(f_int, z1, z2, frame.f0).cost < 1.5 * first[1]:
+        return first
+    second = _levenberg_marquardt(z1, z2, frame.f0, f_int, max_iterations,
+                                  ftol, xtol)
+    best = second if second[1] < first[1] else first
+    return best[:2] + (first[2] + second[2],) + best[3:]
 
 
 def _levenberg_marquardt(x1, x2, f0, f_start, max_iterations, ftol, xtol):

@@ -23,7 +23,7 @@ belong to, 9x9 and of rank 7.
 import numpy as np
 
 from lie_registration.vision.matches import (check_matches, check_matrix,
-                                             ImageFrame)
+                                             EpipolarInputError, ImageFrame)
 from lie_registration.vision.sampson import sampson
 
 
@@ -98,6 +98,10 @@ def fundamental_kcr_bound(fmat, x1, x2, sigma: float = 1.0) -> np.ndarray:
     """
     x1, x2 = check_matches(x1, x2)
     fmat = check_matrix(fmat, "fmat")
+    if not (isinstance(sigma, (int, float, np.floating, np.integer))
+            and np.isfinite(sigma) and sigma >= 0):
+        raise EpipolarInputError(f"sigma must be a number >= 0 (pixels), "
+                                 f"got {sigma!r}")
     frame = ImageFrame.of(x1, x2)
     f_int = frame.fundamental_to_internal(fmat)
     f_int /= np.linalg.norm(f_int)

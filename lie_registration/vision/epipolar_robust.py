@@ -1,7 +1,7 @@
 """
 Outliers among image matches, and when a homography explains them instead.
 
-``magsac_inliers`` asks OpenCV's USAC framework (MAGSAC++ scoring) which
+``magsac`` asks OpenCV's USAC framework (MAGSAC++ scoring) which
 matches agree with one fundamental matrix; the LM of epipolar.py then runs
 on those.  ``homography_preferred`` says when a homography H explains the
 matches within the noise (a plane, or a camera that only rotated): F is
@@ -17,28 +17,32 @@ from lie_registration.vision.matches import EpipolarInputError, ImageFrame
 from lie_registration.vision.sampson import sampson
 
 
-def magsac_inliers(x1: np.ndarray, x2: np.ndarray, threshold: float,
-                   confidence: float = 0.9999,
-                   max_iterations: int = 10000) -> np.ndarray:
+def magsac(x1: np.ndarray, x2: np.ndarray, threshold: float,
+           confidence: float = 0.9999, max_iterations: int = 10000):
     """
-    Return the (N,) bool inlier mask of OpenCV's USAC_MAGSAC for F.
+    Return OpenCV's USAC_MAGSAC F (our convention, or None) and inliers.
 
     ``threshold`` (pixels) is OpenCV's ``ransacReprojThreshold``: for
     MAGSAC++ the largest noise scale it marginalizes over.  OpenCV seeds
-    its sampler with a fixed state, so the mask is reproducible.  Its F
-    (transposed: OpenCV's is ``x2^T F x1 = 0``) is not used; LM refines.
+    its sampler with a fixed state, so the result is reproducible.  Its F
+    is transposed into ours (OpenCV's is ``x2^T F x1 = 0``); epipolar.py
+    uses the mask for robust=True and the F as a second LM start.
     """
     import cv2
 
-    if not (np.isfinite(threshold) and threshold > 0):
+    try:
+        ok = bool(np.isfinite(threshold) and threshold > 0)
+    except TypeError:
+        ok = False
+    if not ok:
         raise EpipolarInputError(f"threshold must be a positive number of "
                                  f"pixels, got {threshold!r}")
-    _, mask = cv2.findFundamentalMat(
+    fmat, mask = cv2.findFundamentalMat(
         np.ascontiguousarray(x1), np.ascontiguousarray(x2), cv2.USAC_MAGSAC,
         float(threshold), float(confidence), int(max_iterations))
-    if mask is None:
-        return np.zeros(len(x1), dtype=bool)
-    return mask.ravel().astype(bool)
+    if mask is None or fmat is None or fmat.shape != (3, 3):
+        return None, np.zeros(len(x1), dtype=bool)
+    return fmat.T, mask.ravel().astype(bool)
 
 
 def studentized_residuals(fmat: np.ndarray, x1: np.ndarray, x2: np.ndarray,
@@ -102,10 +106,10 @@ def homography_preferred(x1: np.ndarray, x2: np.ndarray,
     Under noise of sigma px per coordinate, matches that a homography H
     relates exactly have ``E[e_H] = 2 sigma^2`` (homography_errors, 2
     degrees of freedom).  The test is ``mean e_H < 2 (2 sigma^2)`` with
-    the F fit's sigma_hat: a plane or a pure rotation gives a ratio of
-    1.1-1.3 (sigma_hat of F is then below the true sigma, F over-fits),
-    a scene with depth 10-300 (test/test_fundamental.py).  Torr's GRIC
-    needs the true sigma and with the F fit's it missed planes.
+    the F fit's sigma_hat.  Simulated planes and pure rotations gave
+    ratios of 1.1-1.3 (sigma_hat of F is then below the true sigma: F
+    over-fits), domes of a few metres' depth at 10 m 10-300.  Torr's GRIC
+    needs the true sigma; with the F fit's it missed planes.
     """
     ratio = np.mean(homography_errors(x1, x2)) / (
         2.0 * max(float(sigma), 1e-9) ** 2)
