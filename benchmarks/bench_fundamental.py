@@ -375,7 +375,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     parser.add_argument("--sections", nargs="+", default=[
         "kcr", "real", "outliers", "cloud", "register"])
-    parser.add_argument("--trials", type=int, default=500,
+    parser.add_argument("--trials", type=int, default=1000,
                         help="Monte Carlo trials of kcr and cloud")
     parser.add_argument("--outlier-trials", type=int, default=200)
     parser.add_argument("--register-trials", type=int, default=300)

@@ -131,16 +131,21 @@ def svd_jacobian(u: np.ndarray, v: np.ndarray, phi: float) -> np.ndarray:
     Eq. (10.71), ``U diag(-sin phi, cos phi, 0) V^T``.
     """
     f = compose(u, phi, v)
-    fu = np.zeros((3, 3, 3))    # [row i, col j, component k of w_U]
-    fv = np.zeros((3, 3, 3))
-    for k in range(3):
-        e = np.zeros(3)
-        e[k] = 1.0
-        fu[:, :, k] = so3.hat(e) @ f
-        fv[:, :, k] = f @ so3.hat(e).T
+    fu = np.einsum("kij,jl->ilk", _GENERATORS, f)        # A(e_k) F
+    fv = np.einsum("ij,klj->ilk", f, _GENERATORS)        # F A(e_k)^T
     theta = (u[:, :2] * [-np.sin(phi), np.cos(phi)]) @ v[:, :2].T
     return np.column_stack([fu.reshape(9, 3), fv.reshape(9, 3),
                             theta.ravel()])
+
+
+_GENERATORS = so3.hat(np.eye(3))        # A(e_1), A(e_2), A(e_3)
+
+
+def _rotate(w: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """Return ``exp([w]x) m`` (OpenCV's Rodrigues: the same formula, in C)."""
+    import cv2
+
+    return cv2.Rodrigues(np.ascontiguousarray(w, dtype=np.float64))[0] @ m
 
 
 def fundamental_matrix(x1, x2, *, robust: bool = False,
@@ -315,11 +320,11 @@ def _levenberg_marquardt(x1, x2, f0, f_start, max_iterations, ftol, xtol):
         g_mat = svd_jacobian(u, v, phi)            # Step 3
         grad = g_mat.T @ grad9                     # Step 4, Eq. (10.73)
         hess = g_mat.T @ gn9 @ g_mat               # Eq. (10.77)
-        scale = max(float(np.trace(hess)) / 7.0, np.finfo(float).tiny)
+        scale = max(float(np.trace(hess)) / 7.0, 1e-300)
         while True:
             step = _solve(hess + c_rel * scale * np.eye(7), -grad)  # Step 5
-            u_new = so3.exp(step[:3]) @ u                          # Step 6
-            v_new = so3.exp(step[3:6]) @ v
+            u_new = _rotate(step[:3], u)                           # Step 6
+            v_new = _rotate(step[3:6], v)
             phi_new = phi + step[6]
             f_new, new, d_new = evaluate(u_new, phi_new, v_new)    # Steps 7-8
             same = abs(new.cost - cur.cost) <= ftol * cur.cost + floor

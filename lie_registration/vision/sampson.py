@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 _PK = np.array([1.0, 1.0, 0.0])   # the diagonal of P_k, Eq. (10.63)
+_TINY = np.finfo(float).tiny
 
 
 @dataclass
@@ -48,7 +49,7 @@ def epipolar_values(fmat: np.ndarray, x1: np.ndarray, x2: np.ndarray):
     denom = np.einsum("ni,ni->n", n1, n1) + np.einsum("ni,ni->n", n2, n2)
     # A point pair at both epipoles has no epipolar line (denominator 0);
     # its residual is then 0 / tiny = 0 instead of NaN.
-    return e, n1, n2, np.maximum(denom, np.finfo(float).tiny)
+    return e, n1, n2, np.maximum(denom, _TINY)
 
 
 def residuals(fmat: np.ndarray, x1: np.ndarray, x2: np.ndarray,
@@ -70,7 +71,8 @@ def sampson(fmat: np.ndarray, x1: np.ndarray, x2: np.ndarray,
     e, n1, n2, denom = epipolar_values(fmat, x1, x2)
     root = np.sqrt(denom)
     with np.errstate(over="ignore", invalid="ignore"):
-        slope = np.nan_to_num(0.5 * e / (denom * root))
+        slope = 0.5 * e / (denom * root)
+    slope[~np.isfinite(slope)] = 0.0
     xi = (x1[:, :, None] * x2[:, None, :]).reshape(-1, 9)
     dd = 2.0 * (n1[:, :, None] * x2[:, None, :]
                 + x1[:, :, None] * n2[:, None, :]).reshape(-1, 9)
