@@ -1,6 +1,8 @@
 """
-Cameras to clouds: the fundamental matrix (Sec. 10.7), two-view clouds,
-multi-view problems and bundle adjustment (Sec. 10.8).
+Cameras to clouds: epipolar geometry, two-view clouds, multi-view data.
+
+The fundamental matrix (Sec. 10.7) and two-view clouds with covariances;
+multi-view problems and their readers for bundle adjustment (Sec. 10.8).
 
 * matches.py: checks of pixel matches, EpipolarInputError, the internal
   image frame (centroids, the scale f0).
