@@ -76,3 +76,24 @@ def test_reconstruct_errors_are_one_line(tmp_path, capsys, content, args,
     err = capsys.readouterr().err
     assert rc == 1 and message in err, err
     assert err.count("\n") == 1
+
+
+def test_reconstruct_checks_outputs_first_and_leaves_nothing(matches, capsys,
+                                                             monkeypatch):
+    """A bad output path fails before the work; a late failure leaves none."""
+    d, _ = matches
+    base = ["reconstruct", str(d / "m.csv"), "--intrinsics", "600", "320",
+            "240"]
+    assert main(base + ["-o", str(d / "nowhere" / "o.ply")]) == 1
+    assert "does not exist" in capsys.readouterr().err
+    assert main(base + ["-o", str(d / "o.xyz")]) == 1
+    assert "unknown cloud file type" in capsys.readouterr().err
+    from lie_registration.clouds import files
+
+    def fail(cloud, path):
+        raise files.CloudFileError(f"{path}: disk full")
+    monkeypatch.setattr(files, "write_cloud", fail)
+    assert main(base + ["-o", str(d / "late.ply"), "--json",
+                        str(d / "late.json")]) == 1
+    assert "cannot write the outputs" in capsys.readouterr().err
+    assert not list(d.glob("*late*")) and not list(d.glob(".late*"))

@@ -20,7 +20,8 @@ import sys
 
 import numpy as np
 
-from lie_registration.apps.cli import _write, CliError as ReconstructError
+from lie_registration.apps.cli import CliError as ReconstructError
+from lie_registration.apps.cli import HelpFormatter
 
 MATCH_COLUMNS = ("x1", "y1", "x2", "y2")
 
@@ -35,7 +36,7 @@ def add_parser(subparsers) -> None:
         "optimally triangulated points with their covariances (N&K "
         "Appendix A plus the pose's error); write them as a cloud in camera "
         "1's frame, baseline = 1.  F's convention: (x1, y1, 1) F (x2, y2, "
-        "1)^T = 0.")
+        "1)^T = 0.", formatter_class=HelpFormatter)
     p.add_argument("matches", metavar="MATCHES.csv",
                    help="CSV with columns x1 y1 x2 y2 (pixels), header "
                    "optional")
@@ -79,6 +80,8 @@ def _run(args) -> int:
     from lie_registration.vision.matches import EpipolarInputError
     from lie_registration.vision.reconstruction import reconstruct_two_view
 
+    outputs = [args.output] + ([args.json] if args.json else [])
+    _check_outputs(outputs)                 # before any work
     x1, x2 = read_matches(args.matches)
     k1 = intrinsics(args.intrinsics, "--intrinsics")
     k2 = (None if args.intrinsics2 is None
@@ -110,16 +113,26 @@ def _run(args) -> int:
     if rec.status == "failed":
         raise ReconstructError("no point could be reconstructed: "
                                + "; ".join(rec.reasons or ["no inliers"]))
-    try:
-        write_cloud(rec.cloud, args.output)
-    except CloudError as err:
-        raise ReconstructError(str(err)) from None
-    print(f"wrote {args.output}")
-    if args.json:
-        doc = rec.to_dict()
-        doc["matches"] = os.path.abspath(args.matches)
-        _write(args.json, json.dumps(doc, indent=2))
-        print(f"wrote {args.json}")
+    doc = rec.to_dict()
+    doc["matches"] = os.path.abspath(args.matches)
+    parts = [_part(path) for path in outputs]
+    try:                  # all outputs or none: temporary names, then rename
+        write_cloud(rec.cloud, parts[0])
+        if args.json:
+            with open(parts[1], "w") as f:
+                f.write(json.dumps(doc, indent=2))
+        for part, path in zip(parts, outputs):
+            os.replace(part, path)
+    except (OSError, CloudError) as err:
+        text = err.strerror if isinstance(err, OSError) else str(err)
+        raise ReconstructError(f"cannot write the outputs: {text}") \
+            from None
+    finally:
+        for part in parts:
+            if os.path.exists(part):
+                os.unlink(part)
+    for path in outputs:
+        print(f"wrote {path}")
     if rec.reasons:
         print("warning: " + "; ".join(rec.reasons), file=sys.stderr)
     return 0
@@ -213,3 +226,27 @@ def _intrinsics_file(path: str, option: str):
     except ValueError as err:
         raise ReconstructError(f"{option} {path}: not 9 numbers nor "
                                f"YAML/JSON: {err}") from None
+
+
+def _check_outputs(paths) -> None:
+    """Fail before the work when an output cannot be written."""
+    ext = os.path.splitext(paths[0])[1].lower()
+    if ext not in (".ply", ".pcd", ".csv", ".npz"):
+        raise ReconstructError(f"-o {paths[0]}: unknown cloud file type "
+                               f"{ext or '(none)'!r} (expected .ply, .pcd, "
+                               f".csv or .npz)")
+    for path in paths:
+        folder = os.path.dirname(os.path.abspath(path))
+        if os.path.isdir(path) or not os.path.isdir(folder):
+            raise ReconstructError(f"{path}: cannot write (a directory, or "
+                                   f"its directory does not exist)")
+        if not os.access(folder, os.W_OK):
+            raise ReconstructError(f"{path}: cannot write: permission "
+                                   f"denied")
+
+
+def _part(path: str) -> str:
+    """Return a hidden temporary name beside ``path`` (same extension)."""
+    head, tail = os.path.split(path)
+    return os.path.join(head, f".{tail}.part{os.getpid()}"
+                        + os.path.splitext(tail)[1])
