@@ -39,6 +39,10 @@ $(STAMP): setup.py setup.cfg package.xml Makefile
 	@[ -x $(PY) ] || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[ros,test,interfaces]'
+	@# Compile the numba kernels into their disk cache now, not at the
+	@# first registration (tests, the node and benchmarks then load them).
+	$(PY) -m lie_registration.estimation.kernels
+	$(PY) -m lie_registration.clouds.kernels
 	@touch $(STAMP)
 
 # tf2_msgs (TFMessage, for /tf and /tf_static) has no wheel: build it into

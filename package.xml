@@ -33,8 +33,8 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-open3d-pip</exec_depend>
-  <!-- kiss-icp and rosbags have no rosdep keys: `pip install kiss-icp rosbags`
-       (README, "In a ROS 2 workspace"). -->
+  <!-- kiss-icp, rosbags, numba, small_gicp and threadpoolctl are installed
+       with pip (README, "In a ROS 2 workspace"). -->
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>

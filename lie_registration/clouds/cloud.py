@@ -15,6 +15,7 @@ from typing import Dict, Optional, Sequence
 
 import numpy as np
 
+from lie_registration.clouds import kernels
 from lie_registration.estimation.checks import check_covariances
 
 COVARIANCE_KINDS = ("absolute", "normalized")
@@ -184,7 +185,7 @@ class Cloud:
             raise CloudError(f"voxel_size must be positive, got {voxel_size}")
         if len(self) == 0:
             return np.zeros(0, dtype=np.int64)
-        return np.sort(_VoxelGroups(self.points, voxel_size).first)
+        return _VoxelGroups(self.points, voxel_size).first
 
     def voxel_downsample(self, voxel_size: float, method: str = "nearest",
                          return_index: bool = False,
@@ -201,6 +202,8 @@ class Cloud:
         (KISS-ICP's rule, see voxel_indices).  ``return_index`` adds, per
         kept voxel, the index of the point kept (for "mean": the first
         point); ``return_counts`` the number of points in each voxel.
+        Kept points come in the order of the point kept ("mean": of the
+        voxel's first point).
         """
         if not (np.isfinite(voxel_size) and voxel_size > 0):
             raise CloudError(f"voxel_size must be positive, got {voxel_size}")
@@ -214,10 +217,9 @@ class Cloud:
                                 return_counts)
         groups = _VoxelGroups(self.points, voxel_size)
         first, counts, m = groups.first, groups.counts, groups.m
-        if method == "first":
-            order = np.argsort(first)
-            return _with_extras(self.select(first[order]), first[order],
-                                counts[order], return_index, return_counts)
+        if method == "first":           # voxels come in order of first
+            return _with_extras(self.select(first), first, counts,
+                                return_index, return_counts)
         centroid = groups.sum(self.points) / counts[:, None]
         if method == "nearest":
             inverse = groups.inverse()
@@ -292,41 +294,73 @@ def _with_extras(cloud, index, counts, return_index, return_counts):
 
 class _VoxelGroups:
     """
-    Points grouped by voxel with one stable sort (no per-point loop).
+    Points grouped by voxel, voxels numbered in order of first appearance.
 
-    Groups come in voxel-key order; ``first`` is each group's first point
-    in input order (the stable sort keeps it first), ``counts`` its size,
-    ``sum(values)`` adds rows per group with np.add.reduceat.
+    ``group`` is each point's voxel, ``first`` each voxel's first point in
+    input order (ascending), ``counts`` its size; ``sum(values)`` adds rows
+    per voxel.  The hash grid of clouds/kernels.py when kernels are
+    enabled, else its numpy twins ``voxel_groups_numpy`` and
+    ``group_sums_numpy`` (no per-point loop in either).
     """
 
     def __init__(self, points: np.ndarray, voxel_size: float):
-        keys = _voxel_keys(points, voxel_size)
-        n = len(points)
-        head = np.empty(n, dtype=bool)
-        head[0] = True
-        if keys.ndim == 1:
-            self.perm = np.argsort(keys, kind="stable")
-            k = keys[self.perm]
-            head[1:] = k[1:] != k[:-1]
+        if kernels.enabled():
+            self.group, self.first, self.counts = kernels.voxel_groups(
+                points, voxel_size)
         else:
-            self.perm = np.lexsort(keys.T[::-1])
-            k = keys[self.perm]
-            head[1:] = np.any(k[1:] != k[:-1], axis=1)
-        self.starts = np.flatnonzero(head)
-        self.counts = np.diff(np.append(self.starts, n))
-        self.first = self.perm[self.starts]
-        self.m = len(self.starts)
-        self.n = n
+            self.group, self.first, self.counts = voxel_groups_numpy(
+                points, voxel_size)
+        self.m = len(self.first)
+        self.n = len(points)
 
     def sum(self, values: np.ndarray) -> np.ndarray:
-        """Return the per-group sums of the rows of (N, k) values."""
-        return np.add.reduceat(values[self.perm], self.starts, axis=0)
+        """Return the per-voxel sums of the rows of (N, k) values."""
+        if kernels.enabled():
+            return kernels.group_sums(values, self.group, self.m)
+        return group_sums_numpy(values, self.group, self.m)
 
     def inverse(self) -> np.ndarray:
-        """Return each point's group index."""
-        inv = np.empty(self.n, dtype=np.int64)
-        inv[self.perm] = np.repeat(np.arange(self.m), self.counts)
-        return inv
+        """Return each point's voxel number."""
+        return self.group
+
+
+def voxel_groups_numpy(points: np.ndarray, voxel_size: float):
+    """
+    Numpy twin of kernels.voxel_groups: (group, first, counts).
+
+    One stable sort of the packed voxel keys; groups then renumbered in
+    order of first appearance, as the hash grid numbers them.
+    """
+    keys = _voxel_keys(points, voxel_size)
+    n = len(points)
+    head = np.empty(n, dtype=bool)
+    head[0] = True
+    if keys.ndim == 1:
+        perm = np.argsort(keys, kind="stable")
+        k = keys[perm]
+        head[1:] = k[1:] != k[:-1]
+    else:
+        perm = np.lexsort(keys.T[::-1])
+        k = keys[perm]
+        head[1:] = np.any(k[1:] != k[:-1], axis=1)
+    starts = np.flatnonzero(head)
+    counts = np.diff(np.append(starts, n))
+    first = perm[starts]
+    order = np.argsort(first)
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[order] = np.arange(len(first))
+    group = np.empty(n, dtype=np.int64)
+    group[perm] = np.repeat(rank, counts)
+    return group, first[order], counts[order]
+
+
+def group_sums_numpy(values: np.ndarray, group: np.ndarray,
+                     m: int) -> np.ndarray:
+    """Numpy twin of kernels.group_sums: rows added per group (reduceat)."""
+    values = np.asarray(values, dtype=np.float64).reshape(len(group), -1)
+    perm = np.argsort(group, kind="stable")
+    starts = np.searchsorted(group[perm], np.arange(m))
+    return np.add.reduceat(values[perm], starts, axis=0)
 
 
 def _voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:

@@ -36,6 +36,8 @@ from lie_registration.clouds.covariance_checks import (CHECKS, CovarianceError,
                                                        sigma_arg, validate,
                                                        vector3_arg)
 from lie_registration.clouds.covariance_checks import EYE
+from lie_registration.clouds import kernels
+from lie_registration.clouds.neighbours import NeighbourIndex
 from lie_registration.clouds.stereo import fundamental_from_cameras, stereo
 
 
@@ -128,10 +130,11 @@ def surface(points, k: int = 20, min_eigenvalue_ratio: float = 1e-3,
     Return the local-shape covariance of each point's k nearest neighbours.
 
     The neighbourhoods (the point itself and its k - 1 nearest others; all
-    points when N < k) and their covariances (divided by the count) come
-    from Open3D.  Eigenvalues are clamped below at ``min_eigenvalue_ratio``
-    times the largest, so no matrix is singular (a plane's normal keeps a
-    small variance).
+    points when N < k) come from a KD-tree (clouds/neighbours.py), their
+    covariances (divided by the count) from clouds/kernels.py.
+    Eigenvalues are clamped below at ``min_eigenvalue_ratio`` times the
+    largest, so no matrix is singular (a plane's normal keeps a small
+    variance).
 
     ``gicp=False``: metric (m^2), the neighbourhood's own spread; the
     pipeline uses it for the along-surface error of nearest-neighbour
@@ -153,21 +156,38 @@ def surface(points, k: int = 20, min_eigenvalue_ratio: float = 1e-3,
     if len(pts) < 3:
         raise CovarianceError(f"the surface model needs at least 3 points, "
                               f"got {len(pts)}")
-    import open3d as o3d
+    return local_shape(pts, k, ratio, gicp)
 
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    pcd.estimate_covariances(o3d.geometry.KDTreeSearchParamKNN(k))
-    covs = np.array(pcd.covariances, dtype=np.float64)
+
+def local_shape(pts: np.ndarray, k: int, ratio: float, gicp: bool,
+                index: Optional[NeighbourIndex] = None) -> np.ndarray:
+    """
+    ``surface`` on checked arguments (float64 (N, 3) points, N >= 3).
+
+    ``index``: a NeighbourIndex over exactly these points, to reuse a tree
+    that the caller has built anyway (the pipeline's target tree).
+    """
+    if index is None:
+        index = NeighbourIndex(pts)
+    nbr, _ = index.knn(pts, min(k, len(pts)))
     if gicp:
         # Eigenvalues (eps, 1, 1): only the normal (smallest eigenvector)
         # matters, I - (1 - eps) n n^T, so no full eigen-decomposition.
-        normal, spread = _smallest_eigenvector(covs)
+        if kernels.enabled():
+            normal, spread = kernels.neighbourhood_normals(pts, nbr)
+        else:
+            normal, spread = smallest_eigenvector(
+                neighbourhood_covariances_numpy(pts, nbr))
         if not np.any(spread > 0):
             raise CovarianceError("the surface model needs points that are "
                                   "not all identical")
         out = EYE - (1.0 - ratio) * normal[:, :, None] * normal[:, None, :]
         out[spread <= 1e-12 * np.median(spread[spread > 0])] = EYE
         return out
+    if kernels.enabled():
+        covs = kernels.neighbourhood_covariances(pts, nbr)
+    else:
+        covs = neighbourhood_covariances_numpy(pts, nbr)
     values, vectors = np.linalg.eigh(covs)          # ascending
     largest = values[:, 2]
     positive = largest[largest > 0]
@@ -181,7 +201,15 @@ def surface(points, k: int = 20, min_eigenvalue_ratio: float = 1e-3,
     return out
 
 
-def _smallest_eigenvector(covs: np.ndarray):
+def neighbourhood_covariances_numpy(points: np.ndarray,
+                                    neighbours: np.ndarray) -> np.ndarray:
+    """Numpy twin of kernels.neighbourhood_covariances (two-pass, / k)."""
+    group = points[neighbours]                       # (N, k, 3)
+    d = group - group.mean(axis=1, keepdims=True)
+    return np.einsum("nki,nkj->nij", d, d) / neighbours.shape[1]
+
+
+def smallest_eigenvector(covs: np.ndarray):
     """
     Return (unit eigenvector of the smallest eigenvalue, trace) per matrix.
 
@@ -200,7 +228,10 @@ def _smallest_eigenvector(covs: np.ndarray):
     p = np.sqrt((diag + 2.0 * off) / 6.0)
     safe = np.where(p > 0, p, 1.0)
     b = (a - q[:, None, None] * EYE) / safe[:, None, None]
-    r = np.clip(np.linalg.det(b) / 2.0, -1.0, 1.0)
+    det = (b[:, 0, 0] * (b[:, 1, 1] * b[:, 2, 2] - b[:, 1, 2] * b[:, 1, 2])
+           - b[:, 0, 1] * (b[:, 0, 1] * b[:, 2, 2] - b[:, 1, 2] * b[:, 0, 2])
+           + b[:, 0, 2] * (b[:, 0, 1] * b[:, 1, 2] - b[:, 1, 1] * b[:, 0, 2]))
+    r = np.clip(det / 2.0, -1.0, 1.0)
     smallest = q + 2.0 * p * np.cos(np.arccos(r) / 3.0 + 2.0 * np.pi / 3.0)
     m = a - smallest[:, None, None] * EYE
     rows = (m[:, 0], m[:, 1], m[:, 2])

@@ -11,6 +11,8 @@ from typing import Dict, Optional, Tuple
 
 import numpy as np
 
+from lie_registration.estimation import kernels
+
 Points = np.ndarray   # (N, 3)
 Covs = np.ndarray     # (N, 3, 3)
 
@@ -79,12 +81,8 @@ def check_covariances(a: Covs, name: str, error=ValueError,
     a = np.asarray(a)
     n = a.shape[0]
     flat = a.reshape(n, 9)
-    for start in range(0, n, _CHECK_BLOCK):
-        bad, what = _check_block(flat[start:start + _CHECK_BLOCK], rtol,
-                                 psd_rtol)
-        if bad is None:
-            continue
-        i = start + bad
+    i, what = _first_fault(flat, rtol, psd_rtol)
+    if i is not None:
         if what == "finite":
             raise error(f"{name}[{i}] has non-finite entries: "
                         f"{a[i].tolist()}")
@@ -98,6 +96,25 @@ def check_covariances(a: Covs, name: str, error=ValueError,
 
 
 _CHECK_BLOCK = 8192
+
+
+def _first_fault(flat: np.ndarray, rtol: float, psd_rtol: float):
+    """
+    Return (index, fault) of the first bad row, or (None, "").
+
+    The compiled kernels.covariance_status when kernels are enabled, else
+    its numpy twin: _check_block over blocks that stay in cache.
+    """
+    if kernels.ENABLED:
+        i, what = kernels.covariance_status(flat, rtol, psd_rtol,
+                                            _CHECK_BLOCK)
+        return (i, what) if i >= 0 else (None, "")
+    for start in range(0, len(flat), _CHECK_BLOCK):
+        bad, what = _check_block(flat[start:start + _CHECK_BLOCK], rtol,
+                                 psd_rtol)
+        if bad is not None:
+            return start + bad, what
+    return None, ""
 
 
 def _check_block(flat: np.ndarray, rtol: float, psd_rtol: float):

@@ -8,14 +8,18 @@ term Eq. (21) omits), ``gauss_newton_hessian`` H (Eqs. (23)-(31)), and
 ``finish`` the statistics at a solution: sigma_hat, the covariance
 sigma_hat^2 H^-1 mapped back to original coordinates and the degeneracy
 verdict.  The solvers (similarity.py, closed_form.py, kcr.py) share it.
+``derivatives`` gives J, gradient and H in one pass of the compiled kernel
+(kernels.py), with ``derivatives_numpy`` (the three numpy functions above)
+as its twin.
 """
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Optional
 
 import numpy as np
 
-from lie_registration.estimation import so3
+from lie_registration.estimation import kernels, so3
 from lie_registration.estimation.checks import MODELS
 from lie_registration.estimation.estimate import (pull_back_hessian,
                                                   SimilarityEstimate)
@@ -91,6 +95,16 @@ class Evaluation:
     u: np.ndarray       # (3, N) W_a e_a
 
 
+@dataclass
+class Derivatives:
+    """J, its exact gradient and H at one (R, t^, s), and sum_a tr W_a."""
+
+    cost: float
+    gradient: np.ndarray    # (7,) in (w, t^, s)
+    hessian: np.ndarray     # (7, 7) Gauss-Newton
+    wtrace: float           # sum over the points of tr W_a
+
+
 class Problem:
     """
     The estimation problem in centred, scaled coordinates.
@@ -98,9 +112,12 @@ class Problem:
     ``r^ = (r - c) / L`` and ``r'^ = (r' - c') / L``; then
     ``r'^ = s R r^ + t^`` with ``t^ = (t + s R c - c') / L``.  J, R and s
     are unchanged; this keeps the GPS data (6,000 km from the origin) as
-    well conditioned as data at the origin.  Covariances are held as
-    component-major (9, N) / (6, N) arrays; when both are None (identity)
-    they are single columns that broadcast over the points.
+    well conditioned as data at the origin.  The points and covariances
+    are kept as given (point-major, for the compiled kernels, which
+    normalize on the fly); the numpy twins read the component-major
+    (3, N), (9, N) and (6, N) forms ``r``, ``rp``, ``v9``, ``vp6``, built
+    on first use (single columns that broadcast when both covariances are
+    None, the identity).
     """
 
     def __init__(self, src: Points, tgt: Points, vs: Optional[Covs],
@@ -115,20 +132,41 @@ class Problem:
         a = src - self.c
         spread = float(np.sqrt(np.einsum("ij,ij->", a, a) / n))
         self.length = spread if spread > 0 else 1.0
-        inv_l = 1.0 / self.length
-        self.r = np.ascontiguousarray((a * inv_l).T)
-        self.rp = np.ascontiguousarray(((tgt - self.cp) * inv_l).T)
-        l2 = inv_l * inv_l
-        eye9 = np.eye(3).reshape(9, 1)
-        if vs is None and vt is None:
-            self.v9 = eye9 * l2
-            self.vp6 = eye9[SYM6] * l2
-        else:
-            vs = np.broadcast_to(np.eye(3), (n, 3, 3)) if vs is None else vs
-            vt = np.broadcast_to(np.eye(3), (n, 3, 3)) if vt is None else vt
-            self.v9 = np.ascontiguousarray(vs.reshape(n, 9).T) * l2
-            self.vp6 = vt.reshape(n, 9).T[SYM6] * l2
+        self.inv_l = 1.0 / self.length
+        self.src = np.ascontiguousarray(src, dtype=np.float64)
+        self.tgt = np.ascontiguousarray(tgt, dtype=np.float64)
+        self.identity = vs is None and vt is None
+        self.vs = _point_major(vs, n)
+        self.vt = _point_major(vt, n)
         self.n = n
+
+    @cached_property
+    def r(self) -> np.ndarray:
+        """(3, N) normalized source points (numpy twins)."""
+        return np.ascontiguousarray(((self.src - self.c) * self.inv_l).T)
+
+    @cached_property
+    def rp(self) -> np.ndarray:
+        """(3, N) normalized target points (numpy twins)."""
+        return np.ascontiguousarray(((self.tgt - self.cp) * self.inv_l).T)
+
+    @cached_property
+    def v9(self) -> np.ndarray:
+        """(9, N) or (9, 1) normalized source covariances (numpy twins)."""
+        l2 = self.inv_l * self.inv_l
+        if self.identity:
+            return np.eye(3).reshape(9, 1) * l2
+        vs = np.broadcast_to(self.vs, (self.n, 3, 3))
+        return np.ascontiguousarray(vs.reshape(self.n, 9).T) * l2
+
+    @cached_property
+    def vp6(self) -> np.ndarray:
+        """(6, N) or (6, 1) normalized target covariances (numpy twins)."""
+        l2 = self.inv_l * self.inv_l
+        if self.identity:
+            return np.eye(3).reshape(9, 1)[SYM6] * l2
+        vt = np.broadcast_to(self.vt, (self.n, 3, 3))
+        return vt.reshape(self.n, 9).T[SYM6] * l2
 
     def to_normalized(self, r: Mat3, t: Vec3, s: float) -> Vec3:
         return (t + s * r @ self.c - self.cp) / self.length
@@ -159,6 +197,33 @@ class Problem:
         cost = 0.5 * float(np.einsum("ij,ij->", e, u))   # Eq. (9)
         return Evaluation(cost, q, e, m6, w6, u)
 
+    def derivatives(self, r: Mat3, tn: Vec3, s: float
+                    ) -> Optional[Derivatives]:
+        """
+        J, gradient and H at (R, t^, s) in one pass; None where W is singular.
+
+        The compiled kernel (kernels.cost_derivatives) when kernels are
+        enabled, else its numpy twin ``derivatives_numpy``.
+        """
+        if not kernels.ENABLED:
+            return self.derivatives_numpy(r, tn, s)
+        bad, cost, g, h, wtrace = kernels.cost_derivatives(
+            r, tn, s, self.src, self.tgt, self.c, self.cp, self.inv_l,
+            self.vs, self.vt)
+        if bad >= 0:
+            return None
+        return Derivatives(cost, g, h, wtrace)
+
+    def derivatives_numpy(self, r: Mat3, tn: Vec3, s: float
+                          ) -> Optional[Derivatives]:
+        """Numpy twin of ``derivatives``: evaluate, gradient, H."""
+        ev = self.evaluate(r, tn, s)
+        if ev is None:
+            return None
+        wtrace = self.n * float(np.mean(ev.w6[0] + ev.w6[3] + ev.w6[5]))
+        return Derivatives(ev.cost, self.gradient(ev, s),
+                           gauss_newton_hessian(ev.q, ev.w6, s), wtrace)
+
     def best_translation(self, r: Mat3, s: float, tn: Vec3) -> Vec3:
         """
         Return the t^ minimising J at fixed (R, s); tn where W is singular.
@@ -166,7 +231,20 @@ class Problem:
         W does not depend on t, so ``t^ = (sum W)^-1 sum W (r'^ - s R r^)``
         exactly.  Starting LM there keeps a rotation error in the initial
         guess from turning into a large offset of data far from the origin.
+        The compiled kernel (kernels.weighted_sums) when enabled, else the
+        numpy twin ``best_translation_numpy``.
         """
+        if not kernels.ENABLED or self.identity:
+            return self.best_translation_numpy(r, s, tn)
+        bad, wsum, rhs = kernels.weighted_sums(
+            r, s, self.src, self.tgt, self.c, self.cp, self.inv_l, self.vs,
+            self.vt)
+        if bad >= 0:
+            return tn
+        return np.linalg.solve(wsum[FULL9].reshape(3, 3), rhs)
+
+    def best_translation_numpy(self, r: Mat3, s: float, tn: Vec3) -> Vec3:
+        """Numpy twin of ``best_translation``."""
         v6 = (s * s) * (kron6(r) @ self.v9) + self.vp6
         w6, det = inv_sym(v6)
         if not np.all(det > 0):
@@ -205,14 +283,24 @@ class Problem:
         return g
 
 
+def _point_major(v: Optional[Covs], n: int) -> np.ndarray:
+    """(N, 3, 3) float64 covariances, or (1, 3, 3) for one shared by all."""
+    if v is None:
+        return np.eye(3)[None]
+    v = np.asarray(v, dtype=np.float64)
+    if v.ndim == 3 and v.shape[0] == n and n > 1 and v.strides[0] == 0:
+        return np.ascontiguousarray(v[:1])      # broadcast from one (3, 3)
+    return np.ascontiguousarray(v)
+
+
 def finish(prob: Problem, model, r, tn, s, iterations, converged, reason,
-           absolute, ev: Optional[Evaluation] = None) -> SimilarityEstimate:
+           absolute, ev: Optional[Derivatives] = None) -> SimilarityEstimate:
     """Map the solution back and attach J, sigma_hat, H, covariance."""
     if ev is None:
-        ev = prob.evaluate(r, tn, s)
+        ev = prob.derivatives(r, tn, s)
     idx = np.asarray(MODELS[model])
     p = len(idx)
-    h_norm = gauss_newton_hessian(ev.q, ev.w6, s)
+    h_norm = ev.hessian
     cov_norm, degenerate, why = inverse_on(h_norm, idx, prob, r)
     dof = 3 * prob.n - p
     sigma2 = 2.0 * ev.cost / dof

@@ -37,8 +37,7 @@ from lie_registration.estimation.checks import (as_covariances, as_points,
 from lie_registration.estimation.closed_form import closed_form_params
 from lie_registration.estimation.estimate import (as_initial, InitialGuess,
                                                   SimilarityEstimate)
-from lie_registration.estimation.problem import (finish, gauss_newton_hessian,
-                                                 Problem)
+from lie_registration.estimation.problem import finish, Problem
 from lie_registration.estimation.sym3 import centroid
 
 
@@ -120,7 +119,7 @@ def _levenberg_marquardt(prob: Problem, model: str, free, r, tn, s,
                          statistics=True):
     """N&K Sec. 5, Steps 1-7, with D[H] damping and C <- 10C / C/10."""
     idx = np.asarray(free)
-    ev = prob.evaluate(r, tn, s)
+    ev = prob.derivatives(r, tn, s)
     if ev is None:
         i = prob.singular_point(r, s)
         raise EstimationInputError(
@@ -128,14 +127,14 @@ def _levenberg_marquardt(prob: Problem, model: str, free, r, tn, s,
             f"target_cov[{i}] leave a direction with no noise at all")
     # Costs below this are rounding noise (residuals ~1e-14 in normalized
     # units), so the relative test of Steps 6-7 cannot be met exactly.
-    floor = 1e-28 * prob.n * float(np.mean(ev.w6[0] + ev.w6[3] + ev.w6[5]))
+    floor = 1e-28 * ev.wtrace
     c_damp = 1e-4                                   # Step 1
     iterations = 0
     converged = False
     reason = "iteration limit"
     while iterations < max_iterations:
-        g = prob.gradient(ev, s)[idx]                # Step 2
-        h = gauss_newton_hessian(ev.q, ev.w6, s)[np.ix_(idx, idx)]
+        g = ev.gradient[idx]                          # Step 2
+        h = ev.hessian[np.ix_(idx, idx)]
         dh = np.diag(np.diag(h))
         while True:
             delta = _solve(h + c_damp * dh, -g)          # Step 3, Eq. (32)
@@ -144,7 +143,7 @@ def _levenberg_marquardt(prob: Problem, model: str, free, r, tn, s,
             r_new = so3.exp(step[:3]) @ r                # Step 4, Eq. (33)
             tn_new = tn + step[3:6]
             s_new = s + step[6]
-            ev_new = (prob.evaluate(r_new, tn_new, s_new)
+            ev_new = (prob.derivatives(r_new, tn_new, s_new)
                       if s_new > 0 else None)             # Step 5
             same = (ev_new is not None and abs(ev_new.cost - ev.cost)
                     <= ftol * ev.cost + floor)
@@ -235,12 +234,12 @@ def cost_and_gradient(source, target, source_cov=None, target_cov=None, *,
                    as_covariances(target_cov, n, "target_cov"),
                    centre=False)
     tn = prob.to_normalized(r, t, scale)
-    ev = prob.evaluate(r, tn, scale)
+    ev = prob.derivatives(r, tn, scale)
     if ev is None:
         i = prob.singular_point(r, scale)
         raise EstimationInputError(f"s^2 R V R^T + V' is singular at point "
                                    f"{i}")
-    g = prob.gradient(ev, scale)
+    g = ev.gradient.copy()
     # back from (w, t^, s) to (w, t, s): t^ = (t + s R c - c') / L, c = 0.
     g[3:6] /= prob.length
     return ev.cost, g

@@ -25,6 +25,8 @@ accurate for every angle in [0, pi].
 
 from typing import Tuple
 
+import math
+
 import numpy as np
 
 # Below this angle (rad) exp and log use Taylor series; their truncation
@@ -73,6 +75,8 @@ def exp(w: np.ndarray) -> np.ndarray:
     ``|w| < pi``.
     """
     w = np.asarray(w, dtype=float)
+    if w.shape == (3,):
+        return _exp_one(w)
     theta2 = np.sum(w * w, axis=-1)
     theta = np.sqrt(theta2)
     small = theta < SMALL_ANGLE
@@ -85,6 +89,25 @@ def exp(w: np.ndarray) -> np.ndarray:
     k = hat(w)
     eye = np.broadcast_to(np.eye(3), k.shape)
     return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
+
+
+def _exp_one(w: np.ndarray) -> np.ndarray:
+    """``exp`` of one 3-vector in scalar arithmetic (10x less overhead)."""
+    x, y, z = float(w[0]), float(w[1]), float(w[2])
+    theta2 = x * x + y * y + z * z
+    theta = math.sqrt(theta2)
+    if theta < SMALL_ANGLE:
+        a = 1.0 - theta2 / 6.0 + theta2 * theta2 / 120.0
+        b = 0.5 - theta2 / 24.0 + theta2 * theta2 / 720.0
+    else:
+        a = math.sin(theta) / theta
+        half = math.sin(0.5 * theta) / theta
+        b = 2.0 * half * half
+    # I + a [w]x + b [w]x^2, with [w]x^2 = w w^T - theta^2 I.
+    return np.array([
+        [1.0 + b * (x * x - theta2), b * x * y - a * z, b * x * z + a * y],
+        [b * x * y + a * z, 1.0 + b * (y * y - theta2), b * y * z - a * x],
+        [b * x * z - a * y, b * y * z + a * x, 1.0 + b * (z * z - theta2)]])
 
 
 def log(r: np.ndarray) -> np.ndarray:

@@ -5,7 +5,7 @@ KISS-ICP (``kiss-icp`` 1.x, its public Python API) does what it does well:
 its voxel hash map and robust point-to-point ICP give the initial rigid
 pose, and its adaptive threshold bounds the pair distance (3 sigma, as in
 KISS-ICP).  Its API returns poses, not pairs, so the pairs are formed here:
-the nearest target point (scipy's cKDTree) of every mapped source point
+the nearest target point (clouds/neighbours.py) of every mapped source point
 within that distance, each pair keeping the covariances of both its points.
 
 A nearest-neighbour pair between two independent scans is not two
@@ -33,15 +33,17 @@ Pairs are gated by their Mahalanobis distance under the current W
 (sigma_hat > 1 on absolute covariances) the gate widens by sigma_hat^2.
 """
 
+import os
 from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
-from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
 from lie_registration.clouds import covariance
+from lie_registration.clouds.neighbours import NeighbourIndex
 from lie_registration.registration.config import RegistrationConfig
+from lie_registration.estimation import kernels
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.sym3 import mahalanobis2
 
@@ -137,7 +139,8 @@ def _rigid(est: SimilarityEstimate) -> np.ndarray:
 
 
 def surface_covariances(points: np.ndarray, spacing: float, spread: float,
-                        k: int, adaptive: bool = True) -> np.ndarray:
+                        k: int, adaptive: bool = True,
+                        index: Optional[NeighbourIndex] = None) -> np.ndarray:
     """
     Covariance of the along-surface offset of a nearest-neighbour pair.
 
@@ -151,15 +154,22 @@ def surface_covariances(points: np.ndarray, spacing: float, spread: float,
     spinning LiDAR, whose neighbours on the next ring are out of reach)
     gets ``sd^2 I``, since its surface orientation is unknown: GICP's plane
     through a line has an arbitrary normal, which biased the street scans'
-    pitch by 0.9 of its standard deviation.
+    pitch by 0.9 of its standard deviation.  ``index``: a NeighbourIndex
+    over these points to reuse (the target's, built for the association
+    anyway).
     """
     base = spread * spacing
+    pts = np.asarray(points, dtype=float)
     if not adaptive:
-        shape = covariance.surface(points, k=min(k, len(points)),
-                                   min_eigenvalue_ratio=1e-3, gicp=True)
+        if len(pts) < 3:
+            shape = covariance.surface(pts, k=k, gicp=True)
+        else:
+            shape = covariance.local_shape(pts, k, 1e-3, True, index)
         return shape * base ** 2
-    local = covariance.surface(points, k=min(k, len(points)),
-                               min_eigenvalue_ratio=1e-6)
+    if len(pts) < 3:
+        local = covariance.surface(pts, k=k, min_eigenvalue_ratio=1e-6)
+    else:
+        local = covariance.local_shape(pts, k, 1e-6, False, index)
     values, vectors = np.linalg.eigh(local)            # ascending
     l1, l2 = values[:, 2], values[:, 1]
     sd2 = np.maximum(base ** 2, l1)
@@ -188,27 +198,26 @@ class Pairs:
 
 
 class Associator:
-    """Nearest-neighbour pairs into one target cloud (KD-tree built once)."""
+    """
+    Nearest-neighbour pairs into one target cloud (KD-tree built once).
 
-    # Below this many queries a thread pool costs more than it saves.
-    PARALLEL_QUERIES = 50000
+    The tree is clouds/neighbours.py's NeighbourIndex (small_gicp's KD-tree,
+    chosen by benchmarks/bench_kdtree.py); ``index`` is there for the
+    target's surface covariances too.
+    """
 
     def __init__(self, target_points: np.ndarray, workers: int = 0):
         """Index the target points; workers 0 means all cores."""
         self.points = np.asarray(target_points)
-        self.tree = cKDTree(self.points)
-        self.workers = workers if workers > 0 else -1
+        self.index = NeighbourIndex(self.points, workers if workers > 0
+                                    else (os.cpu_count() or 1))
 
     def nearest(self, mapped_source: np.ndarray, max_distance: float
                 ) -> Pairs:
         """Return the pairs whose nearest target lies within max_distance."""
-        workers = (self.workers if len(mapped_source) >= self.PARALLEL_QUERIES
-                   else 1)
-        dist, idx = self.tree.query(mapped_source, k=1,
-                                    distance_upper_bound=max_distance,
-                                    workers=workers)
-        ok = np.isfinite(dist)
-        return Pairs(np.flatnonzero(ok), idx[ok])
+        idx, d2 = self.index.nearest(mapped_source)
+        ok = np.flatnonzero(d2 <= max_distance * max_distance)
+        return Pairs(ok, idx[ok])
 
 
 class SymmetricAssociator:
@@ -268,13 +277,28 @@ def gate(pairs: Pairs, mapped_source, target_points, source_cov,
 
     ``d^2 = e^T (s^2 R V R^T + V')^-1 e <= inflation * chi2(p, 3)`` with
     the target covariances as given (measurement plus pair term);
-    ``mapped_source`` is the source already mapped by ``estimate``.
+    ``mapped_source`` is the source already mapped by ``estimate``.  The
+    distances come from estimation/kernels.py's pair_mahalanobis2 (one
+    pass, no (M, 3, 3) temporaries), or its numpy twin ``pair_distances``.
     """
+    limit = inflation * chi2.ppf(probability, 3)
+    if kernels.ENABLED:
+        d2 = kernels.pair_mahalanobis2(
+            mapped_source, target_points, pairs.source, pairs.target,
+            source_cov, target_cov, estimate.rotation, estimate.scale)
+    else:
+        d2 = pair_distances(pairs, mapped_source, target_points, source_cov,
+                            target_cov, estimate)
+    return d2 <= limit
+
+
+def pair_distances(pairs: Pairs, mapped_source, target_points, source_cov,
+                   target_cov, estimate: SimilarityEstimate) -> np.ndarray:
+    """Numpy twin of kernels.pair_mahalanobis2: the gate's d^2 per pair."""
     e = target_points[pairs.target] - mapped_source[pairs.source]
     v = estimate.apply_covariances(source_cov[pairs.source]) + \
         target_cov[pairs.target]
-    limit = inflation * chi2.ppf(probability, 3)
-    return mahalanobis2(e, v) <= limit
+    return mahalanobis2(e, v)
 
 
 def gate_inflation(estimate: Optional[SimilarityEstimate],

@@ -1,0 +1,258 @@
+"""
+Compiled per-point kernels of the clouds (numba), each with a numpy twin.
+
+* ``voxel_groups``: one pass of a hash grid over the points gives each
+  point's voxel, each voxel's first point and its count, voxels numbered
+  in the order they first appear; twin: ``cloud.voxel_groups_numpy`` (a
+  sort of packed keys).  ``group_sums`` adds rows per voxel (centroids,
+  covariance sums ``sum V``, attributes); twin: ``cloud.group_sums_numpy``.
+* ``neighbourhood_covariances``: the covariance of each point's
+  k-neighbourhood (given as indices from a KD-tree); twin:
+  ``covariance.neighbourhood_covariances_numpy``.
+* ``neighbourhood_normals``: the same covariance and the unit eigenvector of
+  its smallest eigenvalue (closed form, as ``covariance.smallest_eigenvector``)
+  with the trace; twin: those two numpy functions in turn.
+
+The hash grid replaces an argsort of 70k keys (5x faster on the KITTI
+scans); the neighbourhood kernels replace (k, 3, 3) temporaries per point.
+As in estimation/kernels.py: cached on disk, ``warm_up()`` compiles or
+loads them, ``LIE_REGISTRATION_KERNELS=numpy`` selects the twins.
+"""
+
+import math
+import time
+
+import numpy as np
+
+from lie_registration.estimation.kernels import _c, _ci, jit
+from lie_registration.estimation import kernels as _estimation_kernels
+
+# The spatial hash of Teschner et al. (2003), as in KISS-ICP's voxel map.
+_P1, _P2, _P3 = 73856093, 19349669, 83492791
+
+
+def enabled() -> bool:
+    """Return whether the compiled kernels run (one switch for the package)."""
+    return _estimation_kernels.ENABLED
+
+
+@jit
+def _slot(kx, ky, kz, mask):
+    """Home slot of a voxel key in a table of mask + 1 (a power of 2)."""
+    h = ((np.uint64(kx) * np.uint64(_P1)) ^ (np.uint64(ky) * np.uint64(_P2))
+         ^ (np.uint64(kz) * np.uint64(_P3)))
+    return ((h * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(32)) & mask
+
+
+@jit
+def _voxel_groups(points, inv_voxel):
+    n = points.shape[0]
+    # Open addressing, linear probing, kept at most half full: the table
+    # grows with the voxels found (a few thousand), not with the points,
+    # so that it stays in cache.
+    size = 1024
+    mask = np.uint64(size - 1)
+    slots = np.full(size, -1, dtype=np.int64)
+    keys = np.empty((n, 3), dtype=np.int64)
+    group = np.empty(n, dtype=np.int64)
+    first = np.empty(n, dtype=np.int64)
+    counts = np.empty(n, dtype=np.int64)
+    m = 0
+    for i in range(n):
+        kx = np.int64(math.floor(points[i, 0] * inv_voxel))
+        ky = np.int64(math.floor(points[i, 1] * inv_voxel))
+        kz = np.int64(math.floor(points[i, 2] * inv_voxel))
+        h = _slot(kx, ky, kz, mask)
+        while True:
+            g = slots[h]
+            if g < 0:
+                slots[h] = m
+                keys[m, 0] = kx
+                keys[m, 1] = ky
+                keys[m, 2] = kz
+                first[m] = i
+                counts[m] = 1
+                group[i] = m
+                m += 1
+                break
+            if keys[g, 0] == kx and keys[g, 1] == ky and keys[g, 2] == kz:
+                counts[g] += 1
+                group[i] = g
+                break
+            h = (h + np.uint64(1)) & mask
+        if 2 * m > size:                    # grow and re-insert
+            size *= 2
+            mask = np.uint64(size - 1)
+            slots = np.full(size, -1, dtype=np.int64)
+            for g in range(m):
+                h = _slot(keys[g, 0], keys[g, 1], keys[g, 2], mask)
+                while slots[h] >= 0:
+                    h = (h + np.uint64(1)) & mask
+                slots[h] = g
+    return group, first[:m].copy(), counts[:m].copy()
+
+
+def voxel_groups(points, voxel_size: float):
+    """
+    Group (N, 3) points by voxel ``floor(p / voxel_size)`` (a hash grid).
+
+    Returns ``(group (N,), first (M,), counts (M,))``: each point's voxel
+    number, each voxel's first point (ascending: voxels are numbered in the
+    order they first appear) and its number of points.
+    """
+    return _voxel_groups(_c(points), 1.0 / float(voxel_size))
+
+
+@jit
+def _group_sums(values, group, m):
+    out = np.zeros((m, values.shape[1]))
+    for i in range(values.shape[0]):
+        g = group[i]
+        for k in range(values.shape[1]):
+            out[g, k] += values[i, k]
+    return out
+
+
+def group_sums(values, group, m: int):
+    """Return the (M, k) sums of the rows of (N, k) ``values`` per group."""
+    return _group_sums(_c(values), _ci(group), int(m))
+
+
+@jit
+def _neighbourhood_covariances(points, nbr):
+    n, k = nbr.shape
+    out = np.empty((n, 3, 3))
+    for i in range(n):
+        mx = my = mz = 0.0
+        for j in range(k):
+            p = nbr[i, j]
+            mx += points[p, 0]
+            my += points[p, 1]
+            mz += points[p, 2]
+        mx /= k
+        my /= k
+        mz /= k
+        xx = xy = xz = yy = yz = zz = 0.0
+        for j in range(k):
+            p = nbr[i, j]
+            dx = points[p, 0] - mx
+            dy = points[p, 1] - my
+            dz = points[p, 2] - mz
+            xx += dx * dx
+            xy += dx * dy
+            xz += dx * dz
+            yy += dy * dy
+            yz += dy * dz
+            zz += dz * dz
+        out[i, 0, 0] = xx / k
+        out[i, 0, 1] = out[i, 1, 0] = xy / k
+        out[i, 0, 2] = out[i, 2, 0] = xz / k
+        out[i, 1, 1] = yy / k
+        out[i, 1, 2] = out[i, 2, 1] = yz / k
+        out[i, 2, 2] = zz / k
+    return out
+
+
+def neighbourhood_covariances(points, neighbours):
+    """
+    Covariance (divided by k) of each point's k neighbours.
+
+    ``neighbours`` (N, k) indices into ``points`` (M, 3), e.g. a KD-tree's
+    k nearest (the point itself among them); two-pass (mean first).
+    """
+    return _neighbourhood_covariances(_c(points), _ci(neighbours))
+
+
+@jit
+def _smallest_eigenvector(a):
+    """Return the unit eigenvector of the smallest eigenvalue, and 3 q."""
+    q = (a[0, 0] + a[1, 1] + a[2, 2]) / 3.0
+    off = a[0, 1] ** 2 + a[0, 2] ** 2 + a[1, 2] ** 2
+    diag = (a[0, 0] - q) ** 2 + (a[1, 1] - q) ** 2 + (a[2, 2] - q) ** 2
+    p = math.sqrt((diag + 2.0 * off) / 6.0)
+    safe = p if p > 0 else 1.0
+    b00 = (a[0, 0] - q) / safe
+    b11 = (a[1, 1] - q) / safe
+    b22 = (a[2, 2] - q) / safe
+    b01 = a[0, 1] / safe
+    b02 = a[0, 2] / safe
+    b12 = a[1, 2] / safe
+    det = (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02)
+           + b02 * (b01 * b12 - b11 * b02))
+    r = min(max(det / 2.0, -1.0), 1.0)
+    smallest = q + 2.0 * p * math.cos(math.acos(r) / 3.0 + 2.0 * math.pi / 3.0)
+    m = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            m[i, j] = a[i, j] - (smallest if i == j else 0.0)
+    best = -1.0
+    vec = np.zeros(3)
+    for i, j in ((0, 1), (0, 2), (1, 2)):
+        cx = m[i, 1] * m[j, 2] - m[i, 2] * m[j, 1]
+        cy = m[i, 2] * m[j, 0] - m[i, 0] * m[j, 2]
+        cz = m[i, 0] * m[j, 1] - m[i, 1] * m[j, 0]
+        size = math.sqrt(cx * cx + cy * cy + cz * cz)
+        if size > best:
+            best = size
+            vec[0], vec[1], vec[2] = cx, cy, cz
+    scale = 0.0
+    for i in range(3):
+        for j in range(3):
+            scale = max(scale, abs(m[i, j]))
+    if not best > 1e-10 * max(scale, 1e-300) ** 2:
+        # rank(C - lambda I) <= 1: orthogonal to its dominant row.
+        row = 0
+        norm = -1.0
+        for i in range(3):
+            size = math.sqrt(m[i, 0] ** 2 + m[i, 1] ** 2 + m[i, 2] ** 2)
+            if size > norm:
+                norm = size
+                row = i
+        x, y, z = m[row, 0], m[row, 1], m[row, 2]
+        if abs(x) < 0.9:                    # row x (1, 0, 0)
+            vec[0], vec[1], vec[2] = 0.0, z, -y
+        else:                               # row x (0, 1, 0)
+            vec[0], vec[1], vec[2] = -z, 0.0, x
+        if not math.sqrt(vec[0] ** 2 + vec[1] ** 2 + vec[2] ** 2) > 0:
+            vec[0], vec[1], vec[2] = 0.0, 0.0, 1.0
+    size = math.sqrt(vec[0] ** 2 + vec[1] ** 2 + vec[2] ** 2)
+    return vec / size, 3.0 * q
+
+
+@jit
+def _neighbourhood_normals(points, nbr):
+    covs = _neighbourhood_covariances(points, nbr)
+    n = covs.shape[0]
+    normals = np.empty((n, 3))
+    traces = np.empty(n)
+    for i in range(n):
+        normals[i], traces[i] = _smallest_eigenvector(covs[i])
+    return normals, traces
+
+
+def neighbourhood_normals(points, neighbours):
+    """
+    Return (unit normal (N, 3), trace (N,)) of each point's neighbourhood.
+
+    The normal is the eigenvector of the smallest eigenvalue of the
+    neighbourhood covariance (``neighbourhood_covariances``), by the closed
+    form of ``covariance.smallest_eigenvector``; the trace is the total
+    spread.
+    """
+    return _neighbourhood_normals(_c(points), _ci(neighbours))
+
+
+def warm_up() -> float:
+    """Compile (or load from the disk cache) every kernel; return seconds."""
+    t0 = time.perf_counter()
+    pts = np.random.default_rng(0).normal(size=(8, 3))
+    group, first, counts = voxel_groups(pts, 0.5)
+    group_sums(pts, group, len(first))
+    nbr = np.tile(np.arange(4), (8, 1))
+    neighbourhood_covariances(pts, nbr)
+    neighbourhood_normals(pts, nbr)
+    return time.perf_counter() - t0
+
+
+if __name__ == "__main__":
+    print(f"cloud kernels ready in {warm_up():.2f} s")

@@ -1,0 +1,432 @@
+"""
+Compiled per-point kernels of the estimator (numba), each with a numpy twin.
+
+The estimator's work per Levenberg-Marquardt step is one pass over the
+point pairs; numpy makes it a dozen passes over (6, N) temporaries.  Each
+kernel here fuses one such pass and sits beside the numpy function it
+replaces, which stays callable and which the tests compare with (agreement
+to 1e-12 on random inputs, test/test_kernels.py):
+
+* ``cost_derivatives``: J (N&K Eq. (9)), its exact gradient (Eqs. (19)-(21)
+  with the dW/ds term) and the Gauss-Newton Hessian (Eqs. (23)-(31)) in
+  normalized coordinates; twin: ``Problem.evaluate`` + ``Problem.gradient``
+  + ``gauss_newton_hessian`` (problem.py).
+* ``weighted_sums``: ``sum W_a`` and ``sum W_a (r'_a - s R r_a)``, the
+  best translation at fixed (R, s); twin: ``Problem.best_translation``.
+* ``pair_mahalanobis2``: the chi-square gate's ``e^T (s^2 R V R^T + V')^-1
+  e`` for index pairs; twin: ``apply_covariances`` + ``sym3.mahalanobis2``.
+* ``covariance_status``: finite, symmetric, PSD per matrix; twin:
+  ``checks._check_block``.
+
+Compilation is cached on disk (``cache=True``, in ``__pycache__`` beside
+this file or numba's user cache); ``warm_up()`` compiles or loads every
+signature the package uses, so that the first real call is not the one that
+pays (``python -m lie_registration.estimation.kernels`` does it at install,
+the node at start).  ``LIE_REGISTRATION_KERNELS=numpy`` in the environment
+(or ``ENABLED = False``) runs the numpy twins instead.
+"""
+
+import os
+import time
+
+import numpy as np
+
+try:
+    import numba
+except ImportError:                 # pragma: no cover - numba is required
+    numba = None
+
+# Whether the compiled kernels run (else the numpy twins).
+ENABLED = numba is not None and os.environ.get(
+    "LIE_REGISTRATION_KERNELS", "numba").lower() != "numpy"
+
+
+def jit(function):
+    """Compile with numba: cached on disk, no GIL, IEEE arithmetic."""
+    if numba is None:               # pragma: no cover
+        return function
+    return numba.njit(cache=True, nogil=True, fastmath=False)(function)
+
+
+@jit
+def _cofactors(a, b, c, d, e, f):
+    """Return the cofactors and the determinant of a symmetric 3x3."""
+    ca = d * f - e * e
+    cb = c * e - b * f
+    cc = b * e - c * d
+    det = a * ca + b * cb + c * cc
+    return ca, cb, cc, a * f - c * c, b * c - a * e, a * d - b * b, det
+
+
+@jit
+def _rotated9(r00, r01, r02, r10, r11, r12, r20, r21, r22, v, i, scale):
+    """
+    Return the 6 entries (xx xy xz yy yz zz) of R (scale V_i) R^T.
+
+    R comes as nine scalars, which the calling loop keeps in registers
+    (read from an array inside the loop, they cost 50 % more).
+    """
+    v00 = v[i, 0, 0] * scale
+    v01 = v[i, 0, 1] * scale
+    v02 = v[i, 0, 2] * scale
+    v10 = v[i, 1, 0] * scale
+    v11 = v[i, 1, 1] * scale
+    v12 = v[i, 1, 2] * scale
+    v20 = v[i, 2, 0] * scale
+    v21 = v[i, 2, 1] * scale
+    v22 = v[i, 2, 2] * scale
+    t00 = r00 * v00 + r01 * v10 + r02 * v20
+    t01 = r00 * v01 + r01 * v11 + r02 * v21
+    t02 = r00 * v02 + r01 * v12 + r02 * v22
+    t10 = r10 * v00 + r11 * v10 + r12 * v20
+    t11 = r10 * v01 + r11 * v11 + r12 * v21
+    t12 = r10 * v02 + r11 * v12 + r12 * v22
+    t20 = r20 * v00 + r21 * v10 + r22 * v20
+    t21 = r20 * v01 + r21 * v11 + r22 * v21
+    t22 = r20 * v02 + r21 * v12 + r22 * v22
+    return (t00 * r00 + t01 * r01 + t02 * r02,
+            t00 * r10 + t01 * r11 + t02 * r12,
+            t00 * r20 + t01 * r21 + t02 * r22,
+            t10 * r10 + t11 * r11 + t12 * r12,
+            t10 * r20 + t11 * r21 + t12 * r22,
+            t20 * r20 + t21 * r21 + t22 * r22)
+
+
+@jit
+def _cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, l2, vs, vt):
+    # Scalars only inside the loop: stores into arrays would make LLVM
+    # reload every input after each point (it cannot rule out aliasing).
+    # The W of Eq. (8) is written out here and in _weighted_sums rather
+    # than shared through a helper returning it: that measured 25-70 %
+    # slower (numba does not flatten the returned tuple).
+    r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
+    r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
+    r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
+    c0, c1, c2 = c[0], c[1], c[2]
+    p0, p1, p2 = cp[0], cp[1], cp[2]
+    t0, t1, t2 = tn[0], tn[1], tn[2]
+    one_v = vs.shape[0] == 1
+    one_vp = vt.shape[0] == 1
+    s2 = s * s
+    cost = wtrace = 0.0
+    g0 = g1 = g2 = g3 = g4 = g5 = g6 = 0.0
+    # H blocks: ww (6 unique), wt (9), ws (3), tt (6), ts (3), ss (1).
+    hw00 = hw01 = hw02 = hw11 = hw12 = hw22 = 0.0
+    hx00 = hx01 = hx02 = hx10 = hx11 = hx12 = hx20 = hx21 = hx22 = 0.0
+    hs0 = hs1 = hs2 = 0.0
+    ht00 = ht01 = ht02 = ht11 = ht12 = ht22 = 0.0
+    hq0 = hq1 = hq2 = 0.0
+    hss = 0.0
+    for p in range(src.shape[0]):
+        x0 = (src[p, 0] - c0) * inv_l
+        x1 = (src[p, 1] - c1) * inv_l
+        x2 = (src[p, 2] - c2) * inv_l
+        q0 = r00 * x0 + r01 * x1 + r02 * x2
+        q1 = r10 * x0 + r11 * x1 + r12 * x2
+        q2 = r20 * x0 + r21 * x1 + r22 * x2
+        e0 = (tgt[p, 0] - p0) * inv_l - s * q0 - t0
+        e1 = (tgt[p, 1] - p1) * inv_l - s * q1 - t1
+        e2 = (tgt[p, 2] - p2) * inv_l - s * q2 - t2
+        ma, mb, mc, md, me, mf = _rotated9(
+            r00, r01, r02, r10, r11, r12, r20, r21, r22, vs,
+            0 if one_v else p, l2)
+        j = 0 if one_vp else p
+        a = s2 * ma + vt[j, 0, 0] * l2
+        b = s2 * mb + vt[j, 0, 1] * l2
+        cc = s2 * mc + vt[j, 0, 2] * l2
+        d = s2 * md + vt[j, 1, 1] * l2
+        e = s2 * me + vt[j, 1, 2] * l2
+        f = s2 * mf + vt[j, 2, 2] * l2
+        wa, wb, wc, wd, we, wf, det = _cofactors(a, b, cc, d, e, f)
+        tr = a + d + f
+        if not det > 1e-15 * (tr * tr * tr):
+            return p, 0.0, np.zeros(7), np.zeros((7, 7)), 0.0
+        inv = 1.0 / (det if det > 0 else 1.0)
+        wa *= inv
+        wb *= inv
+        wc *= inv
+        wd *= inv
+        we *= inv
+        wf *= inv
+        u0 = wa * e0 + wb * e1 + wc * e2
+        u1 = wb * e0 + wd * e1 + we * e2
+        u2 = wc * e0 + we * e1 + wf * e2
+        cost += e0 * u0 + e1 * u1 + e2 * u2       # Eq. (9), times 2
+        wtrace += wa + wd + wf
+        # m = R V0 R^T u; grad_w = s u x (q + s m)  (Eq. (19), W term in)
+        m0 = ma * u0 + mb * u1 + mc * u2
+        m1 = mb * u0 + md * u1 + me * u2
+        m2 = mc * u0 + me * u1 + mf * u2
+        y0 = q0 + s * m0
+        y1 = q1 + s * m1
+        y2 = q2 + s * m2
+        g0 += u1 * y2 - u2 * y1
+        g1 += u2 * y0 - u0 * y2
+        g2 += u0 * y1 - u1 * y0
+        g3 -= u0                                    # Eq. (20)
+        g4 -= u1
+        g5 -= u2
+        g6 -= q0 * u0 + q1 * u1 + q2 * u2 + s * (
+            u0 * m0 + u1 * m1 + u2 * m2)            # Eq. (21) + dW/ds
+        # H = sum J^T W J, J = [s A, -I, -q], A = [q]x (Eqs. (23)-(31));
+        # X = W A column by column, then A^T X, -X^T, q x Wq, W, Wq, qWq.
+        xa0 = wb * q2 - wc * q1
+        xa1 = wd * q2 - we * q1
+        xa2 = we * q2 - wf * q1
+        xb0 = wc * q0 - wa * q2
+        xb1 = we * q0 - wb * q2
+        xb2 = wf * q0 - wc * q2
+        xc0 = wa * q1 - wb * q0
+        xc1 = wb * q1 - wd * q0
+        xc2 = wc * q1 - we * q0
+        hw00 += q2 * xa1 - q1 * xa2
+        hw01 += q2 * xb1 - q1 * xb2
+        hw02 += q2 * xc1 - q1 * xc2
+        hw11 += q0 * xb2 - q2 * xb0
+        hw12 += q0 * xc2 - q2 * xc0
+        hw22 += q1 * xc0 - q0 * xc1
+        hx00 -= xa0
+        hx01 -= xa1
+        hx02 -= xa2
+        hx10 -= xb0
+        hx11 -= xb1
+        hx12 -= xb2
+        hx20 -= xc0
+        hx21 -= xc1
+        hx22 -= xc2
+        k0 = wa * q0 + wb * q1 + wc * q2
+        k1 = wb * q0 + wd * q1 + we * q2
+        k2 = wc * q0 + we * q1 + wf * q2
+        hs0 += q1 * k2 - q2 * k1
+        hs1 += q2 * k0 - q0 * k2
+        hs2 += q0 * k1 - q1 * k0
+        ht00 += wa
+        ht01 += wb
+        ht02 += wc
+        ht11 += wd
+        ht12 += we
+        ht22 += wf
+        hq0 += k0
+        hq1 += k1
+        hq2 += k2
+        hss += q0 * k0 + q1 * k1 + q2 * k2
+    grad = np.array([s * g0, s * g1, s * g2, g3, g4, g5, g6])
+    h = np.empty((7, 7))
+    block = ((hw00, hw01, hw02), (hw01, hw11, hw12), (hw02, hw12, hw22))
+    cross = ((hx00, hx01, hx02), (hx10, hx11, hx12), (hx20, hx21, hx22))
+    tt = ((ht00, ht01, ht02), (ht01, ht11, ht12), (ht02, ht12, ht22))
+    ws = (hs0, hs1, hs2)
+    ts = (hq0, hq1, hq2)
+    for i in range(3):
+        for k in range(3):
+            h[i, k] = s2 * block[i][k]
+            h[i, 3 + k] = h[3 + k, i] = s * cross[i][k]
+            h[3 + i, 3 + k] = tt[i][k]
+        h[i, 6] = h[6, i] = s * ws[i]
+        h[3 + i, 6] = h[6, 3 + i] = ts[i]
+    h[6, 6] = hss
+    return -1, 0.5 * cost, grad, h, wtrace
+
+
+def cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, vs, vt):
+    """
+    J, its exact gradient, the Gauss-Newton H and sum of tr W, in one pass.
+
+    The points as given, ``src`` and ``tgt`` (N, 3), are normalized on the
+    fly, ``r^ = (r - c) inv_l``, ``r'^ = (r' - c') inv_l`` (problem.py
+    Problem), and the covariances ``vs``, ``vt`` (N, 3, 3) scaled by
+    ``inv_l^2``; a (1, 3, 3) array is one covariance for every point.  At
+    ``(rot, tn, s)`` returns ``(bad, cost, gradient (7,), hessian (7, 7),
+    sum_a tr W_a)`` in (w, t^, s).  ``bad`` is -1, or the index of the
+    first point whose ``s^2 R V R^T + V'`` is singular (the other values
+    are then meaningless).
+    """
+    return _cost_derivatives(
+        _c(rot), _c(tn), float(s), _c(src), _c(tgt), _c(c), _c(cp),
+        float(inv_l), float(inv_l) ** 2, _c(vs), _c(vt))
+
+
+@jit
+def _weighted_sums(rot, s, src, tgt, c, cp, inv_l, l2, vs, vt):
+    r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
+    r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
+    r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
+    c0, c1, c2 = c[0], c[1], c[2]
+    p0, p1, p2 = cp[0], cp[1], cp[2]
+    one_v = vs.shape[0] == 1
+    one_vp = vt.shape[0] == 1
+    s2 = s * s
+    sa = sb = sc = sd = se = sf = 0.0
+    h0 = h1 = h2 = 0.0
+    for p in range(src.shape[0]):
+        ma, mb, mc, md, me, mf = _rotated9(
+            r00, r01, r02, r10, r11, r12, r20, r21, r22, vs,
+            0 if one_v else p, l2)
+        j = 0 if one_vp else p
+        wa, wb, wc, wd, we, wf, det = _cofactors(
+            s2 * ma + vt[j, 0, 0] * l2, s2 * mb + vt[j, 0, 1] * l2,
+            s2 * mc + vt[j, 0, 2] * l2, s2 * md + vt[j, 1, 1] * l2,
+            s2 * me + vt[j, 1, 2] * l2, s2 * mf + vt[j, 2, 2] * l2)
+        if not det > 0:
+            return p, np.zeros(6), np.zeros(3)
+        inv = 1.0 / det
+        wa *= inv
+        wb *= inv
+        wc *= inv
+        wd *= inv
+        we *= inv
+        wf *= inv
+        x0 = (src[p, 0] - c0) * inv_l
+        x1 = (src[p, 1] - c1) * inv_l
+        x2 = (src[p, 2] - c2) * inv_l
+        d0 = (tgt[p, 0] - p0) * inv_l - s * (r00 * x0 + r01 * x1 + r02 * x2)
+        d1 = (tgt[p, 1] - p1) * inv_l - s * (r10 * x0 + r11 * x1 + r12 * x2)
+        d2 = (tgt[p, 2] - p2) * inv_l - s * (r20 * x0 + r21 * x1 + r22 * x2)
+        sa += wa
+        sb += wb
+        sc += wc
+        sd += wd
+        se += we
+        sf += wf
+        h0 += wa * d0 + wb * d1 + wc * d2
+        h1 += wb * d0 + wd * d1 + we * d2
+        h2 += wc * d0 + we * d1 + wf * d2
+    return -1, np.array([sa, sb, sc, sd, se, sf]), np.array([h0, h1, h2])
+
+
+def weighted_sums(rot, s, src, tgt, c, cp, inv_l, vs, vt):
+    """
+    Return ``(bad, sum W_a as 6 entries, sum W_a (r'^_a - s R r^_a))``.
+
+    ``W_a = (s^2 R V0[r_a] R^T + V0[r'_a])^-1`` in normalized coordinates;
+    arguments as for ``cost_derivatives``.  ``bad`` is -1, or the first
+    point whose matrix has no positive determinant.
+    """
+    return _weighted_sums(_c(rot), float(s), _c(src), _c(tgt), _c(c),
+                          _c(cp), float(inv_l), float(inv_l) ** 2, _c(vs),
+                          _c(vt))
+
+
+@jit
+def _pair_mahalanobis2(mapped, target, si, ti, src_cov, tgt_cov, rot, s):
+    r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
+    r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
+    r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
+    n = si.shape[0]
+    out = np.empty(n)
+    s2 = s * s
+    for p in range(n):
+        i = si[p]
+        k = ti[p]
+        m = _rotated9(r00, r01, r02, r10, r11, r12, r20, r21, r22, src_cov,
+                      i, 1.0)
+        wa, wb, wc, wd, we, wf, det = _cofactors(
+            s2 * m[0] + tgt_cov[k, 0, 0], s2 * m[1] + tgt_cov[k, 0, 1],
+            s2 * m[2] + tgt_cov[k, 0, 2], s2 * m[3] + tgt_cov[k, 1, 1],
+            s2 * m[4] + tgt_cov[k, 1, 2], s2 * m[5] + tgt_cov[k, 2, 2])
+        if not det > 0:
+            out[p] = np.inf
+            continue
+        inv = 1.0 / det
+        e0 = target[k, 0] - mapped[i, 0]
+        e1 = target[k, 1] - mapped[i, 1]
+        e2 = target[k, 2] - mapped[i, 2]
+        out[p] = (e0 * (wa * inv * e0 + wb * inv * e1 + wc * inv * e2)
+                  + e1 * (wb * inv * e0 + wd * inv * e1 + we * inv * e2)
+                  + e2 * (wc * inv * e0 + we * inv * e1 + wf * inv * e2))
+    return out
+
+
+def pair_mahalanobis2(mapped, target, si, ti, src_cov, tgt_cov, rot, s):
+    """
+    Return ``e^T (s^2 R V_i R^T + V'_k)^-1 e`` for pairs (i, k) = (si, ti).
+
+    ``e = target[k] - mapped[i]`` with ``mapped`` the source points already
+    mapped by (R, t, s); ``src_cov``, ``tgt_cov`` (N, 3, 3) symmetric (only
+    the upper triangle of ``V'`` is read).  A pair whose matrix has no
+    positive determinant gets inf.
+    """
+    return _pair_mahalanobis2(_c(mapped), _c(target), _ci(si), _ci(ti),
+                              _c(src_cov), _c(tgt_cov), _c(rot), float(s))
+
+
+@jit
+def _covariance_status(flat, rtol, psd_rtol, block):
+    tiny = np.finfo(np.float64).tiny
+    n = flat.shape[0]
+    for start in range(0, n, block):
+        stop = min(n, start + block)
+        for p in range(start, stop):            # the twin's order of tests
+            for k in range(9):
+                if not np.isfinite(flat[p, k]):
+                    return p, 1
+        for p in range(start, stop):
+            scale = abs(flat[p, 0]) + abs(flat[p, 4]) + abs(flat[p, 8]) + tiny
+            asym = max(max(abs(flat[p, 1] - flat[p, 3]),
+                           abs(flat[p, 2] - flat[p, 6])),
+                       abs(flat[p, 5] - flat[p, 7]))
+            if asym > rtol * scale:
+                return p, 2
+        for p in range(start, stop):
+            xx, xy, xz = flat[p, 0], flat[p, 1], flat[p, 2]
+            yy, yz, zz = flat[p, 4], flat[p, 5], flat[p, 8]
+            tr = max(xx + yy + zz, 0.0)
+            tol = psd_rtol * tr
+            tol2 = tol * tr
+            det = (xx * (yy * zz - yz * yz) - xy * (xy * zz - yz * xz)
+                   + xz * (xy * yz - yy * xz))
+            if not (xx >= -tol and yy >= -tol and zz >= -tol
+                    and xx * yy - xy * xy >= -tol2
+                    and xx * zz - xz * xz >= -tol2
+                    and yy * zz - yz * yz >= -tol2 and det >= -tol2 * tr):
+                return p, 3
+    return -1, 0
+
+
+# What covariance_status found at its index.
+COVARIANCE_FAULTS = ("", "finite", "symmetric", "psd")
+
+
+def covariance_status(flat, rtol, psd_rtol, block=8192):
+    """
+    Return ``(index, fault)`` of the first (N, 9) row that is not a covariance.
+
+    ``fault`` is "finite", "symmetric" or "psd": the tests of
+    checks._check_block, its numpy twin, with the same tolerances and in
+    the same order (per block of ``block`` rows: finiteness of every row,
+    then symmetry, then the principal minors); ``(-1, "")`` when every row
+    passes.
+    """
+    i, code = _covariance_status(_c(flat), float(rtol), float(psd_rtol),
+                                 int(block))
+    return int(i), COVARIANCE_FAULTS[code]
+
+
+def _c(x):
+    return np.ascontiguousarray(x, dtype=np.float64)
+
+
+def _ci(x):
+    return np.ascontiguousarray(x, dtype=np.int64)
+
+
+def warm_up() -> float:
+    """Compile (or load from the disk cache) every kernel; return seconds."""
+    t0 = time.perf_counter()
+    if numba is None:               # pragma: no cover
+        return 0.0
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(4, 3)), rng.normal(size=(4, 3))
+    c, rot = np.zeros(3), np.eye(3)
+    for covs in (np.eye(3)[None], np.tile(np.eye(3), (4, 1, 1))):
+        cost_derivatives(rot, c, 1.0, a, b, c, c, 1.0, covs, covs)
+        weighted_sums(rot, 1.0, a, b, c, c, 1.0, covs, covs)
+    idx = np.arange(4)
+    covs = np.tile(np.eye(3), (4, 1, 1))
+    pair_mahalanobis2(a, b, idx, idx, covs, covs, rot, 1.0)
+    covariance_status(covs.reshape(4, 9), 1e-9, 1e-6)
+    return time.perf_counter() - t0
+
+
+if __name__ == "__main__":
+    print(f"estimation kernels ready in {warm_up():.2f} s")

@@ -1,0 +1,281 @@
+"""
+Compiled kernels against their numpy twins (agreement to 1e-12).
+
+Every numba kernel of estimation/kernels.py and clouds/kernels.py is
+compared with the numpy function it replaces on random inputs, including
+the cases where the twins take a special branch (singular weights,
+non-finite, asymmetric or indefinite covariances, duplicate and collinear
+neighbourhoods, voxels across the origin).  The KD-tree wrapper is checked
+against scipy's, and register() against itself with the twins.
+"""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from conftest import random_covariances, random_rotation
+from lie_registration.clouds import kernels as ck
+from lie_registration.clouds.cloud import (Cloud, group_sums_numpy,
+                                           voxel_groups_numpy)
+from lie_registration.clouds.covariance import (
+    neighbourhood_covariances_numpy, smallest_eigenvector)
+from lie_registration.clouds.neighbours import NeighbourIndex
+from lie_registration.estimation import checks
+from lie_registration.estimation import kernels as ek
+from lie_registration.estimation.estimate import SimilarityEstimate
+from lie_registration.estimation.problem import Problem
+from lie_registration.registration.correspondence import (Pairs,
+                                                          pair_distances)
+
+TIGHT = 1e-12
+
+
+def _close(a, b, rtol=TIGHT):
+    """Assert agreement relative to the largest entry of b."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    scale = max(float(np.max(np.abs(b))), np.finfo(float).tiny)
+    np.testing.assert_allclose(a, b, rtol=rtol, atol=rtol * scale)
+
+
+def _problem(rng, n, *, with_source=True, with_target=True, shared=False):
+    src = rng.normal(size=(n, 3)) * 5.0 + [100.0, -20.0, 3.0]
+    rot = random_rotation(rng)
+    tgt = 1.3 * src @ rot.T + [1.0, 2.0, 3.0] + rng.normal(size=(n, 3))
+    vs = random_covariances(rng, n, 100.0) if with_source else None
+    vt = random_covariances(rng, n, 100.0) if with_target else None
+    if shared and vs is not None:
+        vs = np.broadcast_to(vs[0], (n, 3, 3))
+    return Problem(src, tgt, vs, vt, centre=True), rot
+
+
+@pytest.mark.parametrize("case", ["full", "source only", "target only",
+                                  "identity", "one shared"])
+def test_cost_derivatives_match_numpy(case, rng):
+    """J, gradient, H and sum tr W agree with the numpy twin."""
+    kw = {"full": {}, "source only": {"with_target": False},
+          "target only": {"with_source": False},
+          "identity": {"with_source": False, "with_target": False},
+          "one shared": {"shared": True}}[case]
+    prob, rot = _problem(rng, 500, **kw)
+    for _ in range(3):
+        r = random_rotation(rng, 0.3) @ rot
+        tn = rng.normal(size=3) * 0.2
+        s = rng.uniform(0.5, 2.0)
+        bad, cost, g, h, wtrace = ek.cost_derivatives(
+            r, tn, s, prob.src, prob.tgt, prob.c, prob.cp, prob.inv_l,
+            prob.vs, prob.vt)
+        twin = prob.derivatives_numpy(r, tn, s)
+        assert bad == -1
+        _close(cost, twin.cost)
+        _close(g, twin.gradient)
+        _close(h, twin.hessian)
+        _close(wtrace, twin.wtrace)
+        np.testing.assert_array_equal(h, h.T)
+
+
+def test_cost_derivatives_find_the_singular_point(rng):
+    """A point with no noise at all is reported at its index, like numpy."""
+    prob, rot = _problem(rng, 50)
+    prob.vs[17] = 0.0
+    prob.vt[17] = 0.0
+    bad = ek.cost_derivatives(rot, np.zeros(3), 1.0, prob.src, prob.tgt,
+                              prob.c, prob.cp, prob.inv_l, prob.vs,
+                              prob.vt)[0]
+    assert bad == 17 == prob.singular_point(rot, 1.0)
+    assert prob.derivatives(rot, np.zeros(3), 1.0) is None
+    assert prob.derivatives_numpy(rot, np.zeros(3), 1.0) is None
+
+
+def test_weighted_sums_give_the_numpy_best_translation(rng):
+    """The kernel's best translation equals the numpy twin's."""
+    prob, rot = _problem(rng, 400)
+    r, s, tn = random_rotation(rng, 0.2) @ rot, 1.1, np.zeros(3)
+    _close(prob.best_translation(r, s, tn),
+           prob.best_translation_numpy(r, s, tn))
+    bad, wsum, rhs = ek.weighted_sums(r, s, prob.src, prob.tgt, prob.c,
+                                      prob.cp, prob.inv_l, prob.vs, prob.vt)
+    assert bad == -1
+    v6 = (s * s) * (np.kron(r, r)[[0, 1, 2, 4, 5, 8]] @ prob.v9) + prob.vp6
+    from lie_registration.estimation.sym3 import inv_sym
+    _close(wsum, inv_sym(v6)[0].sum(axis=1))
+
+
+def test_pair_mahalanobis2_matches_numpy(rng):
+    """The gate's d^2 agree with the numpy twin; a singular pair is inf."""
+    n, m = 300, 200
+    src = rng.normal(size=(n, 3)) * 3
+    tgt = rng.normal(size=(m, 3)) * 3
+    vs = random_covariances(rng, n, 50.0, 1e-2)
+    vt = random_covariances(rng, m, 50.0, 1e-2)
+    vs[5] = 0.0
+    vt[9] = 0.0
+    est = SimilarityEstimate(rotation=random_rotation(rng),
+                             translation=rng.normal(size=3), scale=0.8)
+    mapped = est.apply(src)
+    pairs = Pairs(rng.integers(0, n, 1000), rng.integers(0, m, 1000))
+    pairs.source[:3] = 5
+    pairs.target[:3] = 9
+    d2 = ek.pair_mahalanobis2(mapped, tgt, pairs.source, pairs.target, vs,
+                              vt, est.rotation, est.scale)
+    twin = pair_distances(pairs, mapped, tgt, vs, vt, est)
+    assert np.isinf(d2[:3]).all() and np.isinf(twin[:3]).all()
+    np.testing.assert_array_equal(np.isinf(d2), np.isinf(twin))
+    ok = np.isfinite(twin)
+    np.testing.assert_allclose(d2[ok], twin[ok], rtol=TIGHT)
+
+
+@pytest.mark.parametrize("faults", [[], [(40, "psd")], [(3, "symmetric")],
+                                    [(11, "finite")],
+                                    [(2, "psd"), (5, "finite")],
+                                    [(9, "symmetric"), (30, "finite")]])
+def test_covariance_status_matches_numpy(faults, rng):
+    """First fault and its kind as the numpy blocks find them."""
+    covs = random_covariances(rng, 64, 10.0)
+    for i, what in faults:
+        if what == "psd":
+            covs[i] = -covs[i]
+        elif what == "symmetric":
+            covs[i, 0, 1] += 1.0
+        else:
+            covs[i, 2, 2] = np.nan
+    flat = covs.reshape(-1, 9)
+    block = 8                       # small blocks: the order of the tests
+    expected = (None, "")
+    for start in range(0, len(flat), block):
+        bad, what = checks._check_block(flat[start:start + block], 1e-9,
+                                        1e-6)
+        if bad is not None:
+            expected = (start + bad, what)
+            break
+    i, what = ek.covariance_status(flat, 1e-9, 1e-6, block)
+    assert ((None if i < 0 else i), what) == expected
+
+
+def test_check_covariances_same_messages_both_ways(rng, monkeypatch):
+    """The public check raises the same message with kernels or numpy."""
+    covs = random_covariances(rng, 20000, 10.0)
+    covs[12345] = -covs[12345]
+    messages = []
+    for enabled in (True, False):
+        monkeypatch.setattr(ek, "ENABLED", enabled)
+        with pytest.raises(ValueError) as err:
+            checks.check_covariances(covs, "v")
+        messages.append(str(err.value))
+    assert messages[0] == messages[1]
+    assert "v[12345] is not positive semi-definite" in messages[0]
+
+
+@pytest.mark.parametrize("voxel", [0.05, 0.5, 3.0])
+def test_voxel_groups_match_numpy(voxel, rng):
+    """Same voxel per point, first points and counts as the sort."""
+    pts = rng.normal(size=(5000, 3)) * [20.0, 20.0, 2.0]
+    pts[:100] = pts[100:200]                  # exact duplicates
+    pts[200:210] = 0.0                        # on voxel corners
+    pts[210:220] = -1e-300
+    group, first, counts = ck.voxel_groups(pts, voxel)
+    g2, f2, c2 = voxel_groups_numpy(pts, voxel)
+    np.testing.assert_array_equal(group, g2)
+    np.testing.assert_array_equal(first, f2)
+    np.testing.assert_array_equal(counts, c2)
+    assert np.all(np.diff(first) > 0) and counts.sum() == len(pts)
+    values = rng.normal(size=(len(pts), 9))
+    _close(ck.group_sums(values, group, len(first)),
+           group_sums_numpy(values, group, len(first)))
+
+
+def test_voxel_downsample_same_cloud_both_ways(rng, monkeypatch):
+    """Cloud.voxel_downsample gives the same cloud with kernels or numpy."""
+    pts = rng.normal(size=(3000, 3)) * 10
+    cloud = Cloud(pts, random_covariances(rng, 3000, 5.0, 1e-4),
+                  attributes={"intensity": rng.uniform(size=3000),
+                              "ring": rng.integers(0, 16, 3000)})
+    out = {}
+    for enabled in (True, False):
+        monkeypatch.setattr(ek, "ENABLED", enabled)
+        out[enabled] = {m: cloud.voxel_downsample(1.0, m, True, True)
+                        for m in ("mean", "nearest", "first")}
+    for m in ("mean", "nearest", "first"):
+        (a, ia, ca), (b, ib, cb) = out[True][m], out[False][m]
+        np.testing.assert_array_equal(ia, ib)
+        np.testing.assert_array_equal(ca, cb)
+        _close(a.points, b.points)
+        _close(a.covariances, b.covariances)
+        _close(a.attributes["intensity"], b.attributes["intensity"])
+        np.testing.assert_array_equal(a.attributes["ring"],
+                                      b.attributes["ring"])
+
+
+def test_neighbourhood_kernels_match_numpy(rng):
+    """Covariances and normals of k-neighbourhoods, degenerate ones too."""
+    plane = rng.normal(size=(300, 3)) * [5.0, 5.0, 0.01]
+    line = np.outer(np.linspace(0, 1, 40), [1.0, 2.0, 3.0])
+    dup = np.tile([[1.0, 2.0, 3.0]], (20, 1))
+    blob = rng.normal(size=(200, 3))
+    pts = np.concatenate([plane, line + 50, dup + 100, blob - 50])
+    nbr = cKDTree(pts).query(pts, k=10)[1]
+    covs = ck.neighbourhood_covariances(pts, nbr)
+    twin = neighbourhood_covariances_numpy(pts, nbr)
+    _close(covs, twin)
+    normal, trace = ck.neighbourhood_normals(pts, nbr)
+    n2, t2 = smallest_eigenvector(twin)
+    _close(trace, t2)
+    # Normals agree up to sign where the smallest eigenvalue is simple.
+    dots = np.abs(np.einsum("ij,ij->i", normal, n2))
+    simple = np.linalg.eigvalsh(twin)
+    simple = simple[:, 1] - simple[:, 0] > 1e-6 * (simple[:, 2] + 1e-300)
+    assert simple[:300].all() and not simple[300 + 40:300 + 60].any()
+    _close(dots[simple], np.ones(simple.sum()))
+    _close(normal[simple], n2[simple], rtol=1e-10)
+    np.testing.assert_allclose(np.linalg.norm(normal, axis=1), 1.0,
+                               rtol=1e-14)
+
+
+@pytest.mark.parametrize("backend", ["small_gicp", "scipy"])
+def test_neighbour_index_matches_scipy(backend, rng):
+    """Nearest and k nearest: scipy's distances, indices where unique."""
+    pts = rng.normal(size=(2000, 3))
+    queries = rng.normal(size=(500, 3))
+    index = NeighbourIndex(pts, backend=backend)
+    dist, idx = cKDTree(pts).query(queries, k=5)
+    i5, d5 = index.knn(queries, 5)
+    assert i5.dtype == np.int64 and i5.shape == (500, 5)
+    np.testing.assert_allclose(d5, dist ** 2, rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(i5, idx)
+    i1, d1 = index.nearest(queries)
+    np.testing.assert_array_equal(i1, idx[:, 0])
+    with pytest.raises(ValueError, match="k must be"):
+        index.knn(queries, 2001)
+
+
+def test_register_same_result_with_numpy_twins(monkeypatch):
+    """The whole pipeline gives the same estimate with kernels or twins."""
+    from lie_registration.clouds import simulate
+    from lie_registration.registration.pipeline import register
+
+    src, tgt, _ = simulate.lidar_pair(3, beams=8, azimuth_steps=360,
+                                      outlier_fraction=0.05, scale=1.02)
+    out = {}
+    for enabled in (True, False):
+        monkeypatch.setattr(ek, "ENABLED", enabled)
+        out[enabled] = register(src, tgt)
+    a, b = out[True], out[False]
+    np.testing.assert_array_equal(a.pairs, b.pairs)
+    np.testing.assert_allclose(a.estimate.matrix(), b.estimate.matrix(),
+                               rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(a.estimate.covariance, b.estimate.covariance,
+                               rtol=1e-7, atol=1e-16)
+
+
+ENTRY_KERNELS = {ek: ("_cost_derivatives", "_weighted_sums",
+                      "_pair_mahalanobis2", "_covariance_status"),
+                 ck: ("_voxel_groups", "_group_sums",
+                      "_neighbourhood_covariances", "_neighbourhood_normals")}
+
+
+def test_warm_up_compiles_every_kernel():
+    """warm_up runs every kernel (from the disk cache after the first)."""
+    assert ek.warm_up() >= 0.0 and ck.warm_up() >= 0.0
+    for module, names in ENTRY_KERNELS.items():
+        compiled = [name for name in dir(module)
+                    if getattr(getattr(module, name), "signatures", None)]
+        assert set(names) <= set(compiled), module.__name__
