@@ -39,6 +39,7 @@ from lie_registration.estimation.estimate import (as_initial, InitialGuess,
                                                   SimilarityEstimate)
 from lie_registration.estimation.problem import finish, Problem
 from lie_registration.estimation.sym3 import centroid
+from lie_registration.estimation.threads import single_blas_thread
 
 
 def estimate_similarity(source, target, source_cov=None, target_cov=None, *,
@@ -82,6 +83,16 @@ def estimate_similarity(source, target, source_cov=None, target_cov=None, *,
         covariances that are not symmetric PSD, or s^2 R V R^T + V'
         singular.
     """
+    with single_blas_thread():          # small BLAS calls: see threads.py
+        return _estimate_similarity(
+            source, target, source_cov, target_cov, model, initial,
+            max_iterations, ftol, xtol, absolute_covariance, validate,
+            statistics)
+
+
+def _estimate_similarity(source, target, source_cov, target_cov, model,
+                         initial, max_iterations, ftol, xtol,
+                         absolute_covariance, validate, statistics):
     free = check_model(model)
     src = as_points(source, "source")
     tgt = as_points(target, "target")

@@ -38,6 +38,7 @@ from lie_registration.estimation import so3
 from lie_registration.estimation.checks import EstimationInputError, MODELS
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.similarity import estimate_similarity
+from lie_registration.estimation.threads import single_blas_thread
 from lie_registration.registration import defaults, verdict
 from lie_registration.registration.anderson import Anderson
 from lie_registration.registration.config import RegistrationConfig
@@ -150,6 +151,11 @@ def register(source: Cloud, target: Cloud,
     :returns: RegistrationResult; its ``status`` says whether to use it.
     :raises RegistrationError: too few points or pairs, or no estimate.
     """
+    with single_blas_thread():          # see estimation/threads.py
+        return _register(source, target, config, initial, front_end)
+
+
+def _register(source, target, config, initial, front_end):
     cfg = config or RegistrationConfig()
     cfg.validate()
     t_start = time.perf_counter()

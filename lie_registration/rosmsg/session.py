@@ -56,6 +56,7 @@ from lie_registration.rosmsg.pointcloud2 import (from_pointcloud2,
 from lie_registration.rosmsg import messages
 from lie_registration.rosmsg.sync import ApproximateTimePairer, stamp_to_ns
 from lie_registration.estimation.estimate import SimilarityEstimate
+from lie_registration.estimation.threads import single_blas_thread
 
 DIAGNOSTIC_NAME = "registration_node: registration"
 UNNAMED = {"source": "unnamed_source", "target": "unnamed_target",
@@ -158,6 +159,10 @@ class RegistrationSession:
         diagnostic, and the session goes on with the next job.
         """
         received = time.perf_counter() if received is None else received
+        with single_blas_thread():      # see estimation/threads.py
+            return self._process(job, received)
+
+    def _process(self, job, received) -> Optional[Outcome]:
         self._warnings = []
         if len(job) == 1:
             return self._process_sequential(job[0], received)
