@@ -251,8 +251,11 @@ class RegistrationNode(Node):
 
     # -- worker ------------------------------------------------------------
     def _work(self) -> None:
-        self._session.warm_up()
+        seconds = self._session.warm_up()
         self._warm.set()
+        if not self._stop:
+            self.get_logger().info(f"warmed up in {seconds:.2f} s (imports, "
+                                   f"compiled kernels, one registration)")
         while True:
             with self._cond:
                 while not self._queue and not self._stop:
@@ -335,12 +338,18 @@ class RegistrationNode(Node):
         return self._warm.wait(timeout)
 
     def destroy_node(self) -> None:
-        """Stop the worker (finishing the pair in hand), then the node."""
+        """
+        Stop the worker (finishing the pair in hand), then the node.
+
+        A worker still warming up (compiling the kernels into an empty
+        cache takes 10-30 s) is not waited for: it is a daemon thread with
+        nothing to finish, and Ctrl-C must stop the node at once.
+        """
         with self._cond:
             self._stop = True
             self._cond.notify_all()
         if self._worker.is_alive():
-            self._worker.join()
+            self._worker.join(None if self._warm.is_set() else 1.0)
         super().destroy_node()
 
 

@@ -312,22 +312,31 @@ class RegistrationSession:
             self.node_name)
         return out
 
-    def warm_up(self) -> None:
+    def warm_up(self) -> float:
         """
-        Register two small synthetic scans and forget them.
+        Load the compiled kernels, register two small scans, forget them.
 
         The first registration of a process pays for imports and start-up
-        (Open3D, KISS-ICP: about 0.4 s); a node calls this before its first
-        real pair.  Nothing of the session's state changes.
+        (Open3D, KISS-ICP: about 0.4 s) and for loading the compiled
+        kernels from numba's disk cache (compiling them, 10-30 s, when the
+        cache is empty: a fresh install that skipped ``make venv``'s
+        compile step); a node calls this before its first real pair.
+        Nothing of the session's state changes.  Returns the seconds taken.
         """
+        from lie_registration.clouds import kernels as cloud_kernels
         from lie_registration.clouds import simulate
+        from lie_registration.estimation import kernels
 
+        t0 = time.perf_counter()
+        kernels.warm_up()
+        cloud_kernels.warm_up()
         src, tgt, _ = simulate.lidar_pair(0, beams=8, azimuth_steps=180,
                                           outlier_fraction=0.0)
         try:
             register(src, tgt, self.config)
         except (RegistrationError, ValueError):
             pass
+        return time.perf_counter() - t0
 
     def _cloud(self, msg, which: str) -> Cloud:
         try:
