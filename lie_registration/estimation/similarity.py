@@ -33,7 +33,7 @@ import numpy as np
 from lie_registration.estimation import so3
 from lie_registration.estimation.checks import (as_covariances, as_points,
                                                 check_model, check_pair,
-                                                EstimationInputError)
+                                                EstimationInputError, MODELS)
 from lie_registration.estimation.closed_form import closed_form_params
 from lie_registration.estimation.estimate import (as_initial, InitialGuess,
                                                   SimilarityEstimate)
@@ -93,7 +93,7 @@ def estimate_similarity(source, target, source_cov=None, target_cov=None, *,
 def _estimate_similarity(source, target, source_cov, target_cov, model,
                          initial, max_iterations, ftol, xtol,
                          absolute_covariance, validate, statistics):
-    free = check_model(model)
+    check_model(model)
     src = as_points(source, "source")
     tgt = as_points(target, "target")
     check_pair(src, tgt)
@@ -112,17 +112,41 @@ def _estimate_similarity(source, target, source_cov, target_cov, model,
     guess = as_initial(initial)
     if guess is None:
         guess = closed_form_params(src, tgt, model)
-    r, t, s = guess
+    return refine_similarity(src, tgt, vs, vt, guess, model=model,
+                             max_iterations=max_iterations, ftol=ftol,
+                             xtol=xtol,
+                             absolute_covariance=absolute_covariance,
+                             statistics=statistics)
+
+
+def refine_similarity(source: np.ndarray, target: np.ndarray, source_cov,
+                      target_cov, initial, *, model: str = "similarity",
+                      max_iterations: int = 100, ftol: float = 1e-12,
+                      xtol: float = 1e-12, absolute_covariance: bool = False,
+                      statistics: bool = True) -> SimilarityEstimate:
+    """
+    ``estimate_similarity`` on inputs that are already checked.
+
+    For inner loops (registration/pipeline.py) that pass arrays they have
+    validated once: float64 (N, 3) points (N >= 3, finite), covariances
+    (N, 3, 3) symmetric PSD or None, a known model and ``initial`` as an
+    (R, t, s) tuple.  Nothing is checked again; the LM iterations and the
+    statistics are those of estimate_similarity.
+    """
+    r, t, s = initial
     if model != "similarity":
         s = 1.0
     if model == "rotation":
         t = np.zeros(3)
-    prob = Problem(src, tgt, vs, vt, centre=(model != "rotation"))
-    tn = prob.to_normalized(r, t, s)
-    if model != "rotation":
-        tn = prob.best_translation(r, s, tn)
-    return _levenberg_marquardt(prob, model, free, r, tn, s, max_iterations,
-                                ftol, xtol, absolute_covariance, statistics)
+    with single_blas_thread():
+        prob = Problem(source, target, source_cov, target_cov,
+                       centre=(model != "rotation"))
+        tn = prob.to_normalized(r, t, s)
+        if model != "rotation":
+            tn = prob.best_translation(r, s, tn)
+        return _levenberg_marquardt(prob, model, MODELS[model], r, tn, s,
+                                    max_iterations, ftol, xtol,
+                                    absolute_covariance, statistics)
 
 
 def _levenberg_marquardt(prob: Problem, model: str, free, r, tn, s,

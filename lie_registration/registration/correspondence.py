@@ -33,6 +33,7 @@ Pairs are gated by their Mahalanobis distance under the current W
 (sigma_hat > 1 on absolute covariances) the gate widens by sigma_hat^2.
 """
 
+import functools
 import os
 from dataclasses import dataclass
 from typing import Optional
@@ -281,7 +282,7 @@ def gate(pairs: Pairs, mapped_source, target_points, source_cov,
     distances come from estimation/kernels.py's pair_mahalanobis2 (one
     pass, no (M, 3, 3) temporaries), or its numpy twin ``pair_distances``.
     """
-    limit = inflation * chi2.ppf(probability, 3)
+    limit = inflation * chi2_quantile(probability, 3)
     if kernels.ENABLED:
         d2 = kernels.pair_mahalanobis2(
             mapped_source, target_points, pairs.source, pairs.target,
@@ -290,6 +291,12 @@ def gate(pairs: Pairs, mapped_source, target_points, source_cov,
         d2 = pair_distances(pairs, mapped_source, target_points, source_cov,
                             target_cov, estimate)
     return d2 <= limit
+
+
+@functools.lru_cache(maxsize=64)
+def chi2_quantile(probability: float, dof: int) -> float:
+    """Return chi2.ppf(probability, dof), cached (scipy's costs 0.2 ms)."""
+    return float(chi2.ppf(probability, dof))
 
 
 def pair_distances(pairs: Pairs, mapped_source, target_points, source_cov,

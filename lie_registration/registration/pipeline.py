@@ -35,9 +35,10 @@ import numpy as np
 
 from lie_registration.clouds.cloud import Cloud
 from lie_registration.estimation import so3
-from lie_registration.estimation.checks import EstimationInputError, MODELS
+from lie_registration.estimation.checks import (check_pair,
+                                                EstimationInputError, MODELS)
 from lie_registration.estimation.estimate import SimilarityEstimate
-from lie_registration.estimation.similarity import estimate_similarity
+from lie_registration.estimation.similarity import refine_similarity
 from lie_registration.estimation.threads import single_blas_thread
 from lie_registration.registration import defaults, verdict
 from lie_registration.registration.anderson import Anderson
@@ -506,11 +507,14 @@ def _estimate(src, tgt, src_cov, tgt_cov, cfg, start, absolute,
               max_iterations, statistics=True):
     e = cfg.estimation
     try:
-        return estimate_similarity(
-            src, tgt, src_cov, tgt_cov, model=e.model, initial=start,
+        # Points and covariances were checked once, when the clouds were
+        # made: no second validation per outer iteration.
+        check_pair(src, tgt)
+        return refine_similarity(
+            src, tgt, src_cov, tgt_cov,
+            (start.rotation, start.translation, start.scale), model=e.model,
             max_iterations=max_iterations, ftol=e.ftol,
-            absolute_covariance=absolute, validate=False,
-            statistics=statistics)
+            absolute_covariance=absolute, statistics=statistics)
     except EstimationInputError as err:
         raise RegistrationError(f"estimation failed: {err}") from None
 
