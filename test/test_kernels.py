@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 from conftest import random_covariances, random_rotation
 from lie_registration.clouds import kernels as ck
 from lie_registration.clouds.cloud import (Cloud, group_sums_numpy,
+                                           inside_range_numpy,
                                            voxel_groups_numpy)
 from lie_registration.clouds.covariance import (
     neighbourhood_covariances_numpy, smallest_eigenvector)
@@ -172,11 +173,12 @@ def test_voxel_groups_match_numpy(voxel, rng):
     pts[:100] = pts[100:200]                  # exact duplicates
     pts[200:210] = 0.0                        # on voxel corners
     pts[210:220] = -1e-300
-    group, first, counts = ck.voxel_groups(pts, voxel)
-    g2, f2, c2 = voxel_groups_numpy(pts, voxel)
+    group, first, counts, sums = ck.voxel_groups(pts, voxel)
+    g2, f2, c2, s2 = voxel_groups_numpy(pts, voxel)
     np.testing.assert_array_equal(group, g2)
     np.testing.assert_array_equal(first, f2)
     np.testing.assert_array_equal(counts, c2)
+    _close(sums, s2)
     assert np.all(np.diff(first) > 0) and counts.sum() == len(pts)
     values = rng.normal(size=(len(pts), 9))
     _close(ck.group_sums(values, group, len(first)),
@@ -266,9 +268,18 @@ def test_register_same_result_with_numpy_twins(monkeypatch):
                                rtol=1e-7, atol=1e-16)
 
 
+def test_inside_range_matches_numpy(rng):
+    """The range filter keeps what the numpy twin keeps, bounds included."""
+    pts = rng.normal(size=(2000, 3)) * 30
+    pts[:3] = [[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [0.0, 0.0, 60.0]]
+    for lo, hi in ((0.0, 100.0), (5.0, 60.0), (10.0, 20.0)):
+        np.testing.assert_array_equal(ck.inside_range(pts, lo, hi),
+                                      inside_range_numpy(pts, lo, hi))
+
+
 ENTRY_KERNELS = {ek: ("_cost_derivatives", "_weighted_sums",
                       "_pair_mahalanobis2", "_covariance_status"),
-                 ck: ("_voxel_groups", "_group_sums",
+                 ck: ("_voxel_groups", "_group_sums", "_inside_range",
                       "_neighbourhood_covariances", "_neighbourhood_normals")}
 
 

@@ -220,7 +220,7 @@ class Cloud:
         if method == "first":           # voxels come in order of first
             return _with_extras(self.select(first), first, counts,
                                 return_index, return_counts)
-        centroid = groups.sum(self.points) / counts[:, None]
+        centroid = groups.point_sums / counts[:, None]
         if method == "nearest":
             inverse = groups.inverse()
             d2 = np.sum((self.points - centroid[inverse]) ** 2, axis=1)
@@ -305,11 +305,11 @@ class _VoxelGroups:
 
     def __init__(self, points: np.ndarray, voxel_size: float):
         if kernels.enabled():
-            self.group, self.first, self.counts = kernels.voxel_groups(
-                points, voxel_size)
+            self.group, self.first, self.counts, self.point_sums = \
+                kernels.voxel_groups(points, voxel_size)
         else:
-            self.group, self.first, self.counts = voxel_groups_numpy(
-                points, voxel_size)
+            self.group, self.first, self.counts, self.point_sums = \
+                voxel_groups_numpy(points, voxel_size)
         self.m = len(self.first)
         self.n = len(points)
 
@@ -326,7 +326,7 @@ class _VoxelGroups:
 
 def voxel_groups_numpy(points: np.ndarray, voxel_size: float):
     """
-    Numpy twin of kernels.voxel_groups: (group, first, counts).
+    Numpy twin of kernels.voxel_groups: (group, first, counts, sums).
 
     One stable sort of the packed voxel keys; groups then renumbered in
     order of first appearance, as the hash grid numbers them.
@@ -351,7 +351,23 @@ def voxel_groups_numpy(points: np.ndarray, voxel_size: float):
     rank[order] = np.arange(len(first))
     group = np.empty(n, dtype=np.int64)
     group[perm] = np.repeat(rank, counts)
-    return group, first[order], counts[order]
+    return (group, first[order], counts[order],
+            group_sums_numpy(points, group, len(first)))
+
+
+def inside_range_numpy(points: np.ndarray, min_range: float,
+                       max_range: float) -> np.ndarray:
+    """Numpy twin of kernels.inside_range."""
+    r2 = np.einsum("ij,ij->i", points, points)
+    return (r2 >= min_range ** 2) & (r2 <= max_range ** 2)
+
+
+def inside_range(points: np.ndarray, min_range: float,
+                 max_range: float) -> np.ndarray:
+    """Return whether ``min_range <= |p| <= max_range`` per point."""
+    if kernels.enabled():
+        return kernels.inside_range(points, min_range, max_range)
+    return inside_range_numpy(points, min_range, max_range)
 
 
 def group_sums_numpy(values: np.ndarray, group: np.ndarray,

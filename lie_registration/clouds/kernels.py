@@ -2,9 +2,10 @@
 Compiled per-point kernels of the clouds (numba), each with a numpy twin.
 
 * ``voxel_groups``: one pass of a hash grid over the points gives each
-  point's voxel, each voxel's first point and its count, voxels numbered
-  in the order they first appear; twin: ``cloud.voxel_groups_numpy`` (a
-  sort of packed keys).  ``group_sums`` adds rows per voxel (centroids,
+  point's voxel, each voxel's first point, count and sum of points, voxels
+  numbered in the order they first appear; twin:
+  ``cloud.voxel_groups_numpy`` (a sort of packed keys).
+  ``inside_range``: the range filter; twin: ``cloud.inside_range_numpy``.  ``group_sums`` adds rows per voxel (centroids,
   covariance sums ``sum V``, attributes); twin: ``cloud.group_sums_numpy``.
 * ``neighbourhood_covariances``: the covariance of each point's
   k-neighbourhood (given as indices from a KD-tree); twin:
@@ -57,11 +58,13 @@ def _voxel_groups(points, inv_voxel):
     group = np.empty(n, dtype=np.int64)
     first = np.empty(n, dtype=np.int64)
     counts = np.empty(n, dtype=np.int64)
+    sums = np.empty((n, 3))
     m = 0
     for i in range(n):
-        kx = np.int64(math.floor(points[i, 0] * inv_voxel))
-        ky = np.int64(math.floor(points[i, 1] * inv_voxel))
-        kz = np.int64(math.floor(points[i, 2] * inv_voxel))
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        kx = np.int64(math.floor(x * inv_voxel))
+        ky = np.int64(math.floor(y * inv_voxel))
+        kz = np.int64(math.floor(z * inv_voxel))
         h = _slot(kx, ky, kz, mask)
         while True:
             g = slots[h]
@@ -73,11 +76,15 @@ def _voxel_groups(points, inv_voxel):
                 first[m] = i
                 counts[m] = 1
                 group[i] = m
+                sums[m, 0], sums[m, 1], sums[m, 2] = x, y, z
                 m += 1
                 break
             if keys[g, 0] == kx and keys[g, 1] == ky and keys[g, 2] == kz:
                 counts[g] += 1
                 group[i] = g
+                sums[g, 0] += x
+                sums[g, 1] += y
+                sums[g, 2] += z
                 break
             h = (h + np.uint64(1)) & mask
         if 2 * m > size:                    # grow and re-insert
@@ -89,18 +96,35 @@ def _voxel_groups(points, inv_voxel):
                 while slots[h] >= 0:
                     h = (h + np.uint64(1)) & mask
                 slots[h] = g
-    return group, first[:m].copy(), counts[:m].copy()
+    return group, first[:m].copy(), counts[:m].copy(), sums[:m].copy()
 
 
 def voxel_groups(points, voxel_size: float):
     """
     Group (N, 3) points by voxel ``floor(p / voxel_size)`` (a hash grid).
 
-    Returns ``(group (N,), first (M,), counts (M,))``: each point's voxel
-    number, each voxel's first point (ascending: voxels are numbered in the
-    order they first appear) and its number of points.
+    Returns ``(group (N,), first (M,), counts (M,), sums (M, 3))``: each
+    point's voxel number, each voxel's first point (ascending: voxels are
+    numbered in the order they first appear), its number of points and
+    the sum of its points (for the centroid, in the same pass).
     """
     return _voxel_groups(_c(points), 1.0 / float(voxel_size))
+
+
+@jit
+def _inside_range(points, lo2, hi2):
+    out = np.empty(points.shape[0], dtype=np.bool_)
+    for i in range(points.shape[0]):
+        r2 = (points[i, 0] * points[i, 0] + points[i, 1] * points[i, 1]
+              + points[i, 2] * points[i, 2])
+        out[i] = lo2 <= r2 <= hi2
+    return out
+
+
+def inside_range(points, min_range: float, max_range: float):
+    """Return whether ``min_range <= |p| <= max_range`` for (N, 3) points."""
+    return _inside_range(_c(points), float(min_range) ** 2,
+                         float(max_range) ** 2)
 
 
 @jit
@@ -246,8 +270,9 @@ def warm_up() -> float:
     """Compile (or load from the disk cache) every kernel; return seconds."""
     t0 = time.perf_counter()
     pts = np.random.default_rng(0).normal(size=(8, 3))
-    group, first, counts = voxel_groups(pts, 0.5)
+    group, first, counts, _ = voxel_groups(pts, 0.5)
     group_sums(pts, group, len(first))
+    inside_range(pts, 0.0, 1.0)
     nbr = np.tile(np.arange(4), (8, 1))
     neighbourhood_covariances(pts, nbr)
     neighbourhood_normals(pts, nbr)

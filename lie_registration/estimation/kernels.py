@@ -93,7 +93,8 @@ def _rotated9(r00, r01, r02, r10, r11, r12, r20, r21, r22, v, i, scale):
 
 
 @jit
-def _cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, l2, vs, vt):
+def _cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, l2, vs, vt, vsi,
+                      vti):
     # Scalars only inside the loop: stores into arrays would make LLVM
     # reload every input after each point (it cannot rule out aliasing).
     # The W of Eq. (8) is written out here and in _weighted_sums rather
@@ -105,8 +106,6 @@ def _cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, l2, vs, vt):
     c0, c1, c2 = c[0], c[1], c[2]
     p0, p1, p2 = cp[0], cp[1], cp[2]
     t0, t1, t2 = tn[0], tn[1], tn[2]
-    one_v = vs.shape[0] == 1
-    one_vp = vt.shape[0] == 1
     s2 = s * s
     cost = wtrace = 0.0
     g0 = g1 = g2 = g3 = g4 = g5 = g6 = 0.0
@@ -128,9 +127,8 @@ def _cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, l2, vs, vt):
         e1 = (tgt[p, 1] - p1) * inv_l - s * q1 - t1
         e2 = (tgt[p, 2] - p2) * inv_l - s * q2 - t2
         ma, mb, mc, md, me, mf = _rotated9(
-            r00, r01, r02, r10, r11, r12, r20, r21, r22, vs,
-            0 if one_v else p, l2)
-        j = 0 if one_vp else p
+            r00, r01, r02, r10, r11, r12, r20, r21, r22, vs, vsi[p], l2)
+        j = vti[p]
         a = s2 * ma + vt[j, 0, 0] * l2
         b = s2 * mb + vt[j, 0, 1] * l2
         cc = s2 * mc + vt[j, 0, 2] * l2
@@ -228,41 +226,43 @@ def _cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, l2, vs, vt):
     return -1, 0.5 * cost, grad, h, wtrace
 
 
-def cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, vs, vt):
+def cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, vs, vt, vsi=None,
+                     vti=None):
     """
     J, its exact gradient, the Gauss-Newton H and sum of tr W, in one pass.
 
     The points as given, ``src`` and ``tgt`` (N, 3), are normalized on the
     fly, ``r^ = (r - c) inv_l``, ``r'^ = (r' - c') inv_l`` (problem.py
-    Problem), and the covariances ``vs``, ``vt`` (N, 3, 3) scaled by
-    ``inv_l^2``; a (1, 3, 3) array is one covariance for every point.  At
+    Problem), and the covariances scaled by ``inv_l^2``: point a has
+    ``vs[vsi[a]]`` and ``vt[vti[a]]`` (the pipeline passes whole clouds'
+    covariances and its pairs, nothing gathered); without indices ``vs``
+    and ``vt`` are (N, 3, 3), one per point, or (1, 3, 3), one for all.  At
     ``(rot, tn, s)`` returns ``(bad, cost, gradient (7,), hessian (7, 7),
     sum_a tr W_a)`` in (w, t^, s).  ``bad`` is -1, or the index of the
     first point whose ``s^2 R V R^T + V'`` is singular (the other values
     are then meaningless).
     """
+    n = len(src)
     return _cost_derivatives(
         _c(rot), _c(tn), float(s), _c(src), _c(tgt), _c(c), _c(cp),
-        float(inv_l), float(inv_l) ** 2, _c(vs), _c(vt))
+        float(inv_l), float(inv_l) ** 2, _c(vs), _c(vt),
+        _index(vsi, vs, n), _index(vti, vt, n))
 
 
 @jit
-def _weighted_sums(rot, s, src, tgt, c, cp, inv_l, l2, vs, vt):
+def _weighted_sums(rot, s, src, tgt, c, cp, inv_l, l2, vs, vt, vsi, vti):
     r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
     r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
     r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
     c0, c1, c2 = c[0], c[1], c[2]
     p0, p1, p2 = cp[0], cp[1], cp[2]
-    one_v = vs.shape[0] == 1
-    one_vp = vt.shape[0] == 1
     s2 = s * s
     sa = sb = sc = sd = se = sf = 0.0
     h0 = h1 = h2 = 0.0
     for p in range(src.shape[0]):
         ma, mb, mc, md, me, mf = _rotated9(
-            r00, r01, r02, r10, r11, r12, r20, r21, r22, vs,
-            0 if one_v else p, l2)
-        j = 0 if one_vp else p
+            r00, r01, r02, r10, r11, r12, r20, r21, r22, vs, vsi[p], l2)
+        j = vti[p]
         wa, wb, wc, wd, we, wf, det = _cofactors(
             s2 * ma + vt[j, 0, 0] * l2, s2 * mb + vt[j, 0, 1] * l2,
             s2 * mc + vt[j, 0, 2] * l2, s2 * md + vt[j, 1, 1] * l2,
@@ -294,7 +294,8 @@ def _weighted_sums(rot, s, src, tgt, c, cp, inv_l, l2, vs, vt):
     return -1, np.array([sa, sb, sc, sd, se, sf]), np.array([h0, h1, h2])
 
 
-def weighted_sums(rot, s, src, tgt, c, cp, inv_l, vs, vt):
+def weighted_sums(rot, s, src, tgt, c, cp, inv_l, vs, vt, vsi=None,
+                  vti=None):
     """
     Return ``(bad, sum W_a as 6 entries, sum W_a (r'^_a - s R r^_a))``.
 
@@ -302,9 +303,10 @@ def weighted_sums(rot, s, src, tgt, c, cp, inv_l, vs, vt):
     arguments as for ``cost_derivatives``.  ``bad`` is -1, or the first
     point whose matrix has no positive determinant.
     """
+    n = len(src)
     return _weighted_sums(_c(rot), float(s), _c(src), _c(tgt), _c(c),
                           _c(cp), float(inv_l), float(inv_l) ** 2, _c(vs),
-                          _c(vt))
+                          _c(vt), _index(vsi, vs, n), _index(vti, vt, n))
 
 
 @jit
@@ -400,6 +402,15 @@ def covariance_status(flat, rtol, psd_rtol, block=8192):
     i, code = _covariance_status(_c(flat), float(rtol), float(psd_rtol),
                                  int(block))
     return int(i), COVARIANCE_FAULTS[code]
+
+
+def _index(index, covs, n):
+    """Covariance index per point: as given, 0 for a shared one, or a."""
+    if index is not None:
+        return _ci(index)
+    if len(covs) == 1:
+        return np.zeros(n, dtype=np.int64)
+    return np.arange(n, dtype=np.int64)
 
 
 def _c(x):

@@ -121,7 +121,14 @@ class Problem:
     """
 
     def __init__(self, src: Points, tgt: Points, vs: Optional[Covs],
-                 vt: Optional[Covs], centre: bool):
+                 vt: Optional[Covs], centre: bool, cov_index=None):
+        """
+        Centre and scale the pairs (src[a], tgt[a]).
+
+        ``cov_index``: None, or (si, ti) when ``vs`` and ``vt`` are the
+        covariances of whole clouds and pair a has ``vs[si[a]]`` and
+        ``vt[ti[a]]`` (the pipeline's pairs: nothing is gathered).
+        """
         n = src.shape[0]
         if centre:
             self.c = centroid(src)
@@ -136,8 +143,13 @@ class Problem:
         self.src = np.ascontiguousarray(src, dtype=np.float64)
         self.tgt = np.ascontiguousarray(tgt, dtype=np.float64)
         self.identity = vs is None and vt is None
-        self.vs = _point_major(vs, n)
-        self.vt = _point_major(vt, n)
+        if cov_index is None:
+            self.vs, self.vt = _point_major(vs, n), _point_major(vt, n)
+            self.vsi = self.vti = None
+        else:
+            self.vs = np.ascontiguousarray(vs, dtype=np.float64)
+            self.vt = np.ascontiguousarray(vt, dtype=np.float64)
+            self.vsi, self.vti = cov_index
         self.n = n
 
     @cached_property
@@ -156,7 +168,7 @@ class Problem:
         l2 = self.inv_l * self.inv_l
         if self.identity:
             return np.eye(3).reshape(9, 1) * l2
-        vs = np.broadcast_to(self.vs, (self.n, 3, 3))
+        vs = self._per_point(self.vs, self.vsi)
         return np.ascontiguousarray(vs.reshape(self.n, 9).T) * l2
 
     @cached_property
@@ -165,8 +177,14 @@ class Problem:
         l2 = self.inv_l * self.inv_l
         if self.identity:
             return np.eye(3).reshape(9, 1)[SYM6] * l2
-        vt = np.broadcast_to(self.vt, (self.n, 3, 3))
+        vt = self._per_point(self.vt, self.vti)
         return vt.reshape(self.n, 9).T[SYM6] * l2
+
+    def _per_point(self, v: np.ndarray, index) -> np.ndarray:
+        """(N, 3, 3): one covariance per pair (gathered, or broadcast)."""
+        if index is not None:
+            return v[index]
+        return np.broadcast_to(v, (self.n, 3, 3))
 
     def to_normalized(self, r: Mat3, t: Vec3, s: float) -> Vec3:
         return (t + s * r @ self.c - self.cp) / self.length
@@ -209,7 +227,7 @@ class Problem:
             return self.derivatives_numpy(r, tn, s)
         bad, cost, g, h, wtrace = kernels.cost_derivatives(
             r, tn, s, self.src, self.tgt, self.c, self.cp, self.inv_l,
-            self.vs, self.vt)
+            self.vs, self.vt, self.vsi, self.vti)
         if bad >= 0:
             return None
         return Derivatives(cost, g, h, wtrace)
@@ -238,7 +256,7 @@ class Problem:
             return self.best_translation_numpy(r, s, tn)
         bad, wsum, rhs = kernels.weighted_sums(
             r, s, self.src, self.tgt, self.c, self.cp, self.inv_l, self.vs,
-            self.vt)
+            self.vt, self.vsi, self.vti)
         if bad >= 0:
             return tn
         return np.linalg.solve(wsum[FULL9].reshape(3, 3), rhs)

@@ -123,7 +123,8 @@ def refine_similarity(source: np.ndarray, target: np.ndarray, source_cov,
                       target_cov, initial, *, model: str = "similarity",
                       max_iterations: int = 100, ftol: float = 1e-12,
                       xtol: float = 1e-12, absolute_covariance: bool = False,
-                      statistics: bool = True) -> SimilarityEstimate:
+                      statistics: bool = True,
+                      cov_index=None) -> SimilarityEstimate:
     """
     ``estimate_similarity`` on inputs that are already checked.
 
@@ -131,7 +132,9 @@ def refine_similarity(source: np.ndarray, target: np.ndarray, source_cov,
     validated once: float64 (N, 3) points (N >= 3, finite), covariances
     (N, 3, 3) symmetric PSD or None, a known model and ``initial`` as an
     (R, t, s) tuple.  Nothing is checked again; the LM iterations and the
-    statistics are those of estimate_similarity.
+    statistics are those of estimate_similarity.  ``cov_index`` = (si, ti):
+    the covariances are whole clouds' and pair a has ``source_cov[si[a]]``
+    and ``target_cov[ti[a]]`` (problem.Problem).
     """
     r, t, s = initial
     if model != "similarity":
@@ -140,7 +143,7 @@ def refine_similarity(source: np.ndarray, target: np.ndarray, source_cov,
         t = np.zeros(3)
     with single_blas_thread():
         prob = Problem(source, target, source_cov, target_cov,
-                       centre=(model != "rotation"))
+                       centre=(model != "rotation"), cov_index=cov_index)
         tn = prob.to_normalized(r, t, s)
         if model != "rotation":
             tn = prob.best_translation(r, s, tn)

@@ -16,7 +16,7 @@ from typing import Tuple
 import numpy as np
 
 from lie_registration.clouds import covariance
-from lie_registration.clouds.cloud import Cloud
+from lie_registration.clouds.cloud import Cloud, inside_range
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.errors import RegistrationError
 
@@ -37,10 +37,10 @@ def range_filter(cloud: Cloud, cfg: RegistrationConfig
     origin need a larger max_range).
     """
     p = cfg.preprocess
-    rng2 = np.einsum("ij,ij->i", cloud.points, cloud.points)
-    keep = np.flatnonzero((rng2 >= p.min_range ** 2)
-                          & (rng2 <= p.max_range ** 2))
+    keep = np.flatnonzero(inside_range(cloud.points, p.min_range,
+                                       p.max_range))
     if len(cloud) and not len(keep):
+        rng2 = np.einsum("ij,ij->i", cloud.points, cloud.points)
         near = float(np.sqrt(rng2.min()))
         raise RegistrationError(
             f"all {len(cloud)} points lie outside preprocess.min_range.."
@@ -65,8 +65,11 @@ def preprocess(cloud: Cloud, cfg: RegistrationConfig, voxel: float,
     covariance at the centroid divided by the voxel's count: the
     covariance of a mean of n points whose model covariances are alike
     (they vary slowly across a voxel), without evaluating the model at
-    every input point.
+    every input point.  Attributes (intensity, ring...) are not carried:
+    registration reads points and covariances only.
     """
+    cloud = Cloud.trusted(cloud.points, cloud.covariances, cloud.frame_id,
+                          cloud.stamp, cloud.covariance_kind)
     if range_filter_:
         out, keep = range_filter(cloud, cfg)
     else:
