@@ -4,9 +4,10 @@ Compiled per-point kernels of the clouds (numba), each with a numpy twin.
 * ``voxel_groups``: one pass of a hash grid over the points gives each
   point's voxel, each voxel's first point, count and sum of points, voxels
   numbered in the order they first appear; twin:
-  ``cloud.voxel_groups_numpy`` (a sort of packed keys).
-  ``inside_range``: the range filter; twin: ``cloud.inside_range_numpy``.  ``group_sums`` adds rows per voxel (centroids,
-  covariance sums ``sum V``, attributes); twin: ``cloud.group_sums_numpy``.
+  ``cloud.voxel_groups_numpy`` (a sort of packed keys).  ``group_sums``
+  adds rows per voxel (covariance sums ``sum V``, attributes); twin:
+  ``cloud.group_sums_numpy``.
+* ``inside_range``: the range filter; twin: ``cloud.inside_range_numpy``.
 * ``neighbourhood_covariances``: the covariance of each point's
   k-neighbourhood (given as indices from a KD-tree); twin:
   ``covariance.neighbourhood_covariances_numpy``.
