@@ -49,8 +49,8 @@
       min_motion_threshold: 0.0
       # KISS-ICP voxel map capacity
       max_points_per_voxel: 20
-      # KISS-ICP ICP iteration limit
-      kiss_max_iterations: 500
+      # KISS-ICP ICP iteration limit (a start that has not converged in 50 gains nothing from 450 more)
+      kiss_max_iterations: 50
       # KISS-ICP ICP convergence criterion
       kiss_convergence: 0.0001
       # pairs whose Mahalanobis distance exceeds this chi-square (3 d.o.f.) quantile are rejected

@@ -129,8 +129,9 @@ class CorrespondenceConfig:
         "threshold; 0: 0.2 voxels", "m", 0.0, 1e3)
     max_points_per_voxel: int = _f(20, "KISS-ICP voxel map capacity", "",
                                    1, 1000)
-    kiss_max_iterations: int = _f(500, "KISS-ICP ICP iteration limit", "",
-                                  1, 100000)
+    kiss_max_iterations: int = _f(
+        50, "KISS-ICP ICP iteration limit (a start that has not converged "
+        "in 50 gains nothing from 450 more)", "", 1, 100000)
     kiss_convergence: float = _f(1e-4, "KISS-ICP ICP convergence "
                                  "criterion", "", 1e-12, 1.0)
     gating_probability: float = _f(
