@@ -159,7 +159,19 @@ def axis_angle(r: np.ndarray) -> Tuple[np.ndarray, float]:
 
 
 def angle(r: np.ndarray) -> np.ndarray:
-    """Return the rotation angle |log(r)| in rad (batched)."""
+    """
+    Return the rotation angle |log(r)| in rad (batched).
+
+    One matrix takes the scalar path ``atan2(|vee(r)|, (tr r - 1) / 2)``,
+    the angle that ``log`` computes, without its vectorized overhead.
+    """
+    r = np.asarray(r, dtype=float)
+    if r.shape == (3, 3):
+        x = 0.5 * (r[2, 1] - r[1, 2])
+        y = 0.5 * (r[0, 2] - r[2, 0])
+        z = 0.5 * (r[1, 0] - r[0, 1])
+        return math.atan2(math.sqrt(x * x + y * y + z * z),
+                          0.5 * (r[0, 0] + r[1, 1] + r[2, 2] - 1.0))
     return np.linalg.norm(log(r), axis=-1)
 
 

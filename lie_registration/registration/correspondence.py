@@ -50,25 +50,39 @@ from lie_registration.estimation.sym3 import mahalanobis2
 
 
 def kiss_config(cfg: RegistrationConfig):
-    """Return the KISSConfig equivalent of our configuration."""
+    """
+    Return the KISSConfig equivalent of our configuration.
+
+    Cached by value: building it (pydantic-settings reads the environment
+    and .env files) cost 0.25 ms, 1 % of a registration.
+    """
+    c = cfg.correspondence
+    return _kiss_config(cfg.preprocess.max_range, cfg.preprocess.min_range,
+                        c.kiss_voxel_size, c.max_points_per_voxel,
+                        c.kiss_max_iterations, c.kiss_convergence,
+                        cfg.outer.threads, c.initial_threshold,
+                        c.min_motion_threshold)
+
+
+@functools.lru_cache(maxsize=32)
+def _kiss_config(max_range, min_range, voxel_size, max_points_per_voxel,
+                 max_iterations, convergence, threads, initial_threshold,
+                 min_motion):
     from kiss_icp.config.config import (AdaptiveThresholdConfig, DataConfig,
                                         MappingConfig)
     from kiss_icp.config.config import RegistrationConfig as KissRegistration
     from kiss_icp.config.parser import KISSConfig
 
-    c = cfg.correspondence
     return KISSConfig(
-        data=DataConfig(max_range=cfg.preprocess.max_range,
-                        min_range=cfg.preprocess.min_range, deskew=False),
-        mapping=MappingConfig(voxel_size=c.kiss_voxel_size,
-                              max_points_per_voxel=c.max_points_per_voxel),
+        data=DataConfig(max_range=max_range, min_range=min_range,
+                        deskew=False),
+        mapping=MappingConfig(voxel_size=voxel_size,
+                              max_points_per_voxel=max_points_per_voxel),
         registration=KissRegistration(
-            max_num_iterations=c.kiss_max_iterations,
-            convergence_criterion=c.kiss_convergence,
-            max_num_threads=cfg.outer.threads),
+            max_num_iterations=max_iterations,
+            convergence_criterion=convergence, max_num_threads=threads),
         adaptive_threshold=AdaptiveThresholdConfig(
-            initial_threshold=c.initial_threshold,
-            min_motion_th=c.min_motion_threshold))
+            initial_threshold=initial_threshold, min_motion_th=min_motion))
 
 
 class KissFrontEnd:
