@@ -19,7 +19,8 @@ from lie_registration.clouds.cloud import (Cloud, group_sums_numpy,
                                            inside_range_numpy,
                                            voxel_groups_numpy)
 from lie_registration.clouds.covariance import (
-    neighbourhood_covariances_numpy, smallest_eigenvector)
+    neighbourhood_covariances_numpy, range_bearing_numpy,
+    smallest_eigenvector)
 from lie_registration.clouds.neighbours import NeighbourIndex
 from lie_registration.estimation import checks
 from lie_registration.estimation import kernels as ek
@@ -277,9 +278,19 @@ def test_inside_range_matches_numpy(rng):
                                       inside_range_numpy(pts, lo, hi))
 
 
+def test_range_bearing_matches_numpy(rng):
+    """The LiDAR model's covariances, the sensor origin included."""
+    pts = rng.normal(size=(500, 3)) * 20
+    pts[0] = [1.0, 2.0, 3.0]                  # at the origin below
+    origin = np.array([1.0, 2.0, 3.0])
+    _close(ck.range_bearing(pts, origin, 0.03, 0.004),
+           range_bearing_numpy(pts, origin, 0.03, 0.004))
+
+
 ENTRY_KERNELS = {ek: ("_cost_derivatives", "_weighted_sums",
                       "_pair_mahalanobis2", "_covariance_status"),
                  ck: ("_voxel_groups", "_group_sums", "_inside_range",
+                      "_range_bearing",
                       "_neighbourhood_covariances", "_neighbourhood_normals")}
 
 

@@ -68,6 +68,13 @@ def range_bearing(points, origin=(0.0, 0.0, 0.0), sigma_range: float = 0.02,
     origin = vector3_arg("origin", origin)
     sigma_range = sigma_arg("sigma_range", sigma_range)
     sigma_angle = sigma_arg("sigma_angle", sigma_angle)
+    if kernels.enabled():
+        return kernels.range_bearing(pts, origin, sigma_range, sigma_angle)
+    return range_bearing_numpy(pts, origin, sigma_range, sigma_angle)
+
+
+def range_bearing_numpy(pts, origin, sigma_range, sigma_angle):
+    """Numpy twin of kernels.range_bearing (checked arguments)."""
     ray = pts - origin
     rho = np.linalg.norm(ray, axis=1)
     at_origin = rho == 0.0

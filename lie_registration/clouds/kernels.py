@@ -8,6 +8,8 @@ Compiled per-point kernels of the clouds (numba), each with a numpy twin.
   adds rows per voxel (covariance sums ``sum V``, attributes); twin:
   ``cloud.group_sums_numpy``.
 * ``inside_range``: the range filter; twin: ``cloud.inside_range_numpy``.
+* ``range_bearing``: the LiDAR covariance model; twin:
+  ``covariance.range_bearing_numpy``.
 * ``neighbourhood_covariances``: the covariance of each point's
   k-neighbourhood (given as indices from a KD-tree); twin:
   ``covariance.neighbourhood_covariances_numpy``.
@@ -144,6 +146,41 @@ def group_sums(values, group, m: int):
 
 
 @jit
+def _range_bearing(points, origin, var_range, var_angle):
+    n = points.shape[0]
+    out = np.empty((n, 3, 3))
+    for i in range(n):
+        x = points[i, 0] - origin[0]
+        y = points[i, 1] - origin[1]
+        z = points[i, 2] - origin[2]
+        rho = math.sqrt(x * x + y * y + z * z)
+        if rho == 0.0:
+            for a in range(3):
+                for b in range(3):
+                    out[i, a, b] = var_range if a == b else 0.0
+            continue
+        u = (x / rho, y / rho, z / rho)
+        lateral = rho * rho * var_angle
+        for a in range(3):
+            for b in range(3):
+                uu = u[a] * u[b]
+                out[i, a, b] = var_range * uu + lateral * (
+                    (1.0 if a == b else 0.0) - uu)
+    return out
+
+
+def range_bearing(points, origin, sigma_range: float, sigma_angle: float):
+    """
+    Return ``sigma_r^2 u u^T + (rho sigma_a)^2 (I - u u^T)`` per point.
+
+    covariance.range_bearing's model on checked arguments (its twin is
+    that function's numpy body, ``covariance.range_bearing_numpy``).
+    """
+    return _range_bearing(_c(points), _c(origin), float(sigma_range) ** 2,
+                          float(sigma_angle) ** 2)
+
+
+@jit
 def _neighbourhood_covariances(points, nbr):
     n, k = nbr.shape
     out = np.empty((n, 3, 3))
@@ -274,6 +311,7 @@ def warm_up() -> float:
     group, first, counts, _ = voxel_groups(pts, 0.5)
     group_sums(pts, group, len(first))
     inside_range(pts, 0.0, 1.0)
+    range_bearing(pts, np.zeros(3), 0.02, 0.002)
     nbr = np.tile(np.arange(4), (8, 1))
     neighbourhood_covariances(pts, nbr)
     neighbourhood_normals(pts, nbr)
