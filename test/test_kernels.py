@@ -19,8 +19,8 @@ from lie_registration.clouds.cloud import (Cloud, group_sums_numpy,
                                            inside_range_numpy,
                                            voxel_groups_numpy)
 from lie_registration.clouds.covariance import (
-    neighbourhood_covariances_numpy, range_bearing_numpy,
-    smallest_eigenvector)
+    neighbourhood_covariances_numpy, plane_covariances_numpy,
+    range_bearing_numpy, smallest_eigenvector)
 from lie_registration.clouds.neighbours import NeighbourIndex
 from lie_registration.estimation import checks
 from lie_registration.estimation import kernels as ek
@@ -278,6 +278,15 @@ def test_inside_range_matches_numpy(rng):
                                       inside_range_numpy(pts, lo, hi))
 
 
+def test_plane_covariances_match_numpy(rng):
+    """The plane form of GICP from unit normals, flat ones as I."""
+    normal = rng.normal(size=(300, 3))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    flat = rng.uniform(size=300) < 0.1
+    _close(ck.plane_covariances(normal, flat, 1e-3, 0.7),
+           plane_covariances_numpy(normal, flat, 1e-3, 0.7))
+
+
 def test_range_bearing_matches_numpy(rng):
     """The LiDAR model's covariances, the sensor origin included."""
     pts = rng.normal(size=(500, 3)) * 20
@@ -290,7 +299,7 @@ def test_range_bearing_matches_numpy(rng):
 ENTRY_KERNELS = {ek: ("_cost_derivatives", "_weighted_sums",
                       "_pair_mahalanobis2", "_covariance_status"),
                  ck: ("_voxel_groups", "_group_sums", "_inside_range",
-                      "_range_bearing",
+                      "_range_bearing", "_plane_covariances",
                       "_neighbourhood_covariances", "_neighbourhood_normals")}
 
 

@@ -167,12 +167,14 @@ def surface(points, k: int = 20, min_eigenvalue_ratio: float = 1e-3,
 
 
 def local_shape(pts: np.ndarray, k: int, ratio: float, gicp: bool,
-                index: Optional[NeighbourIndex] = None) -> np.ndarray:
+                index: Optional[NeighbourIndex] = None,
+                scale: float = 1.0) -> np.ndarray:
     """
     ``surface`` on checked arguments (float64 (N, 3) points, N >= 3).
 
     ``index``: a NeighbourIndex over exactly these points, to reuse a tree
     that the caller has built anyway (the pipeline's target tree).
+    ``scale`` multiplies the result (the pipeline's pair spread^2).
     """
     if index is None:
         index = NeighbourIndex(pts)
@@ -188,9 +190,10 @@ def local_shape(pts: np.ndarray, k: int, ratio: float, gicp: bool,
         if not np.any(spread > 0):
             raise CovarianceError("the surface model needs points that are "
                                   "not all identical")
-        out = EYE - (1.0 - ratio) * normal[:, :, None] * normal[:, None, :]
-        out[spread <= 1e-12 * np.median(spread[spread > 0])] = EYE
-        return out
+        flat = spread <= 1e-12 * np.median(spread[spread > 0])
+        if kernels.enabled():
+            return kernels.plane_covariances(normal, flat, ratio, scale)
+        return plane_covariances_numpy(normal, flat, ratio, scale)
     if kernels.enabled():
         covs = kernels.neighbourhood_covariances(pts, nbr)
     else:
@@ -205,7 +208,20 @@ def local_shape(pts: np.ndarray, k: int, ratio: float, gicp: bool,
     flat = largest <= 1e-12 * typical
     out = eigen_clamp(values, vectors, ratio * largest)
     out[flat] = typical * EYE
-    return out
+    return out * scale if scale != 1.0 else out
+
+
+def plane_covariances_numpy(normal: np.ndarray, flat: np.ndarray,
+                            ratio: float, scale: float) -> np.ndarray:
+    """
+    Numpy twin of kernels.plane_covariances: GICP's plane form.
+
+    ``scale (I - (1 - ratio) n n^T)`` per unit normal n, ``scale I`` where
+    ``flat`` (a neighbourhood without spread).
+    """
+    out = EYE - (1.0 - ratio) * normal[:, :, None] * normal[:, None, :]
+    out[flat] = EYE
+    return out * scale
 
 
 def neighbourhood_covariances_numpy(points: np.ndarray,

@@ -16,6 +16,8 @@ Compiled per-point kernels of the clouds (numba), each with a numpy twin.
 * ``neighbourhood_normals``: the same covariance and the unit eigenvector of
   its smallest eigenvalue (closed form, as ``covariance.smallest_eigenvector``)
   with the trace; twin: those two numpy functions in turn.
+  ``plane_covariances``: GICP's plane form from the normals; twin:
+  ``covariance.plane_covariances_numpy``.
 
 The hash grid replaces an argsort of 70k keys (5x faster on the KITTI
 scans); the neighbourhood kernels replace (k, 3, 3) temporaries per point.
@@ -304,6 +306,34 @@ def neighbourhood_normals(points, neighbours):
     return _neighbourhood_normals(_c(points), _ci(neighbours))
 
 
+@jit
+def _plane_covariances(normal, flat, ratio, scale):
+    n = normal.shape[0]
+    out = np.empty((n, 3, 3))
+    w = 1.0 - ratio
+    for i in range(n):
+        for a in range(3):
+            for b in range(3):
+                eye = 1.0 if a == b else 0.0
+                if flat[i]:
+                    out[i, a, b] = eye * scale
+                else:
+                    out[i, a, b] = (eye - w * normal[i, a] * normal[i, b]) \
+                        * scale
+    return out
+
+
+def plane_covariances(normal, flat, ratio: float, scale: float):
+    """
+    Return ``scale (I - (1 - ratio) n n^T)`` per normal, ``scale I`` if flat.
+
+    GICP's plane-shaped covariance (covariance.surface with gicp=True);
+    twin: ``covariance.plane_covariances_numpy``.
+    """
+    return _plane_covariances(_c(normal), np.ascontiguousarray(flat, bool),
+                              float(ratio), float(scale))
+
+
 def warm_up() -> float:
     """Compile (or load from the disk cache) every kernel; return seconds."""
     t0 = time.perf_counter()
@@ -314,7 +344,8 @@ def warm_up() -> float:
     range_bearing(pts, np.zeros(3), 0.02, 0.002)
     nbr = np.tile(np.arange(4), (8, 1))
     neighbourhood_covariances(pts, nbr)
-    neighbourhood_normals(pts, nbr)
+    normal, _ = neighbourhood_normals(pts, nbr)
+    plane_covariances(normal, np.zeros(8, dtype=bool), 1e-3, 1.0)
     return time.perf_counter() - t0
 
 

@@ -177,10 +177,8 @@ def surface_covariances(points: np.ndarray, spacing: float, spread: float,
     pts = np.asarray(points, dtype=float)
     if not adaptive:
         if len(pts) < 3:
-            shape = covariance.surface(pts, k=k, gicp=True)
-        else:
-            shape = covariance.local_shape(pts, k, 1e-3, True, index)
-        return shape * base ** 2
+            return covariance.surface(pts, k=k, gicp=True) * base ** 2
+        return covariance.local_shape(pts, k, 1e-3, True, index, base ** 2)
     if len(pts) < 3:
         local = covariance.surface(pts, k=k, min_eigenvalue_ratio=1e-6)
     else:
