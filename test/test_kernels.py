@@ -73,6 +73,8 @@ def test_cost_derivatives_match_numpy(case, rng):
         _close(h, twin.hessian)
         _close(wtrace, twin.wtrace)
         np.testing.assert_array_equal(h, h.T)
+        cost_only = prob.derivatives(r, tn, s, full=False)
+        assert cost_only.cost == cost and cost_only.hessian is None
 
 
 def test_cost_derivatives_find_the_singular_point(rng):

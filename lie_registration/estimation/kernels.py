@@ -94,7 +94,7 @@ def _rotated9(r00, r01, r02, r10, r11, r12, r20, r21, r22, v, i, scale):
 
 @jit
 def _cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, l2, vs, vt, vsi,
-                      vti):
+                      vti, derivatives):
     # Scalars only inside the loop: stores into arrays would make LLVM
     # reload every input after each point (it cannot rule out aliasing).
     # The W of Eq. (8) is written out here and in _weighted_sums rather
@@ -151,6 +151,8 @@ def _cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, l2, vs, vt, vsi,
         u2 = wc * e0 + we * e1 + wf * e2
         cost += e0 * u0 + e1 * u1 + e2 * u2       # Eq. (9), times 2
         wtrace += wa + wd + wf
+        if not derivatives:
+            continue
         # m = R V0 R^T u; grad_w = s u x (q + s m)  (Eq. (19), W term in)
         m0 = ma * u0 + mb * u1 + mc * u2
         m1 = mb * u0 + md * u1 + me * u2
@@ -227,7 +229,7 @@ def _cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, l2, vs, vt, vsi,
 
 
 def cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, vs, vt, vsi=None,
-                     vti=None):
+                     vti=None, derivatives=True):
     """
     J, its exact gradient, the Gauss-Newton H and sum of tr W, in one pass.
 
@@ -240,13 +242,14 @@ def cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, vs, vt, vsi=None,
     ``(rot, tn, s)`` returns ``(bad, cost, gradient (7,), hessian (7, 7),
     sum_a tr W_a)`` in (w, t^, s).  ``bad`` is -1, or the index of the
     first point whose ``s^2 R V R^T + V'`` is singular (the other values
-    are then meaningless).
+    are then meaningless).  ``derivatives=False``: J and sum tr W only
+    (gradient and H come back zero), 40 % less work.
     """
     n = len(src)
     return _cost_derivatives(
         _c(rot), _c(tn), float(s), _c(src), _c(tgt), _c(c), _c(cp),
         float(inv_l), float(inv_l) ** 2, _c(vs), _c(vt),
-        _index(vsi, vs, n), _index(vti, vt, n))
+        _index(vsi, vs, n), _index(vti, vt, n), bool(derivatives))
 
 
 @jit

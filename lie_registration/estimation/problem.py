@@ -215,30 +215,35 @@ class Problem:
         cost = 0.5 * float(np.einsum("ij,ij->", e, u))   # Eq. (9)
         return Evaluation(cost, q, e, m6, w6, u)
 
-    def derivatives(self, r: Mat3, tn: Vec3, s: float
+    def derivatives(self, r: Mat3, tn: Vec3, s: float, full: bool = True
                     ) -> Optional[Derivatives]:
         """
         J, gradient and H at (R, t^, s) in one pass; None where W is singular.
 
         The compiled kernel (kernels.cost_derivatives) when kernels are
-        enabled, else its numpy twin ``derivatives_numpy``.
+        enabled, else its numpy twin ``derivatives_numpy``.  ``full=False``:
+        J (and sum tr W) only; gradient and hessian are None.
         """
         if not kernels.ENABLED:
-            return self.derivatives_numpy(r, tn, s)
+            return self.derivatives_numpy(r, tn, s, full)
         bad, cost, g, h, wtrace = kernels.cost_derivatives(
             r, tn, s, self.src, self.tgt, self.c, self.cp, self.inv_l,
-            self.vs, self.vt, self.vsi, self.vti)
+            self.vs, self.vt, self.vsi, self.vti, full)
         if bad >= 0:
             return None
+        if not full:
+            return Derivatives(cost, None, None, wtrace)
         return Derivatives(cost, g, h, wtrace)
 
-    def derivatives_numpy(self, r: Mat3, tn: Vec3, s: float
-                          ) -> Optional[Derivatives]:
+    def derivatives_numpy(self, r: Mat3, tn: Vec3, s: float,
+                          full: bool = True) -> Optional[Derivatives]:
         """Numpy twin of ``derivatives``: evaluate, gradient, H."""
         ev = self.evaluate(r, tn, s)
         if ev is None:
             return None
         wtrace = self.n * float(np.mean(ev.w6[0] + ev.w6[3] + ev.w6[5]))
+        if not full:
+            return Derivatives(ev.cost, None, None, wtrace)
         return Derivatives(ev.cost, self.gradient(ev, s),
                            gauss_newton_hessian(ev.q, ev.w6, s), wtrace)
 

@@ -181,7 +181,10 @@ def _levenberg_marquardt(prob: Problem, model: str, free, r, tn, s,
             r_new = so3.exp(step[:3]) @ r                # Step 4, Eq. (33)
             tn_new = tn + step[3:6]
             s_new = s + step[6]
-            ev_new = (prob.derivatives(r_new, tn_new, s_new)
+            # The gradient and H at the new point serve the next step and
+            # the statistics; a last step without statistics needs J only.
+            full = statistics or iterations + 1 < max_iterations
+            ev_new = (prob.derivatives(r_new, tn_new, s_new, full)
                       if s_new > 0 else None)             # Step 5
             same = (ev_new is not None and abs(ev_new.cost - ev.cost)
                     <= ftol * ev.cost + floor)
