@@ -6,11 +6,16 @@ For N = 100 ... 100,000 correspondences with random anisotropic,
 inhomogeneous covariances, times in one run (medians of repeated solves,
 interleaved so machine noise hits all methods alike):
 
-* ``ml``: estimate_similarity (validation, closed-form start, LM, H^-1);
+* ``ml``: estimate_similarity (validation, closed-form start, LM, H^-1),
+  with the compiled kernels (estimation/kernels.py);
+* ``ml_numpy``: the same with the kernels' numpy twins
+  (``kernels.ENABLED = False``);
 * ``closed_form``: closed_form_similarity (Method 1 with its statistics);
-* ``svd``: the bare SVD solution (centroids, spread ratio, Eq. (48)).
+* ``svd``: the bare SVD solution (centroids, spread ratio, Eq. (48)), the
+  Umeyama-style baseline of the target ML <= 8x SVD at N = 10,000.
 
-Prints a table and writes benchmarks/results/bench_solver.json.
+The first call of a process (kernels loaded from numba's disk cache) is
+timed apart.  Prints a table and writes benchmarks/results/bench_solver.json.
 """
 
 import argparse
@@ -22,7 +27,7 @@ import time
 import numpy as np
 
 from lie_registration import estimation as sim
-from lie_registration.estimation import so3
+from lie_registration.estimation import kernels, so3
 
 
 def _problem(n, rng):
@@ -49,11 +54,12 @@ def _svd_only(a, b):
 
 
 def _time(fn, repeats):
+    """Return [(wall s, CPU s)] of repeated calls (CPU: process_time)."""
     out = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
-        out.append(time.perf_counter() - t0)
+        out.append((time.perf_counter() - t0, time.process_time() - c0))
     return out
 
 
@@ -69,10 +75,23 @@ def main() -> None:
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     rows = []
+    a, b, vs, vt = _problem(100, rng)
+    t0 = time.perf_counter()
+    sim.estimate_similarity(a, b, vs, vt)       # the process's first call
+    first_call = time.perf_counter() - t0
+
+    def numpy_twins(*args):
+        kernels.ENABLED = False
+        try:
+            return sim.estimate_similarity(*args)
+        finally:
+            kernels.ENABLED = True
+
     for n in args.sizes:
         a, b, vs, vt = _problem(n, rng)
         est = sim.estimate_similarity(a, b, vs, vt)          # warm-up
         fns = {"ml": lambda: sim.estimate_similarity(a, b, vs, vt),
+               "ml_numpy": lambda: numpy_twins(a, b, vs, vt),
                "closed_form": lambda: sim.closed_form_similarity(a, b),
                "svd": lambda: _svd_only(a, b)}
         times = {k: [] for k in fns}
@@ -80,24 +99,39 @@ def main() -> None:
         for _ in range(rounds):
             for k, fn in fns.items():
                 times[k] += _time(fn, 1)
-        med = {k: float(np.median(v)) for k, v in times.items()}
+        med = {k: float(np.median([w for w, _ in v]))
+               for k, v in times.items()}
+        cpu = {k: float(np.median([c for _, c in v]))
+               for k, v in times.items()}
         rows.append({"n": n, "iterations": est.iterations,
                      "converged": est.converged,
-                     "median_s": med, "rounds": rounds,
+                     "median_s": med, "median_cpu_s": cpu, "rounds": rounds,
+                     "cpu_ml_over_svd": cpu["ml"] / cpu["svd"],
                      "ml_over_closed_form": med["ml"] / med["closed_form"],
-                     "ml_over_svd": med["ml"] / med["svd"]})
-    print(f"{'N':>8s} {'ML (ms)':>10s} {'iter':>5s} {'closed form':>12s} "
-          f"{'SVD only':>10s} {'ML/CF':>7s} {'ML/SVD':>7s}")
+                     "ml_over_svd": med["ml"] / med["svd"],
+                     "numpy_over_kernels": med["ml_numpy"] / med["ml"],
+                     "load_average": os.getloadavg()[0]})
+    print(f"first call of the process (N = 100, kernels from the disk "
+          f"cache): {first_call * 1e3:.0f} ms")
+    print("wall-clock medians (CPU-time medians: process_time, which the "
+          "other processes on the machine do not stretch)")
+    print("| N | ML (ms) | LM iterations | ML, numpy twins (ms) | closed "
+          "form (ms) | SVD only (ms) | ML / SVD wall (CPU) | numpy / "
+          "kernels |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        m = r["median_s"]
-        print(f"{r['n']:8d} {m['ml'] * 1e3:10.2f} {r['iterations']:5d} "
-              f"{m['closed_form'] * 1e3:12.2f} {m['svd'] * 1e3:10.2f} "
-              f"{r['ml_over_closed_form']:7.1f} {r['ml_over_svd']:7.1f}")
+        m, c = r["median_s"], r["median_cpu_s"]
+        print(f"| {r['n']:,} | {m['ml'] * 1e3:.2f} ({c['ml'] * 1e3:.2f}) | "
+              f"{r['iterations']} | {m['ml_numpy'] * 1e3:.2f} | "
+              f"{m['closed_form'] * 1e3:.2f} | {m['svd'] * 1e3:.2f} "
+              f"({c['svd'] * 1e3:.2f}) | {r['ml_over_svd']:.1f} "
+              f"({r['cpu_ml_over_svd']:.1f}) | "
+              f"{r['numpy_over_kernels']:.1f} |")
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump({"benchmark": "solver", "machine": platform.platform(),
                    "cpus": os.cpu_count(), "numpy": np.__version__,
-                   "rows": rows}, f, indent=2)
+                   "first_call_s": first_call, "rows": rows}, f, indent=2)
     print(f"wrote {args.out}")
 
 
