@@ -53,7 +53,12 @@ pass (no DDS) splits a pair's work into rclpy deserialization,
 from_pointcloud2 and the RegistrationResult.timing stages.
 
 The machine is shared (two cores, other jobs): the load average is stored
-with every run, numbers are percentiles over many pairs.  Prints a table
+with every run, numbers are percentiles over many pairs.  ``--load N``
+runs N CPU-bound processes (a Python busy loop each) meanwhile, the
+"another CPU-bound process" case.  The first pair after each node start
+is reported apart (the node warms up, compiled kernels included, while
+the driver waits for the topics to match; its log gives the warm-up
+time).  Prints a table
 and writes benchmarks/results/bench_node.json.  Run it through
 tools/ros_env.sh (local discovery, a domain of its own).
 """
@@ -349,6 +354,31 @@ def stop_process(proc):
     return proc.returncode
 
 
+HOG = "import time\nend = time.time() + 3600\nwhile time.time() < end:\n" \
+      "    pass\n"
+
+
+def start_load(count):
+    """Start ``count`` CPU-bound processes (bounded: one hour at most)."""
+    return [subprocess.Popen([sys.executable, "-c", HOG],
+                             stdin=subprocess.DEVNULL,
+                             stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)
+            for _ in range(count)]
+
+
+def stop_load(hogs):
+    """Stop the processes start_load started (by their pid)."""
+    for proc in hogs:
+        proc.terminate()
+    for proc in hogs:
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+
+
 def _outstanding(harness, published):
     now = time.perf_counter()
     return sum(1 for s, (t0, _) in published.items()
@@ -398,8 +428,13 @@ def run(harness, pairs, *, timed_pairs, warmup, paced):
         done = dict(harness.done)
         estimates = dict(harness.estimates)
         diag = list(harness.diag)
-    return _summary(pairs, published, timed, done, estimates, diag,
-                    warm_diag, lateness if paced else None)
+    out = _summary(pairs, published, timed, done, estimates, diag,
+                   warm_diag, lateness if paced else None)
+    first = base                    # the first pair after the node started
+    if first in done:
+        out["first_pair_latency_ms"] = 1e3 * (done[first]
+                                              - published[first][0])
+    return out
 
 
 def _summary(pairs, published, timed, done, estimates, diag, warm_diag,
@@ -510,6 +545,10 @@ def measure(harness, pairs, mode, args):
             print("\n".join(lines[-20:]), file=sys.stderr)
     out["process_exit"] = code
     out["process_log_tail"] = [ln for ln in lines if "ready" not in ln][-5:]
+    warm = [ln.split("warmed up in ")[1].split(" s")[0] for ln in lines
+            if "warmed up in " in ln]
+    if warm:
+        out["node_warm_up_s"] = float(warm[0])
     return out
 
 
@@ -544,8 +583,10 @@ def print_table(rows, configs, modes):
     head = (f"{'cloud':>5s} {'dds':>8s} {'mode':>4s} {'pairs':>5s} "
             f"{'out':>4s} {'rate':>5s} {'p50':>6s} {'p95':>6s} {'max':>6s} "
             f"{'node50':>6s} {'node95':>6s} {'reg50':>6s} {'wdrop':>5s} "
-            f"{'unpair':>6s} {'t_err':>6s}")
-    print("latency in ms (end to end, node's latency_ms, registration_ms)")
+            f"{'unpair':>6s} {'t_err':>6s} {'first':>6s} {'warm':>5s}")
+    print("latency in ms (end to end, node's latency_ms, registration_ms); "
+          "first: the first pair after the node started (ms), warm: the "
+          "node's warm-up (s)")
     print(head)
     for r in rows:
         for config in configs:
@@ -565,7 +606,9 @@ def print_table(rows, configs, modes):
                       f"{_f(m.get('node_registration_ms')):>6s} "
                       f"{cnt.get('pairs_dropped_by_worker', '-')!s:>5s} "
                       f"{cnt.get('clouds_unpaired_dropped', '-')!s:>6s} "
-                      f"{_f(m.get('translation_error_m'), 'p50', 3):>6s}")
+                      f"{_f(m.get('translation_error_m'), 'p50', 3):>6s} "
+                      f"{m.get('first_pair_latency_ms', float('nan')):6.0f} "
+                      f"{m.get('node_warm_up_s', float('nan')):5.2f}")
     print()
     print("offline, one pair at a time in one process (median / p95 ms):")
     for r in rows:
@@ -590,6 +633,9 @@ def main():
                         help="pairs before the timing (not counted)")
     parser.add_argument("--frames", type=int, default=12,
                         help="distinct scans (frames - 1 distinct pairs)")
+    parser.add_argument("--load", type=int, default=0,
+                        help="CPU-bound processes to run meanwhile (each a "
+                        "busy loop; they stop themselves after an hour)")
     parser.add_argument("--out", default=os.path.join(
         os.path.dirname(os.path.abspath(__file__)), "results",
         "bench_node.json"))
@@ -608,6 +654,7 @@ def main():
         return child_main(args)
     tmp = tempfile.mkdtemp(prefix="bench_node_")
     rows = []
+    hogs = start_load(args.load)
     try:
         profile = os.path.join(tmp, "fastdds_large_shm.xml")
         with open(profile, "w") as f:
@@ -635,8 +682,12 @@ def main():
             for row in rows:
                 row["runs"][config] = result[row["size"]]
     finally:
+        stop_load(hogs)
         shutil.rmtree(tmp, ignore_errors=True)
     print()
+    if args.load:
+        print(f"with {args.load} CPU-bound process(es) running (a Python "
+              f"busy loop each) on the {os.cpu_count()}-core machine")
     print_table(rows, args.configs, args.modes)
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:
@@ -647,6 +698,11 @@ def main():
                    "node_parameters": "defaults (reliable set-up: "
                                       "node.reliable:=true)",
                    "period_s": PERIOD, "in_flight_max_mode": IN_FLIGHT,
+                   "load_processes": args.load,
+                   "load_description": "each a Python busy loop "
+                                       "(while True: pass), started before "
+                                       "the first run, stopped after the "
+                                       "last",
                    "warmup_pairs": args.warmup, "timed_pairs": args.pairs,
                    "shm_profile": SHM_PROFILE, "rows": rows}, f, indent=2)
     print(f"wrote {args.out}")
