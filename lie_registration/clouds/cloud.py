@@ -185,7 +185,7 @@ class Cloud:
             raise CloudError(f"voxel_size must be positive, got {voxel_size}")
         if len(self) == 0:
             return np.zeros(0, dtype=np.int64)
-        return _VoxelGroups(self.points, voxel_size).first
+        return np.sort(_VoxelGroups(self.points, voxel_size).first)
 
     def voxel_downsample(self, voxel_size: float, method: str = "nearest",
                          return_index: bool = False,
@@ -202,8 +202,8 @@ class Cloud:
         (KISS-ICP's rule, see voxel_indices).  ``return_index`` adds, per
         kept voxel, the index of the point kept (for "mean": the first
         point); ``return_counts`` the number of points in each voxel.
-        Kept points come in the order of the point kept ("mean": of the
-        voxel's first point).
+        "nearest" and "first" keep the points in input order, "mean" in
+        the order of the voxels' coordinates.
         """
         if not (np.isfinite(voxel_size) and voxel_size > 0):
             raise CloudError(f"voxel_size must be positive, got {voxel_size}")
@@ -217,9 +217,10 @@ class Cloud:
                                 return_counts)
         groups = _VoxelGroups(self.points, voxel_size)
         first, counts, m = groups.first, groups.counts, groups.m
-        if method == "first":           # voxels come in order of first
-            return _with_extras(self.select(first), first, counts,
-                                return_index, return_counts)
+        if method == "first":
+            order = np.argsort(first)
+            return _with_extras(self.select(first[order]), first[order],
+                                counts[order], return_index, return_counts)
         centroid = groups.point_sums / counts[:, None]
         if method == "nearest":
             inverse = groups.inverse()
@@ -294,13 +295,13 @@ def _with_extras(cloud, index, counts, return_index, return_counts):
 
 class _VoxelGroups:
     """
-    Points grouped by voxel, voxels numbered in order of first appearance.
+    Points grouped by voxel, in the lexicographic order of the voxels.
 
     ``group`` is each point's voxel, ``first`` each voxel's first point in
-    input order (ascending), ``counts`` its size; ``sum(values)`` adds rows
-    per voxel.  The hash grid of clouds/kernels.py when kernels are
-    enabled, else its numpy twins ``voxel_groups_numpy`` and
-    ``group_sums_numpy`` (no per-point loop in either).
+    input order, ``counts`` its size; ``sum(values)`` adds rows per voxel.
+    The hash grid of clouds/kernels.py when kernels are enabled, else its
+    numpy twins ``voxel_groups_numpy`` and ``group_sums_numpy`` (no
+    per-point loop in either).
     """
 
     def __init__(self, points: np.ndarray, voxel_size: float):
@@ -328,8 +329,9 @@ def voxel_groups_numpy(points: np.ndarray, voxel_size: float):
     """
     Numpy twin of kernels.voxel_groups: (group, first, counts, sums).
 
-    One stable sort of the packed voxel keys; groups then renumbered in
-    order of first appearance, as the hash grid numbers them.
+    One stable sort of the packed voxel keys: voxels in the lexicographic
+    order of their integer coordinates, each one's first point in input
+    order (the stable sort keeps it first).
     """
     keys = _voxel_keys(points, voxel_size)
     n = len(points)
@@ -345,14 +347,10 @@ def voxel_groups_numpy(points: np.ndarray, voxel_size: float):
         head[1:] = np.any(k[1:] != k[:-1], axis=1)
     starts = np.flatnonzero(head)
     counts = np.diff(np.append(starts, n))
-    first = perm[starts]
-    order = np.argsort(first)
-    rank = np.empty(len(first), dtype=np.int64)
-    rank[order] = np.arange(len(first))
     group = np.empty(n, dtype=np.int64)
-    group[perm] = np.repeat(rank, counts)
-    return (group, first[order], counts[order],
-            group_sums_numpy(points, group, len(first)))
+    group[perm] = np.repeat(np.arange(len(starts)), counts)
+    return (group, perm[starts], counts,
+            group_sums_numpy(points, group, len(starts)))
 
 
 def inside_range_numpy(points: np.ndarray, min_range: float,

@@ -2,8 +2,8 @@
 Compiled per-point kernels of the clouds (numba), each with a numpy twin.
 
 * ``voxel_groups``: one pass of a hash grid over the points gives each
-  point's voxel, each voxel's first point, count and sum of points, voxels
-  numbered in the order they first appear; twin:
+  point's voxel, each voxel's first point, count and sum of points (voxels
+  then put in the order of their coordinates); twin:
   ``cloud.voxel_groups_numpy`` (a sort of packed keys).  ``group_sums``
   adds rows per voxel (covariance sums ``sum V``, attributes); twin:
   ``cloud.group_sums_numpy``.
@@ -101,7 +101,8 @@ def _voxel_groups(points, inv_voxel):
                 while slots[h] >= 0:
                     h = (h + np.uint64(1)) & mask
                 slots[h] = g
-    return group, first[:m].copy(), counts[:m].copy(), sums[:m].copy()
+    return group, first[:m].copy(), counts[:m].copy(), sums[:m].copy(), \
+        keys[:m].copy()
 
 
 def voxel_groups(points, voxel_size: float):
@@ -109,11 +110,19 @@ def voxel_groups(points, voxel_size: float):
     Group (N, 3) points by voxel ``floor(p / voxel_size)`` (a hash grid).
 
     Returns ``(group (N,), first (M,), counts (M,), sums (M, 3))``: each
-    point's voxel number, each voxel's first point (ascending: voxels are
-    numbered in the order they first appear), its number of points and
-    the sum of its points (for the centroid, in the same pass).
+    point's voxel number, each voxel's first point, its number of points
+    and the sum of its points (for the centroid, in the same pass).
+    Voxels are numbered in the lexicographic order of their integer
+    coordinates, as the numpy twin's sort numbers them: the order of the
+    downsampled cloud feeds order-dependent steps (KISS-ICP keeps the
+    first point of each of its voxels), so it stays what it was.
     """
-    return _voxel_groups(_c(points), 1.0 / float(voxel_size))
+    group, first, counts, sums, keys = _voxel_groups(
+        _c(points), 1.0 / float(voxel_size))
+    order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
+    rank = np.empty(len(order), dtype=np.int64)
+    rank[order] = np.arange(len(order))
+    return rank[group], first[order], counts[order], sums[order]
 
 
 @jit
