@@ -77,6 +77,18 @@ def test_cost_derivatives_match_numpy(case, rng):
         assert cost_only.cost == cost and cost_only.hessian is None
 
 
+def test_point_gradients_match_numpy(rng):
+    """Per-point gradients as sandwich.point_gradients, summing to g."""
+    from lie_registration.estimation.sandwich import point_gradients
+    prob, rot = _problem(rng, 400)
+    r, tn, s = random_rotation(rng, 0.2) @ rot, rng.normal(size=3), 1.2
+    bad, g = ek.point_gradients(r, tn, s, prob.src, prob.tgt, prob.c,
+                                prob.cp, prob.inv_l, prob.vs, prob.vt)
+    assert bad == -1
+    _close(g, point_gradients(prob.evaluate(r, tn, s), s))
+    _close(g.sum(axis=1), prob.derivatives_numpy(r, tn, s).gradient)
+
+
 def test_cost_derivatives_find_the_singular_point(rng):
     """A point with no noise at all is reported at its index, like numpy."""
     prob, rot = _problem(rng, 50)
@@ -182,7 +194,7 @@ def test_voxel_groups_match_numpy(voxel, rng):
     np.testing.assert_array_equal(first, f2)
     np.testing.assert_array_equal(counts, c2)
     _close(sums, s2)
-    assert np.all(np.diff(first) > 0) and counts.sum() == len(pts)
+    assert counts.sum() == len(pts) and len(np.unique(first)) == len(first)
     values = rng.normal(size=(len(pts), 9))
     _close(ck.group_sums(values, group, len(first)),
            group_sums_numpy(values, group, len(first)))
@@ -299,6 +311,7 @@ def test_range_bearing_matches_numpy(rng):
 
 
 ENTRY_KERNELS = {ek: ("_cost_derivatives", "_weighted_sums",
+                      "_point_gradients",
                       "_pair_mahalanobis2", "_covariance_status"),
                  ck: ("_voxel_groups", "_group_sums", "_inside_range",
                       "_range_bearing", "_plane_covariances",

@@ -11,6 +11,9 @@ to 1e-12 on random inputs, test/test_kernels.py):
   with the dW/ds term) and the Gauss-Newton Hessian (Eqs. (23)-(31)) in
   normalized coordinates; twin: ``Problem.evaluate`` + ``Problem.gradient``
   + ``gauss_newton_hessian`` (problem.py).
+* ``point_gradients``: the same gradient per point, unsummed (the
+  uncertainty of association, registration/uncertainty.py); twin:
+  ``sandwich.point_gradients`` on ``Problem.evaluate``.
 * ``weighted_sums``: ``sum W_a`` and ``sum W_a (r'_a - s R r_a)``, the
   best translation at fixed (R, s); twin: ``Problem.best_translation``.
 * ``pair_mahalanobis2``: the chi-square gate's ``e^T (s^2 R V R^T + V')^-1
@@ -39,6 +42,11 @@ except ImportError:                 # pragma: no cover - numba is required
 # Whether the compiled kernels run (else the numpy twins).
 ENABLED = numba is not None and os.environ.get(
     "LIE_REGISTRATION_KERNELS", "numba").lower() != "numpy"
+
+# Estimation problems with fewer pairs run the numpy twins: they cost well
+# under a millisecond there, and they keep the earlier digits exactly (the
+# kernels' summation order moves a converged GPS estimate by 1e-12 rad).
+MIN_PAIRS = 32
 
 
 def jit(function):
@@ -253,6 +261,80 @@ def cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, vs, vt, vsi=None,
 
 
 @jit
+def _point_gradients(rot, tn, s, src, tgt, c, cp, inv_l, l2, vs, vt, vsi,
+                     vti):
+    # The W of Eq. (8) written out again, as in _cost_derivatives (a shared
+    # helper returning it measured 25-70 % slower).
+    r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
+    r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
+    r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
+    c0, c1, c2 = c[0], c[1], c[2]
+    p0, p1, p2 = cp[0], cp[1], cp[2]
+    t0, t1, t2 = tn[0], tn[1], tn[2]
+    s2 = s * s
+    n = src.shape[0]
+    out = np.empty((7, n))
+    for p in range(n):
+        x0 = (src[p, 0] - c0) * inv_l
+        x1 = (src[p, 1] - c1) * inv_l
+        x2 = (src[p, 2] - c2) * inv_l
+        q0 = r00 * x0 + r01 * x1 + r02 * x2
+        q1 = r10 * x0 + r11 * x1 + r12 * x2
+        q2 = r20 * x0 + r21 * x1 + r22 * x2
+        e0 = (tgt[p, 0] - p0) * inv_l - s * q0 - t0
+        e1 = (tgt[p, 1] - p1) * inv_l - s * q1 - t1
+        e2 = (tgt[p, 2] - p2) * inv_l - s * q2 - t2
+        ma, mb, mc, md, me, mf = _rotated9(
+            r00, r01, r02, r10, r11, r12, r20, r21, r22, vs, vsi[p], l2)
+        j = vti[p]
+        a = s2 * ma + vt[j, 0, 0] * l2
+        b = s2 * mb + vt[j, 0, 1] * l2
+        cc = s2 * mc + vt[j, 0, 2] * l2
+        d = s2 * md + vt[j, 1, 1] * l2
+        e = s2 * me + vt[j, 1, 2] * l2
+        f = s2 * mf + vt[j, 2, 2] * l2
+        wa, wb, wc, wd, we, wf, det = _cofactors(a, b, cc, d, e, f)
+        tr = a + d + f
+        if not det > 1e-15 * (tr * tr * tr):
+            return p, out
+        inv = 1.0 / (det if det > 0 else 1.0)
+        u0 = (wa * e0 + wb * e1 + wc * e2) * inv
+        u1 = (wb * e0 + wd * e1 + we * e2) * inv
+        u2 = (wc * e0 + we * e1 + wf * e2) * inv
+        m0 = ma * u0 + mb * u1 + mc * u2
+        m1 = mb * u0 + md * u1 + me * u2
+        m2 = mc * u0 + me * u1 + mf * u2
+        y0 = q0 + s * m0
+        y1 = q1 + s * m1
+        y2 = q2 + s * m2
+        out[0, p] = s * (u1 * y2 - u2 * y1)
+        out[1, p] = s * (u2 * y0 - u0 * y2)
+        out[2, p] = s * (u0 * y1 - u1 * y0)
+        out[3, p] = -u0
+        out[4, p] = -u1
+        out[5, p] = -u2
+        out[6, p] = -(q0 * u0 + q1 * u1 + q2 * u2) - s * (
+            u0 * m0 + u1 * m1 + u2 * m2)
+    return -1, out
+
+
+def point_gradients(rot, tn, s, src, tgt, c, cp, inv_l, vs, vt, vsi=None,
+                    vti=None):
+    """
+    Return ``(bad, (7, N) per-point gradients dJ_a / d(w, t^, s))``.
+
+    The terms of cost_derivatives' gradient before the sum over the points
+    (arguments as there); twin: sandwich.point_gradients on
+    Problem.evaluate.  ``bad`` as in cost_derivatives.
+    """
+    n = len(src)
+    return _point_gradients(
+        _c(rot), _c(tn), float(s), _c(src), _c(tgt), _c(c), _c(cp),
+        float(inv_l), float(inv_l) ** 2, _c(vs), _c(vt),
+        _index(vsi, vs, n), _index(vti, vt, n))
+
+
+@jit
 def _weighted_sums(rot, s, src, tgt, c, cp, inv_l, l2, vs, vt, vsi, vti):
     r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
     r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
@@ -434,6 +516,7 @@ def warm_up() -> float:
     c, rot = np.zeros(3), np.eye(3)
     for covs in (np.eye(3)[None], np.tile(np.eye(3), (4, 1, 1))):
         cost_derivatives(rot, c, 1.0, a, b, c, c, 1.0, covs, covs)
+        point_gradients(rot, c, 1.0, a, b, c, c, 1.0, covs, covs)
         weighted_sums(rot, 1.0, a, b, c, c, 1.0, covs, covs)
     idx = np.arange(4)
     covs = np.tile(np.eye(3), (4, 1, 1))

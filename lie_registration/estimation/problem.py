@@ -152,6 +152,11 @@ class Problem:
             self.vsi, self.vti = cov_index
         self.n = n
 
+    @property
+    def compiled(self) -> bool:
+        """Whether the kernels serve this problem (kernels.MIN_PAIRS)."""
+        return kernels.ENABLED and self.n >= kernels.MIN_PAIRS
+
     @cached_property
     def r(self) -> np.ndarray:
         """(3, N) normalized source points (numpy twins)."""
@@ -224,7 +229,7 @@ class Problem:
         enabled, else its numpy twin ``derivatives_numpy``.  ``full=False``:
         J (and sum tr W) only; gradient and hessian are None.
         """
-        if not kernels.ENABLED:
+        if not self.compiled:
             return self.derivatives_numpy(r, tn, s, full)
         bad, cost, g, h, wtrace = kernels.cost_derivatives(
             r, tn, s, self.src, self.tgt, self.c, self.cp, self.inv_l,
@@ -257,7 +262,7 @@ class Problem:
         The compiled kernel (kernels.weighted_sums) when enabled, else the
         numpy twin ``best_translation_numpy``.
         """
-        if not kernels.ENABLED or self.identity:
+        if not self.compiled or self.identity:
             return self.best_translation_numpy(r, s, tn)
         bad, wsum, rhs = kernels.weighted_sums(
             r, s, self.src, self.tgt, self.c, self.cp, self.inv_l, self.vs,

@@ -30,6 +30,7 @@ number of parameters several times (at least 4p is enforced).
 
 import numpy as np
 
+from lie_registration.estimation import kernels
 from lie_registration.estimation.checks import (as_covariances, as_points,
                                                 check_model, check_pair,
                                                 EstimationInputError)
@@ -73,11 +74,19 @@ def pair_gradients(source, target, source_cov, target_cov,
     prob = Problem(np.asarray(source, float), np.asarray(target, float),
                    source_cov, target_cov, centre=False)
     r, s = estimate.rotation, estimate.scale
-    ev = prob.evaluate(r, prob.to_normalized(r, estimate.translation, s), s)
-    if ev is None:
+    tn = prob.to_normalized(r, estimate.translation, s)
+    if prob.compiled:                   # kernels.point_gradients: one pass
+        bad, g = kernels.point_gradients(
+            r, tn, s, prob.src, prob.tgt, prob.c, prob.cp, prob.inv_l,
+            prob.vs, prob.vt, prob.vsi, prob.vti)
+        singular = bad >= 0
+    else:
+        ev = prob.evaluate(r, tn, s)
+        singular = ev is None
+        g = None if singular else point_gradients(ev, s)
+    if singular:
         raise EstimationInputError("s^2 R V R^T + V' is singular at the "
                                    "estimate")
-    g = point_gradients(ev, s)
     g[3:6] /= prob.length
     return g
 
