@@ -15,6 +15,7 @@ from typing import Dict, Optional, Sequence
 
 import numpy as np
 
+from lie_registration.clouds import kernels
 from lie_registration.estimation.checks import check_covariances
 
 COVARIANCE_KINDS = ("absolute", "normalized")
@@ -201,6 +202,8 @@ class Cloud:
         (KISS-ICP's rule, see voxel_indices).  ``return_index`` adds, per
         kept voxel, the index of the point kept (for "mean": the first
         point); ``return_counts`` the number of points in each voxel.
+        "nearest" and "first" keep the points in input order, "mean" in
+        the order of the voxels' coordinates.
         """
         if not (np.isfinite(voxel_size) and voxel_size > 0):
             raise CloudError(f"voxel_size must be positive, got {voxel_size}")
@@ -218,7 +221,7 @@ class Cloud:
             order = np.argsort(first)
             return _with_extras(self.select(first[order]), first[order],
                                 counts[order], return_index, return_counts)
-        centroid = groups.sum(self.points) / counts[:, None]
+        centroid = groups.point_sums / counts[:, None]
         if method == "nearest":
             inverse = groups.inverse()
             d2 = np.sum((self.points - centroid[inverse]) ** 2, axis=1)
@@ -292,41 +295,86 @@ def _with_extras(cloud, index, counts, return_index, return_counts):
 
 class _VoxelGroups:
     """
-    Points grouped by voxel with one stable sort (no per-point loop).
+    Points grouped by voxel, in the lexicographic order of the voxels.
 
-    Groups come in voxel-key order; ``first`` is each group's first point
-    in input order (the stable sort keeps it first), ``counts`` its size,
-    ``sum(values)`` adds rows per group with np.add.reduceat.
+    ``group`` is each point's voxel, ``first`` each voxel's first point in
+    input order, ``counts`` its size; ``sum(values)`` adds rows per voxel.
+    The hash grid of clouds/kernels.py when kernels are enabled, else its
+    numpy twins ``voxel_groups_numpy`` and ``group_sums_numpy`` (no
+    per-point loop in either).
     """
 
     def __init__(self, points: np.ndarray, voxel_size: float):
-        keys = _voxel_keys(points, voxel_size)
-        n = len(points)
-        head = np.empty(n, dtype=bool)
-        head[0] = True
-        if keys.ndim == 1:
-            self.perm = np.argsort(keys, kind="stable")
-            k = keys[self.perm]
-            head[1:] = k[1:] != k[:-1]
+        if kernels.enabled():
+            self.group, self.first, self.counts, self.point_sums = \
+                kernels.voxel_groups(points, voxel_size)
         else:
-            self.perm = np.lexsort(keys.T[::-1])
-            k = keys[self.perm]
-            head[1:] = np.any(k[1:] != k[:-1], axis=1)
-        self.starts = np.flatnonzero(head)
-        self.counts = np.diff(np.append(self.starts, n))
-        self.first = self.perm[self.starts]
-        self.m = len(self.starts)
-        self.n = n
+            self.group, self.first, self.counts, self.point_sums = \
+                voxel_groups_numpy(points, voxel_size)
+        self.m = len(self.first)
+        self.n = len(points)
 
     def sum(self, values: np.ndarray) -> np.ndarray:
-        """Return the per-group sums of the rows of (N, k) values."""
-        return np.add.reduceat(values[self.perm], self.starts, axis=0)
+        """Return the per-voxel sums of the rows of (N, k) values."""
+        if kernels.enabled():
+            return kernels.group_sums(values, self.group, self.m)
+        return group_sums_numpy(values, self.group, self.m)
 
     def inverse(self) -> np.ndarray:
-        """Return each point's group index."""
-        inv = np.empty(self.n, dtype=np.int64)
-        inv[self.perm] = np.repeat(np.arange(self.m), self.counts)
-        return inv
+        """Return each point's voxel number."""
+        return self.group
+
+
+def voxel_groups_numpy(points: np.ndarray, voxel_size: float):
+    """
+    Numpy twin of kernels.voxel_groups: (group, first, counts, sums).
+
+    One stable sort of the packed voxel keys: voxels in the lexicographic
+    order of their integer coordinates, each one's first point in input
+    order (the stable sort keeps it first).
+    """
+    keys = _voxel_keys(points, voxel_size)
+    n = len(points)
+    head = np.empty(n, dtype=bool)
+    head[0] = True
+    if keys.ndim == 1:
+        perm = np.argsort(keys, kind="stable")
+        k = keys[perm]
+        head[1:] = k[1:] != k[:-1]
+    else:
+        perm = np.lexsort(keys.T[::-1])
+        k = keys[perm]
+        head[1:] = np.any(k[1:] != k[:-1], axis=1)
+    starts = np.flatnonzero(head)
+    counts = np.diff(np.append(starts, n))
+    group = np.empty(n, dtype=np.int64)
+    group[perm] = np.repeat(np.arange(len(starts)), counts)
+    return (group, perm[starts], counts,
+            group_sums_numpy(points, group, len(starts)))
+
+
+def inside_range_numpy(points: np.ndarray, min_range: float,
+                       max_range: float) -> np.ndarray:
+    """Numpy twin of kernels.inside_range."""
+    r2 = np.einsum("ij,ij->i", points, points)
+    return (r2 >= min_range ** 2) & (r2 <= max_range ** 2)
+
+
+def inside_range(points: np.ndarray, min_range: float,
+                 max_range: float) -> np.ndarray:
+    """Return whether ``min_range <= |p| <= max_range`` per point."""
+    if kernels.enabled():
+        return kernels.inside_range(points, min_range, max_range)
+    return inside_range_numpy(points, min_range, max_range)
+
+
+def group_sums_numpy(values: np.ndarray, group: np.ndarray,
+                     m: int) -> np.ndarray:
+    """Numpy twin of kernels.group_sums: rows added per group (reduceat)."""
+    values = np.asarray(values, dtype=np.float64).reshape(len(group), -1)
+    perm = np.argsort(group, kind="stable")
+    starts = np.searchsorted(group[perm], np.arange(m))
+    return np.add.reduceat(values[perm], starts, axis=0)
 
 
 def _voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:

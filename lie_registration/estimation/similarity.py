@@ -33,13 +33,13 @@ import numpy as np
 from lie_registration.estimation import so3
 from lie_registration.estimation.checks import (as_covariances, as_points,
                                                 check_model, check_pair,
-                                                EstimationInputError)
+                                                EstimationInputError, MODELS)
 from lie_registration.estimation.closed_form import closed_form_params
 from lie_registration.estimation.estimate import (as_initial, InitialGuess,
                                                   SimilarityEstimate)
-from lie_registration.estimation.problem import (finish, gauss_newton_hessian,
-                                                 Problem)
+from lie_registration.estimation.problem import finish, Problem
 from lie_registration.estimation.sym3 import centroid
+from lie_registration.estimation.threads import single_blas_thread
 
 
 def estimate_similarity(source, target, source_cov=None, target_cov=None, *,
@@ -83,7 +83,17 @@ def estimate_similarity(source, target, source_cov=None, target_cov=None, *,
         covariances that are not symmetric PSD, or s^2 R V R^T + V'
         singular.
     """
-    free = check_model(model)
+    with single_blas_thread():          # small BLAS calls: see threads.py
+        return _estimate_similarity(
+            source, target, source_cov, target_cov, model, initial,
+            max_iterations, ftol, xtol, absolute_covariance, validate,
+            statistics)
+
+
+def _estimate_similarity(source, target, source_cov, target_cov, model,
+                         initial, max_iterations, ftol, xtol,
+                         absolute_covariance, validate, statistics):
+    check_model(model)
     src = as_points(source, "source")
     tgt = as_points(target, "target")
     check_pair(src, tgt)
@@ -102,17 +112,44 @@ def estimate_similarity(source, target, source_cov=None, target_cov=None, *,
     guess = as_initial(initial)
     if guess is None:
         guess = closed_form_params(src, tgt, model)
-    r, t, s = guess
+    return refine_similarity(src, tgt, vs, vt, guess, model=model,
+                             max_iterations=max_iterations, ftol=ftol,
+                             xtol=xtol,
+                             absolute_covariance=absolute_covariance,
+                             statistics=statistics)
+
+
+def refine_similarity(source: np.ndarray, target: np.ndarray, source_cov,
+                      target_cov, initial, *, model: str = "similarity",
+                      max_iterations: int = 100, ftol: float = 1e-12,
+                      xtol: float = 1e-12, absolute_covariance: bool = False,
+                      statistics: bool = True,
+                      cov_index=None) -> SimilarityEstimate:
+    """
+    ``estimate_similarity`` on inputs that are already checked.
+
+    For inner loops (registration/pipeline.py) that pass arrays they have
+    validated once: float64 (N, 3) points (N >= 3, finite), covariances
+    (N, 3, 3) symmetric PSD or None, a known model and ``initial`` as an
+    (R, t, s) tuple.  Nothing is checked again; the LM iterations and the
+    statistics are those of estimate_similarity.  ``cov_index`` = (si, ti):
+    the covariances are whole clouds' and pair a has ``source_cov[si[a]]``
+    and ``target_cov[ti[a]]`` (problem.Problem).
+    """
+    r, t, s = initial
     if model != "similarity":
         s = 1.0
     if model == "rotation":
         t = np.zeros(3)
-    prob = Problem(src, tgt, vs, vt, centre=(model != "rotation"))
-    tn = prob.to_normalized(r, t, s)
-    if model != "rotation":
-        tn = prob.best_translation(r, s, tn)
-    return _levenberg_marquardt(prob, model, free, r, tn, s, max_iterations,
-                                ftol, xtol, absolute_covariance, statistics)
+    with single_blas_thread():
+        prob = Problem(source, target, source_cov, target_cov,
+                       centre=(model != "rotation"), cov_index=cov_index)
+        tn = prob.to_normalized(r, t, s)
+        if model != "rotation":
+            tn = prob.best_translation(r, s, tn)
+        return _levenberg_marquardt(prob, model, MODELS[model], r, tn, s,
+                                    max_iterations, ftol, xtol,
+                                    absolute_covariance, statistics)
 
 
 def _levenberg_marquardt(prob: Problem, model: str, free, r, tn, s,
@@ -120,7 +157,7 @@ def _levenberg_marquardt(prob: Problem, model: str, free, r, tn, s,
                          statistics=True):
     """N&K Sec. 5, Steps 1-7, with D[H] damping and C <- 10C / C/10."""
     idx = np.asarray(free)
-    ev = prob.evaluate(r, tn, s)
+    ev = prob.derivatives(r, tn, s)
     if ev is None:
         i = prob.singular_point(r, s)
         raise EstimationInputError(
@@ -128,14 +165,14 @@ def _levenberg_marquardt(prob: Problem, model: str, free, r, tn, s,
             f"target_cov[{i}] leave a direction with no noise at all")
     # Costs below this are rounding noise (residuals ~1e-14 in normalized
     # units), so the relative test of Steps 6-7 cannot be met exactly.
-    floor = 1e-28 * prob.n * float(np.mean(ev.w6[0] + ev.w6[3] + ev.w6[5]))
+    floor = 1e-28 * ev.wtrace
     c_damp = 1e-4                                   # Step 1
     iterations = 0
     converged = False
     reason = "iteration limit"
     while iterations < max_iterations:
-        g = prob.gradient(ev, s)[idx]                # Step 2
-        h = gauss_newton_hessian(ev.q, ev.w6, s)[np.ix_(idx, idx)]
+        g = ev.gradient[idx]                          # Step 2
+        h = ev.hessian[np.ix_(idx, idx)]
         dh = np.diag(np.diag(h))
         while True:
             delta = _solve(h + c_damp * dh, -g)          # Step 3, Eq. (32)
@@ -144,7 +181,10 @@ def _levenberg_marquardt(prob: Problem, model: str, free, r, tn, s,
             r_new = so3.exp(step[:3]) @ r                # Step 4, Eq. (33)
             tn_new = tn + step[3:6]
             s_new = s + step[6]
-            ev_new = (prob.evaluate(r_new, tn_new, s_new)
+            # The gradient and H at the new point serve the next step and
+            # the statistics; a last step without statistics needs J only.
+            full = statistics or iterations + 1 < max_iterations
+            ev_new = (prob.derivatives(r_new, tn_new, s_new, full)
                       if s_new > 0 else None)             # Step 5
             same = (ev_new is not None and abs(ev_new.cost - ev.cost)
                     <= ftol * ev.cost + floor)
@@ -235,12 +275,12 @@ def cost_and_gradient(source, target, source_cov=None, target_cov=None, *,
                    as_covariances(target_cov, n, "target_cov"),
                    centre=False)
     tn = prob.to_normalized(r, t, scale)
-    ev = prob.evaluate(r, tn, scale)
+    ev = prob.derivatives(r, tn, scale)
     if ev is None:
         i = prob.singular_point(r, scale)
         raise EstimationInputError(f"s^2 R V R^T + V' is singular at point "
                                    f"{i}")
-    g = prob.gradient(ev, scale)
+    g = ev.gradient.copy()
     # back from (w, t^, s) to (w, t, s): t^ = (t + s R c - c') / L, c = 0.
     g[3:6] /= prob.length
     return ev.cost, g
