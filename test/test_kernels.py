@@ -26,8 +26,8 @@ from lie_registration.estimation import checks
 from lie_registration.estimation import kernels as ek
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.problem import Problem
-from lie_registration.registration.correspondence import (Pairs,
-                                                          pair_distances)
+from lie_registration.registration.correspondence import (
+    LINE_RATIO, pair_distances, pair_shapes_numpy, Pairs, PLANE_EPSILON)
 
 TIGHT = 1e-12
 
@@ -247,6 +247,20 @@ def test_neighbourhood_kernels_match_numpy(rng):
                                rtol=1e-14)
 
 
+def test_pair_shapes_match_numpy(rng):
+    """The pipeline's pair model: planes, lines (balls) and blobs."""
+    plane = rng.normal(size=(400, 3)) * [1.0, 1.0, 0.01]
+    line = np.c_[np.linspace(0, 10, 200), np.zeros((200, 2))] + \
+        rng.normal(size=(200, 3)) * 1e-4
+    blob = rng.normal(size=(300, 3))
+    for pts in (plane, line, blob):
+        nbr, _ = NeighbourIndex(pts).knn(pts, 10)
+        for base2 in (1e-6, 0.01, 10.0):
+            _close(ck.pair_shapes(pts, nbr, base2, LINE_RATIO,
+                                  PLANE_EPSILON),
+                   pair_shapes_numpy(pts, nbr, base2))
+
+
 @pytest.mark.parametrize("backend", ["small_gicp", "scipy"])
 def test_neighbour_index_matches_scipy(backend, rng):
     """Nearest and k nearest: scipy's distances, indices where unique."""
@@ -315,7 +329,8 @@ ENTRY_KERNELS = {ek: ("_cost_derivatives", "_weighted_sums",
                       "_pair_mahalanobis2", "_covariance_status"),
                  ck: ("_voxel_groups", "_group_sums", "_inside_range",
                       "_range_bearing", "_plane_covariances",
-                      "_neighbourhood_covariances", "_neighbourhood_normals")}
+                      "_neighbourhood_covariances", "_neighbourhood_normals",
+                      "_pair_shapes")}
 
 
 def test_warm_up_compiles_every_kernel():

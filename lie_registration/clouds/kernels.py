@@ -18,6 +18,9 @@ Compiled per-point kernels of the clouds (numba), each with a numpy twin.
   with the trace; twin: those two numpy functions in turn.
   ``plane_covariances``: GICP's plane form from the normals; twin:
   ``covariance.plane_covariances_numpy``.
+* ``pair_shapes``: the pipeline's pair model (the plane or, for a line, a
+  ball, sized by the local sampling); twin:
+  ``registration.correspondence.pair_shapes_numpy``.
 
 The hash grid replaces an argsort of 70k keys (5x faster on the KITTI
 scans); the neighbourhood kernels replace (k, 3, 3) temporaries per point.
@@ -343,6 +346,65 @@ def plane_covariances(normal, flat, ratio: float, scale: float):
                               float(ratio), float(scale))
 
 
+@jit
+def _eigenvalues3(a):
+    """Return the eigenvalues (smallest, middle, largest) of a symmetric 3x3."""
+    q = (a[0, 0] + a[1, 1] + a[2, 2]) / 3.0
+    off = a[0, 1] ** 2 + a[0, 2] ** 2 + a[1, 2] ** 2
+    diag = (a[0, 0] - q) ** 2 + (a[1, 1] - q) ** 2 + (a[2, 2] - q) ** 2
+    p = math.sqrt((diag + 2.0 * off) / 6.0)
+    if not p > 0:
+        return q, q, q
+    b00 = (a[0, 0] - q) / p
+    b11 = (a[1, 1] - q) / p
+    b22 = (a[2, 2] - q) / p
+    b01 = a[0, 1] / p
+    b02 = a[0, 2] / p
+    b12 = a[1, 2] / p
+    det = (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02)
+           + b02 * (b01 * b12 - b11 * b02))
+    phi = math.acos(min(max(det / 2.0, -1.0), 1.0)) / 3.0
+    largest = q + 2.0 * p * math.cos(phi)
+    smallest = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+    return smallest, 3.0 * q - largest - smallest, largest
+
+
+@jit
+def _pair_shapes(points, nbr, base2, line_ratio, eps):
+    covs = _neighbourhood_covariances(points, nbr)
+    n = covs.shape[0]
+    out = np.empty((n, 3, 3))
+    for i in range(n):
+        _, l2, l1 = _eigenvalues3(covs[i])
+        sd2 = max(base2, l1)
+        if l2 < line_ratio * l1:
+            for a in range(3):
+                for b in range(3):
+                    out[i, a, b] = sd2 if a == b else 0.0
+            continue
+        normal, _ = _smallest_eigenvector(covs[i])
+        for a in range(3):
+            for b in range(3):
+                eye = 1.0 if a == b else 0.0
+                out[i, a, b] = (eye - (1.0 - eps) * normal[a] * normal[b]) \
+                    * sd2
+    return out
+
+
+def pair_shapes(points, neighbours, base2: float, line_ratio: float,
+                eps: float):
+    """
+    Return the pair model's covariances (registration/correspondence.py).
+
+    From each point's neighbourhood covariance (eigenvalues l3 <= l2 <=
+    l1, closed form): ``max(base2, l1) (I - (1 - eps) n n^T)`` with n the
+    normal, or ``max(base2, l1) I`` where ``l2 < line_ratio l1`` (a line);
+    twin: ``correspondence.pair_shapes_numpy``.
+    """
+    return _pair_shapes(_c(points), _ci(neighbours), float(base2),
+                        float(line_ratio), float(eps))
+
+
 def warm_up() -> float:
     """Compile (or load from the disk cache) every kernel; return seconds."""
     t0 = time.perf_counter()
@@ -355,6 +417,7 @@ def warm_up() -> float:
     neighbourhood_covariances(pts, nbr)
     normal, _ = neighbourhood_normals(pts, nbr)
     plane_covariances(normal, np.zeros(8, dtype=bool), 1e-3, 1.0)
+    pair_shapes(pts, nbr, 0.01, 0.05, 1e-3)
     return time.perf_counter() - t0
 
 

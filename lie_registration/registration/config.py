@@ -117,7 +117,8 @@ class CorrespondenceConfig:
                      choices=("kiss-icp", "index"))
     kiss_voxel_size: float = _f(
         0.0, "voxel of the KISS-ICP map and of its source downsampling; 0: "
-        "twice preprocess.voxel_size (KISS-ICP's 1 m for a 100 m street)",
+        "the larger of twice preprocess.voxel_size and a 40th of the "
+        "target's extent",
         "m", 0.0, 100.0)
     initial_threshold: float = _f(
         0.0, "KISS-ICP adaptive threshold before any motion is seen; pairs "

@@ -42,6 +42,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from lie_registration.clouds import covariance
+from lie_registration.clouds import kernels as cloud_kernels
 from lie_registration.clouds.neighbours import NeighbourIndex
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.estimation import kernels
@@ -181,21 +182,39 @@ def surface_covariances(points: np.ndarray, spacing: float, spread: float,
         return covariance.local_shape(pts, k, 1e-3, True, index, base ** 2)
     if len(pts) < 3:
         local = covariance.surface(pts, k=k, min_eigenvalue_ratio=1e-6)
-    else:
-        local = covariance.local_shape(pts, k, 1e-6, False, index)
+        return _pair_shapes_from(local, base ** 2)
+    index = index if index is not None else NeighbourIndex(pts)
+    nbr, _ = index.knn(pts, min(k, len(pts)))
+    if cloud_kernels.enabled():
+        return cloud_kernels.pair_shapes(pts, nbr, base ** 2, LINE_RATIO,
+                                         PLANE_EPSILON)
+    return pair_shapes_numpy(pts, nbr, base ** 2)
+
+
+def pair_shapes_numpy(points: np.ndarray, neighbours: np.ndarray,
+                      base2: float) -> np.ndarray:
+    """Twin of clouds.kernels.pair_shapes: the pair model from neighbours."""
+    return _pair_shapes_from(
+        covariance.neighbourhood_covariances_numpy(points, neighbours), base2)
+
+
+def _pair_shapes_from(local: np.ndarray, base2: float) -> np.ndarray:
     values, vectors = np.linalg.eigh(local)            # ascending
     l1, l2 = values[:, 2], values[:, 1]
-    sd2 = np.maximum(base ** 2, l1)
+    sd2 = np.maximum(base2, l1)
     normal = vectors[:, :, 0]
-    plane = np.eye(3) - (1.0 - 1e-3) * normal[:, :, None] * normal[:, None, :]
+    plane = np.eye(3) - (1.0 - PLANE_EPSILON) * normal[:, :, None] * \
+        normal[:, None, :]
     line = l2 < LINE_RATIO * l1
     plane[line] = np.eye(3)
     return plane * sd2[:, None, None]
 
 
 # A neighbourhood whose second spread is below this fraction of its first
-# is a line (its surface orientation unknown).
+# is a line (its surface orientation unknown); a plane keeps this fraction
+# of its in-plane variance across it (GICP's epsilon).
 LINE_RATIO = 0.05
+PLANE_EPSILON = 1e-3
 
 
 @dataclass
@@ -240,9 +259,10 @@ class SymmetricAssociator:
     ``pairs(estimate, max_distance)``: the forward pairs (mapped source ->
     nearest target within max_distance) and the reverse pairs (target ->
     nearest source within max_distance / s in the source frame, the same
-    distance in the target frame), without duplicates, sorted by source
-    index.  ``mapped`` is the source already mapped by ``estimate`` when
-    the caller has it.
+    distance in the target frame): the forward pairs first, then the
+    reverse pairs that are not already among them (mutual nearest
+    neighbours appear once).  ``mapped`` is the source already mapped by
+    ``estimate`` when the caller has it.
     """
 
     def __init__(self, source_points: np.ndarray, target_points: np.ndarray,
@@ -275,11 +295,15 @@ class SymmetricAssociator:
         fwd = self.forward.nearest(mapped, max_distance)
         back = estimate.inverse().apply(tgt_pts[tgt_q])
         rev = self.reverse.nearest(back, max_distance / estimate.scale)
-        width = np.int64(self.num_target)
-        keys = np.unique(np.concatenate([
-            src_q[fwd.source].astype(np.int64) * width + fwd.target,
-            rev.target.astype(np.int64) * width + tgt_q[rev.source]]))
-        return Pairs(keys // width, keys % width)
+        # A reverse pair duplicates a forward one when the two points are
+        # each other's nearest neighbours: drop those (O(n), no sort).
+        src_fwd = src_q[fwd.source]
+        partner = np.full(len(src_pts), -1, dtype=np.int64)
+        partner[src_fwd] = fwd.target
+        rev_src, rev_tgt = rev.target, tgt_q[rev.source]
+        new = partner[rev_src] != rev_tgt
+        return Pairs(np.concatenate([src_fwd, rev_src[new]]),
+                     np.concatenate([fwd.target, rev_tgt[new]]))
 
 
 def gate(pairs: Pairs, mapped_source, target_points, source_cov,

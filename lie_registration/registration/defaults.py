@@ -19,7 +19,9 @@ is known, see pipeline.py):
   random subsample of up to 4,000 points (times sqrt(m / n)).  A 100 m street gets about
   0.5 m (KISS-ICP's 100 m range and 1 m map voxel, halved), an object of
   0.25 m a few millimetres.
-* ``correspondence.kiss_voxel_size = 2 voxels`` (KISS-ICP's map voxel),
+* ``correspondence.kiss_voxel_size = max(2 voxels, extent / 40)``
+  (KISS-ICP's map voxel: its start needs no fine detail, and a coarse map
+  keeps it cheap: 51 -> 10 ms on the KITTI pair at the derived voxel),
   ``initial_threshold = max(4 voxels, extent / 20)`` (its 2 m at 0.5 m and
   for a 40 m scan: pairs are first formed within 3x that, a start off by
   15 % of the cloud),
@@ -41,6 +43,7 @@ from lie_registration.registration.config import AUTO, RegistrationConfig
 SUBSAMPLE = 4000
 MAX_POINTS = 40000
 VOXELS_ACROSS = 300.0
+KISS_ACROSS = 40.0
 
 
 def extent(points: np.ndarray) -> float:
@@ -103,7 +106,8 @@ def derive(cfg: RegistrationConfig, target: Cloud
         voxel = voxel_for(target)
         chosen["preprocess.voxel_size"] = voxel
     span = extent(target.points)
-    rules = {"correspondence.kiss_voxel_size": 2.0 * voxel,
+    rules = {"correspondence.kiss_voxel_size": max(2.0 * voxel,
+                                                   span / KISS_ACROSS),
              "correspondence.initial_threshold": max(4.0 * voxel,
                                                      span / 20.0),
              "correspondence.min_motion_threshold": 0.2 * voxel,

@@ -63,7 +63,12 @@ class Uncertainty:
 def grid_groups(points: np.ndarray, cell: float) -> np.ndarray:
     """Return an integer label per point: its cell of a grid of ``cell`` m."""
     keys = np.floor(np.asarray(points) / cell).astype(np.int64)
-    _, labels = np.unique(keys, axis=0, return_inverse=True)
+    if not len(keys):
+        return np.zeros(0, dtype=np.int64)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    packed = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    _, labels = np.unique(packed, return_inverse=True)
     return labels.ravel()
 
 
@@ -80,7 +85,7 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
                            estimate: SimilarityEstimate,
                            associate: Callable, *, voxel: float,
                            cell: float, hessian: np.ndarray,
-                           queries: int = 4000, seed: int = 0,
+                           queries: int = 1500, seed: int = 0,
                            stiffness: Optional[np.ndarray] = None
                            ) -> Uncertainty:
     """
