@@ -231,7 +231,7 @@ def calibration(runs: int, kitti: Kitti, seed: int = 200) -> dict:
                if kind in meshes.KINDS else 100.0)
         motion = meshes.random_similarity(rng, np.radians(5.0), 0.02 * ext,
                                           1.0)
-        d7, d6, rows = [], [], []
+        d7, d6, dg, rows = [], [], [], []
         for i in range(runs):
             src, tgt, truth, ext, _ = make_case(kind, rng, motion, noise,
                                                 kitti, seed=1000 + i)
@@ -247,7 +247,10 @@ def calibration(runs: int, kitti: Kitti, seed: int = 200) -> dict:
                 cov[np.ix_(free, free)], e[free])))
             e6 = e[ROS_ORDER]
             d6.append(float(e6 @ np.linalg.solve(pose_covariance(est), e6)))
+            given = rec["result"].covariance_given_pairs[np.ix_(free, free)]
+            dg.append(float(e[free] @ np.linalg.solve(given, e[free])))
             rows.append({"d2": d7[-1], "d2_pose": d6[-1],
+                         "d2_given_pairs": dg[-1],
                          "errors": rec["errors"], "status": rec["status"]})
             print(f"{kind:7s} {i:3d} d2 {d7[-1]:7.2f} pose {d6[-1]:7.2f} "
                   f"{rec['status']}", flush=True)
@@ -256,6 +259,7 @@ def calibration(runs: int, kitti: Kitti, seed: int = 200) -> dict:
                      "median_d2": float(np.median(d7)),
                      "chi2_median": float(chi2.median(p)),
                      "median_d2_pose": float(np.median(d6)),
+                     "median_d2_given_pairs": float(np.median(dg)),
                      "chi2_median_pose": float(chi2.median(6)),
                      "rows": rows}
     return out
@@ -381,7 +385,8 @@ def main(argv=None) -> int:
                     print(f"{k}: median d2 {v['median_d2']:.2f} (chi2 "
                           f"median {v['chi2_median']:.2f}), pose "
                           f"{v['median_d2_pose']:.2f} "
-                          f"({v['chi2_median_pose']:.2f})")
+                          f"({v['chi2_median_pose']:.2f}); given the pairs "
+                          f"{v['median_d2_given_pairs']:.1f}")
             elif study == "scale":
                 data = scale_study(runs)
             else:

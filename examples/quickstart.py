@@ -35,6 +35,7 @@ cfg.set("preprocess.voxel_size", 0.5)
 result = register(Cloud(scan_a.points), Cloud(scan_b.points), cfg,
                   initial="identity")
 result.estimate, result.pairs, result.num_inliers, result.converged
+result.status, result.reasons   # "ok" | "suspect" | "failed", and why
 result.timing         # seconds per stage
 print(f"two scans: scale {result.estimate.scale:.4f} (true {truth.scale}), "
-      f"{result.num_inliers} inliers, {1e3 * result.timing['total']:.0f} ms")
+      f"{result.status}, {1e3 * result.timing['total']:.0f} ms")
