@@ -70,8 +70,12 @@
       max_iterations: 100
       # relative change of J that ends the iterations
       ftol: 1.0e-10
+      # index correspondences: outliers among the given pairs (robust_similarity: consistency pruning, GNC, ML on the inliers)
+      robust: false
+      # robust estimates: largest Mahalanobis distance of an inlier pair (0: 4.03, chi-square 99.9 % for absolute covariances)
+      noise_bound: 0.0
     outer:
-      # start: identity, or centroid (centroids and spreads, for two scans of one whole object)
+      # start: identity, centroid (centroids and spreads, for two scans of one whole object) or global (FPFH feature matches and a robust estimate with scale, no guess needed; see features.*)
       initial: identity
       # outer (associate + estimate) iteration limit
       max_iterations: 50
@@ -91,6 +95,27 @@
       rescale_threshold: 0.005
       # worker threads for KISS-ICP and KD-tree queries (0: all cores)
       threads: 0
+    features:
+      # voxel of the feature clouds, in target units (0: preprocess.voxel_size); the source's is divided by each scale hypothesis [m]
+      voxel_size: 0.0
+      # normals from neighbours within this many voxels [voxels]
+      normal_radius: 2.0
+      # FPFH histograms over neighbours within this many voxels [voxels]
+      feature_radius: 5.0
+      # FPFH: at most this many neighbours
+      max_neighbours: 100
+      # keep a feature match only when it is the nearest both ways
+      mutual: true
+      # keep a match when its nearest descriptor is nearer than this times the second (Lowe; 1: off)
+      ratio: 1.0
+      # at most this many matches (best ratio first) enter the robust estimate
+      max_matches: 3000
+      # standard deviation of a match's position (two independent samplings of one surface), added to both clouds' covariances [voxels]
+      match_sigma: 0.5
+      # similarity: source features at scale prior * factor^k, k up to this many steps each way (prior: ratio of the clouds' spreads)
+      scale_hypotheses: 2
+      # ratio between scale hypotheses
+      scale_factor: 1.25
     node:
       # pair: register source/points to target/points; sequential: each points cloud to the previous one
       mode: pair

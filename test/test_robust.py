@@ -18,11 +18,7 @@ def mesh():
     return meshes.object_mesh()
 
 
-def _errors(est, truth, extent):
-    rot = np.degrees(so3.angle(est.rotation @ truth.rotation.T))
-    tra = np.linalg.norm(est.translation - truth.translation) / (
-        truth.scale * extent)
-    return rot, tra, abs(est.scale / truth.scale - 1.0)
+_errors = meshes.pose_errors
 
 
 def _success(est, truth, extent):

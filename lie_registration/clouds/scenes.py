@@ -4,8 +4,8 @@ Scenes composed of Open3D's geometry primitives, sampled independently.
 For tests and benchmarks of the robust estimator and the global start on
 shapes nobody here designed the algorithm for: ``object_mesh`` (a box, a
 cylinder, a sphere, a torus and a cone, about 0.2 m across by default) and
-``indoor_mesh`` (a room fragment: floor, two walls, a table, a cabinet, a
-lamp; about 5 m).  Each cloud is its own uniform sampling of the mesh
+``indoor_mesh`` (a room fragment: floor, two walls, a table, chairs, a
+cabinet, a lamp and clutter; about 5 m).  Each cloud is its own uniform sampling of the mesh
 (Open3D ``sample_points_uniformly``, seeded through
 ``o3d.utility.random.seed``) with its own anisotropic noise, never the
 same points moved.  ``correspondences`` makes known pairs with outliers:
@@ -32,7 +32,7 @@ def _o3d():
 
 def _moved(mesh, xyz, rotation=None):
     if rotation is not None:
-        mesh.rotate(rotation, center=(0.0, 0.0, 0.0))
+        mesh.rotate(np.asarray(rotation, dtype=float), center=(0.0, 0.0, 0.0))
     mesh.translate(np.asarray(xyz, dtype=float))
     return mesh
 
@@ -50,22 +50,59 @@ def object_mesh(size: float = 0.2):
     return _scaled(_merge(parts), size)
 
 
-def indoor_mesh(size: float = 5.0):
-    """Return a room fragment (floor, two walls, furniture), ``size`` m."""
+def indoor_mesh(size: float = 5.0, seed: int = 3):
+    """
+    Return a room fragment with furniture and clutter, ``size`` m across.
+
+    Floor, two walls, a table with legs, two chairs, a cabinet, a lamp, and
+    ten primitives of random kind, size and yaw on the floor and the
+    table (seeded).
+    """
     g = _o3d().geometry.TriangleMesh
+    rng = np.random.default_rng(seed)
     parts = [
         _moved(g.create_box(4.0, 3.0, 0.05), [0.0, 0.0, -0.05]),     # floor
         _moved(g.create_box(4.0, 0.1, 2.5), [0.0, 3.0, 0.0]),        # wall
         _moved(g.create_box(0.1, 3.0, 2.5), [-0.1, 0.0, 0.0]),       # wall
         _moved(g.create_box(1.4, 0.8, 0.05), [1.5, 1.2, 0.72]),      # table
-        _moved(g.create_cylinder(0.04, 0.72), [1.6, 1.3, 0.36]),     # leg
-        _moved(g.create_cylinder(0.04, 0.72), [2.8, 1.9, 0.36]),     # leg
         _moved(g.create_box(0.6, 0.5, 1.8), [0.1, 2.4, 0.0]),        # cabinet
         _moved(g.create_sphere(0.2), [3.4, 2.6, 1.6]),               # lamp
-        _moved(g.create_cylinder(0.03, 1.5), [3.4, 2.6, 0.75]),      # stand
-        _moved(g.create_cone(0.3, 0.4), [0.6, 0.5, 0.0]),            # bin
+        _moved(g.create_cylinder(0.03, 1.5), [3.4, 2.6, 0.75]),
     ]
+    for x, y in ((1.55, 1.25), (2.85, 1.25), (1.55, 1.95), (2.85, 1.95)):
+        parts.append(_moved(g.create_cylinder(0.03, 0.72), [x, y, 0.36]))
+    for x, y, yaw in ((1.0, 1.0, 0.3), (3.3, 1.4, 2.8)):                # chairs
+        r = _yaw(yaw)
+        parts.append(_moved(g.create_box(0.45, 0.45, 0.04), r @ [-0.22,
+                            -0.22, 0.0] + [x, y, 0.45], r))
+        parts.append(_moved(g.create_box(0.45, 0.04, 0.5), r @ [-0.22,
+                            0.2, 0.0] + [x, y, 0.49], r))
+        for dx, dy in ((-0.2, -0.2), (0.2, -0.2), (-0.2, 0.2), (0.2, 0.2)):
+            parts.append(_moved(g.create_cylinder(0.02, 0.45),
+                                r @ [dx, dy, 0.0] + [x, y, 0.225]))
+    for k in range(10):                                               # clutter
+        kind = k % 5
+        size_k = rng.uniform(0.08, 0.3)
+        if kind == 0:
+            m = g.create_box(size_k, 0.7 * size_k, 0.5 * size_k)
+        elif kind == 1:
+            m = g.create_sphere(0.5 * size_k)
+        elif kind == 2:
+            m = g.create_cylinder(0.3 * size_k, size_k)
+        elif kind == 3:
+            m = g.create_torus(0.5 * size_k, 0.15 * size_k)
+        else:
+            m = g.create_cone(0.4 * size_k, size_k)
+        on_table = k < 4
+        xy = (rng.uniform([1.6, 1.3], [2.8, 1.9]) if on_table
+              else rng.uniform([0.3, 0.3], [3.7, 2.7]))
+        z = (0.77 if on_table else 0.0) + 0.25 * size_k
+        parts.append(_moved(m, [xy[0], xy[1], z], _yaw(rng.uniform(0, 6.3))))
     return _scaled(_merge(parts), size)
+
+
+def _yaw(angle: float) -> np.ndarray:
+    return so3.exp([0.0, 0.0, angle])
 
 
 def _merge(parts):
@@ -164,3 +201,16 @@ def correspondences(mesh, n: int, rng: np.random.Generator, *,
         tgt[wrong] = truth.apply(sample(mesh, k, rng))
         inliers[wrong] = False
     return Correspondences(src, tgt, vs, vt, truth, inliers, extent)
+
+
+def pose_errors(est, truth: SimilarityEstimate, extent: float):
+    """
+    Return the errors of an estimate against the truth.
+
+    (rotation error in degrees, translation error / (s extent), relative
+    scale error).
+    """
+    rot = float(np.degrees(so3.angle(est.rotation @ truth.rotation.T)))
+    tra = float(np.linalg.norm(est.translation - truth.translation)
+                / (truth.scale * extent))
+    return rot, tra, float(abs(est.scale / truth.scale - 1.0))

@@ -17,7 +17,8 @@ larger is kept:
   one O(n) step per removed vertex;
 * ``grow_clique``: from a seed of high degree, add the candidate with the
   most neighbours among the remaining candidates until none is left;
-  O(n) per member plus O(n^2) in all to keep the candidate degrees.
+  O(n) per member plus O(n^2) in all to keep the candidate degrees (run
+  when the peeled clique is small, where it is cheap).
 
 A planted clique of inliers has higher degrees than the chance cliques of
 outliers, which is what both follow.  Each has a compiled twin in
@@ -90,19 +91,24 @@ def grow_clique(adj: Adjacency, seed: int, compiled: bool = COMPILED
     return np.array(sorted(members))
 
 
-def large_clique(adj: Adjacency, seeds: int = 4, compiled: bool = COMPILED
+def large_clique(adj: Adjacency, seeds: int = 8, compiled: bool = COMPILED
                  ) -> np.ndarray:
     """
-    Return the largest of the peeled clique and cliques grown from seeds.
+    Return the larger of the peeled clique and cliques grown from seeds.
 
-    Seeds are the ``seeds`` vertices of highest degree (a seed whose degree
-    cannot beat the best clique so far is skipped).  Indices sorted.
+    Peeling first; when its clique is small (under a quarter of the
+    vertices: many outliers, where growing is cheap and finds cliques that
+    peeling can lose) also grow from the ``seeds`` vertices of highest
+    degree (skipping seeds whose degree cannot beat the best so far).
+    Indices sorted.
     """
     n = adj.shape[0]
     if n == 0:
         return np.zeros(0, int)
-    deg = adj.sum(axis=1)
     best = peel_clique(adj, compiled=compiled)
+    if 4 * len(best) >= n:
+        return best
+    deg = adj.sum(axis=1)
     for seed in np.argsort(-deg, kind="stable")[:seeds]:
         if deg[seed] + 1 <= len(best):
             break

@@ -211,8 +211,8 @@ def scale_votes(inv: PairInvariants, max_tolerance: float = 0.5,
         return None
     dd = np.maximum(dd, _MIN_LOG_TOLERANCE)
     step = max(1, len(lr) // 20000)
-    lo, hi = np.quantile(lr[::step], [0.001, 0.999])
-    tol = float(np.quantile(dd[::step], 0.25))
+    lo, hi = _quantiles(lr[::step], (0.001, 0.999))
+    tol = _quantiles(dd[::step], (0.25,))[0]
     lo, hi = float(lo) - tol, float(hi) + tol
     width = max(tol / 2.0, (hi - lo) / max_bins, 1e-9)
     nb = int(np.ceil((hi - lo) / width)) + 1
@@ -224,6 +224,13 @@ def scale_votes(inv: PairInvariants, max_tolerance: float = 0.5,
     best = counts[np.arange(n), mode]
     grid = lo + (np.arange(nb) + 0.5) * width
     return ScaleVotes(grid, width, best, mode)
+
+
+def _quantiles(x: np.ndarray, qs) -> list:
+    """Order statistics at fractions qs (np.partition, no interpolation)."""
+    k = [min(len(x) - 1, int(q * (len(x) - 1))) for q in qs]
+    part = np.partition(x, k)
+    return [float(part[i]) for i in k]
 
 
 def _log_votes(inv: PairInvariants, max_tolerance: float):
@@ -252,8 +259,8 @@ def _vote_counts(n, ii, jj, lr, dd, lo, width, nb) -> np.ndarray:
           + np.bincount(jj * (nb + 1) + start, minlength=size))
     down = (np.bincount(ii * (nb + 1) + stop, minlength=size)
             + np.bincount(jj * (nb + 1) + stop, minlength=size))
-    counts = (up - down).reshape(n, nb + 1).astype(float)
-    return np.cumsum(counts, axis=1)[:, :nb]
+    counts = (up - down).reshape(n, nb + 1).astype(np.int32)
+    return np.cumsum(counts, axis=1, dtype=np.int32)[:, :nb]
 
 
 def scale_candidates(votes: ScaleVotes, top: int = 32,

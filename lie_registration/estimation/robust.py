@@ -233,9 +233,10 @@ def _cliques(inv, model, first, rep, keep: int = 3):
     """
     Return clique hypotheses [(graph indices, scale, chance size)].
 
-    One when a candidate scale's clique is clearly above chance (more than
-    twice the clique number of the rest of the graph as a random graph);
-    otherwise the whole scale grid is scanned and the ``keep`` largest
+    Candidates are tried in the order of their votes; the first whose
+    clique is clearly above chance (more than twice the clique number of
+    the rest of the graph as a random graph) is the one hypothesis.
+    Otherwise the whole scale grid is scanned and the ``keep`` largest
     cliques (at scales apart) are returned, largest first.
     """
     if model != "similarity":
@@ -246,11 +247,11 @@ def _cliques(inv, model, first, rep, keep: int = 3):
         ratio = np.sqrt(np.sum(inv.lb ** 2) / max(np.sum(inv.la ** 2),
                                                   1e-300))
         return [_evaluate(inv, float(np.log(ratio)), 0.5, rep)]
-    found = [_evaluate(inv, log_s, votes.width, rep)
-             for log_s, _ in scale_candidates(votes)[:first]]
-    found.sort(key=lambda h: -len(h[0]))
-    if len(found[0][0]) > 2.0 * found[0][2]:
-        return found[:1]
+    found = []
+    for log_s, _ in scale_candidates(votes)[:first]:
+        found.append(_evaluate(inv, log_s, votes.width, rep))
+        if len(found[-1][0]) > 2.0 * found[-1][2]:
+            return found[-1:]
     # Not clearly above chance: scan every scale of the grid (points two
     # bins apart, each widened by a bin, cover every scale).
     rep.scanned = True

@@ -119,18 +119,18 @@ def vote_counts_kernel(n, ii, jj, lr, dd, lo, width, nb):
     Each pair adds +1 over the bins its interval ``lr +- dd`` covers, for
     both of its correspondences; returns (n, nb) counts.
     """
-    counts = np.zeros((n, nb + 1))
+    counts = np.zeros((n, nb + 1), np.int32)
     for k in range(ii.shape[0]):
         start = int(np.floor((lr[k] - dd[k] - lo) / width))
         stop = int(np.floor((lr[k] + dd[k] - lo) / width)) + 1
         start = min(max(start, 0), nb)
         stop = min(max(stop, 0), nb)
-        counts[ii[k], start] += 1.0
-        counts[ii[k], stop] -= 1.0
-        counts[jj[k], start] += 1.0
-        counts[jj[k], stop] -= 1.0
+        counts[ii[k], start] += 1
+        counts[ii[k], stop] -= 1
+        counts[jj[k], start] += 1
+        counts[jj[k], stop] -= 1
     for v in range(n):
-        acc = 0.0
+        acc = 0
         for b in range(nb):
             acc += counts[v, b]
             counts[v, b] = acc

@@ -163,15 +163,24 @@ class EstimationConfig:
                              "estimate", "", 1, 100000)
     ftol: float = _f(1e-10, "relative change of J that ends the iterations",
                      "", 0.0, 1.0)
+    robust: bool = _f(
+        False, "index correspondences: outliers among the given pairs "
+        "(robust_similarity: consistency pruning, GNC, ML on the inliers)")
+    noise_bound: float = _f(
+        0.0, "robust estimates: largest Mahalanobis distance of an inlier "
+        "pair (0: 4.03, chi-square 99.9 % for absolute covariances)", "",
+        0.0, 1e6)
 
 
 @dataclass
 class OuterLoopConfig:
     """Re-association under the current estimate until stable."""
 
-    initial: str = _f("identity", "start: identity, or centroid (centroids "
-                      "and spreads, for two scans of one whole object)",
-                      choices=("identity", "centroid"))
+    initial: str = _f("identity", "start: identity, centroid (centroids "
+                      "and spreads, for two scans of one whole object) or "
+                      "global (FPFH feature matches and a robust estimate "
+                      "with scale, no guess needed; see features.*)",
+                      choices=("identity", "centroid", "global"))
     max_iterations: int = _f(50, "outer (associate + estimate) iteration "
                              "limit", "", 1, 10000)
     rotation_tolerance: float = _f(1e-4, "stop when the rotation changes "
@@ -197,6 +206,39 @@ class OuterLoopConfig:
         "KISS-ICP", "", 0.0, 1.0)
     threads: int = _f(0, "worker threads for KISS-ICP and KD-tree queries "
                       "(0: all cores)", "", 0, 256)
+
+
+@dataclass
+class FeaturesConfig:
+    """Global start from FPFH feature matches (registration/features.py)."""
+
+    voxel_size: float = _f(
+        0.0, "voxel of the feature clouds, in target units (0: "
+        "preprocess.voxel_size); the source's is divided by each scale "
+        "hypothesis", "m", 0.0, 100.0)
+    normal_radius: float = _f(2.0, "normals from neighbours within this "
+                              "many voxels", "voxels", 0.5, 100.0)
+    feature_radius: float = _f(5.0, "FPFH histograms over neighbours within "
+                               "this many voxels", "voxels", 0.5, 100.0)
+    max_neighbours: int = _f(100, "FPFH: at most this many neighbours",
+                             "", 5, 10000)
+    mutual: bool = _f(True, "keep a feature match only when it is the "
+                      "nearest both ways")
+    ratio: float = _f(1.0, "keep a match when its nearest descriptor is "
+                      "nearer than this times the second (Lowe; 1: off)",
+                      "", 0.1, 1.0)
+    max_matches: int = _f(3000, "at most this many matches (best ratio "
+                          "first) enter the robust estimate", "", 10, 100000)
+    match_sigma: float = _f(
+        0.5, "standard deviation of a match's position (two independent "
+        "samplings of one surface), added to both clouds' covariances",
+        "voxels", 0.0, 100.0)
+    scale_hypotheses: int = _f(
+        2, "similarity: source features at scale prior * factor^k, k up to "
+        "this many steps each way (prior: ratio of the clouds' spreads)",
+        "", 0, 20)
+    scale_factor: float = _f(1.25, "ratio between scale hypotheses", "",
+                             1.01, 4.0)
 
 
 @dataclass
@@ -248,7 +290,7 @@ AUTO = ("preprocess.voxel_size", "correspondence.kiss_voxel_size",
         "correspondence.min_motion_threshold", "outer.translation_tolerance")
 
 SECTIONS = ("preprocess", "covariance", "correspondence", "estimation",
-            "outer", "node")
+            "outer", "features", "node")
 
 
 @dataclass
@@ -261,6 +303,7 @@ class RegistrationConfig:
         default_factory=CorrespondenceConfig)
     estimation: EstimationConfig = field(default_factory=EstimationConfig)
     outer: OuterLoopConfig = field(default_factory=OuterLoopConfig)
+    features: FeaturesConfig = field(default_factory=FeaturesConfig)
     node: NodeConfig = field(default_factory=NodeConfig)
 
     # -- introspection -------------------------------------------------

@@ -1,0 +1,347 @@
+#!/usr/bin/env python3
+"""
+Global start: register(..., initial="global") beside Open3D and KISS-Matcher.
+
+Clouds nobody here designed the method for, each with ``--runs`` random
+motions applied to the target (any rotation 0-180 deg about a random
+axis, a translation up to the cloud's extent):
+
+* ``object``: an object of Open3D primitives (0.2 m, clouds/meshes.py),
+  two independent samplings of 20,000 points, anisotropic noise (sd 0.1 %
+  and 0.5 % of the extent, random long axis);
+* ``indoor``: a room fragment (5 m), two independent samplings of 40,000
+  points cut to 80 % slabs from either end (60 % overlap), anisotropic noise
+  (sd 2 and 8 mm);
+* ``street``: two simulated 16-beam LiDAR scans of a street from poses
+  1.5 m apart (clouds/simulate.py, range-bearing noise, 10 % spurious
+  returns);
+* ``kitti``: the real KITTI pair in ../shared/data/kitti_pair (its
+  reference transform composed with each motion).
+
+Two sets per cloud: **rigid** (s = 1), where the peers run, and
+**similarity** (s log-uniform in [0.5, 2] as well), ours only beside
+Open3D's RANSAC with scaling (the same features in both clouds, as a user
+without the scale would run it).  Methods:
+
+* ``ours``: register(source, target, cfg, initial="global") (features,
+  robust_similarity with scale, then the local ML registration);
+* ``O3D RANSAC``: Open3D FPFH (normals 2 voxels, features 5 voxels) +
+  registration_ransac_based_on_feature_matching (mutual filter, edge-length
+  0.9 and distance checkers, 100,000 iterations / 0.999), and ``+ICP``:
+  point-to-plane ICP from it (threshold 1 voxel), as Open3D's tutorial;
+* ``O3D FGR``: registration_fgr_based_on_feature_matching on the same
+  features (+ICP likewise);
+* ``KISS-Matcher``: its ``estimate`` (its own features, ROBIN, GNC), voxel
+  = the voxel (coordinates scaled up for the object, whose voxel it
+  refuses as too small).
+
+Success: rotation < 1 deg, translation < 1 % of the extent, scale within
+1 %.  Times: wall time per run from the raw clouds (features included).
+Prints markdown tables and writes benchmarks/results/bench_global.json.
+``--quick`` is a smoke run.
+"""
+
+import argparse
+import json
+import os
+import platform
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from lie_registration.apps.datasets import shared_data_dir
+from lie_registration.clouds import meshes, simulate
+from lie_registration.clouds.cloud import Cloud
+from lie_registration.clouds.files import read_cloud
+from lie_registration.estimation import so3
+from lie_registration.estimation.estimate import SimilarityEstimate
+from lie_registration.estimation.robust_kernels import warm_up
+from lie_registration.registration.config import RegistrationConfig
+from lie_registration.registration.pipeline import (register,
+                                                    RegistrationError)
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+SUCCESS = (1.0, 0.01, 0.01)      # deg, fraction of extent, relative scale
+
+
+@dataclass
+class Scene:
+    """Two clouds, the truth S_target_source, the extent and our config."""
+
+    name: str
+    source: Cloud
+    target: Cloud
+    truth: SimilarityEstimate
+    extent: float
+    voxel: float
+    cfg: RegistrationConfig
+
+
+def _config(voxel, kiss_voxel, threshold, sets=()):
+    cfg = RegistrationConfig()
+    cfg.set("preprocess.voxel_size", voxel)
+    cfg.set("preprocess.max_range", 1e5)
+    cfg.set("correspondence.kiss_voxel_size", kiss_voxel)
+    cfg.set("correspondence.initial_threshold", threshold)
+    cfg.set("outer.threads", 2)
+    for name, value in sets:
+        cfg.set(name, value)
+    return cfg
+
+
+def _noisy_cloud(points, rng, sd):
+    covs = meshes.anisotropic_covariances(len(points), rng, *sd)
+    return Cloud(meshes.noisy(points, covs, rng), covs)
+
+
+def object_scene(rng) -> Scene:
+    """Return the five-primitive object, 0.2 m, two samplings."""
+    mesh = meshes.object_mesh(0.2)
+    sd = (0.0002, 0.001)
+    a = _noisy_cloud(meshes.sample(mesh, 20000, rng), rng, sd)
+    b = _noisy_cloud(meshes.sample(mesh, 20000, rng), rng, sd)
+    return Scene("object", a, b, SimilarityEstimate(), 0.2, 0.004,
+                 _config(0.004, 0.01, 0.02))
+
+
+def indoor_scene(rng) -> Scene:
+    """Return the room fragment, 5 m, two samplings cut to slabs."""
+    mesh = meshes.indoor_mesh(5.0)
+    sd = (0.002, 0.008)
+    a = meshes.sample(mesh, 40000, rng)
+    b = meshes.sample(mesh, 40000, rng)
+    lo, hi = a[:, 0].min(), a[:, 0].max()
+    cut = 0.8 * (hi - lo)
+    a = a[a[:, 0] <= lo + cut]
+    b = b[b[:, 0] >= hi - cut]
+    return Scene("indoor", _noisy_cloud(a, rng, sd), _noisy_cloud(b, rng, sd),
+                 SimilarityEstimate(), 5.0, 0.1,
+                 _config(0.05, 0.2, 0.5, [("features.voxel_size", 0.1)]))
+
+
+def street_scene(rng) -> Scene:
+    """Return two simulated LiDAR scans of a street, 1.5 m apart."""
+    src, tgt, truth = simulate.lidar_pair(int(rng.integers(1000)),
+                                          outlier_fraction=0.1)
+    ext = float(np.linalg.norm(np.ptp(src.points, axis=0)))
+    return Scene("street", src, tgt, truth, ext, 0.5,
+                 _config(0.5, 1.0, 2.0, [("features.voxel_size", 1.0)]))
+
+
+def kitti_scene(_rng):
+    """Return the KITTI pair with its reference (None without the data)."""
+    try:
+        d = os.path.join(shared_data_dir(), "kitti_pair")
+    except FileNotFoundError:
+        return None
+    src = read_cloud(os.path.join(d, "source.ply"))
+    tgt = read_cloud(os.path.join(d, "target.ply"))
+    ref = np.loadtxt(os.path.join(d, "T_target_source.txt"))
+    ext = float(np.linalg.norm(np.ptp(src.points, axis=0)))
+    return Scene("kitti", src, tgt, SimilarityEstimate.from_matrix(ref), ext,
+                 0.5, _config(0.5, 1.0, 2.0, [("features.voxel_size", 1.0)]))
+
+
+def motion(rng, extent, scaled):
+    """Return a random S: any rotation, |t| <= extent, s in [0.5, 2]."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    t = rng.normal(size=3)
+    t *= rng.uniform(0, extent) / np.linalg.norm(t)
+    s = float(np.exp(rng.uniform(np.log(0.5), np.log(2.0)))) if scaled \
+        else 1.0
+    return SimilarityEstimate(rotation=so3.exp(rng.uniform(0, np.pi) * axis),
+                              translation=t, scale=s)
+
+
+errors = meshes.pose_errors
+
+
+def success(e) -> bool:
+    """Return the success test."""
+    return e[0] < SUCCESS[0] and e[1] < SUCCESS[1] and e[2] < SUCCESS[2]
+
+
+# -- peers -------------------------------------------------------------------
+
+def _o3d_features(points, voxel):
+    import open3d as o3d
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    down = pcd.voxel_down_sample(voxel)
+    search = o3d.geometry.KDTreeSearchParamHybrid
+    down.estimate_normals(search(radius=2 * voxel, max_nn=30))
+    feat = o3d.pipelines.registration.compute_fpfh_feature(
+        down, search(radius=5 * voxel, max_nn=100))
+    return down, feat
+
+
+def _icp(src, tgt, m, voxel):
+    import open3d as o3d
+    reg = o3d.pipelines.registration
+    return reg.registration_icp(
+        src, tgt, voxel, m,
+        reg.TransformationEstimationPointToPlane()).transformation
+
+
+def o3d_peer(kind, scaling=False):
+    """Return run(source points, target points, voxel) -> {name: matrix}."""
+    import open3d as o3d
+    reg = o3d.pipelines.registration
+
+    def run(a, b, voxel):
+        src, fs = _o3d_features(a, voxel)
+        tgt, ft = _o3d_features(b, voxel)
+        if kind == "ransac":
+            res = reg.registration_ransac_based_on_feature_matching(
+                src, tgt, fs, ft, True, 1.5 * voxel,
+                reg.TransformationEstimationPointToPoint(scaling), 3,
+                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+                 reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+                reg.RANSACConvergenceCriteria(100000, 0.999))
+        else:
+            res = reg.registration_fgr_based_on_feature_matching(
+                src, tgt, fs, ft, reg.FastGlobalRegistrationOption(
+                    maximum_correspondence_distance=0.5 * voxel))
+        m = res.transformation
+        return m, (None if scaling else _icp(src, tgt, m, voxel))
+    return run
+
+
+def kiss_matcher_peer(a, b, voxel):
+    """KISS-Matcher's estimate on the raw points (rigid)."""
+    import kiss_matcher
+    f = max(1.0, 0.3 / voxel)
+    km = kiss_matcher.KISSMatcher(kiss_matcher.KISSMatcherConfig(
+        voxel_size=voxel * f))
+    sol = km.estimate([p.reshape(3, 1) for p in (f * a).astype(np.float32)],
+                      [p.reshape(3, 1) for p in (f * b).astype(np.float32)])
+    m = np.eye(4)
+    m[:3, :3] = np.asarray(sol.rotation)
+    m[:3, 3] = np.asarray(sol.translation).ravel() / f
+    return m, None
+
+
+def _from_matrix(m):
+    s = float(np.cbrt(np.linalg.det(m[:3, :3])))
+    if not s > 0:
+        return None
+    return SimilarityEstimate(rotation=so3.project(m[:3, :3] / s),
+                              translation=m[:3, 3].copy(), scale=s)
+
+
+# -- runs --------------------------------------------------------------------
+
+def run_scene(scene, runs, scaled, rng, peers):
+    """Return {method: [(errors, seconds), ...]} for one scene and set."""
+    out = {}
+    for _ in range(runs):
+        m = motion(rng, scene.extent, scaled)
+        target = scene.target.transformed(m)
+        truth = m @ scene.truth
+        t0 = time.perf_counter()
+        try:
+            res = register(scene.source, target, scene.cfg, initial="global")
+            est, why = res.estimate, ""
+        except RegistrationError as err:
+            est, why = None, str(err)
+        sec = time.perf_counter() - t0
+        e = errors(est, truth, scene.extent) if est else (180.0, 9.0, 9.0)
+        out.setdefault("ours", []).append((e, sec, why))
+        for name, fn in peers.items():
+            t0 = time.perf_counter()
+            first, refined = fn(scene.source.points, target.points,
+                                scene.voxel)
+            sec = time.perf_counter() - t0
+            for label, mat in ((name, first), (name + " +ICP", refined)):
+                if mat is None:
+                    continue
+                est = _from_matrix(mat)
+                e = errors(est, truth, scene.extent) if est else (180.0,) * 3
+                out.setdefault(label, []).append((e, sec, ""))
+    return out
+
+
+def summarize(out):
+    """Return per-method success count, median time and median errors."""
+    rows = {}
+    for name, runs in out.items():
+        ok = [success(e) for e, _, _ in runs]
+        good = np.array([e for (e, _, _), k in zip(runs, ok) if k])
+        rows[name] = {
+            "success": int(sum(ok)), "runs": len(runs),
+            "median_s": float(np.median([s for _, s, _ in runs])),
+            "median_errors_success": (np.median(good, axis=0).tolist()
+                                      if len(good) else None),
+            "failures": [[list(e), w] for (e, _, w), k in zip(runs, ok)
+                         if not k][:5]}
+    return rows
+
+
+def print_table(title, table):
+    """Print success and median time per cloud and method."""
+    names = sorted({n for rows in table.values() for n in rows},
+                   key=lambda n: (n != "ours", n))
+    print(f"\n{title}\n")
+    print("| cloud | " + " | ".join(names) + " |")
+    print("|---" * (len(names) + 1) + "|")
+    for cloud, rows in table.items():
+        cells = []
+        for n in names:
+            r = rows.get(n)
+            cells.append("-" if r is None else
+                         f"{r['success']}/{r['runs']}, "
+                         f"{r['median_s']:.2f} s")
+        print(f"| {cloud} | " + " | ".join(cells) + " |")
+
+
+def main() -> None:
+    """Run the benchmark, print the tables and write the JSON."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    parser.add_argument("--runs", type=int, default=30)
+    parser.add_argument("--clouds", nargs="+",
+                        default=["object", "indoor", "street", "kitti"])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--no-peers", action="store_true")
+    parser.add_argument("--out", default=os.path.join(HERE, "results",
+                                                      "bench_global.json"))
+    args = parser.parse_args()
+    if args.quick:
+        args.runs = 2
+    warm_up()
+    rng = np.random.default_rng(11)
+    makers = {"object": object_scene, "indoor": indoor_scene,
+              "street": street_scene, "kitti": kitti_scene}
+    rigid_peers = {} if args.no_peers else {
+        "O3D RANSAC": o3d_peer("ransac"), "O3D FGR": o3d_peer("fgr"),
+        "KISS-Matcher": kiss_matcher_peer}
+    scaled_peers = {} if args.no_peers else {
+        "O3D RANSAC scaling": o3d_peer("ransac", scaling=True)}
+    rigid, scaled = {}, {}
+    with threadpool_limits(1):
+        for name in args.clouds:
+            scene = makers[name](rng)
+            if scene is None:
+                print(f"{name}: data not found, skipped")
+                continue
+            rigid[name] = summarize(run_scene(scene, args.runs, False, rng,
+                                              rigid_peers))
+            scaled[name] = summarize(run_scene(scene, args.runs, True, rng,
+                                               scaled_peers))
+            print(f"{name}: ours rigid {rigid[name]['ours']['success']}/"
+                  f"{args.runs}, scaled {scaled[name]['ours']['success']}/"
+                  f"{args.runs}", flush=True)
+    print_table("Rigid set (s = 1): success, median time per run", rigid)
+    print_table("Similarity set (s in [0.5, 2])", scaled)
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump({"benchmark": "global", "machine": platform.platform(),
+                   "cpus": os.cpu_count(), "runs": args.runs,
+                   "success": SUCCESS, "rigid": rigid, "similarity": scaled},
+                  f, indent=1)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
