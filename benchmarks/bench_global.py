@@ -10,7 +10,8 @@ axis, a translation up to the cloud's extent):
   two independent samplings of 20,000 points, anisotropic noise (sd 0.1 %
   and 0.5 % of the extent, random long axis);
 * ``indoor``: a room fragment (5 m), two independent samplings of 40,000
-  points cut to 80 % slabs from either end (60 % overlap), anisotropic noise
+  points cut to 80 % slabs from either end of the shorter side (60 %
+  overlap), anisotropic noise
   (sd 2 and 8 mm);
 * ``street``: two simulated 16-beam LiDAR scans of a street from poses
   1.5 m apart (clouds/simulate.py, range-bearing noise, 10 % spurious
@@ -112,10 +113,13 @@ def indoor_scene(rng) -> Scene:
     sd = (0.002, 0.008)
     a = meshes.sample(mesh, 40000, rng)
     b = meshes.sample(mesh, 40000, rng)
-    lo, hi = a[:, 0].min(), a[:, 0].max()
+    # cut across the room's shorter side, so that neither fragment is
+    # nearly square (a square floor with two walls has a 90-degree
+    # near-symmetry no registration can resolve)
+    lo, hi = a[:, 1].min(), a[:, 1].max()
     cut = 0.8 * (hi - lo)
-    a = a[a[:, 0] <= lo + cut]
-    b = b[b[:, 0] >= hi - cut]
+    a = a[a[:, 1] <= lo + cut]
+    b = b[b[:, 1] >= hi - cut]
     return Scene("indoor", _noisy_cloud(a, rng, sd), _noisy_cloud(b, rng, sd),
                  SimilarityEstimate(), 5.0, 0.1,
                  _config(0.05, 0.2, 0.5, [("features.voxel_size", 0.1)]))

@@ -23,7 +23,9 @@ A global start without an initial guess, scale included: FPFH matches.
    out, their scale being unknown);
 4. among the hypotheses whose consistent set is clearly above chance, the
    one under which most source points land on the target wins (the
-   search and its stopping rule: global_start's docstring).
+   search and its stopping rule: global_start's docstring);
+5. ``refine``: trimmed ICP on the feature centroids, pair distance from 3
+   feature voxels down to one.
 
 The result is a start for the local ML registration (pipeline.py), not
 the final estimate.  Points whose FPFH cannot be computed (no neighbour
@@ -32,6 +34,7 @@ within the radius: all-zero histograms) are left out; fewer than
 trustworthy consistent set raise GlobalStartError with the reason.
 """
 
+import copy
 import time
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Tuple
@@ -44,9 +47,11 @@ from lie_registration.clouds.cloud import Cloud
 from lie_registration.estimation.checks import EstimationInputError
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.robust import robust_estimate
+from lie_registration.estimation.similarity import estimate_similarity
 from lie_registration.registration.config import RegistrationConfig
 
 ORIENT = True
+MAX_FEATURES = 6000      # at most this many descriptors per cloud are matched
 MIN_FEATURES = 10        # usable FPFH points needed in each cloud
 MIN_INLIERS = 6          # below this, a consistent set proves little
 # A hypothesis counts when its consistent set is this many times the clique
@@ -90,7 +95,9 @@ def fpfh(cloud: Cloud, voxel: float, normal_radius: float,
 
     Cloud.voxel_downsample ("mean": centroids with covariance sum V / n^2)
     first; radii are in voxels.  A centroid with no neighbour within the
-    feature radius has an all-zero histogram and is dropped.
+    feature radius has an all-zero histogram and is dropped; of more than
+    MAX_FEATURES usable centroids a seeded random sample is kept (the
+    exact matching costs their product).
     """
     import open3d as o3d
     down, index = cloud.voxel_downsample(voxel, "mean", return_index=True)
@@ -103,6 +110,9 @@ def fpfh(cloud: Cloud, voxel: float, normal_radius: float,
         pcd, search(radius=feature_radius * voxel, max_nn=max_nn))
     desc = np.asarray(feat.data).T
     usable = np.flatnonzero(np.any(desc != 0.0, axis=1))
+    if len(usable) > MAX_FEATURES:          # bound the matching's cost
+        rng = np.random.default_rng(len(usable))
+        usable = np.sort(rng.choice(usable, MAX_FEATURES, replace=False))
     covs = None if down.covariances is None else down.covariances[usable]
     if covs is not None and cloud.covariance_kind != "absolute":
         covs = None
@@ -270,6 +280,47 @@ def global_start(source: Cloud, target: Cloud,
     best = max(found, key=lambda h: (h.fitness, h.inliers))
     out.estimate, out.matches = best.estimate, best.pairs
     out.inliers = best.estimate.inliers
+    out.estimate = refine(best.estimate, source, target, voxel,
+                          cfg.estimation.model)
+    out.timing["total"] = time.perf_counter() - t0
+    return out
+
+
+def refine(est: SimilarityEstimate, source: Cloud, target: Cloud,
+           voxel: float, model: str, rounds: int = 10) -> SimilarityEstimate:
+    """
+    Tighten a start by trimmed ICP on the feature voxel centroids.
+
+    Nearest target centroid of each mapped source centroid within a
+    distance that starts at 3 feature voxels and shrinks by 0.7 per round
+    down to one voxel; ML (isotropic) on those pairs.  Pairs beyond the
+    distance are left out, so the parts outside a partial overlap do not
+    pull (the robust start is good to a few degrees on the room fragment;
+    this brings it to a fraction of one, which the local stage then
+    keeps).  Returns ``est`` unchanged when too few pairs form.
+    """
+    src, _ = source.voxel_downsample(voxel, "mean", return_index=True)
+    tgt, _ = target.voxel_downsample(voxel, "mean", return_index=True)
+    tree = cKDTree(tgt.points)
+    limit = 3.0 * voxel
+    current = est
+    for _ in range(rounds):
+        d, j = tree.query(current.apply(src.points), k=1,
+                          distance_upper_bound=limit)
+        ok = np.isfinite(d)
+        if ok.sum() < MIN_FEATURES:
+            break
+        try:
+            current = estimate_similarity(src.points[ok], tgt.points[j[ok]],
+                                          model=model, initial=current,
+                                          max_iterations=20,
+                                          statistics=False)
+        except EstimationInputError:
+            break
+        limit = max(voxel, 0.7 * limit)
+    out = copy.copy(est)
+    out.rotation, out.translation = current.rotation, current.translation
+    out.scale = current.scale
     return out
 
 
