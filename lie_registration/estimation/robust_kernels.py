@@ -19,6 +19,22 @@ except ImportError:          # pragma: no cover - numba is a dependency
     numba = None
 
 COMPILED = numba is not None
+_BLAS = None
+
+
+def one_blas_thread():
+    """
+    Return a context manager that holds BLAS to one thread (threadpoolctl).
+
+    Small products in loops (3x3 SVDs, (N, 9) x (9, 9)) measured up to
+    100x slower with OpenBLAS on two threads of this shared machine.  The
+    controller is built once (about 9 us per use after that).
+    """
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController
+        _BLAS = ThreadpoolController()
+    return _BLAS.limit(limits=1, user_api="blas")
 
 
 def _jit(fn):

@@ -41,12 +41,12 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 from scipy.spatial import cKDTree
-from threadpoolctl import threadpool_limits
 
 from lie_registration.clouds.cloud import Cloud
 from lie_registration.estimation.checks import EstimationInputError
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.robust import robust_estimate
+from lie_registration.estimation.robust_kernels import one_blas_thread
 from lie_registration.estimation.similarity import estimate_similarity
 from lie_registration.registration.config import RegistrationConfig
 
@@ -161,7 +161,7 @@ def nearest_descriptors(a: np.ndarray, b: np.ndarray, block: int = 512):
     col_best = np.full(len(nb), np.inf, np.float32)
     col_arg = np.zeros(len(nb), np.int64)
     cols_all = np.arange(len(nb))
-    with threadpool_limits(1):
+    with one_blas_thread():
         for start in range(0, len(a), block):
             d2 = a32[start:start + block] @ bt
             d2 *= -2.0
