@@ -3,7 +3,7 @@
 Outliers among given pairs: robust_similarity beside its peers.
 
 N = 1000 pairs on an object composed of Open3D primitives (0.2 m,
-clouds/meshes.py): each pair is one surface point measured twice with
+clouds/scenes.py): each pair is one surface point measured twice with
 independent anisotropic noise (sd 0.05 % and 0.5 % of the extent, a random
 long axis per point), a random similarity (any rotation, s log-uniform in
 [0.5, 2]), and a fraction of the targets replaced by wrong matches that
@@ -44,7 +44,7 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from lie_registration.clouds import meshes
+from lie_registration.clouds import scenes as meshes
 from lie_registration.estimation import so3
 from lie_registration.estimation.closed_form import closed_form_similarity
 from lie_registration.estimation.robust import robust_estimate

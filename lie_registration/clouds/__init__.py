@@ -8,8 +8,9 @@ Clouds with per-point covariances: the Cloud, covariance models, files.
   covariance_checks.py: validate, regularize, argument checks.
 * files.py: PLY / PCD (Open3D), CSV, NPZ.  simulate.py: simulated scenes,
   LiDAR scans and objects for tests, benchmarks, the demo and warm-up;
-  meshes.py: objects and a room fragment from Open3D's primitives,
-  sampled independently, and known pairs with outliers.
+  scenes.py: the robust and global-start benchmarks' object and room
+  fragment from Open3D's primitives, sampled independently, and known
+  pairs with outliers.
 """
 
 from lie_registration._lazy import exports
