@@ -77,6 +77,8 @@
     outer:
       # start: identity, centroid (centroids and spreads, for two scans of one whole object) or global (FPFH feature matches and a robust estimate with scale, no guess needed; see features.*)
       initial: identity
+      # global: when the verdict is failed (or no estimate could be made), register again from a global start and report that one
+      fallback: none
       # outer (associate + estimate) iteration limit
       max_iterations: 50
       # stop when the rotation changes less [rad]

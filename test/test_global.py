@@ -8,9 +8,15 @@ from lie_registration.clouds import scenes as meshes
 from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.registration import features
-from lie_registration.registration.pipeline import (after_global_start,
-                                                    preprocess,
-                                                    RegistrationError)
+from lie_registration.registration.features import after_global_start
+from lie_registration.registration.pipeline import RegistrationError
+from lie_registration.registration.preprocess import preprocess as _prep
+
+
+def preprocess(cloud, cfg):
+    """Preprocess at the configured voxel."""
+    return _prep(cloud, cfg, cfg.preprocess.voxel_size)
+
 
 EXTENT = 0.2
 
@@ -138,8 +144,10 @@ def test_unrelated_clouds_fail_with_the_reason(clouds):
 def test_after_global_start_tightens_the_kiss_threshold():
     """The local stage's KISS-ICP threshold is at most one voxel."""
     cfg = RegistrationConfig()
+    cfg.set("preprocess.voxel_size", 0.5)
+    cfg.set("correspondence.initial_threshold", 2.0)
     out = after_global_start(cfg)
-    assert out.correspondence.initial_threshold == cfg.preprocess.voxel_size
+    assert out.correspondence.initial_threshold == 0.5
     assert cfg.correspondence.initial_threshold == 2.0      # not modified
     cfg.set("correspondence.initial_threshold", 0.1)
     assert after_global_start(cfg) is cfg
@@ -206,3 +214,25 @@ def test_cli_global_start_and_robust_index(tmp_path, clouds, capsys):
     assert doc["num_inliers"] == len(doc["inliers"])
     assert abs(doc["num_inliers"] - c.inliers.sum()) <= 3
     assert "robust" in doc["stop_reason"]
+
+
+def test_failed_verdict_falls_back_to_a_global_start(clouds):
+    """outer.fallback = global: a hopeless identity start is redone."""
+    truth = SimilarityEstimate(rotation=so3.exp([0.0, 0.0, 2.8]),
+                               translation=np.array([0.5, 0.2, 0.0]),
+                               scale=1.4)
+    target = clouds[1].transformed(truth)
+    cfg = _config()
+    first = None
+    try:
+        first = register(clouds[0], target, cfg, initial="identity")
+    except RegistrationError:
+        pass
+    assert first is None or first.status == "failed" or meshes.pose_errors(
+        first.estimate, truth, EXTENT)[0] > 10.0
+    cfg.set("outer.fallback", "global")
+    res = register(clouds[0], target, cfg, initial="identity")
+    if first is None or first.status == "failed":
+        assert "global start" in res.stop_reason
+        assert meshes.pose_errors(res.estimate, truth, EXTENT)[0] < 1.0
+        assert res.status != "failed"

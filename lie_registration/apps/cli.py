@@ -48,6 +48,8 @@ CONFIG_OPTIONS = {
     "max_range": "preprocess.max_range",
     "model": "estimation.model",
     "correspondences": "correspondence.method",
+    "robust": "estimation.robust",
+    "fallback": "outer.fallback",
     "covariance_model": "covariance.model",
     "covariance_kind": "covariance.kind",
     "sigma": "covariance.sigma",
@@ -98,7 +100,7 @@ def _apply_sets(cfg, items) -> None:
 
 
 def _initial(spec: str):
-    if spec in ("identity", "centroid"):
+    if spec in ("identity", "centroid", "global"):
         return spec
     from lie_registration.estimation.checks import EstimationInputError
     from lie_registration.estimation.estimate import SimilarityEstimate
@@ -376,9 +378,16 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--correspondences", choices=("kiss-icp", "index"),
                    help="kiss-icp: find pairs; index: point i <-> point i "
                    "(equal sizes)")
-    g.add_argument("--initial", help="identity, centroid, or a JSON file "
-                   "with a transform ('matrix', or rotation/translation/"
-                   "scale; a --json output works)")
+    g.add_argument("--initial", help="identity, centroid, global (FPFH "
+                   "features, robust, with scale: no guess needed), or a "
+                   "JSON file with a transform ('matrix', or rotation/"
+                   "translation/scale; a --json output works)")
+    g.add_argument("--fallback", choices=("none", "global"),
+                   help="global: when the verdict is failed, register "
+                   "again from a global start (outer.fallback)")
+    g.add_argument("--robust", action="store_const", const=True,
+                   help="with --correspondences index: outliers among the "
+                   "pairs (estimation.robust)")
     g.add_argument("--voxel-size", type=float, help="downsampling voxel (m)")
     g.add_argument("--min-range", type=float, help="drop nearer points (m)")
     g.add_argument("--max-range", type=float, help="drop farther points (m)")

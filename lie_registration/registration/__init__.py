@@ -6,6 +6,8 @@ Registration of two clouds without given correspondences.
 * correspondence.py: KISS-ICP start and threshold, nearest-neighbour pairs,
   the pair model, chi-square gating.
 * pipeline.py: register(), the outer associate-and-estimate loop.
+* features.py: the global start (FPFH matches, robust estimate with scale);
+  robust_paths.py: index pairs with outliers, the global fallback.
 """
 
 from lie_registration._lazy import exports

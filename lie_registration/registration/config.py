@@ -181,6 +181,10 @@ class OuterLoopConfig:
                       "global (FPFH feature matches and a robust estimate "
                       "with scale, no guess needed; see features.*)",
                       choices=("identity", "centroid", "global"))
+    fallback: str = _f(
+        "none", "global: when the verdict is failed (or no estimate could be "
+        "made), register again from a global start and report that one",
+        choices=("none", "global"))
     max_iterations: int = _f(50, "outer (associate + estimate) iteration "
                              "limit", "", 1, 10000)
     rotation_tolerance: float = _f(1e-4, "stop when the rotation changes "

@@ -367,6 +367,25 @@ class _Fitness:
         return float(np.mean(np.isfinite(d)))
 
 
+def after_global_start(cfg: RegistrationConfig) -> RegistrationConfig:
+    """
+    Return the (derived) config for the local stage after a global start.
+
+    The start is good to about a voxel, so KISS-ICP's initial threshold
+    (the pair distance is 3x it) is cut to at most ``preprocess.voxel_size``:
+    wider pairs reach across the edges of a partial overlap and drag the
+    estimate off a start that was right (measured on the room fragment of
+    benchmarks/bench_global.py: 13 % of the extent with 0.5 m, 0.3 % with
+    0.05 m; the object and KITTI do not care).
+    """
+    c = cfg.correspondence
+    if 0 < c.initial_threshold <= cfg.preprocess.voxel_size:
+        return cfg
+    out = copy.deepcopy(cfg)
+    out.correspondence.initial_threshold = cfg.preprocess.voxel_size
+    return out
+
+
 def _features(cloud: Cloud, voxel: float, f, name: str) -> Features:
     feats = fpfh(cloud, voxel, f.normal_radius, f.feature_radius,
                  f.max_neighbours)

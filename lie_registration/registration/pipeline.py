@@ -24,7 +24,12 @@ Registration of two clouds without given correspondences.
 
 With ``correspondence.method = "index"`` the clouds must have equal size and
 point i pairs with point i: one ML estimate, its covariance given the
-pairs (which are then the true ones), and a verdict from its residuals.
+pairs (which are then the true ones), and a verdict from its residuals;
+with ``estimation.robust``: robust_similarity, its inliers as the pairs.
+
+``initial="global"`` (``outer.initial: global``) starts from FPFH matches
+and a robust estimate with scale (features.py); ``outer.fallback: global``
+registers again that way when the verdict is "failed".
 """
 
 import time
@@ -34,13 +39,16 @@ from typing import Dict, List, Optional, Union
 import numpy as np
 
 from lie_registration.clouds.cloud import Cloud
+from lie_registration.registration.features import (after_global_start,
+                                                    global_start,
+                                                    GlobalStartError)
 from lie_registration.estimation import so3
 from lie_registration.estimation.checks import (check_pair,
                                                 EstimationInputError, MODELS)
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.similarity import refine_similarity
 from lie_registration.estimation.threads import single_blas_thread
-from lie_registration.registration import defaults, verdict
+from lie_registration.registration import defaults, robust_paths, verdict
 from lie_registration.registration.anderson import Anderson
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.correspondence import (
@@ -111,13 +119,18 @@ InitialSpec = Union[None, str, SimilarityEstimate, np.ndarray]
 
 def resolve_initial(initial: InitialSpec, source: Cloud, target: Cloud,
                     cfg: RegistrationConfig) -> SimilarityEstimate:
-    """Turn identity / centroid / a transform into a SimilarityEstimate."""
+    """Turn identity / centroid / global / a transform into an estimate."""
     spec = cfg.outer.initial if initial is None else initial
     if isinstance(spec, SimilarityEstimate):
         return spec
     if isinstance(spec, str):
         if spec == "identity":
             return SimilarityEstimate()
+        if spec == "global":
+            try:
+                return global_start(source, target, cfg).estimate
+            except GlobalStartError as err:
+                raise RegistrationError(str(err)) from None
         if spec == "centroid":
             c, cp = source.points.mean(axis=0), target.points.mean(axis=0)
             a = np.sqrt(np.mean(np.sum((source.points - c) ** 2, axis=1)))
@@ -126,8 +139,8 @@ def resolve_initial(initial: InitialSpec, source: Cloud, target: Cloud,
             if cfg.estimation.model != "similarity":
                 s = 1.0
             return SimilarityEstimate(translation=cp - s * c, scale=s)
-        raise RegistrationError(f"initial must be identity, centroid or a "
-                                f"transform, got {spec!r}")
+        raise RegistrationError(f"initial must be identity, centroid, "
+                                f"global or a transform, got {spec!r}")
     try:
         return SimilarityEstimate.from_matrix(spec)
     except EstimationInputError as err:
@@ -145,8 +158,8 @@ def register(source: Cloud, target: Cloud,
     :param source: the cloud to map (any frame).
     :param target: the reference cloud.
     :param config: RegistrationConfig; None uses the defaults.
-    :param initial: "identity", "centroid", a SimilarityEstimate or a 4x4
-        matrix; None takes config.outer.initial.
+    :param initial: "identity", "centroid", "global", a SimilarityEstimate
+        or a 4x4 matrix; None takes config.outer.initial.
     :param front_end: a KissFrontEnd to reuse (sequential mode keeps its
         adaptive threshold); None builds one.
     :returns: RegistrationResult; its ``status`` says whether to use it.
@@ -159,6 +172,10 @@ def register(source: Cloud, target: Cloud,
 def _register(source, target, config, initial, front_end):
     cfg = config or RegistrationConfig()
     cfg.validate()
+    if cfg.outer.fallback == "global" and cfg.correspondence.method != \
+            "index":
+        return robust_paths.with_global_fallback(register, source, target,
+                                                 cfg, initial, front_end)
     t_start = time.perf_counter()
     timing: Dict[str, float] = {}
     if cfg.correspondence.method == "index":
@@ -170,7 +187,11 @@ def _register(source, target, config, initial, front_end):
     tgt, tgt_idx = preprocess(target, cfg, voxel)
     _check_size(src, "source")
     _check_size(tgt, "target")
+    t0 = time.perf_counter()
     start = resolve_initial(initial, src, tgt, cfg)
+    timing["initial"] = time.perf_counter() - t0
+    if (cfg.outer.initial if initial is None else initial) == "global":
+        cfg = after_global_start(cfg)
     frame = LocalFrame.for_clouds(src, tgt)
     timing["preprocess"] = time.perf_counter() - t_start
     problem = _Problem(source, frame.cloud(src, "source"), src_idx,
@@ -203,20 +224,27 @@ def _register_index(source, target, cfg, initial, timing, t_start):
     _check_size(src, "source")
     _check_size(tgt, "target")
     absolute = _absolute(src, tgt)
-    start = resolve_initial(initial, src, tgt, cfg)
+    robust = cfg.estimation.robust
+    start = (SimilarityEstimate() if robust else
+             resolve_initial(initial, src, tgt, cfg))
     timing["preprocess"] = time.perf_counter() - t_start
     t0 = time.perf_counter()
-    est = _estimate(src.points, tgt.points, src.covariances,
-                    tgt.covariances, cfg, start, absolute,
-                    cfg.estimation.max_iterations)
+    if robust:
+        est = robust_paths.robust_index_estimate(src, tgt, cfg, absolute)
+        keep = est.inliers
+    else:
+        est = _estimate(src.points, tgt.points, src.covariances,
+                        tgt.covariances, cfg, start, absolute,
+                        cfg.estimation.max_iterations)
+        keep = np.ones(len(src), bool)
     timing["estimation"] = time.perf_counter() - t0
     status, reasons, evidence = verdict.judge_known_pairs(est, absolute, cfg)
     timing["total"] = time.perf_counter() - t_start
-    pairs = np.stack([common, common], axis=1)
+    pairs = np.stack([common[keep], common[keep]], axis=1)
     return RegistrationResult(
-        est, pairs, len(src), 1.0, 1, est.converged, est.stop_reason,
-        timing, len(src), len(tgt), start, cfg, status, reasons, evidence,
-        covariance_given_pairs=est.covariance.copy())
+        est, pairs, int(keep.sum()), float(keep.mean()), 1, est.converged,
+        est.stop_reason, timing, len(src), len(tgt), start, cfg, status,
+        reasons, evidence, covariance_given_pairs=est.covariance.copy())
 
 
 def _absolute(src: Cloud, tgt: Cloud) -> bool:
