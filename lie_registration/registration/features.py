@@ -45,8 +45,6 @@ from scipy.spatial import cKDTree
 from lie_registration.clouds.cloud import Cloud
 from lie_registration.estimation.checks import EstimationInputError
 from lie_registration.estimation.estimate import SimilarityEstimate
-from lie_registration.estimation.robust import robust_estimate
-from lie_registration.estimation.robust_kernels import one_blas_thread
 from lie_registration.estimation.similarity import estimate_similarity
 from lie_registration.registration.config import RegistrationConfig
 
@@ -161,6 +159,7 @@ def nearest_descriptors(a: np.ndarray, b: np.ndarray, block: int = 512):
     col_best = np.full(len(nb), np.inf, np.float32)
     col_arg = np.zeros(len(nb), np.int64)
     cols_all = np.arange(len(nb))
+    from lie_registration.estimation.robust_kernels import one_blas_thread
     with one_blas_thread():
         for start in range(0, len(a), block):
             d2 = a32[start:start + block] @ bt
@@ -326,6 +325,8 @@ def refine(est: SimilarityEstimate, source: Cloud, target: Cloud,
 
 def _hypothesis(source, target, tgt_f, s, voxel, cfg, why):
     """Features at scale s, matches, robust estimate; (None, why) if none."""
+    # numba loads with robust.py: not at pipeline import (start-up time)
+    from lie_registration.estimation.robust import robust_estimate
     f = cfg.features
     try:
         src_f = _features(source, voxel / s, f, "source")

@@ -15,12 +15,13 @@ import copy
 
 from lie_registration.estimation.checks import EstimationInputError
 from lie_registration.estimation.estimate import SimilarityEstimate
-from lie_registration.estimation.robust import robust_similarity
 from lie_registration.registration.errors import RegistrationError
 
 
 def robust_index_estimate(src, tgt, cfg, absolute) -> SimilarityEstimate:
     """Index pairs with outliers: robust_similarity (estimation.robust)."""
+    # numba loads with robust.py: not at pipeline import (start-up time)
+    from lie_registration.estimation.robust import robust_similarity
     e = cfg.estimation
     if not absolute and e.noise_bound == 0:
         raise RegistrationError(
