@@ -530,11 +530,16 @@ def main(argv: Optional[List[str]] = None) -> int:
         cause = _signal_cause(err)
         if cause is None:
             raise
-        if isinstance(cause, KeyboardInterrupt):
-            print("lie-registration: interrupted", file=sys.stderr)
-            return EXIT_INTERRUPTED
-        print("lie-registration: terminated", file=sys.stderr)
-        raise SystemExit(EXIT_TERMINATED) from None
+        interrupted = isinstance(cause, KeyboardInterrupt)
+        print(f"lie-registration: "
+              f"{'interrupted' if interrupted else 'terminated'}",
+              file=sys.stderr)
+        # The outputs are cleaned up by now; the half-loaded extension can
+        # fail the interpreter's own shutdown (exit status 1 seen here in
+        # test_rough_edges under load), so leave without it.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(EXIT_INTERRUPTED if interrupted else EXIT_TERMINATED)
     except BrokenPipeError:
         # The reader went away (| head): no traceback, no second error
         # when Python flushes stdout at exit.
