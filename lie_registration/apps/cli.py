@@ -48,6 +48,8 @@ CONFIG_OPTIONS = {
     "max_range": "preprocess.max_range",
     "model": "estimation.model",
     "correspondences": "correspondence.method",
+    "robust": "estimation.robust",
+    "fallback": "outer.fallback",
     "covariance_model": "covariance.model",
     "covariance_kind": "covariance.kind",
     "sigma": "covariance.sigma",
@@ -98,7 +100,7 @@ def _apply_sets(cfg, items) -> None:
 
 
 def _initial(spec: str):
-    if spec in ("identity", "centroid"):
+    if spec in ("identity", "centroid", "global"):
         return spec
     from lie_registration.estimation.checks import EstimationInputError
     from lie_registration.estimation.estimate import SimilarityEstimate
@@ -376,9 +378,16 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--correspondences", choices=("kiss-icp", "index"),
                    help="kiss-icp: find pairs; index: point i <-> point i "
                    "(equal sizes)")
-    g.add_argument("--initial", help="identity, centroid, or a JSON file "
-                   "with a transform ('matrix', or rotation/translation/"
-                   "scale; a --json output works)")
+    g.add_argument("--initial", help="identity, centroid, global (FPFH "
+                   "features, robust, with scale: no guess needed), or a "
+                   "JSON file with a transform ('matrix', or rotation/"
+                   "translation/scale; a --json output works)")
+    g.add_argument("--fallback", choices=("none", "global"),
+                   help="global: when the verdict is failed, register "
+                   "again from a global start (outer.fallback)")
+    g.add_argument("--robust", action="store_const", const=True,
+                   help="with --correspondences index: outliers among the "
+                   "pairs (estimation.robust)")
     g.add_argument("--voxel-size", type=float, help="downsampling voxel (m)")
     g.add_argument("--min-range", type=float, help="drop nearer points (m)")
     g.add_argument("--max-range", type=float, help="drop farther points (m)")
@@ -521,11 +530,16 @@ def main(argv: Optional[List[str]] = None) -> int:
         cause = _signal_cause(err)
         if cause is None:
             raise
-        if isinstance(cause, KeyboardInterrupt):
-            print("lie-registration: interrupted", file=sys.stderr)
-            return EXIT_INTERRUPTED
-        print("lie-registration: terminated", file=sys.stderr)
-        raise SystemExit(EXIT_TERMINATED) from None
+        interrupted = isinstance(cause, KeyboardInterrupt)
+        print(f"lie-registration: "
+              f"{'interrupted' if interrupted else 'terminated'}",
+              file=sys.stderr)
+        # The outputs are cleaned up by now; the half-loaded extension can
+        # fail the interpreter's own shutdown (exit status 1 seen here in
+        # test_rough_edges under load), so leave without it.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(EXIT_INTERRUPTED if interrupted else EXIT_TERMINATED)
     except BrokenPipeError:
         # The reader went away (| head): no traceback, no second error
         # when Python flushes stdout at exit.

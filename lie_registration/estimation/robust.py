@@ -44,6 +44,7 @@ from lie_registration.estimation.cliques import (chance_clique_size,
                                                  large_clique)
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.gnc import gnc_tls, Residuals, tls_refine
+from lie_registration.estimation.robust_kernels import one_blas_thread
 from lie_registration.estimation.invariants import (consistency_graph,
                                                     pair_invariants,
                                                     scale_candidates,
@@ -118,6 +119,15 @@ def robust_estimate(source, target, source_cov=None, target_cov=None, *,
                     absolute_covariance: Optional[bool] = None,
                     first_candidates: int = 3):
     """Return (estimate, RobustReport); see robust_similarity."""
+    with one_blas_thread():
+        return _robust_estimate(source, target, source_cov, target_cov,
+                                model, noise_bound, max_graph, seed,
+                                absolute_covariance, first_candidates)
+
+
+def _robust_estimate(source, target, source_cov, target_cov, model,
+                     noise_bound, max_graph, seed, absolute_covariance,
+                     first_candidates):
     t0 = time.perf_counter()
     check_model(model)
     src = as_points(source, "source")
@@ -233,9 +243,10 @@ def _cliques(inv, model, first, rep, keep: int = 3):
     """
     Return clique hypotheses [(graph indices, scale, chance size)].
 
-    One when a candidate scale's clique is clearly above chance (more than
-    twice the clique number of the rest of the graph as a random graph);
-    otherwise the whole scale grid is scanned and the ``keep`` largest
+    Candidates are tried in the order of their votes; the first whose
+    clique is clearly above chance (more than twice the clique number of
+    the rest of the graph as a random graph) is the one hypothesis.
+    Otherwise the whole scale grid is scanned and the ``keep`` largest
     cliques (at scales apart) are returned, largest first.
     """
     if model != "similarity":
@@ -246,11 +257,11 @@ def _cliques(inv, model, first, rep, keep: int = 3):
         ratio = np.sqrt(np.sum(inv.lb ** 2) / max(np.sum(inv.la ** 2),
                                                   1e-300))
         return [_evaluate(inv, float(np.log(ratio)), 0.5, rep)]
-    found = [_evaluate(inv, log_s, votes.width, rep)
-             for log_s, _ in scale_candidates(votes)[:first]]
-    found.sort(key=lambda h: -len(h[0]))
-    if len(found[0][0]) > 2.0 * found[0][2]:
-        return found[:1]
+    found = []
+    for log_s, _ in scale_candidates(votes)[:first]:
+        found.append(_evaluate(inv, log_s, votes.width, rep))
+        if len(found[-1][0]) > 2.0 * found[-1][2]:
+            return found[-1:]
     # Not clearly above chance: scan every scale of the grid (points two
     # bins apart, each widened by a bin, cover every scale).
     rep.scanned = True

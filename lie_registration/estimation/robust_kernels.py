@@ -19,6 +19,22 @@ except ImportError:          # pragma: no cover - numba is a dependency
     numba = None
 
 COMPILED = numba is not None
+_BLAS = None
+
+
+def one_blas_thread():
+    """
+    Return a context manager that holds BLAS to one thread (threadpoolctl).
+
+    Small products in loops (3x3 SVDs, (N, 9) x (9, 9)) measured up to
+    100x slower with OpenBLAS on two threads of this shared machine.  The
+    controller is built once (about 9 us per use after that).
+    """
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController
+        _BLAS = ThreadpoolController()
+    return _BLAS.limit(limits=1, user_api="blas")
 
 
 def _jit(fn):
@@ -119,18 +135,18 @@ def vote_counts_kernel(n, ii, jj, lr, dd, lo, width, nb):
     Each pair adds +1 over the bins its interval ``lr +- dd`` covers, for
     both of its correspondences; returns (n, nb) counts.
     """
-    counts = np.zeros((n, nb + 1))
+    counts = np.zeros((n, nb + 1), np.int32)
     for k in range(ii.shape[0]):
         start = int(np.floor((lr[k] - dd[k] - lo) / width))
         stop = int(np.floor((lr[k] + dd[k] - lo) / width)) + 1
         start = min(max(start, 0), nb)
         stop = min(max(stop, 0), nb)
-        counts[ii[k], start] += 1.0
-        counts[ii[k], stop] -= 1.0
-        counts[jj[k], start] += 1.0
-        counts[jj[k], stop] -= 1.0
+        counts[ii[k], start] += 1
+        counts[ii[k], stop] -= 1
+        counts[jj[k], start] += 1
+        counts[jj[k], stop] -= 1
     for v in range(n):
-        acc = 0.0
+        acc = 0
         for b in range(nb):
             acc += counts[v, b]
             counts[v, b] = acc
