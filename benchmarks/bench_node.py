@@ -83,7 +83,8 @@ from lie_registration.estimation import so3
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.correspondence import (Associator,
                                                           surface_covariances)
-from lie_registration.registration.pipeline import preprocess, register
+from lie_registration.registration.pipeline import register
+from lie_registration.registration.preprocess import preprocess
 from lie_registration.rosmsg.pointcloud2 import (from_pointcloud2,
                                                  to_pointcloud2)
 from lie_registration.rosmsg.messages import estimate_from_messages
@@ -217,11 +218,13 @@ def offline_breakdown(pairs, rounds=2):
             add("outer_iterations", result.outer_iterations)
             # The fixed part of "association": the pair model's surface
             # covariances of both clouds and the target KD-tree.
-            down = [preprocess(cl, cfg)[0] for cl in (source, target)]
+            used = result.config            # the voxel derived, if so
+            voxel = used.preprocess.voxel_size
+            down = [preprocess(cl, used, voxel)[0] for cl in (source, target)]
             t0 = time.perf_counter()
             for cl in down:
-                surface_covariances(cl.points, cfg.preprocess.voxel_size,
-                                    c.surface_spread, c.pair_k)
+                surface_covariances(cl.points, voxel, c.surface_spread,
+                                    c.pair_k)
             t1 = time.perf_counter()
             Associator(down[1].points, cfg.outer.threads)
             t2 = time.perf_counter()

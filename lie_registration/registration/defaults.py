@@ -8,10 +8,11 @@ One set of metric defaults cannot serve an object of 0.25 m and a street of
 is known, see pipeline.py):
 
 * ``preprocess.voxel_size = max(extent / 300, 2 x step,
-  step x sqrt(n / 40000))``: fine enough to keep the shape (300 voxels
+  step x sqrt(n / 12000))``: fine enough to keep the shape (300 voxels
   across), coarse enough that a voxel holds several points (twice the
   sampling step: about four points of a surface) and that the ML stage
-  sees at most about 40,000 points.  ``extent`` is the diagonal of the box
+  sees about 12,000 points at most (the occupied voxels are counted and the
+  voxel widened once when there are more).  ``extent`` is the diagonal of the box
   spanned by the 1st and 99th percentiles of the coordinates (a few far
   points do not count); ``step`` the sampling step of the surface,
   sqrt(area per point), estimated as twice the median nearest-neighbour
@@ -41,7 +42,7 @@ from lie_registration.clouds.cloud import Cloud
 from lie_registration.registration.config import AUTO, RegistrationConfig
 
 SUBSAMPLE = 4000
-MAX_POINTS = 40000
+MAX_POINTS = 12000
 VOXELS_ACROSS = 300.0
 KISS_ACROSS = 40.0
 
@@ -85,7 +86,15 @@ def voxel_for(cloud: Cloud) -> float:
     gap = spacing(pts)
     voxel = max(span / VOXELS_ACROSS, 2.0 * gap,
                 gap * np.sqrt(len(pts) / MAX_POINTS))
-    return float(np.clip(voxel, 1e-4, 100.0)) if voxel > 0 else 1.0
+    if not voxel > 0:
+        return 1.0
+    voxel = float(np.clip(voxel, 1e-4, 100.0))
+    # A cloud denser near its sensor than far from it has more occupied
+    # voxels than n (step / voxel)^2 says: count them, and widen once.
+    occupied = len(Cloud(pts).voxel_downsample(voxel, "first"))
+    if occupied > MAX_POINTS:
+        voxel = min(voxel * np.sqrt(occupied / MAX_POINTS), 100.0)
+    return float(voxel)
 
 
 def derive(cfg: RegistrationConfig, target: Cloud
