@@ -240,8 +240,8 @@ def neighbourhood_covariances(points, neighbours):
 
 
 @jit
-def _smallest_eigenvector(a):
-    """Return the unit eigenvector of the smallest eigenvalue, and 3 q."""
+def _trig(a):
+    """Return (q, p, phi) of a symmetric 3x3: l_k = q + 2 p cos(phi + 2 pi k / 3)."""
     q = (a[0, 0] + a[1, 1] + a[2, 2]) / 3.0
     off = a[0, 1] ** 2 + a[0, 2] ** 2 + a[1, 2] ** 2
     diag = (a[0, 0] - q) ** 2 + (a[1, 1] - q) ** 2 + (a[2, 2] - q) ** 2
@@ -255,8 +255,14 @@ def _smallest_eigenvector(a):
     b12 = a[1, 2] / safe
     det = (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02)
            + b02 * (b01 * b12 - b11 * b02))
-    r = min(max(det / 2.0, -1.0), 1.0)
-    smallest = q + 2.0 * p * math.cos(math.acos(r) / 3.0 + 2.0 * math.pi / 3.0)
+    return q, p, math.acos(min(max(det / 2.0, -1.0), 1.0)) / 3.0
+
+
+@jit
+def _smallest_eigenvector(a):
+    """Return the unit eigenvector of the smallest eigenvalue, and 3 q."""
+    q, p, phi = _trig(a)
+    smallest = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
     m = np.empty((3, 3))
     for i in range(3):
         for j in range(3):
@@ -349,21 +355,7 @@ def plane_covariances(normal, flat, ratio: float, scale: float):
 @jit
 def _eigenvalues3(a):
     """Return the eigenvalues (smallest, middle, largest) of a symmetric 3x3."""
-    q = (a[0, 0] + a[1, 1] + a[2, 2]) / 3.0
-    off = a[0, 1] ** 2 + a[0, 2] ** 2 + a[1, 2] ** 2
-    diag = (a[0, 0] - q) ** 2 + (a[1, 1] - q) ** 2 + (a[2, 2] - q) ** 2
-    p = math.sqrt((diag + 2.0 * off) / 6.0)
-    if not p > 0:
-        return q, q, q
-    b00 = (a[0, 0] - q) / p
-    b11 = (a[1, 1] - q) / p
-    b22 = (a[2, 2] - q) / p
-    b01 = a[0, 1] / p
-    b02 = a[0, 2] / p
-    b12 = a[1, 2] / p
-    det = (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02)
-           + b02 * (b01 * b12 - b11 * b02))
-    phi = math.acos(min(max(det / 2.0, -1.0), 1.0)) / 3.0
+    q, p, phi = _trig(a)
     largest = q + 2.0 * p * math.cos(phi)
     smallest = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
     return smallest, 3.0 * q - largest - smallest, largest
