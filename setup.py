@@ -76,7 +76,7 @@ setup(
     license="BSD-3-Clause",
     entry_points={
         "console_scripts": [
-            "lie-registration = lie_registration.apps.cli:main",
+            "lie-registration = lie_registration.apps.cli:console",
             "registration_node = lie_registration.ros.registration_node:main",
             "bag_replay = lie_registration.ros.replay:main",
             "disparity_node = lie_registration.ros.disparity_node:main",

@@ -13,6 +13,7 @@ import time
 import numpy as np
 import pytest
 
+from lie_registration.apps import cli
 from lie_registration.apps.cli import build_parser, main
 from lie_registration.clouds import simulate
 from lie_registration.clouds.cloud import Cloud
@@ -182,6 +183,26 @@ def test_sigint_at_any_time_is_one_line(pair, tmp_path, delay):
         assert not any(tmp_path.iterdir())
     if rc == -signal.SIGINT:
         assert "interrupted" in err
+
+
+def test_interrupt_inside_llvmlite_is_delivered_again():
+    """Ctrl-C in numba's ctypes callbacks (dropped there) is sent again."""
+    code = compile("import sys\nframe = sys._getframe()",
+                   os.sep.join(["", "x", "llvmlite", "binding", "ee.py"]),
+                   "exec")
+    space = {}
+    exec(code, space)
+    previous = signal.signal(signal.SIGINT, cli._interrupt)
+    try:
+        cli._interrupt(signal.SIGINT, space["frame"])    # deferred
+        start = time.monotonic()
+        with pytest.raises(KeyboardInterrupt):
+            time.sleep(5)
+        assert time.monotonic() - start < 4
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    with pytest.raises(KeyboardInterrupt):
+        cli._interrupt(signal.SIGINT, sys._getframe())
 
 
 @pytest.fixture

@@ -499,16 +499,53 @@ def _add_demo_parser(sub) -> None:
     demo.set_defaults(func=cmd_demo)
 
 
+# numba loads and compiles kernels through llvmlite, which calls back into
+# Python from C (ctypes): an exception raised in such a callback is printed
+# ("Exception ignored on calling ctypes callback function", a traceback) and
+# dropped, so a Ctrl-C landing there was lost and the run went on.
+_LLVMLITE = os.sep + "llvmlite" + os.sep
+
+
+def _in_llvmlite(frame) -> bool:
+    """Whether llvmlite's code is on the interrupted stack."""
+    while frame is not None:
+        if _LLVMLITE in frame.f_code.co_filename:
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _deliver_later(signum: int) -> None:
+    """Send the signal again in 20 ms, out of llvmlite's callback."""
+    import threading
+    timer = threading.Timer(0.02, os.kill, (os.getpid(), signum))
+    timer.daemon = True
+    timer.start()
+
+
+def _interrupt(signum, frame):
+    """SIGINT: KeyboardInterrupt, deferred out of llvmlite's callbacks."""
+    if _in_llvmlite(frame):
+        _deliver_later(signum)
+        return
+    raise KeyboardInterrupt
+
+
 def _terminate(signum, frame):
     """SIGTERM: unwind like Ctrl-C, so partial outputs are removed."""
+    if _in_llvmlite(frame):
+        _deliver_later(signum)
+        return
     signal.signal(signal.SIGTERM, signal.SIG_IGN)   # once: let cleanup run
     raise SystemExit(EXIT_TERMINATED)
 
 
 def main(argv: Optional[List[str]] = None) -> int:
     """Run the command line; return the exit status."""
-    previous = signal.signal(signal.SIGTERM, _terminate) \
-        if _main_thread() else None
+    previous = previous_int = None
+    if _main_thread():
+        previous = signal.signal(signal.SIGTERM, _terminate)
+        previous_int = signal.signal(signal.SIGINT, _interrupt)
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -549,6 +586,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+            if previous_int is not None:
+                signal.signal(signal.SIGINT, previous_int)
 
 
 def _signal_cause(err: BaseException):
@@ -568,5 +607,21 @@ def _main_thread() -> bool:
     return threading.current_thread() is threading.main_thread()
 
 
+def console() -> None:
+    """The console script and ``python -m``: main(), then exit.
+
+    Once main() has returned, the command's outputs are complete.  Python's
+    shutdown then restores the default SIGINT action and spends ~0.2 s
+    unloading Open3D, numba and KISS-ICP; a Ctrl-C in that window killed the
+    process silently (status -2) after a run that had succeeded.  SIGINT is
+    ignored from here on (Python leaves an ignored signal ignored at
+    shutdown); SIGTERM still ends a shutdown that hangs.
+    """
+    code = main()
+    if _main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console()
