@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from lie_registration.apps import cli
+from lie_registration.apps import signals
 from lie_registration.apps.cli import build_parser, main
 from lie_registration.clouds import simulate
 from lie_registration.clouds.cloud import Cloud
@@ -192,9 +192,9 @@ def test_interrupt_inside_llvmlite_is_delivered_again():
                    "exec")
     space = {}
     exec(code, space)
-    previous = signal.signal(signal.SIGINT, cli._interrupt)
+    previous = signal.signal(signal.SIGINT, signals.on_sigint)
     try:
-        cli._interrupt(signal.SIGINT, space["frame"])    # deferred
+        signals.on_sigint(signal.SIGINT, space["frame"])    # deferred
         start = time.monotonic()
         with pytest.raises(KeyboardInterrupt):
             time.sleep(5)
@@ -202,7 +202,7 @@ def test_interrupt_inside_llvmlite_is_delivered_again():
     finally:
         signal.signal(signal.SIGINT, previous)
     with pytest.raises(KeyboardInterrupt):
-        cli._interrupt(signal.SIGINT, sys._getframe())
+        signals.on_sigint(signal.SIGINT, sys._getframe())
 
 
 @pytest.fixture

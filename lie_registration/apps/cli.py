@@ -29,15 +29,15 @@ import argparse
 import json
 import math
 import os
-import signal
 import sys
 from typing import List, Optional
+
+from lie_registration.apps import signals
+from lie_registration.apps.signals import EXIT_INTERRUPTED, EXIT_TERMINATED
 
 EXIT_ERROR = 1
 # The registration ran but its verdict is "failed" (argparse uses 2).
 EXIT_FAILED = 3
-EXIT_INTERRUPTED = 130
-EXIT_TERMINATED = 143
 EXIT_BROKEN_PIPE = 141
 
 
@@ -499,57 +499,13 @@ def _add_demo_parser(sub) -> None:
     demo.set_defaults(func=cmd_demo)
 
 
-# numba loads and compiles kernels through llvmlite, which calls back into
-# Python from C (ctypes): an exception raised in such a callback is printed
-# ("Exception ignored on calling ctypes callback function", a traceback) and
-# dropped, so a Ctrl-C landing there was lost and the run went on.
-_LLVMLITE = os.sep + "llvmlite" + os.sep
-
-
-def _in_llvmlite(frame) -> bool:
-    """Whether llvmlite's code is on the interrupted stack."""
-    while frame is not None:
-        if _LLVMLITE in frame.f_code.co_filename:
-            return True
-        frame = frame.f_back
-    return False
-
-
-def _deliver_later(signum: int) -> None:
-    """Send the signal again in 20 ms, out of llvmlite's callback."""
-    import threading
-    timer = threading.Timer(0.02, os.kill, (os.getpid(), signum))
-    timer.daemon = True
-    timer.start()
-
-
-def _interrupt(signum, frame):
-    """SIGINT: KeyboardInterrupt, deferred out of llvmlite's callbacks."""
-    if _in_llvmlite(frame):
-        _deliver_later(signum)
-        return
-    raise KeyboardInterrupt
-
-
-def _terminate(signum, frame):
-    """SIGTERM: unwind like Ctrl-C, so partial outputs are removed."""
-    if _in_llvmlite(frame):
-        _deliver_later(signum)
-        return
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)   # once: let cleanup run
-    raise SystemExit(EXIT_TERMINATED)
-
-
 def main(argv: Optional[List[str]] = None) -> int:
     """Run the command line; return the exit status."""
-    previous = previous_int = None
-    if _main_thread():
-        previous = signal.signal(signal.SIGTERM, _terminate)
-        previous_int = signal.signal(signal.SIGINT, _interrupt)
     try:
-        parser = build_parser()
-        args = parser.parse_args(argv)
-        return args.func(args)
+        with signals.handlers():
+            parser = build_parser()
+            args = parser.parse_args(argv)
+            return args.func(args)
     except CliError as err:
         print(f"lie-registration: error: {err}", file=sys.stderr)
         return EXIT_ERROR
@@ -564,7 +520,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         # A signal during a lazy import of a compiled module (Open3D):
         # pybind11 reports it as "initialization failed", the signal's
         # exception as the cause.  Unwind as the signal would have.
-        cause = _signal_cause(err)
+        cause = signals.signal_cause(err)
         if cause is None:
             raise
         interrupted = isinstance(cause, KeyboardInterrupt)
@@ -583,43 +539,12 @@ def main(argv: Optional[List[str]] = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return EXIT_BROKEN_PIPE
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
-            if previous_int is not None:
-                signal.signal(signal.SIGINT, previous_int)
-
-
-def _signal_cause(err: BaseException):
-    """Return the KeyboardInterrupt or SIGTERM exit in a chain, or None."""
-    seen = set()
-    while err is not None and id(err) not in seen:
-        seen.add(id(err))
-        if isinstance(err, KeyboardInterrupt) or (
-                isinstance(err, SystemExit) and err.code == EXIT_TERMINATED):
-            return err
-        err = err.__cause__ or err.__context__
-    return None
-
-
-def _main_thread() -> bool:
-    import threading
-    return threading.current_thread() is threading.main_thread()
 
 
 def console() -> None:
-    """The console script and ``python -m``: main(), then exit.
-
-    Once main() has returned, the command's outputs are complete.  Python's
-    shutdown then restores the default SIGINT action and spends ~0.2 s
-    unloading Open3D, numba and KISS-ICP; a Ctrl-C in that window killed the
-    process silently (status -2) after a run that had succeeded.  SIGINT is
-    ignored from here on (Python leaves an ignored signal ignored at
-    shutdown); SIGTERM still ends a shutdown that hangs.
-    """
+    """The console script and ``python -m``: main(), then exit."""
     code = main()
-    if _main_thread():
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signals.ignore_interrupts()     # outputs complete: see apps/signals.py
     sys.exit(code)
 
 
