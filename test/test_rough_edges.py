@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from lie_registration.apps import signals
+from lie_registration.apps import cli, signals
 from lie_registration.apps.cli import build_parser, main
 from lie_registration.clouds import simulate
 from lie_registration.clouds.cloud import Cloud
@@ -185,24 +185,35 @@ def test_sigint_at_any_time_is_one_line(pair, tmp_path, delay):
         assert "interrupted" in err
 
 
-def test_interrupt_inside_llvmlite_is_delivered_again():
-    """Ctrl-C in numba's ctypes callbacks (dropped there) is sent again."""
-    code = compile("import sys\nframe = sys._getframe()",
-                   os.sep.join(["", "x", "llvmlite", "binding", "ee.py"]),
-                   "exec")
-    space = {}
-    exec(code, space)
-    previous = signal.signal(signal.SIGINT, signals.on_sigint)
-    try:
-        signals.on_sigint(signal.SIGINT, space["frame"])    # deferred
+class _DropsAnInterrupt:
+    """Raises KeyboardInterrupt where Python cannot raise (as ctypes)."""
+
+    def __del__(self):
+        raise KeyboardInterrupt
+
+
+def test_interrupt_python_drops_is_delivered_again(capsys):
+    """A Ctrl-C in a callback (numba's, importlib's): sent again, quiet."""
+    with signals.handlers():
         start = time.monotonic()
         with pytest.raises(KeyboardInterrupt):
+            _DropsAnInterrupt()
             time.sleep(5)
         assert time.monotonic() - start < 4
-    finally:
-        signal.signal(signal.SIGINT, previous)
-    with pytest.raises(KeyboardInterrupt):
-        signals.on_sigint(signal.SIGINT, sys._getframe())
+    assert "Exception ignored" not in capsys.readouterr().err
+
+
+def test_interrupt_wrapped_by_c_code_is_one_line(monkeypatch, capsys):
+    """A SystemError with the KeyboardInterrupt as cause (numba): 130."""
+    def align(args):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as err:
+            raise SystemError("returned a result with an exception set") \
+                from err
+    monkeypatch.setattr(cli, "cmd_align", align)
+    assert main(["align", "a.npz", "b.npz"]) == 130
+    assert capsys.readouterr().err == "lie-registration: interrupted\n"
 
 
 @pytest.fixture

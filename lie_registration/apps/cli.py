@@ -516,10 +516,16 @@ def main(argv: Optional[List[str]] = None) -> int:
         if err.code == EXIT_TERMINATED:
             print("lie-registration: terminated", file=sys.stderr)
         raise
-    except ImportError as err:
-        # A signal during a lazy import of a compiled module (Open3D):
-        # pybind11 reports it as "initialization failed", the signal's
-        # exception as the cause.  Unwind as the signal would have.
+    except BrokenPipeError:
+        # The reader went away (| head): no traceback, no second error
+        # when Python flushes stdout at exit.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
+    except Exception as err:
+        # A signal that C code wrapped: pybind11's "initialization failed"
+        # (ImportError) during a lazy import of Open3D, numba's SystemError
+        # while it unpickles a kernel; the signal's exception is the cause.
         cause = signals.signal_cause(err)
         if cause is None:
             raise
@@ -527,22 +533,19 @@ def main(argv: Optional[List[str]] = None) -> int:
         print(f"lie-registration: "
               f"{'interrupted' if interrupted else 'terminated'}",
               file=sys.stderr)
+        code = EXIT_INTERRUPTED if interrupted else EXIT_TERMINATED
+        if not isinstance(err, ImportError):
+            return code
         # The outputs are cleaned up by now; the half-loaded extension can
         # fail the interpreter's own shutdown (exit status 1 seen here in
         # test_rough_edges under load), so leave without it.
         sys.stdout.flush()
         sys.stderr.flush()
-        os._exit(EXIT_INTERRUPTED if interrupted else EXIT_TERMINATED)
-    except BrokenPipeError:
-        # The reader went away (| head): no traceback, no second error
-        # when Python flushes stdout at exit.
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
-        return EXIT_BROKEN_PIPE
+        os._exit(code)
 
 
 def console() -> None:
-    """The console script and ``python -m``: main(), then exit."""
+    """Run main() and exit: the console script and ``python -m``."""
     code = main()
     signals.ignore_interrupts()     # outputs complete: see apps/signals.py
     sys.exit(code)
