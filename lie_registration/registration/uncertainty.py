@@ -46,6 +46,15 @@ from lie_registration.estimation.sandwich import pair_gradients
 
 # Stiffness left by re-association is floored at this fraction of H's.
 MIN_STIFFNESS = 0.01
+# A stiffness measured on the subsample that comes out below this fraction
+# of H's in some direction is measured again on RETRY_FACTOR times the
+# queries: 1,500 queries made two right street pairs of 200 (20k-point
+# scans, bench_batch) "failed" with rotation deviations of 2.8-4.0 deg for
+# errors of 0.06-0.14 deg (ratios 0.018 and -0.68, the subsample's noise);
+# measured again they are ok / suspect.  Rare, so the common case keeps
+# the small subsample's cost.
+RETRY_RATIO = 0.1
+RETRY_FACTOR = 4
 
 
 @dataclass
@@ -128,11 +137,20 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
     sums = np.stack([np.bincount(labels, weights=row, minlength=count)
                      for row in psi])
     meat = (sums @ sums.T) * (count / max(count - 1.0, 1.0))
-    stiff = stiffness if stiffness is not None else _stiffness(
-        source, target, estimate, associate, gradient, idx, voxel, hessian,
-        queries, seed)
     h = hessian[np.ix_(idx, idx)]
-    a, ratio = _regularized(stiff[np.ix_(idx, idx)], h)
+    if stiffness is not None:
+        stiff = stiffness
+        a, ratio = _regularized(stiff[np.ix_(idx, idx)], h)
+    else:
+        stiff = _stiffness(source, target, estimate, associate, gradient,
+                           idx, voxel, hessian, queries, seed)
+        a, ratio = _regularized(stiff[np.ix_(idx, idx)], h)
+        if not ratio >= RETRY_RATIO and max(len(source), len(target)) > \
+                queries:
+            stiff = _stiffness(source, target, estimate, associate,
+                               gradient, idx, voxel, hessian,
+                               RETRY_FACTOR * queries, seed + 1)
+            a, ratio = _regularized(stiff[np.ix_(idx, idx)], h)
     stable = ratio > 0
     a_inv = np.linalg.inv(a)
     cov = np.zeros((7, 7))

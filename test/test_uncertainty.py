@@ -1,0 +1,43 @@
+"""The covariance of a fixed point of association (registration/uncertainty)."""
+
+import numpy as np
+import pytest
+
+from lie_registration import RegistrationConfig, register
+from lie_registration.clouds import simulate
+from lie_registration.registration import uncertainty
+
+
+def _bench_batch_pair(k):
+    """Return pair k of benchmarks/bench_batch.py (20k-point street scans)."""
+    rng = np.random.default_rng(16)
+    for _ in range(k + 1):
+        yaw, dx, dy = rng.uniform(-0.1, 0.1), *rng.uniform(-2.0, 2.0, 2)
+        scale = float(rng.uniform(0.95, 1.05))
+    return simulate.lidar_pair(k, scale=scale, beams=24, azimuth_steps=900,
+                               target_pose=simulate.pose(yaw, (dx, dy, 1.8)))
+
+
+@pytest.mark.parametrize("k", [4, 70])
+def test_a_noisy_stiffness_is_measured_again(k, monkeypatch):
+    """Right results the 1,500-query stiffness called "failed" are ok."""
+    queries = []
+    measure = uncertainty._stiffness
+
+    def spy(*args):
+        queries.append(args[-2])
+        return measure(*args)
+
+    monkeypatch.setattr(uncertainty, "_stiffness", spy)
+    src, tgt, truth = _bench_batch_pair(k)
+    cfg = RegistrationConfig()
+    cfg.set("preprocess.voxel_size", 0.5)
+    result = register(src, tgt, cfg)
+    assert queries[:2] == [1500, 1500 * uncertainty.RETRY_FACTOR]
+    assert result.status == "ok", result.reasons
+    assert result.evidence["stiffness_ratio"] > 0
+    err = result.estimate.rotation @ truth.rotation.T
+    angle = np.degrees(np.arccos(np.clip((np.trace(err) - 1) / 2, -1, 1)))
+    assert angle < 0.2
+    # The reported deviation covers the error without being absurd.
+    assert angle < 3 * result.evidence["sd_rotation_deg"] < 3.0
