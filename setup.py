@@ -52,7 +52,14 @@ setup(
                  # Real multi-view data (gtsam/Data: BAL, Bundler, KITTI
                  # stereo tracks) and a bundle-adjustment peer; evo for
                  # the stereo odometry's trajectory errors.
-                 "gtsam>=4.2", "evo>=1.20"],
+                 "gtsam>=4.2", "evo>=1.20",
+                 # test/test_batch.py runs the Ray executor and reads the
+                 # Parquet table (about 25 s and 420 MB more to install).
+                 "ray>=2.9", "psutil>=5.9", "pyarrow>=14"],
+        # lie-registration batch --ray (psutil: what local Ray listens on);
+        # Parquet beside the batch's CSV table.
+        "ray": ["ray>=2.9", "psutil>=5.9"],
+        "parquet": ["pyarrow>=14"],
         # What `make venv` builds interfaces/tf2_msgs (TFMessage) with:
         # ament_cmake and the rosidl generators (their wheels leave out
         # some of their own CMake dependencies, listed here).

@@ -80,14 +80,15 @@ OUTPUT_TOPICS = {
 }
 
 
-CSV_COLUMNS = (
-    "stamp_ns", "parent_frame", "child_frame", "status",
+# What a table row says about an estimate (also apps/batch.py's columns).
+ESTIMATE_COLUMNS = (
     "rotation_qx", "rotation_qy", "rotation_qz", "rotation_qw",
     "rotation_angle_deg", "translation_x", "translation_y", "translation_z",
     "scale", "scale_sd", "rotation_sd_rad", "translation_sd_m",
     "noise_level", "cost", "num_inliers", "inlier_ratio", "iterations",
-    "outer_iterations", "converged", "degenerate", "registration_ms",
-    "reasons", "error")
+    "outer_iterations", "converged", "degenerate", "registration_ms")
+CSV_COLUMNS = (("stamp_ns", "parent_frame", "child_frame", "status")
+               + ESTIMATE_COLUMNS + ("reasons", "error"))
 
 
 @dataclass
@@ -125,17 +126,29 @@ def csv_row(outcome) -> Dict[str, Any]:
     if result is None:
         row.update(status="error", error=outcome.error)
         return row
-    est = result.estimate
-    published = outcome.published or est
     tf = outcome.messages.get("transform")
-    sd = published.standard_deviations
-    qx, qy, qz, qw = so3.to_quaternion(published.rotation)
-    angle = so3.axis_angle(published.rotation)[1]
     row.update(
         parent_frame=tf.header.frame_id if tf is not None else "",
         child_frame=tf.child_frame_id if tf is not None else "",
         status=result.status, reasons="; ".join(result.reasons),
-        error=outcome.error or "",
+        error=outcome.error or "")
+    row.update(estimate_columns(result, outcome.published))
+    return row
+
+
+def estimate_columns(result, published=None) -> Dict[str, Any]:
+    """
+    Return the ``ESTIMATE_COLUMNS`` of a RegistrationResult.
+
+    The pose columns are ``published`` (None: the result's estimate), the
+    statistics the result's; floats as their shortest exact text.
+    """
+    est = result.estimate
+    published = published or est
+    sd = published.standard_deviations
+    qx, qy, qz, qw = so3.to_quaternion(published.rotation)
+    angle = so3.axis_angle(published.rotation)[1]
+    return dict(
         rotation_qx=repr(float(qx)), rotation_qy=repr(float(qy)),
         rotation_qz=repr(float(qz)), rotation_qw=repr(float(qw)),
         rotation_angle_deg=repr(math.degrees(angle)),
@@ -153,7 +166,6 @@ def csv_row(outcome) -> Dict[str, Any]:
         converged=bool(result.converged),
         degenerate=est.degeneracy or "no",
         registration_ms=f"{1e3 * result.timing['total']:.3f}")
-    return row
 
 
 def params_path(output) -> Path:

@@ -99,6 +99,10 @@ def _apply_sets(cfg, items) -> None:
         cfg.set(name.strip(), value)
 
 
+# Public: the subcommands in their own modules (apps/batch.py) use it too.
+apply_sets = _apply_sets
+
+
 def _initial(spec: str):
     if spec in ("identity", "centroid", "global"):
         return spec
@@ -420,6 +424,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_demo_parser(sub)
     from lie_registration.apps import reconstruct
     reconstruct.add_parser(sub)
+    from lie_registration.apps import batch
+    batch.add_parser(sub)
     return parser
 
 

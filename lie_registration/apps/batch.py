@@ -1,0 +1,534 @@
+"""
+``lie-registration batch MANIFEST --output DIR``: many pairs or bags at once.
+
+The manifest (apps/manifest.py) lists cloud pairs or bags; every item is
+done by ``batch_tasks.run_item`` on local worker processes, Ray tasks or
+in this process (apps/executors.py), and leaves its result in DIR:
+
+    DIR/pairs/<id>.json      one per pair: the verdict and the full result
+    DIR/bags/<id>.json       one per bag, beside the bag's outputs:
+    DIR/bags/<id>/ <id>.csv <id>.params.yaml   (as ``lie-registration bag``)
+    DIR/results.csv          the table: one row per pair (every bag's pairs)
+    DIR/results.parquet      the same table, where pyarrow is importable
+    DIR/batch.params.yaml    the configuration used (--params-file, node)
+    DIR/batch.json           the run: executor, counts, times, memory
+
+Resumable: an item's key hashes its row, the sizes and times of its
+files, the configuration (threads aside) and the package version; a rerun
+skips every item whose result file carries its key and a verdict (ok,
+suspect, failed; a processed bag) and does the rest again (errors
+included: a file may have been fixed).  Result files are written
+atomically, an interrupted run (Ctrl-C, SIGTERM) stops its workers, which
+remove their temporary files, and a worker killed outright leaves at most
+a hidden temporary file that the next run removes; the table is written
+at the end of a run that was not interrupted.  A DIR made with another
+configuration is refused unless ``--overwrite`` (which redoes every item).
+
+Failures never stop the batch: a pair whose verdict is "failed", a row
+whose files are missing or unreadable, a bad initial transform, a worker
+that died (its item retried once, alone) are recorded in the table with
+the reason, and every other item is still done: keeping going is the
+default, as ``make -k`` (there is no ``--keep-going`` flag to give).
+``--fail-fast`` stops feeding new items after the first error (not after a
+"failed" verdict), to catch a wrong path or a broken worker early.  Exit
+status: 0 when every row is ok or suspect, 3 when any row failed or has
+an error (or items were left by --fail-fast), 1 when the manifest, the
+options or DIR are refused (before any work), 130 / 143 on SIGINT /
+SIGTERM.
+"""
+
+import dataclasses
+import fcntl
+import hashlib
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Dict, List, Optional
+
+from lie_registration import __version__
+from lie_registration.apps import batch_tasks as tasks
+from lie_registration.apps.batch_tasks import (PAIR_COLUMNS, BAG_COLUMNS,
+                                               result_path, run_item,
+                                               Settings)
+from lie_registration.apps.manifest import Item, read_manifest
+from lie_registration.apps.tables import write_csv, write_parquet
+from lie_registration.registration.config import RegistrationConfig
+
+KEY_VERSION = 1
+TABLE = "results"
+PARAMS = "batch.params.yaml"
+RECORD = "batch.json"
+LOCK = ".batch.lock"
+
+
+class BatchError(ValueError):
+    """The output directory cannot be used as asked: nothing is run."""
+
+
+@dataclass
+class BatchSummary:
+    """What ``run_batch`` did."""
+
+    output: str
+    kind: str                          # "pair" or "bag"
+    items: int = 0
+    ran: int = 0                       # done by this run
+    skipped: int = 0                   # complete from an earlier run
+    duplicates: int = 0
+    not_run: int = 0                   # left by --fail-fast
+    counts: Dict[str, int] = field(default_factory=dict)   # table statuses
+    rows: int = 0
+    seconds: float = 0.0
+    table: str = ""
+    parquet: Optional[str] = None
+    params: str = ""
+    record: str = ""
+    executor: Dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def failures(self) -> int:
+        """Rows whose verdict is failed or that have an error."""
+        return self.counts.get("failed", 0) + self.counts.get("error", 0)
+
+
+def default_workers(threads: int = 1) -> int:
+    """Return the usable cores divided by the threads per worker."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:                  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, cores // max(1, threads))
+
+
+def default_worker_memory(workers: int) -> int:
+    """Return min(4096 MB, 80 % of this machine's memory / workers)."""
+    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    return int(min(4096, 0.8 * total / 2 ** 20 / max(1, workers)))
+
+
+def run_batch(manifest, output, *, config: Optional[RegistrationConfig] = None,
+              workers: Optional[int] = None, ray: Optional[str] = None,
+              threads: int = 1, worker_memory: Optional[int] = None,
+              max_tasks_per_worker: int = 100, overwrite: bool = False,
+              fail_fast: bool = False, progress: Optional[bool] = None,
+              bag_options: Optional[Dict[str, Optional[str]]] = None,
+              task: Callable = run_item, command: Optional[List[str]] = None
+              ) -> BatchSummary:
+    """
+    Do every item of ``manifest``; write the results and the table to DIR.
+
+    :param workers: local worker processes (None: the cores / threads; 0:
+        in this process); with ``ray="local"`` the local instance's CPUs.
+    :param ray: None (local processes), "local" (a local Ray instance on
+        loopback) or a Ray cluster address.
+    :param threads: threads per worker (BLAS; also ``outer.threads`` when
+        the configuration leaves it at 0, all cores).
+    :param worker_memory: MB per worker (RLIMIT_DATA; Ray: the task's
+        memory); None: ``default_worker_memory``; 0: no limit.
+    :raises ManifestError, BatchError, ExecutorError: before any work.
+    """
+    from lie_registration.apps.executors import (InProcess, LocalProcesses,
+                                                 RayCluster)
+
+    start = time.perf_counter()
+    cfg = RegistrationConfig.from_dict((config or RegistrationConfig())
+                                       .to_dict())
+    if cfg.outer.threads == 0:
+        cfg.set("outer.threads", threads)
+    man = read_manifest(manifest)
+    out = _output_dir(output)
+    if workers is None:
+        workers = default_workers(threads)
+    if worker_memory is None:
+        worker_memory = default_worker_memory(workers or 1) \
+            if ray in (None, "local") else 4096
+    bag_options = dict(bag_options or {})
+    settings = Settings(output=out, config=cfg.to_dict(), threads=threads,
+                        memory_mb=int(worker_memory),
+                        bag_options=bag_options)
+    summary = BatchSummary(out, man.kind, items=len(man.items),
+                           duplicates=len(man.duplicates))
+    with _Lock(out):
+        _check_config(out, cfg, overwrite)
+        _sweep(out)
+        summary.params = _write_params(out, cfg)
+        common = _normalized(cfg) + json.dumps(bag_options, sort_keys=True)
+        items = [dataclasses.replace(i, key=item_key(i, common))
+                 for i in man.items]
+        rows: Dict[str, List[dict]] = {}
+        todo = []
+        for item in items:
+            doc = None if overwrite else tasks.read_result(
+                result_path(out, item))
+            if tasks.is_complete(doc, item.key):
+                rows[item.id] = doc["batch"]["rows"]
+            else:
+                todo.append(item)
+        summary.skipped = len(items) - len(todo)
+        if ray is not None:
+            executor = RayCluster(None if ray == "local" else ray,
+                                  workers=workers or None, threads=threads,
+                                  memory_mb=worker_memory,
+                                  max_calls=max_tasks_per_worker)
+        elif workers == 0:
+            executor = InProcess()
+        else:
+            executor = LocalProcesses(
+                workers, max_tasks_per_child=max_tasks_per_worker)
+        stop = []
+
+        def feed():
+            for item in todo:
+                if stop:
+                    return
+                yield item
+
+        try:
+            with executor, _bar(len(todo), man.kind, progress) as bar:
+                tally = dict.fromkeys(tasks.STATUSES[:4], 0)
+                for item, value, failure in executor.run(task, feed(),
+                                                         settings):
+                    if failure is not None:
+                        doc = tasks.error_doc(item, settings, failure)
+                        tasks.write_json(result_path(out, item), doc)
+                        value = {"status": "error",
+                                 "rows": doc["batch"]["rows"]}
+                    rows[item.id] = value["rows"]
+                    summary.ran += 1
+                    for row in value["rows"]:
+                        tally[row["status"]] = tally.get(row["status"], 0) + 1
+                    if fail_fast and value["status"] == "error":
+                        stop.append(item)
+                    bar.set_postfix(tally, refresh=False)
+                    bar.update(1)
+        finally:
+            _sweep(out)
+        summary.executor = executor.info()
+        summary.not_run = len(todo) - summary.ran
+        table = _table(man, items, rows, settings)
+        summary.rows = len(table)
+        for row in table:
+            summary.counts[row["status"]] = summary.counts.get(
+                row["status"], 0) + 1
+        columns = PAIR_COLUMNS if man.kind == "pair" else BAG_COLUMNS
+        summary.table = write_csv(table, columns,
+                                  os.path.join(out, TABLE + ".csv"))
+        summary.parquet = write_parquet(table, columns,
+                                        os.path.join(out, TABLE + ".parquet"))
+        summary.seconds = time.perf_counter() - start
+        summary.record = _write_record(out, man, summary, settings,
+                                       command, stop)
+    return summary
+
+
+def item_key(item: Item, common: str) -> str:
+    """Hash what makes a result: the row, its files' sizes and times, the rest."""
+    paths = [item.source, item.target, item.bag]
+    if os.path.isabs(item.initial):
+        paths.append(item.initial)
+    blob = json.dumps([KEY_VERSION, __version__, item.identity(),
+                       [_stat(p) for p in paths if p], common])
+    return hashlib.sha256(blob.encode()).hexdigest()[:32]
+
+
+def _stat(path: str):
+    try:
+        if os.path.isdir(path):             # a bag: its files
+            return sorted((e.name, e.stat().st_size, e.stat().st_mtime_ns)
+                          for e in os.scandir(path) if e.is_file())
+        st = os.stat(path)
+        return [st.st_size, st.st_mtime_ns]
+    except OSError:
+        return None
+
+
+def _normalized(cfg: RegistrationConfig) -> str:
+    """Return the configuration as text, without what leaves results alone."""
+    flat = cfg.flat()
+    flat.pop("outer.threads")
+    return json.dumps(flat, sort_keys=True)
+
+
+def _output_dir(output) -> str:
+    out = os.path.abspath(os.path.expanduser(str(output)))
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise BatchError(f"{out}: exists and is not a directory")
+    parent = os.path.dirname(out)
+    if not os.path.isdir(parent):
+        raise BatchError(f"{out}: cannot create the output directory: "
+                         f"{parent} does not exist")
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as err:
+        raise BatchError(f"{out}: cannot create: {err.strerror}") from None
+    if not os.access(out, os.W_OK):
+        raise BatchError(f"{out}: not writable")
+    return out
+
+
+class _Lock:
+    """One batch at a time in a directory (an flock on DIR/.batch.lock)."""
+
+    def __init__(self, out: str):
+        self.path = os.path.join(out, LOCK)
+        self.file = None
+
+    def __enter__(self):
+        self.file = open(self.path, "a+")
+        try:
+            fcntl.flock(self.file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self.file.seek(0)
+            owner = self.file.read().strip() or "?"
+            self.file.close()
+            raise BatchError(f"{os.path.dirname(self.path)}: another batch "
+                             f"is writing here (pid {owner})") from None
+        self.file.seek(0)
+        self.file.truncate()
+        self.file.write(str(os.getpid()))
+        self.file.flush()
+        return self
+
+    def __exit__(self, *exc):
+        self.file.close()
+        return False
+
+
+def _check_config(out: str, cfg: RegistrationConfig, overwrite: bool):
+    """Refuse a DIR whose results were made with another configuration."""
+    from lie_registration.registration.config import ConfigError
+
+    path = os.path.join(out, PARAMS)
+    if overwrite or not os.path.exists(path):
+        return
+    try:
+        before = json.loads(_normalized(RegistrationConfig.from_yaml(path)))
+    except ConfigError as err:
+        raise BatchError(f"{path}: unreadable ({err}); use --overwrite to "
+                         f"start this directory again") from None
+    now = json.loads(_normalized(cfg))
+    changed = [k for k in now if before.get(k) != now[k]]
+    if changed:
+        shown = ", ".join(f"{k} {before.get(k)!r} -> {now[k]!r}"
+                          for k in changed[:3])
+        raise BatchError(
+            f"{out} holds results made with another configuration ({shown}"
+            f"{', ...' if len(changed) > 3 else ''}): use --overwrite to "
+            f"redo them, or another --output")
+
+
+def _sweep(out: str) -> None:
+    """Remove what interrupted writers left: hidden temporaries, .part."""
+    import shutil
+
+    for folder in (os.path.join(out, "pairs"), os.path.join(out, "bags"),
+                   out):
+        if not os.path.isdir(folder):
+            continue
+        for entry in os.scandir(folder):
+            name = entry.name
+            stale = (name.startswith(".") and (tasks.PART in name
+                                               or name.endswith(".partial"))
+                     or name.endswith(".part"))
+            if not stale:
+                continue
+            if entry.is_dir(follow_symlinks=False):
+                shutil.rmtree(entry.path, ignore_errors=True)
+            else:
+                os.unlink(entry.path)
+
+
+def _write_params(out: str, cfg: RegistrationConfig) -> str:
+    path = os.path.join(out, PARAMS)
+    cfg.to_yaml(path + ".part")
+    os.replace(path + ".part", path)
+    return path
+
+
+def _bar(total: int, kind: str, show: Optional[bool]):
+    from tqdm import tqdm
+
+    if show is None:
+        show = sys.stderr.isatty()
+    return tqdm(total=total, unit=kind, desc="registering", file=sys.stderr,
+                dynamic_ncols=True, disable=not show)
+
+
+def _table(man, items, rows, settings) -> List[dict]:
+    """Return the table rows in manifest order (duplicates where they are)."""
+    table = [(item.row, r) for item in items for r in rows.get(item.id, [])]
+    for dup, first in man.duplicates:
+        row = tasks.base_row(dataclasses.replace(dup, id=first.id), settings)
+        row.update(status="duplicate", reasons=(
+            f"repeats line {first.row} (the same work): done once, under "
+            f"id {first.id}"))
+        table.append((dup.row, row))
+    table.sort(key=lambda pair: pair[0])
+    return [r for _, r in table]
+
+
+def _write_record(out, man, summary, settings, command, stop) -> str:
+    """Write DIR/batch.json: what ran, how, how long, how much memory."""
+    record = {
+        "command": command, "manifest": man.path, "kind": man.kind,
+        "version": __version__, "python": sys.version.split()[0],
+        "items": summary.items, "ran": summary.ran,
+        "skipped_complete": summary.skipped,
+        "duplicates": summary.duplicates, "not_run": summary.not_run,
+        "stopped_by_fail_fast": stop[0].id if stop else None,
+        "rows": summary.rows, "counts": summary.counts,
+        "seconds": round(summary.seconds, 3),
+        "items_per_second": (round(summary.ran / summary.seconds, 4)
+                             if summary.seconds else None),
+        "threads": settings.threads,
+        "worker_memory_mb": settings.memory_mb,
+        "driver_peak_rss_mb": tasks.peak_rss_mb(),
+        "executor": summary.executor, "table": summary.table,
+        "parquet": summary.parquet, "params": summary.params}
+    path = os.path.join(out, RECORD)
+    tasks.write_json(path, record)
+    return path
+
+
+# -- the command ---------------------------------------------------------
+
+def add_parser(sub) -> None:
+    """Add ``batch`` to the ``lie-registration`` subcommands."""
+    from lie_registration.apps.cli import HelpFormatter
+    from lie_registration.rosmsg.bags import STORAGES
+
+    p = sub.add_parser(
+        "batch", help="register many pairs or bags: local worker processes "
+        "or Ray, resumable, one table",
+        description="Register every pair (or bag) of MANIFEST on local "
+        "worker processes or a Ray cluster; per item a JSON result in "
+        "DIR/pairs (DIR/bags), one table DIR/results.csv (and .parquet with "
+        "pyarrow), the configuration in DIR/batch.params.yaml and the run "
+        "in DIR/batch.json.  A rerun skips complete results and redoes the "
+        "rest; failures are recorded, never stop the batch; exit 3 when any "
+        "row failed or has an error, 1 when the manifest or options are "
+        "refused (before any work).", formatter_class=HelpFormatter)
+    p.add_argument("manifest", metavar="MANIFEST", help="CSV of cloud pairs "
+                   "(header: source,target[,initial][,model][,id]), CSV "
+                   "with a 'bag' column, or a directory of bags; relative "
+                   "paths are relative to the manifest")
+    p.add_argument("--output", "-o", required=True, metavar="DIR",
+                   help="results directory (created; reused by a rerun)")
+    e = p.add_argument_group("where it runs")
+    e.add_argument("--workers", type=int, metavar="N", help="worker "
+                   "processes (default: the cores / --threads; 0: in this "
+                   "process, for debugging); with a local --ray, its CPUs")
+    e.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",
+                   help="run as Ray tasks: without ADDRESS a local Ray "
+                   "instance on loopback only; else a running cluster "
+                   "(auto, HOST:6379, ray://HOST:10001)")
+    e.add_argument("--threads", type=int, default=1, metavar="N",
+                   help="threads per worker (BLAS; outer.threads when it is "
+                   "0)")
+    e.add_argument("--worker-memory", type=int, metavar="MB",
+                   help="memory limit per worker (data segment; Ray: the "
+                   "task's memory); default min(4096, 80%% of RAM / "
+                   "workers), 0: none")
+    e.add_argument("--max-tasks-per-worker", type=int, default=100,
+                   metavar="N", help="replace a worker process after N "
+                   "items (0: never)")
+    g = p.add_argument_group("registration")
+    g.add_argument("--params-file", help="ROS 2 parameter YAML "
+                   "(/**: ros__parameters:) with any RegistrationConfig "
+                   "values")
+    g.add_argument("--set", action="append", metavar="NAME=VALUE",
+                   help="any parameter, e.g. --set preprocess.voxel_size=0.5 "
+                   "(repeatable)")
+    b = p.add_argument_group("bags (as lie-registration bag)")
+    b.add_argument("--mode", choices=("pair", "sequential"),
+                   help="override node.mode")
+    b.add_argument("--source-topic", help="pair mode: the source clouds")
+    b.add_argument("--target-topic", help="pair mode: the target clouds")
+    b.add_argument("--topic", help="sequential mode: the cloud stream")
+    b.add_argument("--storage", choices=STORAGES,
+                   help="output bags' storage (default: as each input)")
+    r = p.add_argument_group("run")
+    r.add_argument("--overwrite", action="store_true", help="redo every "
+                   "item, also in a DIR made with another configuration")
+    r.add_argument("--fail-fast", action="store_true", help="stop feeding "
+                   "items after the first error (a 'failed' verdict is not "
+                   "one)")
+    r.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (it shows only on a terminal)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    """Run ``lie-registration batch``; return the exit status."""
+    from lie_registration.apps.cli import apply_sets, CliError, EXIT_FAILED
+    from lie_registration.apps.executors import ExecutorError
+    from lie_registration.apps.manifest import ManifestError
+    from lie_registration.registration.config import ConfigError
+
+    for name in ("threads", "workers", "worker_memory",
+                 "max_tasks_per_worker"):
+        value = getattr(args, name)
+        if value is not None and value < (1 if name == "threads" else 0):
+            raise CliError(f"--{name.replace('_', '-')} must be at least "
+                           f"{1 if name == 'threads' else 0}, got {value}")
+    try:
+        cfg = (RegistrationConfig.from_yaml(args.params_file)
+               if args.params_file else RegistrationConfig())
+        if args.mode is not None:
+            cfg.set("node.mode", args.mode)
+        apply_sets(cfg, args.set)
+        cfg.validate()
+    except ConfigError as err:
+        raise CliError(str(err)) from None
+    bag_options = {k: getattr(args, k) for k in (
+        "source_topic", "target_topic", "topic", "storage")
+        if getattr(args, k) is not None}
+    try:
+        s = run_batch(args.manifest, args.output, config=cfg,
+                      workers=args.workers, ray=args.ray,
+                      threads=args.threads, worker_memory=args.worker_memory,
+                      max_tasks_per_worker=args.max_tasks_per_worker,
+                      overwrite=args.overwrite, fail_fast=args.fail_fast,
+                      progress=False if args.no_progress else None,
+                      bag_options=bag_options, command=sys.argv)
+    except (ManifestError, BatchError, ExecutorError) as err:
+        raise CliError(str(err)) from None
+    except (KeyboardInterrupt, SystemExit):
+        print("lie-registration batch: stopped; the results written so "
+              "far stand, rerun the same command to go on",
+              file=sys.stderr)
+        raise
+    print(_report(s))
+    if s.failures or s.not_run:
+        print(f"lie-registration: {s.failures} of {s.rows} rows failed or "
+              f"have an error" + (f", {s.not_run} items not run "
+                                  f"(--fail-fast)" if s.not_run else "")
+              + f" (see {s.table})", file=sys.stderr)
+        return EXIT_FAILED
+    return 0
+
+
+def _report(s: BatchSummary) -> str:
+    """Return the lines ``batch`` prints after a run."""
+    what = "pairs" if s.kind == "pair" else "bags"
+    counts = ", ".join(f"{n} {k}" for k, n in sorted(s.counts.items()))
+    ex = s.executor
+    where = ex.get("kind", "")
+    if where == "local":
+        where = f"{ex['workers']} local worker processes"
+    elif where == "ray":
+        where = (f"Ray ({ex['address']}, {ex['cpus']} CPUs, started in "
+                 f"{ex['init_seconds']:.1f} s)")
+    rate = s.ran / s.seconds if s.seconds else 0.0
+    lines = [f"{s.items} {what}: {s.ran} done now, {s.skipped} complete "
+             f"from an earlier run" + (f", {s.duplicates} duplicate rows"
+                                       if s.duplicates else ""),
+             f"{s.rows} rows: {counts or 'none'}",
+             f"{where}: {s.seconds:.1f} s, {rate:.2f} {what}/s"
+             if s.ran else f"nothing to do ({s.seconds:.1f} s)",
+             f"wrote {s.table}" + (f", {s.parquet}" if s.parquet else
+                                   " (no pyarrow: no Parquet)"),
+             f"wrote {s.params} and {s.record}"]
+    return "\n".join(lines)

@@ -1,0 +1,373 @@
+"""
+The work of one batch item, as a worker process (or a Ray task) does it.
+
+``run_item(item, settings)`` is the one function every executor runs, so a
+pair is registered by the same code whether the worker is a local process
+or a Ray task on another machine.  The worker reads the clouds itself
+(the item carries paths, never arrays), registers them with
+``register()`` (a bag: ``process_bag``, as ``lie-registration bag`` does)
+and writes the item's JSON result atomically: into a hidden temporary
+name beside it, then renamed, so a result file that exists is complete
+and an interrupted worker leaves none.  What goes wrong with one item is
+recorded in its result (status "error" and the reason), never raised: a
+missing or unreadable cloud, a bad initial transform, an unknown model, a
+registration that cannot run, memory beyond the worker's limit.
+
+Per pair the JSON is ``align --json``'s document (``RegistrationResult
+.to_dict()`` with source and target; ``align --initial`` reads it back)
+plus a ``batch`` section: the key that says which inputs and settings
+made it, the table rows, time, peak memory and host of the worker.
+
+Memory: each worker process holds one item at a time and, with
+``settings.memory_mb``, its data segment is capped (``RLIMIT_DATA``,
+Linux: heap and private mappings), so a runaway pair raises MemoryError,
+recorded against it, instead of taking the machine down.  BLAS and
+KISS-ICP use ``settings.threads`` threads each.
+"""
+
+import json
+import os
+import resource
+import socket
+import time
+import traceback
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional
+
+from lie_registration.apps.bag import CSV_COLUMNS, ESTIMATE_COLUMNS
+from lie_registration import __version__
+from lie_registration.apps.manifest import Item
+
+# Table columns.  Pair manifests: one row per pair; bag manifests: one row
+# per registered pair of every bag (a bag that cannot be read: one row).
+ITEM_COLUMNS = ("row", "id")
+RUN_COLUMNS = ("seconds", "peak_rss_mb", "host", "result")
+PAIR_COLUMNS = (ITEM_COLUMNS + ("source", "target", "initial", "model",
+                                "status", "reasons", "error")
+                + ESTIMATE_COLUMNS + RUN_COLUMNS)
+BAG_COLUMNS = ITEM_COLUMNS + ("bag",) + CSV_COLUMNS + RUN_COLUMNS
+# Statuses of a table row: the verdict, or why there is none.
+VERDICTS = ("ok", "suspect", "failed")
+STATUSES = VERDICTS + ("error", "duplicate")
+# A bag item that was processed (its pairs carry their own status).
+DONE = "done"
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                    "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
+
+
+class ItemError(ValueError):
+    """What is wrong with one manifest row (recorded, not raised further)."""
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What every worker needs besides its item (small, picklable)."""
+
+    output: str                        # the batch's output directory
+    config: Dict[str, Any]             # RegistrationConfig.to_dict()
+    threads: int = 1
+    memory_mb: int = 0                 # RLIMIT_DATA per worker; 0: none
+    bag_options: Dict[str, Optional[str]] = field(default_factory=dict)
+
+
+def result_path(output: str, item: Item) -> str:
+    """Return where an item's JSON result lives."""
+    folder = "pairs" if item.kind == "pair" else "bags"
+    return os.path.join(output, folder, item.id + ".json")
+
+
+def bag_output(output: str, item: Item) -> str:
+    """Return the output bag of a bag item (its CSV is beside it)."""
+    return os.path.join(output, "bags", item.id)
+
+
+def run_item(item: Item, settings: Settings) -> Dict[str, Any]:
+    """Do one item and write its JSON result; return status and rows."""
+    _prepare_process(settings)
+    start = time.perf_counter()
+    try:
+        if item.kind == "pair":
+            doc = _run_pair(item, settings)
+        else:
+            doc = _run_bag(item, settings)
+    except MemoryError:
+        doc = error_doc(item, settings, (
+            f"out of memory: the worker's limit is {settings.memory_mb} MB "
+            f"(--worker-memory)" if settings.memory_mb else "out of memory"))
+    except Exception as err:
+        doc = error_doc(item, settings, describe(err))
+        if not isinstance(err, ValueError):       # not a known input error
+            doc["batch"]["traceback"] = traceback.format_exc()
+    run = {"seconds": round(time.perf_counter() - start, 4),
+           "peak_rss_mb": peak_rss_mb(), "host": socket.gethostname()}
+    doc["batch"].update(run, pid=os.getpid(), version=__version__)
+    for row in doc["batch"]["rows"]:
+        row.update(run)
+    write_json(result_path(settings.output, item), doc)
+    return {"status": doc["status"], "rows": doc["batch"]["rows"]}
+
+
+def peak_rss_mb() -> float:
+    """
+    Return this process's peak resident memory (MB) since it started.
+
+    Linux's VmHWM: ``ru_maxrss`` would carry the parent's peak across the
+    fork and exec that started the process.
+    """
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return round(int(line.split()[1]) / 1024.0, 1)
+    except OSError:
+        pass
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+                 / 1024.0, 1)
+
+
+def describe(err: BaseException) -> str:
+    """Return an exception as one line; our input errors need no type."""
+    from lie_registration.rosmsg.bags import one_line
+
+    text = one_line(err)
+    return text if isinstance(err, ValueError) else (
+        f"{type(err).__name__}: {text}")
+
+
+def error_doc(item: Item, settings: Settings, message: str) -> dict:
+    """Return the result document of an item that produced no estimate."""
+    row = base_row(item, settings)
+    row.update(status="error", error=message)
+    doc = {"status": "error", "reasons": [message], "error": message}
+    if item.kind == "pair":
+        doc.update(source=item.source, target=item.target)
+    else:
+        doc["bag"] = item.bag
+    doc["batch"] = _info(item, [row])
+    return doc
+
+
+def base_row(item: Item, settings: Settings) -> Dict[str, Any]:
+    """Return a table row with the item's own columns filled in."""
+    if item.kind == "pair":
+        row = dict.fromkeys(PAIR_COLUMNS, "")
+        row.update(source=item.source, target=item.target,
+                   initial=item.initial, model=item.model)
+    else:
+        row = dict.fromkeys(BAG_COLUMNS, "")
+        row["bag"] = item.bag
+    row.update(row=item.row, id=item.id, result=os.path.relpath(
+        result_path(settings.output, item), settings.output))
+    return row
+
+
+def _info(item: Item, rows: List[dict]) -> Dict[str, Any]:
+    return {"id": item.id, "row": item.row, "kind": item.kind,
+            "key": item.key, "rows": rows}
+
+
+def _run_pair(item: Item, settings: Settings) -> dict:
+    from lie_registration.apps.bag import estimate_columns
+    from lie_registration.clouds.files import read_cloud
+    from lie_registration.registration.config import RegistrationConfig
+    from lie_registration.registration.pipeline import register
+
+    _limit_threads(settings.threads)
+    cfg = RegistrationConfig.from_dict(settings.config)
+    if item.model:
+        cfg.set("estimation.model", item.model)
+    for name in ("source", "target"):
+        if not getattr(item, name):
+            raise ItemError(f"the row has no {name} file")
+    initial = parse_initial(item.initial)
+    clouds, dropped = [], {}
+    for name in ("source", "target"):
+        cloud, n = read_cloud(getattr(item, name), return_dropped=True,
+                              covariance_kind=cfg.covariance.kind)
+        clouds.append(cloud)
+        dropped[name] = n
+    result = register(clouds[0], clouds[1], cfg, initial=initial)
+    doc = result.to_dict()
+    doc.update(source=item.source, target=item.target,
+               dropped_nonfinite=dropped)
+    row = base_row(item, settings)
+    row.update(status=result.status, reasons="; ".join(result.reasons))
+    row.update(estimate_columns(result))
+    doc["batch"] = _info(item, [row])
+    return doc
+
+
+def _run_bag(item: Item, settings: Settings) -> dict:
+    import csv
+
+    from lie_registration.apps.bag import process_bag
+    from lie_registration.registration.config import RegistrationConfig
+
+    _limit_threads(settings.threads)
+    cfg = RegistrationConfig.from_dict(settings.config)
+    output = bag_output(settings.output, item)
+    opts = settings.bag_options
+    summary = process_bag(item.bag, output, config=cfg,
+                          csv_path=output + ".csv", overwrite=True,
+                          progress=False,
+                          source_topic=opts.get("source_topic"),
+                          target_topic=opts.get("target_topic"),
+                          topic=opts.get("topic"),
+                          storage=opts.get("storage"))
+    rows = []
+    with open(output + ".csv", newline="") as f:
+        for values in csv.DictReader(f):
+            row = base_row(item, settings)
+            row.update(values)
+            rows.append(row)
+    doc = {"status": DONE, "bag": item.bag, "output": output,
+           "csv": output + ".csv", "params": str(summary.params),
+           "topics": list(summary.topics), "clouds": summary.clouds,
+           "pairs": summary.pairs, "registered": summary.ok,
+           "failed": summary.failed, "unpaired": summary.unpaired,
+           "bad_stamps": summary.bad_stamps,
+           "bag_seconds": summary.seconds}
+    doc["batch"] = _info(item, rows)
+    return doc
+
+
+def parse_initial(spec: str):
+    """
+    Return the start a manifest cell asks for (None: the configuration's).
+
+    ``identity`` / ``centroid`` (or another keyword register() knows), 16
+    numbers (a 4x4 matrix [[s R, t], [0, 1]] row by row), 7 numbers
+    ``x y z qx qy qz qw`` (as node.sensor_to_base), or a JSON file with
+    ``matrix`` or rotation/translation/scale (an ``align --json`` or batch
+    result works).  Raises ItemError naming what is wrong.
+    """
+    import numpy as np
+
+    from lie_registration.estimation import so3
+    from lie_registration.estimation.estimate import SimilarityEstimate
+
+    if not spec:
+        return None
+    if spec.isalpha():
+        return spec
+    parts = spec.replace(";", " ").split()
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        values = None
+    try:
+        if values is None:
+            return _initial_file(spec)
+        if len(values) == 16:
+            return SimilarityEstimate.from_matrix(
+                np.reshape(values, (4, 4)))
+        if len(values) == 7:
+            q = np.array(values[3:])
+            norm = float(np.linalg.norm(q))
+            if not (np.all(np.isfinite(values)) and abs(norm - 1) < 1e-3):
+                raise ItemError(f"the quaternion {values[3:]} has norm "
+                                f"{norm:.6g}, not 1 (within 1e-3)")
+            return SimilarityEstimate(rotation=so3.from_quaternion(q),
+                                      translation=np.array(values[:3]))
+    except ValueError as err:
+        raise ItemError(f"initial {spec!r}: {err}") from None
+    raise ItemError(f"initial {spec!r}: {len(values)} numbers; expected 16 "
+                    f"(a 4x4 matrix, row by row) or 7 (x y z qx qy qz qw)")
+
+
+def _initial_file(path: str):
+    from lie_registration.estimation.estimate import SimilarityEstimate
+
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except OSError as err:
+        raise ItemError(f"initial {path}: cannot read: {err.strerror}"
+                        ) from None
+    except json.JSONDecodeError as err:
+        raise ItemError(f"initial {path}: not JSON: {err}") from None
+    if isinstance(data, list):
+        return SimilarityEstimate.from_matrix(data)
+    if not isinstance(data, dict):
+        raise ItemError(f"initial {path}: expected an object with 'matrix' "
+                        f"or rotation/translation/scale")
+    return SimilarityEstimate.from_dict(data)
+
+
+def write_json(path: str, doc: dict) -> None:
+    """Write ``doc`` under ``path`` atomically (hidden temporary + rename)."""
+    folder, name = os.path.split(path)
+    os.makedirs(folder, exist_ok=True)
+    tmp = os.path.join(folder, f".{name}{PART}{socket.gethostname()}-"
+                       f"{os.getpid()}")
+    try:
+        with open(tmp, "w") as f:
+            json.dump(doc, f, indent=1, allow_nan=True, default=_plain)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+# What a temporary result file's name contains (swept by the driver).
+PART = ".part-"
+
+
+def _plain(value):
+    """JSON for numpy scalars and arrays."""
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise TypeError(f"not JSON serializable: {type(value).__name__}")
+
+
+def read_result(path: str) -> Optional[dict]:
+    """Return a result document, or None if it is missing or unreadable."""
+    try:
+        with open(path) as f:
+            doc = json.load(f)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(doc, dict) or not isinstance(doc.get("batch"), dict):
+        return None
+    return doc
+
+
+def is_complete(doc: Optional[dict], key: str) -> bool:
+    """Whether a result stands: made with ``key`` and not an error."""
+    return (doc is not None and doc["batch"].get("key") == key
+            and doc.get("status") in VERDICTS + (DONE,))
+
+
+_PREPARED: Dict[str, Any] = {}
+
+
+def _prepare_process(settings: Settings) -> None:
+    """Cap this process's memory and threads (once per process)."""
+    if _PREPARED.get("settings") == (settings.threads, settings.memory_mb):
+        return
+    for name in THREAD_VARIABLES:            # libraries loaded from now on
+        os.environ[name] = str(settings.threads)
+    soft, hard = resource.getrlimit(resource.RLIMIT_DATA)
+    _PREPARED.setdefault("rlimit", soft)
+    limit = (settings.memory_mb * 2 ** 20 if settings.memory_mb
+             else _PREPARED["rlimit"])
+    if hard != resource.RLIM_INFINITY and limit > hard:
+        limit = hard
+    resource.setrlimit(resource.RLIMIT_DATA, (limit, hard))
+    _PREPARED["settings"] = (settings.threads, settings.memory_mb)
+    _PREPARED.pop("threads", None)
+
+
+def _limit_threads(threads: int) -> None:
+    """Hold BLAS/OpenMP pools loaded so far at ``threads`` (once)."""
+    if _PREPARED.get("threads") == threads:
+        return
+    from threadpoolctl import threadpool_limits
+
+    _PREPARED["limits"] = threadpool_limits(limits=threads)
+    _PREPARED["threads"] = threads
