@@ -47,8 +47,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Optional
 
-from lie_registration import __version__
 from lie_registration.apps import batch_tasks as tasks
+from lie_registration.apps.cli import version
 from lie_registration.apps.batch_tasks import (PAIR_COLUMNS, BAG_COLUMNS,
                                                result_path, run_item,
                                                Settings)
@@ -123,8 +123,8 @@ def run_batch(manifest, output, *, config: Optional[RegistrationConfig] = None,
         in this process); with ``ray="local"`` the local instance's CPUs.
     :param ray: None (local processes), "local" (a local Ray instance on
         loopback) or a Ray cluster address.
-    :param threads: threads per worker (BLAS; also ``outer.threads`` when
-        the configuration leaves it at 0, all cores).
+    :param threads: threads per worker (OpenMP/BLAS pools; also
+        ``outer.threads`` when the configuration leaves it at 0, all cores).
     :param worker_memory: MB per worker (RLIMIT_DATA; Ray: the task's
         memory); None: ``default_worker_memory``; 0: no limit.
     :raises ManifestError, BatchError, ExecutorError: before any work.
@@ -154,7 +154,8 @@ def run_batch(manifest, output, *, config: Optional[RegistrationConfig] = None,
         _check_config(out, cfg, overwrite)
         _sweep(out)
         summary.params = _write_params(out, cfg)
-        common = _normalized(cfg) + json.dumps(bag_options, sort_keys=True)
+        common = json.dumps([KEY_VERSION, version(), _normalized(cfg),
+                             bag_options], sort_keys=True)
         items = [dataclasses.replace(i, key=item_key(i, common))
                  for i in man.items]
         rows: Dict[str, List[dict]] = {}
@@ -176,7 +177,8 @@ def run_batch(manifest, output, *, config: Optional[RegistrationConfig] = None,
             executor = InProcess()
         else:
             executor = LocalProcesses(
-                workers, max_tasks_per_child=max_tasks_per_worker)
+                workers, max_tasks_per_child=max_tasks_per_worker,
+                threads=threads)
         stop = []
 
         def feed():
@@ -224,12 +226,16 @@ def run_batch(manifest, output, *, config: Optional[RegistrationConfig] = None,
 
 
 def item_key(item: Item, common: str) -> str:
-    """Hash what makes a result: the row, its files' sizes and times, the rest."""
+    """
+    Hash what makes a result: the row, its files' sizes and times, the rest.
+
+    ``common``: key version, package version, configuration, bag options.
+    """
     paths = [item.source, item.target, item.bag]
     if os.path.isabs(item.initial):
         paths.append(item.initial)
-    blob = json.dumps([KEY_VERSION, __version__, item.identity(),
-                       [_stat(p) for p in paths if p], common])
+    blob = json.dumps([item.identity(), [_stat(p) for p in paths if p],
+                       common])
     return hashlib.sha256(blob.encode()).hexdigest()[:32]
 
 
@@ -373,7 +379,7 @@ def _write_record(out, man, summary, settings, command, stop) -> str:
     """Write DIR/batch.json: what ran, how, how long, how much memory."""
     record = {
         "command": command, "manifest": man.path, "kind": man.kind,
-        "version": __version__, "python": sys.version.split()[0],
+        "version": version(), "python": sys.version.split()[0],
         "items": summary.items, "ran": summary.ran,
         "skipped_complete": summary.skipped,
         "duplicates": summary.duplicates, "not_run": summary.not_run,
@@ -425,8 +431,8 @@ def add_parser(sub) -> None:
                    "instance on loopback only; else a running cluster "
                    "(auto, HOST:6379, ray://HOST:10001)")
     e.add_argument("--threads", type=int, default=1, metavar="N",
-                   help="threads per worker (BLAS; outer.threads when it is "
-                   "0)")
+                   help="threads per worker: KISS-ICP and KD-tree "
+                   "(outer.threads, when it is 0), OpenMP and BLAS pools")
     e.add_argument("--worker-memory", type=int, metavar="MB",
                    help="memory limit per worker (data segment; Ray: the "
                    "task's memory); default min(4096, 80%% of RAM / "

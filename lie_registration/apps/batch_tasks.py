@@ -21,8 +21,10 @@ made it, the table rows, time, peak memory and host of the worker.
 Memory: each worker process holds one item at a time and, with
 ``settings.memory_mb``, its data segment is capped (``RLIMIT_DATA``,
 Linux: heap and private mappings), so a runaway pair raises MemoryError,
-recorded against it, instead of taking the machine down.  BLAS and
-KISS-ICP use ``settings.threads`` threads each.
+recorded against it, instead of taking the machine down.  KISS-ICP and
+the KD-tree use ``outer.threads`` (the batch sets it to ``--threads``),
+OpenMP and BLAS pools loaded by the worker ``settings.threads``
+(``register()`` itself holds BLAS at one thread in its small products).
 """
 
 import json
@@ -35,7 +37,7 @@ from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional
 
 from lie_registration.apps.bag import CSV_COLUMNS, ESTIMATE_COLUMNS
-from lie_registration import __version__
+from lie_registration.apps.cli import version
 from lie_registration.apps.manifest import Item
 
 # Table columns.  Pair manifests: one row per pair; bag manifests: one row
@@ -100,7 +102,7 @@ def run_item(item: Item, settings: Settings) -> Dict[str, Any]:
             doc["batch"]["traceback"] = traceback.format_exc()
     run = {"seconds": round(time.perf_counter() - start, 4),
            "peak_rss_mb": peak_rss_mb(), "host": socket.gethostname()}
-    doc["batch"].update(run, pid=os.getpid(), version=__version__)
+    doc["batch"].update(run, pid=os.getpid(), version=version())
     for row in doc["batch"]["rows"]:
         row.update(run)
     write_json(result_path(settings.output, item), doc)
@@ -172,7 +174,6 @@ def _run_pair(item: Item, settings: Settings) -> dict:
     from lie_registration.registration.config import RegistrationConfig
     from lie_registration.registration.pipeline import register
 
-    _limit_threads(settings.threads)
     cfg = RegistrationConfig.from_dict(settings.config)
     if item.model:
         cfg.set("estimation.model", item.model)
@@ -203,7 +204,6 @@ def _run_bag(item: Item, settings: Settings) -> dict:
     from lie_registration.apps.bag import process_bag
     from lie_registration.registration.config import RegistrationConfig
 
-    _limit_threads(settings.threads)
     cfg = RegistrationConfig.from_dict(settings.config)
     output = bag_output(settings.output, item)
     opts = settings.bag_options
@@ -346,12 +346,17 @@ def is_complete(doc: Optional[dict], key: str) -> bool:
 _PREPARED: Dict[str, Any] = {}
 
 
+def limit_threads(threads: int) -> None:
+    """Hold the thread pools of libraries loaded from now on at ``threads``."""
+    for name in THREAD_VARIABLES:
+        os.environ[name] = str(threads)
+
+
 def _prepare_process(settings: Settings) -> None:
     """Cap this process's memory and threads (once per process)."""
     if _PREPARED.get("settings") == (settings.threads, settings.memory_mb):
         return
-    for name in THREAD_VARIABLES:            # libraries loaded from now on
-        os.environ[name] = str(settings.threads)
+    limit_threads(settings.threads)
     soft, hard = resource.getrlimit(resource.RLIMIT_DATA)
     _PREPARED.setdefault("rlimit", soft)
     limit = (settings.memory_mb * 2 ** 20 if settings.memory_mb
@@ -360,14 +365,3 @@ def _prepare_process(settings: Settings) -> None:
         limit = hard
     resource.setrlimit(resource.RLIMIT_DATA, (limit, hard))
     _PREPARED["settings"] = (settings.threads, settings.memory_mb)
-    _PREPARED.pop("threads", None)
-
-
-def _limit_threads(threads: int) -> None:
-    """Hold BLAS/OpenMP pools loaded so far at ``threads`` (once)."""
-    if _PREPARED.get("threads") == threads:
-        return
-    from threadpoolctl import threadpool_limits
-
-    _PREPARED["limits"] = threadpool_limits(limits=threads)
-    _PREPARED["threads"] = threads

@@ -351,6 +351,9 @@ def _version() -> str:
         return "unknown"
 
 
+version = _version                  # public, as apply_sets
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser (all subcommands)."""
     parser = argparse.ArgumentParser(

@@ -46,7 +46,7 @@ import sys
 import time
 from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional
 
-from lie_registration.apps.batch_tasks import describe
+from lie_registration.apps.batch_tasks import describe, limit_threads
 
 DIED = ("the worker process died while working on this item, also when "
         "retried alone in a fresh process (killed by a signal such as "
@@ -101,15 +101,17 @@ class InProcess(Executor):
             yield item, value, None
 
 
-def _init_worker() -> None:
+def _init_worker(threads: int) -> None:
     """
     Worker set-up: Ctrl-C is the driver's; SIGTERM unwinds (once).
 
-    The registration's modules are imported here, so an item's time is
-    its own work, not the worker's start.
+    Thread pools are sized before the registration's modules load; they
+    are imported here, so an item's time is its own work, not the
+    worker's start.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _terminated)
+    limit_threads(threads)
     import lie_registration.apps.bag  # noqa: F401
     import lie_registration.clouds.files  # noqa: F401
     import lie_registration.registration.pipeline  # noqa: F401
@@ -125,11 +127,13 @@ class LocalProcesses(Executor):
 
     kind = "local"
 
-    def __init__(self, workers: int, *, max_tasks_per_child: int = 100):
+    def __init__(self, workers: int, *, max_tasks_per_child: int = 100,
+                 threads: int = 1):
         """Prepare ``workers`` processes (started on first use)."""
         if workers < 1:
             raise ValueError(f"workers must be at least 1, got {workers}")
         self.workers = int(workers)
+        self.threads = int(threads)
         self.max_tasks_per_child = max_tasks_per_child or None
         self.restarts = 0
         self.retried = 0
@@ -145,6 +149,7 @@ class LocalProcesses(Executor):
     def _pool(self, workers: int) -> cf.ProcessPoolExecutor:
         pool = cf.ProcessPoolExecutor(
             max_workers=workers, initializer=_init_worker,
+            initargs=(self.threads,),
             mp_context=multiprocessing.get_context("spawn"),
             max_tasks_per_child=self.max_tasks_per_child)
         self._pools.append(pool)
