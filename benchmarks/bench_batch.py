@@ -13,7 +13,10 @@ one-node Ray cluster on 127.0.0.1 started before it with ``ray start
 --head`` and joined with ``--ray ADDRESS``), each into a fresh output
 directory.  Per run: the driver's wall time from start to table (worker
 start-up and Ray's start included), pairs/s, the ratio to 1 worker, the
-driver's and the workers' peak RSS, the machine's load average.  Ray's
+driver's and the workers' peak RSS, the machine's load average, and the
+CPU seconds the workers spent on the pairs (the ``cpu_seconds`` column):
+their sum over the wall time is the cores the batch obtained on a machine
+shared with other jobs.  Ray's
 start-up cost: the time of a run of two rows that need no registration
 (missing files) with Ray against local processes, and ``ray.init`` alone.
 What the driver and its children listen on is sampled every second
@@ -167,8 +170,11 @@ def summarize(run) -> dict:
     statuses = {}
     for r in rows:
         statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+    cpu = sum(float(r["cpu_seconds"]) for r in rows if r["cpu_seconds"])
     return {"wall_s": run["wall"], "driver_s": rec["seconds"],
             "pairs_per_s": rec["ran"] / run["wall"],
+            "cpu_s_per_pair": cpu / len(rows),
+            "cores_used": cpu / run["wall"],
             "driver_peak_rss_mb": rec["driver_peak_rss_mb"],
             "worker_peak_rss_mb": max(float(r["peak_rss_mb"]) for r in rows
                                       if r["peak_rss_mb"]),
@@ -294,7 +300,8 @@ def rounds(args, manifest, folder, runs) -> dict:
             shutil.rmtree(out)
             s = runs[name][-1]
             print(f"round {k + 1} {name}: {s['wall_s']:.1f} s, "
-                  f"{s['pairs_per_s']:.3f} pairs/s, load "
+                  f"{s['pairs_per_s']:.3f} pairs/s, {s['cores_used']:.2f} "
+                  f"cores, load "
                   f"{s['load']:.1f}, {s['statuses']}", flush=True)
     cluster["listening"] = sorted(cluster["listening"])
     return cluster
@@ -359,14 +366,17 @@ def main() -> int:
           f"load average {result['load_mean']:.1f} on "
           f"{os.cpu_count()} cores\n")
     print("| executor | wall (s) | pairs/s | ratio to 1 worker (per round)"
-          " | driver peak RSS (MB) | worker peak RSS (MB) |")
-    print("|---|---:|---:|---:|---:|---:|")
+          " | CPU s / pair | cores obtained | driver peak RSS (MB) | worker "
+          "peak RSS (MB) |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for name in CONFIGS:
         rs = runs[name]
         ratio = [r["pairs_per_s"] / b for r, b in zip(rs, base)]
         print(f"| {name} | {statistics.median(r['wall_s'] for r in rs):.1f}"
               f" | {statistics.median(r['pairs_per_s'] for r in rs):.3f} | "
               f"{statistics.median(ratio):.2f} | "
+              f"{statistics.median(r['cpu_s_per_pair'] for r in rs):.3f} | "
+              f"{statistics.median(r['cores_used'] for r in rs):.2f} | "
               f"{statistics.median(r['driver_peak_rss_mb'] for r in rs):.0f}"
               f" | {max(r['worker_peak_rss_mb'] for r in rs):.0f} |")
     print(f"\nstart-up (2 rows, no registration): local processes "

@@ -219,6 +219,13 @@ def test_rerun_skips_complete_results(scans, tmp_path):
     s = batch.run_batch(man, out, **run)
     assert (s.ran, s.skipped) == (0, 3)
     assert [r["status"] for r in table(out)] == ["ok"] * 3
+    write_manifest(work / "m.csv", [                # rows moved, one more
+        "# the same pairs, reordered", "later.npz,scan1_b.pcd,,,c",
+        "scan0_a.npz,scan0_b.pcd,,,a", "scan1_a.npz,scan1_b.pcd,,,b"])
+    s = batch.run_batch(man, out, **run)
+    assert (s.ran, s.skipped) == (0, 3)
+    assert [(r["row"], r["id"]) for r in table(out)] == [
+        ("3", "c"), ("4", "a"), ("5", "b")]
     other = config()
     other.set("estimation.model", "rigid")
     with pytest.raises(batch.BatchError, match=r"another configuration "

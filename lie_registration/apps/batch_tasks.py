@@ -43,7 +43,7 @@ from lie_registration.apps.manifest import Item
 # Table columns.  Pair manifests: one row per pair; bag manifests: one row
 # per registered pair of every bag (a bag that cannot be read: one row).
 ITEM_COLUMNS = ("row", "id")
-RUN_COLUMNS = ("seconds", "peak_rss_mb", "host", "result")
+RUN_COLUMNS = ("seconds", "cpu_seconds", "peak_rss_mb", "host", "result")
 PAIR_COLUMNS = (ITEM_COLUMNS + ("source", "target", "initial", "model",
                                 "status", "reasons", "error")
                 + ESTIMATE_COLUMNS + RUN_COLUMNS)
@@ -86,7 +86,7 @@ def bag_output(output: str, item: Item) -> str:
 def run_item(item: Item, settings: Settings) -> Dict[str, Any]:
     """Do one item and write its JSON result; return status and rows."""
     _prepare_process(settings)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     try:
         if item.kind == "pair":
             doc = _run_pair(item, settings)
@@ -101,6 +101,7 @@ def run_item(item: Item, settings: Settings) -> Dict[str, Any]:
         if not isinstance(err, ValueError):       # not a known input error
             doc["batch"]["traceback"] = traceback.format_exc()
     run = {"seconds": round(time.perf_counter() - start, 4),
+           "cpu_seconds": round(time.process_time() - cpu, 4),
            "peak_rss_mb": peak_rss_mb(), "host": socket.gethostname()}
     doc["batch"].update(run, pid=os.getpid(), version=version())
     for row in doc["batch"]["rows"]:

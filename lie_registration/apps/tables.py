@@ -17,7 +17,7 @@ FLOAT_COLUMNS = {"rotation_qx", "rotation_qy", "rotation_qz", "rotation_qw",
                  "rotation_angle_deg", "translation_x", "translation_y",
                  "translation_z", "scale", "scale_sd", "rotation_sd_rad",
                  "translation_sd_m", "noise_level", "cost", "inlier_ratio",
-                 "registration_ms", "seconds", "peak_rss_mb"}
+                 "registration_ms", "seconds", "cpu_seconds", "peak_rss_mb"}
 INT_COLUMNS = {"row", "num_inliers", "iterations", "outer_iterations",
                "stamp_ns"}
 BOOL_COLUMNS = {"converged"}
