@@ -364,7 +364,9 @@ def _bar(total: int, kind: str, show: Optional[bool]):
 
 def _table(man, items, rows, settings) -> List[dict]:
     """Return the table rows in manifest order (duplicates where they are)."""
-    table = [(item.row, r) for item in items for r in rows.get(item.id, [])]
+    # A result from an earlier run carries that manifest's line: renumber.
+    table = [(item.row, dict(r, row=item.row)) for item in items
+             for r in rows.get(item.id, [])]
     for dup, first in man.duplicates:
         row = tasks.base_row(dataclasses.replace(dup, id=first.id), settings)
         row.update(status="duplicate", reasons=(
