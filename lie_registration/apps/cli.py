@@ -99,6 +99,10 @@ def _apply_sets(cfg, items) -> None:
         cfg.set(name.strip(), value)
 
 
+# Public: the subcommands in their own modules (apps/batch.py) use it too.
+apply_sets = _apply_sets
+
+
 def _initial(spec: str):
     if spec in ("identity", "centroid", "global"):
         return spec
@@ -347,6 +351,9 @@ def _version() -> str:
         return "unknown"
 
 
+version = _version                  # public, as apply_sets
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser (all subcommands)."""
     parser = argparse.ArgumentParser(
@@ -420,6 +427,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_demo_parser(sub)
     from lie_registration.apps import reconstruct
     reconstruct.add_parser(sub)
+    from lie_registration.apps import batch
+    batch.add_parser(sub)
     return parser
 
 
