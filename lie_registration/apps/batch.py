@@ -525,13 +525,16 @@ def _report(s: BatchSummary) -> str:
     ex = s.executor
     where = ex.get("kind", "")
     if where == "local":
-        where = f"{ex['workers']} local worker processes"
+        n = ex["workers"]
+        where = f"{n} local worker process{'es' if n != 1 else ''}"
     elif where == "ray":
         where = (f"Ray ({ex['address']}, {ex['cpus']} CPUs, started in "
                  f"{ex['init_seconds']:.1f} s)")
     rate = s.ran / s.seconds if s.seconds else 0.0
-    lines = [f"{s.items} {what}: {s.ran} done now, {s.skipped} complete "
-             f"from an earlier run" + (f", {s.duplicates} duplicate rows"
+    noun = what if s.items != 1 else what[:-1]
+    lines = [f"{s.items} {noun}: {s.ran} done now, {s.skipped} complete "
+             f"from an earlier run" + (f", {s.duplicates} duplicate row"
+                                       f"{'s' if s.duplicates != 1 else ''}"
                                        if s.duplicates else ""),
              f"{s.rows} rows: {counts or 'none'}",
              f"{where}: {s.seconds:.1f} s, {rate:.2f} {what}/s"
