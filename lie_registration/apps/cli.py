@@ -75,14 +75,14 @@ def _config_from_args(args):
         for name, value in options.items():
             if value is not None:
                 cfg.set(name, value)
-        _apply_sets(cfg, args.set)
+        apply_sets(cfg, args.set)
         cfg.validate()
     except ConfigError as err:
         raise CliError(str(err)) from None
     return cfg
 
 
-def _apply_sets(cfg, items) -> None:
+def apply_sets(cfg, items) -> None:
     """Apply ``--set NAME=VALUE`` items (YAML values) to a config."""
     import yaml
 
@@ -97,10 +97,6 @@ def _apply_sets(cfg, items) -> None:
             raise CliError(f"--set {item}: the value is not valid YAML "
                            f"({problem})") from None
         cfg.set(name.strip(), value)
-
-
-# Public: the subcommands in their own modules (apps/batch.py) use it too.
-apply_sets = _apply_sets
 
 
 def _initial(spec: str):
@@ -283,7 +279,7 @@ def cmd_bag(args) -> int:
                if args.params_file else RegistrationConfig())
         if args.mode is not None:
             cfg.set("node.mode", args.mode)
-        _apply_sets(cfg, args.set)
+        apply_sets(cfg, args.set)
         cfg.validate()
     except ConfigError as err:
         raise CliError(str(err)) from None
@@ -343,15 +339,13 @@ class HelpFormatter(argparse.HelpFormatter):
         return text
 
 
-def _version() -> str:
+def version() -> str:
+    """Return the installed package's version number, or "unknown"."""
+    from importlib import metadata
     try:
-        from importlib.metadata import version
-        return version("lie_registration")
+        return metadata.version("lie_registration")
     except Exception:               # not installed: the source tree
         return "unknown"
-
-
-version = _version                  # public, as apply_sets
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -362,7 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
         "clouds whose points carry covariances (Kanatani's Lie-algebra "
         "Levenberg-Marquardt, KISS-ICP correspondences).")
     parser.add_argument("--version", action="version",
-                        version=f"%(prog)s {_version()}")
+                        version=f"%(prog)s {version()}")
     sub = parser.add_subparsers(dest="command", required=True,
                                 metavar="COMMAND")
     align = sub.add_parser(
