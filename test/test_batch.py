@@ -12,6 +12,7 @@ local Ray instance that listens on loopback only.
 import csv
 import json
 import os
+import resource
 import signal
 import subprocess
 import sys
@@ -206,8 +207,11 @@ def test_rerun_skips_complete_results(scans, tmp_path):
         "later.npz,scan1_b.pcd,,,c"])
     out = tmp_path / "out"
     run = {"config": config(), "workers": 0, "progress": False}
+    limit = resource.getrlimit(resource.RLIMIT_DATA)
     s = batch.run_batch(man, out, **run)
     assert (s.ran, s.skipped, s.counts) == (3, 0, {"ok": 2, "error": 1})
+    # In-process: no memory cap is left behind in the caller's process.
+    assert resource.getrlimit(resource.RLIMIT_DATA) == limit
     stamps = {p.name: p.stat().st_mtime_ns for p in (out / "pairs").iterdir()}
     s = batch.run_batch(man, out, **run)            # the error is redone
     assert (s.ran, s.skipped) == (1, 2)

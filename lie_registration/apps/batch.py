@@ -144,6 +144,10 @@ def run_batch(manifest, output, *, config: Optional[RegistrationConfig] = None,
     if worker_memory is None:
         worker_memory = default_worker_memory(workers or 1) \
             if ray in (None, "local") else 4096
+    if workers == 0 and ray is None:
+        # In-process: the driver's own memory is not capped (a cap would
+        # outlast the batch in a caller's process, e.g. a test session).
+        worker_memory = 0
     bag_options = dict(bag_options or {})
     settings = Settings(output=out, config=cfg.to_dict(), threads=threads,
                         memory_mb=int(worker_memory),
