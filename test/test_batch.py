@@ -293,7 +293,7 @@ def test_cli_exit_status_report_and_fail_fast(scans, tmp_path, capsys):
     assert main(args + ["-o", str(tmp_path / "a")]) == 0
     out = capsys.readouterr().out
     assert "1 pair: 1 done now, 0 complete from an earlier run" in out
-    assert "1 rows: 1 ok" in out and "results.parquet" in out
+    assert "1 row: 1 ok" in out and "results.parquet" in out
     mixed = write_manifest(d / "mixed.csv", [
         "nothing.npz,scan1_b.pcd,,,", "scan1_a.npz,scan1_b.pcd,,,",
         "scan1_a.npz,scan1_b.pcd,,rigid,"])

@@ -540,7 +540,7 @@ def _report(s: BatchSummary) -> str:
              f"from an earlier run" + (f", {s.duplicates} duplicate row"
                                        f"{'s' if s.duplicates != 1 else ''}"
                                        if s.duplicates else ""),
-             f"{s.rows} rows: {counts or 'none'}",
+             f"{s.rows} row{'s' if s.rows != 1 else ''}: {counts or 'none'}",
              f"{where}: {s.seconds:.1f} s, {rate:.2f} {what}/s"
              if s.ran else f"nothing to do ({s.seconds:.1f} s)",
              f"wrote {s.table}" + (f", {s.parquet}" if s.parquet else
