@@ -21,13 +21,13 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange,
                                 ParameterDescriptor)
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
 from lie_registration.clouds.cloud import CloudError
+from lie_registration.ros.spin import spin_node
 from lie_registration.rosmsg import messages
 from lie_registration.rosmsg.disparity import (DisparityConfig,
                                                disparity_to_cloud)
@@ -132,18 +132,7 @@ def main(args: Optional[List[str]] = None) -> int:
             "topics (remap with -r NAME:=TOPIC):\n  in  disparity, "
             "camera_info\n  out points, /diagnostics"))
         return 0
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = DisparityNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return spin_node(DisparityNode, args)
 
 
 if __name__ == "__main__":

@@ -48,7 +48,6 @@ from geometry_msgs.msg import (PoseWithCovarianceStamped, TransformStamped,
                                Vector3Stamped)
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange,
                                 ParameterDescriptor, SetParametersResult)
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import (qos_profile_sensor_data, QoSProfile,
                        ReliabilityPolicy)
@@ -57,6 +56,7 @@ from sensor_msgs.msg import PointCloud2
 
 from lie_registration.registration.config import (ConfigError,
                                                   RegistrationConfig)
+from lie_registration.ros.spin import spin_node
 from lie_registration.ros.tf import tf_broadcaster
 from lie_registration.rosmsg import messages
 from lie_registration.rosmsg.session import (DIAGNOSTIC_NAME,
@@ -369,18 +369,7 @@ def main(args: Optional[List[str]] = None) -> int:
         print(node_usage("registration_node", USAGE, RegistrationConfig(),
                          READ_ONLY, TOPICS))
         return 0
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = RegistrationNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return spin_node(RegistrationNode, args)
 
 
 if __name__ == "__main__":
