@@ -381,6 +381,26 @@ def test_ctrl_c_while_a_result_is_written(scans, tmp_path):
     assert not leftovers(out) and not (out / "results.csv").exists()
 
 
+def test_a_signal_wrapped_by_c_code_leaves_no_result(
+        scans, tmp_path, monkeypatch):
+    """SIGTERM as numba's SystemError's cause: the worker unwinds, no file."""
+    def pair(item, settings):
+        try:
+            raise SystemExit(143)
+        except SystemExit as err:
+            raise SystemError("returned a result with an exception set") \
+                from err
+    monkeypatch.setattr(batch_tasks, "_run_pair", pair)
+    d, _ = scans
+    man = write_manifest(d / "one.csv", ["scan1_a.npz,scan1_b.pcd,,,one"])
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit):
+        batch.run_batch(man, out, config=config(), workers=0,
+                        progress=False)
+    assert not list((out / "pairs").glob("*.json"))
+    assert not leftovers(out) and not (out / "results.csv").exists()
+
+
 def test_a_worker_over_its_memory_limit_records_the_pair(tmp_path):
     """RLIMIT_DATA turns a runaway pair into a recorded MemoryError."""
     rng = np.random.default_rng(3)

@@ -39,6 +39,7 @@ from typing import Any, Dict, List, Optional
 from lie_registration.apps.bag import CSV_COLUMNS, ESTIMATE_COLUMNS
 from lie_registration.apps.cli import version
 from lie_registration.apps.manifest import Item
+from lie_registration.apps.signals import signal_cause
 
 # Table columns.  Pair manifests: one row per pair; bag manifests: one row
 # per registered pair of every bag (a bag that cannot be read: one row).
@@ -97,6 +98,13 @@ def run_item(item: Item, settings: Settings) -> Dict[str, Any]:
             f"out of memory: the worker's limit is {settings.memory_mb} MB "
             f"(--worker-memory)" if settings.memory_mb else "out of memory"))
     except Exception as err:
+        cause = signal_cause(err)
+        if cause is not None:
+            # SIGTERM (the driver stopping its workers) that C code wrapped
+            # (numba's SystemError while it loads a kernel): unwind as the
+            # signal does, no result file (seen once in test_batch's
+            # terminated run as an "error" result).
+            raise cause
         doc = error_doc(item, settings, describe(err))
         if not isinstance(err, ValueError):       # not a known input error
             doc["batch"]["traceback"] = traceback.format_exc()
