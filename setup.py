@@ -75,7 +75,8 @@ setup(
         "bench": ["matplotlib>=3.6", "pyceres>=2.0", "evo>=1.20",
                   "pycolmap>=0.6"],
     },
-    zip_safe=True,
+    package_data={PACKAGE: ["py.typed"]},
+    zip_safe=False,
     maintainer="lie_registration maintainers",
     maintainer_email="maintainers@users.noreply.lieregistration.example",
     description=("Maximum-likelihood similarity registration of point "

@@ -14,9 +14,26 @@ The package's rooms, imports pointing down only (test/test_layout.py):
 apps -> ros -> rosmsg -> registration, vision -> clouds -> estimation.
 """
 
+from typing import TYPE_CHECKING
+
 from lie_registration._lazy import exports
+from lie_registration.errors import LieRegistrationError
 
 __version__ = "0.1.0"
+
+if TYPE_CHECKING:    # what editors and type checkers resolve (py.typed)
+    from lie_registration.clouds.cloud import Cloud
+    from lie_registration.estimation.checks import EstimationInputError
+    from lie_registration.estimation.closed_form import \
+        closed_form_similarity
+    from lie_registration.estimation.estimate import SimilarityEstimate
+    from lie_registration.estimation.kcr import kcr_bound
+    from lie_registration.estimation.robust import robust_similarity
+    from lie_registration.estimation.similarity import estimate_similarity
+    from lie_registration.registration.config import RegistrationConfig
+    from lie_registration.registration.pipeline import (RegistrationError,
+                                                        RegistrationResult,
+                                                        register)
 
 _E = "lie_registration.estimation."
 _PUBLIC = {
@@ -33,5 +50,18 @@ _PUBLIC = {
     "RegistrationConfig": "lie_registration.registration.config",
 }
 
-__all__ = sorted(_PUBLIC)
+__all__ = [
+    "Cloud",
+    "EstimationInputError",
+    "LieRegistrationError",
+    "RegistrationConfig",
+    "RegistrationError",
+    "RegistrationResult",
+    "SimilarityEstimate",
+    "closed_form_similarity",
+    "estimate_similarity",
+    "kcr_bound",
+    "register",
+    "robust_similarity",
+]
 __getattr__, __dir__ = exports(__name__, _PUBLIC, globals())

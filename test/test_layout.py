@@ -17,7 +17,8 @@ import textwrap
 import pytest
 
 PACKAGE = pathlib.Path(__file__).resolve().parents[1] / "lie_registration"
-RANK = {"_lazy": -1, "estimation": 0, "clouds": 1, "registration": 2,
+RANK = {"_lazy": -1, "errors": -1, "estimation": 0, "clouds": 1,
+        "registration": 2,
         "vision": 2, "rosmsg": 3, "ros": 4, "apps": 5}
 # ROS client library and the rosidl-generated message packages: what the
 # core must not need (rosbags' own message classes are not ROS 2).
@@ -76,7 +77,7 @@ def test_imports_point_down():
             if not target.startswith("lie_registration."):
                 continue
             other = _room(target)
-            if other == room or other == "_lazy":
+            if other == room or RANK.get(other) == -1:
                 continue
             if other not in RANK or RANK[other] >= RANK[room]:
                 wrong.append(f"{path.relative_to(PACKAGE.parent)}:{line}: "

@@ -47,6 +47,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Optional
 
+from lie_registration.errors import LieRegistrationError
 from lie_registration.apps import batch_tasks as tasks
 from lie_registration.apps.cli import version
 from lie_registration.apps.batch_tasks import (PAIR_COLUMNS, BAG_COLUMNS,
@@ -63,7 +64,7 @@ RECORD = "batch.json"
 LOCK = ".batch.lock"
 
 
-class BatchError(ValueError):
+class BatchError(LieRegistrationError, ValueError):
     """The output directory cannot be used as asked: nothing is run."""
 
 

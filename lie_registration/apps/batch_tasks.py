@@ -36,6 +36,7 @@ import traceback
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional
 
+from lie_registration.errors import LieRegistrationError
 from lie_registration.apps.bag import CSV_COLUMNS, ESTIMATE_COLUMNS
 from lie_registration.apps.cli import version
 from lie_registration.apps.manifest import Item
@@ -58,7 +59,7 @@ THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
                     "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
 
 
-class ItemError(ValueError):
+class ItemError(LieRegistrationError, ValueError):
     """What is wrong with one manifest row (recorded, not raised further)."""
 
 

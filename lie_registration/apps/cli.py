@@ -32,6 +32,7 @@ import os
 import sys
 from typing import List, Optional
 
+from lie_registration.errors import LieRegistrationError
 from lie_registration.apps import signals
 from lie_registration.apps.signals import EXIT_INTERRUPTED, EXIT_TERMINATED
 
@@ -59,7 +60,7 @@ CONFIG_OPTIONS = {
 }
 
 
-class CliError(Exception):
+class CliError(LieRegistrationError):
     """A user error: printed as one line, exit status 1."""
 
 

@@ -46,6 +46,7 @@ import sys
 import time
 from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional
 
+from lie_registration.errors import LieRegistrationError
 from lie_registration.apps.batch_tasks import describe, limit_threads
 
 DIED = ("the worker process died while working on this item, also when "
@@ -54,7 +55,7 @@ DIED = ("the worker process died while working on this item, also when "
         "code)")
 
 
-class ExecutorError(RuntimeError):
+class ExecutorError(LieRegistrationError, RuntimeError):
     """An executor cannot start (Ray missing, unreachable, not local)."""
 
 

@@ -37,13 +37,15 @@ import re
 from dataclasses import dataclass, field
 from typing import List, Optional
 
+from lie_registration.errors import LieRegistrationError
+
 PAIR_FIELDS = ("source", "target", "initial", "model", "id")
 BAG_FIELDS = ("bag", "id")
 BAG_SUFFIXES = (".mcap", ".db3")
 _ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,119}")
 
 
-class ManifestError(ValueError):
+class ManifestError(LieRegistrationError, ValueError):
     """The manifest cannot be used: nothing is run."""
 
 

@@ -15,6 +15,7 @@ from typing import Dict, Optional, Sequence
 
 import numpy as np
 
+from lie_registration.errors import LieRegistrationError
 from lie_registration.clouds import kernels
 from lie_registration.estimation.checks import check_covariances
 
@@ -28,7 +29,7 @@ COV_FIELDS = ("cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz")
 _UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
-class CloudError(ValueError):
+class CloudError(LieRegistrationError, ValueError):
     """A cloud or cloud file is malformed; the message names the problem."""
 
 

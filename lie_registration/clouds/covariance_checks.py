@@ -13,12 +13,13 @@ from typing import Callable, Dict, Optional
 
 import numpy as np
 
+from lie_registration.errors import LieRegistrationError
 from lie_registration.estimation.checks import check_covariances
 
 EYE = np.eye(3)
 
 
-class CovarianceError(ValueError):
+class CovarianceError(LieRegistrationError, ValueError):
     """Bad covariances or a bad covariance model; the message names it."""
 
 

@@ -11,6 +11,7 @@ from typing import Dict, Optional, Tuple
 
 import numpy as np
 
+from lie_registration.errors import LieRegistrationError
 from lie_registration.estimation import kernels
 
 Points = np.ndarray   # (N, 3)
@@ -23,7 +24,7 @@ MODELS: Dict[str, Tuple[int, ...]] = {
 }
 
 
-class EstimationInputError(ValueError):
+class EstimationInputError(LieRegistrationError, ValueError):
     """Input to the estimator is malformed; the message names what is wrong."""
 
 

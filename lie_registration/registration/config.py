@@ -26,8 +26,10 @@ from typing import Any, Dict, Iterator, List, Optional, Tuple
 
 import yaml
 
+from lie_registration.errors import LieRegistrationError
 
-class ConfigError(ValueError):
+
+class ConfigError(LieRegistrationError, ValueError):
     """A configuration value is refused; the message names it and says why."""
 
 

@@ -42,6 +42,7 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 from scipy.spatial import cKDTree
 
+from lie_registration.errors import LieRegistrationError
 from lie_registration.clouds.cloud import Cloud
 from lie_registration.estimation.checks import EstimationInputError
 from lie_registration.estimation.estimate import SimilarityEstimate
@@ -59,7 +60,7 @@ MIN_INLIERS = 6          # below this, a consistent set proves little
 ABOVE_CHANCE = 2.5
 
 
-class GlobalStartError(ValueError):
+class GlobalStartError(LieRegistrationError, ValueError):
     """No global start could be found; the message says why."""
 
 

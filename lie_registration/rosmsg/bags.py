@@ -18,6 +18,8 @@ import tempfile
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
+from lie_registration.errors import LieRegistrationError
+
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 
 
@@ -30,7 +32,7 @@ _SUFFIX_STORAGE = {".db3": "sqlite3", ".mcap": "mcap"}
 _TYPESTORE = None
 
 
-class BagError(ValueError):
+class BagError(LieRegistrationError, ValueError):
     """A bag cannot be read or written; the one-line message says why."""
 
 

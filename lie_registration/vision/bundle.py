@@ -39,6 +39,7 @@ import scipy.sparse
 import scipy.sparse.csgraph
 from threadpoolctl import threadpool_limits
 
+from lie_registration.errors import LieRegistrationError
 from lie_registration.estimation import so3
 from lie_registration.vision import cameras
 from lie_registration.vision.formats import BundleProblem
@@ -48,7 +49,7 @@ from lie_registration.vision.schur import (Normal, Pattern, ReducedSystem,
 GAUGES = ("paper", "free", "camera0")
 
 
-class BundleInputError(ValueError):
+class BundleInputError(LieRegistrationError, ValueError):
     """A bundle-adjustment problem that cannot be adjusted; says why."""
 
 

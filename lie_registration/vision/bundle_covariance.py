@@ -27,6 +27,7 @@ from typing import Tuple
 
 import numpy as np
 
+from lie_registration.errors import LieRegistrationError
 from lie_registration.estimation import so3
 from lie_registration.vision.schur import ReducedSystem
 
@@ -36,7 +37,7 @@ MAX_CAMERA_UNKNOWNS = 6000
 CHUNK = 2000
 
 
-class CovarianceSizeError(ValueError):
+class CovarianceSizeError(LieRegistrationError, ValueError):
     """Too many camera unknowns for the dense inverse of S."""
 
 

@@ -34,12 +34,13 @@ from typing import Dict, Optional, Tuple
 
 import numpy as np
 
+from lie_registration.errors import LieRegistrationError
 from lie_registration.estimation import so3
 
 CAMERA_MODELS = ("bal", "pinhole")
 
 
-class FormatError(ValueError):
+class FormatError(LieRegistrationError, ValueError):
     """A problem file or problem array is malformed; the message says where."""
 
 

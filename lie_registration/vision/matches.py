@@ -17,11 +17,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lie_registration.errors import LieRegistrationError
+
 Pixels = np.ndarray   # (N, 2)
 Homogeneous = np.ndarray   # (N, 3): (x/f0, y/f0, 1)
 
 
-class EpipolarInputError(ValueError):
+class EpipolarInputError(LieRegistrationError, ValueError):
     """Image matches or a matrix are malformed; the message names what."""
 
 

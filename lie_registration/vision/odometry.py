@@ -30,6 +30,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
+from lie_registration.errors import LieRegistrationError
 from lie_registration.clouds.covariance import rectified_stereo
 from lie_registration.estimation import so3
 from lie_registration.estimation.closed_form import closed_form_similarity
@@ -40,7 +41,7 @@ from lie_registration.vision.formats import BundleProblem, StereoTracks
 METHODS = ("closed_form", "ml", "ml_ba")
 
 
-class OdometryInputError(ValueError):
+class OdometryInputError(LieRegistrationError, ValueError):
     """Stereo odometry cannot run on these tracks or options."""
 
 
