@@ -10,7 +10,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def _readme_block() -> str:
     text = open(os.path.join(REPO, "README.md")).read()
-    section = text.split("## Python API quick start", 1)[1]
+    section = text.split("## Quick start: Python", 1)[1]
     return re.search(r"```python\n(.*?)```", section, re.S).group(1)
 
 
