@@ -35,7 +35,7 @@
   <exec_depend>python3-open3d-pip</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <!-- kiss-icp, rosbags, numba, small_gicp and threadpoolctl are installed
-       with pip (README, "In a ROS 2 workspace"). -->
+       with pip (docs/node.md, "In a ROS 2 workspace"). -->
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>

@@ -1,7 +1,7 @@
 """
 Maximum-likelihood similarity registration of point clouds with covariances.
 
-The public API (names are a contract, see DESIGN.md), imported lazily so
+The public API (names are a contract, docs/architecture.md), imported lazily so
 that ``import lie_registration.estimation.so3`` stays light and nothing
 here imports rclpy::
 

@@ -82,7 +82,7 @@ def estimate_of(row) -> SimilarityEstimate:
 
 
 def assert_near(est, truth):
-    """Assert the README's success: 10 mrad, 0.1 m, scale within 1e-3."""
+    """Assert bench_pair's success: 10 mrad, 0.1 m, scale within 1e-3."""
     rel = est.rotation @ truth.rotation.T
     assert np.linalg.norm(so3.log(rel)) < 1e-2
     assert np.linalg.norm(est.translation - truth.translation) < 0.1

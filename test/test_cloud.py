@@ -161,7 +161,7 @@ def test_bad_files(tmp_path):
 
 
 def test_public_api_and_no_ros_in_the_core():
-    """DESIGN.md's names import from the package; the core needs no rclpy."""
+    """The public names import from the package; the core needs no rclpy."""
     import subprocess
     import sys
 

@@ -6,7 +6,7 @@ against recording stand-ins of their classes: it must load, declare its
 arguments with descriptions, start the installed executables with the
 installed parameter and RViz files, and remap the node's inputs to the
 topic arguments.  What only a real ROS install exercises (ros2 launch
-itself, substitutions resolving, RViz drawing) is said in the README.
+itself, substitutions resolving, RViz drawing) is said in docs/limits.md.
 """
 
 import ast

@@ -1,7 +1,7 @@
 """
 The package's rooms: the core needs no ROS, and imports point down only.
 
-Rooms and their rank (README "Layout", DESIGN.md): a module may import from
+Rooms and their rank (docs/architecture.md): a module may import from
 its own room and from rooms of lower rank, never from a room above it or
 beside it (registration and vision are peers and stay apart).  Imports
 inside functions count too: a lazy import that runs upward is still an

@@ -2,13 +2,12 @@
 A large clique of a dense consistency graph: the mutually consistent pairs.
 
 The inliers among correspondences form a clique of the consistency graph
-(invariants.py); TEASER++ takes its maximum clique.  Measured here at
-N = 1000 (README, "Outliers and global registration"), the libraries cannot
-do that within the 100 ms budget on these graphs, which are dense (10-80 %
-of all pairs consistent): python-igraph needs 60-400 ms just to build a
-graph of 0.1-0.5 million edges and 90-1000 ms for its exact
-``largest_cliques``; networkit's ``MaximalCliques(maximumOnly=True)``
-14-1750 ms.  So the clique is approximated here, on the dense boolean
+(invariants.py); TEASER++ takes its maximum clique.  These graphs are
+dense (a large fraction of all pairs is consistent), and on them the exact
+maximum-clique searches of the graph libraries (python-igraph's
+``largest_cliques``, networkit's ``MaximalCliques``), and even building
+their graphs, cost far more than a robust estimate of N = 1000 pairs may
+take.  So the clique is approximated here, on the dense boolean
 adjacency, by two greedy procedures that each return a clique, and the
 larger is kept:
 

@@ -6,7 +6,8 @@ pipeline, the ROS outputs and the JSON results carry: R, t, s, J, the 7x7
 covariance of ``(w, t, s)`` (conventions in estimation/similarity.py), the
 Gauss-Newton Hessian and how the solver ended.  It composes (``a @ b``),
 inverts with its covariance propagated, maps points and covariances, and
-round-trips through dicts (DESIGN.md field names) and 4x4 matrices.
+round-trips through dicts (the field names of docs/architecture.md) and
+4x4 matrices.
 ``as_initial`` turns the accepted forms of a starting guess into (R, t, s).
 """
 
@@ -161,7 +162,7 @@ class SimilarityEstimate:
                    model=model)
 
     def to_dict(self) -> dict:
-        """Return a JSON-ready dict with the DESIGN.md field names."""
+        """Return a JSON-ready dict with the documented field names."""
         d = {
             "rotation": self.rotation.tolist(),
             "translation": self.translation.tolist(),

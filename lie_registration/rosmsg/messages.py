@@ -1,7 +1,7 @@
 """
 SimilarityEstimate -> ROS messages (and back), for rclpy and rosbags alike.
 
-Conventions (DESIGN.md): outputs carry the *source* cloud's stamp, the
+Conventions (docs/architecture.md): outputs carry the *source* cloud's stamp, the
 *target* frame as parent (header.frame_id) and the source frame as child.
 
 * ``TransformStamped``: R and t (the similarity's rotation and translation;

@@ -1,7 +1,7 @@
 """
 The fundamental matrix by Levenberg-Marquardt on the Lie algebra (Sec. 10.7).
 
-Convention (DESIGN.md, Eq. (10.61)): pixel matches x1 (image 1) and x2
+Convention (docs/architecture.md, Eq. (10.61)): pixel matches x1 (image 1) and x2
 (image 2) satisfy ``(x1, y1, 1) F (x2, y2, 1)^T = 0``; OpenCV's F is the
 transpose.  ``fundamental_matrix`` returns F in pixels with ``||F|| = 1``,
 rank 2, its largest-magnitude entry positive.
@@ -109,7 +109,7 @@ class FundamentalEstimate:
         return float(np.sqrt(np.mean(r ** 2))) if len(r) else 0.0
 
     def to_dict(self) -> dict:
-        """Return the JSON-ready fields (DESIGN.md names)."""
+        """Return the JSON-ready fields (docs/architecture.md names)."""
         return {"matrix": self.matrix.tolist(), "cost": self.cost,
                 "rms": self.rms, "noise_level": self.noise_level,
                 "num_inliers": self.num_inliers,
