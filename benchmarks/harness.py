@@ -4,21 +4,29 @@ What every benchmark shares: timing, pose errors, data, results.
 - Timing: ``compare({"ours": f, "peer": g}, repeats)`` runs the methods
   interleaved (ours, peer, ours, peer, ...) after one warm-up each, and
   returns wall and CPU seconds per run with their medians; ``ratio`` of
-  two medians.  Interleaving exposes both methods to the same load; the
-  load average before and after is recorded with the times, since on a
-  shared machine absolute times move by 2x and ratios with the load.
+  two medians.  Interleaving exposes both methods to the same load (on a
+  shared machine absolute times move by 2x); every results file and
+  published table carries the load average.
 - Pose errors in one convention: ``pose_errors(est, truth)`` gives
   ``rotation_deg`` (degrees, the angle of R_est R_true^T),
   ``translation_m`` (metres, |t_est - t_true|) and ``scale_rel``
-  (s_est / s_true - 1).  Estimates are anything with ``rotation``,
-  ``translation`` and ``scale`` or a 4x4 matrix.
+  (s_est / s_true - 1); with ``extent``, also ``translation_rel`` (the
+  translation error over s_true extent, for thresholds that scale with
+  the cloud).  Estimates are anything with ``rotation``, ``translation``
+  and ``scale`` or a 4x4 matrix.
+- Covariances: ``error_vector`` (w, t, s), ``mahalanobis2`` (its d^2)
+  and ``d2_summary`` (a Monte Carlo of d^2 against chi-square(p)).
 - Data: ``kitti_pair()`` (the real scans in ../shared/data), ``gtsam_data``
-  (files shipped in the gtsam wheel).
+  (files of the gtsam wheel).  The peer methods, and the simulated drive
+  the speed benchmarks time them on, are in peers.py.
 - Results: ``write_json(name, payload)`` writes benchmarks/results/
   <name>.json with the machine's state; ``publish(path, section, text)``
   replaces one marked section of a Markdown file (benchmarks/RESULTS.md or
   a docs/ page), so measured tables are written by the benchmarks
-  themselves, never copied by hand; ``markdown_table`` formats rows.
+  themselves, never copied by hand; ``markdown_table`` formats rows;
+  ``report`` does all three for a benchmark's table, ``save_figure`` its
+  plot.  A ``--quick`` run writes <name>_quick.* and publishes nothing:
+  smoke figures are not measurements.
 """
 
 import argparse
@@ -110,7 +118,7 @@ def load_average() -> float:
     return float(os.getloadavg()[0])
 
 
-# --- pose errors --------------------------------------------------------
+# --- pose errors and covariance checks -------------------------------
 
 def _parts(pose):
     if hasattr(pose, "rotation"):
@@ -122,14 +130,60 @@ def _parts(pose):
     return sr / s, m[:3, 3], s
 
 
-def pose_errors(est, truth) -> Dict[str, float]:
-    """Return rotation_deg, translation_m and scale_rel of est against truth."""
+def pose_errors(est, truth, extent: Optional[float] = None
+                ) -> Dict[str, float]:
+    """
+    Return rotation_deg, translation_m and scale_rel of est against truth.
+
+    With ``extent``, also translation_rel = translation_m / (s_true extent).
+    """
+    from lie_registration.estimation import so3
     r, t, s = _parts(est)
     r0, t0, s0 = _parts(truth)
-    c = np.clip((np.trace(r @ r0.T) - 1.0) / 2.0, -1.0, 1.0)
-    return {"rotation_deg": float(np.degrees(np.arccos(c))),
-            "translation_m": float(np.linalg.norm(t - t0)),
-            "scale_rel": float(s / s0 - 1.0)}
+    out = {"rotation_deg": float(np.degrees(so3.angle(r @ r0.T))),
+           "translation_m": float(np.linalg.norm(t - t0)),
+           "scale_rel": float(s / s0 - 1.0)}
+    if extent is not None:
+        out["translation_rel"] = out["translation_m"] / (s0 * extent)
+    return out
+
+
+def error_vector(est, truth) -> np.ndarray:
+    """Return (w, t, s) with R_true = exp([w]x) R_est: the covariance's order."""
+    from lie_registration.estimation import so3
+    r, t, s = _parts(est)
+    r0, t0, s0 = _parts(truth)
+    return np.concatenate([so3.log(r0 @ r.T), t0 - t, [s0 - s]])
+
+
+def mahalanobis2(e, cov, free: Optional[Sequence[int]] = None) -> float:
+    """Return e^T C^-1 e over ``free`` (default: positive variances), or nan."""
+    if cov is None:
+        return float("nan")
+    cov = np.asarray(cov, dtype=float)
+    free = np.flatnonzero(np.diag(cov) > 0) if free is None else list(free)
+    e = np.asarray(e, dtype=float)[free]
+    try:
+        return float(e @ np.linalg.solve(cov[np.ix_(free, free)], e))
+    except np.linalg.LinAlgError:
+        return float("nan")
+
+
+def d2_summary(d2: Sequence[float], dof: int) -> dict:
+    """
+    Return the median of d^2 values and their coverage against chi2(dof).
+
+    An honest covariance gives a median near chi2.median(dof) and d^2 <=
+    chi2_95 in 95 % of the runs (``covered_95``; nan is not covered).
+    """
+    from scipy.stats import chi2
+    v = np.asarray(d2, dtype=float)
+    ok, bound = v[np.isfinite(v)], float(chi2.ppf(0.95, dof))
+    return {"runs": len(v), "dof": int(dof), "chi2_95": bound,
+            "median_d2": float(np.median(ok)) if len(ok) else float("nan"),
+            "chi2_median": float(chi2.median(dof)),
+            "covered_95": float(np.mean(v <= bound)) if len(v) else
+            float("nan")}
 
 
 # --- data ---------------------------------------------------------------
@@ -173,9 +227,25 @@ def machine() -> dict:
     except (OSError, subprocess.SubprocessError):
         commit = ""
     return {"host": platform.node(), "cpus": os.cpu_count(),
-            "python": platform.python_version(),
+            "python": platform.python_version(), "versions": _versions(),
             "load_average": list(os.getloadavg()), "commit": commit,
             "date": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+
+
+# The libraries the figures depend on (ours' and the peers').
+PACKAGES = ("numpy", "scipy", "numba", "open3d", "kiss-icp", "small_gicp",
+            "kiss-matcher", "opencv-python-headless", "gtsam", "ray")
+
+
+def _versions() -> dict:
+    from importlib import metadata
+    out = dict.fromkeys(PACKAGES)
+    for pkg in PACKAGES:
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
 
 
 def _replace(path: str, text: str) -> None:
@@ -186,31 +256,45 @@ def _replace(path: str, text: str) -> None:
 
 
 def write_json(name: str, payload: dict) -> str:
-    """Write benchmarks/results/<name>.json (payload + machine); its path."""
+    """
+    Write benchmarks/results/<name>.json (payload + machine); its path.
+
+    Arrays become lists, numpy scalars numbers, objects with ``to_dict``
+    their dict, and non-finite floats null (strict JSON).
+    """
     os.makedirs(RESULTS_DIR, exist_ok=True)
     path = os.path.join(RESULTS_DIR, f"{name}.json")
     doc = {"benchmark": name, "machine": machine(), **payload}
-    _replace(path, json.dumps(doc, indent=2, default=_jsonable) + "\n")
+    _replace(path, json.dumps(_jsonable(doc), indent=1) + "\n")
     return path
 
 
 def _jsonable(x):
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        return x.item()
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple, set)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.ndarray, np.generic)):
+        return _jsonable(x.tolist())
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
     if hasattr(x, "to_dict"):
-        return x.to_dict()
+        return _jsonable(x.to_dict())
+    if x is None or isinstance(x, (str, int, float, bool)):
+        return x
     raise TypeError(f"not JSON serializable: {type(x).__name__}")
 
 
-def publish(path: str, section: str, text: str) -> None:
+def publish(path: str, section: str, text: str,
+            heading: Optional[str] = None, title: Optional[str] = None
+            ) -> None:
     """
     Replace the section ``section`` of a Markdown file with ``text``.
 
     A section is the text between ``<!-- section:begin -->`` and
-    ``<!-- section:end -->``; a missing one is appended under a heading of
-    its name.  The stamp line under it says when and at what load it was
+    ``<!-- section:end -->``; a missing one is appended under the heading
+    ``heading`` (default: its name), a missing file starts with the line
+    ``# title``.  The stamp line under it says when and at what load it was
     measured.
     """
     begin, end = f"<!-- {section}:begin -->", f"<!-- {section}:end -->"
@@ -223,12 +307,15 @@ def publish(path: str, section: str, text: str) -> None:
     if os.path.exists(path):
         with open(path, encoding="utf-8") as f:
             old = f.read()
+    elif title:
+        old = f"# {title}\n"
     if begin in old and end in old:
         head, rest = old.split(begin, 1)
         new = head + block + rest.split(end, 1)[1]
     else:
         new = (old.rstrip() + "\n\n" if old else "") + \
-            f"## {section}\n\n{block}\n"
+            f"## {heading or section}\n\n{block}\n"
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     _replace(path, new)
 
 
@@ -236,9 +323,7 @@ def markdown_table(rows: Sequence[dict], columns: Sequence[str],
                    headers: Optional[Sequence[str]] = None) -> str:
     """Return rows (dicts) as a Markdown table of the given columns."""
     def cell(v):
-        if isinstance(v, float):
-            return f"{v:.4g}"
-        return str(v)
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
     head = list(headers or columns)
     lines = ["| " + " | ".join(head) + " |",
              "|" + "|".join("---" for _ in head) + "|"]
@@ -247,13 +332,68 @@ def markdown_table(rows: Sequence[dict], columns: Sequence[str],
     return "\n".join(lines)
 
 
-def arguments(description: str) -> argparse.ArgumentParser:
+# The docs pages a benchmark publishes to, with the title a new page gets.
+DOCS = {"speed.md": "Speed", "accuracy.md": "Accuracy and trust",
+        "cli.md": "Command line and batch", "node.md": "The ROS 2 nodes",
+        "odometry.md": "Odometry"}
+
+
+def result_name(name: str, args) -> str:
+    """Return the results file stem: ``name``, ``name_quick`` for --quick."""
+    return f"{name}_quick" if args.quick else name
+
+
+def report(name: str, args, payload: dict, text: str,
+           heading: Optional[str] = None, docs: Optional[str] = None) -> str:
+    """
+    Print ``text``, write the JSON; publish ``text`` as section ``name``.
+
+    To RESULTS.md and docs/<docs>, headed "heading (benchmarks/name.py)"
+    where new; not on --quick or --no-publish.  Returns the JSON's path.
+    """
+    print(text)
+    path = write_json(result_name(name, args),
+                      dict(payload, arguments=vars(args), table=text))
+    if not (args.quick or args.no_publish):
+        pages = [RESULTS_MD] + ([os.path.join(ROOT, "docs", docs)]
+                                if docs else [])
+        head = f"{heading or name} (`benchmarks/{name}.py`)"
+        for page in pages:
+            publish(page, name, text, head, DOCS.get(os.path.basename(page)))
+    print(f"wrote {path}")
+    return path
+
+
+def pyplot():
+    """Return matplotlib.pyplot on the Agg backend, None without it."""
+    try:
+        import matplotlib
+    except ImportError:
+        return None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def save_figure(fig, name: str, args, dpi: int = 110,
+                rect=(0.0, 0.0, 1.0, 1.0)) -> str:
+    """Save a figure as benchmarks/results/<name>[_quick].png; its path."""
+    os.makedirs(RESULTS_DIR, exist_ok=True)
+    path = os.path.join(RESULTS_DIR, f"{result_name(name, args)}.png")
+    fig.tight_layout(rect=rect)
+    fig.savefig(path, dpi=dpi)
+    pyplot().close(fig)
+    return path
+
+
+def arguments(description: str, repeats: int = 5) -> argparse.ArgumentParser:
     """Return a parser with the options every benchmark takes."""
     p = argparse.ArgumentParser(description=description)
-    p.add_argument("--repeats", type=int, default=5,
+    p.add_argument("--repeats", type=int, default=repeats,
                    help="timed runs per method (medians of these)")
     p.add_argument("--quick", action="store_true",
-                   help="fewer cases and repeats, for a smoke run")
+                   help="fewer cases and repeats, for a smoke run (writes "
+                   "results/<name>_quick.json, publishes nothing)")
     p.add_argument("--no-publish", action="store_true",
                    help="write results/*.json only, leave the Markdown alone")
     return p
