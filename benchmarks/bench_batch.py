@@ -16,9 +16,9 @@ start-up and Ray's start included), pairs/s, the ratio to 1 worker, the
 driver's and the workers' peak RSS, the machine's load average, and the
 CPU seconds the workers spent on the pairs (the ``cpu_seconds`` column):
 their sum over the wall time is the cores the batch obtained on a machine
-shared with other jobs.  Ray's
-start-up cost: the time of a run of two rows that need no registration
-(missing files) with Ray against local processes, and ``ray.init`` alone.
+shared with other jobs.  Ray's start-up cost: the time of a run of two
+rows that need no registration (missing files) with Ray against local
+processes, and ``ray.init`` alone.
 What the driver and its children listen on is sampled every second
 (psutil): loopback only for every Ray run.
 
@@ -26,13 +26,11 @@ Then the crashes: a batch of ``--crash-pairs`` pairs plus a row whose file
 is corrupt and a row whose cloud has two points (they raise in the
 worker), during which one worker process is killed with SIGKILL; for local
 processes and for Ray.  Every row must be in the table and the batch must
-exit with the status the rows ask for (3: the two bad rows).
-
-Prints a table, writes benchmarks/results/bench_batch.json and
-bench_batch.png.  Run through tools/ros_env.sh.
+exit with the status the rows ask for (3: the two bad rows).  Also plots
+pairs/s per configuration.  Run through tools/ros_env.sh.
 """
 
-import argparse
+import collections
 import csv
 import json
 import os
@@ -47,8 +45,11 @@ import time
 
 import numpy as np
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-RESULTS = os.path.join(HERE, "results")
+import harness
+from lie_registration.apps.executors import _loopback, listening_addresses
+from lie_registration.clouds import simulate
+from lie_registration.clouds.files import write_cloud
+
 CONFIGS = {"local-1": ["--workers", "1"], "local-2": ["--workers", "2"],
            "ray-2": ["--ray", "--workers", "2"],
            "ray-cluster": ["--ray", "127.0.0.1:PORT"]}
@@ -56,9 +57,6 @@ CONFIGS = {"local-1": ["--workers", "1"], "local-2": ["--workers", "2"],
 
 def generate(folder: str, n: int) -> str:
     """Write n scan pairs as PCD files and a manifest; return its path."""
-    from lie_registration.clouds import simulate
-    from lie_registration.clouds.files import write_cloud
-
     rows = ["source,target,id"]
     rng = np.random.default_rng(16)
     for k in range(n):
@@ -87,8 +85,6 @@ class Load:
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self):
-        from lie_registration.apps.executors import listening_addresses
-
         while not self._stop.wait(1.0):
             self.samples.append(os.getloadavg()[0])
             for pid in self.pids:
@@ -104,13 +100,16 @@ class Load:
     def __exit__(self, *exc):
         self._stop.set()
         self._thread.join()
-        return False
 
-    @property
-    def mean(self) -> float:
-        """Return the mean 1-minute load average over the run."""
-        return float(np.mean(self.samples)) if self.samples else float(
-            os.getloadavg()[0])
+
+def _execute(cmd, out, load, kill_after):
+    """Start the batch, kill a worker if asked, wait; (proc, killed, err)."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    load.pids.append(proc.pid)
+    killed = (None if kill_after is None else
+              kill_a_worker(proc.pid, out, kill_after))
+    return proc, killed, proc.communicate()[1]
 
 
 def run_batch(manifest, out, options, voxel, kill_after=None):
@@ -118,16 +117,9 @@ def run_batch(manifest, out, options, voxel, kill_after=None):
     cmd = [sys.executable, "-m", "lie_registration.apps.cli", "batch",
            manifest, "-o", out, "--no-progress", "--set",
            f"preprocess.voxel_size={voxel}"] + options
-    t0 = time.perf_counter()
     with Load() as load:
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True)
-        load.pids.append(proc.pid)
-        killed = None
-        if kill_after is not None:
-            killed = kill_a_worker(proc.pid, out, kill_after)
-        stdout, stderr = proc.communicate()
-    wall = time.perf_counter() - t0
+        (proc, killed, stderr), wall, _ = harness.timed(
+            _execute, cmd, out, load, kill_after)
     if not os.path.exists(os.path.join(out, "batch.json")):
         raise SystemExit(f"{' '.join(cmd)}: exit {proc.returncode}, no "
                          f"batch.json:\n{stderr[-3000:]}")
@@ -135,7 +127,8 @@ def run_batch(manifest, out, options, voxel, kill_after=None):
         record = json.load(f)
     with open(os.path.join(out, "results.csv"), newline="") as f:
         rows = list(csv.DictReader(f))
-    return {"record": record, "rows": rows, "wall": wall, "load": load.mean,
+    mean_load = float(np.mean(load.samples or [os.getloadavg()[0]]))
+    return {"record": record, "rows": rows, "wall": wall, "load": mean_load,
             "returncode": proc.returncode, "killed": killed,
             "listening": sorted(load.listening), "stderr": stderr[-2000:]}
 
@@ -167,9 +160,7 @@ def kill_a_worker(driver: int, out: str, after: int):
 def summarize(run) -> dict:
     """Return the figures of one throughput run."""
     rec, rows = run["record"], run["rows"]
-    statuses = {}
-    for r in rows:
-        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+    statuses = dict(collections.Counter(r["status"] for r in rows))
     cpu = sum(float(r["cpu_seconds"]) for r in rows if r["cpu_seconds"])
     return {"wall_s": run["wall"], "driver_s": rec["seconds"],
             "pairs_per_s": rec["ran"] / run["wall"],
@@ -214,7 +205,6 @@ class RayHead:
             time.sleep(0.2)
         time.sleep(3.0)                     # the raylet registers
         self.start_seconds = time.perf_counter() - t0
-        from lie_registration.apps.executors import listening_addresses
         self.listening = listening_addresses(self.proc.pid)
         return self
 
@@ -222,12 +212,6 @@ class RayHead:
         self.proc.send_signal(signal.SIGTERM)   # drains, stops its children
         self.proc.wait(timeout=120)
         self.log.close()
-        return False
-
-
-def _loopback(address: str) -> bool:
-    from lie_registration.apps.executors import _loopback as rule
-    return rule(address)
 
 
 def startup_cost(folder: str, rounds: int) -> dict:
@@ -285,7 +269,7 @@ def crashes(folder: str, manifest: str, n: int, voxel: float) -> dict:
 def rounds(args, manifest, folder, runs) -> dict:
     """Run every configuration once a round, interleaved; return the head's."""
     cluster = {"start_seconds": [], "listening": set()}
-    for k in range(args.rounds):
+    for k in range(args.repeats):
         for name, options in CONFIGS.items():
             out = os.path.join(folder, f"out-{name}-{k}")
             if name == "ray-cluster":       # running before the batch starts
@@ -307,12 +291,11 @@ def rounds(args, manifest, folder, runs) -> dict:
     return cluster
 
 
-def plot(result: dict, path: str) -> None:
+def plot(result: dict, args):
     """Bar chart: pairs/s per configuration, each run a dot."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = harness.pyplot()
+    if plt is None:
+        return None
     names = list(CONFIGS)
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for i, name in enumerate(names):
@@ -323,20 +306,62 @@ def plot(result: dict, path: str) -> None:
     ax.set_ylabel("pairs / s (wall, start-up included)")
     ax.set_title(f"{result['pairs']} pairs of ~20k points, "
                  f"load {result['load_mean']:.1f} on 2 cores")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    return harness.save_figure(fig, "bench_batch", args)
+
+
+def table(result: dict) -> str:
+    """Return the published text: the throughput table, start-up, crashes."""
+    runs, startup = result["runs"], result["startup"]
+    cluster, med = result["cluster"], statistics.median
+    columns = [("wall_s", "wall (s)", "{:.1f}", med),
+               ("pairs_per_s", "pairs/s", "{:.3f}", med),
+               ("ratio", "ratio to 1 worker (per round)", "{:.2f}", med),
+               ("cpu_s_per_pair", "CPU s / pair", "{:.3f}", med),
+               ("cores_used", "cores obtained", "{:.2f}", med),
+               ("driver_peak_rss_mb", "driver peak RSS (MB)", "{:.0f}", med),
+               ("worker_peak_rss_mb", "worker peak RSS (MB)", "{:.0f}", max)]
+    cells = [{"executor": name, **{k: fmt.format(agg(r[k] for r in rs))
+                                   for k, _, fmt, agg in columns}}
+             for name, rs in runs.items()]
+    lines = [
+        f"{result['pairs']} pairs of about 19,400 points, "
+        f"{result['rounds']} interleaved rounds, medians; load average "
+        f"{result['load_mean']:.1f} on {result['cores']} cores.", "",
+        harness.markdown_table(cells, ["executor", *(c[0] for c in columns)],
+                               ["executor", *(c[1] for c in columns)]), "",
+        f"Start-up (2 rows, no registration): local processes "
+        f"{med(startup['local-2']):.1f} s, Ray {med(startup['ray-2']):.1f} s"
+        f" (ray.init {med(startup['ray_init']):.1f} s); Ray listened on "
+        f"{', '.join(startup['listening'])} (loopback only: "
+        f"{startup['loopback_only']}).", "",
+        f"One-node cluster (ray start --head on 127.0.0.1): up in "
+        f"{med(cluster['start_seconds']):.1f} s, listened on "
+        f"{', '.join(cluster['listening'])}."]
+    for name in runs:
+        seen = sorted({a for r in runs[name] for a in r["listening"]})
+        if seen:
+            lines += ["", f"{name}: the driver and its children listened on "
+                      f"{len(seen)} addresses, loopback only: "
+                      f"{all(map(_loopback, seen))}."]
+    for name, c in result["crash"].items():
+        lines += ["", f"Crash run {name}: killed {c['killed']}; {c['rows']} "
+                  f"of {c['expected_rows']} rows, {c['statuses']}, exit "
+                  f"{c['returncode']}; died: {c['died']}; restarts/retries "
+                  f"{c['executor']}."]
+    return "\n".join(lines)
 
 
 def main() -> int:
     """Generate, run the rounds, the start-up and crash runs; report."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[1])
+    parser = harness.arguments(__doc__.splitlines()[1])
     parser.add_argument("--pairs", type=int, default=200)
-    parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--voxel", type=float, default=0.5)
     parser.add_argument("--crash-pairs", type=int, default=30)
     parser.add_argument("--keep", action="store_true",
                         help="keep the temporary directory")
     args = parser.parse_args()
+    if args.quick:
+        args.pairs, args.repeats, args.crash_pairs = 6, 1, 6
     folder = tempfile.mkdtemp(prefix="bench_batch_")
     try:
         t0 = time.perf_counter()
@@ -348,64 +373,25 @@ def main() -> int:
               f"({np.mean(sizes) / 1e6:.2f} MB a cloud)", flush=True)
         runs = {name: [] for name in CONFIGS}
         cluster = rounds(args, manifest, folder, runs)
-        startup = startup_cost(folder, args.rounds)
+        startup = startup_cost(folder, args.repeats)
         crash = crashes(folder, manifest, args.crash_pairs, args.voxel)
     finally:
         if args.keep:
             print(f"kept {folder}")
         else:
             shutil.rmtree(folder, ignore_errors=True)
-    base = [r["pairs_per_s"] for r in runs["local-1"]]
-    result = {"pairs": args.pairs, "rounds": args.rounds,
+    for rs in runs.values():                # against the same round's
+        for r, b in zip(rs, runs["local-1"]):
+            r["ratio"] = r["pairs_per_s"] / b["pairs_per_s"]
+    result = {"pairs": args.pairs, "rounds": args.repeats,
               "voxel": args.voxel, "cores": os.cpu_count(),
               "cloud_points": "about 19,400", "runs": runs,
               "startup": startup, "crash": crash, "cluster": cluster,
               "load_mean": float(np.mean([r["load"] for v in runs.values()
                                           for r in v]))}
-    print(f"\n{args.pairs} pairs, {args.rounds} rounds, medians; machine "
-          f"load average {result['load_mean']:.1f} on "
-          f"{os.cpu_count()} cores\n")
-    print("| executor | wall (s) | pairs/s | ratio to 1 worker (per round)"
-          " | CPU s / pair | cores obtained | driver peak RSS (MB) | worker "
-          "peak RSS (MB) |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
-    for name in CONFIGS:
-        rs = runs[name]
-        ratio = [r["pairs_per_s"] / b for r, b in zip(rs, base)]
-        print(f"| {name} | {statistics.median(r['wall_s'] for r in rs):.1f}"
-              f" | {statistics.median(r['pairs_per_s'] for r in rs):.3f} | "
-              f"{statistics.median(ratio):.2f} | "
-              f"{statistics.median(r['cpu_s_per_pair'] for r in rs):.3f} | "
-              f"{statistics.median(r['cores_used'] for r in rs):.2f} | "
-              f"{statistics.median(r['driver_peak_rss_mb'] for r in rs):.0f}"
-              f" | {max(r['worker_peak_rss_mb'] for r in rs):.0f} |")
-    print(f"\nstart-up (2 rows, no registration): local processes "
-          f"{statistics.median(startup['local-2']):.1f} s, Ray "
-          f"{statistics.median(startup['ray-2']):.1f} s (ray.init "
-          f"{statistics.median(startup['ray_init']):.1f} s); Ray listened on "
-          f"{', '.join(startup['listening'])} (loopback only: "
-          f"{startup['loopback_only']})")
-    print(f"one-node cluster (ray start --head on 127.0.0.1): up in "
-          f"{statistics.median(cluster['start_seconds']):.1f} s, listened on "
-          f"{', '.join(cluster['listening'])}")
-    for name in CONFIGS:
-        seen = sorted({a for r in runs[name] for a in r["listening"]})
-        if seen:
-            print(f"{name}: the driver and its children listened on "
-                  f"{len(seen)} addresses, loopback only: "
-                  f"{all(map(_loopback, seen))}")
-    for name, c in crash.items():
-        print(f"crash run {name}: killed {c['killed']}; {c['rows']} of "
-              f"{c['expected_rows']} rows, {c['statuses']}, exit "
-              f"{c['returncode']}; died: {c['died']}; "
-              f"restarts/retries {c['executor']}")
-    os.makedirs(RESULTS, exist_ok=True)
-    with open(os.path.join(RESULTS, "bench_batch.json"), "w") as f:
-        json.dump(result, f, indent=1)
-    try:
-        plot(result, os.path.join(RESULTS, "bench_batch.png"))
-    except ImportError:
-        pass
+    result["figure"] = plot(result, args)
+    harness.report("bench_batch", args, result, table(result),
+                   heading="Batch throughput", docs="cli.md")
     return 0
 
 

@@ -8,19 +8,17 @@ covariance of every point) and ``to_pointcloud2`` (x y z + six float32
 cov_* fields), against OpenCV's ``cv2.reprojectImageTo3D`` (the
 reprojection alone, no covariances: what stereo_image_proc's point cloud
 does) on the same disparity.  VGA and 720p images of a tilted wall (every
-pixel valid), medians of 7 runs, BLAS limited to one thread.  Prints a
-table and writes benchmarks/results/bench_disparity.json.
+pixel valid), the three conversions interleaved, BLAS limited to one
+thread.  Run through tools/ros_env.sh (it imports rclpy's message
+classes).
 """
-
-import json
-import os
-import sys
-import time
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+import harness
+
+IMAGES = {"VGA 640x480": (640, 480), "720p 1280x720": (1280, 720)}
 
 
 def _messages(w, h, f=500.0, b=0.12):
@@ -43,48 +41,51 @@ def _messages(w, h, f=500.0, b=0.12):
     return msg, info, disp, q
 
 
-def _median_ms(fn, runs=7):
-    fn()
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        times.append(1e3 * (time.perf_counter() - t0))
-    return float(np.median(times))
-
-
-def main() -> int:
-    """Time both conversions; print and store the table."""
+def main() -> None:
+    """Time the conversions; print, publish and store the table."""
     import cv2
     from sensor_msgs.msg import PointCloud2
 
     from lie_registration.rosmsg.disparity import disparity_to_cloud
     from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
 
+    parser = harness.arguments(__doc__.splitlines()[1], repeats=7)
+    args = parser.parse_args()
+    images = dict(IMAGES)
+    if args.quick:
+        args.repeats = 2
+        images.pop("720p 1280x720")
     rows = []
     with threadpool_limits(1):
-        for name, (w, h) in (("VGA 640x480", (640, 480)),
-                             ("720p 1280x720", (1280, 720))):
+        for name, (w, h) in images.items():
             msg, info, disp, q = _messages(w, h)
-            ours = _median_ms(lambda: to_pointcloud2(
-                disparity_to_cloud(msg, info)[0], PointCloud2))
-            core = _median_ms(lambda: disparity_to_cloud(msg, info))
-            cv = _median_ms(lambda: cv2.reprojectImageTo3D(disp, q))
+            t = harness.compare({
+                "ours": lambda: to_pointcloud2(
+                    disparity_to_cloud(msg, info)[0], PointCloud2),
+                "core": lambda: disparity_to_cloud(msg, info),
+                "opencv": lambda: cv2.reprojectImageTo3D(disp, q)},
+                args.repeats)
             rows.append({"image": name, "points": w * h,
-                         "ours_ms": ours, "ours_core_ms": core,
-                         "opencv_reproject_ms": cv, "ratio": ours / cv})
-    print(f"{'image':<16}{'points':>9}{'ours (ms)':>11}{'of which core':>15}"
-          f"{'OpenCV (ms)':>13}{'ours/OpenCV':>13}")
-    for r in rows:
-        print(f"{r['image']:<16}{r['points']:>9}{r['ours_ms']:>11.1f}"
-              f"{r['ours_core_ms']:>15.1f}{r['opencv_reproject_ms']:>13.1f}"
-              f"{r['ratio']:>13.1f}")
-    os.makedirs(RESULTS, exist_ok=True)
-    with open(os.path.join(RESULTS, "bench_disparity.json"), "w") as f:
-        json.dump({"rows": rows, "load_average": os.getloadavg()}, f,
-                  indent=1)
-    return 0
+                         "ours_ms": 1e3 * t["ours"].median,
+                         "ours_core_ms": 1e3 * t["core"].median,
+                         "opencv_reproject_ms": 1e3 * t["opencv"].median,
+                         "ratio": harness.ratio(t, "ours", "opencv"),
+                         "timings": t})
+    cells = [{"image": r["image"], "points": r["points"],
+              **{k: f"{r[k]:.1f}" for k in ("ours_ms", "ours_core_ms",
+                                            "opencv_reproject_ms", "ratio")}}
+             for r in rows]
+    text = (f"DisparityImage -> PointCloud2 with covariances against "
+            f"cv2.reprojectImageTo3D (points only), medians of "
+            f"{args.repeats} interleaved runs, one thread.\n\n"
+            + harness.markdown_table(
+                cells, ["image", "points", "ours_ms", "ours_core_ms",
+                        "opencv_reproject_ms", "ratio"],
+                ["image", "points", "ours (ms)", "of which disparity_to_cloud"
+                 " (ms)", "OpenCV reprojection (ms)", "ours / OpenCV"]))
+    harness.report("bench_disparity", args, {"rows": rows}, text,
+                   heading="disparity_node's conversion", docs="node.md")
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

@@ -37,26 +37,20 @@ without the scale would run it).  Methods:
   refuses as too small).
 
 Success: rotation < 1 deg, translation < 1 % of the extent, scale within
-1 %.  Times: wall time per run from the raw clouds (features included).
-Prints markdown tables and writes benchmarks/results/bench_global.json.
-``--quick`` is a smoke run.
+1 %.  Times: wall time per run from the raw clouds (features included),
+one BLAS thread.
 """
 
-import argparse
-import json
-import os
-import platform
-import time
 from dataclasses import dataclass
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from lie_registration.apps.datasets import shared_data_dir
+import harness
+import peers
 from lie_registration.clouds import scenes as meshes
 from lie_registration.clouds import simulate
 from lie_registration.clouds.cloud import Cloud
-from lie_registration.clouds.files import read_cloud
 from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.robust_kernels import warm_up
@@ -64,7 +58,6 @@ from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.pipeline import (register,
                                                     RegistrationError)
 
-HERE = os.path.dirname(os.path.abspath(__file__))
 SUCCESS = (1.0, 0.01, 0.01)      # deg, fraction of extent, relative scale
 
 
@@ -137,13 +130,10 @@ def street_scene(rng) -> Scene:
 
 def kitti_scene(_rng):
     """Return the KITTI pair with its reference (None without the data)."""
-    try:
-        d = os.path.join(shared_data_dir(), "kitti_pair")
-    except FileNotFoundError:
+    kitti = harness.kitti_pair()
+    if kitti is None:
         return None
-    src = read_cloud(os.path.join(d, "source.ply"))
-    tgt = read_cloud(os.path.join(d, "target.ply"))
-    ref = np.loadtxt(os.path.join(d, "T_target_source.txt"))
+    src, tgt, ref = kitti
     ext = float(np.linalg.norm(np.ptp(src.points, axis=0)))
     return Scene("kitti", src, tgt, SimilarityEstimate.from_matrix(ref), ext,
                  0.5, _config(0.5, 1.0, 2.0, [("features.voxel_size", 1.0)]))
@@ -161,7 +151,13 @@ def motion(rng, extent, scaled):
                               translation=t, scale=s)
 
 
-errors = meshes.pose_errors
+FAILED = (180.0, 9.0, 9.0)
+
+
+def errors(est, truth, extent):
+    """Return (rotation deg, translation / (s extent), |scale error|)."""
+    e = harness.pose_errors(est, truth, extent)
+    return e["rotation_deg"], e["translation_rel"], abs(e["scale_rel"])
 
 
 def success(e) -> bool:
@@ -173,8 +169,7 @@ def success(e) -> bool:
 
 def _o3d_features(points, voxel):
     import open3d as o3d
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    down = pcd.voxel_down_sample(voxel)
+    down = peers.o3d_cloud(points, voxel)
     search = o3d.geometry.KDTreeSearchParamHybrid
     down.estimate_normals(search(radius=2 * voxel, max_nn=30))
     feat = o3d.pipelines.registration.compute_fpfh_feature(
@@ -216,53 +211,37 @@ def o3d_peer(kind, scaling=False):
 
 def kiss_matcher_peer(a, b, voxel):
     """KISS-Matcher's estimate on the raw points (rigid)."""
-    import kiss_matcher
     f = max(1.0, 0.3 / voxel)
-    km = kiss_matcher.KISSMatcher(kiss_matcher.KISSMatcherConfig(
-        voxel_size=voxel * f))
-    sol = km.estimate([p.reshape(3, 1) for p in (f * a).astype(np.float32)],
-                      [p.reshape(3, 1) for p in (f * b).astype(np.float32)])
-    m = np.eye(4)
-    m[:3, :3] = np.asarray(sol.rotation)
-    m[:3, 3] = np.asarray(sol.translation).ravel() / f
-    return m, None
-
-
-def _from_matrix(m):
-    s = float(np.cbrt(np.linalg.det(m[:3, :3])))
-    if not s > 0:
-        return None
-    return SimilarityEstimate(rotation=so3.project(m[:3, :3] / s),
-                              translation=m[:3, 3].copy(), scale=s)
+    return peers.kiss_matcher(a, b, f, voxel_size=voxel * f), None
 
 
 # -- runs --------------------------------------------------------------------
 
-def run_scene(scene, runs, scaled, rng, peers):
+def _ours(scene, target):
+    try:
+        res = register(scene.source, target, scene.cfg, initial="global")
+    except RegistrationError as err:
+        return None, str(err)
+    return res.estimate, ""
+
+
+def run_scene(scene, runs, scaled, rng, methods):
     """Return {method: [(errors, seconds), ...]} for one scene and set."""
     out = {}
     for _ in range(runs):
         m = motion(rng, scene.extent, scaled)
         target = scene.target.transformed(m)
         truth = m @ scene.truth
-        t0 = time.perf_counter()
-        try:
-            res = register(scene.source, target, scene.cfg, initial="global")
-            est, why = res.estimate, ""
-        except RegistrationError as err:
-            est, why = None, str(err)
-        sec = time.perf_counter() - t0
-        e = errors(est, truth, scene.extent) if est else (180.0, 9.0, 9.0)
+        (est, why), sec, _ = harness.timed(_ours, scene, target)
+        e = errors(est, truth, scene.extent) if est else FAILED
         out.setdefault("ours", []).append((e, sec, why))
-        for name, fn in peers.items():
-            t0 = time.perf_counter()
-            first, refined = fn(scene.source.points, target.points,
-                                scene.voxel)
-            sec = time.perf_counter() - t0
+        for name, fn in methods.items():
+            (first, refined), sec, _ = harness.timed(
+                fn, scene.source.points, target.points, scene.voxel)
             for label, mat in ((name, first), (name + " +ICP", refined)):
                 if mat is None:
                     continue
-                est = _from_matrix(mat)
+                est = peers.to_estimate(mat)
                 e = errors(est, truth, scene.extent) if est else (180.0,) * 3
                 out.setdefault(label, []).append((e, sec, ""))
     return out
@@ -284,33 +263,25 @@ def summarize(out):
     return rows
 
 
-def print_table(title, table):
-    """Print success and median time per cloud and method."""
-    names = sorted({n for rows in table.values() for n in rows},
+def table(results) -> str:
+    """Return a markdown table of success and median time per cloud."""
+    names = sorted({n for rows in results.values() for n in rows},
                    key=lambda n: (n != "ours", n))
-    print(f"\n{title}\n")
-    print("| cloud | " + " | ".join(names) + " |")
-    print("|---" * (len(names) + 1) + "|")
-    for cloud, rows in table.items():
-        cells = []
-        for n in names:
-            r = rows.get(n)
-            cells.append("-" if r is None else
-                         f"{r['success']}/{r['runs']}, "
-                         f"{r['median_s']:.2f} s")
-        print(f"| {cloud} | " + " | ".join(cells) + " |")
+    cells = [{"cloud": cloud, **{
+        n: "-" if rows.get(n) is None else
+        f"{rows[n]['success']}/{rows[n]['runs']}, "
+        f"{rows[n]['median_s']:.2f} s" for n in names}}
+        for cloud, rows in results.items()]
+    return harness.markdown_table(cells, ["cloud", *names])
 
 
 def main() -> None:
-    """Run the benchmark, print the tables and write the JSON."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    """Run the benchmark, print and publish the tables, write the JSON."""
+    parser = harness.arguments(__doc__.splitlines()[1])
     parser.add_argument("--runs", type=int, default=30)
     parser.add_argument("--clouds", nargs="+",
                         default=["object", "indoor", "street", "kitti"])
-    parser.add_argument("--quick", action="store_true")
     parser.add_argument("--no-peers", action="store_true")
-    parser.add_argument("--out", default=os.path.join(HERE, "results",
-                                                      "bench_global.json"))
     args = parser.parse_args()
     if args.quick:
         args.runs = 2
@@ -337,15 +308,13 @@ def main() -> None:
             print(f"{name}: ours rigid {rigid[name]['ours']['success']}/"
                   f"{args.runs}, scaled {scaled[name]['ours']['success']}/"
                   f"{args.runs}", flush=True)
-    print_table("Rigid set (s = 1): success, median time per run", rigid)
-    print_table("Similarity set (s in [0.5, 2])", scaled)
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump({"benchmark": "global", "machine": platform.platform(),
-                   "cpus": os.cpu_count(), "runs": args.runs,
-                   "success": SUCCESS, "rigid": rigid, "similarity": scaled},
-                  f, indent=1)
-    print(f"wrote {args.out}")
+    text = (f"{args.runs} random motions per cloud (any rotation); cells: "
+            f"successes / runs, median wall time per run from the raw "
+            f"clouds.\n\nRigid set (s = 1)\n\n{table(rigid)}\n\n"
+            f"Similarity set (s in [0.5, 2])\n\n{table(scaled)}")
+    harness.report("bench_global", args, {
+        "success": SUCCESS, "rigid": rigid, "similarity": scaled}, text,
+        heading="Global start", docs="accuracy.md")
 
 
 if __name__ == "__main__":

@@ -19,19 +19,16 @@ machine noise hits all of them alike.
 * rclpy ``data`` assignment: what the message setter costs for an
   array.array and for bytes (the reason to_pointcloud2 hands it an array).
 
-Prints a table and writes benchmarks/results/bench_pointcloud2.json.
+"spread" is (max - min) / median over the runs.  Run through
+tools/ros_env.sh (it imports rclpy's message classes).
 """
 
-import argparse
 import array
-import json
-import os
-import platform
 import struct
-import time
 
 import numpy as np
 
+import harness
 from lie_registration.rosmsg import pointcloud2 as pc2
 from lie_registration.clouds.cloud import Cloud, covariances_from_upper
 from lie_registration.estimation.checks import check_covariances
@@ -70,24 +67,15 @@ def _cloud(n, rng):
     return Cloud(points, np.einsum("nij,nj,nkj->nik", rot, ev, rot))
 
 
-def _timed(fn):
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
-
-
 def main() -> None:
-    """Run the benchmark and write its JSON."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    """Run the benchmark, print and publish the table, write the JSON."""
+    parser = harness.arguments(__doc__.splitlines()[1], repeats=9)
     parser.add_argument("--points", type=int, default=1_000_000)
-    parser.add_argument("--rounds", type=int, default=9,
-                        help="timed runs of each fast operation")
-    parser.add_argument("--naive-rounds", type=int, default=3,
+    parser.add_argument("--naive-repeats", type=int, default=3,
                         help="timed runs of the naive per-point reader")
-    parser.add_argument("--out", default=os.path.join(
-        os.path.dirname(os.path.abspath(__file__)), "results",
-        "bench_pointcloud2.json"))
     args = parser.parse_args()
+    if args.quick:
+        args.points, args.repeats, args.naive_repeats = 100_000, 2, 1
 
     from rosbags.typesys import get_typestore, Stores
     from sensor_msgs.msg import PointCloud2
@@ -126,7 +114,7 @@ def main() -> None:
         ops[f"write float32 ({flavour})"] = (
             lambda c=cls: pc2.to_pointcloud2(cloud, c), nbytes)
     for flavour, cls in classes.items():
-        ops[f"write float64 ({flavour}, 72 MB)"] = (
+        ops[f"write float64 ({flavour})"] = (
             lambda c=cls: pc2.to_pointcloud2(cloud, c, dtype=np.float64),
             2 * nbytes)
     ops["rclpy msg.data = array.array"] = (
@@ -139,55 +127,47 @@ def main() -> None:
     ops["rclpy check_fields=True, data = bytes *"] = (
         lambda: assign(slice_bytes, check_fields=True), len(slice_bytes))
 
-    times = {k: [] for k in ops}
-    for fn, _ in ops.values():                            # warm-up
-        fn()
-    for _ in range(args.rounds):
-        for name, (fn, _) in ops.items():
-            times[name].append(_timed(fn))
+    times = harness.compare({k: fn for k, (fn, _) in ops.items()},
+                            args.repeats)
     naive = "naive read (struct.unpack_from loop)"
-    times[naive] = [_timed(lambda: naive_read(msgs["rclpy"], names))
-                    for _ in range(args.naive_rounds)]
+    times.update(harness.compare(
+        {naive: lambda: naive_read(msgs["rclpy"], names)},
+        args.naive_repeats, warmup=0))
     ops[naive] = (None, nbytes)
 
-    naive_median = float(np.median(times[naive]))
     rows = []
-    print(f"{args.points} points, {nbytes / 1e6:.1f} MB of message data "
-          f"(x y z + 6 covariance fields, float32)")
-    print(f"{'operation':48s} {'median ms':>10s} {'GB/s':>7s} "
-          f"{'vs naive':>9s} {'spread':>7s}")
     for name, (_, size) in ops.items():
-        med = float(np.median(times[name]))
-        spread = (max(times[name]) - min(times[name])) / med
-        rate = size / med / 1e9
+        t = times[name]
         # The whole-message reads and writes are compared with the naive
         # reader; the parts and the data assignments are not.
-        speedup = (naive_median / med * nbytes / size
+        speedup = (times[naive].median / t.median * nbytes / size
                    if name.startswith(("read", "write")) else None)
-        rows.append({"operation": name.strip(), "median_s": med,
-                     "gb_per_s": rate, "speedup_vs_naive": speedup,
-                     "runs": len(times[name]), "bytes": size,
-                     "times_s": times[name]})
-        vs = "" if speedup is None else f"{speedup:.1f}x"
-        print(f"{name:48s} {med * 1e3:10.2f} {rate:7.2f} {vs:>9s} "
-              f"{spread:6.0%}")
-    print("* timed on 1 MB (the per-byte check is linear in size)")
-    result = {
-        "benchmark": "bench_pointcloud2", "points": args.points,
-        "message_bytes": nbytes, "point_step": msgs["rclpy"].point_step,
-        "fields": names, "rounds": args.rounds,
-        "naive_rounds": args.naive_rounds, "rows": rows,
-        "machine": {"platform": platform.platform(),
-                    "processor": platform.processor(),
-                    "cpus": os.cpu_count(),
-                    "python": platform.python_version(),
-                    "numpy": np.__version__},
-        "notes": ("GB/s = message bytes / median time; 'spread' = "
-                  "(max - min) / median over the runs")}
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(result, f, indent=2)
-    print(f"wrote {args.out}")
+        rows.append({"operation": name.strip(), "median_s": t.median,
+                     "gb_per_s": size / t.median / 1e9,
+                     "speedup_vs_naive": speedup, "runs": len(t.wall),
+                     "bytes": size, "times_s": t.wall,
+                     "spread": (max(t.wall) - min(t.wall)) / t.median})
+    cells = [{"operation": r["operation"].replace("*", "\\*"),
+              "MB": f"{r['bytes'] / 1e6:.1f}",
+              "ms": f"{1e3 * r['median_s']:.2f}",
+              "rate": f"{r['gb_per_s']:.2f}",
+              "vs": "" if r["speedup_vs_naive"] is None else
+              f"{r['speedup_vs_naive']:.1f}x", "spread": f"{r['spread']:.0%}"}
+             for r in rows]
+    text = (f"One cloud of {args.points} points, {nbytes / 1e6:.1f} MB of "
+            f"message data (x y z + 6 covariance fields, float32); medians "
+            f"of {args.repeats} interleaved runs ({args.naive_repeats} of "
+            f"the naive reader).\n\n"
+            + harness.markdown_table(
+                cells, ["operation", "MB", "ms", "rate", "vs", "spread"],
+                ["operation", "data (MB)", "median (ms)", "GB/s",
+                 "vs naive", "spread"])
+            + "\n\n\\* timed on 1 MB (the per-byte check is linear in size)")
+    harness.report("bench_pointcloud2", args, {
+        "points": args.points, "message_bytes": nbytes,
+        "point_step": msgs["rclpy"].point_step, "fields": names,
+        "numpy": np.__version__, "rows": rows}, text,
+        heading="PointCloud2 throughput", docs="speed.md")
 
 
 if __name__ == "__main__":

@@ -8,68 +8,58 @@ independent anisotropic noise (sd 0.05 % and 0.5 % of the extent, a random
 long axis per point), a random similarity (any rotation, s log-uniform in
 [0.5, 2]), and a fraction of the targets replaced by wrong matches that
 land elsewhere on the surface.  Outlier rates 0 ... 99 %, ``--trials`` per
-rate.  Methods, same pairs, same process:
+rate.  Methods, same pairs, same process, one BLAS thread:
 
 * ``ours``: robust_similarity with the covariances and its default bound;
-* ``ML all``: estimate_similarity on every pair (what the issue measured);
+* ``ML all``: estimate_similarity on every pair (no outlier handling);
 * ``Umeyama``: closed_form_similarity on every pair;
 * ``RANSAC+refit``: Open3D's registration_ransac_based_on_correspondence
   (3-point, with scaling, its default 100,000 iterations / 0.999), its
   inliers = pairs within the Euclidean bound of its transform, then our ML
   on those (Open3D's own correspondence_set is nearest-neighbour based,
-  not the given pairs); ``--ransac-trials`` at most per rate (it takes
-  10-80 s a run at 90 % and more);
+  not the given pairs); at most ``--ransac-trials`` per rate from 90 %
+  outliers on, where it needs many iterations a run;
 * ``oracle``: estimate_similarity on the true inliers alone, the
   reference for the error of a success.
 
 Success: rotation < 2 deg, translation < 2 % of the extent, scale < 1 %.
 For ours, the RMS errors over its successes divided by the oracle's on the
-same trials (target <= 1.1), and the median time (target <= 100 ms).
+same trials (1 is the oracle's accuracy), and the median time of a run.
 
 Rigid table (s = 1): ours with model "rigid", KISS-Matcher's
 ``prune_and_solve`` (ROBIN + GNC; its wheel's solver for given pairs, noise
 bound = the Euclidean bound; coordinates scaled so that its voxel is 1,
 since it refuses small voxels), RANSAC rigid + refit, Umeyama rigid.
-
-Prints markdown tables and writes benchmarks/results/bench_robust.json and
-bench_robust.png.  ``--quick`` is a smoke run.
 """
-
-import argparse
-import json
-import os
-import platform
-import time
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from lie_registration.clouds import scenes as meshes
-from lie_registration.estimation import so3
+import harness
+import peers
+from lie_registration.clouds import scenes
 from lie_registration.estimation.closed_form import closed_form_similarity
 from lie_registration.estimation.robust import robust_estimate
 from lie_registration.estimation.robust_kernels import warm_up
 from lie_registration.estimation.similarity import estimate_similarity
 
-HERE = os.path.dirname(os.path.abspath(__file__))
 RATES = (0.0, 0.1, 0.3, 0.5, 0.7, 0.9, 0.95, 0.99)
 SD = (0.0005, 0.005)
 CHI = 4.0331                   # the default bound, chi-square(3) 99.9 %
 
 
-errors = meshes.pose_errors
+FAILED = (180.0, np.inf, np.inf)
+
+
+def errors(est, c):
+    """Return (rotation deg, translation / (s extent), |scale error|)."""
+    e = harness.pose_errors(est, c.truth, c.extent)
+    return e["rotation_deg"], e["translation_rel"], abs(e["scale_rel"])
 
 
 def success(err) -> bool:
-    """Return the issue's success test."""
+    """Return the success test (module doc)."""
     return err[0] < 2.0 and err[1] < 0.02 and err[2] < 0.01
-
-
-class _Est:
-    """A bare (R, t, s) for peers that return only a transform."""
-
-    def __init__(self, r, t, s=1.0):
-        self.rotation, self.translation, self.scale = r, t, s
 
 
 def euclidean_bound(c) -> float:
@@ -82,21 +72,18 @@ def ransac_refit(c, model):
     import open3d as o3d
     reg = o3d.pipelines.registration
     n = len(c.source)
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(c.source))
-    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(c.target))
     pairs = o3d.utility.Vector2iVector(
         np.stack([np.arange(n)] * 2, axis=1).astype(np.int32))
     bound = euclidean_bound(c)
     res = reg.registration_ransac_based_on_correspondence(
-        src, tgt, pairs, bound,
+        peers.o3d_cloud(c.source), peers.o3d_cloud(c.target), pairs, bound,
         reg.TransformationEstimationPointToPoint(model == "similarity"), 3,
         [], reg.RANSACConvergenceCriteria(100000, 0.999))
     m = res.transformation
     mapped = c.source @ m[:3, :3].T + m[:3, 3]
     inl = np.linalg.norm(c.target - mapped, axis=1) <= bound
     if inl.sum() < 3:
-        s = np.cbrt(np.linalg.det(m[:3, :3]))
-        return _Est(so3.project(m[:3, :3] / s), m[:3, 3], s)
+        return peers.to_estimate(m)
     return estimate_similarity(c.source[inl], c.target[inl],
                                c.source_cov[inl], c.target_cov[inl],
                                model=model)
@@ -104,26 +91,18 @@ def ransac_refit(c, model):
 
 def kiss_matcher_rigid(c):
     """KISS-Matcher's prune_and_solve (ROBIN + GNC) on the given pairs."""
-    import kiss_matcher
-    f = 1.0 / euclidean_bound(c)
-    cfg = kiss_matcher.KISSMatcherConfig(voxel_size=1.0,
-                                         robin_noise_bound_gain=1.0,
-                                         solver_noise_bound_gain=1.0)
-    km = kiss_matcher.KISSMatcher(cfg)
-    sol = km.prune_and_solve(
-        [p.reshape(3, 1) for p in (f * c.source).astype(np.float32)],
-        [p.reshape(3, 1) for p in (f * c.target).astype(np.float32)])
-    return _Est(np.asarray(sol.rotation),
-                np.asarray(sol.translation).ravel() / f)
+    m = peers.kiss_matcher(c.source, c.target, 1.0 / euclidean_bound(c),
+                           given_pairs=True, voxel_size=1.0,
+                           robin_noise_bound_gain=1.0,
+                           solver_noise_bound_gain=1.0)
+    return peers.to_estimate(m)
 
 
-def _timed(fn):
-    t0 = time.perf_counter()
+def _attempt(fn):
     try:
-        out = fn()
+        return fn()
     except ValueError:
-        out = None
-    return out, time.perf_counter() - t0
+        return None
 
 
 def run_rate(mesh, rate, trials, ransac_trials, rng, model, n):
@@ -134,8 +113,8 @@ def run_rate(mesh, rate, trials, ransac_trials, rng, model, n):
     for k in range(trials):
         truth = None
         if model == "rigid":
-            truth = meshes.random_similarity(rng, 0.2, (1.0, 1.0))
-        c = meshes.correspondences(mesh, n, rng, outlier_rate=rate, sd=SD,
+            truth = scenes.random_similarity(rng, 0.2, (1.0, 1.0))
+        c = scenes.correspondences(mesh, n, rng, outlier_rate=rate, sd=SD,
                                    truth=truth)
         i = c.inliers
         runs = {
@@ -155,7 +134,7 @@ def run_rate(mesh, rate, trials, ransac_trials, rng, model, n):
         if model == "rigid":
             runs["KISS-Matcher"] = lambda: kiss_matcher_rigid(c)
         for name, fn in runs.items():
-            est, sec = _timed(fn)
+            est, sec, _ = harness.timed(_attempt, fn)
             if name == "ours" and est is not None:
                 est, rep = est
                 reports.append({"clique": rep.clique, "scanned": rep.scanned,
@@ -164,8 +143,7 @@ def run_rate(mesh, rate, trials, ransac_trials, rng, model, n):
                                 "inliers": int(i.sum()),
                                 "degenerate": bool(est.degenerate),
                                 "timing": rep.timing})
-            err = (errors(est, c.truth, c.extent) if est is not None
-                   else (180.0, np.inf, np.inf))
+            err = errors(est, c) if est is not None else FAILED
             out[name].append((err, sec))
     return out, reports
 
@@ -187,7 +165,8 @@ def summarize(out):
         b = np.array([oracle[k][0] for k in good])
         rms = np.sqrt(np.mean(a ** 2, axis=0))
         ref = np.sqrt(np.mean(b ** 2, axis=0))
-        row["ours"]["rms_over_oracle"] = (rms / ref).tolist()
+        with np.errstate(invalid="ignore"):     # rigid: 0 / 0 in scale
+            row["ours"]["rms_over_oracle"] = (rms / ref).tolist()
     return row
 
 
@@ -198,28 +177,26 @@ def _cell(row, name):
     return f"{r['success']}/{r['trials']}, {r['median_ms']:.0f} ms"
 
 
-def print_table(title, rows, names):
-    """Print one markdown table of success and time per rate."""
-    print(f"\n{title}\n")
-    print("| outliers | " + " | ".join(names) + " | ours err / oracle "
-          "(rot, transl, scale) |")
-    print("|---" * (len(names) + 2) + "|")
+def table(rows, names) -> str:
+    """Return one markdown table of success and time per rate."""
+    cells = []
     for rate, row in rows:
         ratio = row["ours"].get("rms_over_oracle")
-        text = ("-" if ratio is None else
-                ", ".join(f"{x:.2f}" for x in ratio))
-        print(f"| {100 * rate:.0f} % | "
-              + " | ".join(_cell(row, n) for n in names) + f" | {text} |")
+        cells.append({"rate": f"{100 * rate:.0f} %",
+                      **{n: _cell(row, n) for n in names},
+                      "ratio": "-" if ratio is None else
+                      ", ".join(f"{x:.2f}" for x in ratio)})
+    return harness.markdown_table(
+        cells, ["rate", *names, "ratio"],
+        ["outliers", *names, "ours RMS error / oracle's (rot, transl, "
+         "scale)"])
 
 
-def plot(path, sim_rows, rigid_rows):
+def plot(args, sim_rows, rigid_rows):
     """Success rate against outlier rate, and ours' median time."""
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return
+    plt = harness.pyplot()
+    if plt is None:
+        return None
     fig, ax = plt.subplots(1, 3, figsize=(15, 4))
     for a, rows, title in ((ax[0], sim_rows, "similarity, s in [0.5, 2]"),
                            (ax[1], rigid_rows, "rigid (s = 1)")):
@@ -240,26 +217,22 @@ def plot(path, sim_rows, rigid_rows):
     ax[2].set_xlabel("outliers (%)")
     ax[2].set_ylabel("median time (ms)")
     ax[2].legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    return harness.save_figure(fig, "bench_robust", args, dpi=90)
 
 
 def main() -> None:
-    """Run the benchmark, print the tables, write JSON and PNG."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    """Run the benchmark, print and publish the tables, write JSON and PNG."""
+    parser = harness.arguments(__doc__.splitlines()[1])
     parser.add_argument("--trials", type=int, default=20)
     parser.add_argument("--ransac-trials", type=int, default=5)
     parser.add_argument("--n", type=int, default=1000)
     parser.add_argument("--rates", type=float, nargs="+", default=RATES)
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--out", default=os.path.join(HERE, "results",
-                                                      "bench_robust.json"))
     args = parser.parse_args()
     if args.quick:
         args.trials, args.ransac_trials = 2, 1
         args.rates = [0.5, 0.95]
     warm_up()
-    mesh = meshes.object_mesh()
+    mesh = scenes.object_mesh()
     rng = np.random.default_rng(2026)
     sim_rows, rigid_rows, reports = [], [], {}
     with threadpool_limits(1):
@@ -275,19 +248,19 @@ def main() -> None:
             rigid_rows.append((rate, summarize(out)))
             print(f"rate {rate}: ours {_cell(sim_rows[-1][1], 'ours')}",
                   flush=True)
-    print_table("Similarity (random s in [0.5, 2])", sim_rows,
-                ["ours", "ML all", "Umeyama", "RANSAC+refit"])
-    print_table("Rigid (s = 1)", rigid_rows,
-                ["ours", "KISS-Matcher", "RANSAC+refit", "Umeyama"])
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump({"benchmark": "robust", "machine": platform.platform(),
-                   "cpus": os.cpu_count(), "n": args.n, "sd": SD,
-                   "similarity": sim_rows, "rigid": rigid_rows,
-                   "ours_reports": reports}, f, indent=1)
-    png = os.path.splitext(args.out)[0] + ".png"
-    plot(png, sim_rows, rigid_rows)
-    print(f"wrote {args.out} and {png}")
+    text = (f"{args.n} given pairs, {args.trials} trials per outlier rate "
+            f"(RANSAC: {args.ransac_trials} from 90 % on); cells: successes"
+            f" / trials, median time.\n\n"
+            f"Similarity (random s in [0.5, 2])\n\n"
+            + table(sim_rows, ["ours", "ML all", "Umeyama", "RANSAC+refit"])
+            + "\n\nRigid (s = 1)\n\n"
+            + table(rigid_rows, ["ours", "KISS-Matcher", "RANSAC+refit",
+                                 "Umeyama"]))
+    png = plot(args, sim_rows, rigid_rows)
+    harness.report("bench_robust", args, {
+        "sd": SD, "similarity": sim_rows, "rigid": rigid_rows,
+        "ours_reports": reports, "figure": png}, text,
+        heading="Outliers among given pairs", docs="accuracy.md")
 
 
 if __name__ == "__main__":

@@ -6,33 +6,27 @@ Memory must stay flat.  The node runs as a process of its own (default
 parameters: pair mode, best-effort QoS, worker queue 2, pairing queues
 bounded by ``node.queue_megabytes``); the driver (this process, through
 benchmarks/bench_node.py's Harness) first sends a burst of ``--burst``
-pairs as fast as DDS takes them (what raised the RSS from 451 to 567 MB
-and left it there before the byte bound), then pairs at 10 Hz for
-``--minutes``.  Every ``--sample`` seconds it reads the node's RSS from
+pairs as fast as DDS takes them (a burst is what would fill unbounded
+queues and leave the memory high), then pairs at 10 Hz for ``--minutes``.
+Every ``--sample`` seconds it reads the node's RSS from
 /proc/<pid>/status; the steady /diagnostics status gives the node's
 counters.
 
 Flat means: the largest RSS of the last fifth of the run is at most 5 %
 above the largest of the first two minutes after the burst, and the
 least-squares slope over the second half is below 1 MB/min (a leak of
-1.7 kB a pair shows as 1 MB/min at 10 Hz).  Prints a table, writes
-benchmarks/results/bench_soak.json and bench_soak.png (RSS against time).
+1.7 kB a pair shows as 1 MB/min at 10 Hz).  Also plots RSS against time.
 Run through tools/ros_env.sh.
 """
 
-import argparse
-import json
-import os
 import sys
 import tempfile
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_node import Harness, Pairs, SIZES, start_process, stop_process  # noqa: E402,E501
-
-RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+import harness
+from bench_node import Harness, Pairs, SIZES, start_process, stop_process
 
 
 def rss_mb(pid: int) -> float:
@@ -46,7 +40,7 @@ def rss_mb(pid: int) -> float:
 
 def main() -> int:
     """Run the soak; print and store the results."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[1])
+    parser = harness.arguments(__doc__.splitlines()[1])
     parser.add_argument("--minutes", type=float, default=10.0)
     parser.add_argument("--burst", type=int, default=200)
     parser.add_argument("--rate", type=float, default=10.0)
@@ -54,16 +48,18 @@ def main() -> int:
     parser.add_argument("--size", choices=sorted(SIZES), default="100k")
     parser.add_argument("--frames", type=int, default=6)
     args = parser.parse_args()
+    if args.quick:
+        args.minutes, args.burst, args.sample = 0.5, 20, 2.0
     pairs = Pairs(*SIZES[args.size], args.frames)
     log = tempfile.NamedTemporaryFile("w+", prefix="soak_node_",
                                       suffix=".log", delete=False)
     node = start_process(["-m", "lie_registration.ros.registration_node"],
                          log)
-    harness = Harness()
+    driver = Harness()
     samples, diag = [], []
     try:
-        harness.listen("/registration_node", ("transform",), True)
-        if not harness.wait_matched(60):
+        driver.listen("/registration_node", ("transform",), True)
+        if not driver.wait_matched(60):
             raise SystemExit("the node never subscribed")
         time.sleep(3.0)                     # the worker's warm-up
         t0 = time.monotonic()
@@ -71,12 +67,12 @@ def main() -> int:
         def sample(phase):
             samples.append({"t": time.monotonic() - t0, "phase": phase,
                             "rss_mb": rss_mb(node.pid),
-                            "outputs": len(harness.done)})
+                            "outputs": len(driver.done)})
 
         sample("start")
         stamp = 1_000 * 10 ** 9
         for k in range(args.burst):         # as fast as publish() goes
-            harness.publish(pairs, k, stamp)
+            driver.publish(pairs, k, stamp)
             stamp += 10 ** 8
         time.sleep(5.0)
         sample("after burst")
@@ -87,7 +83,7 @@ def main() -> int:
         while time.monotonic() < end:
             now = time.monotonic()
             if now >= next_pub:
-                harness.publish(pairs, k, stamp)
+                driver.publish(pairs, k, stamp)
                 k, sent, stamp = k + 1, sent + 1, stamp + 10 ** 8
                 next_pub += 1.0 / args.rate
             if now >= next_sample:
@@ -97,10 +93,10 @@ def main() -> int:
                            - time.monotonic()))
         time.sleep(3.0)
         sample("end")
-        with harness.cond:
-            diag = [d for d in harness.diag if "clouds_waiting" in d]
+        with driver.cond:
+            diag = [d for d in driver.diag if "clouds_waiting" in d]
     finally:
-        harness.close()
+        driver.close()
         code = stop_process(node)
     t = np.array([s["t"] for s in samples])
     rss = np.array([s["rss_mb"] for s in samples])
@@ -115,7 +111,7 @@ def main() -> int:
         "size": args.size, "points": pairs.points[0],
         "cloud_mb": pairs.bytes / 1e6, "minutes": args.minutes,
         "burst": args.burst, "rate_hz": args.rate, "pairs_sent": sent,
-        "outputs": len(harness.done), "node_exit": code,
+        "outputs": len(driver.done), "node_exit": code,
         "rss_start_mb": float(rss[0]), "rss_after_burst_mb": after_burst,
         "rss_peak_mb": float(rss[steady].max()),
         "rss_end_mb": float(rss[-1]),
@@ -124,33 +120,37 @@ def main() -> int:
         "rss_first_2_min_max_mb": early,
         "flat": bool(last_fifth.max() <= 1.05 * early and abs(slope) < 1.0),
         "node_counters": counters, "samples": samples,
-        "load_average": os.getloadavg(),
     }
-    os.makedirs(RESULTS, exist_ok=True)
-    with open(os.path.join(RESULTS, "bench_soak.json"), "w") as f:
-        json.dump(result, f, indent=1)
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+    plt = harness.pyplot()
+    if plt is not None:
         fig, ax = plt.subplots(figsize=(7, 3.5))
         ax.plot(t / 60.0, rss, ".-")
         ax.set_xlabel("minutes")
         ax.set_ylabel("node RSS (MB)")
         ax.set_title(f"registration_node, {args.size} pairs: burst of "
                      f"{args.burst}, then {args.rate:g} Hz")
-        fig.tight_layout()
-        fig.savefig(os.path.join(RESULTS, "bench_soak.png"), dpi=100)
-    except ImportError:
-        pass
-    print(f"{'pairs sent':>24} {sent}\n{'outputs':>24} {len(harness.done)}")
-    for key in ("rss_start_mb", "rss_after_burst_mb",
-                "rss_first_2_min_max_mb", "rss_peak_mb",
-                "rss_end_mb", "slope_mb_per_min_second_half", "flat"):
-        print(f"{key:>32} {result[key]}")
-    for key in ("pairs_registered", "pairs_failed", "clouds_unpaired_dropped",
-                "clouds_dropped_for_memory", "pairs_dropped_by_worker"):
-        print(f"{key:>32} {counters.get(key)}")
+        result["figure"] = harness.save_figure(fig, "bench_soak", args,
+                                               dpi=100)
+    cells = [{"what": "pairs sent", "value": sent},
+             {"what": "outputs", "value": len(driver.done)}]
+    cells += [{"what": key, "value": f"{result[key]:.1f}"} for key in (
+        "rss_start_mb", "rss_after_burst_mb", "rss_first_2_min_max_mb",
+        "rss_peak_mb", "rss_end_mb")]
+    cells += [{"what": "slope_mb_per_min_second_half",
+               "value": f"{slope:.2f}"},
+              {"what": "flat", "value": result["flat"]}]
+    cells += [{"what": f"node: {key}", "value": counters.get(key)}
+              for key in ("pairs_registered", "pairs_failed",
+                          "clouds_unpaired_dropped",
+                          "clouds_dropped_for_memory",
+                          "pairs_dropped_by_worker")]
+    text = (f"registration_node fed {args.size}-point pairs: a burst of "
+            f"{args.burst}, then {args.rate:g} Hz for {args.minutes:g} "
+            f"min; RSS sampled every {args.sample:g} s.\n\n"
+            + harness.markdown_table(cells, ["what", "value"]))
+    harness.report("bench_soak", args, result, text,
+                   heading="Soak: memory under a steady stream",
+                   docs="node.md")
     return 0 if result["flat"] else 1
 
 

@@ -8,31 +8,27 @@ frames registered on their common landmarks, the robust step's inliers
 shared by all three methods (vision/odometry.py).  Against the
 file's own poses, with evo: APE (translation RMSE), RPE per frame
 (translation, rotation), drift (mean error of the 100 m segments and
-end-point error per 100 m), time.  Prints a table, writes
-benchmarks/results/bench_stereo_odometry.json and a top-view plot.
+end-point error per 100 m), time; and a top view of the trajectories.
 """
-
-import argparse
-import json
-import os
-import platform
 
 import numpy as np
 
+import harness
 from lie_registration.vision import read_kitti_vo
 from lie_registration.vision.odometry import (
     METHODS, stereo_odometry, trajectory_errors)
 
-RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+QUICK_FRAMES = 30                       # --quick: the first frames only
 
 
-def _plot(results, reference, path):
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return
+def _cell(v) -> str:
+    return f"{v:.4f}" if np.isfinite(v) else "-"
+
+
+def _plot(results, reference, args):
+    plt = harness.pyplot()
+    if plt is None:
+        return None
     fig, ax = plt.subplots(figsize=(5, 6))
     ax.plot(reference[:, 0, 3], reference[:, 2, 3], "k-", lw=3, alpha=0.3,
             label="file's poses")
@@ -43,25 +39,24 @@ def _plot(results, reference, path):
     ax.axis("equal")
     ax.grid(True, alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    return harness.save_figure(fig, "bench_stereo_odometry", args, dpi=120)
 
 
 def main() -> None:
-    """Run the three methods and write the JSON."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    """Run the three methods; print, publish and store the table."""
+    parser = harness.arguments(__doc__.splitlines()[1])
     parser.add_argument("--window", type=int, default=5)
     parser.add_argument("--sigma-px", type=float, default=0.5)
-    parser.add_argument("--out", default=os.path.join(
-        RESULTS, "bench_stereo_odometry.json"))
     args = parser.parse_args()
     tracks = read_kitti_vo("00")
     ids = tracks.frame_ids()
+    if args.quick:
+        ids = ids[:QUICK_FRAMES]
     reference = np.stack([tracks.pose(f) for f in ids])
     results, rows = {}, []
     for method in METHODS:
         res = stereo_odometry(tracks, method, window=args.window,
-                              sigma_px=args.sigma_px)
+                              sigma_px=args.sigma_px, frames=ids)
         results[method] = res
         err = trajectory_errors(res, reference)
         err.update(method=method, seconds=res.timing["total"],
@@ -77,24 +72,30 @@ def main() -> None:
                 median_ba_final_rms=float(np.median(
                     [s["ba_rms"] for s in res.steps])))
         rows.append(err)
-    print(f"{'method':12s} {'APE m':>8s} {'RPE m':>8s} {'RPE deg':>8s} "
-          f"{'drift m/100m':>12s} {'end m/100m':>10s} {'s':>6s}")
-    for r in rows:
-        print(f"{r['method']:12s} {r['ape_translation_rmse_m']:8.4f} "
-              f"{r['rpe_translation_rmse_m']:8.4f} "
-              f"{r['rpe_rotation_rmse_deg']:8.4f} "
-              f"{r.get('drift_m_per_100m', float('nan')):12.4f} "
-              f"{r['end_error_per_100m']:10.4f} {r['seconds']:6.1f}")
+    cells = [{"method": r["method"],
+              **{k: _cell(r.get(k, float("nan"))) for k in (
+                  "ape_translation_rmse_m", "rpe_translation_rmse_m",
+                  "rpe_rotation_rmse_deg", "drift_m_per_100m",
+                  "end_error_per_100m")},
+              "seconds": f"{r['seconds']:.1f}"} for r in rows]
     ba = rows[-1]
-    print(f"windowed BA: median RMS reprojection error "
-          f"{ba['median_ba_initial_rms']:.3f} px before, "
-          f"{ba['median_ba_final_rms']:.3f} px after")
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as fh:
-        json.dump(dict(machine=platform.platform(), window=args.window,
-                       sigma_px=args.sigma_px, rows=rows), fh, indent=2)
-    _plot(results, reference, args.out.replace(".json", ".png"))
-    print(f"wrote {args.out}")
+    text = (f"KITTI 00 stereo tracks of the gtsam wheel, {len(ids)} frames, "
+            f"window {args.window}, sigma {args.sigma_px:g} px.\n\n"
+            + harness.markdown_table(
+                cells, ["method", "ape_translation_rmse_m",
+                        "rpe_translation_rmse_m", "rpe_rotation_rmse_deg",
+                        "drift_m_per_100m", "end_error_per_100m",
+                        "seconds"],
+                ["method", "APE (m)", "RPE (m)", "RPE (deg)",
+                 "drift (m / 100 m)", "end error (m / 100 m)", "time (s)"])
+            + f"\n\nWindowed BA: median RMS reprojection error "
+            f"{ba['median_ba_initial_rms']:.3f} px before, "
+            f"{ba['median_ba_final_rms']:.3f} px after.")
+    png = _plot(results, reference, args)
+    harness.report("bench_stereo_odometry", args, {
+        "window": args.window, "sigma_px": args.sigma_px, "rows": rows,
+        "figure": png}, text, heading="Stereo odometry on KITTI 00",
+        docs="odometry.md")
 
 
 if __name__ == "__main__":
