@@ -167,7 +167,7 @@ def main() -> None:
         "points": args.points, "message_bytes": nbytes,
         "point_step": msgs["rclpy"].point_step, "fields": names,
         "numpy": np.__version__, "rows": rows}, text,
-        heading="PointCloud2 throughput", docs="speed.md")
+        heading="PointCloud2 throughput", docs="clouds.md")
 
 
 if __name__ == "__main__":

@@ -95,7 +95,7 @@ def main() -> None:
     harness.report("bench_stereo_odometry", args, {
         "window": args.window, "sigma_px": args.sigma_px, "rows": rows,
         "figure": png}, text, heading="Stereo odometry on KITTI 00",
-        docs="odometry.md")
+        docs="bundle-adjustment.md")
 
 
 if __name__ == "__main__":

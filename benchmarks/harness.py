@@ -10,10 +10,9 @@ What every benchmark shares: timing, pose errors, data, results.
 - Pose errors in one convention: ``pose_errors(est, truth)`` gives
   ``rotation_deg`` (degrees, the angle of R_est R_true^T),
   ``translation_m`` (metres, |t_est - t_true|) and ``scale_rel``
-  (s_est / s_true - 1); with ``extent``, also ``translation_rel`` (the
-  translation error over s_true extent, for thresholds that scale with
-  the cloud).  Estimates are anything with ``rotation``, ``translation``
-  and ``scale`` or a 4x4 matrix.
+  (s_est / s_true - 1); with ``extent``, also ``translation_rel`` (over
+  s_true extent, for thresholds that scale with the cloud).  Estimates:
+  anything with ``rotation``, ``translation`` and ``scale``, or a 4x4.
 - Covariances: ``error_vector`` (w, t, s), ``mahalanobis2`` (its d^2)
   and ``d2_summary`` (a Monte Carlo of d^2 against chi-square(p)).
 - Data: ``kitti_pair()`` (the real scans in ../shared/data), ``gtsam_data``
@@ -334,8 +333,9 @@ def markdown_table(rows: Sequence[dict], columns: Sequence[str],
 
 # The docs pages a benchmark publishes to, with the title a new page gets.
 DOCS = {"speed.md": "Speed", "accuracy.md": "Accuracy and trust",
-        "cli.md": "Command line and batch", "node.md": "The ROS 2 nodes",
-        "odometry.md": "Odometry"}
+        "cli.md": "Command line and batch", "node.md": "The ROS 2 node",
+        "clouds.md": "Clouds and covariances",
+        "bundle-adjustment.md": "Bundle adjustment"}
 
 
 def result_name(name: str, args) -> str:
