@@ -72,6 +72,35 @@ def test_noise_free_points_lie_on_their_triangles(busy, distortion):
     assert seen_car
 
 
+def test_cars_found_by_bearing_are_those_every_ray_finds(busy):
+    """The candidate rays of each car miss none that brute force hits."""
+    import open3d as o3d
+    dr = drive.Drive(busy, lidar.vlp16(900), frames=40, route="block")
+    f = dr.frame(20)
+    nb = len(dr.sensor.elevations)
+    t_col = f.time_s + dr.sensor.column_times()
+    rot, pos = dr.trajectory.pose(t_col)
+    d = np.matmul(dr.sensor.directions(), rot.transpose(0, 2, 1))
+    o = np.broadcast_to(pos[:, None], d.shape)
+    static = busy.scene().cast_rays(o3d.core.Tensor(np.concatenate(
+        [o, d], -1).reshape(-1, 6).astype(np.float32)))["t_hit"].numpy()
+    best, who = static.astype(np.float64), np.full(len(static), -1)
+    for k, mover in enumerate(busy.cars):
+        c_rot, c_pos = mover.pose(busy.terrain, t_col)
+        o_b = np.einsum("kji,kbj->kbi", c_rot, o - c_pos[:, None])
+        d_b = np.einsum("kji,kbj->kbi", c_rot, d)
+        tc = busy.scene(mover.shape).cast_rays(o3d.core.Tensor(
+            np.concatenate([o_b, d_b], -1).reshape(-1, 6).astype(
+                np.float32)))["t_hit"].numpy()
+        who = np.where(tc < best - 1e-3, k, who)
+        best = np.minimum(best, tc)
+    assert np.count_nonzero(f.car >= 0) > 50
+    gap = np.linalg.norm(f.clean, axis=1) - best[f.ray]
+    assert np.abs(gap).max() < 1e-3             # the nearest hit, always
+    np.testing.assert_array_equal(f.car, who[f.ray])
+    assert f.ray.max() < nb * dr.sensor.azimuth_steps
+
+
 def test_fields_ring_time_and_reference(town):
     sensor = lidar.vlp16(600)
     period = sensor.period

@@ -47,6 +47,7 @@ EPOCH_S = 1_700_000_000          # stamp of the drive's t = 0 (ROS time, s)
 SWAY = 0.003                     # suspension pitch/roll amplitude (rad)
 SWAY_HZ = (1.3, 1.7)
 GRAZING = 0.01                   # no return below this |cos incidence|
+BEARING_MARGIN = 0.05            # rad: beams' bearings differ by the tilt
 CAR_RADIUS = 3.0                 # bounding radius of a car shape (m)
 # Reflectivity by label, for the intensity field (times |cos incidence|).
 REFLECTIVITY = np.zeros(256)
@@ -126,8 +127,9 @@ class Frame:
     drive time (s, float64) each point was cast at, whose pose
     ``trajectory.matrix(cast_time)`` maps it into the world; ``car``: the
     moving car each point hit (-1: the static world); ``triangle``: the
-    triangle hit (in the static mesh, or in that car's shape); ``rays``:
-    how many rays were cast (hits and misses).
+    triangle hit (in the static mesh, or in that car's shape); ``ray``:
+    each point's ray, ``column * beams + ring``; ``rays``: how many rays
+    were cast (hits and misses).
     """
 
     index: int
@@ -139,26 +141,34 @@ class Frame:
     cast_time: np.ndarray
     car: np.ndarray
     triangle: np.ndarray
+    ray: np.ndarray
     rays: int
 
 
-def _refine(t, o, d, verts, tris):
-    """Re-intersect rays o + t d (float64) with their hit triangles' planes."""
-    a, b, c = (verts[tris[:, k]] for k in range(3))
-    n = np.cross(b - a, c - a)
+def _refine(t, o, d, mesh, tri):
+    """
+    Return (t, |cos incidence|) of rays o + t d on their hit triangles.
+
+    The hit distance is recomputed in float64 from the triangle's plane
+    ``n . x = c``: ``t = (c - n . o) / (n . d)``; a ray parallel to the
+    plane (or a degenerate triangle) keeps Open3D's float32 distance.
+    """
+    normals, offsets = mesh.planes()
+    n = normals[tri]
     nd = np.einsum("ij,ij->i", n, d)
-    ok = np.abs(nd) > 1e-12 * np.linalg.norm(n, axis=1)
-    exact = np.einsum("ij,ij->i", n, a - o) / np.where(ok, nd, 1.0)
-    return np.where(ok, exact, t)
+    ok = np.abs(nd) > 1e-12
+    gap = offsets[tri] - np.einsum("ij,ij->i", n, o)
+    exact = gap / np.where(ok, nd, 1.0)
+    return np.where(ok, exact, t), np.abs(nd)
 
 
 def _cast(scene, o, d):
     import open3d as o3d
-    rays = np.hstack([o, d]).astype(np.float32)
+    rays = np.empty((len(o), 6), np.float32)
+    rays[:, :3], rays[:, 3:] = o, d
     hit = scene.cast_rays(o3d.core.Tensor(rays))
     return (hit["t_hit"].numpy().astype(np.float64),
-            hit["primitive_ids"].numpy().astype(np.int64),
-            hit["primitive_normals"].numpy().astype(np.float64))
+            hit["primitive_ids"].numpy().astype(np.int64))
 
 
 class Drive:
@@ -235,18 +245,20 @@ class Drive:
         rot, pos = self.trajectory.pose(t_col)
         nb = self._dirs.shape[1]
         d_s = self._dirs.reshape(-1, 3)
-        d = np.einsum("kij,kbj->kbi", rot, self._dirs).reshape(-1, 3)
+        d = np.matmul(self._dirs, rot.transpose(0, 2, 1)).reshape(-1, 3)
         o = np.repeat(pos, nb, axis=0)
-        t, tri, normal = _cast(world.scene(), o, d)
+        t, tri = _cast(world.scene(), o, d)
         hit = np.flatnonzero(np.isfinite(t))
-        t[hit] = _refine(t[hit], o[hit], d[hit], world.static.vertices,
-                         world.static.triangles[tri[hit]])
+        cos_inc = np.zeros(len(t))
+        t[hit], cos_inc[hit] = _refine(t[hit], o[hit], d[hit], world.static,
+                                       tri[hit])
         label = np.zeros(len(t), np.uint8)
         label[hit] = world.static.labels[tri[hit]]
         car = np.full(len(t), -1, np.int64)
-        cos_inc = np.abs(np.einsum("ij,ij->i", normal, d))
+        mid = d.reshape(-1, nb, 3)[:, nb // 2]
+        bearing = np.arctan2(mid[:, 1], mid[:, 0])
         for k, mover in enumerate(world.cars):
-            self._cast_car(k, mover, t_col, pos, o, d, nb, t, tri, car,
+            self._cast_car(k, mover, t_col, pos, o, d, bearing, t, tri, car,
                            cos_inc)
         label = np.where(car >= 0, LABELS["moving_car"], label)
         rng = np.random.default_rng([self.seed, i])
@@ -256,34 +268,48 @@ class Drive:
         return self._frame(i, t_ref, t_col, keep, t, d_s, tri, car, label,
                            cos_inc, rng)
 
-    def _cast_car(self, k, mover, t_col, pos, o, d, nb, t, tri, car, cos_inc):
-        """Cast the rays that pass near car k in its body frame (in place)."""
+    def _cast_car(self, k, mover, t_col, pos, o, d, bearing, t, tri, car,
+                  cos_inc):
+        """
+        Cast the rays that pass near car k in its body frame (in place).
+
+        Candidates: the columns whose bearing (of their middle beam) is
+        within the car's bounding circle as seen from the column's origin,
+        widened by BEARING_MARGIN for the other beams' bearings, which the
+        sensor's tilt turns a little; a projection onto the ground plane
+        only shortens distances, so no ray that can hit is left out.  They
+        are taken into the body frame at their column's time and cast
+        against the car's shape.
+        """
+        nb = self._dirs.shape[1]
         c_rot, c_pos = mover.pose(self.world.terrain, t_col)
-        centre = c_pos + [0.0, 0.0, 1.0]
-        if np.min(np.linalg.norm(centre - pos, axis=1)) > \
-                self.sensor.max_range + CAR_RADIUS:
+        rel = c_pos[:, :2] - pos[:, :2]
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        if dist.min() > self.sensor.max_range + CAR_RADIUS:
             return
-        v = np.repeat(centre - pos, nb, axis=0)
-        along = np.einsum("ij,ij->i", v, d)
-        perp2 = np.einsum("ij,ij->i", v, v) - along ** 2
-        near = np.flatnonzero((perp2 < CAR_RADIUS ** 2) & (along > -CAR_RADIUS)
-                              & (along - CAR_RADIUS < t))
-        if len(near) == 0:
+        half = np.where(dist > CAR_RADIUS, np.arcsin(
+            np.minimum(1.0, CAR_RADIUS / np.maximum(dist, CAR_RADIUS))), np.pi)
+        off = np.arctan2(rel[:, 1], rel[:, 0]) - bearing
+        off = np.abs((off + np.pi) % (2 * np.pi) - np.pi)
+        cols = np.flatnonzero(off <= half + BEARING_MARGIN)
+        if len(cols) == 0:
             return
+        near = (cols[:, None] * nb + np.arange(nb)).ravel()
+        near = near[np.repeat(dist[cols], nb) - CAR_RADIUS < t[near]]
         col = near // nb
         r_t = c_rot[col].transpose(0, 2, 1)
         o_b = np.einsum("nij,nj->ni", r_t, o[near] - c_pos[col])
         d_b = np.einsum("nij,nj->ni", r_t, d[near])
         shape = self.world.car_shapes[mover.shape]
-        tc, tric, nc = _cast(self.world.scene(mover.shape), o_b, d_b)
-        hit = np.isfinite(tc) & (tc < t[near])
-        if not np.any(hit):
+        tc, tric = _cast(self.world.scene(mover.shape), o_b, d_b)
+        hit = np.flatnonzero(np.isfinite(tc))
+        if len(hit) == 0:
             return
-        idx, tric = near[hit], tric[hit]
-        t[idx] = _refine(tc[hit], o_b[hit], d_b[hit], shape.vertices,
-                         shape.triangles[tric])
-        tri[idx], car[idx] = tric, k
-        cos_inc[idx] = np.abs(np.einsum("ij,ij->i", nc[hit], d_b[hit]))
+        tc, cos_c = _refine(tc[hit], o_b[hit], d_b[hit], shape, tric[hit])
+        closer = tc < t[near[hit]]
+        idx = near[hit][closer]
+        t[idx], cos_inc[idx] = tc[closer], cos_c[closer]
+        tri[idx], car[idx] = tric[hit][closer], k
 
     def _frame(self, i, t_ref, t_col, keep, t, d_s, tri, car, label, cos_inc,
                rng):
@@ -312,4 +338,5 @@ class Drive:
         cloud = Cloud.trusted(points, covs, frame_id="lidar", stamp=stamp,
                               attributes=attrs)
         return Frame(i, float(t_ref), stamp, self.trajectory.matrix(t_ref)[0],
-                     cloud, clean, cast_time, car[keep], tri[keep], len(t))
+                     cloud, clean, cast_time, car[keep], tri[keep],
+                     np.flatnonzero(keep), len(t))

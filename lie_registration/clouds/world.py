@@ -37,6 +37,20 @@ class Mesh:
     triangles: np.ndarray
     labels: np.ndarray
 
+    def planes(self):
+        """
+        Return each triangle's unit normal (T, 3) and offset ``n . a`` (T,).
+
+        Computed once and kept; a degenerate triangle has a zero normal.
+        """
+        if getattr(self, "_planes", None) is None:
+            a, b, c = (self.vertices[self.triangles[:, k]] for k in range(3))
+            n = np.cross(b - a, c - a)
+            norm = np.linalg.norm(n, axis=1, keepdims=True)
+            n /= np.where(norm > 0, norm, 1.0)
+            self._planes = (n, np.einsum("ij,ij->i", n, a))
+        return self._planes
+
     @staticmethod
     def concatenate(parts: Sequence["Mesh"]) -> "Mesh":
         """Return one mesh holding all parts (triangle order kept)."""
