@@ -1,10 +1,68 @@
 """ament_python package set-up for lie_registration."""
 
+import os
+import subprocess
+import sys
 from glob import glob
 
 from setuptools import find_packages, setup
+from setuptools.command.develop import develop
+from setuptools.command.install import install
 
 PACKAGE = "lie_registration"
+# Run in the installed copy: byte-compiles it and compiles every numba
+# kernel into the __pycache__ folders beside the sources
+# (lie_registration/registration/kernel_cache.py).
+COMPILE = ("import compileall, sys; compileall.compile_dir(sys.argv[1] + "
+           "'/lie_registration', quiet=1); from lie_registration.registration "
+           "import kernel_cache as k; assert k.__file__.startswith("
+           "sys.argv[1]), k.__file__; sys.exit(k.main())")
+
+
+def compile_kernels(lib_dir: str) -> None:
+    """
+    Fill numba's disk cache of the copy of the package in ``lib_dir``.
+
+    So that the first start of an installed node loads its compiled kernels
+    instead of compiling them (15-25 s); its Python byte code is compiled
+    too (colcon turns that off for the install itself).  Without numba (or with
+    LIE_REGISTRATION_KERNELS=numpy) there is nothing to compile; a failure
+    is a warning, not a failed install: the kernels then compile at the
+    first start.
+    """
+    if os.environ.get("LIE_REGISTRATION_KERNELS", "").lower() == "numpy":
+        return
+    lib_dir = os.path.abspath(lib_dir)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [lib_dir] + [p for p in os.environ.get("PYTHONPATH", "").split(
+            os.pathsep) if p]))
+    print(f"compiling the numba kernels in {lib_dir}", flush=True)
+    code = subprocess.call([sys.executable, "-c", COMPILE, lib_dir],
+                           cwd=lib_dir, env=env)
+    if code:
+        print("warning: the numba kernels were not compiled at install "
+              "time; the first start compiles them (15-25 s)",
+              file=sys.stderr)
+
+
+class InstallWithKernels(install):
+    """``setup.py install`` (colcon build), then compile the kernels."""
+
+    def run(self):
+        """Install, then fill the kernel cache of the installed copy."""
+        super().run()
+        compile_kernels(self.install_lib)
+
+
+class DevelopWithKernels(develop):
+    """``setup.py develop`` (colcon build --symlink-install), likewise."""
+
+    def run(self):
+        """Link, then fill the kernel cache beside the linked sources."""
+        super().run()
+        if not self.uninstall:
+            compile_kernels(os.getcwd())
+
 
 setup(
     name=PACKAGE,
@@ -78,6 +136,7 @@ setup(
                   "pycolmap>=0.6", "kiss-matcher>=1.0"],
     },
     package_data={PACKAGE: ["py.typed"]},
+    cmdclass={"install": InstallWithKernels, "develop": DevelopWithKernels},
     zip_safe=False,
     maintainer="lie_registration maintainers",
     maintainer_email="maintainers@users.noreply.lieregistration.example",
@@ -88,6 +147,8 @@ setup(
         "console_scripts": [
             "lie-registration = lie_registration.apps.cli:console",
             "registration_node = lie_registration.ros.registration_node:main",
+            "registration_lifecycle_node = "
+            "lie_registration.ros.lifecycle_node:main",
             "bag_replay = lie_registration.ros.replay:main",
             "disparity_node = lie_registration.ros.disparity_node:main",
         ],
