@@ -14,7 +14,9 @@ level says what a user should look at:
 * WARN: clouds arrive on one input only ("no clouds on target/points"),
   or on both but no pair formed ("stamps never matched": the last stamps
   and their gap against ``node.slop``), or clouds were dropped in the
-  period (unpaired, for memory, by the worker), or the last pair was WARN;
+  period (unpaired, for memory, by the worker), or the last pair was WARN,
+  or an endpoint on one of the node's topics has incompatible QoS (named
+  with the policy and the parameter that fixes it, rosmsg/qos_events.py);
 * ERROR: the last pair of the period failed (its reason).
 
 Nothing here imports rclpy.
@@ -33,10 +35,15 @@ DROP_COUNTERS = ("clouds_unpaired_dropped", "clouds_dropped_for_memory",
 class StatusReport:
     """Build the steady status of a RegistrationSession (see module doc)."""
 
-    def __init__(self, session, inputs: Sequence[str]):
-        """Watch ``session``; ``inputs`` names its input topics in order."""
+    def __init__(self, session, inputs: Sequence[str], qos=None):
+        """
+        Watch ``session``; ``inputs`` names its input topics in order.
+
+        ``qos`` is the node's QosEvents, if it records any.
+        """
         self.session = session
         self.inputs = tuple(inputs)
+        self.qos = qos
         self._before = dict(session.counters())
         self._received_before = list(session.received)
         self._last_pair: Optional[Tuple[int, Tuple[str, ...]]] = None
@@ -80,6 +87,14 @@ class StatusReport:
                 level = last_level
             if last_level != messages.OK and reasons:
                 text += "; last pair: " + "; ".join(reasons)
+        if self.qos is not None:
+            values.update(self.qos.values())
+            problems = self.qos.problems(
+                [name for name, n in zip(self.inputs, got) if n == 0])
+            self.qos.tick()
+            if problems:
+                level = max(level, messages.WARN)
+                text += "; " + "; ".join(problems)
         return level, text, values
 
     def _why_unpaired(self, got, values) -> str:
