@@ -93,6 +93,7 @@ class Harness:
 
     def close(self):
         """Shut down; the node's worker must be gone afterwards."""
+        self.node.wait_ready(60)     # a worker still warming up is left
         self.executor.shutdown()
         self.node.destroy_node()
         self.helper.destroy_node()

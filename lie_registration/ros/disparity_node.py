@@ -10,8 +10,12 @@ lie_registration.rosmsg.disparity, so stereo_image_proc's disparity feeds
 registration_node (sequential mode: stereo odometry; pair mode: two rigs)
 with per-point covariances.  The latest CameraInfo is used (a disparity
 before any is counted and skipped).  Parameters: ``sigma_disparity``,
-``sigma_px``, ``max_relative_error``, ``stride`` (``--help`` lists them);
-``/diagnostics`` every second with the counters.
+``sigma_px``, ``max_relative_error``, ``stride`` (``--help`` lists them;
+a start-up value of the wrong type or out of range is one logged line and
+exit status 2); ``/diagnostics`` every second with the counters and any
+incompatible QoS.  QoS as image_pipeline's stereo nodes (ros/qos.py):
+inputs best effort, ``points`` reliable (keep last 5), each overridable
+with ``qos_overrides.<topic>.<subscription|publisher>.<policy>``.
 """
 
 import sys
@@ -19,14 +23,14 @@ from typing import List, Optional
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange,
-                                ParameterDescriptor)
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
-from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
 from lie_registration.clouds.cloud import CloudError
+from lie_registration.ros import qos
+from lie_registration.ros.parameters import declare
 from lie_registration.ros.spin import spin_node
 from lie_registration.rosmsg import messages
 from lie_registration.rosmsg.disparity import (DisparityConfig,
@@ -45,36 +49,28 @@ class DisparityNode(Node):
         super().__init__(NAME, **kwargs)
         self.config = DisparityConfig()
         for name, value, meta in self.config.parameters():
-            lo, hi = meta["range"]
-            desc = ParameterDescriptor(
-                name=name, description=meta["description"]
-                + (f" [{meta['unit']}]" if meta["unit"] else ""))
-            if meta["type"] is float:
-                desc.floating_point_range = [FloatingPointRange(
-                    from_value=float(lo), to_value=float(hi), step=0.0)]
-            else:
-                desc.integer_range = [IntegerRange(
-                    from_value=int(lo), to_value=int(hi), step=1)]
-            setattr(self.config, name,
-                    self.declare_parameter(name, value, desc).value)
+            setattr(self.config, name, declare(self, name, value, meta))
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.info = None
         self.counts = {"disparities": 0, "clouds_published": 0,
                        "points_published": 0, "pixels_dropped": 0,
                        "without_camera_info": 0, "malformed": 0}
         self.last_error = ""
-        self.create_subscription(CameraInfo, "camera_info",
-                                 self._on_info, qos_profile_sensor_data)
-        self.create_subscription(DisparityImage, "disparity",
-                                 self._on_disparity, qos_profile_sensor_data)
-        self.pub = self.create_publisher(PointCloud2, "points",
-                                         qos_profile_sensor_data)
-        self.diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        endpoints = qos.Endpoints(self)
+        self.qos_events = endpoints.events
+        self.inputs = [endpoints.subscription(
+            CameraInfo, "camera_info", self._on_info, qos.input_qos()),
+            endpoints.subscription(DisparityImage, "disparity",
+                                   self._on_disparity, qos.input_qos())]
+        self.pub = endpoints.publisher(PointCloud2, "points", qos.output_qos(
+            qos.CLOUD_OUTPUT_DEPTH))
+        self.diag = endpoints.publisher(DiagnosticArray, "/diagnostics",
+                                        qos.output_qos())
+        self._seen = 0                  # disparities at the last status
         self.create_timer(1.0, self._status)
         self.get_logger().info("ready")
 
     def _on_set_parameters(self, params):
-        from rcl_interfaces.msg import SetParametersResult
         for p in params:
             if hasattr(self.config, p.name):
                 self.get_logger().info(f"parameter {p.name}: "
@@ -114,9 +110,18 @@ class DisparityNode(Node):
             level, text = messages.WARN, "no camera_info yet"
         elif self.last_error:
             level, text = messages.WARN, f"last error: {self.last_error}"
+        silent = [s.topic_name for s in self.inputs] if \
+            c["disparities"] == self._seen else []
+        self._seen = c["disparities"]
+        problems = self.qos_events.problems(silent)
+        self.qos_events.tick()
+        if problems:
+            level = max(level, messages.WARN)
+            text += "; " + "; ".join(problems)
         self.diag.publish(messages.diagnostic_array(
             messages.rclpy_types(), self.get_clock().now().nanoseconds,
-            f"{NAME}: status", level, text, c,
+            f"{NAME}: status", level, text,
+            dict(c, **self.qos_events.values()),
             self.get_fully_qualified_name()))
 
 
@@ -132,7 +137,7 @@ def main(args: Optional[List[str]] = None) -> int:
             "topics (remap with -r NAME:=TOPIC):\n  in  disparity, "
             "camera_info\n  out points, /diagnostics"))
         return 0
-    return spin_node(DisparityNode, args)
+    return spin_node(DisparityNode, args, NAME)
 
 
 if __name__ == "__main__":
