@@ -13,9 +13,10 @@ import pytest
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 100 + 1))
-os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", os.path.join(
-    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "config",
-    "fastdds_large_data.xml"))
+# Large clouds, UDP on loopback only, whatever profile the caller exported.
+os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = os.path.join(
+    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tools",
+    "fastdds_loopback.xml")
 
 from lie_registration.estimation import so3  # noqa: E402
 

@@ -20,7 +20,9 @@ esac
 if [ "$ROS_DOMAIN_ID" -gt 232 ]; then
   echo "ros_env.sh: ROS_DOMAIN_ID must be 0..232, got $ROS_DOMAIN_ID" >&2; exit 2
 fi
-# Large point clouds need a bigger shared-memory segment (see the profile).
+# Large point clouds need a bigger shared-memory segment; UDP stays on the
+# loopback interface (tools/fastdds_loopback.xml), whatever profile the caller
+# exported (the installed config/fastdds_large_data.xml is not confined).
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$here/config/fastdds_large_data.xml}"
+export FASTRTPS_DEFAULT_PROFILES_FILE="$here/tools/fastdds_loopback.xml"
 exec "$@"

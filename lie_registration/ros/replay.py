@@ -30,8 +30,8 @@ to ``--wait-for-all-acked S`` (default 5) seconds until reliable
 subscribers acknowledged everything (ros2 bag play's option of that name,
 on by default here) so the last messages are not lost as it exits.
 Large clouds between processes need Fast DDS's bigger shared-memory
-segment: tools/ros_env.sh sets FASTRTPS_DEFAULT_PROFILES_FILE to
-config/fastdds_large_data.xml.
+segment: the launch file's ``large_data:=true`` sets
+FASTRTPS_DEFAULT_PROFILES_FILE to config/fastdds_large_data.xml.
 
 ``replay_through_node`` (ros/online.py) runs RegistrationNode in-process
 with a given RegistrationConfig, replays a bag into it with this class and
