@@ -91,12 +91,14 @@ setup(
         # clouds/kernels.py, estimation/robust_kernels.py), the KD-tree
         # (clouds/neighbours.py), BLAS threads held at one in the hot paths
         # (estimation/threads.py; OpenBLAS busy-waiting on 2 threads made
-        # small products 20x slower).
-        "numba>=0.59",
+        # small products 20x slower).  numba 0.58 and OpenCV 4.6 (with
+        # numpy 1.26) are Ubuntu 24.04's, what rosdep installs: the kernel
+        # and epipolar tests pass with them.
+        "numba>=0.58",
         "small_gicp>=1.0",
         "threadpoolctl>=3.1",
         # USAC/MAGSAC inliers and homographies for image matches (vision/).
-        "opencv-python-headless>=4.8",
+        "opencv-python-headless>=4.6",
     ],
     extras_require={
         # The ROS 2 Jazzy client library and messages as PyPI wheels (a

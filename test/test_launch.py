@@ -375,3 +375,27 @@ def test_setup_installs_launch_and_rviz_files():
     text = open(os.path.join(REPO, "setup.py")).read()
     assert '"/launch", glob("launch/*.launch.py")' in text
     assert 'glob("config/*.rviz")' in text
+
+
+def test_launch_helpers_import_with_system_packages_only():
+    """ros2 launch runs the system Python: no pip key may be needed there."""
+    import subprocess
+    import textwrap
+    code = textwrap.dedent("""
+        import sys
+        BLOCKED = ("open3d", "kiss_icp", "rosbags", "small_gicp", "numba",
+                   "scipy", "cv2")
+
+        class Refuse:
+            def find_spec(self, name, path=None, target=None):
+                if name.split(".")[0] in BLOCKED:
+                    raise ImportError(name + " is blocked for this test")
+
+        sys.meta_path.insert(0, Refuse())
+        from lie_registration.ros import launch_args as la
+        print(la.node_parameters({"model": "rigid", "mode": "pair"}))
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "'estimation.model': 'rigid'" in out.stdout

@@ -8,9 +8,10 @@ then check the files ``ros2 run lie_registration registration_node`` looks
 for (the ament index marker, ``lib/lie_registration/<executable>``, and
 ``share/lie_registration``) and start the installed executable in the
 environment ``. install/setup.sh`` gives, with the installed parameter
-file, as ``ros2 run`` would: it must log ``ready``, appear in the ROS graph
-with its topics, and on SIGINT exit promptly with status 0, leaving no
-process behind.
+file, as ``ros2 run`` would: it must log ``ready``, warm up loading every
+compiled kernel from the disk cache the build filled (none compiled at the
+first start), appear in the ROS graph with its topics, and on SIGINT exit
+promptly with status 0, leaving no process behind.
 """
 
 import json
@@ -30,8 +31,10 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 IGNORE = shutil.ignore_patterns(
     ".git", ".venv", "venv", "build", "install", "log", "__pycache__",
     "*.egg-info", ".pytest_cache", ".hypothesis", "results", "*.pyc")
-BUILD_TIMEOUT = 45.0        # s, for colcon (about 1 s on an idle machine)
-READY_TIMEOUT = 30.0        # s, from start to the "ready" log line
+# s, for colcon: about 25 s on an idle machine, most of it compiling the
+# numba kernels into the installed copy (80 s at load 12).
+BUILD_TIMEOUT = 600.0
+READY_TIMEOUT = 60.0        # s, from start to the "warmed up" log line
 GRAPH_TIMEOUT = 15.0        # s, for discovery of the node and its topics
 EXIT_TIMEOUT = 10.0         # s, from SIGINT to exit
 
@@ -99,8 +102,9 @@ def test_ros2_run_finds_the_installed_files(workspace, installed_env,
               / "packages" / PACKAGE)
     assert marker.is_file()
     lib = prefix / "lib" / PACKAGE
-    node = lib / "registration_node"
-    assert node.is_file() and os.access(node, os.X_OK)
+    for name in ("registration_node", "registration_lifecycle_node"):
+        node = lib / name
+        assert node.is_file() and os.access(node, os.X_OK), name
     for name in ("bag_replay", "lie-registration", "disparity_node"):
         exe = lib / name
         assert not exe.exists() or os.access(exe, os.X_OK), exe
@@ -126,6 +130,26 @@ def test_ros2_run_finds_the_installed_files(workspace, installed_env,
          " as m; print(m.__file__)"], env=installed_env, cwd=workspace,
         stdout=subprocess.PIPE, text=True, check=True, timeout=30)
     assert where.stdout.strip().startswith(str(prefix)), where.stdout
+
+
+@pytest.mark.slow
+def test_build_compiled_the_kernels_into_the_installed_copy(workspace,
+                                                            installed_env):
+    """A fresh process of the installed copy loads every kernel, compiles none."""
+    site = next((_prefix(workspace) / "lib").glob("python3*/site-packages"))
+    for module in ("estimation/kernels", "estimation/robust_kernels",
+                   "clouds/kernels"):
+        folder = site / PACKAGE / os.path.dirname(module) / "__pycache__"
+        name = os.path.basename(module)
+        assert list(folder.glob(f"{name}.*.nbi")), (folder, name)
+    code = ("from lie_registration.registration import kernel_cache as k\n"
+            "k.warm_up(); print(k.__file__, *k.cache_counts())\n")
+    out = subprocess.run([sys.executable, "-c", code], env=installed_env,
+                         cwd=workspace, stdout=subprocess.PIPE, text=True,
+                         check=True, timeout=300).stdout.split()
+    path, loaded, compiled = out[0], int(out[1]), int(out[2])
+    assert path.startswith(str(site)), path
+    assert compiled == 0 and loaded > 0, out
 
 
 def _group_members(pgid: int):
@@ -212,6 +236,8 @@ def test_installed_node_comes_up_and_stops_on_sigint(workspace,
     try:
         ready = out.wait_for("ready:", READY_TIMEOUT)
         assert ready, f"no 'ready' line (exit {proc.poll()}):\n{out.text()}"
+        assert out.wait_for("warmed up", READY_TIMEOUT), out.text()
+        assert "0 compiled now" in out.text(), out.text()
         assert proc.poll() is None, out.text()
         rclpy.init(context=context,
                    signal_handler_options=SignalHandlerOptions.NO)

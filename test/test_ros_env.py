@@ -42,3 +42,17 @@ def test_refuses_a_domain_that_is_not_one(bad):
     """A malformed id is refused before anything starts."""
     rc, out, err = _run(ROS_DOMAIN_ID=bad)
     assert rc == 2 and not out and "ROS_DOMAIN_ID" in err
+
+
+def test_the_loopback_profile_whatever_the_caller_exported():
+    """An exported (unconfined) profile is replaced by the loopback one."""
+    base = dict(os.environ, FASTRTPS_DEFAULT_PROFILES_FILE=os.path.join(
+        os.path.dirname(SCRIPT), "..", "config", "fastdds_large_data.xml"))
+    out = subprocess.run([SCRIPT, "sh", "-c",
+                          'echo "$FASTRTPS_DEFAULT_PROFILES_FILE"'],
+                         env=base, capture_output=True, text=True, timeout=10)
+    path = out.stdout.strip()
+    assert out.returncode == 0 and path.endswith("tools/fastdds_loopback.xml")
+    with open(path) as f:
+        assert "<address>127.0.0.1</address>" in f.read()
+    assert os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] == path  # conftest

@@ -7,7 +7,8 @@ the parameter's metadata, so a new one is one line (``"name":
 "section.field"``).  An argument left empty passes nothing, so the value
 comes from ``params_file`` (or the parameter's default); ``node_parameters``
 turns the given ones into typed values (a wrong one is a one-line
-ValueError naming the argument, which ``ros2 launch`` prints).
+ConfigError, a ValueError, naming the argument, which ``ros2 launch``
+prints).
 
 ``input_topics`` resolves the node's input topics as the node will (a
 relative name lands in the namespace), ``rviz_config`` writes the RViz
@@ -93,8 +94,8 @@ def _parse(argument: str, text: str):
         value = text if kind in (str, "str") else yaml.safe_load(text)
         config.set(name, value)
     except (ConfigError, yaml.YAMLError) as err:
-        raise ValueError(f"launch argument {argument}:={text!r}: "
-                         f"{err}".replace("\n", " ")) from None
+        raise ConfigError(f"launch argument {argument}:={text!r}: "
+                          f"{err}".replace("\n", " ")) from None
     return config.flat()[name]
 
 
@@ -103,7 +104,7 @@ def node_parameters(values: Dict[str, str]) -> Dict[str, object]:
     Return {node parameter: typed value} for the non-empty node arguments.
 
     ``values`` maps launch argument names to their (string) values; raises
-    ValueError naming the argument whose value the parameter refuses.
+    ConfigError naming the argument whose value the parameter refuses.
     """
     return {NODE_ARGUMENTS[arg]: _parse(arg, text)
             for arg, text in values.items()
@@ -187,8 +188,8 @@ def use_sim_time(values: Dict[str, str]) -> bool:
     if given in ("true", "false"):
         return given == "true"
     if given:
-        raise ValueError(f"launch argument use_sim_time:={given!r}: must be "
-                         f"true, false or empty")
+        raise ConfigError(f"launch argument use_sim_time:={given!r}: must be "
+                          f"true, false or empty")
     return bool(values.get("bag"))
 
 
@@ -196,6 +197,6 @@ def truth(values: Dict[str, str], argument: str) -> bool:
     """Return a true/false launch argument, refusing anything else."""
     text = values.get(argument, "").strip().lower()
     if text not in ("true", "false"):
-        raise ValueError(f"launch argument {argument}:={text!r}: must be "
-                         f"true or false")
+        raise ConfigError(f"launch argument {argument}:={text!r}: must be "
+                          f"true or false")
     return text == "true"

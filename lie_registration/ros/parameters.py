@@ -19,6 +19,8 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange,
 from rclpy.exceptions import (InvalidParameterTypeException,
                               InvalidParameterValueException)
 
+from lie_registration.errors import LieRegistrationError
+
 # What a value of each type looks like on the command line.
 TYPE_TEXT = {float: "a number with a decimal point (e.g. 0.5)",
              int: "an integer", bool: "true or false", str: "a string",
@@ -26,7 +28,7 @@ TYPE_TEXT = {float: "a number with a decimal point (e.g. 0.5)",
                    "(e.g. [0.0, 1.0])"}
 
 
-class StartupError(ValueError):
+class StartupError(LieRegistrationError, ValueError):
     """A node cannot start with its parameters; the message is one line."""
 
 
