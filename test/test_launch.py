@@ -329,6 +329,19 @@ def test_large_data_profile_for_every_process_and_not_loopback(launch,
     assert "interfaceWhiteList" not in body and "127.0.0.1" not in body
     loopback = open(os.path.join(REPO, "tools", "fastdds_loopback.xml")).read()
     assert "<address>127.0.0.1</address>" in loopback
+    # The installed profile is the loopback one (which every test here runs
+    # Fast DDS with) less its interface list: the same elements otherwise.
+    import xml.etree.ElementTree as ET
+
+    def shape(path, drop=()):
+        root = ET.parse(path).getroot()
+        return sorted(e.tag.split("}")[-1] + "=" + (e.text or "").strip()
+                      for e in root.iter() if e.tag.split("}")[-1]
+                      not in drop and "transport_id" not in e.tag
+                      and "profile" not in e.tag)
+    strip = ("interfaceWhiteList", "address")
+    assert shape(profile) == shape(os.path.join(
+        REPO, "tools", "fastdds_loopback.xml"), strip)
     assert "fastdds_loopback.xml" in open(
         os.path.join(REPO, "tools", "ros_env.sh")).read()
 
