@@ -19,7 +19,8 @@ through tools/ros_env.sh (the node joins DDS):
 
     tools/ros_env.sh .venv/bin/python benchmarks/bench_first_start.py [--quick]
 
-Writes benchmarks/results/first_start.json and the table in docs/node.md.
+Writes benchmarks/results/bench_first_start.json and the table in
+benchmarks/RESULTS.md and docs/node.md.
 """
 
 import json
@@ -34,14 +35,13 @@ import time
 
 import numpy as np
 
-from harness import (ROOT, arguments, load_average, markdown_table, publish,
-                     write_json)
+import harness
+from harness import ROOT, load_average
 
 IGNORE = shutil.ignore_patterns(
     ".git", ".venv", "venv", "build", "install", "log", "__pycache__",
     "*.egg-info", ".pytest_cache", ".hypothesis", "results", "*.pyc")
 START_TIMEOUT = 300.0
-DOC = os.path.join(ROOT, "docs", "node.md")
 
 
 def _env_without_checkout():
@@ -130,8 +130,7 @@ def one_run(tmp: str, name: str, k: int) -> dict:
 
 def main() -> int:
     """Run the interleaved builds and starts; write and print the table."""
-    p = arguments(__doc__.splitlines()[1])
-    args = p.parse_args()
+    args = harness.arguments(__doc__.splitlines()[1]).parse_args()
     if os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE") != "LOCALHOST":
         print("run through tools/ros_env.sh (the node joins DDS)",
               file=sys.stderr)
@@ -160,19 +159,19 @@ def main() -> int:
             "second_s": med["second"]})
     ratio = rows[0]["first_s"] / rows[1]["first_s"]
     load1 = load_average()
-    table = markdown_table(
+    table = harness.markdown_table(
         rows, ["build", "build_s", "first_s", "compiled", "second_s"],
         ["installed with", "colcon build (s)", "first start to warmed up (s)",
          "kernel signatures compiled at first start", "second start (s)"])
     text = (f"{table}\n\nFirst start ours / peer: {ratio:.2f} (medians of "
             f"{repeats}, interleaved; load average {load0:.1f} before, "
             f"{load1:.1f} after).")
-    print(text)
-    write_json("first_start", {"runs": runs, "rows": rows, "ratio": ratio,
-                               "repeats": repeats, "load_before": load0,
-                               "load_after": load1})
-    if not args.no_publish:
-        publish(DOC, "first-start", text)
+    harness.report("bench_first_start", args,
+                   {"runs": runs, "rows": rows, "ratio": ratio,
+                    "repeats": repeats, "load_before": load0,
+                    "load_after": load1}, text,
+                   heading="First start of an installed node",
+                   docs="node.md")
     return 0
 
 
