@@ -11,6 +11,7 @@ traceback.  In-process the node raises StartupError (a ValueError).
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 import rclpy
@@ -103,3 +104,31 @@ def test_main_logs_one_line_and_exits_2(module, args, expected):
     assert proc.returncode == 2, out
     assert len(out) == 1 and out[0].startswith("[ERROR]"), out
     assert out[0].endswith(f"[{module}]: {expected}"), out
+
+
+def test_a_refused_node_leaves_the_graph(context):
+    """The half-made node is destroyed: no registration_node stays behind."""
+    from lie_registration.ros.disparity_node import DisparityNode
+    from lie_registration.ros.lifecycle_node import RegistrationLifecycleNode
+    from lie_registration.ros.registration_node import RegistrationNode
+    probe = rclpy.create_node("startup_probe", context=context)
+    try:
+        for make, bad in ((RegistrationNode, ("node.slop", "abc")),
+                          (RegistrationLifecycleNode, ("node.slop", "abc")),
+                          (DisparityNode, ("stride", "abc"))):
+            with pytest.raises(StartupError) as err:
+                make(context=context, parameter_overrides=[
+                    Parameter(bad[0], value=bad[1])])
+            del err
+
+            def gone():
+                names = [n for n, _ in
+                         probe.get_node_names_and_namespaces()]
+                return not {"registration_node", "disparity_node"} & set(
+                    names)
+            end = time.monotonic() + 10
+            while time.monotonic() < end and not gone():
+                time.sleep(0.05)
+            assert gone(), make
+    finally:
+        probe.destroy_node()

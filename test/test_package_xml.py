@@ -94,7 +94,7 @@ def test_no_key_that_rosdep_cannot_resolve(package):
 
 
 def test_every_setup_py_requirement_has_a_key(package):
-    """rosdep installs all that setup.py requires (colcon does not)."""
+    """The keys install all that setup.py requires (colcon does not)."""
     provided = {e["pypi"] for e in KEYS["keys"].values() if "pypi" in e}
     required = set(_install_requires()) - {"setuptools"}
     assert required <= provided, required - provided

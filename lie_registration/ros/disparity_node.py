@@ -30,7 +30,7 @@ from stereo_msgs.msg import DisparityImage
 
 from lie_registration.clouds.cloud import CloudError
 from lie_registration.ros import qos
-from lie_registration.ros.parameters import declare
+from lie_registration.ros.parameters import declare, StartupError
 from lie_registration.ros.spin import spin_node
 from lie_registration.rosmsg import messages
 from lie_registration.rosmsg.disparity import (DisparityConfig,
@@ -47,6 +47,14 @@ class DisparityNode(Node):
     def __init__(self, **kwargs):
         """Declare the parameters, subscribe and advertise."""
         super().__init__(NAME, **kwargs)
+        try:
+            self._set_up()
+        except StartupError:
+            self.destroy_node()         # no half-made node left in the graph
+            raise
+        self.get_logger().info("ready")
+
+    def _set_up(self) -> None:
         self.config = DisparityConfig()
         for name, value, meta in self.config.parameters():
             setattr(self.config, name, declare(self, name, value, meta))
@@ -68,7 +76,6 @@ class DisparityNode(Node):
                                         qos.output_qos())
         self._seen = 0                  # disparities at the last status
         self.create_timer(1.0, self._status)
-        self.get_logger().info("ready")
 
     def _on_set_parameters(self, params):
         for p in params:

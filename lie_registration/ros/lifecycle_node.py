@@ -47,7 +47,11 @@ class RegistrationLifecycleNode(RegistrationCore, LifecycleNode):
         """Declare the parameters; the node starts unconfigured."""
         LifecycleNode.__init__(self, NAME, **kwargs)
         self._configured = False
-        self._core_init(tf_broadcaster_factory, read_only_wiring=False)
+        try:
+            self._core_init(tf_broadcaster_factory, read_only_wiring=False)
+        except StartupError:
+            self.destroy_node()         # no half-made node left in the graph
+            raise
 
     def _publisher_factory(self) -> Callable:
         return self.create_lifecycle_publisher
@@ -97,8 +101,16 @@ class RegistrationLifecycleNode(RegistrationCore, LifecycleNode):
         return LifecycleNode.on_shutdown(self, state)
 
     def destroy_node(self) -> None:
-        """Stop the worker if configured, then the node."""
-        self.cleanup()
+        """
+        Stop the worker if configured, then the node.
+
+        rclpy's lifecycle state machine holds the node's handle until it is
+        garbage collected, which keeps the node in the ROS graph: it is
+        released here first.
+        """
+        if hasattr(self, "_cond"):      # set up by _core_init
+            self.cleanup()
+        self._state_machine.destroy_when_not_in_use()
         LifecycleNode.destroy_node(self)
 
 

@@ -61,17 +61,18 @@ class RegistrationNode(RegistrationCore, Node):
         StartupError (one line) for parameters the node cannot start with.
         """
         Node.__init__(self, NAME, **kwargs)
-        self._core_init(tf_broadcaster_factory, read_only_wiring=True)
         try:
+            self._core_init(tf_broadcaster_factory, read_only_wiring=True)
             self.configure()
             self.activate()
         except StartupError:
-            self.cleanup()
+            self.destroy_node()         # no half-made node left in the graph
             raise
 
     def destroy_node(self) -> None:
         """Stop the worker (finishing the pair in hand), then the node."""
-        self.cleanup()
+        if hasattr(self, "_cond"):      # set up by _core_init
+            self.cleanup()
         Node.destroy_node(self)
 
 
