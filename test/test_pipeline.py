@@ -209,3 +209,23 @@ def test_result_is_json_ready_with_the_configuration_used():
     assert set(d["timing"]) >= {"preprocess", "kiss_icp", "association",
                                 "estimation", "total"}
     assert RegistrationConfig.from_dict(d["config"]) == res.config
+
+
+def test_same_input_same_result_whatever_the_threads():
+    """
+    One input gives one result, bit for bit, with any thread count.
+
+    An unrelated pair (two streets) is where the outer loop is chaotic:
+    KISS-ICP's parallel sums, whose order follows thread timing, once made
+    the same pair "suspect" in one run and "failed" in the next.
+    """
+    src, _, _ = simulate.lidar_pair(1, azimuth_steps=600)
+    _, tgt, _ = simulate.lidar_pair(9, azimuth_steps=600)
+    seen = set()
+    for threads in (0, 1, 0, 1):
+        cfg = RegistrationConfig()
+        cfg.outer.threads = threads
+        res = register(src, tgt, cfg)
+        seen.add((res.status, res.estimate.matrix().tobytes(),
+                  tuple(res.reasons)))
+    assert len(seen) == 1

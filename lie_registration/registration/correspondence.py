@@ -45,7 +45,7 @@ from lie_registration.clouds import covariance
 from lie_registration.clouds import kernels as cloud_kernels
 from lie_registration.clouds.neighbours import NeighbourIndex
 from lie_registration.registration.config import RegistrationConfig
-from lie_registration.estimation import kernels
+from lie_registration.estimation import kernels, so3
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.sym3 import mahalanobis2
 
@@ -136,15 +136,38 @@ class KissFrontEnd:
         pose = self._registration.align_points_to_map(
             points=source, voxel_map=vmap, initial_guess=guess,
             max_correspondance_distance=3.0 * sigma, kernel=sigma)
-        return SimilarityEstimate(rotation=pose[:3, :3].copy(),
-                                  translation=pose[:3, 3].copy(), scale=s0,
-                                  model="rigid")
+        rotation, translation = snapped(pose, v)
+        return SimilarityEstimate(rotation=rotation, translation=translation,
+                                  scale=s0, model="rigid")
 
     def update(self, predicted: SimilarityEstimate,
                final: SimilarityEstimate) -> None:
         """Feed the model deviation (prediction vs result) to the threshold."""
         dev = np.linalg.inv(_rigid(predicted)) @ _rigid(final)
         self._threshold.update_model_deviation(dev)
+
+
+# KISS-ICP's pose is rounded to these steps (rad; fractions of its voxel).
+SNAP_ROTATION = 1e-9
+SNAP_TRANSLATION = 1e-9
+
+
+def snapped(pose: np.ndarray, voxel: float):
+    """
+    Return (R, t) of a 4x4 pose rounded to a grid far below its accuracy.
+
+    KISS-ICP sums its normal equations with TBB's parallel reduction, whose
+    order follows thread timing (with one thread too): the same input
+    gives poses that differ by 1e-15, and on a pair without a clear basin
+    the outer loop amplifies that into a different result and verdict.
+    Rounding the rotation vector to SNAP_ROTATION rad and the translation
+    to SNAP_TRANSLATION voxels makes equal inputs give equal starts (a
+    difference survives only where a value lies within 1e-15 of a step's
+    boundary), so that a registration is a function of its input.
+    """
+    w = np.round(so3.log(pose[:3, :3]) / SNAP_ROTATION) * SNAP_ROTATION
+    step = SNAP_TRANSLATION * voxel
+    return so3.exp(w), np.round(pose[:3, 3] / step) * step
 
 
 def _rigid(est: SimilarityEstimate) -> np.ndarray:
