@@ -81,8 +81,8 @@ import numpy as np
 from lie_registration.clouds import simulate
 from lie_registration.estimation import so3
 from lie_registration.registration.config import RegistrationConfig
-from lie_registration.registration.correspondence import (Associator,
-                                                          surface_covariances)
+from lie_registration.clouds.neighbours import NeighbourIndex
+from lie_registration.registration.correspondence import surface_covariances
 from lie_registration.registration.pipeline import register
 from lie_registration.registration.preprocess import preprocess
 from lie_registration.rosmsg.pointcloud2 import (from_pointcloud2,
@@ -226,7 +226,7 @@ def offline_breakdown(pairs, rounds=2):
                 surface_covariances(cl.points, voxel, c.surface_spread,
                                     c.pair_k)
             t1 = time.perf_counter()
-            Associator(down[1].points, cfg.outer.threads)
+            NeighbourIndex(down[1].points)
             t2 = time.perf_counter()
             add("association: surface covariances", 1e3 * (t1 - t0))
             add("association: KD-tree build", 1e3 * (t2 - t1))

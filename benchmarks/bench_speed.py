@@ -1,257 +1,235 @@
 #!/usr/bin/env python3
 """
-Speed: register() beside small_gicp's GICP, and the first call after start.
+Speed: register() with the verdict and the covariance, beside small_gicp.
 
-Same raw points, same voxel, same process, the two interleaved (medians of
-``--repeats`` warm runs), so the machine's load hits both alike; with one
-thread each the CPU-time ratio (process_time) is printed too, since on a
-shared machine other processes stretch long calls more than short ones:
+Same raw points, same process, the methods interleaved (harness.compare:
+medians of ``--repeats`` warm runs, the load average beside each row), one
+thread each (``outer.threads = 1``: KISS-ICP and the KD-tree queries; BLAS
+is held at one thread by register() itself):
 
-* ``ours``: ``register(source, target, cfg)`` with the defaults,
-  ``preprocess.voxel_size`` = the voxel and ``outer.threads`` = the thread
-  count (KISS-ICP's threads; KD-tree queries use one thread below 50k
-  points); BLAS held at one thread (estimation/threads.py);
+* ``ours``: ``register(source, target, cfg)``, the default configuration
+  (the voxel derived from the target), verdict and covariance included;
 * ``small_gicp``: ``small_gicp.align(target, source, "GICP",
-  downsampling_resolution=voxel, num_threads=threads)`` (its own voxel
-  grid, k = 10 covariances, KD-tree), max correspondence distance 1 m.
+  downsampling_resolution=voxel, num_threads=1)`` (its own voxel grid,
+  k = 10 covariances, KD-tree), max correspondence distance 1 m.
 
-Cases: the KITTI pair of ../shared/data/kitti_pair against its reference
-(voxels 0.5 and 0.25 m), and simulated 64-beam LiDAR pairs of about 100k
-points a cloud (range noise 2 cm, bearing 2 mrad): consecutive frames of a
-drive, 1 m and 0.6 deg apart (bench_node.py's stream), and two scans 1.5 m
-and 3.4 deg apart with 5 % spurious returns (simulate.lidar_pair), each
-from ``--seeds`` street scenes, voxel 0.5 m.  Threads 1 and 2.  Errors
-(rotation, translation) beside the times; ratio = ours / small_gicp.
+Cases: the KITTI pair of ../shared/data (peer at 0.25 m), a 100k-point
+street pair (simulated 64-beam scans, 1730 azimuth steps, two consecutive
+frames of a drive 1 m and 0.6 deg apart; peer at 0.5 m), a 64-beam scan
+pair of about 65k points (1152 azimuth steps; peer at 0.5 m), and the
+sequential case: each 64-beam frame of a drive registered to the previous
+one with one KissFrontEnd, as the node's sequential mode does (the last
+source prepared is the next target; no peer).  Errors in harness's
+convention beside the times.
 
-``--cold`` also starts fresh processes (``python -c``) that import the
-package and time their first register() on the KITTI pair three ways:
-with the kernels' disk cache as installed, with an empty cache
-(NUMBA_CACHE_DIR of its own: compilation), and after the node's
-warm_up() (what the node's first pair costs), each beside the second call.
-
-Prints markdown tables and writes benchmarks/results/bench_speed.json.
+The stage budget: the median seconds of each stage of
+``RegistrationResult.timing`` and its share of the total, per case.
+``--before FILE`` prints the stage budget of an earlier run (its JSON)
+beside this one's.  Writes benchmarks/results/bench_speed.json and
+publishes the tables to docs/speed.md and benchmarks/RESULTS.md.
 """
 
-import argparse
 import json
 import os
-import platform
-import subprocess
 import sys
-import tempfile
-import time
 
 import numpy as np
 
-from lie_registration.apps.datasets import shared_data_dir
-from lie_registration.clouds import simulate
-from lie_registration.clouds.files import read_cloud
-from lie_registration.estimation import so3
-from lie_registration.estimation.estimate import SimilarityEstimate
-from lie_registration.registration.config import RegistrationConfig
-from lie_registration.registration.pipeline import register
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import harness  # noqa: E402
 
-HERE = os.path.dirname(os.path.abspath(__file__))
+from lie_registration.clouds import simulate  # noqa: E402
+from lie_registration.registration import defaults  # noqa: E402
+from lie_registration.registration.config import (  # noqa: E402
+    RegistrationConfig)
+from lie_registration.registration.correspondence import (  # noqa: E402
+    KissFrontEnd)
+from lie_registration.registration.pipeline import register  # noqa: E402
 
-
-def kitti():
-    """Return (source, target, truth) of the KITTI pair, or None."""
-    try:
-        d = os.path.join(shared_data_dir(), "kitti_pair")
-    except FileNotFoundError:
-        return None
-    ref = np.loadtxt(os.path.join(d, "T_target_source.txt"))
-    return (read_cloud(os.path.join(d, "source.ply")),
-            read_cloud(os.path.join(d, "target.ply")),
-            SimilarityEstimate.from_matrix(ref))
+STAGES = ("preprocess", "pair_model", "kiss_icp", "association",
+          "estimation", "uncertainty", "verdict")
+DOCS = os.path.join(harness.ROOT, "docs", "speed.md")
 
 
-def synthetic(seed, hard=False):
-    """
-    Return (source, target, truth): two 100k-point scans of a street.
-
-    As bench_node.py's stream (the node's case): consecutive frames of a
-    drive, 1 m and 0.01 rad apart, independent noise; ``hard``: the scans
-    of simulate.lidar_pair, 1.5 m and 0.06 rad apart, 5 % outliers.
-    """
-    if hard:
-        return simulate.lidar_pair(seed, beams=64, azimuth_steps=1730,
-                                   outlier_fraction=0.05)
+def drive(frames: int, azimuth_steps: int, seed: int = 0):
+    """Return 64-beam scans of one street from a car 1 m, 0.6 deg a frame."""
     scene = simulate.urban_scene(seed)
     rng = np.random.default_rng(seed)
     poses = [simulate.pose(0.01 * k, (-6.0 + k, 0.05 * k, 1.8))
-             for k in range(2)]
-    scans = [simulate.lidar_scan(scene, p, rng, beams=64, azimuth_steps=1730)
-             for p in poses]
-    rel = np.linalg.inv(poses[0]) @ poses[1]
-    return scans[1], scans[0], SimilarityEstimate(rotation=rel[:3, :3],
-                                                  translation=rel[:3, 3])
+             for k in range(frames)]
+    scans = [simulate.lidar_scan(scene, p, rng, beams=64,
+                                 azimuth_steps=azimuth_steps) for p in poses]
+    rel = [np.linalg.inv(poses[k]) @ poses[k + 1] for k in range(frames - 1)]
+    return scans, rel
 
 
-def ours(voxel, threads):
-    """Return run(source, target) -> estimate for our pipeline."""
+def config() -> RegistrationConfig:
+    """Return the default configuration on one thread."""
     cfg = RegistrationConfig()
-    cfg.preprocess.voxel_size = voxel
-    cfg.outer.threads = threads
-    cfg.validate()
-
-    def run(source, target):
-        return register(source, target, cfg).estimate
-    return run
+    cfg.outer.threads = 1
+    return cfg
 
 
-def small_gicp_run(voxel, threads):
-    """Return run(source, target) -> estimate for small_gicp's GICP."""
+def small_gicp_run(source, target, voxel):
+    """Return run() -> 4x4 of small_gicp's GICP on one thread."""
     import small_gicp
 
-    def run(source, target):
+    def run():
         res = small_gicp.align(target.points, source.points,
                                registration_type="GICP",
                                downsampling_resolution=voxel,
                                max_correspondence_distance=1.0,
-                               num_threads=threads)
-        return SimilarityEstimate.from_matrix(res.T_target_source)
+                               num_threads=1)
+        return res.T_target_source
     return run
 
 
-def errors(est, truth):
-    """Return (rotation error rad, translation error m)."""
-    return (float(so3.angle(est.rotation @ truth.rotation.T)),
-            float(np.linalg.norm(est.translation - truth.translation)))
+def pair_case(name, source, target, truth, peer_voxel, repeats):
+    """Time ours and small_gicp on one pair; return a row."""
+    cfg = config()
+    results = []
+
+    def ours():
+        res = register(source, target, cfg)
+        results.append(res)
+        return res
+    load = harness.load_average()
+    t = harness.compare({"ours": ours, "small_gicp": small_gicp_run(
+        source, target, peer_voxel)}, repeats)
+    res = t["ours"].result
+    return {"case": name, "points": [len(source), len(target)],
+            "ours_ms": 1e3 * t["ours"].median,
+            "peer_ms": 1e3 * t["small_gicp"].median,
+            "ratio": harness.ratio(t, "ours", "small_gicp"),
+            "peer": f"small_gicp GICP {peer_voxel:g} m",
+            "status": res.status, "voxel": res.config.preprocess.voxel_size,
+            "ml_points": [res.num_source, res.num_target],
+            "errors": harness.pose_errors(res.estimate, truth),
+            "peer_errors": harness.pose_errors(t["small_gicp"].result, truth),
+            "stages": stage_budget(results[1:]),
+            "load": [load, harness.load_average()],
+            "timing": {k: v.to_dict() for k, v in t.items()}}
 
 
-def compare(case, source, target, truth, voxel, threads, repeats):
-    """Time ours and small_gicp interleaved; return one row."""
-    methods = {"ours": ours(voxel, threads),
-               "small_gicp": small_gicp_run(voxel, threads)}
-    times = {k: [] for k in methods}
-    cpu = {k: [] for k in methods}
-    err = {}
-    for name, run in methods.items():           # warm-up, and the errors
-        err[name] = errors(run(source, target), truth)
-    load = os.getloadavg()[0]
-    for _ in range(repeats):
-        for name, run in methods.items():
-            c0, t0 = time.process_time(), time.perf_counter()
-            run(source, target)
-            times[name].append(time.perf_counter() - t0)
-            cpu[name].append(time.process_time() - c0)
-    med = {k: float(np.median(v)) for k, v in times.items()}
-    med_cpu = {k: float(np.median(v)) for k, v in cpu.items()}
-    return {"case": case, "voxel": voxel, "threads": threads,
-            "points": [len(source), len(target)],
-            "median_s": med, "times_s": times, "median_cpu_s": med_cpu,
-            "ratio": med["ours"] / med["small_gicp"],
-            "cpu_ratio": med_cpu["ours"] / med_cpu["small_gicp"],
-            "rotation_error": {k: v[0] for k, v in err.items()},
-            "translation_error": {k: v[1] for k, v in err.items()},
-            "load_average": [load, os.getloadavg()[0]]}
+def sequential_case(frames, repeats):
+    """Register each 64-beam frame to the previous one, one front end."""
+    scans, rel = drive(frames, 1152)
+    cfg, _ = defaults.derive(config(), scans[0])
+    load = harness.load_average()
+    walls, results, errs = [], [], []
+    for rep in range(repeats + 1):
+        front = KissFrontEnd(cfg)
+        for k in range(1, frames):
+            res, wall, _ = harness.timed(register, scans[k], scans[k - 1],
+                                         cfg, front_end=front)
+            if rep:                     # the first pass warms up
+                walls.append(wall)
+                results.append(res)
+                errs.append(harness.pose_errors(res.estimate, rel[k - 1]))
+    return {"case": "64-beam frames in sequence", "points":
+            [len(scans[1]), len(scans[0])], "ours_ms": 1e3 * np.median(walls),
+            "p95_ms": 1e3 * float(np.percentile(walls, 95)),
+            "status": ",".join(sorted({r.status for r in results})),
+            "voxel": cfg.preprocess.voxel_size,
+            "ml_points": [results[0].num_source, results[0].num_target],
+            "errors": {k: float(np.median([e[k] for e in errs]))
+                       for k in errs[0]},
+            "stages": stage_budget(results),
+            "load": [load, harness.load_average()]}
 
 
-COLD = r"""
-import json, os, sys, time
-t0 = time.perf_counter()
-from lie_registration.apps.datasets import shared_data_dir
-from lie_registration.clouds.files import read_cloud
-from lie_registration.registration.pipeline import register
-d = os.path.join(shared_data_dir(), "kitti_pair")
-src = read_cloud(os.path.join(d, "source.ply"))
-tgt = read_cloud(os.path.join(d, "target.ply"))
-t_import = time.perf_counter() - t0
-t_warm = 0.0
-if sys.argv[1] == "warm_up":
-    from lie_registration.registration.config import RegistrationConfig
-    from lie_registration.rosmsg.session import RegistrationSession
-    t_warm = RegistrationSession(RegistrationConfig(), None).warm_up()
-t1 = time.perf_counter(); register(src, tgt)
-t2 = time.perf_counter(); register(src, tgt)
-t3 = time.perf_counter()
-print(json.dumps({"import_and_read_s": t_import, "warm_up_s": t_warm,
-                  "first_s": t2 - t1, "second_s": t3 - t2}))
-"""
-
-
-def cold_starts():
-    """Time the first register() of fresh processes (see module doc)."""
-    out = {}
-    with tempfile.TemporaryDirectory(prefix="numba_cache_") as empty:
-        for name, mode, env in (
-                ("cache as installed", "plain", {}),
-                ("empty cache (compiles)", "plain",
-                 {"NUMBA_CACHE_DIR": empty}),
-                ("after the node's warm_up()", "warm_up", {})):
-            proc = subprocess.run(
-                [sys.executable, "-c", COLD, mode], capture_output=True,
-                text=True, env=dict(os.environ, **env), timeout=600)
-            if proc.returncode:
-                raise RuntimeError(proc.stderr)
-            out[name] = json.loads(proc.stdout.splitlines()[-1])
+def stage_budget(results) -> dict:
+    """Median seconds of each stage and its share of the median total."""
+    total = float(np.median([r.timing["total"] for r in results]))
+    out = {"total_ms": 1e3 * total}
+    for stage in STAGES:
+        v = float(np.median([r.timing.get(stage, 0.0) for r in results]))
+        out[stage] = {"ms": 1e3 * v, "share": v / total}
+    named = sum(out[s]["ms"] for s in STAGES)
+    out["other"] = {"ms": out["total_ms"] - named,
+                    "share": 1.0 - named / out["total_ms"]}
     return out
 
 
-def main():
-    """Run the benchmark, print its tables, write its JSON."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
-    parser.add_argument("--repeats", type=int, default=9)
-    parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
-    parser.add_argument("--kitti-voxels", type=float, nargs="+",
-                        default=[0.5, 0.25])
-    parser.add_argument("--cold", action="store_true",
-                        help="also time first registrations in new "
-                        "processes")
-    parser.add_argument("--out", default=os.path.join(HERE, "results",
-                                                      "bench_speed.json"))
-    args = parser.parse_args()
-    rows = []
-    pair = kitti()
-    if pair is not None:
-        for voxel in args.kitti_voxels:
-            for threads in args.threads:
-                rows.append(compare("KITTI pair", *pair, voxel, threads,
-                                    args.repeats))
-    for seed in range(args.seeds):
-        for hard in (False, True):
-            data = synthetic(seed, hard)
-            name = "100k-point pair" + (", 1.5 m / 3.4 deg" if hard
-                                        else ", 1 m / 0.6 deg")
-            for threads in args.threads:
-                rows.append(compare(f"{name}, seed {seed}", *data, 0.5,
-                                    threads, args.repeats))
-    print(f"register() against small_gicp GICP: medians of {args.repeats} "
-          f"interleaved runs, {os.cpu_count()} CPUs")
-    print("| case | voxel (m) | threads | ours (ms) | small_gicp (ms) | "
-          "ours / small_gicp, wall (CPU) | rot. error ours / sg (mrad) | "
-          "transl. error ours / sg (mm) | load |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+def cases_table(rows) -> str:
+    """Return the Markdown table of the cases."""
+    lines = ["| case | points | ML points | ours (ms) | peer | peer (ms) | "
+             "ours / peer | error ours (mm, deg) | error peer (mm, deg) | "
+             "status | load |",
+             "|---|---:|---:|---:|---|---:|---:|---:|---:|---|---:|"]
     for r in rows:
-        m, re, te = r["median_s"], r["rotation_error"], r[
-            "translation_error"]
-        # CPU time sums threads: a ratio only for one thread each.
-        cpu = f" ({r['cpu_ratio']:.2f})" if r["threads"] == 1 else ""
-        print(f"| {r['case']} | {r['voxel']:g} | {r['threads']} | "
-              f"{1e3 * m['ours']:.1f} | {1e3 * m['small_gicp']:.1f} | "
-              f"{r['ratio']:.2f}{cpu} | {1e3 * re['ours']:.2f} / "
-              f"{1e3 * re['small_gicp']:.2f} | {1e3 * te['ours']:.1f} / "
-              f"{1e3 * te['small_gicp']:.1f} | "
-              f"{r['load_average'][0]:.1f} |")
-    cold = cold_starts() if args.cold and pair is not None else {}
-    if cold:
-        print("\nfirst register() of a new process on the KITTI pair (s):")
-        print("| start | import + read | warm_up | first call | second call "
-              "|")
-        print("|---|---:|---:|---:|---:|")
-        for name, c in cold.items():
-            print(f"| {name} | {c['import_and_read_s']:.2f} | "
-                  f"{c['warm_up_s']:.2f} | {c['first_s']:.3f} | "
-                  f"{c['second_s']:.3f} |")
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump({"benchmark": "speed", "machine": platform.platform(),
-                   "cpus": os.cpu_count(), "arguments": vars(args),
-                   "rows": rows, "cold_starts": cold}, f, indent=1)
-    print(f"wrote {args.out}")
+        e, p = r["errors"], r.get("peer_errors")
+        ours = f"{r['ours_ms']:.1f}"
+        if "p95_ms" in r:
+            ours += f" (p95 {r['p95_ms']:.1f})"
+        peer = ["-"] * 4 if p is None else [
+            r["peer"], f"{r['peer_ms']:.1f}", f"{r['ratio']:.2f}",
+            f"{1e3 * p['translation_m']:.1f}, {p['rotation_deg']:.3f}"]
+        cells = [r["case"], f"{r['points'][0]:,}", f"{r['ml_points'][0]:,}",
+                 ours] + peer[:3] + [
+            f"{1e3 * e['translation_m']:.1f}, {e['rotation_deg']:.3f}",
+            peer[3], r["status"], f"{r['load'][0]:.1f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def budget_table(rows, before=None) -> str:
+    """Return the stage budget (ms and share), with an earlier run's."""
+    old = {r["case"]: r["stages"] for r in (before or {}).get("rows", [])}
+    head = "| case | " + " | ".join(STAGES + ("other", "total")) + " |"
+    lines = [head, "|---|" + "---:|" * (len(STAGES) + 2)]
+    for r in rows:
+        for label, st in (("before", old.get(r["case"])),
+                          ("", r["stages"])):
+            if st is None:
+                continue
+            cells = [f"{st[s]['ms']:.1f} ({100 * st[s]['share']:.0f} %)"
+                     for s in STAGES + ("other",)]
+            name = r["case"] + (f", {label}" if label else "")
+            lines.append(f"| {name} | " + " | ".join(cells)
+                         + f" | {st['total_ms']:.1f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    """Run the cases, print and publish the tables, write the JSON."""
+    p = harness.arguments(__doc__.splitlines()[1])
+    p.add_argument("--frames", type=int, default=8,
+                   help="frames of the sequential case")
+    p.add_argument("--before", help="an earlier bench_speed.json whose "
+                   "stage budget to print beside this one's")
+    args = p.parse_args(argv)
+    repeats = 3 if args.quick else args.repeats
+    rows = []
+    pair = harness.kitti_pair()
+    if pair is not None:
+        rows.append(pair_case("KITTI pair", *pair, 0.25, repeats))
+    scans, rel = drive(2, 1730)
+    rows.append(pair_case("100k-point street pair", scans[1], scans[0],
+                          rel[0], 0.5, repeats))
+    scans, rel = drive(2, 1152)
+    rows.append(pair_case("64-beam scan pair", scans[1], scans[0], rel[0],
+                          0.5, repeats))
+    rows.append(sequential_case(4 if args.quick else args.frames,
+                                max(1, repeats // 3)))
+    before = None
+    if args.before:
+        with open(args.before) as f:
+            before = json.load(f)
+    cases, budget = cases_table(rows), budget_table(rows, before)
+    print(f"register() beside small_gicp, one thread, medians of {repeats}\n"
+          f"{cases}\n\nstage budget, ms (share of the total)\n{budget}")
+    path = harness.write_json("bench_speed", {"repeats": repeats,
+                                              "rows": rows})
+    if not args.no_publish:
+        text = (f"Medians of {repeats} interleaved runs, one thread each "
+                f"(`benchmarks/bench_speed.py`).\n\n{cases}\n\n"
+                f"Stage budget, ms (share of the total):\n\n{budget}\n")
+        for md in (DOCS, harness.RESULTS_MD):
+            harness.publish(md, "bench_speed", text)
+    print(f"wrote {path}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

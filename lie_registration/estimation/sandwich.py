@@ -60,7 +60,8 @@ def point_gradients(ev: Evaluation, s: float) -> np.ndarray:
 
 
 def pair_gradients(source, target, source_cov, target_cov,
-                   estimate: SimilarityEstimate) -> np.ndarray:
+                   estimate: SimilarityEstimate, cov_index=None
+                   ) -> np.ndarray:
     """
     Return the (7, N) per-pair gradients ``dJ_a/d(w, t, s)`` at ``estimate``.
 
@@ -69,10 +70,12 @@ def pair_gradients(source, target, source_cov, target_cov,
     different pair sets at different estimates can be compared, as a
     finite difference over re-associated pairs needs.  Inputs are trusted
     (checked arrays of equal length); the sum over pairs is the gradient
-    of cost_and_gradient.
+    of cost_and_gradient.  ``cov_index`` = (si, ti): the covariances are
+    whole clouds' and pair a has ``source_cov[si[a]]`` and
+    ``target_cov[ti[a]]`` (nothing gathered; problem.Problem).
     """
     prob = Problem(np.asarray(source, float), np.asarray(target, float),
-                   source_cov, target_cov, centre=False)
+                   source_cov, target_cov, centre=False, cov_index=cov_index)
     r, s = estimate.rotation, estimate.scale
     tn = prob.to_normalized(r, estimate.translation, s)
     if prob.compiled:                   # kernels.point_gradients: one pass

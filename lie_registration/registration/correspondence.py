@@ -19,14 +19,7 @@ along the surface.  Across the surface it adds almost nothing, so there
 the measurement covariances decide: the estimate becomes a covariance-
 weighted plane-to-plane fit with the sensor's real depth/lateral noise.
 
-Pairs are formed in both directions (``SymmetricAssociator``): every
-mapped source point with its nearest target point and every target point
-with its nearest source point.  One-sided nearest neighbours on noisy
-curved surfaces are biased: the nearest of the noisy target points lies
-on the denser, concave side, which shrinks the target towards the source
-(measured: scale -0.45 % from source to target, +0.41 % from target to
-source, at noise 1 % of a 0.35 m object); pooled, the two biases cancel
-to first order (-0.02 %).
+The pairs themselves, in both directions, come from association.py.
 
 Pairs are gated by their Mahalanobis distance under the current W
 (chi-square with 3 d.o.f.); while the residuals still exceed the model
@@ -34,8 +27,6 @@ Pairs are gated by their Mahalanobis distance under the current W
 """
 
 import functools
-import os
-from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
@@ -44,6 +35,7 @@ from scipy.stats import chi2
 from lie_registration.clouds import covariance
 from lie_registration.clouds import kernels as cloud_kernels
 from lie_registration.clouds.neighbours import NeighbourIndex
+from lie_registration.registration.association import Pairs
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.estimation import kernels, so3
 from lie_registration.estimation.estimate import SimilarityEstimate
@@ -101,6 +93,9 @@ class KissFrontEnd:
         from kiss_icp.threshold import get_threshold_estimator
 
         self.cfg = cfg
+        # The stream's last source as (input cloud, prepared.PreparedCloud):
+        # the next registration's target (prepared.kept_target).
+        self.kept = None
         self._kiss = kiss_config(cfg)
         self._threshold = get_threshold_estimator(self._kiss)
         self._registration = get_registration(self._kiss)
@@ -238,95 +233,6 @@ def _pair_shapes_from(local: np.ndarray, base2: float) -> np.ndarray:
 # of its in-plane variance across it (GICP's epsilon).
 LINE_RATIO = 0.05
 PLANE_EPSILON = 1e-3
-
-
-@dataclass
-class Pairs:
-    """Index pairs (source, target)."""
-
-    source: np.ndarray          # (M,) indices into the source
-    target: np.ndarray          # (M,) indices into the target
-
-    def select(self, mask: np.ndarray) -> "Pairs":
-        """Return the pairs where ``mask`` is true."""
-        return Pairs(self.source[mask], self.target[mask])
-
-
-class Associator:
-    """
-    Nearest-neighbour pairs into one target cloud (KD-tree built once).
-
-    The tree is clouds/neighbours.py's NeighbourIndex (small_gicp's KD-tree,
-    chosen by benchmarks/bench_kdtree.py); ``index`` is there for the
-    target's surface covariances too.
-    """
-
-    def __init__(self, target_points: np.ndarray, workers: int = 0):
-        """Index the target points; workers 0 means all cores."""
-        self.points = np.asarray(target_points)
-        self.index = NeighbourIndex(self.points, workers if workers > 0
-                                    else (os.cpu_count() or 1))
-
-    def nearest(self, mapped_source: np.ndarray, max_distance: float
-                ) -> Pairs:
-        """Return the pairs whose nearest target lies within max_distance."""
-        idx, d2 = self.index.nearest(mapped_source)
-        ok = np.flatnonzero(d2 <= max_distance * max_distance)
-        return Pairs(ok, idx[ok])
-
-
-class SymmetricAssociator:
-    """
-    Nearest-neighbour pairs in both directions, pooled (module doc).
-
-    ``pairs(estimate, max_distance)``: the forward pairs (mapped source ->
-    nearest target within max_distance) and the reverse pairs (target ->
-    nearest source within max_distance / s in the source frame, the same
-    distance in the target frame): the forward pairs first, then the
-    reverse pairs that are not already among them (mutual nearest
-    neighbours appear once).  ``mapped`` is the source already mapped by
-    ``estimate`` when the caller has it.
-    """
-
-    def __init__(self, source_points: np.ndarray, target_points: np.ndarray,
-                 workers: int = 0):
-        """Index both clouds (two KD-trees, built once)."""
-        self.forward = Associator(target_points, workers)
-        self.reverse = Associator(source_points, workers)
-        self.num_target = len(target_points)
-
-    def pairs(self, estimate: SimilarityEstimate, max_distance: float,
-              mapped: Optional[np.ndarray] = None, source_subset=None,
-              target_subset=None) -> Pairs:
-        """
-        Return the pooled pairs under ``estimate``.
-
-        ``source_subset`` / ``target_subset`` (index arrays) restrict the
-        queries of each direction to those points (a random subsample for
-        a cheaper estimate of how the pairs move, uncertainty.py).
-        """
-        src_pts = self.reverse.points
-        tgt_pts = self.forward.points
-        src_q = (np.arange(len(src_pts)) if source_subset is None
-                 else np.asarray(source_subset))
-        tgt_q = (np.arange(len(tgt_pts)) if target_subset is None
-                 else np.asarray(target_subset))
-        if mapped is None:
-            mapped = estimate.apply(src_pts[src_q])
-        elif source_subset is not None:
-            mapped = mapped[src_q]
-        fwd = self.forward.nearest(mapped, max_distance)
-        back = estimate.inverse().apply(tgt_pts[tgt_q])
-        rev = self.reverse.nearest(back, max_distance / estimate.scale)
-        # A reverse pair duplicates a forward one when the two points are
-        # each other's nearest neighbours: drop those (O(n), no sort).
-        src_fwd = src_q[fwd.source]
-        partner = np.full(len(src_pts), -1, dtype=np.int64)
-        partner[src_fwd] = fwd.target
-        rev_src, rev_tgt = rev.target, tgt_q[rev.source]
-        new = partner[rev_src] != rev_tgt
-        return Pairs(np.concatenate([src_fwd, rev_src[new]]),
-                     np.concatenate([fwd.target, rev_tgt[new]]))
 
 
 def gate(pairs: Pairs, mapped_source, target_points, source_cov,

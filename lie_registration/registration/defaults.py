@@ -33,12 +33,11 @@ Explicit settings win.  ``derive`` returns the configuration with the
 values filled in and what it chose, which the node logs and results carry.
 """
 
-from typing import Dict, Tuple
+from typing import Dict, Optional, Tuple
 
 import numpy as np
-from scipy.spatial import cKDTree
-
 from lie_registration.clouds.cloud import Cloud
+from lie_registration.clouds.neighbours import NeighbourIndex
 from lie_registration.registration.config import AUTO, RegistrationConfig
 
 SUBSAMPLE = 4000
@@ -71,18 +70,22 @@ def spacing(points: np.ndarray, seed: int = 0) -> float:
     m = min(n, SUBSAMPLE)
     pick = points if m == n else points[
         np.random.default_rng(seed).choice(n, m, replace=False)]
-    dist, _ = cKDTree(pick).query(pick, k=2)
-    d = dist[:, 1]
+    _, d2 = NeighbourIndex(pick).knn(pick, 2)
+    d = np.sqrt(d2[:, 1])
     d = d[d > 0]
     if not len(d):
         return 0.0
     return float(2.0 * np.median(d) * np.sqrt(m / n))
 
 
-def voxel_for(cloud: Cloud) -> float:
-    """Return the voxel size this module's rule gives for one cloud (m)."""
+def voxel_for(cloud: Cloud, span: Optional[float] = None) -> float:
+    """
+    Return the voxel size this module's rule gives for one cloud (m).
+
+    ``span``: the cloud's extent when the caller has it.
+    """
     pts = cloud.points
-    span = extent(pts)
+    span = extent(pts) if span is None else span
     gap = spacing(pts)
     voxel = max(span / VOXELS_ACROSS, 2.0 * gap,
                 gap * np.sqrt(len(pts) / MAX_POINTS))
@@ -91,7 +94,8 @@ def voxel_for(cloud: Cloud) -> float:
     voxel = float(np.clip(voxel, 1e-4, 100.0))
     # A cloud denser near its sensor than far from it has more occupied
     # voxels than n (step / voxel)^2 says: count them, and widen once.
-    occupied = len(Cloud(pts).voxel_downsample(voxel, "first"))
+    grid = Cloud.trusted(pts, None)
+    occupied = len(grid.voxel_downsample(voxel, "first"))
     if occupied > MAX_POINTS:
         voxel = min(voxel * np.sqrt(occupied / MAX_POINTS), 100.0)
     return float(voxel)
@@ -111,10 +115,10 @@ def derive(cfg: RegistrationConfig, target: Cloud
     out = RegistrationConfig.from_dict(cfg.to_dict())
     chosen: Dict[str, float] = {}
     voxel = cfg.preprocess.voxel_size
-    if voxel == 0.0:
-        voxel = voxel_for(target)
-        chosen["preprocess.voxel_size"] = voxel
     span = extent(target.points)
+    if voxel == 0.0:
+        voxel = voxel_for(target, span)
+        chosen["preprocess.voxel_size"] = voxel
     rules = {"correspondence.kiss_voxel_size": max(2.0 * voxel,
                                                    span / KISS_ACROSS),
              "correspondence.initial_threshold": max(4.0 * voxel,

@@ -42,20 +42,21 @@ from lie_registration.clouds.cloud import Cloud
 from lie_registration.registration.features import (after_global_start,
                                                     global_start,
                                                     GlobalStartError)
-from lie_registration.estimation import so3
-from lie_registration.estimation.checks import (check_pair,
-                                                EstimationInputError, MODELS)
+from lie_registration.estimation.checks import EstimationInputError
 from lie_registration.estimation.estimate import SimilarityEstimate
-from lie_registration.estimation.similarity import refine_similarity
 from lie_registration.estimation.threads import single_blas_thread
 from lie_registration.registration import defaults, robust_paths, verdict
-from lie_registration.registration.anderson import Anderson
 from lie_registration.registration.config import RegistrationConfig
-from lie_registration.registration.correspondence import (
-    gate, gate_inflation, KissFrontEnd, Pairs, surface_covariances,
-    SymmetricAssociator)
+from lie_registration.registration.correspondence import (gate_inflation,
+                                                          KissFrontEnd)
 from lie_registration.registration.errors import RegistrationError
 from lie_registration.registration.frames import LocalFrame
+from lie_registration.registration.loop import (associate_and_estimate,
+                                                estimate, estimate_on,
+                                                min_pairs)
+from lie_registration.registration.prepared import (check_size, kept_target,
+                                                    PairProblem, prepare,
+                                                    settings_key)
 from lie_registration.registration.preprocess import preprocess
 from lie_registration.registration.uncertainty import (association_covariance,
                                                        perturbed)
@@ -183,20 +184,29 @@ def _register(source, target, config, initial, front_end):
                                t_start)
     cfg, derived = defaults.derive(cfg, target)
     voxel = cfg.preprocess.voxel_size
+    key = settings_key(cfg, voxel)
     src, src_idx = preprocess(source, cfg, voxel)
-    tgt, tgt_idx = preprocess(target, cfg, voxel)
-    _check_size(src, "source")
-    _check_size(tgt, "target")
+    kept = kept_target(front_end, target, key)
+    tgt, tgt_idx = ((kept.cloud, kept.index) if kept is not None
+                    else preprocess(target, cfg, voxel))
+    check_size(src, "source")
+    check_size(tgt, "target")
     t0 = time.perf_counter()
     start = resolve_initial(initial, src, tgt, cfg)
     timing["initial"] = time.perf_counter() - t0
-    if (cfg.outer.initial if initial is None else initial) == "global":
+    if _is_global(initial, cfg):
         cfg = after_global_start(cfg)
     frame = LocalFrame.for_clouds(src, tgt)
     timing["preprocess"] = time.perf_counter() - t_start
-    problem = _Problem(source, frame.cloud(src, "source"), src_idx,
-                       frame.cloud(tgt, "target"), tgt_idx, cfg, voxel,
-                       timing, frame)
+    t0 = time.perf_counter()
+    if kept is None or np.any(frame.target):
+        kept = prepare(frame.cloud(tgt, "target"), tgt_idx, cfg, voxel)
+    prepared = prepare(frame.cloud(src, "source"), src_idx, cfg, voxel,
+                       key if not np.any(frame.source) else ())
+    timing["pair_model"] = time.perf_counter() - t0
+    problem = PairProblem(source, prepared, kept, cfg, voxel, timing, frame)
+    if front_end is not None:
+        front_end.kept = (source, prepared)
     result = _register_unpaired(problem, frame.to_local(start), front_end,
                                 t_start)
     result.derived = derived
@@ -206,6 +216,11 @@ def _register(source, target, config, initial, front_end):
         frame.from_local(result.estimate)
         frame.from_local(result.initial)
     return result
+
+
+def _is_global(initial, cfg) -> bool:
+    spec = cfg.outer.initial if initial is None else initial
+    return isinstance(spec, str) and spec == "global"
 
 
 def _register_index(source, target, cfg, initial, timing, t_start):
@@ -221,9 +236,10 @@ def _register_index(source, target, cfg, initial, timing, t_start):
     common = np.intersect1d(src_idx, tgt_idx)
     src = src.select(np.searchsorted(src_idx, common))
     tgt = tgt.select(np.searchsorted(tgt_idx, common))
-    _check_size(src, "source")
-    _check_size(tgt, "target")
-    absolute = _absolute(src, tgt)
+    check_size(src, "source")
+    check_size(tgt, "target")
+    absolute = (src.covariance_kind == "absolute"
+                and tgt.covariance_kind == "absolute")
     robust = cfg.estimation.robust
     start = (SimilarityEstimate() if robust else
              resolve_initial(initial, src, tgt, cfg))
@@ -233,9 +249,9 @@ def _register_index(source, target, cfg, initial, timing, t_start):
         est = robust_paths.robust_index_estimate(src, tgt, cfg, absolute)
         keep = est.inliers
     else:
-        est = _estimate(src.points, tgt.points, src.covariances,
-                        tgt.covariances, cfg, start, absolute,
-                        cfg.estimation.max_iterations)
+        est = estimate(src.points, tgt.points, src.covariances,
+                       tgt.covariances, cfg, start, absolute,
+                       cfg.estimation.max_iterations)
         keep = np.ones(len(src), bool)
     timing["estimation"] = time.perf_counter() - t0
     status, reasons, evidence = verdict.judge_known_pairs(est, absolute, cfg)
@@ -247,89 +263,7 @@ def _register_index(source, target, cfg, initial, timing, t_start):
         reasons, evidence, covariance_given_pairs=est.covariance.copy())
 
 
-def _absolute(src: Cloud, tgt: Cloud) -> bool:
-    return (src.covariance_kind == "absolute"
-            and tgt.covariance_kind == "absolute")
-
-
-class _Problem:
-    """The preprocessed pair: clouds, covariances with the pair model, trees."""
-
-    def __init__(self, source_raw, src, src_idx, tgt, tgt_idx, cfg, voxel,
-                 timing, frame: LocalFrame):
-        t0 = time.perf_counter()
-        self.source_raw = source_raw
-        self.frame = frame
-        self.cfg = cfg
-        self.voxel = voxel
-        self.timing = timing
-        self.absolute = _absolute(src, tgt)
-        self.tgt, self.tgt_idx = tgt, tgt_idx
-        self.tgt_cov = self._pair_model(tgt, voxel)
-        self.source_voxel_scale = 1.0
-        self._set_source(src, src_idx)
-        timing["association"] = time.perf_counter() - t0
-        timing["estimation"] = 0.0
-        timing["kiss_icp"] = 0.0
-
-    def _pair_model(self, cloud: Cloud, spacing: float) -> np.ndarray:
-        c = self.cfg.correspondence
-        if c.pair_model != "surface":
-            return cloud.covariances
-        return cloud.covariances + surface_covariances(
-            cloud.points, spacing, c.surface_spread, c.pair_k)
-
-    def _set_source(self, src, src_idx):
-        self.src, self.src_idx = src, src_idx
-        self.src_cov = self._pair_model(
-            src, self.voxel / self.source_voxel_scale)
-        self.assoc = SymmetricAssociator(src.points, self.tgt.points,
-                                         self.cfg.outer.threads)
-
-    def revoxelize_source(self, scale: float) -> bool:
-        """Voxelize the source at voxel / scale; False if nothing changed."""
-        if abs(scale / self.source_voxel_scale - 1.0) < 0.02:
-            return False
-        t0 = time.perf_counter()
-        self.source_voxel_scale = scale
-        src, idx = preprocess(self.source_raw, self.cfg, self.voxel / scale)
-        _check_size(src, "source")
-        self._set_source(self.frame.cloud(src, "source"), idx)
-        self.timing["association"] += time.perf_counter() - t0
-        return True
-
-    def associate(self, est: SimilarityEstimate, max_distance: float,
-                  inflation: float, mapped=None, subsets=(None, None)
-                  ) -> Pairs:
-        """
-        Symmetric pairs within max_distance, gated (inflation inf: none).
-
-        ``subsets``: (source, target) index arrays that restrict the
-        queries of each direction (SymmetricAssociator.pairs).
-        """
-        if mapped is None:
-            mapped = est.apply(self.src.points)
-        pairs = self.assoc.pairs(est, max_distance, mapped, *subsets)
-        if np.isfinite(inflation) and len(pairs.source):
-            pairs = pairs.select(gate(
-                pairs, mapped, self.tgt.points, self.src_cov, self.tgt_cov,
-                est, self.cfg.correspondence.gating_probability, inflation))
-        return pairs
-
-
-@dataclass
-class _Loop:
-    """State of the associate-and-estimate loop."""
-
-    estimate: SimilarityEstimate
-    pairs: Pairs
-    iterations: int
-    converged: bool
-    reason: str
-    max_distance: float
-
-
-def _register_unpaired(prob: _Problem, start, front_end, t_start):
+def _register_unpaired(prob: PairProblem, start, front_end, t_start):
     cfg, timing = prob.cfg, prob.timing
     front = front_end or KissFrontEnd(cfg)
 
@@ -342,7 +276,7 @@ def _register_unpaired(prob: _Problem, start, front_end, t_start):
         return pose
 
     def loop(guess, max_iterations, max_distance=None, gated=False):
-        return _associate_and_estimate(
+        return associate_and_estimate(
             prob, guess,
             3.0 * front.sigma if max_distance is None else max_distance,
             max_iterations, gated)
@@ -381,18 +315,10 @@ def _register_unpaired(prob: _Problem, start, front_end, t_start):
         total_iterations += more.iterations
         state = more
     t0 = time.perf_counter()
-    final = _estimate_on(prob, state.pairs, state.estimate)
+    final = estimate_on(prob, state.pairs, state.estimate)
     timing["estimation"] += time.perf_counter() - t0
     return _finish(prob, state, final, kiss_pose, total_iterations,
                    scale_settled, t_start)
-
-
-def _estimate_on(prob: _Problem, pairs: Pairs, start) -> SimilarityEstimate:
-    """Solve the full ML estimate on the given pairs."""
-    si, ti = pairs.source, pairs.target
-    return _estimate(prob.src.points[si], prob.tgt.points[ti],
-                     prob.src_cov[si], prob.tgt_cov[ti], prob.cfg, start,
-                     prob.absolute, prob.cfg.estimation.max_iterations)
 
 
 def _uncertainty(prob, est, associate, cell, stiffness=None):
@@ -431,9 +357,9 @@ def _finish(prob, state, final, kiss_pose, total_iterations, scale_settled,
         # stiffness, the pairs there, and the ML estimate on them.
         step = perturbed(final, unc.newton_step)
         pairs = prob.associate(step, state.max_distance, inflation)
-        if len(pairs.source) >= _min_pairs(cfg):
+        if len(pairs.source) >= min_pairs(cfg):
             state.pairs = pairs
-            final = _estimate_on(prob, pairs, step)
+            final = estimate_on(prob, pairs, step)
             unc = _uncertainty(prob, final, associate, cell, unc.stiffness)
     given_pairs = final.covariance.copy()
     if unc is not None:
@@ -458,129 +384,3 @@ def _finish(prob, state, final, kiss_pose, total_iterations, scale_settled,
         num_target=len(prob.tgt), initial=kiss_pose, config=cfg,
         status=status, reasons=reasons, evidence=evidence,
         covariance_given_pairs=given_pairs)
-
-
-def _associate_and_estimate(prob: _Problem, current, max_distance,
-                            max_iterations, gated=False) -> _Loop:
-    """
-    Alternate symmetric nearest-neighbour pairs, gating and one LM step.
-
-    The pair distance starts at KISS-ICP's 3 sigma and follows 3x the RMS
-    residual down to ``distance_floor`` voxels.  The first association is
-    not gated unless ``gated`` (``current`` then carries sigma_hat).  Stops
-    when the pair set and the estimate stop changing (or the estimate twice
-    in a row).
-    """
-    cfg, timing = prob.cfg, prob.timing
-    outer = cfg.outer
-    floor = cfg.correspondence.distance_floor * prob.voxel
-    est = current if gated else None
-    prev = None
-    stable = 0
-    radius = float(np.sqrt(np.mean(np.sum(prob.src.points ** 2, axis=1))))
-    accel = Anderson(current, radius * current.scale)
-    state = _Loop(current, None, 0, False, "outer iteration limit",
-                  max_distance)
-    mapped = current.apply(prob.src.points)
-    for iteration in range(1, max_iterations + 1):
-        t0 = time.perf_counter()
-        pairs = prob.associate(current, max_distance,
-                               gate_inflation(est, prob.absolute), mapped)
-        timing["association"] += time.perf_counter() - t0
-        if len(pairs.source) < _min_pairs(cfg):
-            raise RegistrationError(
-                f"only {len(pairs.source)} point pairs within "
-                f"{max_distance:.3g} m after gating: the clouds do not "
-                f"overlap under the current estimate")
-        t0 = time.perf_counter()
-        # One LM step per association (as ICP and GICP take one Gauss-
-        # Newton step); the full ML solve runs once the pairs have settled.
-        si, ti = pairs.source, pairs.target
-        est = _estimate(prob.src.points[si], prob.tgt.points[ti],
-                        prob.src_cov[si], prob.tgt_cov[ti], cfg, current,
-                        prob.absolute, max_iterations=1)
-        timing["estimation"] += time.perf_counter() - t0
-        change = _change(est, current)
-        within = _in_sd(est, current) <= outer.precision_tolerance
-        same = prev is not None and _same_pairs(prev, pairs)
-        prev = pairs
-        # The next estimate: Anderson's extrapolation of the plain steps
-        # (anderson.py), the plain step where it is refused.
-        current = accel.step(current, est) or est
-        mapped = est.apply(prob.src.points)
-        residual = np.linalg.norm(prob.tgt.points[ti] - mapped[si], axis=1)
-        if current is not est:
-            mapped = current.apply(prob.src.points)
-        max_distance = float(np.clip(3.0 * np.sqrt(np.mean(residual ** 2)),
-                                     floor, max_distance))
-        state = _Loop(est, pairs, iteration, False, "outer iteration limit",
-                      max_distance)
-        small = within or (change[0] <= outer.rotation_tolerance
-                           and change[1] <= outer.translation_tolerance
-                           and change[2] <= outer.scale_tolerance)
-        stable = stable + 1 if small else 0
-        if small and same:
-            state.converged, state.reason = True, ("pairs and estimate "
-                                                   "unchanged")
-            break
-        if stable >= 2:
-            state.converged, state.reason = True, (
-                "estimate unchanged (pair set still changes at the gate "
-                "boundary)")
-            break
-    return state
-
-
-def _estimate(src, tgt, src_cov, tgt_cov, cfg, start, absolute,
-              max_iterations, statistics=True):
-    e = cfg.estimation
-    try:
-        # Points and covariances were checked once, when the clouds were
-        # made: no second validation per outer iteration.
-        check_pair(src, tgt)
-        return refine_similarity(
-            src, tgt, src_cov, tgt_cov,
-            (start.rotation, start.translation, start.scale), model=e.model,
-            max_iterations=max_iterations, ftol=e.ftol,
-            absolute_covariance=absolute, statistics=statistics)
-    except EstimationInputError as err:
-        raise RegistrationError(f"estimation failed: {err}") from None
-
-
-def _min_pairs(cfg: RegistrationConfig) -> int:
-    return max(3, len(MODELS[cfg.estimation.model]))
-
-
-def _check_size(cloud: Cloud, name: str) -> None:
-    if len(cloud) < 3:
-        raise RegistrationError(
-            f"the {name} cloud has {len(cloud)} points after range filtering "
-            "and downsampling; at least 3 are needed")
-
-
-def _change(a: SimilarityEstimate, b: SimilarityEstimate):
-    return (float(so3.angle(a.rotation @ b.rotation.T)),
-            float(np.linalg.norm(a.translation - b.translation)),
-            abs(a.scale - b.scale))
-
-
-def _in_sd(est: SimilarityEstimate, previous: SimilarityEstimate) -> float:
-    """
-    Return the change from ``previous`` in standard deviations of ``est``.
-
-    ``sqrt(d^T H d) / sigma_hat`` with d = (w, t, s) of the change and H
-    the Gauss-Newton Hessian at est: the Mahalanobis length of the change
-    under the covariance given the pairs.
-    """
-    if est.noise_level <= 0:
-        return np.inf
-    d = np.concatenate([so3.log(est.rotation @ previous.rotation.T),
-                        est.translation - previous.translation,
-                        [est.scale - previous.scale]])
-    return float(np.sqrt(max(d @ est.hessian @ d, 0.0)) / est.noise_level)
-
-
-def _same_pairs(a, b) -> bool:
-    return (len(a.source) == len(b.source)
-            and np.array_equal(a.source, b.source)
-            and np.array_equal(a.target, b.target))

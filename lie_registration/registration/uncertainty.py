@@ -126,8 +126,8 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
 
     def gradient(est, pairs, per_pair=False):
         si, ti = pairs
-        g = pair_gradients(source[si], target[ti], source_cov[si],
-                           target_cov[ti], est)
+        g = pair_gradients(source[si], target[ti], source_cov,
+                           target_cov, est, cov_index=(si, ti))
         return g if per_pair else g.sum(axis=1)
 
     pairs = associate(estimate, (None, None))
