@@ -36,6 +36,7 @@ from lie_registration.estimation.checks import (as_covariances, as_points,
                                                 EstimationInputError, MODELS)
 from lie_registration.estimation.closed_form import closed_form_params
 from lie_registration.estimation.estimate import (as_initial, InitialGuess,
+                                                  pull_back_hessian,
                                                   SimilarityEstimate)
 from lie_registration.estimation.problem import finish, Problem
 from lie_registration.estimation.sym3 import centroid
@@ -76,7 +77,8 @@ def estimate_similarity(source, target, source_cov=None, target_cov=None, *,
         inner loop that passes the same checked arrays again may skip it.
     :param statistics: compute H, the covariance and the degeneracy verdict
         at the solution; an inner loop that needs only (R, t, s), J and
-        sigma_hat may skip it (covariance and hessian are then zero).
+        sigma_hat may skip it (the covariance is then zero and the hessian
+        that of the last step's start).
     :returns: SimilarityEstimate in the conventions at the top of this
         module.
     :raises EstimationInputError: malformed shapes, N < 3, NaN/Inf,
@@ -170,9 +172,11 @@ def _levenberg_marquardt(prob: Problem, model: str, free, r, tn, s,
     iterations = 0
     converged = False
     reason = "iteration limit"
+    hessian = ev.hessian
     while iterations < max_iterations:
         g = ev.gradient[idx]                          # Step 2
-        h = ev.hessian[np.ix_(idx, idx)]
+        hessian = ev.hessian
+        h = hessian[np.ix_(idx, idx)]
         dh = np.diag(np.diag(h))
         while True:
             delta = _solve(h + c_damp * dh, -g)          # Step 3, Eq. (32)
@@ -213,9 +217,23 @@ def _levenberg_marquardt(prob: Problem, model: str, free, r, tn, s,
             rotation=r, translation=prob.from_normalized(r, tn, s),
             scale=float(s), cost=ev.cost, noise_level=float(np.sqrt(sigma2)),
             iterations=iterations, converged=bool(converged),
-            stop_reason=reason, model=model, num_points=prob.n)
+            stop_reason=reason, model=model, num_points=prob.n,
+            hessian=_last_hessian(prob, idx, hessian, r, s))
     return finish(prob, model, r, tn, s, iterations, converged, reason,
                   absolute, ev)
+
+
+def _last_hessian(prob: Problem, idx, hessian, r, s) -> np.ndarray:
+    """
+    H of the last full evaluation, in original coordinates (7 x 7).
+
+    Without statistics the last step's end point is evaluated for J only;
+    the H of its start (one LM step before the end) stands in for it.
+    """
+    h_full = np.zeros((7, 7))
+    sub = np.ix_(idx, idx)
+    h_full[sub] = hessian[sub]
+    return pull_back_hessian(h_full, prob.parameter_jacobian(r, s))
 
 
 def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -146,24 +146,25 @@ class SymmetricAssociator:
         """
         src_pts = self.reverse.points
         tgt_pts = self.forward.points
-        src_q = (np.arange(len(src_pts)) if source_subset is None
-                 else np.asarray(source_subset))
-        tgt_q = (np.arange(len(tgt_pts)) if target_subset is None
-                 else np.asarray(target_subset))
+        src_q = source_subset
+        tgt_q = target_subset
         if mapped is None:
-            mapped = estimate.apply(src_pts[src_q])
-        elif source_subset is not None:
+            mapped = estimate.apply(src_pts if src_q is None
+                                    else src_pts[src_q])
+        elif src_q is not None:
             mapped = mapped[src_q]
-        fwd = self.forward.nearest(mapped, max_distance, source_subset)
-        back = estimate.inverse().apply(tgt_pts[tgt_q])
+        fwd = self.forward.nearest(mapped, max_distance, src_q)
+        back = estimate.inverse().apply(tgt_pts if tgt_q is None
+                                        else tgt_pts[tgt_q])
         rev = self.reverse.nearest(back, max_distance / estimate.scale,
-                                   target_subset)
+                                   tgt_q)
         # A reverse pair duplicates a forward one when the two points are
         # each other's nearest neighbours: drop those (O(n), no sort).
-        src_fwd = src_q[fwd.source]
+        src_fwd = fwd.source if src_q is None else src_q[fwd.source]
         partner = np.full(len(src_pts), -1, dtype=np.int64)
         partner[src_fwd] = fwd.target
-        rev_src, rev_tgt = rev.target, tgt_q[rev.source]
+        rev_src = rev.target
+        rev_tgt = rev.source if tgt_q is None else tgt_q[rev.source]
         new = partner[rev_src] != rev_tgt
         return Pairs(np.concatenate([src_fwd, rev_src[new]]),
                      np.concatenate([fwd.target, rev_tgt[new]]))

@@ -140,10 +140,11 @@ class PairProblem:
         ``subsets``: (source, target) index arrays that restrict the
         queries of each direction (SymmetricAssociator.pairs).
         """
-        if mapped is None:
+        gated = np.isfinite(inflation)
+        if mapped is None and (gated or subsets[0] is None):
             mapped = est.apply(self.src.points)
         pairs = self.assoc.pairs(est, max_distance, mapped, *subsets)
-        if np.isfinite(inflation) and len(pairs.source):
+        if gated and len(pairs.source):
             pairs = pairs.select(gate(
                 pairs, mapped, self.tgt.points, self.src_cov, self.tgt_cov,
                 est, self.cfg.correspondence.gating_probability, inflation))

@@ -181,15 +181,23 @@ def _stiffness(source, target, estimate, associate, gradient, idx, voxel,
                      + [0.5 * voxel * estimate.scale / radius])
     a_sub = np.zeros((7, 7))
     h_sub = np.zeros((7, 7))
+
+    def both(est):
+        # The gradient on the pairs re-associated at est and on the base
+        # pairs, from one evaluation of the pairs' gradients.
+        new = associate(est, subsets, False)
+        g = gradient(est, (np.concatenate([new[0], base[0]]),
+                           np.concatenate([new[1], base[1]])), per_pair=True)
+        m = len(new[0])
+        return g[:, :m].sum(axis=1), g[:, m:].sum(axis=1)
+
     for k in idx:
         step = np.zeros(7)
         step[k] = steps[k]
-        plus, minus = perturbed(estimate, step), perturbed(estimate, -step)
-        a_sub[:, k] = (gradient(plus, associate(plus, subsets, False))
-                       - gradient(minus, associate(minus, subsets, False))
-                       ) / (2.0 * steps[k])
-        h_sub[:, k] = (gradient(plus, base) - gradient(minus, base)
-                       ) / (2.0 * steps[k])
+        (a_plus, h_plus), (a_minus, h_minus) = (
+            both(perturbed(estimate, step)), both(perturbed(estimate, -step)))
+        a_sub[:, k] = (a_plus - a_minus) / (2.0 * steps[k])
+        h_sub[:, k] = (h_plus - h_minus) / (2.0 * steps[k])
     sub = np.ix_(idx, idx)
     stiff = np.zeros((7, 7))
     try:

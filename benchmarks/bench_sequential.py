@@ -1,0 +1,229 @@
+#!/usr/bin/env python3
+"""
+The node in sequential mode: 64-beam scans at 10 Hz through DDS.
+
+registration_node runs as a process of its own with ``node.mode:=
+sequential`` (every other parameter default: best-effort QoS, the voxel
+derived from the first cloud), on Fast DDS on localhost.  This driver
+publishes ``points`` (sensor-data QoS, as a LiDAR driver does) every
+100 ms: simulated 64-beam scans (``simulate.lidar_scan``, 1152 azimuth
+steps, about 65k points, x y z and the six float32 ``cov_*`` fields) of
+one street from a car driving 0.5 m and turning 5 mrad a frame; every
+message is serialized before the timing, a publication only writes a fresh
+header.stamp.  It subscribes to ``registration_node/odom``.
+
+Per run: the frames that got an ``~/odom`` (a frame's odometry has its
+stamp; the first frame only starts the chain), the latency of each (its
+arrival here minus the start of its publish()), p50 / p95 / max, and the
+node's own ``registration_ms`` from /diagnostics.  ``--load N`` runs N
+CPU-bound processes meanwhile (bench_node.py's busy loops): the "one more
+CPU-bound process" case is ``--load 1``.  Warm-up frames (the node warms
+up while the driver waits for the topics to match) are published first and
+not counted.  Prints a table, writes benchmarks/results/bench_sequential
+.json and publishes to docs/speed.md and benchmarks/RESULTS.md.  Run it
+through tools/ros_env.sh (local discovery, a domain of its own).
+"""
+
+import os
+import sys
+import tempfile
+import threading
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import harness  # noqa: E402
+from bench_node import (_cloud_qos, serialize, start_load,  # noqa: E402
+                        start_process, stop_load, stop_process, with_stamp)
+from bench_speed import DOCS  # noqa: E402
+
+from lie_registration.clouds import simulate  # noqa: E402
+
+PERIOD = 0.1                    # s: 10 Hz
+LOST_AFTER = 1.0                # s without its odom: the frame is lost
+
+
+def frames(count: int, azimuth_steps: int = 1152, seed: int = 0):
+    """Return serialized 64-beam scans along a drive, 0.5 m a frame."""
+    scene = simulate.urban_scene(seed)
+    rng = np.random.default_rng(seed)
+    out, points = [], []
+    for k in range(count):
+        pose = simulate.pose(0.005 * k, (-6.0 + 0.5 * k, 0.02 * k, 1.8))
+        cloud = simulate.lidar_scan(scene, pose, rng, beams=64,
+                                    azimuth_steps=azimuth_steps,
+                                    frame_id="lidar")
+        points.append(len(cloud))
+        out.append(serialize(cloud, "lidar"))
+    return out, points
+
+
+class Driver:
+    """A publisher of ``points`` and a subscriber of the node's odometry."""
+
+    def __init__(self):
+        """Create a context, the node, and an executor thread."""
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from nav_msgs.msg import Odometry
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+        from sensor_msgs.msg import PointCloud2
+        self.rclpy = rclpy
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context,
+                   signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node("bench_sequential_driver",
+                                      context=self.context)
+        self.pub = self.node.create_publisher(PointCloud2, "points",
+                                              _cloud_qos(False))
+        self.lock = threading.Lock()
+        self.arrival = {}               # stamp -> arrival of its odom
+        self.registration_ms = []
+        self.subs = [
+            self.node.create_subscription(
+                Odometry, "registration_node/odom", self._on_odom, 50),
+            self.node.create_subscription(
+                DiagnosticArray, "/diagnostics", self._on_diag, 50)]
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self.executor.spin,
+                                       daemon=True)
+        self.thread.start()
+
+    def _on_odom(self, msg):
+        now = time.perf_counter()
+        stamp = msg.header.stamp.sec * 10 ** 9 + msg.header.stamp.nanosec
+        with self.lock:
+            self.arrival[stamp] = now
+
+    def _on_diag(self, msg):
+        for status in msg.status:
+            values = {kv.key: kv.value for kv in status.values}
+            if status.name.startswith("registration_node") and \
+                    "registration_ms" in values:
+                with self.lock:
+                    self.registration_ms.append(
+                        float(values["registration_ms"]))
+
+    def wait_matched(self, timeout=30.0) -> bool:
+        """Wait until the node subscribes to points and publishes odom."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self.pub.get_subscription_count() and \
+                    self.subs[0].get_publisher_count():
+                return True
+            time.sleep(0.05)
+        return False
+
+    def close(self):
+        """Stop the executor and shut the context down."""
+        self.executor.shutdown()
+        self.thread.join()
+        self.node.destroy_node()
+        self.rclpy.try_shutdown(context=self.context)
+
+
+def run(data, warmup: int, load: int) -> dict:
+    """Start a node, stream the frames at 10 Hz, return the figures."""
+    log = tempfile.NamedTemporaryFile("w+", prefix="bench_sequential_",
+                                      suffix=".log", delete=False)
+    hogs = start_load(load)
+    node = start_process(["-m", "lie_registration.ros.registration_node",
+                          "--ros-args", "-p", "node.mode:=sequential"], log)
+    driver = Driver()
+    try:
+        if not driver.wait_matched():
+            raise RuntimeError(f"the node did not come up; see {log.name}")
+        base = time.time_ns()
+        published = {}
+        for k in range(warmup):         # the chain starts, kernels load
+            driver.pub.publish(with_stamp(data[k], base + k * 10 ** 8))
+            time.sleep(0.5)
+        time.sleep(1.0)
+        load_before = harness.load_average()
+        with driver.lock:
+            driver.registration_ms.clear()
+        t0 = time.perf_counter()
+        for k in range(warmup, len(data)):
+            delay = t0 + (k - warmup) * PERIOD - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            stamp = base + k * 10 ** 8
+            published[stamp] = time.perf_counter()
+            driver.pub.publish(with_stamp(data[k], stamp))
+        time.sleep(LOST_AFTER + 0.5)
+        with driver.lock:
+            arrival = dict(driver.arrival)
+            reg = list(driver.registration_ms)
+    finally:
+        driver.close()
+        stop_process(node)
+        stop_load(hogs)
+    latency = [1e3 * (arrival[s] - t) for s, t in published.items()
+               if s in arrival and arrival[s] - t < LOST_AFTER]
+    frames_out = len(latency)
+    out = {"load_processes": load, "frames": len(published),
+           "frames_with_odom": frames_out,
+           "fraction": frames_out / len(published),
+           "load_average": [load_before, harness.load_average()],
+           "node_log": log.name}
+    for name, values in (("latency_ms", latency),
+                         ("registration_ms", reg)):
+        if values:
+            out[name] = {"p50": float(np.percentile(values, 50)),
+                         "p95": float(np.percentile(values, 95)),
+                         "max": float(np.max(values))}
+    return out
+
+
+def table(rows) -> str:
+    """Return the Markdown table of the runs."""
+    lines = ["| extra CPU-bound processes | frames | with ~/odom | latency "
+             "p50 / p95 / max (ms) | register() p50 / p95 (ms) | load |",
+             "|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        lat, reg = r.get("latency_ms"), r.get("registration_ms")
+        lat = (f"{lat['p50']:.0f} / {lat['p95']:.0f} / {lat['max']:.0f}"
+               if lat else "-")
+        reg = f"{reg['p50']:.0f} / {reg['p95']:.0f}" if reg else "-"
+        lines.append(f"| {r['load_processes']} | {r['frames']} | "
+                     f"{r['frames_with_odom']} "
+                     f"({100 * r['fraction']:.0f} %) | {lat} | {reg} | "
+                     f"{r['load_average'][0]:.1f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    """Run the node at 10 Hz without and with extra load; publish."""
+    p = harness.arguments(__doc__.splitlines()[1])
+    p.add_argument("--frames", type=int, default=100,
+                   help="timed frames a run")
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--load", type=int, nargs="+", default=[0, 1],
+                   help="extra CPU-bound processes, one run each")
+    args = p.parse_args(argv)
+    if os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE") != "LOCALHOST" or \
+            not os.environ.get("ROS_DOMAIN_ID"):
+        sys.exit("run through tools/ros_env.sh (local discovery, own domain)")
+    count = 30 if args.quick else args.frames
+    data, points = frames(args.warmup + count)
+    rows = [run(data, args.warmup, load) for load in args.load]
+    text = table(rows)
+    print(f"sequential mode, 64-beam scans ({np.mean(points):.0f} points) at "
+          f"10 Hz through DDS\n{text}")
+    path = harness.write_json("bench_sequential", {"points_mean": float(
+        np.mean(points)), "period_s": PERIOD, "rows": rows})
+    if not args.no_publish:
+        body = (f"registration_node, `node.mode:=sequential`, 64-beam scans "
+                f"of {np.mean(points):,.0f} points at 10 Hz through DDS "
+                f"(`benchmarks/bench_sequential.py`):\n\n{text}\n")
+        for md in (DOCS, harness.RESULTS_MD):
+            harness.publish(md, "bench_sequential", body)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
