@@ -20,8 +20,10 @@ CPU-bound processes meanwhile (bench_node.py's busy loops): the "one more
 CPU-bound process" case is ``--load 1``.  Warm-up frames (the node warms
 up while the driver waits for the topics to match) are published first and
 not counted.  Prints a table, writes benchmarks/results/bench_sequential
-.json and publishes to docs/speed.md and benchmarks/RESULTS.md.  Run it
-through tools/ros_env.sh (local discovery, a domain of its own).
+.json and publishes it to docs/speed.md and benchmarks/RESULTS.md
+(harness.report).  The drive is slower than peers.drive_scans' (0.5 m a
+frame) so that a hundred frames stay in the street.  Run it through
+tools/ros_env.sh (local discovery, a domain of its own).
 """
 
 import os
@@ -36,7 +38,6 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import harness  # noqa: E402
 from bench_node import (_cloud_qos, serialize, start_load,  # noqa: E402
                         start_process, stop_load, stop_process, with_stamp)
-from bench_speed import DOCS  # noqa: E402
 
 from lie_registration.clouds import simulate  # noqa: E402
 
@@ -210,18 +211,12 @@ def main(argv=None) -> int:
     count = 30 if args.quick else args.frames
     data, points = frames(args.warmup + count)
     rows = [run(data, args.warmup, load) for load in args.load]
-    text = table(rows)
-    print(f"sequential mode, 64-beam scans ({np.mean(points):.0f} points) at "
-          f"10 Hz through DDS\n{text}")
-    path = harness.write_json("bench_sequential", {"points_mean": float(
-        np.mean(points)), "period_s": PERIOD, "rows": rows})
-    if not args.no_publish:
-        body = (f"registration_node, `node.mode:=sequential`, 64-beam scans "
-                f"of {np.mean(points):,.0f} points at 10 Hz through DDS "
-                f"(`benchmarks/bench_sequential.py`):\n\n{text}\n")
-        for md in (DOCS, harness.RESULTS_MD):
-            harness.publish(md, "bench_sequential", body)
-    print(f"wrote {path}")
+    text = (f"registration_node, `node.mode:=sequential`, 64-beam scans of "
+            f"{np.mean(points):,.0f} points at 10 Hz through DDS:\n\n"
+            f"{table(rows)}\n")
+    harness.report("bench_sequential", args, {
+        "points_mean": float(np.mean(points)), "period_s": PERIOD,
+        "rows": rows}, text, "The node in sequential mode", "speed.md")
     return 0
 
 

@@ -14,19 +14,22 @@ is held at one thread by register() itself):
   k = 10 covariances, KD-tree), max correspondence distance 1 m.
 
 Cases: the KITTI pair of ../shared/data (peer at 0.25 m), a 100k-point
-street pair (simulated 64-beam scans, 1730 azimuth steps, two consecutive
-frames of a drive 1 m and 0.6 deg apart; peer at 0.5 m), a 64-beam scan
-pair of about 65k points (1152 azimuth steps; peer at 0.5 m), and the
-sequential case: each 64-beam frame of a drive registered to the previous
-one with one KissFrontEnd, as the node's sequential mode does (the last
-source prepared is the next target; no peer).  Errors in harness's
-convention beside the times.
+street pair (peers.drive_pair: simulated 64-beam scans, 1730 azimuth
+steps, two frames of a drive 1 m and 0.6 deg apart; peer at 0.5 m), a
+64-beam scan pair of about 65k points (1152 azimuth steps; peer at
+0.5 m), and the sequential case: each 64-beam frame of the drive
+registered to the previous one with one KissFrontEnd, as the node's
+sequential mode does (the last source prepared is the next target; no
+peer).  Errors in harness's convention beside the times.
 
 The stage budget: the median seconds of each stage of
 ``RegistrationResult.timing`` and its share of the total, per case.
 ``--before FILE`` prints the stage budget of an earlier run (its JSON)
-beside this one's.  Writes benchmarks/results/bench_speed.json and
-publishes the tables to docs/speed.md and benchmarks/RESULTS.md.
+beside this one's.  ``--curve``: the error against the number of points
+the ML stage sees, registering the KITTI pair and the 64-beam pair at a
+range of voxels (what the derived voxel trades).  Writes
+benchmarks/results/bench_speed.json and publishes the tables to
+docs/speed.md and benchmarks/RESULTS.md (harness.report).
 """
 
 import json
@@ -37,8 +40,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import harness  # noqa: E402
+import peers  # noqa: E402
 
-from lie_registration.clouds import simulate  # noqa: E402
 from lie_registration.registration import defaults  # noqa: E402
 from lie_registration.registration.config import (  # noqa: E402
     RegistrationConfig)
@@ -46,19 +49,14 @@ from lie_registration.registration.correspondence import (  # noqa: E402
     KissFrontEnd)
 from lie_registration.registration.pipeline import register  # noqa: E402
 
+VOXELS = (0.1, 0.137, 0.18, 0.25, 0.35, 0.5)
 STAGES = ("preprocess", "pair_model", "kiss_icp", "association",
           "estimation", "uncertainty", "verdict")
-DOCS = os.path.join(harness.ROOT, "docs", "speed.md")
 
 
-def drive(frames: int, azimuth_steps: int, seed: int = 0):
-    """Return 64-beam scans of one street from a car 1 m, 0.6 deg a frame."""
-    scene = simulate.urban_scene(seed)
-    rng = np.random.default_rng(seed)
-    poses = [simulate.pose(0.01 * k, (-6.0 + k, 0.05 * k, 1.8))
-             for k in range(frames)]
-    scans = [simulate.lidar_scan(scene, p, rng, beams=64,
-                                 azimuth_steps=azimuth_steps) for p in poses]
+def drive(frames: int, azimuth_steps: int):
+    """Return 64-beam scans of the drive and the motions between them."""
+    scans, poses = peers.drive_scans(frames, azimuth_steps=azimuth_steps)
     rel = [np.linalg.inv(poses[k]) @ poses[k + 1] for k in range(frames - 1)]
     return scans, rel
 
@@ -70,20 +68,6 @@ def config() -> RegistrationConfig:
     return cfg
 
 
-def small_gicp_run(source, target, voxel):
-    """Return run() -> 4x4 of small_gicp's GICP on one thread."""
-    import small_gicp
-
-    def run():
-        res = small_gicp.align(target.points, source.points,
-                               registration_type="GICP",
-                               downsampling_resolution=voxel,
-                               max_correspondence_distance=1.0,
-                               num_threads=1)
-        return res.T_target_source
-    return run
-
-
 def pair_case(name, source, target, truth, peer_voxel, repeats):
     """Time ours and small_gicp on one pair; return a row."""
     cfg = config()
@@ -93,15 +77,17 @@ def pair_case(name, source, target, truth, peer_voxel, repeats):
         res = register(source, target, cfg)
         results.append(res)
         return res
+    peer = peers.small_gicp_gicp(peer_voxel, 1)
     load = harness.load_average()
-    t = harness.compare({"ours": ours, "small_gicp": small_gicp_run(
-        source, target, peer_voxel)}, repeats)
+    t = harness.compare({"ours": ours, "small_gicp": lambda: peer(
+        source, target)[0]}, repeats)
     res = t["ours"].result
     return {"case": name, "points": [len(source), len(target)],
             "ours_ms": 1e3 * t["ours"].median,
             "peer_ms": 1e3 * t["small_gicp"].median,
             "ratio": harness.ratio(t, "ours", "small_gicp"),
-            "peer": f"small_gicp GICP {peer_voxel:g} m",
+            "peer": f"small_gicp GICP {peer_voxel:g} m", "peer_params":
+            peer.params,
             "status": res.status, "voxel": res.config.preprocess.voxel_size,
             "ml_points": [res.num_source, res.num_target],
             "errors": harness.pose_errors(res.estimate, truth),
@@ -191,6 +177,44 @@ def budget_table(rows, before=None) -> str:
     return "\n".join(lines)
 
 
+def curve(voxels, repeats) -> list:
+    """Errors and time against the points the ML stage sees (--curve)."""
+    out = []
+    scans, rel = drive(2, 1152)
+    cases = [("64-beam scan pair", scans[1], scans[0], rel[0])]
+    pair = harness.kitti_pair()
+    if pair is not None:
+        cases.insert(0, ("KITTI pair", *pair))
+    for name, source, target, truth in cases:
+        for voxel in voxels:
+            cfg = config()
+            cfg.preprocess.voxel_size = voxel
+            t = harness.compare({"ours": lambda: register(source, target,
+                                                          cfg)}, repeats)
+            res = t["ours"].result
+            e = harness.pose_errors(res.estimate, truth)
+            sd = res.estimate.standard_deviations
+            out.append({"case": name, "voxel": voxel,
+                        "ml_points": res.num_source,
+                        "ms": 1e3 * t["ours"].median,
+                        "translation_mm": 1e3 * e["translation_m"],
+                        "rotation_deg": e["rotation_deg"],
+                        "sd_translation_mm": 1e3 * float(
+                            np.linalg.norm(sd[3:6])),
+                        "status": res.status,
+                        "load": harness.load_average()})
+    return out
+
+
+def curve_table(rows) -> str:
+    """Return the --curve rows as a Markdown table."""
+    return harness.markdown_table(
+        rows, ["case", "voxel", "ml_points", "ms", "translation_mm",
+               "rotation_deg", "sd_translation_mm", "status", "load"],
+        ["case", "voxel (m)", "ML points", "ms", "error (mm)",
+         "error (deg)", "reported sd (mm)", "status", "load"])
+
+
 def main(argv=None) -> int:
     """Run the cases, print and publish the tables, write the JSON."""
     p = harness.arguments(__doc__.splitlines()[1])
@@ -198,6 +222,8 @@ def main(argv=None) -> int:
                    help="frames of the sequential case")
     p.add_argument("--before", help="an earlier bench_speed.json whose "
                    "stage budget to print beside this one's")
+    p.add_argument("--curve", action="store_true",
+                   help="also the error against the ML stage's points")
     args = p.parse_args(argv)
     repeats = 3 if args.quick else args.repeats
     rows = []
@@ -216,18 +242,16 @@ def main(argv=None) -> int:
     if args.before:
         with open(args.before) as f:
             before = json.load(f)
-    cases, budget = cases_table(rows), budget_table(rows, before)
-    print(f"register() beside small_gicp, one thread, medians of {repeats}\n"
-          f"{cases}\n\nstage budget, ms (share of the total)\n{budget}")
-    path = harness.write_json("bench_speed", {"repeats": repeats,
-                                              "rows": rows})
-    if not args.no_publish:
-        text = (f"Medians of {repeats} interleaved runs, one thread each "
-                f"(`benchmarks/bench_speed.py`).\n\n{cases}\n\n"
-                f"Stage budget, ms (share of the total):\n\n{budget}\n")
-        for md in (DOCS, harness.RESULTS_MD):
-            harness.publish(md, "bench_speed", text)
-    print(f"wrote {path}")
+    text = (f"Medians of {repeats} interleaved runs, one thread each.\n\n"
+            f"{cases_table(rows)}\n\nStage budget, ms (share of the "
+            f"total):\n\n{budget_table(rows, before)}\n")
+    payload = {"repeats": repeats, "rows": rows}
+    if args.curve:
+        payload["curve"] = curve(VOXELS, repeats)
+        text += ("\nError against the points of the ML stage (voxel set, "
+                 f"one thread):\n\n{curve_table(payload['curve'])}\n")
+    harness.report("bench_speed", args, payload, text,
+                   "register() beside small_gicp, stage budget", "speed.md")
     return 0
 
 

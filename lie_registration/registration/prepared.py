@@ -48,8 +48,9 @@ class PreparedCloud:
 def settings_key(cfg: RegistrationConfig, voxel: float) -> tuple:
     """Return what a prepared cloud depends on besides the cloud itself."""
     c = cfg.correspondence
-    return (voxel, repr(cfg.preprocess), repr(cfg.covariance), c.pair_model,
-            c.pair_k, c.surface_spread, cfg.outer.threads)
+    return (voxel, tuple(vars(cfg.preprocess).values()),
+            tuple(vars(cfg.covariance).values()), c.pair_model, c.pair_k,
+            c.surface_spread, cfg.outer.threads)
 
 
 def tree_for(points: np.ndarray, cfg: RegistrationConfig) -> NeighbourIndex:
