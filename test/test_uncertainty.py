@@ -41,3 +41,16 @@ def test_a_noisy_stiffness_is_measured_again(k, monkeypatch):
     assert angle < 0.2
     # The reported deviation covers the error without being absurd.
     assert angle < 3 * result.evidence["sd_rotation_deg"] < 3.0
+
+
+def test_grid_groups_number_cells_as_unique_does():
+    """Cells numbered by rank of their packed key, dense or sparse grids."""
+    rng = np.random.default_rng(4)
+    for n, cell in ((5000, 10.0), (300, 0.01), (1, 1.0)):
+        pts = rng.normal(size=(n, 3)) * 20.0
+        keys = np.floor(pts / cell).astype(np.int64)
+        keys -= keys.min(axis=0)
+        span = keys.max(axis=0) + 1
+        packed = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+        want = np.unique(packed, return_inverse=True)[1].ravel()
+        np.testing.assert_array_equal(uncertainty.grid_groups(pts, cell), want)

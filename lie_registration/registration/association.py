@@ -154,8 +154,7 @@ class SymmetricAssociator:
         elif src_q is not None:
             mapped = mapped[src_q]
         fwd = self.forward.nearest(mapped, max_distance, src_q)
-        back = estimate.inverse().apply(tgt_pts if tgt_q is None
-                                        else tgt_pts[tgt_q])
+        back = _unmap(estimate, tgt_pts if tgt_q is None else tgt_pts[tgt_q])
         rev = self.reverse.nearest(back, max_distance / estimate.scale,
                                    tgt_q)
         # A reverse pair duplicates a forward one when the two points are
@@ -168,3 +167,9 @@ class SymmetricAssociator:
         new = partner[rev_src] != rev_tgt
         return Pairs(np.concatenate([src_fwd, rev_src[new]]),
                      np.concatenate([fwd.target, rev_tgt[new]]))
+
+
+def _unmap(estimate: SimilarityEstimate, points: np.ndarray) -> np.ndarray:
+    """Map target points into the source frame: R^T (r' - t) / s."""
+    return (points - estimate.translation) @ estimate.rotation \
+        / estimate.scale

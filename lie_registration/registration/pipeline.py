@@ -7,18 +7,20 @@ Registration of two clouds without given correspondences.
    (defaults.py: voxel from extent and spacing, KISS-ICP distances);
 2. preprocess both clouds (preprocess.py: range filter, covariances from
    the configured model where the cloud has none, voxel downsampling that
-   keeps a covariance per point);
+   keeps a covariance per point), then one KD-tree and the pair model per
+   cloud (prepared.py; in sequential mode the stream's last source is the
+   target, prepared already);
 3. start from ``initial`` (identity, centroid, or a given transform) and
    refine it rigidly with KISS-ICP (correspondence.KissFrontEnd);
-4. outer loop: nearest-neighbour pairs in both directions under the
-   current estimate (correspondence.SymmetricAssociator) within KISS-ICP's
-   3-sigma distance, chi-square gating, one ML step with measurement plus
-   pair covariances; repeat until the estimate and the pair set stop
-   changing.  While the scale moves, KISS-ICP runs again on the rescaled
-   source; once it has settled, the source is voxelized again at
-   ``voxel / s`` so that both clouds are sampled alike relative to the
-   scene (a fixed metric voxel on a target scaled by 2 would sample it
-   twice as finely as the source and bias the scale);
+4. outer loop (loop.py): nearest-neighbour pairs in both directions under
+   the current estimate (association.py) within KISS-ICP's 3-sigma
+   distance, chi-square gating, one ML step with measurement plus pair
+   covariances; repeat until the estimate and the pair set stop changing.
+   While the scale moves, KISS-ICP runs again on the rescaled source; once
+   it has settled, the source is voxelized again at ``voxel / s`` so that
+   both clouds are sampled alike relative to the scene (a fixed metric
+   voxel on a target scaled by 2 would sample it twice as finely as the
+   source and bias the scale);
 5. the full ML solve on the settled pairs, the covariance of a fixed point
    of association (uncertainty.py) and the verdict (verdict.py).
 

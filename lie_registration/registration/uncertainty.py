@@ -77,6 +77,11 @@ def grid_groups(points: np.ndarray, cell: float) -> np.ndarray:
     keys -= keys.min(axis=0)
     span = keys.max(axis=0) + 1
     packed = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    if np.prod(span.astype(float)) <= 8.0 * len(packed):
+        # The rank of each occupied cell, as np.unique's inverse numbers
+        # them, without its sort.
+        occupied = np.bincount(packed) > 0
+        return (np.cumsum(occupied) - 1)[packed]
     _, labels = np.unique(packed, return_inverse=True)
     return labels.ravel()
 
