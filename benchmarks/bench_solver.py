@@ -15,19 +15,22 @@ interleaved so machine noise hits all methods alike):
   Umeyama-style baseline of the target ML <= 8x SVD at N = 10,000.
 
 The first call of a process (kernels loaded from numba's disk cache) is
-timed apart.  Prints a table and writes benchmarks/results/bench_solver.json.
+timed apart.  Timing by harness.compare (interleaved, medians); prints a
+table, writes benchmarks/results/bench_solver.json and publishes it to
+docs/accuracy.md and benchmarks/RESULTS.md (harness.report).
 """
 
-import argparse
-import json
 import os
-import platform
+import sys
 import time
 
 import numpy as np
 
-from lie_registration import estimation as sim
-from lie_registration.estimation import kernels, so3
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import harness  # noqa: E402
+
+from lie_registration import estimation as sim  # noqa: E402
+from lie_registration.estimation import kernels, so3  # noqa: E402
 
 
 def _problem(n, rng):
@@ -53,26 +56,12 @@ def _svd_only(a, b):
     return r, cp - s * r @ c, s
 
 
-def _time(fn, repeats):
-    """Return [(wall s, CPU s)] of repeated calls (CPU: process_time)."""
-    out = []
-    for _ in range(repeats):
-        c0, t0 = time.process_time(), time.perf_counter()
-        fn()
-        out.append((time.perf_counter() - t0, time.process_time() - c0))
-    return out
-
-
-def main() -> None:
-    """Run the benchmark and write its JSON."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+def main(argv=None) -> int:
+    """Run the benchmark, print and publish its table, write its JSON."""
+    parser = harness.arguments(__doc__.splitlines()[1], repeats=15)
     parser.add_argument("--sizes", type=int, nargs="+",
                         default=[100, 1000, 10000, 100000])
-    parser.add_argument("--rounds", type=int, default=15,
-                        help="timed solves per method and size")
-    parser.add_argument("--out", default=os.path.join(
-        os.path.dirname(__file__), "results", "bench_solver.json"))
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     rng = np.random.default_rng(0)
     rows = []
     a, b, vs, vt = _problem(100, rng)
@@ -87,53 +76,49 @@ def main() -> None:
         finally:
             kernels.ENABLED = True
 
-    for n in args.sizes:
+    repeats = 3 if args.quick else args.repeats
+    for n in ([1000, 10000] if args.quick else args.sizes):
         a, b, vs, vt = _problem(n, rng)
-        est = sim.estimate_similarity(a, b, vs, vt)          # warm-up
         fns = {"ml": lambda: sim.estimate_similarity(a, b, vs, vt),
                "ml_numpy": lambda: numpy_twins(a, b, vs, vt),
                "closed_form": lambda: sim.closed_form_similarity(a, b),
                "svd": lambda: _svd_only(a, b)}
-        times = {k: [] for k in fns}
-        rounds = max(3, args.rounds if n <= 10000 else args.rounds // 3)
-        for _ in range(rounds):
-            for k, fn in fns.items():
-                times[k] += _time(fn, 1)
-        med = {k: float(np.median([w for w, _ in v]))
-               for k, v in times.items()}
-        cpu = {k: float(np.median([c for _, c in v]))
-               for k, v in times.items()}
+        load = harness.load_average()
+        t = harness.compare(fns, max(3, repeats if n <= 10000
+                                     else repeats // 3))
+        est = t["ml"].result
+        med = {k: v.median for k, v in t.items()}
+        cpu = {k: v.median_cpu for k, v in t.items()}
         rows.append({"n": n, "iterations": est.iterations,
-                     "converged": est.converged,
-                     "median_s": med, "median_cpu_s": cpu, "rounds": rounds,
+                     "converged": est.converged, "median_s": med,
+                     "median_cpu_s": cpu,
                      "cpu_ml_over_svd": cpu["ml"] / cpu["svd"],
                      "ml_over_closed_form": med["ml"] / med["closed_form"],
                      "ml_over_svd": med["ml"] / med["svd"],
                      "numpy_over_kernels": med["ml_numpy"] / med["ml"],
-                     "load_average": os.getloadavg()[0]})
-    print(f"first call of the process (N = 100, kernels from the disk "
-          f"cache): {first_call * 1e3:.0f} ms")
-    print("wall-clock medians (CPU-time medians: process_time, which the "
-          "other processes on the machine do not stretch)")
-    print("| N | ML (ms) | LM iterations | ML, numpy twins (ms) | closed "
-          "form (ms) | SVD only (ms) | ML / SVD wall (CPU) | numpy / "
-          "kernels |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+                     "load_average": [load, harness.load_average()]})
+    lines = [f"First call of the process (N = 100, kernels from the disk "
+             f"cache): {first_call * 1e3:.0f} ms. Wall-clock medians (CPU "
+             "time in parentheses).", "",
+             "| N | ML (ms) | LM iterations | ML, numpy twins (ms) | closed "
+             "form (ms) | SVD only (ms) | ML / SVD wall (CPU) | numpy / "
+             "kernels | load |", "|---:|---:|---:|---:|---:|---:|---:|---:|"
+             "---:|"]
     for r in rows:
         m, c = r["median_s"], r["median_cpu_s"]
-        print(f"| {r['n']:,} | {m['ml'] * 1e3:.2f} ({c['ml'] * 1e3:.2f}) | "
-              f"{r['iterations']} | {m['ml_numpy'] * 1e3:.2f} | "
-              f"{m['closed_form'] * 1e3:.2f} | {m['svd'] * 1e3:.2f} "
-              f"({c['svd'] * 1e3:.2f}) | {r['ml_over_svd']:.1f} "
-              f"({r['cpu_ml_over_svd']:.1f}) | "
-              f"{r['numpy_over_kernels']:.1f} |")
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump({"benchmark": "solver", "machine": platform.platform(),
-                   "cpus": os.cpu_count(), "numpy": np.__version__,
-                   "first_call_s": first_call, "rows": rows}, f, indent=2)
-    print(f"wrote {args.out}")
+        lines.append(
+            f"| {r['n']:,} | {m['ml'] * 1e3:.2f} ({c['ml'] * 1e3:.2f}) | "
+            f"{r['iterations']} | {m['ml_numpy'] * 1e3:.2f} | "
+            f"{m['closed_form'] * 1e3:.2f} | {m['svd'] * 1e3:.2f} "
+            f"({c['svd'] * 1e3:.2f}) | {r['ml_over_svd']:.1f} "
+            f"({r['cpu_ml_over_svd']:.1f}) | "
+            f"{r['numpy_over_kernels']:.1f} | "
+            f"{r['load_average'][0]:.1f} |")
+    harness.report("bench_solver", args, {"first_call_s": first_call,
+                                          "rows": rows}, "\n".join(lines),
+                   "The ML solver beside a bare SVD", "accuracy.md")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
