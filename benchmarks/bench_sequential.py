@@ -34,12 +34,11 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import harness  # noqa: E402
-from bench_node import (_cloud_qos, serialize, start_load,  # noqa: E402
+import harness
+from bench_node import (_cloud_qos, serialize, start_load,
                         start_process, stop_load, stop_process, with_stamp)
 
-from lie_registration.clouds import simulate  # noqa: E402
+from lie_registration.clouds import simulate
 
 PERIOD = 0.1                    # s: 10 Hz
 LOST_AFTER = 1.0                # s without its odom: the frame is lost

@@ -20,17 +20,15 @@ table, writes benchmarks/results/bench_solver.json and publishes it to
 docs/accuracy.md and benchmarks/RESULTS.md (harness.report).
 """
 
-import os
 import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import harness  # noqa: E402
+import harness
 
-from lie_registration import estimation as sim  # noqa: E402
-from lie_registration.estimation import kernels, so3  # noqa: E402
+from lie_registration import estimation as sim
+from lie_registration.estimation import kernels, so3
 
 
 def _problem(n, rng):

@@ -33,21 +33,17 @@ docs/speed.md and benchmarks/RESULTS.md (harness.report).
 """
 
 import json
-import os
 import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import harness  # noqa: E402
-import peers  # noqa: E402
+import harness
+import peers
 
-from lie_registration.registration import defaults  # noqa: E402
-from lie_registration.registration.config import (  # noqa: E402
-    RegistrationConfig)
-from lie_registration.registration.correspondence import (  # noqa: E402
-    KissFrontEnd)
-from lie_registration.registration.pipeline import register  # noqa: E402
+from lie_registration.registration import defaults
+from lie_registration.registration.config import RegistrationConfig
+from lie_registration.registration.correspondence import KissFrontEnd
+from lie_registration.registration.pipeline import register
 
 VOXELS = (0.1, 0.137, 0.18, 0.25, 0.35, 0.5)
 STAGES = ("preprocess", "pair_model", "kiss_icp", "association",

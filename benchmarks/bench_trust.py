@@ -28,16 +28,17 @@ so that the verdict's thresholds can be studied offline.  ``--quick`` is a
 smoke run; ``--runs N`` sets the runs per kind.
 """
 
-import argparse
 import json
 import os
-import platform
 import sys
 import time
 
 import numpy as np
 from scipy.stats import chi2
 from threadpoolctl import threadpool_limits
+
+import harness
+import trust_report
 
 from lie_registration.apps.datasets import shared_data_dir
 from lie_registration.clouds import meshes, simulate
@@ -50,8 +51,6 @@ from lie_registration.registration.pipeline import (register,
                                                     RegistrationError)
 from lie_registration.rosmsg.messages import pose_covariance, ROS_ORDER
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-RESULTS = os.path.join(HERE, "results")
 KINDS = ("object", "indoor", "street", "kitti")
 RIGHT = {"rotation_deg": 2.0, "translation": 0.02, "scale": 0.01}
 
@@ -359,44 +358,32 @@ def accuracy(runs: int, kitti: Kitti, seed: int = 400) -> dict:
 
 
 def main(argv=None) -> int:
-    """Run the studies and write their JSON."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[1])
+    """Run the studies; print, write and publish each one's table."""
+    parser = harness.arguments(__doc__.split("\n")[1])
     parser.add_argument("studies", nargs="*",
                         default=["basin", "calibration", "scale", "accuracy"])
     parser.add_argument("--runs", type=int, default=None)
-    parser.add_argument("--quick", action="store_true")
     parser.add_argument("--seed", type=int, default=500,
                         help="basin seed (100 chose the verdict's "
                         "thresholds; the default 500 checks them)")
     args = parser.parse_args(argv)
-    os.makedirs(RESULTS, exist_ok=True)
     kitti = Kitti()
     defaults = {"basin": 50, "calibration": 100, "scale": 20, "accuracy": 10}
+    studies = {"basin": lambda n: basin(n, kitti, seed=args.seed),
+               "calibration": lambda n: calibration(n, kitti),
+               "scale": scale_study, "accuracy": lambda n: accuracy(n, kitti)}
     for study in args.studies:
         runs = args.runs or (2 if args.quick else defaults[study])
+        load = harness.load_average()
         with threadpool_limits(1):
             t0 = time.perf_counter()
-            if study == "basin":
-                data = basin(runs, kitti, seed=args.seed)
-                print(json.dumps(data["summary"], indent=1))
-            elif study == "calibration":
-                data = calibration(runs, kitti)
-                for k, v in data.items():
-                    print(f"{k}: median d2 {v['median_d2']:.2f} (chi2 "
-                          f"median {v['chi2_median']:.2f}), pose "
-                          f"{v['median_d2_pose']:.2f} "
-                          f"({v['chi2_median_pose']:.2f}); given the pairs "
-                          f"{v['median_d2_given_pairs']:.1f}")
-            elif study == "scale":
-                data = scale_study(runs)
-            else:
-                data = accuracy(runs, kitti)
-        data = {"study": study, "runs": runs, "seconds":
-                time.perf_counter() - t0, "machine": platform.node(),
-                "data": data}
-        with open(os.path.join(RESULTS, f"bench_trust_{study}.json"),
-                  "w") as f:
-            json.dump(data, f, indent=1, default=float)
+            data = studies[study](runs)
+        text = (f"{runs} runs a kind, load average {load:.1f}.\n\n"
+                + trust_report.TABLES[study](data))
+        harness.report(f"bench_trust_{study}", args, {
+            "study": study, "runs": runs,
+            "seconds": time.perf_counter() - t0, "data": data}, text,
+            f"Trust: {study}", "accuracy.md")
     return 0
 
 

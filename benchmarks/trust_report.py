@@ -1,0 +1,74 @@
+"""
+The trust benchmark's tables, from its studies' data.
+
+bench_trust.py measures; this formats one Markdown table per study (basin,
+calibration, scale, accuracy) in the harness's units, for harness.report.
+"""
+
+KIND_NAMES = {"object": "object", "indoor": "room",
+              "street": "street (simulated)", "kitti": "KITTI pair",
+              "all": "**all**"}
+
+
+def basin_table(data: dict) -> str:
+    """Counts of the basin test against its targets, per kind."""
+    lines = ["| clouds | runs | right | wrong | wrong and not \"ok\" | right "
+             "and \"failed\" | right and \"ok\" | wrong but `converged` |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for kind, s in data["summary"].items():
+        wrong = f"{s['wrong_not_ok']}"
+        right = f"{s['right_failed']}"
+        if kind == "all":
+            wrong += f" ({100 * s['wrong_not_ok'] / max(s['wrong'], 1):.0f} %)"
+            right += f" ({100 * s['right_failed'] / max(s['right'], 1):.0f} %)"
+        lines.append(f"| {KIND_NAMES.get(kind, kind)} | {s['runs']} | "
+                     f"{s['right']} | {s['wrong']} | {wrong} | {right} | "
+                     f"{s['right_ok']} | {s['converged_wrong']} |")
+    return "\n".join(lines)
+
+
+def calibration_table(data: dict) -> str:
+    """Median d^2 against the chi-square median, per kind."""
+    lines = ["| clouds | runs | median d^2, 7 dof (x chi-square median) | "
+             "node pose, 6 dof | given-pairs covariance, 7 dof |",
+             "|---|---:|---:|---:|---:|"]
+    for kind, v in data.items():
+        lines.append(
+            f"| {KIND_NAMES.get(kind, kind)} | {v['runs']} | "
+            f"{v['median_d2']:.2f} ({v['median_d2'] / v['chi2_median']:.2f}x)"
+            f" | {v['median_d2_pose']:.2f} "
+            f"({v['median_d2_pose'] / v['chi2_median_pose']:.2f}x) | "
+            f"{v['median_d2_given_pairs']:.1f} |")
+    return "\n".join(lines)
+
+
+def scale_table(data: dict) -> str:
+    """Median scale error (and its MAD) per cloud and true scale."""
+    lines = ["| clouds, true scale | runs | median scale error | MAD |",
+             "|---|---:|---:|---:|"]
+    for case, v in data.items():
+        lines.append(f"| {case} | {v['runs']} | {100 * v['median']:+.3f} % | "
+                     f"{100 * v['mad']:.3f} % |")
+    return "\n".join(lines)
+
+
+def accuracy_table(data: dict) -> str:
+    """Median errors, ours beside Open3D GICP; the room at 1 cm noise."""
+    lines = ["| clouds | runs | ours: rotation (deg), translation (of the "
+             "extent) | Open3D GICP |", "|---|---:|---:|---:|"]
+    for kind, v in data.items():
+        if not isinstance(v, dict):
+            continue
+        o, g = v["ours"], v["open3d_gicp"]
+        lines.append(f"| {KIND_NAMES.get(kind, kind)} | {o['runs']} | "
+                     f"{o['rotation_deg']:.4f}, {o['translation']:.2e} | "
+                     f"{g['rotation_deg']:.4f}, {g['translation']:.2e} |")
+    room = data.get("room_1cm_defaults_translation_m")
+    if room is not None:
+        lines.append(f"\nThe room with 1 cm noise under default parameters: "
+                     f"median translation error {1e3 * room:.2f} mm.")
+    return "\n".join(lines)
+
+
+TABLES = {"basin": basin_table, "calibration": calibration_table,
+          "scale": scale_table, "accuracy": accuracy_table}
