@@ -11,7 +11,7 @@ KIND_NAMES = {"object": "object", "indoor": "room",
 
 
 def basin_table(data: dict) -> str:
-    """Counts of the basin test against its targets, per kind."""
+    """Return the basin test's counts against its targets, per kind."""
     lines = ["| clouds | runs | right | wrong | wrong and not \"ok\" | right "
              "and \"failed\" | right and \"ok\" | wrong but `converged` |",
              "|---|---:|---:|---:|---:|---:|---:|---:|"]
@@ -28,7 +28,7 @@ def basin_table(data: dict) -> str:
 
 
 def calibration_table(data: dict) -> str:
-    """Median d^2 against the chi-square median, per kind."""
+    """Return the median d^2 against the chi-square median, per kind."""
     lines = ["| clouds | runs | median d^2, 7 dof (x chi-square median) | "
              "node pose, 6 dof | given-pairs covariance, 7 dof |",
              "|---|---:|---:|---:|---:|"]
@@ -43,7 +43,7 @@ def calibration_table(data: dict) -> str:
 
 
 def scale_table(data: dict) -> str:
-    """Median scale error (and its MAD) per cloud and true scale."""
+    """Return the median scale error (and its MAD) per cloud and scale."""
     lines = ["| clouds, true scale | runs | median scale error | MAD |",
              "|---|---:|---:|---:|"]
     for case, v in data.items():
@@ -53,7 +53,7 @@ def scale_table(data: dict) -> str:
 
 
 def accuracy_table(data: dict) -> str:
-    """Median errors, ours beside Open3D GICP; the room at 1 cm noise."""
+    """Return the median errors, ours beside Open3D GICP; the room."""
     lines = ["| clouds | runs | ours: rotation (deg), translation (of the "
              "extent) | Open3D GICP |", "|---|---:|---:|---:|"]
     for kind, v in data.items():
