@@ -92,7 +92,8 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
         residual = np.linalg.norm(prob.tgt.points[ti] - mapped[si], axis=1)
         if current is not est:
             mapped = current.apply(prob.src.points)
-        max_distance = pair_distance(residual, floor, max_distance)
+        max_distance = float(np.clip(3.0 * np.sqrt(np.mean(residual ** 2)),
+                                     floor, max_distance))
         state = LoopState(est, pairs, iteration, False,
                           "outer iteration limit", max_distance)
         small = within or (change[0] <= outer.rotation_tolerance
@@ -109,31 +110,6 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
                 "boundary)")
             break
     return state
-
-
-def pair_distance(residual: np.ndarray, floor: float, limit: float,
-                  iterations: int = 100) -> float:
-    """
-    Return the pair distance d = 3 RMS of the residuals within d.
-
-    The fixed point of ``d <- clip(3 RMS(r : r <= d), floor, d)`` from
-    ``limit`` on these residuals (sorted once, prefix sums of r^2): where
-    the loop took one step of that rule per association, shrinking the
-    distance by a fifth each time, it takes them all at once; the next
-    associations start from the distance the rule would reach.
-    """
-    r = np.sort(residual)
-    cum = np.cumsum(r * r)
-    d = float(limit)
-    for _ in range(iterations):
-        n = int(np.searchsorted(r, d, side="right"))
-        if n == 0:
-            return float(max(floor, min(d, limit)))
-        new = float(np.clip(3.0 * np.sqrt(cum[n - 1] / n), floor, d))
-        if new >= d * (1.0 - 1e-6):
-            return new
-        d = new
-    return d
 
 
 def estimate(src, tgt, src_cov, tgt_cov, cfg, start, absolute,
