@@ -1,8 +1,8 @@
 """
 Every compiled kernel of the package, compiled into numba's disk cache.
 
-Three modules hold numba kernels: estimation/kernels.py,
-estimation/robust_kernels.py and clouds/kernels.py.  Each compiles with
+Four modules hold numba kernels: estimation/kernels.py,
+estimation/robust_kernels.py, clouds/kernels.py and registration/kernels.py.  Each compiles with
 ``cache=True``, so numba keeps the machine code in the ``__pycache__``
 folder beside the source file (or, where that folder is not writable, in
 numba's per-user cache) and loads it in milliseconds the next time, as
@@ -26,8 +26,10 @@ from typing import Dict, Tuple
 from lie_registration.clouds import kernels as cloud_kernels
 from lie_registration.estimation import kernels as estimation_kernels
 from lie_registration.estimation import robust_kernels
+from lie_registration.registration import kernels as registration_kernels
 
-MODULES = (estimation_kernels, robust_kernels, cloud_kernels)
+MODULES = (estimation_kernels, robust_kernels, cloud_kernels,
+           registration_kernels)
 
 
 def warm_up() -> float:
@@ -39,7 +41,7 @@ def warm_up() -> float:
 
 
 def dispatchers() -> Dict[str, object]:
-    """Return the numba dispatchers of the three modules by qualified name."""
+    """Return the numba dispatchers of the modules by qualified name."""
     try:
         from numba.core.registry import CPUDispatcher
     except ImportError:             # pragma: no cover - numba is required
