@@ -84,6 +84,9 @@ setup(
         "scipy>=1.10",
         "pyyaml>=6",
         "open3d>=0.18",
+        # PLY files (clouds/file_formats.py): checks a body against its
+        # header, memory-maps binary bodies.
+        "plyfile>=1.0,<2",
         "kiss-icp>=1.0,<2",
         "rosbags>=0.10",
         "tqdm>=4",

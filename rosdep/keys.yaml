@@ -43,3 +43,4 @@ keys:
   python3-threadpoolctl: {defined_in: rosdep/lie_registration.yaml, apt: python3-threadpoolctl, pypi: threadpoolctl}
   python3-kiss-icp-pip: {defined_in: rosdep/lie_registration.yaml, pip: kiss-icp, pypi: kiss-icp}
   python3-small-gicp-pip: {defined_in: rosdep/lie_registration.yaml, pip: small_gicp, pypi: small_gicp}
+  python3-plyfile-pip: {defined_in: rosdep/lie_registration.yaml, pip: plyfile, pypi: plyfile}

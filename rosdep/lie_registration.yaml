@@ -13,6 +13,10 @@ python3-small-gicp-pip:
   '*':
     pip:
       packages: [small_gicp]
+python3-plyfile-pip:
+  '*':
+    pip:
+      packages: [plyfile]
 python3-threadpoolctl:
   debian: [python3-threadpoolctl]
   ubuntu: [python3-threadpoolctl]

@@ -152,7 +152,7 @@ def test_bad_files(tmp_path):
         read_cloud(ragged)
     junk = tmp_path / "junk.ply"
     junk.write_bytes(b"this is not a ply file\n" * 10)
-    with pytest.raises(CloudFileError, match="Open3D read no points"):
+    with pytest.raises(CloudFileError, match="not a complete PLY file"):
         read_cloud(junk)
     notpsd = tmp_path / "notpsd.csv"
     notpsd.write_text("x,y,z,cxx,cxy,cxz,cyy,cyz,czz\n0,0,0,1,0,0,-1,0,1\n")

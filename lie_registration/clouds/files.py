@@ -1,26 +1,34 @@
 """
-Cloud files: PLY and PCD through Open3D, CSV and NPZ.
+Cloud files: PLY, PCD, CSV, NPZ, KITTI .bin (read only).
 
-PLY and PCD use Open3D's tensor API, with the covariances as the per-point
-properties ``cov_xx cov_xy cov_xz cov_yy cov_yz cov_zz`` (the names of the
-PointCloud2 fields); CSV and NPZ have the columns
-``x y z cxx cxy cxz cyy cyz czz``.  No hand-written parser.
+The formats themselves are in clouds/file_formats.py (each checks a file
+against its header before it reads).  Here the columns become a Cloud:
+PLY and PCD carry the covariances as the per-point properties ``cov_xx
+cov_xy cov_xz cov_yy cov_yz cov_zz`` (the names of the PointCloud2
+fields), CSV and NPZ as the columns ``cxx cxy cxz cyy cyz czz`` beside
+``x y z``; any other column is an attribute.
 
 Rows with a NaN or infinite coordinate or covariance entry are dropped and
 counted, as ``from_pointcloud2`` does (``return_dropped=True`` returns the
-count); an empty, truncated or corrupt file is a ``CloudFileError``.
+count); ``read_cloud_pair`` reads the two clouds of a registration and,
+for index correspondences (row i of one file pairs with row i of the
+other), drops a pair whole.  An empty, truncated or corrupt file, a
+directory, or a file whose every point is non-finite is a
+``CloudFileError`` naming the file and the problem.
 """
 
-import csv
 import os
 import zipfile
-from typing import Dict
+from typing import Dict, Tuple
 
 import numpy as np
 
 from lie_registration.clouds.cloud import (Cloud, CloudError, COV_FIELDS,
                                            covariances_from_upper,
                                            covariances_to_upper)
+from lie_registration.clouds.file_formats import (EXTENSIONS, FormatError,
+                                                  read_columns,
+                                                  write_columns, WRITABLE)
 
 CSV_COLUMNS = ("x", "y", "z", "cxx", "cxy", "cxz", "cyy", "cyz", "czz")
 
@@ -29,64 +37,70 @@ class CloudFileError(CloudError):
     """A cloud file cannot be read or written as asked."""
 
 
-def _extension(path: str) -> str:
+def extension(path, writing: bool = False) -> str:
+    """Return a cloud file's type (ply, pcd, csv, npz, bin) or raise."""
     ext = os.path.splitext(str(path))[1].lower().lstrip(".")
-    if ext not in ("ply", "pcd", "csv", "npz"):
-        raise CloudFileError(f"{path}: unknown cloud file type {ext!r} "
-                             "(expected .ply, .pcd, .csv or .npz)")
+    known = WRITABLE if writing else EXTENSIONS
+    if ext not in known:
+        raise CloudFileError(
+            f"{path}: unknown cloud file type {ext!r} (expected "
+            + ", ".join("." + e for e in known[:-1]) + f" or .{known[-1]}"
+            + (", KITTI .bin is read only" if writing and ext == "bin"
+               else "") + ")")
     return ext
 
 
 def read_cloud(path, covariance_kind: str = "absolute",
                frame_id: str = "", return_dropped: bool = False):
     """
-    Read a cloud from PLY, PCD, CSV or NPZ.
+    Read a cloud from PLY, PCD, CSV, NPZ or KITTI .bin.
 
     Covariances are read when the file has all six of them (cov_xx ... in
     PLY/PCD, cxx ... in CSV/NPZ); a file with only some of them is an
-    error, as is a CSV/NPZ without x, y, z.  Rows with a NaN or infinite
-    value are dropped; with ``return_dropped`` returns ``(cloud, count)``.
+    error, as is one without x, y, z.  Rows with a NaN or infinite value
+    are dropped; with ``return_dropped`` returns ``(cloud, count)``.
     """
-    path = str(path)
-    ext = _extension(path)
-    if not os.path.isfile(path):
-        raise CloudFileError(f"{path}: no such file")
-    if os.path.getsize(path) == 0:
-        raise CloudFileError(f"{path}: empty file")
-    try:
-        if ext in ("ply", "pcd"):
-            pts, upper, attrs = _read_open3d(path)
-        elif ext == "csv":
-            pts, upper, attrs = _columns_to_cloud(path, _read_csv(path))
-        else:
-            with np.load(path, allow_pickle=False) as data:
-                cols = {k: data[k] for k in data.files}
-            pts, upper, attrs = _columns_to_cloud(path, cols)
-    except CloudFileError:
-        raise
-    except (OSError, ValueError, KeyError, EOFError,
-            zipfile.BadZipFile) as err:
-        raise CloudFileError(f"{path}: cannot read (truncated or not a "
-                             f"{ext.upper()} file?): {err}") from None
-    finite = np.isfinite(pts).all(axis=1)
-    if upper is not None:
-        finite &= np.isfinite(upper).all(axis=1)
+    pts, upper, attrs = _read_rows(str(path))
+    finite = _finite(pts, upper)
+    cloud = _cloud(str(path), pts, upper, attrs, finite, covariance_kind,
+                   frame_id)
     dropped = int(len(finite) - np.count_nonzero(finite))
-    if dropped:
-        pts = pts[finite]
-        upper = None if upper is None else upper[finite]
-        attrs = {k: np.asarray(v)[finite] for k, v in attrs.items()}
-    cov = None if upper is None else covariances_from_upper(upper)
-    try:
-        cloud = Cloud(pts, cov, frame_id=frame_id,
-                      covariance_kind=covariance_kind, attributes=attrs)
-    except CloudError as err:
-        raise CloudFileError(f"{path}: {err}") from None
     return (cloud, dropped) if return_dropped else cloud
 
 
+def read_cloud_pair(source, target, *, paired: bool = False,
+                    covariance_kind: str = "absolute"
+                    ) -> Tuple[Cloud, Cloud, Dict[str, int]]:
+    """
+    Return (source, target, dropped): the two clouds of a registration.
+
+    ``dropped`` counts the rows with a NaN/Inf value: ``{"source": n,
+    "target": m}``.  With ``paired`` (index correspondences) the files
+    must have as many rows, a row bad in either file is dropped from both
+    (its pair is gone, the others stay paired), and ``dropped`` is
+    ``{"pairs": n}``.
+    """
+    rows = [_read_rows(str(p)) for p in (source, target)]
+    masks = [_finite(pts, upper) for pts, upper, _ in rows]
+    if paired:
+        if len(masks[0]) != len(masks[1]):
+            raise CloudFileError(
+                f"index correspondences pair row i of {source} with row i "
+                f"of {target}, but they have {len(masks[0])} and "
+                f"{len(masks[1])} rows")
+        both = masks[0] & masks[1]
+        masks = [both, both]
+        dropped = {"pairs": int(len(both) - np.count_nonzero(both))}
+    else:
+        dropped = {name: int(len(m) - np.count_nonzero(m))
+                   for name, m in zip(("source", "target"), masks)}
+    clouds = [_cloud(str(p), *r, m, covariance_kind, "")
+              for p, r, m in zip((source, target), rows, masks)]
+    return clouds[0], clouds[1], dropped
+
+
 def write_cloud(cloud: Cloud, path) -> None:
-    """Write a cloud (binary PLY/PCD through Open3D, or CSV/NPZ)."""
+    """Write a cloud (binary PLY/PCD, or CSV/NPZ)."""
     if isinstance(cloud, (str, os.PathLike)) and isinstance(path, Cloud):
         raise CloudFileError("write_cloud(cloud, path): the arguments are "
                              "swapped (got a path first and a Cloud second)")
@@ -94,120 +108,80 @@ def write_cloud(cloud: Cloud, path) -> None:
         raise CloudFileError(f"write_cloud(cloud, path): cloud must be a "
                              f"Cloud, got {type(cloud).__name__}")
     path = str(path)
-    ext = _extension(path)
+    ext = extension(path, writing=True)
     cols = {"x": cloud.points[:, 0], "y": cloud.points[:, 1],
             "z": cloud.points[:, 2]}
     if cloud.covariances is not None:
         upper = covariances_to_upper(cloud.covariances)
         names = COV_FIELDS if ext in ("ply", "pcd") else CSV_COLUMNS[3:]
         cols.update({n: upper[:, k] for k, n in enumerate(names)})
-    if ext in ("ply", "pcd"):
-        _write_open3d(cloud, cols, path)
-    elif ext == "csv":
-        extra = {k: v for k, v in cloud.attributes.items() if v.ndim == 1}
-        cols.update(extra)
-        with open(path, "w", newline="") as f:
-            writer = csv.writer(f)
-            writer.writerow(list(cols))
-            rows = np.column_stack([np.asarray(v, dtype=np.float64)
-                                    for v in cols.values()]) if cols else []
-            writer.writerows((repr(float(x)) for x in row) for row in rows)
-    else:
-        cols.update(cloud.attributes)
-        np.savez(path, **cols)
+    cols.update({k: np.asarray(v) for k, v in cloud.attributes.items()
+                 if k not in cols})
+    try:
+        write_columns(cols, path, ext)
+    except FormatError as err:
+        raise CloudFileError(f"{path}: {err}") from None
 
 
-def _read_csv(path: str) -> Dict[str, np.ndarray]:
-    with open(path, newline="") as f:
-        header = next(csv.reader(f), None)
-    if not header:
-        raise CloudFileError(f"{path}: empty CSV file (expected a header "
-                             f"{' '.join(CSV_COLUMNS)})")
-    header = [h.strip() for h in header]
-    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2,
-                      dtype=np.float64)
-    if data.size == 0:
-        data = np.zeros((0, len(header)))
-    if data.shape[1] != len(header):
-        raise CloudFileError(f"{path}: {data.shape[1]} values per row but "
-                             f"{len(header)} columns in the header")
-    return {name: data[:, k] for k, name in enumerate(header)}
-
-
-def _columns_to_cloud(path: str, cols: Dict[str, np.ndarray]):
-    missing = [c for c in CSV_COLUMNS[:3] if c not in cols]
+def _read_rows(path: str):
+    """Return (points, upper covariances or None, attributes), all rows."""
+    ext = extension(path)
+    if os.path.isdir(path):
+        raise CloudFileError(f"{path}: is a directory, not a cloud file")
+    if not os.path.isfile(path):
+        raise CloudFileError(f"{path}: no such file")
+    if os.path.getsize(path) == 0:
+        raise CloudFileError(f"{path}: empty file")
+    try:
+        cols = read_columns(path, ext)
+    except FormatError as err:
+        raise CloudFileError(f"{path}: {err}") from None
+    except (OSError, ValueError, KeyError, EOFError,
+            zipfile.BadZipFile) as err:
+        raise CloudFileError(f"{path}: cannot read (truncated or not a "
+                             f"{ext.upper()} file?): {err}") from None
+    cov_names = COV_FIELDS if ext in ("ply", "pcd") else CSV_COLUMNS[3:]
+    missing = [c for c in "xyz" if c not in cols]
     if missing:
         raise CloudFileError(
-            f"{path}: missing columns {missing}; expected "
-            f"{' '.join(CSV_COLUMNS)} (covariance columns optional)")
-    pts = np.column_stack([cols[c] for c in CSV_COLUMNS[:3]])
-    present = [c for c in CSV_COLUMNS[3:] if c in cols]
-    upper = None
+            f"{path}: missing columns {missing}; expected x y z and "
+            f"optionally {' '.join(cov_names)}")
+    pts = np.column_stack([np.asarray(cols[c], dtype=np.float64)
+                           for c in "xyz"]).reshape(-1, 3)
+    present = [c for c in cov_names if c in cols]
     if present and len(present) < 6:
-        lacking = [c for c in CSV_COLUMNS[3:] if c not in cols]
+        lacking = [c for c in cov_names if c not in cols]
         raise CloudFileError(f"{path}: covariance columns incomplete, "
                              f"missing {lacking}")
-    if present:
-        upper = np.column_stack([cols[c] for c in CSV_COLUMNS[3:]])
-    attrs = {k: v for k, v in cols.items() if k not in CSV_COLUMNS}
-    return pts, upper, attrs
-
-
-def _read_open3d(path: str):
-    import open3d as o3d
-
-    pcd = o3d.t.io.read_point_cloud(path)
-    if "positions" not in pcd.point or len(pcd.point.positions) == 0:
-        if _declares_no_points(path):
-            return np.zeros((0, 3)), None, {}
-        raise CloudFileError(f"{path}: Open3D read no points (not a valid "
-                             "PLY/PCD file, or truncated)")
-    pts = pcd.point.positions.numpy().astype(np.float64)
-    names = [k for k in pcd.point if k != "positions"]
-    present = [k for k in COV_FIELDS if k in names]
-    if present and len(present) < 6:
-        lacking = [k for k in COV_FIELDS if k not in names]
-        raise CloudFileError(f"{path}: covariance properties incomplete, "
-                             f"missing {lacking}")
     upper = None
     if present:
-        upper = np.column_stack([pcd.point[k].numpy().reshape(-1)
-                                 for k in COV_FIELDS]).astype(np.float64)
-    attrs = {}
-    for k in names:
-        if k in COV_FIELDS:
-            continue
-        values = pcd.point[k].numpy()
-        if values.ndim == 2 and values.shape[1] == 1:
-            values = values[:, 0]
-        # Open3D names PLY scalar properties "scalar_<name>" on reading.
-        attrs[k[len("scalar_"):] if k.startswith("scalar_") else k] = values
+        upper = np.column_stack([np.asarray(cols[c], dtype=np.float64)
+                                 for c in cov_names])
+    attrs = {k: v for k, v in cols.items()
+             if k not in ("x", "y", "z") + tuple(cov_names)}
     return pts, upper, attrs
 
 
-def _declares_no_points(path: str) -> bool:
-    """Whether a PLY/PCD header states zero points (a valid empty file)."""
-    with open(path, "rb") as f:
-        head = f.read(4096).decode("ascii", errors="replace")
-    return ("element vertex 0\n" in head or "element vertex 0\r" in head
-            or "\nPOINTS 0" in head)
+def _finite(pts: np.ndarray, upper) -> np.ndarray:
+    finite = np.isfinite(pts).all(axis=1)
+    if upper is not None:
+        finite &= np.isfinite(upper).all(axis=1)
+    return finite
 
 
-def _write_open3d(cloud: Cloud, cols: Dict[str, np.ndarray],
-                  path: str) -> None:
-    import open3d as o3d
-
-    pcd = o3d.t.geometry.PointCloud()
-    pcd.point.positions = o3d.core.Tensor(
-        np.ascontiguousarray(cloud.points))
-    for name in COV_FIELDS:
-        if name in cols:
-            pcd.point[name] = o3d.core.Tensor(
-                np.ascontiguousarray(cols[name].reshape(-1, 1)))
-    for name, values in cloud.attributes.items():
-        arr = np.asarray(values)
-        if arr.ndim == 1:
-            arr = arr.reshape(-1, 1)
-        pcd.point[name] = o3d.core.Tensor(np.ascontiguousarray(arr))
-    if not o3d.t.io.write_point_cloud(path, pcd, write_ascii=False):
-        raise CloudFileError(f"{path}: Open3D could not write the file")
+def _cloud(path, pts, upper, attrs, finite, covariance_kind, frame_id):
+    """Return the Cloud of the rows ``finite`` keeps."""
+    if len(finite) and not finite.any():
+        raise CloudFileError(f"{path}: every one of its {len(finite)} points "
+                             f"has a NaN or infinite coordinate or "
+                             f"covariance")
+    if not finite.all():
+        pts = pts[finite]
+        upper = None if upper is None else upper[finite]
+        attrs = {k: np.asarray(v)[finite] for k, v in attrs.items()}
+    cov = None if upper is None else covariances_from_upper(upper)
+    try:
+        return Cloud(pts, cov, frame_id=frame_id,
+                     covariance_kind=covariance_kind, attributes=attrs)
+    except CloudError as err:
+        raise CloudFileError(f"{path}: {err}") from None
