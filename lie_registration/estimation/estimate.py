@@ -141,7 +141,12 @@ class SimilarityEstimate:
         The scale is ``det(A)^(1/3)`` of the upper-left block A, and R is the
         rotation nearest to A / s (the matrix may carry rounding).
         """
-        m = np.asarray(m, dtype=float)
+        try:
+            m = np.asarray(m, dtype=float)
+        except (TypeError, ValueError):
+            raise EstimationInputError(
+                f"a transform must be a finite 4x4 matrix, got "
+                f"{type(m).__name__} {m!r:.60}") from None
         if m.shape != (4, 4) or not np.all(np.isfinite(m)):
             raise EstimationInputError(
                 f"a transform must be a finite 4x4 matrix, got shape "

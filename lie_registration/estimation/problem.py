@@ -19,7 +19,7 @@ from typing import Optional
 
 import numpy as np
 
-from lie_registration.estimation import kernels, so3
+from lie_registration.estimation import degeneracy, kernels, so3
 from lie_registration.estimation.checks import MODELS
 from lie_registration.estimation.estimate import (pull_back_hessian,
                                                   SimilarityEstimate)
@@ -337,15 +337,22 @@ def finish(prob: Problem, model, r, tn, s, iterations, converged, reason,
     sub = np.ix_(idx, idx)
     h_full[sub] = h_norm[sub]
     cov = g @ cov_norm @ g.T
+    line = degeneracy.on_a_line(h_norm, idx, prob.n, sigma2)
+    unknown = np.zeros((7, 7))
+    if line is not None:                  # see degeneracy.py
+        rank = why.split(": ")[0] + ": " if degenerate else ""
+        degenerate, why = True, rank + line[1]
+        unknown = degeneracy.unknown_rotation(
+            line[0], s * r @ prob.src.mean(axis=0))
     est = SimilarityEstimate(
         rotation=r, translation=prob.from_normalized(r, tn, s),
-        scale=float(s), cost=ev.cost, covariance=sigma2 * cov,
+        scale=float(s), cost=ev.cost, covariance=sigma2 * cov + unknown,
         noise_level=float(np.sqrt(sigma2)), iterations=iterations,
         converged=bool(converged), stop_reason=reason, model=model,
         num_points=prob.n, hessian=pull_back_hessian(h_full, g),
         degenerate=degenerate, degeneracy=why)
     if absolute:
-        est.covariance_absolute = cov
+        est.covariance_absolute = cov + unknown
     return est
 
 
