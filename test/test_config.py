@@ -62,7 +62,7 @@ def test_flat_names_and_coercion():
 
 
 @pytest.mark.parametrize("name,value,reason", [
-    ("preprocess.voxel_size", -1.0, r"out of range \[0.0, 100.0\] m"),
+    ("preprocess.voxel_size", -1.0, r"out of range \[0.0, 10000000.0\] m"),
     ("preprocess.voxel_size", "big", "must be a number"),
     ("estimation.model", "affine", "must be one of similarity, rigid"),
     ("outer.max_iterations", 2.5, "must be an integer"),

@@ -28,6 +28,10 @@ import yaml
 
 from lie_registration.errors import LieRegistrationError
 
+# The longest length a setting in metres can need (voxels and distances
+# derived from a cloud of continental extent, geodetic coordinates).
+LONGEST = 1e7
+
 
 class ConfigError(LieRegistrationError, ValueError):
     """A configuration value is refused; the message names it and says why."""
@@ -50,7 +54,7 @@ class PreprocessConfig:
         0.0, "edge of the voxels both clouds are downsampled to for the ML "
         "stage; also the unit of the pair model's spread and of the pair "
         "distances; 0: derived from the target cloud (its extent / 300, at "
-        "least twice its point spacing)", "m", 0.0, 100.0)
+        "least twice its point spacing)", "m", 0.0, LONGEST)
     min_range: float = _f(0.0, "points closer to the sensor origin are "
                           "dropped", "m", 0.0, 1e4)
     max_range: float = _f(100.0, "points farther from the sensor origin are "
@@ -121,15 +125,15 @@ class CorrespondenceConfig:
         0.0, "voxel of the KISS-ICP map and of its source downsampling; 0: "
         "the larger of twice preprocess.voxel_size and a 40th of the "
         "target's extent",
-        "m", 0.0, 100.0)
+        "m", 0.0, LONGEST)
     initial_threshold: float = _f(
         0.0, "KISS-ICP adaptive threshold before any motion is seen; pairs "
         "farther than 3x the threshold are not formed; 0: the larger of 4 "
         "voxels and a 20th of the target's extent", "m",
-        0.0, 1e3)
+        0.0, LONGEST)
     min_motion_threshold: float = _f(
         0.0, "KISS-ICP: motions smaller than this do not update the "
-        "threshold; 0: 0.2 voxels", "m", 0.0, 1e3)
+        "threshold; 0: 0.2 voxels", "m", 0.0, LONGEST)
     max_points_per_voxel: int = _f(20, "KISS-ICP voxel map capacity", "",
                                    1, 1000)
     kiss_max_iterations: int = _f(
@@ -193,7 +197,7 @@ class OuterLoopConfig:
                                    "less", "rad", 0.0, 1.0)
     translation_tolerance: float = _f(
         0.0, "stop when the translation changes less; 0: a hundredth of a "
-        "voxel", "m", 0.0, 1e3)
+        "voxel", "m", 0.0, LONGEST)
     scale_tolerance: float = _f(1e-5, "stop when the scale changes less",
                                 "", 0.0, 1.0)
     precision_tolerance: float = _f(
@@ -221,7 +225,7 @@ class FeaturesConfig:
     voxel_size: float = _f(
         0.0, "voxel of the feature clouds, in target units (0: "
         "preprocess.voxel_size); the source's is divided by each scale "
-        "hypothesis", "m", 0.0, 100.0)
+        "hypothesis", "m", 0.0, LONGEST)
     normal_radius: float = _f(2.0, "normals from neighbours within this "
                               "many voxels", "voxels", 0.5, 100.0)
     feature_radius: float = _f(5.0, "FPFH histograms over neighbours within "
@@ -353,8 +357,12 @@ class RegistrationConfig:
                   ) -> "RegistrationConfig":
         """Read a ROS 2 parameter file (``/**: ros__parameters:``)."""
         try:
-            with open(path) as f:
+            with open(path, encoding="utf-8") as f:
                 doc = yaml.safe_load(f)
+        except UnicodeDecodeError as err:
+            raise ConfigError(f"{path}: not a UTF-8 text file (byte "
+                              f"{err.start}): a parameter file is YAML "
+                              f"(/**: ros__parameters: ...)") from None
         except OSError as err:
             raise ConfigError(f"{path}: cannot read: {err}") from None
         except yaml.YAMLError as err:
@@ -428,13 +436,29 @@ class RegistrationConfig:
                 f"below preprocess.max_range ({self.preprocess.max_range})")
 
 
+def _number(name: str, value: Any) -> float:
+    """
+    Return a float parameter's value as a float, or raise ConfigError.
+
+    A numeric string counts: YAML 1.1 (PyYAML, ROS parameter files, --set)
+    reads ``1e8`` as the string "1e8" (only ``1.0e+8`` is a float to it).
+    """
+    if isinstance(value, str):
+        try:
+            value = float(value.strip())
+        except ValueError:
+            raise ConfigError(f"{name} must be a number, got {value!r}") \
+                from None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{name} must be a number, got {value!r}")
+    return float(value)
+
+
 def check_value(name: str, value: Any, meta: dict) -> Any:
     """Return value coerced to the field's type, or raise ConfigError."""
     typ = meta["type"]
     if typ in (float, "float"):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{name} must be a number, got {value!r}")
-        value = float(value)
+        value = _number(name, value)
         if value != value:
             raise ConfigError(f"{name} must not be NaN")
     elif typ in (int, "int"):
@@ -451,12 +475,10 @@ def check_value(name: str, value: Any, meta: dict) -> Any:
         if not isinstance(value, str):
             raise ConfigError(f"{name} must be a string, got {value!r}")
     else:  # a list of numbers
-        if (not isinstance(value, (list, tuple))
-                or not all(isinstance(v, (int, float))
-                           and not isinstance(v, bool) for v in value)):
+        if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{name} must be a list of numbers, got "
                               f"{value!r}")
-        value = [float(v) for v in value]
+        value = [_number(f"{name}[{k}]", v) for k, v in enumerate(value)]
         if meta.get("length") and len(value) != meta["length"]:
             raise ConfigError(f"{name} must have {meta['length']} values, "
                               f"got {len(value)}")

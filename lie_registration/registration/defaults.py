@@ -88,12 +88,12 @@ def voxel_for(cloud: Cloud) -> float:
                 gap * np.sqrt(len(pts) / MAX_POINTS))
     if not voxel > 0:
         return 1.0
-    voxel = float(np.clip(voxel, 1e-4, 100.0))
+    voxel = max(float(voxel), 1e-4)
     # A cloud denser near its sensor than far from it has more occupied
     # voxels than n (step / voxel)^2 says: count them, and widen once.
     occupied = len(Cloud(pts).voxel_downsample(voxel, "first"))
     if occupied > MAX_POINTS:
-        voxel = min(voxel * np.sqrt(occupied / MAX_POINTS), 100.0)
+        voxel = voxel * np.sqrt(occupied / MAX_POINTS)
     return float(voxel)
 
 

@@ -34,14 +34,12 @@ registers again that way when the verdict is "failed".
 
 import time
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Union
+from typing import Dict, List, Optional
 
 import numpy as np
 
 from lie_registration.clouds.cloud import Cloud
-from lie_registration.registration.features import (after_global_start,
-                                                    global_start,
-                                                    GlobalStartError)
+from lie_registration.registration.features import after_global_start
 from lie_registration.estimation import so3
 from lie_registration.estimation.checks import (check_pair,
                                                 EstimationInputError, MODELS)
@@ -54,8 +52,12 @@ from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.correspondence import (
     gate, gate_inflation, KissFrontEnd, Pairs, surface_covariances,
     SymmetricAssociator)
-from lie_registration.registration.errors import RegistrationError
+from lie_registration.registration.errors import (RegistrationError,
+                                                  RegistrationInputError)
 from lie_registration.registration.frames import LocalFrame
+from lie_registration.registration.initial import (initial_kind,
+                                                   InitialSpec,
+                                                   resolve_initial)
 from lie_registration.registration.preprocess import preprocess
 from lie_registration.registration.uncertainty import (association_covariance,
                                                        perturbed)
@@ -114,39 +116,6 @@ class RegistrationResult:
         return d
 
 
-InitialSpec = Union[None, str, SimilarityEstimate, np.ndarray]
-
-
-def resolve_initial(initial: InitialSpec, source: Cloud, target: Cloud,
-                    cfg: RegistrationConfig) -> SimilarityEstimate:
-    """Turn identity / centroid / global / a transform into an estimate."""
-    spec = cfg.outer.initial if initial is None else initial
-    if isinstance(spec, SimilarityEstimate):
-        return spec
-    if isinstance(spec, str):
-        if spec == "identity":
-            return SimilarityEstimate()
-        if spec == "global":
-            try:
-                return global_start(source, target, cfg).estimate
-            except GlobalStartError as err:
-                raise RegistrationError(str(err)) from None
-        if spec == "centroid":
-            c, cp = source.points.mean(axis=0), target.points.mean(axis=0)
-            a = np.sqrt(np.mean(np.sum((source.points - c) ** 2, axis=1)))
-            b = np.sqrt(np.mean(np.sum((target.points - cp) ** 2, axis=1)))
-            s = float(b / a) if a > 0 else 1.0
-            if cfg.estimation.model != "similarity":
-                s = 1.0
-            return SimilarityEstimate(translation=cp - s * c, scale=s)
-        raise RegistrationError(f"initial must be identity, centroid, "
-                                f"global or a transform, got {spec!r}")
-    try:
-        return SimilarityEstimate.from_matrix(spec)
-    except EstimationInputError as err:
-        raise RegistrationError(f"initial transform: {err}") from None
-
-
 def register(source: Cloud, target: Cloud,
              config: Optional[RegistrationConfig] = None,
              initial: InitialSpec = None, *,
@@ -163,8 +132,19 @@ def register(source: Cloud, target: Cloud,
     :param front_end: a KissFrontEnd to reuse (sequential mode keeps its
         adaptive threshold); None builds one.
     :returns: RegistrationResult; its ``status`` says whether to use it.
+    :raises RegistrationInputError: a malformed argument (a ValueError).
     :raises RegistrationError: too few points or pairs, or no estimate.
     """
+    for name, value in (("source", source), ("target", target)):
+        if not isinstance(value, Cloud):
+            raise RegistrationInputError(
+                f"register(): {name} must be a Cloud (e.g. Cloud(points, "
+                f"covariances)), got {type(value).__name__}")
+    if config is not None and not isinstance(config, RegistrationConfig):
+        raise RegistrationInputError(
+            f"register(): config must be a RegistrationConfig or None, got "
+            f"{type(config).__name__}")
+    initial_kind(initial, config or RegistrationConfig())
     with single_blas_thread():          # see estimation/threads.py
         return _register(source, target, config, initial, front_end)
 
@@ -190,7 +170,7 @@ def _register(source, target, config, initial, front_end):
     t0 = time.perf_counter()
     start = resolve_initial(initial, src, tgt, cfg)
     timing["initial"] = time.perf_counter() - t0
-    if (cfg.outer.initial if initial is None else initial) == "global":
+    if initial_kind(initial, cfg) == "global":
         cfg = after_global_start(cfg)
     frame = LocalFrame.for_clouds(src, tgt)
     timing["preprocess"] = time.perf_counter() - t_start

@@ -16,6 +16,7 @@ import copy
 from lie_registration.estimation.checks import EstimationInputError
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.registration.errors import RegistrationError
+from lie_registration.registration.initial import initial_kind
 
 
 def robust_index_estimate(src, tgt, cfg, absolute) -> SimilarityEstimate:
@@ -54,7 +55,7 @@ def with_global_fallback(register, source, target, cfg, initial, front_end):
         why = "; ".join(first.reasons)
     except RegistrationError as err:
         why = str(err)
-    if (once.outer.initial if initial is None else initial) == "global":
+    if initial_kind(initial, once) == "global":
         if first is None:
             raise RegistrationError(why)
         return first
