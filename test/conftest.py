@@ -66,6 +66,15 @@ def shared_data(*parts: str) -> str:
         pytest.skip(f"needs ../shared/data: {err}")
 
 
+def one_line_error(capsys, *words) -> str:
+    """Return stderr, checking it is one line holding every word."""
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    for word in words:
+        assert word in err, err
+    return err
+
+
 @pytest.fixture
 def rng():
     """Return a deterministic random generator."""

@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 import yaml
 
-from lie_registration.apps import bag, demo
+from lie_registration.apps import bag, demo, tables
+from lie_registration.apps import demo_bag as demo_data
 from lie_registration.rosmsg import bags
 from lie_registration.clouds import simulate
 from lie_registration.apps.cli import main
@@ -34,8 +35,8 @@ SMALL = {"beams": 16, "azimuth_steps": 450}
 def demo_bag(tmp_path_factory):
     """Write the demo bag (mcap) once; return its path and truth records."""
     path = tmp_path_factory.mktemp("demo") / "demo_bag"
-    demo.write_demo_bag(path)
-    return path, demo.read_truth(path)
+    demo_data.write_demo_bag(path)
+    return path, demo_data.read_truth(path)
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +88,7 @@ def test_round_trip_matches_the_generators_truth(demo_bag, processed):
     assert [o.stamp_ns for o in outputs] == [r["stamp_ns"] for r in truth]
     assert processed.pairs == processed.ok == len(truth) == 7
     for out, rec in zip(outputs, truth):
-        err = demo.errors(out.estimate, demo.truth_estimate(rec))
+        err = demo.errors(out.estimate, demo_data.truth_estimate(rec))
         assert err["rotation_deg"] < 0.3, (rec["label"], err)
         assert err["translation_m"] < 0.02, (rec["label"], err)
         assert abs(err["scale"]) < 2e-3, (rec["label"], err)
@@ -124,7 +125,7 @@ def test_output_topics_types_and_log_times_are_the_source_stamps(processed):
 def test_csv_has_one_row_per_pair_equal_to_the_bag(processed):
     """The CSV rows carry the published numbers exactly."""
     rows = list(csv.DictReader(open(processed.csv)))
-    assert tuple(rows[0]) == bag.CSV_COLUMNS
+    assert tuple(rows[0]) == tables.BAG_ROW_COLUMNS
     outputs = bag.read_outputs(processed.output)
     assert len(rows) == len(outputs)
     for row, out in zip(rows, outputs):
@@ -267,24 +268,31 @@ def test_a_bad_cloud_fails_its_pair_and_processing_goes_on(tmp_path):
 
 def test_existing_output_needs_overwrite(processed, demo_bag, tmp_path,
                                          capsys):
-    """An existing output is refused, or replaced with --overwrite."""
+    """An existing bag is replaced only with --overwrite; other dirs never."""
     out = tmp_path / "o"
     out.mkdir()
     (out / "keep").write_text("x")
     argv = ["bag", str(demo_bag[0]), "-o", str(out), "--no-progress",
             "--set", "outer.max_iterations=3"]
+    for extra in ([], ["--overwrite"]):
+        assert main(argv + extra) == 1
+        assert "not replaced, even with --overwrite" in \
+            capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["keep"]
+    (out / "keep").unlink()
+    out.rmdir()
+    shutil.copytree(processed.output, out)      # a bag: replaceable
     assert main(argv) == 1
     assert "exists already (use --overwrite" in capsys.readouterr().err
-    assert (out / "keep").exists()
     assert main(argv + ["--overwrite"]) == 0
-    assert not (out / "keep").exists() and (out / "metadata.yaml").exists()
+    assert (out / "metadata.yaml").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["o",
                                                           "o.params.yaml"]
     assert RegistrationConfig.from_yaml(
         tmp_path / "o.params.yaml").outer.max_iterations == 3
     assert main(["bag", str(demo_bag[0]), "-o", str(demo_bag[0]),
                  "--overwrite"]) == 1
-    assert "must not be the input bag" in capsys.readouterr().err
+    assert "is an input of this run" in capsys.readouterr().err
 
 
 def test_an_interrupted_run_leaves_nothing(demo_bag, tmp_path, monkeypatch):
@@ -373,8 +381,8 @@ def _bad_bag(kind, d):
      r"directly\)"),
     ("no clouds", r"b: no sensor_msgs/msg/PointCloud2 topic \(topics: "
      r"/chatter \(std_msgs/msg/String\)\)"),
-    ("truncated message", r"b: message on /target/points at 6 ns is not a "
-     r"valid sensor_msgs/msg/PointCloud2 \(truncated or corrupt\?\)"),
+    ("truncated message", r"b: no pair formed from 1 clouds .*1 corrupt "
+     r"message skipped\): nothing written"),
     ("not a bag", r"b\.mcap: cannot read the bag \(truncated or corrupt\?"),
     ("other file", r"b\.bag: not a rosbag2 bag \(expected a directory"),
 ])

@@ -22,11 +22,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lie_registration.apps import batch, batch_tasks, executors, manifest
+from lie_registration.apps import (batch, batch_dir, batch_tasks, executors,
+                                   manifest)
 from lie_registration.apps.batch_tasks import run_item
 from lie_registration.apps.cli import main
 from lie_registration.clouds import simulate
 from lie_registration.clouds.files import write_cloud
+from lie_registration.clouds.outputs import is_temporary
 from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.registration.config import RegistrationConfig
@@ -35,7 +37,6 @@ from test_bag import cloud_msg, write_bag
 SMALL = {"beams": 16, "azimuth_steps": 300}
 VOXEL = 0.8
 HEADER = "source,target,initial,model,id"
-TEMPORARY = (".part", ".partial")
 
 
 @pytest.fixture(scope="module")
@@ -91,8 +92,7 @@ def assert_near(est, truth):
 
 def leftovers(out) -> list:
     """Return temporary files or folders anywhere below ``out``."""
-    return [str(p) for p in Path(out).rglob("*")
-            if p.name.endswith(TEMPORARY) or batch_tasks.PART in p.name]
+    return [str(p) for p in Path(out).rglob("*") if is_temporary(p.name)]
 
 
 def dying_task(item, settings):
@@ -315,8 +315,8 @@ def test_a_directory_in_use_is_refused(scans, tmp_path):
     man = write_manifest(d / "one.csv", ["scan1_a.npz,scan1_b.pcd,,,"])
     out = tmp_path / "out"
     out.mkdir()
-    with batch._Lock(str(out)):
-        with pytest.raises(batch.BatchError, match="another batch is "
+    with batch_dir.Lock(str(out)):
+        with pytest.raises(batch_dir.BatchError, match="another batch is "
                            f"writing here \\(pid {os.getpid()}\\)"):
             batch.run_batch(man, out, workers=0, progress=False)
 
@@ -470,7 +470,8 @@ def test_initial_cells(spec, expect):
 
 @pytest.mark.parametrize("spec, message", [
     ("1 2 3 0 0 0 2", "has norm 2, not 1"),
-    ("1 2 3 nan 0 0 1", "has norm nan"),
+    ("1 2 3 nan 0 0 1", "'nan' is not a finite number"),
+    ("nan 0 0 0 0 0 1", "'nan' is not a finite number"),
     ("0 0 0 0  0 0 0 0  0 0 0 0  0 0 0 1", "determinant 0"),
 ])
 def test_bad_initial_cells(spec, message):

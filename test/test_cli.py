@@ -35,7 +35,7 @@ def test_align_writes_json_params_and_aligned_cloud(pair_files, capsys):
     assert rc == 0
     text = capsys.readouterr().out
     for word in ("rotation", "deg about", "translation", "scale", "+-",
-                 "sigma_hat", "J =", "inliers", "time"):
+                 "sigma_hat", "J =", "source points paired", "time"):
         assert word in text
     doc = json.loads(out.read_text())
     est = SimilarityEstimate.from_dict(doc)
@@ -83,8 +83,8 @@ def test_covariance_model_options_for_clouds_without_covariances(
     (["align", "{d}/source.ply", "{d}/nothing.xyz"],
      "unknown cloud file type"),
     (["align", "{d}/source.ply", "{d}/target.ply", "--correspondences",
-      "index"], "registration failed: index correspondences need clouds "
-     "of equal size"),
+      "index"], "index correspondences pair row i of .* but they have "
+     "13029 and 13090 rows"),
 ])
 def test_bad_files_and_options_give_one_line_and_exit_1(pair_files, capsys,
                                                         argv, message):

@@ -59,7 +59,7 @@ def test_reconstruct_reads_camera_info_yaml_and_bare_csv(matches, capsys):
 
 
 @pytest.mark.parametrize("content,args,message", [
-    ("x1,y1,x2,y2\n1,2,3\n", ["600", "320", "240"], "row 1 is not 4"),
+    ("x1,y1,x2,y2\n1,2,3\n", ["600", "320", "240"], "line 2: 3 fields, expected 4"),
     ("a,b,c,d\n1,2,3,4\n", ["600", "320", "240"], "lacks columns"),
     ("1,2,3,4\n" * 5, ["600", "320", "240"], "at least 8 are needed"),
     ("1,2,3,4\n" * 9, ["600", "320"], "expects 3"),

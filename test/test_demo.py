@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from lie_registration.apps import demo
+from lie_registration.apps import demo_bag as demo_data
 from lie_registration.apps.cli import main
 from lie_registration.rosmsg import bags
 
@@ -22,28 +23,28 @@ from lie_registration.rosmsg import bags
 @pytest.fixture(scope="module")
 def pairs():
     """Generate the demo pairs once."""
-    return demo.demo_pairs()
+    return demo_data.demo_pairs()
 
 
 def test_generator_is_deterministic_and_fast(pairs):
     """The same seed gives the same clouds, in well under 10 s."""
     t0 = time.perf_counter()
-    again = demo.demo_pairs()
+    again = demo_data.demo_pairs()
     assert time.perf_counter() - t0 < 10.0
     for a, b in zip(pairs, again):
         assert a.stamp_ns == b.stamp_ns and a.label == b.label
         assert np.array_equal(a.source.points, b.source.points)
         assert np.array_equal(a.target.covariances, b.target.covariances)
         assert np.array_equal(a.truth.matrix(), b.truth.matrix())
-    other = demo.demo_pairs(seed=1)
+    other = demo_data.demo_pairs(seed=1)
     assert not np.array_equal(other[0].source.points, pairs[0].source.points)
 
 
 def test_pairs_are_as_documented(pairs):
     """Check the LiDAR pairs (scale changes) and stereo pairs (anisotropic V)."""
     kinds = [p.kind for p in pairs]
-    assert kinds.count("lidar") == len(demo.LIDAR_PAIRS) >= 3
-    assert kinds.count("stereo") == len(demo.STEREO_PAIRS) >= 2
+    assert kinds.count("lidar") == len(demo_data.LIDAR_PAIRS) >= 3
+    assert kinds.count("stereo") == len(demo_data.STEREO_PAIRS) >= 2
     assert any(p.truth.scale != 1.0 for p in pairs if p.kind == "lidar")
     assert any(p.truth.scale != 1.0 for p in pairs if p.kind == "stereo")
     for p in pairs:
@@ -57,35 +58,35 @@ def test_pairs_are_as_documented(pairs):
         else:
             assert ratio > 1.1       # range vs bearing errors
     stamps = [p.stamp_ns for p in pairs]
-    assert np.all(np.diff(stamps) == demo.PERIOD_NS)
+    assert np.all(np.diff(stamps) == demo_data.PERIOD_NS)
 
 
 def test_demo_bag_content(tmp_path, pairs):
     """Clouds with cov_* fields, truth on /demo/truth, a few MB."""
     path = tmp_path / "demo"
-    demo.write_demo_bag(path)
+    demo_data.write_demo_bag(path)
     size = sum(f.stat().st_size for f in path.iterdir())
     assert size < 10e6
     reader = bags.open_reader(path)
     assert bags.bag_topics(reader) == {
-        demo.SOURCE_TOPIC: bags.POINTCLOUD2, demo.TARGET_TOPIC: bags.POINTCLOUD2,
-        demo.TRUTH_TOPIC: "std_msgs/msg/String"}
+        demo_data.SOURCE_TOPIC: bags.POINTCLOUD2, demo_data.TARGET_TOPIC: bags.POINTCLOUD2,
+        demo_data.TRUTH_TOPIC: "std_msgs/msg/String"}
     n = 0
     for topic, log_ns, msg in bags.iter_messages(
-            reader, [demo.SOURCE_TOPIC, demo.TARGET_TOPIC]):
+            reader, [demo_data.SOURCE_TOPIC, demo_data.TARGET_TOPIC]):
         names = [f.name for f in msg.fields]
         assert names[:3] == ["x", "y", "z"]
         assert {"cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz",
                 "cov_zz"} <= set(names)
         stamp = msg.header.stamp.sec * 10 ** 9 + msg.header.stamp.nanosec
-        assert log_ns - stamp in (demo.SOURCE_DELAY_NS, demo.TARGET_DELAY_NS)
+        assert log_ns - stamp in (demo_data.SOURCE_DELAY_NS, demo_data.TARGET_DELAY_NS)
         n += 1
     reader.close()
     assert n == 2 * len(pairs)
-    truth = demo.read_truth(path)
+    truth = demo_data.read_truth(path)
     assert [r["stamp_ns"] for r in truth] == [p.stamp_ns for p in pairs]
     for rec, p in zip(truth, pairs):
-        assert np.allclose(demo.truth_estimate(rec).matrix(),
+        assert np.allclose(demo_data.truth_estimate(rec).matrix(),
                            p.truth.matrix(), rtol=0, atol=1e-15)
 
 
@@ -125,7 +126,7 @@ def test_make_demo_runs_end_to_end():
     wall = time.monotonic() - t0
     assert proc.returncode == 0, proc.stdout + proc.stderr
     out = proc.stdout
-    n = len(demo.LIDAR_PAIRS) + len(demo.STEREO_PAIRS)
+    n = len(demo_data.LIDAR_PAIRS) + len(demo_data.STEREO_PAIRS)
     assert f"{n} of {n} pairs registered" in out
     rows = re.findall(r"^ ?\d+  (lidar|stereo) +est +(.*)$", out, re.M)
     assert len(rows) == n

@@ -20,7 +20,8 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from std_msgs.msg import String
 
-from lie_registration.apps import bag, demo
+from lie_registration.apps import bag
+from lie_registration.apps import demo_bag as demo_data
 from lie_registration.rosmsg import bags
 from lie_registration.clouds import simulate
 from lie_registration.registration.config import RegistrationConfig
@@ -162,7 +163,7 @@ def test_bag_replay_console_script(chatter_bag, tmp_path):
 def demo_bag(tmp_path_factory):
     """Write the demo bag and process it offline (default parameters)."""
     d = tmp_path_factory.mktemp("demo")
-    demo.write_demo_bag(d / "demo")
+    demo_data.write_demo_bag(d / "demo")
     summary = bag.process_bag(d / "demo", d / "offline", progress=False)
     return d / "demo", summary
 

@@ -13,12 +13,14 @@ import time
 import numpy as np
 import pytest
 
-from lie_registration.apps import cli, signals
+from lie_registration.apps import align as align_command
+from lie_registration.apps import signals
 from lie_registration.apps.cli import build_parser, main
 from lie_registration.clouds import simulate
 from lie_registration.clouds.cloud import Cloud
 from lie_registration.clouds.files import (CloudFileError, read_cloud,
                                            write_cloud)
+from lie_registration.clouds.outputs import is_temporary
 from lie_registration.rosmsg import bags
 from test_bag import cloud_msg, SMALL, write_bag
 
@@ -72,7 +74,7 @@ def test_outputs_are_checked_before_the_work_and_never_half_written(
     _one_line(capsys, "unknown cloud file type")
     assert main(["align", str(pair / "s.npz"), str(pair / "t.npz"),
                  "--json", str(tmp_path)]) == 1
-    _one_line(capsys, "is a directory")
+    _one_line(capsys, "is an existing directory")
     assert not calls                            # no registration ran
     monkeypatch.undo()
     # The aligned cloud cannot be written after the work: nothing remains.
@@ -135,7 +137,7 @@ def test_nan_rows_are_dropped_and_counted_like_pointcloud2(
     np.testing.assert_array_equal(got.points[2], pts[3])
     assert main(["align", str(tmp_path / "c.csv"), str(tmp_path / "c.csv"),
                  "--correspondences", "index"]) == 0
-    assert "dropped 2 points with NaN/Inf" in capsys.readouterr().err
+    assert "dropped 2 pairs with a NaN/Inf value" in capsys.readouterr().err
 
 
 def test_write_cloud_with_swapped_arguments_says_so(tmp_path):
@@ -211,7 +213,7 @@ def test_interrupt_wrapped_by_c_code_is_one_line(monkeypatch, capsys):
         except KeyboardInterrupt as err:
             raise SystemError("returned a result with an exception set") \
                 from err
-    monkeypatch.setattr(cli, "cmd_align", align)
+    monkeypatch.setattr(align_command, "run", align)
     assert main(["align", "a.npz", "b.npz"]) == 130
     assert capsys.readouterr().err == "lie-registration: interrupted\n"
 
@@ -231,11 +233,11 @@ def slow_bag(tmp_path):
 
 
 def test_sigterm_during_bag_leaves_nothing(slow_bag, tmp_path):
-    """SIGTERM mid-run: exit 143, no .partial/ and no .csv.part left."""
+    """SIGTERM mid-run: exit 143, no temporary bag or CSV left."""
     def started(proc):
         end = time.monotonic() + 60
         while time.monotonic() < end and not any(
-                ".partial" in p.name for p in tmp_path.iterdir()):
+                is_temporary(p.name) for p in tmp_path.iterdir()):
             time.sleep(0.02)
         time.sleep(0.3)
     rc, err = _interrupt(["bag", str(slow_bag), "-o", str(tmp_path / "out"),

@@ -6,7 +6,8 @@ import os
 import numpy as np
 import pytest
 
-from lie_registration.apps.cli import EXIT_FAILED, main
+from lie_registration.apps.cli import main
+from lie_registration.apps.options import EXIT_FAILED
 from lie_registration.clouds import meshes
 from lie_registration.clouds.cloud import Cloud
 from lie_registration.clouds.files import write_cloud

@@ -29,36 +29,42 @@ order, which is the order a replay delivers them.  Unlike a node that
 falls behind, nothing is dropped for want of time (the node's
 ``worker_queue`` does not apply).
 
-Beside the bag: one CSV row per pair (``CSV_COLUMNS``, the published
+Beside the bag: one CSV row per pair (``BAG_ROW_COLUMNS``, the published
 estimate: in sequential mode the accumulated pose with the pair's
 statistics) and ``OUTPUT.params.yaml``, the configuration used (also in
-the bag's metadata custom_data).  The bag is written into a hidden
-temporary directory beside OUTPUT and renamed to OUTPUT only when it is
-complete; on any failure it is removed, so a half-written bag never
-carries the final name.  The CSV is written the same way.
+the bag's metadata custom_data).  The three follow the output rule of
+clouds/outputs.py (an existing one only with ``overwrite``, never an
+input) and are written under hidden temporary names, renamed together
+when complete and removed on any failure, so a half-written output never
+carries its final name.
 
 Bad bags (missing, truncated, unreadable, without PointCloud2 topics)
 raise ``BagError`` with a one-line message that names the bag and the
-problem.  A bad cloud inside a good bag does not: like the node, the pair
-fails (diagnostics ERROR, CSV status ``error``) and processing goes on.
+problem, and so does a bag where no pair registered (every pair failed:
+nothing is written; the message tallies the reasons).  A bad cloud inside
+a good bag does not: like the node, the pair fails (diagnostics ERROR, CSV
+status ``error``) and processing goes on; a message that does not
+deserialize at all (corrupt CDR) is skipped with an ERROR diagnostic and
+counted (``BagSummary.corrupt``), and so are clouds without a usable stamp
+and, in sequential mode, clouds older than the last one
+(``out_of_order``).
 """
 
+import contextlib
 import csv
-import math
-import os
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
-import numpy as np
-
-from lie_registration.estimation import so3
+from lie_registration.apps.tables import BAG_ROW_COLUMNS, csv_row
 from lie_registration.registration.config import RegistrationConfig
-from lie_registration.rosmsg.bags import (AtomicBagWriter, AtomicText,
-                                          bag_storage, bag_topics, BagError,
-                                          check_output, iter_messages,
+from lie_registration.clouds.outputs import OutputError, Outputs
+from lie_registration.rosmsg.bags import (AtomicBagWriter, bag_storage,
+                                          bag_topics, BagError,
+                                          is_bag_directory, iter_messages,
                                           open_reader, POINTCLOUD2,
                                           select_cloud_topics, STORAGES,
                                           typestore)
@@ -80,17 +86,6 @@ OUTPUT_TOPICS = {
 }
 
 
-# What a table row says about an estimate (also apps/batch.py's columns).
-ESTIMATE_COLUMNS = (
-    "rotation_qx", "rotation_qy", "rotation_qz", "rotation_qw",
-    "rotation_angle_deg", "translation_x", "translation_y", "translation_z",
-    "scale", "scale_sd", "rotation_sd_rad", "translation_sd_m",
-    "noise_level", "cost", "num_inliers", "inlier_ratio", "iterations",
-    "outer_iterations", "converged", "degenerate", "registration_ms")
-CSV_COLUMNS = (("stamp_ns", "parent_frame", "child_frame", "status")
-               + ESTIMATE_COLUMNS + ("reasons", "error"))
-
-
 @dataclass
 class BagSummary:
     """What ``process_bag`` did."""
@@ -105,67 +100,10 @@ class BagSummary:
     failed: int = 0
     bad_stamps: int = 0
     unpaired: int = 0
+    out_of_order: int = 0              # sequential: older than the last
+    corrupt: int = 0                   # messages that did not deserialize
     written: Dict[str, int] = field(default_factory=dict)
     seconds: float = 0.0
-
-
-def csv_row(outcome) -> Dict[str, Any]:
-    """
-    Return the CSV row of one Outcome of RegistrationSession.process.
-
-    The pose columns are the estimate the output topics carry
-    (``outcome.published``: the pair's estimate, or in sequential mode the
-    accumulated pose); the statistics are the pair's.  ``status`` is the
-    verdict ("ok", "suspect", "failed"; a "failed" pair publishes nothing
-    but its row keeps the estimate) or "error" (no estimate at all);
-    ``reasons`` says why a pair is not "ok".
-    """
-    row = dict.fromkeys(CSV_COLUMNS, "")
-    row["stamp_ns"] = outcome.stamp_ns
-    result = outcome.result
-    if result is None:
-        row.update(status="error", error=outcome.error)
-        return row
-    tf = outcome.messages.get("transform")
-    row.update(
-        parent_frame=tf.header.frame_id if tf is not None else "",
-        child_frame=tf.child_frame_id if tf is not None else "",
-        status=result.status, reasons="; ".join(result.reasons),
-        error=outcome.error or "")
-    row.update(estimate_columns(result, outcome.published))
-    return row
-
-
-def estimate_columns(result, published=None) -> Dict[str, Any]:
-    """
-    Return the ``ESTIMATE_COLUMNS`` of a RegistrationResult.
-
-    The pose columns are ``published`` (None: the result's estimate), the
-    statistics the result's; floats as their shortest exact text.
-    """
-    est = result.estimate
-    published = published or est
-    sd = published.standard_deviations
-    qx, qy, qz, qw = so3.to_quaternion(published.rotation)
-    angle = so3.axis_angle(published.rotation)[1]
-    return dict(
-        rotation_qx=repr(float(qx)), rotation_qy=repr(float(qy)),
-        rotation_qz=repr(float(qz)), rotation_qw=repr(float(qw)),
-        rotation_angle_deg=repr(math.degrees(angle)),
-        translation_x=repr(float(published.translation[0])),
-        translation_y=repr(float(published.translation[1])),
-        translation_z=repr(float(published.translation[2])),
-        scale=repr(float(published.scale)), scale_sd=repr(float(sd[6])),
-        rotation_sd_rad=repr(float(np.linalg.norm(sd[:3]))),
-        translation_sd_m=repr(float(np.linalg.norm(sd[3:6]))),
-        noise_level=repr(float(est.noise_level)),
-        cost=repr(float(est.cost)), num_inliers=int(result.num_inliers),
-        inlier_ratio=repr(float(result.inlier_ratio)),
-        iterations=int(est.iterations),
-        outer_iterations=int(result.outer_iterations),
-        converged=bool(result.converged),
-        degenerate=est.degeneracy or "no",
-        registration_ms=f"{1e3 * result.timing['total']:.3f}")
 
 
 def params_path(output) -> Path:
@@ -179,132 +117,153 @@ def process_bag(input_bag, output_bag, *,
                 csv_path=None, source_topic: Optional[str] = None,
                 target_topic: Optional[str] = None,
                 topic: Optional[str] = None, storage: Optional[str] = None,
-                overwrite: bool = False,
-                progress: Optional[bool] = None) -> BagSummary:
+                overwrite: bool = False, progress: Optional[bool] = None,
+                inputs: Sequence = ()) -> BagSummary:
     """
     Register the clouds of ``input_bag`` as the node would; write the outputs.
 
     :param input_bag: rosbag2 directory, or a .db3 / .mcap file.
     :param output_bag: the bag to create (a directory); it must not exist
-        unless ``overwrite``.
+        unless ``overwrite`` (and then must be a bag: clouds/outputs.py).
     :param config: RegistrationConfig (``node.mode``, ``node.slop``,
         ``node.queue_size`` shape the pairing); None: the defaults.
-    :param csv_path: write one row per pair here (``CSV_COLUMNS``).
+    :param csv_path: write one row per pair here (``BAG_ROW_COLUMNS``).
     :param source_topic, target_topic, topic: override the topic rule.
     :param storage: ``sqlite3`` or ``mcap``; None: as the input.
     :param progress: show a progress bar (None: when stderr is a terminal).
+    :param inputs: other files the run reads (a parameter file): never an
+        output.
     :returns: BagSummary.
-    :raises BagError: unreadable input, no usable topics, no pair formed,
-        the output cannot be written.  Nothing is left under the output
-        names then.
+    :raises BagError: unreadable input, no usable topics, no pair formed
+        or none registered, an output refused or not writable.  Nothing is
+        left under the output names then.
     """
-    from lie_registration.rosmsg import messages
-    from lie_registration.rosmsg.session import (DIAGNOSTIC_NAME,
-                                                 RegistrationSession)
-
     t0 = time.perf_counter()
     cfg = config or RegistrationConfig()
     cfg.validate()
     input_bag, output_bag = Path(input_bag), Path(output_bag)
-    if output_bag.resolve() == input_bag.resolve() or (
-            input_bag.resolve() in output_bag.resolve().parents):
-        raise BagError(f"{output_bag}: the output must not be the input bag "
-                       f"or lie inside it")
     if storage is not None and storage not in STORAGES:
         raise BagError(f"storage must be one of {', '.join(STORAGES)}, got "
                        f"{storage!r}")
-    check_output(output_bag, overwrite, "output bag")
-    if csv_path is not None:
-        check_output(Path(csv_path), overwrite, "CSV file")
+    outputs = Outputs(inputs=[input_bag, *inputs], overwrite=overwrite)
     params = params_path(output_bag)
-    check_output(params, overwrite, "parameter file")
+    try:
+        outputs.claim(output_bag, "output bag", replaceable=is_bag_directory)
+        if csv_path is not None:
+            outputs.claim(csv_path, "CSV file")
+        outputs.claim(params, "parameter file")
+    except OutputError as err:
+        raise BagError(str(err)) from None
     reader = open_reader(input_bag)
     try:
         selected = select_cloud_topics(
             bag_topics(reader), cfg.node.mode, source_topic=source_topic,
             target_topic=target_topic, topic=topic, bag=str(input_bag))
-        store = typestore()
-        session = RegistrationSession(cfg, messages.rosbags_types(store),
-                                      NODE_NAME)
         summary = BagSummary(output_bag, None if csv_path is None
                              else Path(csv_path), params, selected)
-        index_of = {t: i for i, t in enumerate(selected)}
         total = sum(c.msgcount for c in reader.connections
-                    if c.topic in index_of)
-        bar = _progress_bar(total, progress)
-        try:
-            with AtomicBagWriter(output_bag, storage or bag_storage(input_bag),
-                                 overwrite=overwrite, store=store) as out, \
-                    AtomicText(csv_path, overwrite) as table:
-                writer = None
-                if table is not None:
-                    writer = csv.DictWriter(table, fieldnames=CSV_COLUMNS)
-                    writer.writeheader()
-                out.set_custom_data("lie_registration.params",
-                                    cfg.to_yaml(comments=False))
-                out.set_custom_data("lie_registration.input",
-                                    str(input_bag.resolve()))
-                out.set_custom_data("lie_registration.topics",
-                                    " ".join(selected))
-                for name, log_ns, msg in iter_messages(reader, selected,
-                                                       store):
-                    summary.clouds += 1
-                    bar.update(1)
-                    try:
-                        pair = session.add(index_of[name], msg)
-                    except ValueError as err:
-                        summary.bad_stamps += 1
-                        reason = f"cloud without a usable stamp: {err}"
-                        diag = messages.diagnostic_array(
-                            session.types, log_ns, DIAGNOSTIC_NAME,
-                            messages.ERROR, reason,
-                            dict(session.counters(), error=reason),
-                            NODE_NAME)
-                        out.write(*OUTPUT_TOPICS["diagnostics"], log_ns, diag)
-                        continue
-                    if pair is None:
-                        continue
-                    outcome = session.process(pair)
-                    if session.static_tf is not None:
-                        out.write(*OUTPUT_TOPICS["tf_static"], log_ns,
-                                  store.types[OUTPUT_TOPICS["tf_static"][1]](
-                                      transforms=[session.static_tf]))
-                        session.static_tf = None
-                    if outcome is None:         # the first cloud of a chain
-                        continue
-                    _write_outcome(out, outcome, cfg, store)
-                    summary.pairs += 1
-                    if outcome.ok:
-                        summary.ok += 1
-                    else:
-                        summary.failed += 1
-                    bar.set_postfix(ok=summary.ok, failed=summary.failed,
-                                    refresh=False)
-                    if writer is not None:
-                        writer.writerow(csv_row(outcome))
-                if summary.pairs == 0:
-                    raise BagError(
-                        f"{input_bag}: no pair formed from {summary.clouds} "
-                        f"clouds on {', '.join(selected)} (mode "
-                        f"{cfg.node.mode}, slop {cfg.node.slop} s): nothing "
-                        f"written")
-                summary.written = dict(out.counts)
-        finally:
-            bar.close()
+                    if c.topic in selected)
+        with outputs, contextlib.ExitStack() as stack:
+            bar = stack.enter_context(_progress_bar(total, progress))
+            out = stack.enter_context(AtomicBagWriter(
+                output_bag, storage or bag_storage(input_bag),
+                store=typestore(), outputs=outputs))
+            table = None
+            if csv_path is not None:
+                table = csv.DictWriter(stack.enter_context(open(
+                    outputs.temporary(csv_path), "w", newline="")),
+                    fieldnames=BAG_ROW_COLUMNS)
+                table.writeheader()
+            _register_all(reader, selected, cfg, input_bag, out, table,
+                          summary, bar)
+            summary.written = dict(out.counts)
+            outputs.write_text(params, cfg.to_yaml())
+    except OSError as err:
+        raise BagError(f"{output_bag}: cannot write the outputs: "
+                       f"{err.strerror}") from None
     finally:
         reader.close()
-    dropped = session.counters()["clouds_unpaired_dropped"]
-    summary.unpaired = int(dropped)
-    try:
-        cfg.to_yaml(str(params) + ".part")
-        os.replace(str(params) + ".part", params)
-    except OSError as err:
-        raise BagError(f"{params}: cannot write: {err.strerror}") from None
     summary.seconds = time.perf_counter() - t0
     return summary
 
 
-def _write_outcome(out: AtomicBagWriter, outcome, cfg, store) -> None:
+def _register_all(reader, selected, cfg, input_bag, out, table, summary,
+                  bar) -> None:
+    """Pair and register every cloud; raise BagError if none registered."""
+    from lie_registration.rosmsg import messages
+    from lie_registration.rosmsg.session import (DIAGNOSTIC_NAME,
+                                                 RegistrationSession)
+
+    store = out.store
+    session = RegistrationSession(cfg, messages.rosbags_types(store),
+                                  NODE_NAME)
+    out.set_custom_data("lie_registration.params",
+                        cfg.to_yaml(comments=False))
+    out.set_custom_data("lie_registration.input", str(input_bag.resolve()))
+    out.set_custom_data("lie_registration.topics", " ".join(selected))
+    index_of = {t: i for i, t in enumerate(selected)}
+    failures: Counter = Counter()
+
+    def error(log_ns: int, reason: str) -> None:
+        diag = messages.diagnostic_array(
+            session.types, log_ns, DIAGNOSTIC_NAME, messages.ERROR, reason,
+            dict(session.counters(), error=reason), NODE_NAME)
+        out.write(*OUTPUT_TOPICS["diagnostics"], log_ns, diag)
+
+    corrupt: List[Tuple[str, int, str]] = []
+    for name, log_ns, msg in iter_messages(reader, selected, store,
+                                           corrupt=corrupt):
+        while corrupt:                    # skipped before this message
+            error(*corrupt.pop(0)[1:])
+            summary.corrupt += 1
+        summary.clouds += 1
+        bar.update(1)
+        try:
+            pair = session.add(index_of[name], msg)
+        except ValueError as err:
+            summary.bad_stamps += 1
+            error(log_ns, f"cloud without a usable stamp: {err}")
+            continue
+        outcome = None if pair is None else session.process(pair)
+        if session.static_tf is not None:
+            out.write(*OUTPUT_TOPICS["tf_static"], log_ns,
+                      store.types[OUTPUT_TOPICS["tf_static"][1]](
+                          transforms=[session.static_tf]))
+            session.static_tf = None
+        if outcome is None:       # unpaired yet, or the first of a chain
+            continue
+        _write_outcome(out, outcome, store)
+        summary.pairs += 1
+        if outcome.ok:
+            summary.ok += 1
+        else:
+            summary.failed += 1
+            failures[(outcome.reasons or (outcome.error,))[0]] += 1
+        bar.set_postfix(ok=summary.ok, failed=summary.failed, refresh=False)
+        if table is not None:
+            table.writerow(csv_row(outcome))
+    for _, log_ns, reason in corrupt:
+        error(log_ns, reason)
+        summary.corrupt += 1
+    summary.unpaired = int(session.counters()["clouds_unpaired_dropped"])
+    summary.out_of_order = session.out_of_order
+    skipped = (f"; {summary.corrupt} corrupt message"
+               f"{'s' if summary.corrupt != 1 else ''} skipped"
+               if summary.corrupt else "")
+    if summary.pairs == 0:
+        raise BagError(
+            f"{input_bag}: no pair formed from {summary.clouds} clouds on "
+            f"{', '.join(selected)} (mode {cfg.node.mode}, slop "
+            f"{cfg.node.slop} s{skipped}): nothing written")
+    if summary.ok == 0:
+        why = "; ".join(f"{n} x {reason}" for reason, n in
+                        failures.most_common(2))
+        raise BagError(
+            f"{input_bag}: every pair failed ({summary.failed} of "
+            f"{summary.pairs}{skipped}): {why}: nothing written")
+
+
+def _write_outcome(out: AtomicBagWriter, outcome, store) -> None:
     stamp = outcome.stamp_ns
     for key in ("transform", "pose", "scale", "odom", "tf", "aligned",
                 "diagnostics"):
@@ -316,6 +275,12 @@ def _write_outcome(out: AtomicBagWriter, outcome, cfg, store) -> None:
 
 
 class _NoBar:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
     def update(self, n=1):
         pass
 

@@ -21,8 +21,10 @@ included: a file may have been fixed).  Result files are written
 atomically, an interrupted run (Ctrl-C, SIGTERM) stops its workers, which
 remove their temporary files, and a worker killed outright leaves at most
 a hidden temporary file that the next run removes; the table is written
-at the end of a run that was not interrupted.  A DIR made with another
-configuration is refused unless ``--overwrite`` (which redoes every item).
+at the end of a run that was not interrupted.  DIR must be new, empty or
+an earlier batch's (apps/batch_dir.py: the batch never removes a file it
+did not make); a DIR made with another configuration is refused unless
+``--overwrite`` (which redoes every item).
 
 Failures never stop the batch: a pair whose verdict is "failed", a row
 whose files are missing or unreadable, a bad initial transform, a worker
@@ -38,34 +40,28 @@ SIGTERM.
 """
 
 import dataclasses
-import fcntl
 import hashlib
 import json
 import os
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any, Callable, Dict, List, Optional, Sequence
 
-from lie_registration.errors import LieRegistrationError
+from lie_registration.apps import batch_dir
 from lie_registration.apps import batch_tasks as tasks
-from lie_registration.apps.cli import version
+from lie_registration.apps.batch_dir import (BatchError, PARAMS, RECORD,
+                                             TABLE)
 from lie_registration.apps.batch_tasks import (PAIR_COLUMNS, BAG_COLUMNS,
                                                result_path, run_item,
                                                Settings)
 from lie_registration.apps.manifest import Item, read_manifest
+from lie_registration.apps.options import version
 from lie_registration.apps.tables import write_csv, write_parquet
+from lie_registration.clouds.outputs import atomic
 from lie_registration.registration.config import RegistrationConfig
 
 KEY_VERSION = 1
-TABLE = "results"
-PARAMS = "batch.params.yaml"
-RECORD = "batch.json"
-LOCK = ".batch.lock"
-
-
-class BatchError(LieRegistrationError, ValueError):
-    """The output directory cannot be used as asked: nothing is run."""
 
 
 @dataclass
@@ -115,8 +111,8 @@ def run_batch(manifest, output, *, config: Optional[RegistrationConfig] = None,
               max_tasks_per_worker: int = 100, overwrite: bool = False,
               fail_fast: bool = False, progress: Optional[bool] = None,
               bag_options: Optional[Dict[str, Optional[str]]] = None,
-              task: Callable = run_item, command: Optional[List[str]] = None
-              ) -> BatchSummary:
+              task: Callable = run_item, command: Optional[List[str]] = None,
+              inputs: Sequence = ()) -> BatchSummary:
     """
     Do every item of ``manifest``; write the results and the table to DIR.
 
@@ -128,6 +124,10 @@ def run_batch(manifest, output, *, config: Optional[RegistrationConfig] = None,
         ``outer.threads`` when the configuration leaves it at 0, all cores).
     :param worker_memory: MB per worker (RLIMIT_DATA; Ray: the task's
         memory); None: ``default_worker_memory``; 0: no limit.
+    :param overwrite: redo every item; also use a DIR that is not a batch
+        directory (apps/batch_dir.py) or was made with another
+        configuration.
+    :param inputs: other files the run reads (a parameter file).
     :raises ManifestError, BatchError, ExecutorError: before any work.
     """
     from lie_registration.apps.executors import (InProcess, LocalProcesses,
@@ -139,7 +139,7 @@ def run_batch(manifest, output, *, config: Optional[RegistrationConfig] = None,
     if cfg.outer.threads == 0:
         cfg.set("outer.threads", threads)
     man = read_manifest(manifest)
-    out = _output_dir(output)
+    out = batch_dir.claim(output, overwrite, [man.path, *inputs])
     if workers is None:
         workers = default_workers(threads)
     if worker_memory is None:
@@ -155,9 +155,13 @@ def run_batch(manifest, output, *, config: Optional[RegistrationConfig] = None,
                         bag_options=bag_options)
     summary = BatchSummary(out, man.kind, items=len(man.items),
                            duplicates=len(man.duplicates))
-    with _Lock(out):
+    with batch_dir.Lock(out):
         _check_config(out, cfg, overwrite)
-        _sweep(out)
+        batch_dir.mark(out, man.kind, "pairs" if man.kind == "pair"
+                       else "bags", {"manifest": man.path, "command": command,
+                                     "version": version(),
+                                     "status": "started"})
+        batch_dir.sweep(out)
         summary.params = _write_params(out, cfg)
         common = json.dumps([KEY_VERSION, version(), _normalized(cfg),
                              bag_options], sort_keys=True)
@@ -211,7 +215,7 @@ def run_batch(manifest, output, *, config: Optional[RegistrationConfig] = None,
                     bar.set_postfix(tally, refresh=False)
                     bar.update(1)
         finally:
-            _sweep(out)
+            batch_dir.sweep(out)
         summary.executor = executor.info()
         summary.not_run = len(todo) - summary.ran
         table = _table(man, items, rows, settings)
@@ -262,51 +266,6 @@ def _normalized(cfg: RegistrationConfig) -> str:
     return json.dumps(flat, sort_keys=True)
 
 
-def _output_dir(output) -> str:
-    out = os.path.abspath(os.path.expanduser(str(output)))
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise BatchError(f"{out}: exists and is not a directory")
-    parent = os.path.dirname(out)
-    if not os.path.isdir(parent):
-        raise BatchError(f"{out}: cannot create the output directory: "
-                         f"{parent} does not exist")
-    try:
-        os.makedirs(out, exist_ok=True)
-    except OSError as err:
-        raise BatchError(f"{out}: cannot create: {err.strerror}") from None
-    if not os.access(out, os.W_OK):
-        raise BatchError(f"{out}: not writable")
-    return out
-
-
-class _Lock:
-    """One batch at a time in a directory (an flock on DIR/.batch.lock)."""
-
-    def __init__(self, out: str):
-        self.path = os.path.join(out, LOCK)
-        self.file = None
-
-    def __enter__(self):
-        self.file = open(self.path, "a+")
-        try:
-            fcntl.flock(self.file, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            self.file.seek(0)
-            owner = self.file.read().strip() or "?"
-            self.file.close()
-            raise BatchError(f"{os.path.dirname(self.path)}: another batch "
-                             f"is writing here (pid {owner})") from None
-        self.file.seek(0)
-        self.file.truncate()
-        self.file.write(str(os.getpid()))
-        self.file.flush()
-        return self
-
-    def __exit__(self, *exc):
-        self.file.close()
-        return False
-
-
 def _check_config(out: str, cfg: RegistrationConfig, overwrite: bool):
     """Refuse a DIR whose results were made with another configuration."""
     from lie_registration.registration.config import ConfigError
@@ -330,31 +289,10 @@ def _check_config(out: str, cfg: RegistrationConfig, overwrite: bool):
             f"redo them, or another --output")
 
 
-def _sweep(out: str) -> None:
-    """Remove what interrupted writers left: hidden temporaries, .part."""
-    import shutil
-
-    for folder in (os.path.join(out, "pairs"), os.path.join(out, "bags"),
-                   out):
-        if not os.path.isdir(folder):
-            continue
-        for entry in os.scandir(folder):
-            name = entry.name
-            stale = (name.startswith(".") and (tasks.PART in name
-                                               or name.endswith(".partial"))
-                     or name.endswith(".part"))
-            if not stale:
-                continue
-            if entry.is_dir(follow_symlinks=False):
-                shutil.rmtree(entry.path, ignore_errors=True)
-            else:
-                os.unlink(entry.path)
-
-
 def _write_params(out: str, cfg: RegistrationConfig) -> str:
     path = os.path.join(out, PARAMS)
-    cfg.to_yaml(path + ".part")
-    os.replace(path + ".part", path)
+    with atomic(path) as tmp:
+        cfg.to_yaml(tmp)
     return path
 
 
@@ -373,8 +311,9 @@ def _table(man, items, rows, settings) -> List[dict]:
     table = [(item.row, dict(r, row=item.row)) for item in items
              for r in rows.get(item.id, [])]
     for dup, first in man.duplicates:
+        # The first row's result file, the duplicate's own id (if it has one).
         row = tasks.base_row(dataclasses.replace(dup, id=first.id), settings)
-        row.update(status="duplicate", reasons=(
+        row.update(id=dup.id or first.id, status="duplicate", reasons=(
             f"repeats line {first.row} (the same work): done once, under "
             f"id {first.id}"))
         table.append((dup.row, row))
@@ -391,6 +330,7 @@ def _write_record(out, man, summary, settings, command, stop) -> str:
         "skipped_complete": summary.skipped,
         "duplicates": summary.duplicates, "not_run": summary.not_run,
         "stopped_by_fail_fast": stop[0].id if stop else None,
+        "status": "interrupted by --fail-fast" if stop else "complete",
         "rows": summary.rows, "counts": summary.counts,
         "seconds": round(summary.seconds, 3),
         "items_per_second": (round(summary.ran / summary.seconds, 4)
@@ -403,148 +343,3 @@ def _write_record(out, man, summary, settings, command, stop) -> str:
     path = os.path.join(out, RECORD)
     tasks.write_json(path, record)
     return path
-
-
-# -- the command ---------------------------------------------------------
-
-def add_parser(sub) -> None:
-    """Add ``batch`` to the ``lie-registration`` subcommands."""
-    from lie_registration.apps.cli import HelpFormatter
-    from lie_registration.rosmsg.bags import STORAGES
-
-    p = sub.add_parser(
-        "batch", help="register many pairs or bags: local worker processes "
-        "or Ray, resumable, one table",
-        description="Register every pair (or bag) of MANIFEST on local "
-        "worker processes or a Ray cluster; per item a JSON result in "
-        "DIR/pairs (DIR/bags), one table DIR/results.csv (and .parquet with "
-        "pyarrow), the configuration in DIR/batch.params.yaml and the run "
-        "in DIR/batch.json.  A rerun skips complete results and redoes the "
-        "rest; failures are recorded, never stop the batch; exit 3 when any "
-        "row failed or has an error, 1 when the manifest or options are "
-        "refused (before any work).", formatter_class=HelpFormatter)
-    p.add_argument("manifest", metavar="MANIFEST", help="CSV of cloud pairs "
-                   "(header: source,target[,initial][,model][,id]), CSV "
-                   "with a 'bag' column, or a directory of bags; relative "
-                   "paths are relative to the manifest")
-    p.add_argument("--output", "-o", required=True, metavar="DIR",
-                   help="results directory (created; reused by a rerun)")
-    e = p.add_argument_group("where it runs")
-    e.add_argument("--workers", type=int, metavar="N", help="worker "
-                   "processes (default: the cores / --threads; 0: in this "
-                   "process, for debugging); with a local --ray, its CPUs")
-    e.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",
-                   help="run as Ray tasks: without ADDRESS a local Ray "
-                   "instance on loopback only; else a running cluster "
-                   "(auto, HOST:6379, ray://HOST:10001)")
-    e.add_argument("--threads", type=int, default=1, metavar="N",
-                   help="threads per worker: KISS-ICP and KD-tree "
-                   "(outer.threads, when it is 0), OpenMP and BLAS pools")
-    e.add_argument("--worker-memory", type=int, metavar="MB",
-                   help="memory limit per worker (data segment; Ray: the "
-                   "task's memory); default min(4096, 80%% of RAM / "
-                   "workers), 0: none")
-    e.add_argument("--max-tasks-per-worker", type=int, default=100,
-                   metavar="N", help="replace a worker process after N "
-                   "items (0: never)")
-    g = p.add_argument_group("registration")
-    g.add_argument("--params-file", help="ROS 2 parameter YAML "
-                   "(/**: ros__parameters:) with any RegistrationConfig "
-                   "values")
-    g.add_argument("--set", action="append", metavar="NAME=VALUE",
-                   help="any parameter, e.g. --set preprocess.voxel_size=0.5 "
-                   "(repeatable)")
-    b = p.add_argument_group("bags (as lie-registration bag)")
-    b.add_argument("--mode", choices=("pair", "sequential"),
-                   help="override node.mode")
-    b.add_argument("--source-topic", help="pair mode: the source clouds")
-    b.add_argument("--target-topic", help="pair mode: the target clouds")
-    b.add_argument("--topic", help="sequential mode: the cloud stream")
-    b.add_argument("--storage", choices=STORAGES,
-                   help="output bags' storage (default: as each input)")
-    r = p.add_argument_group("run")
-    r.add_argument("--overwrite", action="store_true", help="redo every "
-                   "item, also in a DIR made with another configuration")
-    r.add_argument("--fail-fast", action="store_true", help="stop feeding "
-                   "items after the first error (a 'failed' verdict is not "
-                   "one)")
-    r.add_argument("--no-progress", action="store_true",
-                   help="no progress bar (it shows only on a terminal)")
-    p.set_defaults(func=run)
-
-
-def run(args) -> int:
-    """Run ``lie-registration batch``; return the exit status."""
-    from lie_registration.apps.cli import apply_sets, CliError, EXIT_FAILED
-    from lie_registration.apps.executors import ExecutorError
-    from lie_registration.apps.manifest import ManifestError
-    from lie_registration.registration.config import ConfigError
-
-    for name in ("threads", "workers", "worker_memory",
-                 "max_tasks_per_worker"):
-        value = getattr(args, name)
-        if value is not None and value < (1 if name == "threads" else 0):
-            raise CliError(f"--{name.replace('_', '-')} must be at least "
-                           f"{1 if name == 'threads' else 0}, got {value}")
-    try:
-        cfg = (RegistrationConfig.from_yaml(args.params_file)
-               if args.params_file else RegistrationConfig())
-        if args.mode is not None:
-            cfg.set("node.mode", args.mode)
-        apply_sets(cfg, args.set)
-        cfg.validate()
-    except ConfigError as err:
-        raise CliError(str(err)) from None
-    bag_options = {k: getattr(args, k) for k in (
-        "source_topic", "target_topic", "topic", "storage")
-        if getattr(args, k) is not None}
-    try:
-        s = run_batch(args.manifest, args.output, config=cfg,
-                      workers=args.workers, ray=args.ray,
-                      threads=args.threads, worker_memory=args.worker_memory,
-                      max_tasks_per_worker=args.max_tasks_per_worker,
-                      overwrite=args.overwrite, fail_fast=args.fail_fast,
-                      progress=False if args.no_progress else None,
-                      bag_options=bag_options, command=sys.argv)
-    except (ManifestError, BatchError, ExecutorError) as err:
-        raise CliError(str(err)) from None
-    except (KeyboardInterrupt, SystemExit):
-        print("lie-registration batch: stopped; the results written so "
-              "far stand, rerun the same command to go on",
-              file=sys.stderr)
-        raise
-    print(_report(s))
-    if s.failures or s.not_run:
-        print(f"lie-registration: {s.failures} of {s.rows} rows failed or "
-              f"have an error" + (f", {s.not_run} items not run "
-                                  f"(--fail-fast)" if s.not_run else "")
-              + f" (see {s.table})", file=sys.stderr)
-        return EXIT_FAILED
-    return 0
-
-
-def _report(s: BatchSummary) -> str:
-    """Return the lines ``batch`` prints after a run."""
-    what = "pairs" if s.kind == "pair" else "bags"
-    counts = ", ".join(f"{n} {k}" for k, n in sorted(s.counts.items()))
-    ex = s.executor
-    where = ex.get("kind", "")
-    if where == "local":
-        n = ex["workers"]
-        where = f"{n} local worker process{'es' if n != 1 else ''}"
-    elif where == "ray":
-        where = (f"Ray ({ex['address']}, {ex['cpus']} CPUs, started in "
-                 f"{ex['init_seconds']:.1f} s)")
-    rate = s.ran / s.seconds if s.seconds else 0.0
-    noun = what if s.items != 1 else what[:-1]
-    lines = [f"{s.items} {noun}: {s.ran} done now, {s.skipped} complete "
-             f"from an earlier run" + (f", {s.duplicates} duplicate row"
-                                       f"{'s' if s.duplicates != 1 else ''}"
-                                       if s.duplicates else ""),
-             f"{s.rows} row{'s' if s.rows != 1 else ''}: {counts or 'none'}",
-             f"{where}: {s.seconds:.1f} s, {rate:.2f} {what}/s"
-             if s.ran else f"nothing to do ({s.seconds:.1f} s)",
-             f"wrote {s.table}" + (f", {s.parquet}" if s.parquet else
-                                   " (no pyarrow: no Parquet)"),
-             f"wrote {s.params} and {s.record}"]
-    return "\n".join(lines)

@@ -27,6 +27,7 @@ OpenMP and BLAS pools loaded by the worker ``settings.threads``
 (``register()`` itself holds BLAS at one thread in its small products).
 """
 
+import errno
 import json
 import os
 import resource
@@ -36,11 +37,11 @@ import traceback
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional
 
-from lie_registration.errors import LieRegistrationError
-from lie_registration.apps.bag import CSV_COLUMNS, ESTIMATE_COLUMNS
-from lie_registration.apps.cli import version
+from lie_registration.apps.tables import BAG_ROW_COLUMNS, ESTIMATE_COLUMNS
+from lie_registration.apps.options import version
 from lie_registration.apps.manifest import Item
 from lie_registration.apps.signals import signal_cause
+from lie_registration.errors import LieRegistrationError
 
 # Table columns.  Pair manifests: one row per pair; bag manifests: one row
 # per registered pair of every bag (a bag that cannot be read: one row).
@@ -49,7 +50,7 @@ RUN_COLUMNS = ("seconds", "cpu_seconds", "peak_rss_mb", "host", "result")
 PAIR_COLUMNS = (ITEM_COLUMNS + ("source", "target", "initial", "model",
                                 "status", "reasons", "error")
                 + ESTIMATE_COLUMNS + RUN_COLUMNS)
-BAG_COLUMNS = ITEM_COLUMNS + ("bag",) + CSV_COLUMNS + RUN_COLUMNS
+BAG_COLUMNS = ITEM_COLUMNS + ("bag",) + BAG_ROW_COLUMNS + RUN_COLUMNS
 # Statuses of a table row: the verdict, or why there is none.
 VERDICTS = ("ok", "suspect", "failed")
 STATUSES = VERDICTS + ("error", "duplicate")
@@ -94,10 +95,6 @@ def run_item(item: Item, settings: Settings) -> Dict[str, Any]:
             doc = _run_pair(item, settings)
         else:
             doc = _run_bag(item, settings)
-    except MemoryError:
-        doc = error_doc(item, settings, (
-            f"out of memory: the worker's limit is {settings.memory_mb} MB "
-            f"(--worker-memory)" if settings.memory_mb else "out of memory"))
     except Exception as err:
         cause = signal_cause(err)
         if cause is not None:
@@ -106,8 +103,14 @@ def run_item(item: Item, settings: Settings) -> Dict[str, Any]:
             # signal does, no result file (seen once in test_batch's
             # terminated run as an "error" result).
             raise cause
-        doc = error_doc(item, settings, describe(err))
-        if not isinstance(err, ValueError):       # not a known input error
+        if out_of_memory(err):
+            doc = error_doc(item, settings, (
+                f"out of memory: the worker's limit is {settings.memory_mb} "
+                f"MB (--worker-memory)" if settings.memory_mb
+                else "out of memory"))
+        else:
+            doc = error_doc(item, settings, describe(err))
+        if not isinstance(err, (ValueError, MemoryError)):  # not known input
             doc["batch"]["traceback"] = traceback.format_exc()
     run = {"seconds": round(time.perf_counter() - start, 4),
            "cpu_seconds": round(time.process_time() - cpu, 4),
@@ -117,6 +120,23 @@ def run_item(item: Item, settings: Settings) -> Dict[str, Any]:
         row.update(run)
     write_json(result_path(settings.output, item), doc)
     return {"status": doc["status"], "rows": doc["batch"]["rows"]}
+
+
+def out_of_memory(err: BaseException) -> bool:
+    """
+    Whether ``err`` means the process ran out of memory.
+
+    A MemoryError, or what a memory limit does to a library that loads a
+    compiled extension (ImportError "failed to map segment from shared
+    object") or maps a file (OSError ENOMEM, "Cannot allocate memory").
+    """
+    if isinstance(err, MemoryError):
+        return True
+    if isinstance(err, OSError) and err.errno == errno.ENOMEM:
+        return True
+    text = str(err).lower()
+    return isinstance(err, (ImportError, OSError)) and (
+        "failed to map segment" in text or "cannot allocate memory" in text)
 
 
 def peak_rss_mb() -> float:
@@ -179,8 +199,8 @@ def _info(item: Item, rows: List[dict]) -> Dict[str, Any]:
 
 
 def _run_pair(item: Item, settings: Settings) -> dict:
-    from lie_registration.apps.bag import estimate_columns
-    from lie_registration.clouds.files import read_cloud
+    from lie_registration.apps.tables import estimate_columns
+    from lie_registration.clouds.files import read_cloud_pair
     from lie_registration.registration.config import RegistrationConfig
     from lie_registration.registration.pipeline import register
 
@@ -191,13 +211,11 @@ def _run_pair(item: Item, settings: Settings) -> dict:
         if not getattr(item, name):
             raise ItemError(f"the row has no {name} file")
     initial = parse_initial(item.initial)
-    clouds, dropped = [], {}
-    for name in ("source", "target"):
-        cloud, n = read_cloud(getattr(item, name), return_dropped=True,
-                              covariance_kind=cfg.covariance.kind)
-        clouds.append(cloud)
-        dropped[name] = n
-    result = register(clouds[0], clouds[1], cfg, initial=initial)
+    source, target, dropped = read_cloud_pair(
+        item.source, item.target,
+        paired=cfg.correspondence.method == "index",
+        covariance_kind=cfg.covariance.kind)
+    result = register(source, target, cfg, initial=initial)
     doc = result.to_dict()
     doc.update(source=item.source, target=item.target,
                dropped_nonfinite=dropped)
@@ -236,6 +254,8 @@ def _run_bag(item: Item, settings: Settings) -> dict:
            "pairs": summary.pairs, "registered": summary.ok,
            "failed": summary.failed, "unpaired": summary.unpaired,
            "bad_stamps": summary.bad_stamps,
+           "out_of_order": summary.out_of_order,
+           "corrupt_messages": summary.corrupt,
            "bag_seconds": summary.seconds}
     doc["batch"] = _info(item, rows)
     return doc
@@ -271,10 +291,14 @@ def parse_initial(spec: str):
         if len(values) == 16:
             return SimilarityEstimate.from_matrix(
                 np.reshape(values, (4, 4)))
+        if not np.all(np.isfinite(values)):
+            bad = [p for p, v in zip(parts, values) if not np.isfinite(v)]
+            raise ItemError(f"{', '.join(repr(b) for b in bad)} is not a "
+                            f"finite number")
         if len(values) == 7:
             q = np.array(values[3:])
             norm = float(np.linalg.norm(q))
-            if not (np.all(np.isfinite(values)) and abs(norm - 1) < 1e-3):
+            if abs(norm - 1) >= 1e-3:
                 raise ItemError(f"the quaternion {values[3:]} has norm "
                                 f"{norm:.6g}, not 1 (within 1e-3)")
             return SimilarityEstimate(rotation=so3.from_quaternion(q),
@@ -305,27 +329,12 @@ def _initial_file(path: str):
 
 
 def write_json(path: str, doc: dict) -> None:
-    """Write ``doc`` under ``path`` atomically (hidden temporary + rename)."""
-    folder, name = os.path.split(path)
-    os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".{name}{PART}{socket.gethostname()}-"
-                       f"{os.getpid()}")
-    try:
-        with open(tmp, "w") as f:
-            json.dump(doc, f, indent=1, allow_nan=True, default=_plain)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    """Write ``doc`` under ``path`` atomically (clouds/outputs.py)."""
+    from lie_registration.clouds.outputs import atomic, write_text
 
-
-# What a temporary result file's name contains (swept by the driver).
-PART = ".part-"
+    text = json.dumps(doc, indent=1, allow_nan=True, default=_plain)
+    with atomic(path) as tmp:
+        write_text(tmp, text)
 
 
 def _plain(value):

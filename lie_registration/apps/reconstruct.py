@@ -8,8 +8,11 @@ relative pose and the triangulated points with their covariances
 (lie_registration.vision.reconstruction), and writes them as a cloud
 (PLY/PCD with ``cov_*`` properties, or CSV/NPZ), in camera 1's frame with
 the baseline as unit length.  ``--json`` writes F, its covariance, the
-pose and the verdict.  Exit status 1 for bad input or when no point could
-be reconstructed; a suspect result prints a warning and exits 0.
+pose and the verdict.  Outputs follow clouds/outputs.py's rule (never
+the matches or an intrinsics file; an existing one only with
+``--overwrite``) and appear together at the end.  Exit status 1 for bad
+input or when no point could be reconstructed; a suspect result prints a
+warning and exits 0.
 """
 
 import csv
@@ -20,8 +23,8 @@ import sys
 
 import numpy as np
 
-from lie_registration.apps.cli import CliError as ReconstructError
-from lie_registration.apps.cli import HelpFormatter
+from lie_registration.apps.options import add_overwrite, HelpFormatter
+from lie_registration.apps.options import CliError as ReconstructError
 
 MATCH_COLUMNS = ("x1", "y1", "x2", "y2")
 
@@ -60,6 +63,7 @@ def add_parser(subparsers) -> None:
                    "fit's sigma_hat)")
     p.add_argument("--no-pose-uncertainty", action="store_true",
                    help="covariances given the cameras (Appendix A alone)")
+    add_overwrite(p, "OUT.ply and OUT.json")
     p.set_defaults(func=run)
 
 
@@ -80,8 +84,7 @@ def _run(args) -> int:
     from lie_registration.vision.matches import EpipolarInputError
     from lie_registration.vision.reconstruction import reconstruct_two_view
 
-    outputs = [args.output] + ([args.json] if args.json else [])
-    _check_outputs(outputs)                 # before any work
+    outputs = _claim_outputs(args)              # before any work
     x1, x2 = read_matches(args.matches)
     k1 = intrinsics(args.intrinsics, "--intrinsics")
     k2 = (None if args.intrinsics2 is None
@@ -115,23 +118,16 @@ def _run(args) -> int:
                                + "; ".join(rec.reasons or ["no inliers"]))
     doc = rec.to_dict()
     doc["matches"] = os.path.abspath(args.matches)
-    parts = [_part(path) for path in outputs]
     try:                  # all outputs or none: temporary names, then rename
-        write_cloud(rec.cloud, parts[0])
-        if args.json:
-            with open(parts[1], "w") as f:
-                f.write(json.dumps(doc, indent=2))
-        for part, path in zip(parts, outputs):
-            os.replace(part, path)
+        with outputs:
+            write_cloud(rec.cloud, outputs.temporary(args.output))
+            if args.json:
+                outputs.write_text(args.json, json.dumps(doc, indent=2))
     except (OSError, CloudError) as err:
         text = err.strerror if isinstance(err, OSError) else str(err)
         raise ReconstructError(f"cannot write the outputs: {text}") \
             from None
-    finally:
-        for part in parts:
-            if os.path.exists(part):
-                os.unlink(part)
-    for path in outputs:
+    for path in outputs.committed:
         print(f"wrote {path}")
     if rec.reasons:
         print("warning: " + "; ".join(rec.reasons), file=sys.stderr)
@@ -139,32 +135,53 @@ def _run(args) -> int:
 
 
 def read_matches(path: str):
-    """Return x1, x2 (N, 2) from a CSV file (header x1 y1 x2 y2 optional)."""
+    """
+    Return x1, x2 (N, 2) from a CSV file (header x1 y1 x2 y2 optional).
+
+    With a header every row has as many fields as the header (columns
+    other than x1 y1 x2 y2 are ignored); without one every row is the four
+    numbers x1 y1 x2 y2.  Errors name the line.
+    """
     try:
-        with open(path, newline="") as f:
-            rows = [r for r in csv.reader(f) if r and any(c.strip()
-                                                          for c in r)]
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            reader = csv.reader(f)
+            rows = [(reader.line_num, r) for r in reader
+                    if r and any(c.strip() for c in r)]
+    except UnicodeDecodeError as err:
+        raise ReconstructError(f"{path}: not a UTF-8 text file (byte "
+                               f"{err.start}); expected CSV x1,y1,x2,y2"
+                               ) from None
+    except csv.Error as err:
+        raise ReconstructError(f"{path}: not CSV: {err}") from None
     except OSError as err:
         raise ReconstructError(f"{path}: cannot read: {err.strerror}") \
             from None
     if not rows:
         raise ReconstructError(f"{path}: no matches")
     cols = list(range(4))
-    header = [c.strip().lower() for c in rows[0]]
-    if not _numeric(rows[0]):
+    width, fields = 4, "x1 y1 x2 y2"
+    header = [c.strip().lower() for c in rows[0][1]]
+    if not _numeric(rows[0][1]):
         missing = [c for c in MATCH_COLUMNS if c not in header]
         if missing:
-            raise ReconstructError(f"{path}: header {rows[0]} lacks columns "
-                                   f"{missing} (expected x1 y1 x2 y2)")
+            raise ReconstructError(f"{path}: header {rows[0][1]} lacks "
+                                   f"columns {missing} (expected x1 y1 x2 "
+                                   f"y2)")
         cols = [header.index(c) for c in MATCH_COLUMNS]
+        width, fields = len(header), f"the header's {','.join(header)}"
         rows = rows[1:]
-    data = np.zeros((len(rows), 4))
-    for i, row in enumerate(rows):
-        try:
-            data[i] = [float(row[c]) for c in cols]
-        except (ValueError, IndexError):
-            raise ReconstructError(f"{path}: row {i + 1} is not 4 numbers "
-                                   f"x1 y1 x2 y2: {row}") from None
+    for line, row in rows:
+        if len(row) != width:
+            raise ReconstructError(f"{path}, line {line}: {len(row)} "
+                                   f"fields, expected {width} ({fields})")
+    try:
+        data = np.array([[row[c] for c in cols] for _, row in rows],
+                        dtype=np.float64).reshape(-1, 4)
+    except ValueError:
+        line, row = next((n, r) for n, r in rows
+                         if not _numeric([r[c] for c in cols]))
+        raise ReconstructError(f"{path}, line {line}: not 4 numbers x1 y1 "
+                               f"x2 y2: {row}") from None
     return data[:, :2], data[:, 2:]
 
 
@@ -202,8 +219,12 @@ def _intrinsics_file(path: str, option: str):
     import yaml
 
     try:
-        with open(path) as f:
+        with open(path, encoding="utf-8") as f:
             text = f.read()
+    except UnicodeDecodeError as err:
+        raise ReconstructError(f"{option} {path}: not a UTF-8 text file "
+                               f"(byte {err.start}); expected 9 numbers or "
+                               f"YAML/JSON (camera_info)") from None
     except OSError as err:
         raise ReconstructError(f"{option} {path}: cannot read: "
                                f"{err.strerror}") from None
@@ -222,31 +243,26 @@ def _intrinsics_file(path: str, option: str):
         raise ReconstructError(f"{option} {path}: no camera_matrix, K or "
                                f"fx/fy/cx/cy in it")
     try:
-        return list(np.loadtxt(path, ndmin=1).ravel())
+        return list(np.loadtxt(text.splitlines(), ndmin=1).ravel())
     except ValueError as err:
         raise ReconstructError(f"{option} {path}: not 9 numbers nor "
                                f"YAML/JSON: {err}") from None
 
 
-def _check_outputs(paths) -> None:
-    """Fail before the work when an output cannot be written."""
-    ext = os.path.splitext(paths[0])[1].lower()
-    if ext not in (".ply", ".pcd", ".csv", ".npz"):
-        raise ReconstructError(f"-o {paths[0]}: unknown cloud file type "
-                               f"{ext or '(none)'!r} (expected .ply, .pcd, "
-                               f".csv or .npz)")
-    for path in paths:
-        folder = os.path.dirname(os.path.abspath(path))
-        if os.path.isdir(path) or not os.path.isdir(folder):
-            raise ReconstructError(f"{path}: cannot write (a directory, or "
-                                   f"its directory does not exist)")
-        if not os.access(folder, os.W_OK):
-            raise ReconstructError(f"{path}: cannot write: permission "
-                                   f"denied")
+def _claim_outputs(args):
+    """Return the run's Outputs, -o and --json claimed (before the work)."""
+    from lie_registration.clouds.files import CloudFileError, extension
+    from lie_registration.clouds.outputs import Outputs
 
-
-def _part(path: str) -> str:
-    """Return a hidden temporary name beside ``path`` (same extension)."""
-    head, tail = os.path.split(path)
-    return os.path.join(head, f".{tail}.part{os.getpid()}"
-                        + os.path.splitext(tail)[1])
+    try:
+        extension(args.output)
+    except CloudFileError as err:
+        raise ReconstructError(f"-o {err}") from None
+    files = [v for v in (args.intrinsics or []) + (args.intrinsics2 or [])
+             if not _numeric([v])]
+    outputs = Outputs(inputs=[args.matches] + files,
+                      overwrite=args.overwrite)
+    outputs.claim(args.output, "-o cloud")
+    if args.json:
+        outputs.claim(args.json, "--json output")
+    return outputs

@@ -38,6 +38,8 @@ from typing import Dict
 
 import numpy as np
 
+from lie_registration.errors import LieRegistrationError
+
 Columns = Dict[str, np.ndarray]
 EXTENSIONS = ("ply", "pcd", "csv", "npz", "bin")
 WRITABLE = ("ply", "pcd", "csv", "npz")
@@ -47,7 +49,7 @@ PLY_TYPES = {np.dtype(t) for t in ("i1", "u1", "i2", "u2", "i4", "u4", "f4",
 PCD_HEADER_BYTES = 65536
 
 
-class FormatError(ValueError):
+class FormatError(LieRegistrationError, ValueError):
     """A file does not hold what its format or header says (one line)."""
 
 

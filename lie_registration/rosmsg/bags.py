@@ -5,16 +5,14 @@ rosbag2 bags through rosbags: reading, choosing topics, writing atomically.
 / ``.mcap`` storage file; ``select_cloud_topics`` picks the PointCloud2
 topics by the node's naming rules; ``iter_raw`` / ``iter_messages`` yield
 its messages in log-time order (CDR bytes, or deserialized with the ROS 2
-Jazzy typestore).  ``AtomicBagWriter`` writes a new bag into a hidden
-directory beside the output and renames it only when complete, so a
-half-written bag never carries the final name.  Every failure is a
-``BagError`` with a one-line message naming the bag and the problem.
+Jazzy typestore).  ``AtomicBagWriter`` writes a new bag under a hidden
+name beside the output and renames it only when complete
+(clouds/outputs.py), so a half-written bag never carries the final name.
+Every failure is a ``BagError`` with a one-line message naming the bag and
+the problem.
 Used by the bag tools (apps/bag.py), the demo and the replayer (ros/).
 """
 
-import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
@@ -191,13 +189,17 @@ def iter_raw(reader, topics: Sequence[str]
         yield conn, stamp, raw
 
 
-def iter_messages(reader, topics: Sequence[str], store=None
+def iter_messages(reader, topics: Sequence[str], store=None,
+                  corrupt: Optional[List[Tuple[str, int, str]]] = None
                   ) -> Iterator[Tuple[str, int, Any]]:
     """
     Yield (topic, log time ns, deserialized rosbags message) in log order.
 
-    A storage or CDR failure part-way (a truncated or corrupt bag) raises
-    BagError naming the topic and time where it happened.
+    A message that is not a valid instance of its type (a corrupt CDR
+    payload) raises BagError naming the topic and time, or, given a list
+    ``corrupt``, is skipped and described there (as the node skips a bad
+    message) and recorded there as (topic, log time ns, reason); a storage
+    failure part-way (a truncated bag) always raises.
     """
     store = store or typestore()
     path = getattr(reader, "path", "the bag")
@@ -205,35 +207,46 @@ def iter_messages(reader, topics: Sequence[str], store=None
         try:
             msg = store.deserialize_cdr(raw, conn.msgtype)
         except Exception as err:
-            raise BagError(f"{path}: message on {conn.topic} at {stamp} ns "
-                           f"is not a valid {conn.msgtype} (truncated or "
-                           f"corrupt?): {one_line(err)}") from None
+            text = (f"message on {conn.topic} at {stamp} ns is not a valid "
+                    f"{conn.msgtype} (truncated or corrupt?): "
+                    f"{one_line(err)}")
+            if corrupt is None:
+                raise BagError(f"{path}: {text}") from None
+            corrupt.append((conn.topic, stamp, text))
+            continue
         yield conn.topic, stamp, msg
 
 
-def check_output(path: Path, overwrite: bool, what: str = "output") -> None:
-    parent = path.parent
-    if not parent.is_dir():
-        raise BagError(f"{path}: cannot write the {what}: directory {parent} "
-                       f"does not exist")
-    if (path.exists() or path.is_symlink()) and not overwrite:
-        raise BagError(f"{path}: the {what} exists already (use "
-                       f"--overwrite to replace it)")
+def is_bag_directory(path) -> bool:
+    """
+    Whether ``path`` is a rosbag2 directory and holds nothing else.
+
+    metadata.yaml and storage files (.db3 with its -shm / -wal, .mcap)
+    only: what a bag writer makes, and so what ``--overwrite`` may replace.
+    """
+    path = Path(path)
+    if not (path / "metadata.yaml").is_file():
+        return False
+    return all(p.is_file() and (p.name == "metadata.yaml" or p.suffix in (
+        ".db3", ".mcap", ".db3-shm", ".db3-wal")) for p in path.iterdir())
 
 
 class AtomicBagWriter:
     """
     Write a rosbag2 bag that appears under its name only when complete.
 
-    Use as a context manager: the bag is written into a hidden temporary
-    directory beside ``path``; a clean exit closes it and renames it to
-    ``path`` (replacing an existing one only with ``overwrite``), an
-    exception removes it.  ``write(topic, msgtype, log_ns, msg)``
-    serializes a rosbags message with the typestore.
+    Use as a context manager: the bag is written under a hidden temporary
+    name beside ``path`` (clouds/outputs.py) and moved onto ``path`` when
+    the block ends cleanly; an exception removes it.  ``path`` follows the
+    output rule: an existing one only with ``overwrite``, and only if it
+    is a bag (``is_bag_directory``).  Given ``outputs`` (an Outputs that
+    has claimed ``path``), the bag is committed with that run's other
+    outputs instead.  ``write(topic, msgtype, log_ns, msg)`` serializes a
+    rosbags message with the typestore.
     """
 
     def __init__(self, path, storage: str = "sqlite3", *,
-                 overwrite: bool = False, store=None):
+                 overwrite: bool = False, store=None, outputs=None):
         """Prepare (nothing is created before ``__enter__``)."""
         if storage not in STORAGES:
             raise BagError(f"storage must be one of {', '.join(STORAGES)}, "
@@ -244,25 +257,29 @@ class AtomicBagWriter:
         self.store = store or typestore()
         self.counts: Dict[str, int] = {}
         self._conns: Dict[str, Any] = {}
-        self._tmp: Optional[Path] = None
+        self._outputs = outputs
+        self._own = None
         self._writer = None
 
     def __enter__(self) -> "AtomicBagWriter":
-        """Create the temporary bag."""
+        """Check the output and create the temporary bag."""
         from rosbags.rosbag2 import StoragePlugin, Writer
 
-        check_output(self.path, self.overwrite, "output bag")
+        from lie_registration.clouds.outputs import Outputs
+
+        if self._outputs is None:
+            self._own = Outputs(overwrite=self.overwrite)
+            self._own.claim(self.path, "output bag",
+                            replaceable=is_bag_directory)
+        outputs = self._outputs or self._own
         try:
-            self._tmp = Path(tempfile.mkdtemp(
-                prefix=f".{self.path.name}.", suffix=".partial",
-                dir=self.path.parent))
             plugin = (StoragePlugin.MCAP if self.storage == "mcap"
                       else StoragePlugin.SQLITE3)
-            self._writer = Writer(self._tmp / self.path.name, version=9,
-                                  storage_plugin=plugin)
+            self._writer = Writer(outputs.temporary(self.path, folder=True),
+                                  version=9, storage_plugin=plugin)
             self._writer.open()
         except Exception as err:
-            self._cleanup()
+            outputs.discard()
             raise BagError(f"{self.path}: cannot write the bag: "
                            f"{one_line(err)}") from None
         return self
@@ -284,7 +301,8 @@ class AtomicBagWriter:
         self.counts[topic] += 1
 
     def __exit__(self, exc_type, exc, tb) -> bool:
-        """Commit the bag on success, remove it on failure."""
+        """Close and commit the bag on success, remove it on failure."""
+        outputs = self._outputs or self._own
         if exc_type is not None:
             # The bag is discarded: a failing abort (a signal can land in
             # the middle of a write) must not replace the exception in hand.
@@ -293,54 +311,14 @@ class AtomicBagWriter:
             except Exception:
                 pass
             finally:
-                self._cleanup()
+                outputs.discard()
             return False
         try:
             self._writer.close()
-            old = None
-            if self.path.exists() or self.path.is_symlink():
-                old = self._tmp / ".replaced"
-                os.rename(self.path, old)
-            os.rename(self._tmp / self.path.name, self.path)
+            if self._own is not None:
+                self._own.commit()
         except Exception as err:
-            self._cleanup()
+            outputs.discard()
             raise BagError(f"{self.path}: cannot write the bag: "
                            f"{one_line(err)}") from None
-        self._cleanup()
-        return False
-
-    def _cleanup(self) -> None:
-        if self._tmp is not None:
-            shutil.rmtree(self._tmp, ignore_errors=True)
-            self._tmp = None
-
-
-class AtomicText:
-    """A text file written as ``path.part`` and renamed when complete."""
-
-    def __init__(self, path, overwrite: bool):
-        self.path = None if path is None else Path(path)
-        self.overwrite = overwrite
-        self.file = None
-
-    def __enter__(self):
-        if self.path is None:
-            return None
-        check_output(self.path, self.overwrite, "file")
-        self._part = self.path.with_name(self.path.name + ".part")
-        try:
-            self.file = open(self._part, "w", newline="")
-        except OSError as err:
-            raise BagError(f"{self.path}: cannot write: {err.strerror}"
-                           ) from None
-        return self.file
-
-    def __exit__(self, exc_type, exc, tb) -> bool:
-        if self.file is None:
-            return False
-        self.file.close()
-        if exc_type is not None:
-            self._part.unlink(missing_ok=True)
-            return False
-        os.replace(self._part, self.path)
         return False

@@ -263,6 +263,8 @@ _ROW = re.compile(r"at row (\d+)")
 def _loadtxt(path: str, lines: np.ndarray, numbers: np.ndarray, what: str,
              columns: Optional[int] = None) -> np.ndarray:
     """Parse text lines with np.loadtxt; errors name the file's line."""
+    if not len(lines):
+        return np.zeros((0, columns or 0))
     try:
         values = np.loadtxt(lines, ndmin=2, dtype=np.float64)
     except ValueError as err:
@@ -329,7 +331,11 @@ def _counts(path, lines, numbers, what: str, n: int) -> np.ndarray:
     if np.any(head < 0) or np.any(head != np.round(head)):
         raise FormatError(f"{path}: line {numbers[0]}: {what} header must "
                           f"be {n} non-negative integers, got "
-                          f"{lines[0]!r}")
+                          f"{str(lines[0])!r}")
+    if np.any(head == 0):
+        raise FormatError(f"{path}: line {numbers[0]}: {what} header "
+                          f"{str(lines[0])!r}: a problem needs at least one "
+                          f"of each")
     return head.astype(np.int64)
 
 
