@@ -5,7 +5,7 @@
 #
 # Checked by hand against ros/rosdistro at the commit below: ROS packages in
 # jazzy/distribution.yaml (release repository named), system and pip keys in
-# rosdep/base.yaml or rosdep/python.yaml; the three keys rosdistro lacks are
+# rosdep/base.yaml or rosdep/python.yaml; the four keys rosdistro lacks are
 # defined in this repository's rosdep/lie_registration.yaml.
 rosdistro:
   commit: 8468e88ccd523427f9131e39d2af0938f1c298b2

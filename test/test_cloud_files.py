@@ -199,3 +199,22 @@ def test_index_pairs_drop_a_bad_row_from_both_clouds(tmp_path):
     np.testing.assert_allclose(b.points - a.points, 1.0)
     a, b, dropped = read_cloud_pair(tmp_path / "a.csv", tmp_path / "b.csv")
     assert dropped == {"source": 1, "target": 0} and len(b) == 30
+
+
+def test_batch_records_a_huge_claim_as_one_clean_line(files, tmp_path):
+    """Not Open3D's raw 'CPU malloc failed' with terminal escape codes."""
+    import csv
+
+    from lie_registration.apps import batch
+
+    huge = _claim(files / "c.ply", tmp_path / "huge.ply",
+                  b"element vertex 2000", b"element vertex 208000000")
+    (tmp_path / "m.csv").write_text(f"source,target\n{huge},"
+                                    f"{files / 'c.ply'}\n")
+    s = batch.run_batch(tmp_path / "m.csv", tmp_path / "out", workers=1,
+                        progress=False)
+    assert s.counts == {"error": 1}
+    with open(tmp_path / "out" / "results.csv", newline="") as f:
+        row = next(csv.DictReader(f))
+    assert row["error"].startswith(f"{huge}: not a complete PLY file")
+    assert "\x1b" not in row["error"] and "malloc" not in row["error"]

@@ -15,10 +15,10 @@ refused in milliseconds instead of read as garbage or allocated.
   short or long line is an error, not uninitialised values).  A header
   claim larger than memory is caught as such.  Chosen over Open3D, which
   reads a truncated PLY as complete (zeros or uninitialised values) and
-  only prints "Read PLY failed": plyfile raises, maps binary files 15x
-  faster and needs no Open3D import; ASCII PLY reads in Python (about
-  2 s per 100,000 points), and ASCII PLY is the interchange form of small
-  clouds.
+  only prints "Read PLY failed": plyfile raises, maps binary bodies
+  instead of parsing them and needs no Open3D import; its ASCII reader is
+  a Python loop, slower than Open3D's, and ASCII PLY is the interchange
+  form of small clouds.
 * PCD: Open3D, after a check of the header (FIELDS, SIZE, COUNT, POINTS,
   DATA) against the body: its bytes (binary), the sizes of the compressed
   block (binary_compressed), or its lines and their fields (ascii);
