@@ -85,7 +85,7 @@ def test_collinear_index_pairs_say_degenerate_and_unknown_rotation(
         < 0.1
 
 
-def test_non_utf8_files_areone_line_error(tmp_path, capsys):
+def test_non_utf8_files_give_one_line(tmp_path, capsys):
     """Matches, intrinsics and parameter files that are not text."""
     bad = tmp_path / "bad.bin"
     bad.write_bytes(NOT_UTF8 * 20)
