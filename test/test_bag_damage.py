@@ -23,7 +23,7 @@ SOURCE, TARGET = "/source/points", "/target/points"
 
 @pytest.fixture(scope="module")
 def scans():
-    """Return a small pair of scans (source, target)."""
+    """Return the source and target scans of a small pair."""
     src, tgt, _ = simulate.lidar_pair(2, **SMALL)
     return src, tgt
 

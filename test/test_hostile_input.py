@@ -32,7 +32,7 @@ SMALL = {"beams": 16, "azimuth_steps": 450}
 
 
 def test_index_pairs_with_nan_rows_drop_whole_pairs(tmp_path, capsys, rng):
-    """NaN rows in either file: the same 21.44 deg, not a shifted 77 deg."""
+    """Drop NaN rows as whole pairs: 21.44 deg, not a shifted 77 deg."""
     n = 200
     pts = rng.normal(size=(n, 3)) * 5
     truth = SimilarityEstimate(rotation=so3.exp(math.radians(21.44) * np.array(
@@ -195,7 +195,7 @@ def test_a_worker_without_memory_says_out_of_memory(tmp_path):
 
 
 def _quick(item, settings):
-    """A task that records an ok row at once (for manifest bookkeeping)."""
+    """Record an ok row at once (a task for manifest bookkeeping)."""
     row = batch_tasks.base_row(item, settings)
     row.update(status="ok")
     doc = {"status": "ok", "batch": batch_tasks._info(item, [row])}

@@ -57,7 +57,7 @@ def test_register_initial_every_documented_form(scans):
 
 
 def test_register_config_and_clouds_forms(scans):
-    """config None or a RegistrationConfig; clouds with or without covs."""
+    """Accept config None or a RegistrationConfig, clouds without covs."""
     src, tgt, truth = scans
     cfg = RegistrationConfig()
     _close(register(src, tgt, cfg).estimate, truth)

@@ -135,18 +135,16 @@ def replace(tmp: Path, path: Path) -> None:
 
 
 @contextlib.contextmanager
-def atomic(path, *, directory: bool = False) -> Iterator[Path]:
+def atomic(path) -> Iterator[Path]:
     """
     Yield a temporary for ``path``; on success move it onto ``path``.
 
-    With ``directory`` the temporary is created as an empty directory.
-    The caller has checked ``path`` (check_output).  On any exception the
-    temporary is removed and the exception goes on.
+    For a file the run owns already (a batch's in its own directory); an
+    output of a single run is claimed through ``Outputs``.  On any
+    exception the temporary is removed and the exception goes on.
     """
     path = Path(path)
     tmp = temporary_name(path)
-    if directory:
-        tmp.mkdir()
     try:
         yield tmp
         replace(tmp, path)

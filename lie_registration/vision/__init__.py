@@ -15,9 +15,10 @@ multi-view problems, their readers and bundle adjustment (Sec. 10.8).
 * reconstruction.py, two_view_covariance.py: two views + intrinsics ->
   essential matrix, relative pose, triangulated points with N&K Appendix
   A covariances and the shared pose error -> Cloud.
-* formats.py: BundleProblem (cameras, points, observations; projection
-  conventions), StereoTracks, and the readers read_bal, read_bundler,
-  read_stereo_tracks / read_kitti_vo (the gtsam wheel's data).
+* problem.py: BundleProblem (cameras, points, observations; projection
+  conventions), StereoTracks; formats.py: their readers read_bal,
+  read_bundler, read_stereo_tracks / read_kitti_vo (the gtsam wheel's
+  data).
 * cameras.py: the camera models' projections and Jacobians (Eq. (10.88)).
 * schur.py: Gauss-Newton normal equations and the Schur complement on the
   point blocks; bundle.py: bundle_adjust (LM on the Lie algebra, gauge,
@@ -42,9 +43,9 @@ _PUBLIC = {
     "transform_fundamental": __name__ + ".epipolar_covariance",
     "reconstruct_two_view": __name__ + ".reconstruction",
     "TwoViewReconstruction": __name__ + ".reconstruction",
-    "BundleProblem": __name__ + ".formats",
-    "StereoTracks": __name__ + ".formats",
-    "FormatError": __name__ + ".formats",
+    "BundleProblem": __name__ + ".problem",
+    "StereoTracks": __name__ + ".problem",
+    "FormatError": __name__ + ".problem",
     "read_bal": __name__ + ".formats",
     "read_bundler": __name__ + ".formats",
     "write_bal": __name__ + ".formats",

@@ -42,7 +42,7 @@ from threadpoolctl import threadpool_limits
 from lie_registration.errors import LieRegistrationError
 from lie_registration.estimation import so3
 from lie_registration.vision import cameras
-from lie_registration.vision.formats import BundleProblem
+from lie_registration.vision.problem import BundleProblem
 from lie_registration.vision.schur import (Normal, Pattern, ReducedSystem,
                                            normal_equations)
 

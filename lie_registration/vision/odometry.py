@@ -36,7 +36,7 @@ from lie_registration.estimation import so3
 from lie_registration.estimation.closed_form import closed_form_similarity
 from lie_registration.estimation.robust import robust_similarity
 from lie_registration.vision.bundle import bundle_adjust
-from lie_registration.vision.formats import BundleProblem, StereoTracks
+from lie_registration.vision.problem import BundleProblem, StereoTracks
 
 METHODS = ("closed_form", "ml", "ml_ba")
 

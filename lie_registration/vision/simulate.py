@@ -27,7 +27,7 @@ import numpy as np
 
 from lie_registration.clouds.stereo import camera_matrix
 from lie_registration.estimation import so3
-from lie_registration.vision.formats import BundleProblem
+from lie_registration.vision.problem import BundleProblem
 
 # The BAL model's camera frame is the pinhole one turned by pi about x.
 _FLIP = np.diag([1.0, -1.0, -1.0])
