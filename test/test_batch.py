@@ -472,6 +472,7 @@ def test_initial_cells(spec, expect):
     ("1 2 3 0 0 0 2", "has norm 2, not 1"),
     ("1 2 3 nan 0 0 1", "'nan' is not a finite number"),
     ("nan 0 0 0 0 0 1", "'nan' is not a finite number"),
+    (" ".join(["nan"] * 16), "initial '[nan ]+': 'nan' is not a finite"),
     ("0 0 0 0  0 0 0 0  0 0 0 0  0 0 0 1", "determinant 0"),
 ])
 def test_bad_initial_cells(spec, message):

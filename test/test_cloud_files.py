@@ -218,3 +218,18 @@ def test_batch_records_a_huge_claim_as_one_clean_line(files, tmp_path):
         row = next(csv.DictReader(f))
     assert row["error"].startswith(f"{huge}: not a complete PLY file")
     assert "\x1b" not in row["error"] and "malloc" not in row["error"]
+
+
+def test_more_hostile_headers_and_columns(files, tmp_path, capsys):
+    """A negative PLY count, a string NPZ column, a CSV of a header only."""
+    neg = _claim(files / "c.ply", tmp_path / "neg.ply", b"element vertex ",
+                 b"element vertex -", size=None)
+    with pytest.raises(CloudFileError, match="not a complete PLY file"):
+        read_cloud(neg)
+    np.savez(tmp_path / "s.npz", x=np.array(["a", "b", "c"]),
+             y=np.zeros(3), z=np.zeros(3))
+    with pytest.raises(CloudFileError, match="column x is not numeric"):
+        read_cloud(tmp_path / "s.npz")
+    (tmp_path / "h.csv").write_text("x,y,z\n")
+    assert len(read_cloud(tmp_path / "h.csv")) == 0
+    assert capsys.readouterr().err == ""          # no numpy warning

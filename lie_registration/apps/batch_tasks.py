@@ -288,13 +288,14 @@ def parse_initial(spec: str):
     try:
         if values is None:
             return _initial_file(spec)
+        if not np.all(np.isfinite(values)):
+            bad = dict.fromkeys(p for p, v in zip(parts, values)
+                                if not np.isfinite(v))
+            raise ItemError(f"{', '.join(repr(b) for b in bad)} is not a "
+                            f"finite number")
         if len(values) == 16:
             return SimilarityEstimate.from_matrix(
                 np.reshape(values, (4, 4)))
-        if not np.all(np.isfinite(values)):
-            bad = [p for p, v in zip(parts, values) if not np.isfinite(v)]
-            raise ItemError(f"{', '.join(repr(b) for b in bad)} is not a "
-                            f"finite number")
         if len(values) == 7:
             q = np.array(values[3:])
             norm = float(np.linalg.norm(q))

@@ -33,6 +33,7 @@ refused in milliseconds instead of read as garbage or allocated.
 import csv
 import os
 import struct
+import warnings
 import zipfile
 from typing import Dict
 
@@ -84,7 +85,8 @@ def _read_ply(path: str) -> Columns:
 
     try:
         ply = plyfile.PlyData.read(path, mmap="c")
-    except plyfile.PlyParseError as err:
+    except (plyfile.PlyParseError, ValueError, OverflowError) as err:
+        # OverflowError: a negative element count reaches the memory map.
         raise FormatError(f"not a complete PLY file: {err}") from None
     except MemoryError:
         raise FormatError("its header claims more data than memory holds "
@@ -271,8 +273,10 @@ def _read_csv(path: str) -> Columns:
     if not header:
         raise FormatError("empty CSV file (expected a header x y z ...)")
     header = [h.strip() for h in header]
-    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2,
-                      dtype=np.float64, encoding="utf-8")
+    with warnings.catch_warnings():         # "input contained no data"
+        warnings.simplefilter("ignore", UserWarning)
+        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2,
+                          dtype=np.float64, encoding="utf-8")
     if data.size == 0:
         data = np.zeros((0, len(header)))
     if data.shape[1] != len(header):

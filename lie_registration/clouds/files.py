@@ -141,6 +141,11 @@ def _read_rows(path: str):
         raise CloudFileError(f"{path}: cannot read (truncated or not a "
                              f"{ext.upper()} file?): {err}") from None
     cov_names = COV_FIELDS if ext in ("ply", "pcd") else CSV_COLUMNS[3:]
+    for name in ("x", "y", "z") + tuple(cov_names):
+        if name in cols and not np.issubdtype(np.asarray(cols[name]).dtype,
+                                              np.number):
+            raise CloudFileError(f"{path}: column {name} is not numeric "
+                                 f"({np.asarray(cols[name]).dtype})")
     missing = [c for c in "xyz" if c not in cols]
     if missing:
         raise CloudFileError(

@@ -147,10 +147,14 @@ class SimilarityEstimate:
             raise EstimationInputError(
                 f"a transform must be a finite 4x4 matrix, got "
                 f"{type(m).__name__} {m!r:.60}") from None
-        if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        if m.shape != (4, 4):
             raise EstimationInputError(
                 f"a transform must be a finite 4x4 matrix, got shape "
                 f"{m.shape}")
+        if not np.all(np.isfinite(m)):
+            raise EstimationInputError(
+                f"a transform must be a finite 4x4 matrix, got "
+                f"{int(np.size(m) - np.isfinite(m).sum())} NaN/Inf entries")
         a = m[:3, :3]
         det = np.linalg.det(a)
         if det <= 0:
