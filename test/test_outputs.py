@@ -15,6 +15,7 @@ import pytest
 
 from lie_registration.apps.cli import main
 from lie_registration.clouds import simulate
+from lie_registration.clouds.cloud import Cloud
 from lie_registration.clouds.files import write_cloud
 from lie_registration.clouds.outputs import (check_output, is_temporary,
                                              OutputError, Outputs,
@@ -210,3 +211,43 @@ def test_batch_refuses_a_directory_that_is_not_a_batch_directory(
     # the user left there still stands.
     assert main(argv) == 0
     assert {k: v for k, v in _snapshot(out).items() if k in before} == before
+
+
+class _Frames:
+    """The little of a simulated Drive that write_drive reads."""
+
+    def __init__(self, n=2):
+        """Make ``n`` frames of three points each."""
+        self.frames = [type("Frame", (), {"index": k, "cloud": Cloud(
+            np.eye(3) + k)})() for k in range(n)]
+
+    def __iter__(self):
+        """Yield the frames."""
+        return iter(self.frames)
+
+    def stamps_ns(self):
+        """Return the stamps (ns)."""
+        return np.arange(len(self.frames)) * 10 ** 8
+
+    def poses(self):
+        """Return the poses (identity)."""
+        return np.tile(np.eye(4), (len(self.frames), 1, 1))
+
+
+def test_write_drive_replaces_only_a_drive_directory(tmp_path):
+    """The simulator's writer follows the rule: never a thesis."""
+    from lie_registration.clouds import drive_files
+    from lie_registration.clouds.files import CloudFileError
+
+    out = drive_files.write_drive(_Frames(), tmp_path / "drive")
+    assert sorted(p.name for p in out.iterdir()) == [
+        "000000.ply", "000001.ply", "poses.tum", "times.txt"]
+    with pytest.raises(CloudFileError, match="exists already"):
+        drive_files.write_drive(_Frames(), out)
+    drive_files.write_drive(_Frames(3), out, overwrite=True)
+    assert len(list(out.glob("*.ply"))) == 3
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(CloudFileError, match="not replaced"):
+        drive_files.write_drive(_Frames(), out, overwrite=True)
+    assert (out / "notes.txt").read_text() == "mine"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["drive"]

@@ -7,22 +7,25 @@ fields ``time``, ``ring``, ``intensity``, ``label``; clouds/files.py) or
 ``000000.bin`` (KITTI Velodyne: float32 x y z intensity, no time field),
 the truth ``poses.tum`` (evo's TUM format: ``stamp tx ty tz qx qy qz qw``,
 world_from_sensor at each frame's stamp, stamp in seconds) and
-``times.txt`` (the stamps in ns, one a line, in frame order).  The
-directory appears only when complete; an existing one is replaced only
-with ``overwrite``.  The bag writer is rosmsg/drive_bag.py.
+``times.txt`` (the stamps in ns, one a line, in frame order).  Both
+follow the output rule of clouds/outputs.py: the directory (or file)
+appears only when complete, and an existing one is replaced only with
+``overwrite`` and, for the directory, only if it holds nothing but what
+write_drive writes (``is_drive_directory``).  The bag writer is
+rosmsg/drive_bag.py.
 """
 
-import os
-import shutil
-import tempfile
+import re
 from pathlib import Path
 
 import numpy as np
 
 from lie_registration.clouds.files import CloudFileError, write_cloud
+from lie_registration.clouds.outputs import OutputError, Outputs
 from lie_registration.estimation import so3
 
 FORMATS = ("ply", "bin")
+_DRIVE_FILE = re.compile(r"(\d{6}\.(ply|bin)|poses\.tum|times\.txt)")
 
 
 def tum_lines(stamps_ns, poses) -> list:
@@ -36,16 +39,30 @@ def tum_lines(stamps_ns, poses) -> list:
     return rows
 
 
-def write_tum(path, stamps_ns, poses, overwrite: bool = False) -> None:
-    """Write poses (n, 4, 4) at stamps (ns) as a TUM trajectory file."""
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise CloudFileError(f"{path}: exists already (overwrite=True "
-                             f"replaces it)")
-    part = path.with_name(path.name + ".part")
-    with open(part, "w") as f:
-        f.writelines(tum_lines(stamps_ns, poses))
-    os.replace(part, path)
+def write_tum(path, stamps_ns, poses, overwrite: bool = False,
+              outputs: Outputs = None) -> None:
+    """
+    Write poses (n, 4, 4) at stamps (ns) as a TUM trajectory file.
+
+    With ``outputs`` (an Outputs that claimed ``path``) the file is
+    committed with that run's other outputs.
+    """
+    try:
+        own = outputs is None
+        if own:
+            outputs = Outputs(overwrite=overwrite)
+            outputs.claim(path, "truth file")
+        outputs.write_text(path, "".join(tum_lines(stamps_ns, poses)))
+        if own:
+            outputs.commit()
+    except OutputError as err:
+        raise CloudFileError(str(err)) from None
+
+
+def is_drive_directory(path) -> bool:
+    """Whether ``path`` holds only what write_drive writes."""
+    return all(p.is_file() and _DRIVE_FILE.fullmatch(p.name)
+               for p in Path(path).iterdir())
 
 
 def read_tum(path):
@@ -72,39 +89,29 @@ def write_drive(drive, directory, fmt: str = "ply",
     Write every frame of ``drive`` and its truth to a new directory.
 
     Returns the directory.  Frames are cast one at a time (memory stays at
-    one frame).  Raises CloudFileError for an unknown format, an existing
-    directory without ``overwrite`` or a missing parent.
+    one frame).  Raises CloudFileError for an unknown format, a missing
+    parent, an existing directory without ``overwrite``, or one that holds
+    anything write_drive does not write.
     """
     if fmt not in FORMATS:
         raise CloudFileError(f"fmt must be one of {FORMATS}, got {fmt!r}")
     out = Path(directory)
-    if not out.parent.is_dir():
-        raise CloudFileError(f"{out}: parent directory {out.parent} does "
-                             f"not exist")
-    if out.exists() and not overwrite:
-        raise CloudFileError(f"{out}: exists already (overwrite=True "
-                             f"replaces it)")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial",
-                                dir=out.parent))
     try:
-        for frame in drive:
-            name = tmp / f"{frame.index:06d}.{fmt}"
-            if fmt == "ply":
-                write_cloud(frame.cloud, name)
-            else:
-                write_kitti_bin(frame.cloud, name)
-        write_tum(tmp / "poses.tum", drive.stamps_ns(), drive.poses())
-        (tmp / "times.txt").write_text(
-            "".join(f"{s}\n" for s in drive.stamps_ns()))
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old",
-                                        dir=out.parent))
-            os.rename(out, old / out.name)
-            os.rename(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        with Outputs(overwrite=overwrite) as outputs:
+            outputs.claim(out, "drive directory",
+                          replaceable=is_drive_directory)
+            tmp = outputs.temporary(out)
+            tmp.mkdir()
+            for frame in drive:
+                name = tmp / f"{frame.index:06d}.{fmt}"
+                if fmt == "ply":
+                    write_cloud(frame.cloud, name)
+                else:
+                    write_kitti_bin(frame.cloud, name)
+            (tmp / "poses.tum").write_text(
+                "".join(tum_lines(drive.stamps_ns(), drive.poses())))
+            (tmp / "times.txt").write_text(
+                "".join(f"{s}\n" for s in drive.stamps_ns()))
+    except OutputError as err:
+        raise CloudFileError(str(err)) from None
     return out

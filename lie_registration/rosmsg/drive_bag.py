@@ -17,8 +17,10 @@ import numpy as np
 
 from lie_registration.clouds.drive_files import write_tum
 from lie_registration.estimation import so3
-from lie_registration.rosmsg.bags import (AtomicBagWriter, POINTCLOUD2,
-                                          check_output, typestore)
+from lie_registration.clouds.outputs import OutputError, Outputs
+from lie_registration.rosmsg.bags import (AtomicBagWriter, BagError,
+                                          is_bag_directory, POINTCLOUD2,
+                                          typestore)
 from lie_registration.rosmsg.msgtypes import build, time_values
 from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
 
@@ -51,18 +53,25 @@ def write_drive_bag(drive, path, *, topic: str = "/points",
     """
     path = Path(path)
     tum = Path(str(path) + ".tum") if tum_path is None else Path(tum_path)
-    check_output(tum, overwrite, "truth file")
+    outputs = Outputs(overwrite=overwrite)
+    try:
+        outputs.claim(path, "output bag", replaceable=is_bag_directory)
+        outputs.claim(tum, "truth file")
+    except OutputError as err:
+        raise BagError(str(err)) from None
     store = typestore()
     cloud_cls, pose_cls = store.types[POINTCLOUD2], store.types[POSE_STAMPED]
-    with AtomicBagWriter(path, storage, overwrite=overwrite,
-                         store=store) as out:
-        for frame in drive:
-            msg = to_pointcloud2(frame.cloud, cloud_cls,
-                                 with_covariance=covariances,
-                                 covariance_dtype=np.float64, typestore=store)
-            out.write(topic, POINTCLOUD2, frame.stamp_ns, msg)
-            out.write(truth_topic, POSE_STAMPED, frame.stamp_ns,
-                      pose_stamped(pose_cls, frame.pose, frame.stamp_ns,
-                                   "world", store))
-    write_tum(tum, drive.stamps_ns(), drive.poses(), overwrite=overwrite)
+    with outputs:                       # the bag and the TUM file together
+        with AtomicBagWriter(path, storage, store=store,
+                             outputs=outputs) as out:
+            for frame in drive:
+                msg = to_pointcloud2(frame.cloud, cloud_cls,
+                                     with_covariance=covariances,
+                                     covariance_dtype=np.float64,
+                                     typestore=store)
+                out.write(topic, POINTCLOUD2, frame.stamp_ns, msg)
+                out.write(truth_topic, POSE_STAMPED, frame.stamp_ns,
+                          pose_stamped(pose_cls, frame.pose, frame.stamp_ns,
+                                       "world", store))
+        write_tum(tum, drive.stamps_ns(), drive.poses(), outputs=outputs)
     return path, tum
