@@ -35,7 +35,7 @@ def context():
     ("node.mode", "bogus",
      "parameter node.mode must be one of pair, sequential; got 'bogus'"),
     ("preprocess.voxel_size", -1.0,
-     "parameter preprocess.voxel_size must be within 0..100 m, got -1.0"),
+     "parameter preprocess.voxel_size must be within 0..1e+07 m, got -1.0"),
     ("node.slop", "abc", "parameter node.slop must be a number with a "
      "decimal point (e.g. 0.5), got 'abc'"),
     ("estimation.max_iterations", 2.5,

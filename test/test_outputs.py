@@ -230,7 +230,7 @@ class _Frames:
         return np.arange(len(self.frames)) * 10 ** 8
 
     def poses(self):
-        """Return the poses (identity)."""
+        """Return identity poses, one a frame."""
         return np.tile(np.eye(4), (len(self.frames), 1, 1))
 
 

@@ -73,8 +73,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     except Exception as err:
         # A signal that C code wrapped: pybind11's "initialization failed"
         # (ImportError) during a lazy import of Open3D, numba's SystemError
-        # while it unpickles a kernel; the signal's exception is the cause.
-        cause = signals.signal_cause(err)
+        # while it unpickles a kernel (the signal's exception is the
+        # cause), numpy's ImportError for datetime (no cause: received).
+        cause = signals.signal_cause(err) or signals.received()
         if cause is None:
             raise
         interrupted = isinstance(cause, KeyboardInterrupt)

@@ -15,8 +15,10 @@ test_rough_edges' Ctrl-C under load):
   ``sys.unraisablehook`` installed here keeps quiet about a signal's
   exception and sends the signal again 20 ms later, out of that place.
 * C code that turns it into another exception (numba's unpickling of a
-  kernel: SystemError, the KeyboardInterrupt as its cause): cli.main looks
-  for a signal in the cause chain (``signal_cause``).
+  kernel: SystemError, the KeyboardInterrupt as its cause; numpy's import
+  of datetime: an ImportError with no cause at all): cli.main looks for a
+  signal in the cause chain (``signal_cause``), or else takes the signal
+  that arrived during the block (``received``).
 * Python's shutdown restores the default SIGINT action and spends ~0.2 s
   unloading Open3D, numba and KISS-ICP: a Ctrl-C then killed a run that
   had succeeded, silently (status -2).  ``ignore_interrupts`` is called
@@ -34,15 +36,21 @@ EXIT_INTERRUPTED = 130
 EXIT_TERMINATED = 143
 
 
+# The exceptions the handlers raised inside the current handlers() block.
+_RECEIVED: list = []
+
+
 def on_sigint(signum, frame):
     """SIGINT: KeyboardInterrupt."""
-    raise KeyboardInterrupt
+    _RECEIVED.append(KeyboardInterrupt())
+    raise _RECEIVED[-1]
 
 
 def on_sigterm(signum, frame):
     """SIGTERM: unwind like Ctrl-C, so partial outputs are removed."""
     signal.signal(signal.SIGTERM, signal.SIG_IGN)   # once: let cleanup run
-    raise SystemExit(EXIT_TERMINATED)
+    _RECEIVED.append(SystemExit(EXIT_TERMINATED))
+    raise _RECEIVED[-1]
 
 
 def signal_cause(err: BaseException):
@@ -55,6 +63,16 @@ def signal_cause(err: BaseException):
             return err
         err = err.__cause__ or err.__context__
     return None
+
+
+def received():
+    """
+    Return the last signal's exception of the current handlers() block.
+
+    For an exception whose chain has none: C code that swallowed the
+    signal's exception and raised one of its own.
+    """
+    return _RECEIVED[-1] if _RECEIVED else None
 
 
 def _deliver_later(signum: int) -> None:
@@ -89,6 +107,7 @@ def handlers():
     if not main_thread():
         yield
         return
+    _RECEIVED.clear()
     previous = {signal.SIGINT: signal.signal(signal.SIGINT, on_sigint),
                 signal.SIGTERM: signal.signal(signal.SIGTERM, on_sigterm)}
     previous_hook = sys.unraisablehook
