@@ -141,11 +141,20 @@ class SimilarityEstimate:
         The scale is ``det(A)^(1/3)`` of the upper-left block A, and R is the
         rotation nearest to A / s (the matrix may carry rounding).
         """
-        m = np.asarray(m, dtype=float)
-        if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        try:
+            m = np.asarray(m, dtype=float)
+        except (TypeError, ValueError):
+            raise EstimationInputError(
+                f"a transform must be a finite 4x4 matrix, got "
+                f"{type(m).__name__} {m!r:.60}") from None
+        if m.shape != (4, 4):
             raise EstimationInputError(
                 f"a transform must be a finite 4x4 matrix, got shape "
                 f"{m.shape}")
+        if not np.all(np.isfinite(m)):
+            raise EstimationInputError(
+                f"a transform must be a finite 4x4 matrix, got "
+                f"{int(np.size(m) - np.isfinite(m).sum())} NaN/Inf entries")
         a = m[:3, :3]
         det = np.linalg.det(a)
         if det <= 0:
