@@ -1,4 +1,4 @@
-"""The errors of register(): a malformed argument, or no estimate."""
+"""The errors of register() and of its configuration."""
 
 from lie_registration.errors import LieRegistrationError
 
@@ -9,3 +9,7 @@ class RegistrationError(LieRegistrationError, RuntimeError):
 
 class RegistrationInputError(LieRegistrationError, ValueError):
     """An argument of register() is malformed; the message names it."""
+
+
+class ConfigError(LieRegistrationError, ValueError):
+    """A configuration value is refused; the message names it and says why."""
