@@ -24,6 +24,7 @@ from lie_registration.rosmsg import bags
 from lie_registration.clouds import simulate
 from lie_registration.apps.cli import main
 from lie_registration.registration.config import RegistrationConfig
+from lie_registration.rosmsg.node_config import NodeConfig
 from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
 from lie_registration.rosmsg.sync import stamp_to_ns
 
@@ -117,9 +118,9 @@ def test_output_topics_types_and_log_times_are_the_source_stamps(processed):
     assert count == 5 * processed.pairs
     meta = yaml.safe_load((processed.output / "metadata.yaml").read_text())
     custom = meta["rosbag2_bagfile_information"]["custom_data"]
-    assert RegistrationConfig.from_dict(yaml.safe_load(
+    assert NodeConfig.from_dict(yaml.safe_load(
         custom["lie_registration.params"])["/**"]["ros__parameters"]
-    ).to_dict() == RegistrationConfig().to_dict()
+    ) == NodeConfig()
 
 
 def test_csv_has_one_row_per_pair_equal_to_the_bag(processed):
@@ -138,8 +139,8 @@ def test_csv_has_one_row_per_pair_equal_to_the_bag(processed):
             out.diagnostics["sigma_hat"]
         assert int(row["num_inliers"]) == int(out.diagnostics["inliers"])
         assert float(row["scale_sd"]) > 0 and float(row["cost"]) > 0
-    params = RegistrationConfig.from_yaml(processed.params)
-    assert params.to_dict() == RegistrationConfig().to_dict()
+    params = NodeConfig.from_yaml(processed.params)
+    assert params == NodeConfig()
     assert processed.params.name == "result.params.yaml"
 
 
@@ -182,7 +183,7 @@ def sequential_bag(tmp_path_factory):
 def test_sequential_mode_accumulates_the_pose(sequential_bag, tmp_path):
     """Sequential mode: odom <- sensor at each stamp, from the only topic."""
     path, truth = sequential_bag
-    cfg = RegistrationConfig()
+    cfg = NodeConfig()
     cfg.set("node.mode", "sequential")
     summary = bag.process_bag(path, tmp_path / "out", config=cfg,
                               csv_path=tmp_path / "seq.csv", progress=False)
@@ -273,7 +274,7 @@ def test_existing_output_needs_overwrite(processed, demo_bag, tmp_path,
     out.mkdir()
     (out / "keep").write_text("x")
     argv = ["bag", str(demo_bag[0]), "-o", str(out), "--no-progress",
-            "--set", "outer.max_iterations=3"]
+            "--set", "covariance.sigma=0.03"]
     for extra in ([], ["--overwrite"]):
         assert main(argv + extra) == 1
         assert "not replaced, even with --overwrite" in \
@@ -289,7 +290,7 @@ def test_existing_output_needs_overwrite(processed, demo_bag, tmp_path,
     assert sorted(p.name for p in tmp_path.iterdir()) == ["o",
                                                           "o.params.yaml"]
     assert RegistrationConfig.from_yaml(
-        tmp_path / "o.params.yaml").outer.max_iterations == 3
+        tmp_path / "o.params.yaml").covariance.sigma == 0.03
     assert main(["bag", str(demo_bag[0]), "-o", str(demo_bag[0]),
                  "--overwrite"]) == 1
     assert "is an input of this run" in capsys.readouterr().err

@@ -74,7 +74,6 @@ def test_every_pair_failed_writes_nothing(scans, tmp_path, capsys):
     path = _pair_bag(tmp_path / "in", scans)
     assert main(["bag", str(path), "-o", str(tmp_path / "out"), "--csv",
                  str(tmp_path / "r.csv"), "--no-progress", "--set",
-                 "correspondence.initial_threshold=0.001", "--set",
                  "preprocess.max_range=0.5"]) == 1
     err = capsys.readouterr().err
     assert "every pair failed (3 of 3)" in err and "nothing written" in err

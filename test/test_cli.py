@@ -60,14 +60,14 @@ def test_covariance_model_options_for_clouds_without_covariances(
     """A CSV without covariance columns takes the model given on the line."""
     d, _ = pair_files
     rc = main(["align", str(d / "source_nocov.csv"), str(d / "target.ply"),
-               "--covariance-model", "range_bearing", "--sigma-range",
+               "--covariance-model", "range_bearing", "--sigma",
                "0.03", "--sigma-angle", "0.002", "--sensor-origin", "0", "0",
-               "0", "--set", "outer.max_iterations=60", "--json",
+               "0", "--set", "preprocess.min_range=0.1", "--json",
                str(d / "r2.json")])
     assert rc == 0
     doc = json.loads((d / "r2.json").read_text())
-    assert doc["config"]["covariance"]["sigma_range"] == 0.03
-    assert doc["config"]["outer"]["max_iterations"] == 60
+    assert doc["config"]["covariance"]["sigma"] == 0.03
+    assert doc["config"]["preprocess"]["min_range"] == 0.1
 
 
 @pytest.mark.parametrize("argv,message", [
@@ -105,7 +105,7 @@ def test_help_is_complete():
                           "align", "--help"], capture_output=True, text=True)
     assert out.returncode == 0
     for opt in ("--params-file", "--model", "--correspondences", "--initial",
-                "--voxel-size", "--covariance-model", "--sigma-range",
+                "--voxel-size", "--covariance-model", "--sigma",
                 "--sensor-origin", "--json", "--aligned", "--set"):
         assert opt in out.stdout
     bad = subprocess.run([sys.executable, "-m", "lie_registration.apps.cli",

@@ -7,8 +7,9 @@ from lie_registration.clouds import meshes, simulate
 from lie_registration.clouds.cloud import Cloud
 from lie_registration.estimation import so3
 from lie_registration.registration import defaults
-from lie_registration.registration.config import AUTO, RegistrationConfig
-from lie_registration.registration.pipeline import register
+from lie_registration.registration.config import RegistrationConfig
+from lie_registration.registration.pipeline import (register,
+                                                    RegistrationError)
 
 
 @pytest.fixture(scope="module")
@@ -42,23 +43,28 @@ def test_object_and_street_get_voxels_that_fit_them(object_pair):
     assert large / small > 30
 
 
-def test_derive_fills_zeros_and_explicit_settings_win(object_pair):
-    """Zeros are derived; given values stay; the input config is untouched."""
+def test_derive_fills_auto_and_an_explicit_voxel_wins(object_pair):
+    """The voxel left at auto is derived, a given one stays, input intact."""
     _, tgt, _, _ = object_pair
     cfg = RegistrationConfig()
-    cfg.correspondence.kiss_voxel_size = 0.05
     out, chosen = defaults.derive(cfg, tgt)
-    assert cfg.preprocess.voxel_size == 0.0          # not modified
+    assert cfg.preprocess.voxel_size is None          # not modified
     voxel = out.preprocess.voxel_size
     assert chosen["preprocess.voxel_size"] == voxel > 0
-    assert out.correspondence.kiss_voxel_size == 0.05
-    assert "correspondence.kiss_voxel_size" not in chosen
-    assert out.correspondence.initial_threshold >= 4 * voxel
-    assert out.outer.translation_tolerance == pytest.approx(0.01 * voxel)
-    fixed = RegistrationConfig()
-    for name in AUTO:
-        fixed.set(name, 1.0)
-    assert defaults.derive(fixed, tgt) == (fixed, {})
+    span = defaults.extent(tgt.points)
+    assert defaults.length(out, "kiss_voxel_size") == chosen[
+        "kiss_voxel_size"] == max(2 * voxel, span / 40)
+    assert defaults.length(out, "initial_threshold") == max(4 * voxel,
+                                                            span / 20)
+    assert defaults.length(out, "min_motion_threshold") == 0.2 * voxel
+    assert defaults.derive(out, tgt) == (out, {})     # derived once
+    cfg.preprocess.voxel_size = 0.01
+    given, chosen = defaults.derive(cfg, tgt)
+    assert given.preprocess.voxel_size == 0.01
+    assert "preprocess.voxel_size" not in chosen
+    assert defaults.length(given, "kiss_voxel_size") == max(0.02, span / 40)
+    with pytest.raises(RegistrationError, match="defaults.derive first"):
+        defaults.length(cfg, "kiss_voxel_size")
 
 
 def test_small_object_registers_with_defaults(object_pair):

@@ -163,7 +163,6 @@ def test_node_feeds_the_registration_node_through_dds():
         reg = RegistrationNode(context=ctx, parameter_overrides=[
             Parameter("node.mode", value="sequential"),
             Parameter("preprocess.voxel_size", value=0.1),
-            Parameter("correspondence.kiss_voxel_size", value=0.2),
             Parameter("estimation.model", value="rigid")],
             cli_args=remap)
         helper = rclpy.create_node("helper", context=ctx)

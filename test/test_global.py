@@ -7,8 +7,7 @@ from lie_registration import Cloud, register, RegistrationConfig
 from lie_registration.clouds import scenes as meshes
 from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
-from lie_registration.registration import features
-from lie_registration.registration.features import after_global_start
+from lie_registration.registration import defaults, features
 from lie_registration.registration.pipeline import RegistrationError
 from lie_registration.registration.preprocess import preprocess as _prep
 
@@ -38,8 +37,6 @@ def _config(model="similarity"):
     cfg = RegistrationConfig()
     cfg.set("preprocess.voxel_size", 0.006)
     cfg.set("preprocess.max_range", 1e3)
-    cfg.set("correspondence.kiss_voxel_size", 0.015)
-    cfg.set("correspondence.initial_threshold", 0.02)
     cfg.set("estimation.model", model)
     return cfg
 
@@ -141,16 +138,17 @@ def test_unrelated_clouds_fail_with_the_reason(clouds):
         features.global_start(src, tgt, _config())
 
 
-def test_after_global_start_tightens_the_kiss_threshold():
+def test_after_global_start_tightens_the_kiss_threshold(clouds):
     """The local stage's KISS-ICP threshold is at most one voxel."""
     cfg = RegistrationConfig()
     cfg.set("preprocess.voxel_size", 0.5)
-    cfg.set("correspondence.initial_threshold", 2.0)
-    out = after_global_start(cfg)
-    assert out.correspondence.initial_threshold == 0.5
-    assert cfg.correspondence.initial_threshold == 2.0      # not modified
-    cfg.set("correspondence.initial_threshold", 0.1)
-    assert after_global_start(cfg) is cfg
+    cfg = defaults.with_length(defaults.derive(cfg, clouds[0])[0],
+                               "initial_threshold", 2.0)
+    out = defaults.after_global_start(cfg)
+    assert defaults.length(out, "initial_threshold") == 0.5
+    assert defaults.length(cfg, "initial_threshold") == 2.0  # not modified
+    cfg = defaults.with_length(cfg, "initial_threshold", 0.1)
+    assert defaults.after_global_start(cfg) is cfg
 
 
 def test_index_correspondences_take_the_robust_path():
@@ -175,7 +173,7 @@ def test_index_correspondences_take_the_robust_path():
     # outliers ruin plain ML
     assert meshes.pose_errors(ml, c.truth, EXTENT)[0] > 5.0
     cfg.set("covariance.kind", "normalized")
-    with pytest.raises(RegistrationError, match="noise_bound"):
+    with pytest.raises(RegistrationError, match="absolute covariances"):
         register(Cloud(c.source, c.source_cov, covariance_kind="normalized"),
                  Cloud(c.target, c.target_cov, covariance_kind="normalized"),
                  cfg)
@@ -195,8 +193,7 @@ def test_cli_global_start_and_robust_index(tmp_path, clouds, capsys):
     write_cloud(clouds[1].transformed(truth), tmp_path / "b.ply")
     args = ["align", str(tmp_path / "a.ply"), str(tmp_path / "b.ply"),
             "--initial", "global", "--voxel-size", "0.006", "--max-range",
-            "1000", "--set", "correspondence.kiss_voxel_size=0.015",
-            "--json", str(tmp_path / "out.json")]
+            "1000", "--json", str(tmp_path / "out.json")]
     assert main(args) == 0
     est = SimilarityEstimate.from_dict(json.loads(
         (tmp_path / "out.json").read_text()))

@@ -162,7 +162,7 @@ def test_a_cloud_a_thousand_times_larger_derives_its_own_settings():
     cfg.set("preprocess.max_range", 1e8)
     derived, chosen = defaults.derive(cfg, big)
     derived.validate()
-    assert chosen["correspondence.kiss_voxel_size"] > 100.0
+    assert chosen["kiss_voxel_size"] > 100.0
     try:
         register(src, big, cfg, initial="centroid")
     except Exception as err:          # may fail to register: not on a name

@@ -24,7 +24,7 @@ import types
 import pytest
 import yaml
 
-from lie_registration.registration.config import RegistrationConfig
+from lie_registration.rosmsg.node_config import NodeConfig
 from lie_registration.ros import launch_args as la
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -178,7 +178,7 @@ def test_launch_declares_every_argument_with_a_description(launch):
     assert all(kw["description"] for kw in declared.values())
     assert declared["source_topic"]["default_value"] == "/source/points"
     assert declared["mode"]["default_value"] in \
-        RegistrationConfig().metadata("node.mode")["choices"]
+        NodeConfig.metadata("node.mode")["choices"]
     # The node arguments' texts come from the parameters' metadata.
     assert "sensor_to_base" in declared["sensor_to_base"]["description"]
     assert declared["model"]["choices"] == ["similarity", "rigid",
@@ -229,7 +229,7 @@ def test_each_argument_sets_its_parameter_with_the_declared_type(
     params = reg.kwargs["parameters"][1]
     name = la.NODE_ARGUMENTS[argument]
     assert params[name] == value
-    default = RegistrationConfig().flat()[name]
+    default = NodeConfig().flat()[name]
     assert type(params[name]) is type(default)
     if isinstance(default, list):
         assert all(type(v) is float for v in params[name])

@@ -123,8 +123,8 @@ def test_transitions_bring_the_node_up_and_down(managed):
     result = m.node.set_parameters([Parameter("node.mode",
                                               value="sequential")])[0]
     assert not result.successful and "unconfigured" in result.reason
-    assert m.node.set_parameters([Parameter("estimation.max_iterations",
-                                            value=50)])[0].successful
+    assert m.node.set_parameters([Parameter("covariance.sigma",
+                                            value=0.03)])[0].successful
     assert m.node.trigger_deactivate() == SUCCESS
     assert _wait(lambda: source.get_subscription_count() == 0, 10)
     m.send_pair(6 * 10 ** 9)

@@ -269,10 +269,19 @@ def test_parameters_validated_with_a_reason(harness):
     ok = node.set_parameters([Parameter("preprocess.voxel_size", value=0.3)])
     assert ok[0].successful
     assert node._session.config.preprocess.voxel_size == 0.3
+    # Dynamic typing: auto (derived) and a number both work, 0 does not.
+    assert node.get_parameter("outer.threads").value == "auto"
+    ok = node.set_parameters([Parameter("preprocess.voxel_size",
+                                        value="auto")])
+    assert ok[0].successful
+    assert node._session.config.preprocess.voxel_size is None
+    bad = node.set_parameters([Parameter("preprocess.voxel_size", value=0.0)])
+    assert not bad[0].successful and "auto" in bad[0].reason
     desc = node.describe_parameter("preprocess.voxel_size")
     assert "downsampled" in desc.description and "[m]" in desc.description
-    assert desc.floating_point_range[0].from_value == 0.0     # 0: derived
-    assert len(node.get_parameters_by_prefix("correspondence")) >= 10
+    assert desc.floating_point_range[0].from_value == 0.0
+    assert desc.dynamic_typing and "(or auto)" in desc.description
+    assert len(node.get_parameters_by_prefix("correspondence")) == 1
 
 
 @pytest.mark.params([("use_sim_time", True)])

@@ -26,6 +26,10 @@ from lie_registration.rosmsg.usage import wants_help
 from test_node import _msg, Harness, OUT, SMALL
 
 pytestmark = pytest.mark.ros
+# Reliable inputs (a test's publisher and the node's subscriptions): the
+# QoS override the node takes per topic.
+RELIABLE_PAIR = [(f"qos_overrides./{side}/points.subscription.reliability",
+                  "reliable") for side in ("source", "target")]
 tf2_msgs = pytest.importorskip(
     "tf2_msgs.msg", reason="tf2_msgs is built by make venv")
 
@@ -67,7 +71,8 @@ def test_help_prints_usage_without_starting_rclpy():
                          text=True, timeout=60, env=os.environ)
     assert out.returncode == 0, out.stderr
     for text in ("usage: ros2 run lie_registration registration_node",
-                 "preprocess.voxel_size (default 0.0; m;", "node.base_frame",
+                 "preprocess.voxel_size (default auto; m; 0..1e+07 or auto)",
+                 "node.base_frame",
                  "read-only after start", "~/odom"):
         assert text in out.stdout
     assert wants_help(["-h"]) and wants_help(["--ros-args", "-p", "a:=1",
@@ -99,7 +104,7 @@ def test_steady_status_at_1_hz_with_counters(make_harness):
 def test_stamps_that_never_match_are_a_warning_not_silence(make_harness):
     """Clouds 1 s apart with 0.05 s slop: WARN naming the gap and the slop."""
     h = make_harness([("node.diagnostics_period", 0.2),
-                      ("node.queue_size", 2), ("node.reliable", True)])
+                      ("node.queue_size", 2)] + RELIABLE_PAIR)
     h.wait_matched(["source/points", "target/points"])
     src, tgt, _ = simulate.lidar_pair(0, beams=8, azimuth_steps=90)
     for k in range(4):
@@ -127,7 +132,7 @@ def test_stamps_that_never_match_are_a_warning_not_silence(make_harness):
 @pytest.mark.filterwarnings("ignore")
 def test_nan_points_and_empty_frame_ids_are_counted_and_warned(make_harness):
     """A pair with NaN rows and no frame_id: registered, WARN, counted."""
-    h = make_harness([("node.reliable", True)], tf_broadcaster_factory=None)
+    h = make_harness(RELIABLE_PAIR, tf_broadcaster_factory=None)
     h.wait_matched(["source/points", "target/points"])
     src, tgt, truth = simulate.lidar_pair(0, **SMALL)
     src = Cloud(src.points, src.covariances, frame_id="")
@@ -167,7 +172,8 @@ def test_sequential_odometry_with_base_frame_extrinsic_and_real_tf(
                       ("node.sensor_to_base",
                        [0.3, -0.1, 1.2] + [float(v) for v in q]),
                       ("node.publish_extrinsic_tf", True),
-                      ("node.reliable", True)],
+                      ("qos_overrides./points.subscription.reliability",
+                       "reliable")],
                      tf_broadcaster_factory=None)
     odoms, tfs, statics = [], [], []
     h.helper.create_subscription(Odometry, OUT + "odom", odoms.append, 10)
@@ -216,7 +222,7 @@ def test_pair_mode_tf_is_a_real_tfmessage_and_parameter_changes_log(
         make_harness, capfd):
     """Pair mode: target <- source on /tf; parameter changes are logged."""
     from rclpy.parameter import Parameter
-    h = make_harness([("node.reliable", True)], tf_broadcaster_factory=None)
+    h = make_harness(RELIABLE_PAIR, tf_broadcaster_factory=None)
     tfs = []
     h.helper.create_subscription(tf2_msgs.TFMessage, "/tf", tfs.append,
                                  QoSProfile(depth=100))
@@ -236,5 +242,5 @@ def test_pair_mode_tf_is_a_real_tfmessage_and_parameter_changes_log(
     assert tr.header.frame_id == tgt.frame_id
     assert tr.child_frame_id == src.frame_id
     err = capfd.readouterr().err
-    assert "parameter preprocess.voxel_size: 0.0 -> 0.6" in err
+    assert "parameter preprocess.voxel_size: auto -> 0.6" in err
     assert "parameter refused: covariance.origin[1]" in err

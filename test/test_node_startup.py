@@ -38,8 +38,16 @@ def context():
      "parameter preprocess.voxel_size must be within 0..1e+07 m, got -1.0"),
     ("node.slop", "abc", "parameter node.slop must be a number with a "
      "decimal point (e.g. 0.5), got 'abc'"),
-    ("estimation.max_iterations", 2.5,
-     "parameter estimation.max_iterations must be an integer, got 2.5"),
+    ("preprocess.voxel_size", 0.0,
+     "parameter preprocess.voxel_size = 0.0 is out of range (0.0, 10000000.0]"
+     " m or auto; auto (formerly 0) derives it"),
+    ("outer.threads", 2.5,
+     "parameter outer.threads must be an integer or auto, got 2.5"),
+    ("correspondence.pair_k", 3, "correspondence.pair_k is no longer a "
+     "parameter (fixed: PAIR_K = 10 in lie_registration/registration/"
+     "correspondence.py)"),
+    ("node.reliable", True, "node.reliable is no longer a parameter: set "
+     "qos_overrides.<input topic>.subscription.reliability:=reliable"),
     ("node.sensor_to_base", [0, 0, 0, 0, 0, 0, 1],
      "parameter node.sensor_to_base must be a list of numbers with decimal "
      "points"),

@@ -9,6 +9,7 @@ from lie_registration.clouds import simulate
 from lie_registration.estimation import so3
 from lie_registration.clouds.cloud import Cloud
 from lie_registration.clouds.files import read_cloud
+from lie_registration.registration import prepared
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.pipeline import register, RegistrationError
 from lie_registration.estimation.estimate import SimilarityEstimate
@@ -74,10 +75,7 @@ def test_scale_change_recovered_from_identity(scale):
 def test_large_scale_change_with_centroid_start(scale):
     """Two scans of one whole object: the centroid start handles any scale."""
     src, tgt, truth = simulate.object_pair(1, scale=scale)
-    cfg = _config(preprocess__voxel_size=0.05,
-                  correspondence__kiss_voxel_size=0.1,
-                  correspondence__initial_threshold=0.3,
-                  outer__initial="centroid")
+    cfg = _config(preprocess__voxel_size=0.05, outer__initial="centroid")
     res = register(src, tgt, cfg)
     rot, trans, rel_scale = _errors(res.estimate, truth)
     assert rel_scale < 2e-3 and rot < 5e-3 and trans < 0.01 * scale
@@ -139,7 +137,7 @@ def test_perturbed_initial_guesses_converge_to_one_answer():
         assert rot < 1e-3 and trans < 0.01
 
 
-def test_pair_model_against_measurement_covariance_alone():
+def test_pair_model_against_measurement_covariance_alone(monkeypatch):
     """
     Nearest-neighbour pairs need their along-surface error modelled.
 
@@ -153,7 +151,8 @@ def test_pair_model_against_measurement_covariance_alone():
         rows = []
         for seed in range(3):
             src, tgt, truth = simulate.lidar_pair(seed)
-            res = register(src, tgt, _config(correspondence__pair_model=model))
+            monkeypatch.setattr(prepared, "PAIR_MODEL", model)
+            res = register(src, tgt, _config())
             rows.append(_errors(res.estimate, truth)[:2]
                         + (res.estimate.noise_level, res.num_inliers))
         stats[model] = np.mean(rows, axis=0)
@@ -222,7 +221,7 @@ def test_same_input_same_result_whatever_the_threads():
     src, _, _ = simulate.lidar_pair(1, azimuth_steps=600)
     _, tgt, _ = simulate.lidar_pair(9, azimuth_steps=600)
     seen = set()
-    for threads in (0, 1, 0, 1):
+    for threads in (None, 1, None, 1):
         cfg = RegistrationConfig()
         cfg.outer.threads = threads
         res = register(src, tgt, cfg)

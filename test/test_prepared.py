@@ -64,7 +64,7 @@ def test_changed_settings_prepare_again():
     assert prepared.kept_target(front, frames[1], key) is front.kept[1]
     assert prepared.kept_target(front, frames[0], key) is None
     other = RegistrationConfig.from_dict(cfg.to_dict())
-    other.correspondence.pair_k = 12
+    other.covariance.sigma = 0.03
     assert prepared.kept_target(
         front, frames[1], prepared.settings_key(other, 0.5)) is None
     assert prepared.kept_target(None, frames[1], key) is None

@@ -24,7 +24,7 @@ from lie_registration.apps import bag
 from lie_registration.apps import demo_bag as demo_data
 from lie_registration.rosmsg import bags
 from lie_registration.clouds import simulate
-from lie_registration.registration.config import RegistrationConfig
+from lie_registration.rosmsg.node_config import NodeConfig
 from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
 from lie_registration.ros.online import replay_through_node
 from lie_registration.ros.replay import BagReplayer
@@ -185,7 +185,7 @@ def _assert_same(online, offline):
 def test_offline_and_online_agree_on_the_demo_bag(demo_bag):
     """Node + replay (with /clock, use_sim_time) == lie-registration bag."""
     path, summary = demo_bag
-    cfg = RegistrationConfig()
+    cfg = NodeConfig()
     cfg.set("node.worker_queue", 50)        # a busy node drops nothing
     run = replay_through_node(path, cfg, rate=3.0, clock_hz=100.0,
                               use_sim_time=True, expected=summary.pairs)
@@ -212,7 +212,7 @@ def test_offline_and_online_agree_in_sequential_mode(tmp_path):
             out.write("/velodyne/points", bags.POINTCLOUD2, scan.stamp + 10,
                       to_pointcloud2(scan, store.types[bags.POINTCLOUD2],
                                      typestore=store))
-    cfg = RegistrationConfig()
+    cfg = NodeConfig()
     cfg.set("node.mode", "sequential")
     summary = bag.process_bag(tmp_path / "seq", tmp_path / "off", config=cfg,
                               progress=False)

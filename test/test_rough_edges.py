@@ -112,7 +112,7 @@ def test_help_has_no_default_none_and_version_prints(capsys):
     text = build_parser()._subparsers._group_actions[0].choices[
         "align"].format_help()
     assert "(default: None)" not in text and "default: False" not in text
-    assert "[0.0; preprocess.voxel_size]" in " ".join(text.split())
+    assert "[auto; preprocess.voxel_size]" in " ".join(text.split())
     with pytest.raises(SystemExit) as exc:
         main(["--version"])
     assert exc.value.code == 0
@@ -259,6 +259,5 @@ def test_bag_refuses_an_existing_params_file_and_fails_if_all_fail(
     assert (tmp_path / "out.params.yaml").read_text() == "keep"
     # Every pair fails (no overlap within 1 mm): exit status 1.
     assert main(argv + ["--overwrite", "--set",
-                        "correspondence.initial_threshold=0.001", "--set",
                         "preprocess.max_range=0.5"]) == 1
     _one_line(capsys, "every pair failed")

@@ -13,6 +13,7 @@ from lie_registration.clouds.cloud import Cloud
 from lie_registration.clouds.files import write_cloud
 from lie_registration.estimation import so3
 from lie_registration.registration.config import RegistrationConfig
+from lie_registration.rosmsg.node_config import NodeConfig
 from lie_registration.registration.pipeline import register
 from lie_registration.rosmsg import messages
 from lie_registration.rosmsg.bags import typestore
@@ -162,7 +163,7 @@ def _messages(src: Cloud, tgt: Cloud, types):
 def test_session_publishes_nothing_for_failed_and_warns_for_suspect():
     """The node's rules: failed -> ERROR only; suspect -> WARN + outputs."""
     types = messages.rosbags_types(typestore())
-    session = RegistrationSession(RegistrationConfig(), types)
+    session = RegistrationSession(NodeConfig(), types)
     out = session.process(_messages(*_mismatch(6), types))
     assert out.error and "failed the verdict" in out.error
     assert set(out.messages) == {"diagnostics"}

@@ -32,7 +32,6 @@ CONFIG_OPTIONS = {
     "covariance_model": "covariance.model",
     "covariance_kind": "covariance.kind",
     "sigma": "covariance.sigma",
-    "sigma_range": "covariance.sigma_range",
     "sigma_angle": "covariance.sigma_angle",
     "sensor_origin": "covariance.origin",
 }
@@ -180,7 +179,7 @@ def add_parser(sub) -> None:
     align.add_argument("source", help="cloud to map")
     align.add_argument("target", help="reference cloud")
     g = align.add_argument_group("registration")
-    add_config_options(g, "outer.max_iterations=80")
+    add_config_options(g, "covariance.sigma=0.05")
     g.add_argument("--model", choices=("similarity", "rigid", "rotation"),
                    help="what to estimate")
     g.add_argument("--correspondences", choices=("kiss-icp", "index"),
@@ -201,12 +200,12 @@ def add_parser(sub) -> None:
     g.add_argument("--max-range", type=float, help="drop farther points (m)")
     c = align.add_argument_group("covariances for clouds that have none")
     c.add_argument("--covariance-model", choices=(
-        "isotropic", "range_bearing", "rectified_stereo", "surface"))
+        "isotropic", "range_bearing", "surface"))
     c.add_argument("--covariance-kind", choices=("absolute", "normalized"),
                    help="absolute (m^2) or normalized (up to scale)")
-    c.add_argument("--sigma", type=float, help="isotropic sigma (m)")
-    c.add_argument("--sigma-range", type=float,
-                   help="range_bearing range sigma (m)")
+    c.add_argument("--sigma", type=float, help="the sensor's noise: "
+                   "range_bearing: along the ray; isotropic: in every "
+                   "direction (m)")
     c.add_argument("--sigma-angle", type=float,
                    help="range_bearing bearing sigma (rad)")
     c.add_argument("--sensor-origin", type=float, nargs=3,
@@ -234,5 +233,5 @@ def _show_config_defaults(parser) -> None:
         if name is not None:
             value = flat[name]
             text = " ".join(f"{v:g}" for v in value) if isinstance(
-                value, list) else value
+                value, list) else ("auto" if value is None else value)
             action.help = f"{action.help or ''} [{text}; {name}]".strip()

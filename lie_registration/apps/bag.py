@@ -60,7 +60,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from lie_registration.apps.tables import BAG_ROW_COLUMNS, csv_row
-from lie_registration.registration.config import RegistrationConfig
+from lie_registration.rosmsg.node_config import NodeConfig
 from lie_registration.clouds.outputs import OutputError, Outputs
 from lie_registration.rosmsg.bags import (AtomicBagWriter, bag_storage,
                                           bag_topics, BagError,
@@ -113,7 +113,7 @@ def params_path(output) -> Path:
 
 
 def process_bag(input_bag, output_bag, *,
-                config: Optional[RegistrationConfig] = None,
+                config: Optional[NodeConfig] = None,
                 csv_path=None, source_topic: Optional[str] = None,
                 target_topic: Optional[str] = None,
                 topic: Optional[str] = None, storage: Optional[str] = None,
@@ -125,7 +125,7 @@ def process_bag(input_bag, output_bag, *,
     :param input_bag: rosbag2 directory, or a .db3 / .mcap file.
     :param output_bag: the bag to create (a directory); it must not exist
         unless ``overwrite`` (and then must be a bag: clouds/outputs.py).
-    :param config: RegistrationConfig (``node.mode``, ``node.slop``,
+    :param config: NodeConfig (``node.mode``, ``node.slop``,
         ``node.queue_size`` shape the pairing); None: the defaults.
     :param csv_path: write one row per pair here (``BAG_ROW_COLUMNS``).
     :param source_topic, target_topic, topic: override the topic rule.
@@ -139,7 +139,7 @@ def process_bag(input_bag, output_bag, *,
         left under the output names then.
     """
     t0 = time.perf_counter()
-    cfg = config or RegistrationConfig()
+    cfg = config or NodeConfig()
     cfg.validate()
     input_bag, output_bag = Path(input_bag), Path(output_bag)
     if storage is not None and storage not in STORAGES:

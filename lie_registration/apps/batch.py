@@ -59,7 +59,7 @@ from lie_registration.apps.manifest import Item, read_manifest
 from lie_registration.apps.options import version
 from lie_registration.apps.tables import write_csv, write_parquet
 from lie_registration.clouds.outputs import atomic
-from lie_registration.registration.config import RegistrationConfig
+from lie_registration.rosmsg.node_config import NodeConfig
 
 KEY_VERSION = 1
 
@@ -105,7 +105,7 @@ def default_worker_memory(workers: int) -> int:
     return int(min(4096, 0.8 * total / 2 ** 20 / max(1, workers)))
 
 
-def run_batch(manifest, output, *, config: Optional[RegistrationConfig] = None,
+def run_batch(manifest, output, *, config: Optional[NodeConfig] = None,
               workers: Optional[int] = None, ray: Optional[str] = None,
               threads: int = 1, worker_memory: Optional[int] = None,
               max_tasks_per_worker: int = 100, overwrite: bool = False,
@@ -121,7 +121,7 @@ def run_batch(manifest, output, *, config: Optional[RegistrationConfig] = None,
     :param ray: None (local processes), "local" (a local Ray instance on
         loopback) or a Ray cluster address.
     :param threads: threads per worker (OpenMP/BLAS pools; also
-        ``outer.threads`` when the configuration leaves it at 0, all cores).
+        ``outer.threads`` when the configuration leaves it at auto).
     :param worker_memory: MB per worker (RLIMIT_DATA; Ray: the task's
         memory); None: ``default_worker_memory``; 0: no limit.
     :param overwrite: redo every item; also use a DIR that is not a batch
@@ -134,9 +134,8 @@ def run_batch(manifest, output, *, config: Optional[RegistrationConfig] = None,
                                                  RayCluster)
 
     start = time.perf_counter()
-    cfg = RegistrationConfig.from_dict((config or RegistrationConfig())
-                                       .to_dict())
-    if cfg.outer.threads == 0:
+    cfg = NodeConfig.from_dict((config or NodeConfig()).to_dict())
+    if cfg.outer.threads is None:
         cfg.set("outer.threads", threads)
     man = read_manifest(manifest)
     out = batch_dir.claim(output, overwrite, [man.path, *inputs])
@@ -259,14 +258,14 @@ def _stat(path: str):
         return None
 
 
-def _normalized(cfg: RegistrationConfig) -> str:
+def _normalized(cfg: NodeConfig) -> str:
     """Return the configuration as text, without what leaves results alone."""
     flat = cfg.flat()
     flat.pop("outer.threads")
     return json.dumps(flat, sort_keys=True)
 
 
-def _check_config(out: str, cfg: RegistrationConfig, overwrite: bool):
+def _check_config(out: str, cfg: NodeConfig, overwrite: bool):
     """Refuse a DIR whose results were made with another configuration."""
     from lie_registration.registration.config import ConfigError
 
@@ -274,7 +273,7 @@ def _check_config(out: str, cfg: RegistrationConfig, overwrite: bool):
     if overwrite or not os.path.exists(path):
         return
     try:
-        before = json.loads(_normalized(RegistrationConfig.from_yaml(path)))
+        before = json.loads(_normalized(NodeConfig.from_yaml(path)))
     except ConfigError as err:
         raise BatchError(f"{path}: unreadable ({err}); use --overwrite to "
                          f"start this directory again") from None
@@ -289,7 +288,7 @@ def _check_config(out: str, cfg: RegistrationConfig, overwrite: bool):
             f"redo them, or another --output")
 
 
-def _write_params(out: str, cfg: RegistrationConfig) -> str:
+def _write_params(out: str, cfg: NodeConfig) -> str:
     path = os.path.join(out, PARAMS)
     with atomic(path) as tmp:
         cfg.to_yaml(tmp)

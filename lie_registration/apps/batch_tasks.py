@@ -69,7 +69,7 @@ class Settings:
     """What every worker needs besides its item (small, picklable)."""
 
     output: str                        # the batch's output directory
-    config: Dict[str, Any]             # RegistrationConfig.to_dict()
+    config: Dict[str, Any]             # NodeConfig.to_dict()
     threads: int = 1
     memory_mb: int = 0                 # RLIMIT_DATA per worker; 0: none
     bag_options: Dict[str, Optional[str]] = field(default_factory=dict)
@@ -201,10 +201,10 @@ def _info(item: Item, rows: List[dict]) -> Dict[str, Any]:
 def _run_pair(item: Item, settings: Settings) -> dict:
     from lie_registration.apps.tables import estimate_columns
     from lie_registration.clouds.files import read_cloud_pair
-    from lie_registration.registration.config import RegistrationConfig
     from lie_registration.registration.pipeline import register
+    from lie_registration.rosmsg.node_config import NodeConfig
 
-    cfg = RegistrationConfig.from_dict(settings.config)
+    cfg = NodeConfig.from_dict(settings.config)
     if item.model:
         cfg.set("estimation.model", item.model)
     for name in ("source", "target"):
@@ -230,9 +230,9 @@ def _run_bag(item: Item, settings: Settings) -> dict:
     import csv
 
     from lie_registration.apps.bag import process_bag
-    from lie_registration.registration.config import RegistrationConfig
+    from lie_registration.rosmsg.node_config import NodeConfig
 
-    cfg = RegistrationConfig.from_dict(settings.config)
+    cfg = NodeConfig.from_dict(settings.config)
     output = bag_output(settings.output, item)
     opts = settings.bag_options
     summary = process_bag(item.bag, output, config=cfg,

@@ -168,12 +168,12 @@ def run_demo(bag: Optional[str] = None, *, rate: float = 1.0,
         if generate_only:
             return 0
         isolate_dds()
-        from lie_registration.registration.config import RegistrationConfig
+        from lie_registration.rosmsg.node_config import NodeConfig
         from lie_registration.ros.online import replay_through_node
 
         # The defaults, except that a slow machine must not drop pairs
         # while the first registration warms up (newest pairs win).
-        config = RegistrationConfig()
+        config = NodeConfig()
         config.set("node.worker_queue", max(2, len(pairs)))
         print(f"registration_node (default parameters, node.worker_queue="
               f"{config.node.worker_queue}) <- bag_replay at rate {rate:g}, "

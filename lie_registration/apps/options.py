@@ -47,8 +47,8 @@ def version() -> str:
 def add_config_options(group, example: str) -> None:
     """Add ``--params-file`` and ``--set`` (``example``: a --set value)."""
     group.add_argument("--params-file", help="ROS 2 parameter YAML "
-                       "(/**: ros__parameters:) with any RegistrationConfig "
-                       "values; the options override it")
+                       "(/**: ros__parameters:), e.g. config/registration."
+                       "yaml; the options override it")
     group.add_argument("--set", action="append", metavar="NAME=VALUE",
                        help=f"any parameter, e.g. --set {example} "
                        f"(repeatable)")
@@ -61,19 +61,24 @@ def add_overwrite(parser, what: str) -> None:
                         f"never a directory with other content)")
 
 
-def read_config(args, options: Optional[Dict[str, object]] = None):
+def read_config(args, options: Optional[Dict[str, object]] = None,
+                node: bool = False):
     """
-    Return the RegistrationConfig of ``--params-file``, options, ``--set``.
+    Return the configuration of ``--params-file``, options, ``--set``.
 
-    ``options`` maps parameter names to values given by dedicated options
-    (None: not given); ``--set`` items come last.  Raises CliError.
+    A RegistrationConfig, or with ``node`` the NodeConfig that bags are
+    processed with (``node.*`` too).  ``options`` maps parameter names to
+    values given by dedicated options (None: not given); ``--set`` items
+    come last.  Raises CliError.
     """
     from lie_registration.registration.config import (ConfigError,
                                                       RegistrationConfig)
+    from lie_registration.rosmsg.node_config import NodeConfig
 
+    kind = NodeConfig if node else RegistrationConfig
     try:
-        cfg = (RegistrationConfig.from_yaml(args.params_file)
-               if args.params_file else RegistrationConfig())
+        cfg = (kind.from_yaml(args.params_file) if args.params_file
+               else kind())
         for name, value in (options or {}).items():
             if value is not None:
                 cfg.set(name, value)

@@ -42,12 +42,17 @@ from lie_registration.estimation.problem import finish, Problem
 from lie_registration.estimation.sym3 import centroid
 from lie_registration.estimation.threads import single_blas_thread
 
+# Levenberg-Marquardt's limits: accepted steps, and the relative change of
+# J that ends the iterations (Steps 6-7).
+MAX_ITERATIONS = 100
+FTOL = 1e-10
+
 
 def estimate_similarity(source, target, source_cov=None, target_cov=None, *,
                         model: str = "similarity",
                         initial: InitialGuess = None,
-                        max_iterations: int = 100,
-                        ftol: float = 1e-12,
+                        max_iterations: int = MAX_ITERATIONS,
+                        ftol: float = FTOL,
                         xtol: float = 1e-12,
                         absolute_covariance: bool = False,
                         validate: bool = True,
@@ -123,7 +128,7 @@ def _estimate_similarity(source, target, source_cov, target_cov, model,
 
 def refine_similarity(source: np.ndarray, target: np.ndarray, source_cov,
                       target_cov, initial, *, model: str = "similarity",
-                      max_iterations: int = 100, ftol: float = 1e-12,
+                      max_iterations: int = MAX_ITERATIONS, ftol: float = FTOL,
                       xtol: float = 1e-12, absolute_covariance: bool = False,
                       statistics: bool = True,
                       cov_index=None) -> SimilarityEstimate:

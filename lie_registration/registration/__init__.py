@@ -1,8 +1,9 @@
 """
 Registration of two clouds without given correspondences.
 
-* config.py: RegistrationConfig, the typed sections that are also the
-  node's ROS parameters.
+* config.py: RegistrationConfig, the parameters people set, also the
+  node's ROS parameters (parameters.py: pydantic models named
+  ``section.field``; parameter_files.py: the ROS 2 YAML form).
 * correspondence.py: KISS-ICP start and threshold, nearest-neighbour pairs,
   the pair model, chi-square gating.
 * pipeline.py: register(), the outer associate-and-estimate loop.

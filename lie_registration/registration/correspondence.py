@@ -37,9 +37,27 @@ from lie_registration.clouds import kernels as cloud_kernels
 from lie_registration.clouds.neighbours import NeighbourIndex
 from lie_registration.registration.association import Pairs
 from lie_registration.registration.config import RegistrationConfig
+from lie_registration.registration.defaults import length
 from lie_registration.estimation import kernels, so3
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.sym3 import mahalanobis2
+
+# KISS-ICP's settings other than its lengths (those come from
+# defaults.derive): voxel map capacity and its ICP's limits (a start that
+# has not converged in 50 iterations gains nothing from 450 more).
+MAX_POINTS_PER_VOXEL = 20
+KISS_MAX_ITERATIONS = 50
+KISS_CONVERGENCE = 1e-4
+# Pairs whose Mahalanobis distance exceeds this chi-square (3 d.o.f.)
+# quantile are rejected (gate).
+GATING_PROBABILITY = 0.99
+# The error of a nearest-neighbour pair: "surface" (surface_covariances:
+# an offset along the local surface of PAIR_K neighbours, SURFACE_SPREAD
+# voxels per cloud, added to every point's covariance) or "none"
+# (measurement covariances alone).
+PAIR_MODEL = "surface"
+PAIR_K = 10
+SURFACE_SPREAD = 2.0
 
 
 def kiss_config(cfg: RegistrationConfig):
@@ -49,12 +67,12 @@ def kiss_config(cfg: RegistrationConfig):
     Cached by value: building it (pydantic-settings reads the environment
     and .env files) cost 0.25 ms, 1 % of a registration.
     """
-    c = cfg.correspondence
     return _kiss_config(cfg.preprocess.max_range, cfg.preprocess.min_range,
-                        c.kiss_voxel_size, c.max_points_per_voxel,
-                        c.kiss_max_iterations, c.kiss_convergence,
-                        cfg.outer.threads, c.initial_threshold,
-                        c.min_motion_threshold)
+                        length(cfg, "kiss_voxel_size"), MAX_POINTS_PER_VOXEL,
+                        KISS_MAX_ITERATIONS, KISS_CONVERGENCE,
+                        cfg.outer.threads or 0,
+                        length(cfg, "initial_threshold"),
+                        length(cfg, "min_motion_threshold"))
 
 
 @functools.lru_cache(maxsize=32)
@@ -117,7 +135,7 @@ class KissFrontEnd:
         from kiss_icp.mapping import get_voxel_hash_map
         from kiss_icp.voxelization import voxel_down_sample
 
-        v = self.cfg.correspondence.kiss_voxel_size
+        v = length(self.cfg, "kiss_voxel_size")
         s0 = initial.scale
         source = voxel_down_sample(
             np.ascontiguousarray(source_points * s0), v * 1.5)

@@ -4,21 +4,21 @@ A global start without an initial guess, scale included: FPFH matches.
 ``global_start(source, target, cfg)`` (``register(..., initial="global")``,
 ``outer.initial: global``):
 
-1. FPFH features (Open3D: normals from a radius of ``normal_radius``
-   voxels, histograms over ``feature_radius`` voxels) of the target at the
-   feature voxel ``v``, and of the source for each scale hypothesis
+1. FPFH features (Open3D: normals from a radius of ``NORMAL_RADIUS``
+   voxels, histograms over ``FEATURE_RADIUS`` voxels) of the target at the
+   feature voxel ``v`` (``preprocess.voxel_size``), and of the source for each scale hypothesis
    ``s_k`` at ``v / s_k`` with radii divided by ``s_k``: FPFH is not
    scale-invariant, its neighbourhoods must cover the same surface in both
-   clouds.  The hypotheses are ``s0 * factor^k``, ``k = 0, +-1, ...,
-   +-scale_hypotheses``, nearest first, with ``s0`` the ratio of the clouds'
+   clouds.  The hypotheses are ``s0 * SCALE_FACTOR^k``, ``k = 0, +-1,
+   ..., +-SCALE_HYPOTHESES``, nearest first, with ``s0`` the ratio of the clouds'
    RMS spreads about their centroids (exact for two views of one whole
    object, rough for scans); model "rigid" / "rotation": s = 1 only;
 2. matches: nearest neighbours in feature space (exact, by blocks), kept
-   when mutual (``mutual``) and when the nearest is clearly nearer than the
-   second (Lowe's ``ratio``), at most ``max_matches`` by that ratio;
+   when mutual (``MUTUAL``) and when the nearest is clearly nearer than the
+   second (Lowe's ``RATIO``), at most ``MAX_MATCHES`` by that ratio;
 3. robust_similarity on the matched points (estimation/robust.py): a
    match between two independent samplings is off by up to the sampling
-   spacing, so each side's covariance gets ``(match_sigma * voxel)^2 I``
+   spacing, so each side's covariance gets ``(MATCH_SIGMA * voxel)^2 I``
    added to the sensor's (absolute covariances; normalized ones are left
    out, their scale being unknown);
 4. among the hypotheses whose consistent set is clearly above chance, the
@@ -58,6 +58,10 @@ MIN_INLIERS = 6          # below this, a consistent set proves little
 # clouds (an object against noise or another mesh) chance sets reached 2.1
 # times it, right ones on the room fragment 2.9 and more.
 ABOVE_CHANCE = 2.5
+# The steps' settings (module docstring; radii and sigma in voxels).
+NORMAL_RADIUS, FEATURE_RADIUS, MAX_NEIGHBOURS = 2.0, 5.0, 100
+MUTUAL, RATIO, MAX_MATCHES, MATCH_SIGMA = True, 1.0, 3000, 0.5
+SCALE_HYPOTHESES, SCALE_FACTOR = 2, 1.25
 
 
 class GlobalStartError(LieRegistrationError, ValueError):
@@ -229,19 +233,18 @@ def global_start(source: Cloud, target: Cloud,
 
     :param source: the (preprocessed) source cloud.
     :param target: the (preprocessed) target cloud.
-    :param config: RegistrationConfig; its ``features`` section and
+    :param config: RegistrationConfig; its ``preprocess.voxel_size`` and
         ``estimation.model``.
     :raises GlobalStartError: too few usable features, no matches, or no
         consistent set of matches at any scale hypothesis.
     """
     cfg = config or RegistrationConfig()
-    f = cfg.features
     t0 = time.perf_counter()
-    voxel = f.voxel_size or cfg.preprocess.voxel_size
-    tgt_f = _features(target, voxel, f, "target")
+    voxel = cfg.preprocess.voxel_size
+    tgt_f = _features(target, voxel, "target")
     prior = spread(target.points) / max(spread(source.points), 1e-300)
     if cfg.estimation.model == "similarity":
-        queue = scale_hypotheses(prior, f.scale_hypotheses, f.scale_factor)
+        queue = scale_hypotheses(prior, SCALE_HYPOTHESES, SCALE_FACTOR)
     else:
         queue = [1.0]
     out = GlobalStart(SimilarityEstimate(), np.zeros((0, 2), int),
@@ -251,7 +254,7 @@ def global_start(source: Cloud, target: Cloud,
     found: List[_Hypothesis] = []
     tried: List[float] = []
     why = "no scale hypothesis was tried"
-    while queue and len(tried) < 2 * f.scale_hypotheses + 3:
+    while queue and len(tried) < 2 * SCALE_HYPOTHESES + 3:
         s = queue.pop(0)
         if any(abs(np.log(s / t)) < 0.02 for t in tried):
             continue
@@ -328,20 +331,19 @@ def _hypothesis(source, target, tgt_f, s, voxel, cfg, why):
     """Features at scale s, matches, robust estimate; (None, why) if none."""
     # numba loads with robust.py: not at pipeline import (start-up time)
     from lie_registration.estimation.robust import robust_estimate
-    f = cfg.features
     try:
-        src_f = _features(source, voxel / s, f, "source")
+        src_f = _features(source, voxel / s, "source")
     except GlobalStartError as err:
         return None, str(err)
-    pairs = match(src_f, tgt_f, f.mutual, f.ratio, f.max_matches)
+    pairs = match(src_f, tgt_f, MUTUAL, RATIO, MAX_MATCHES)
     if len(pairs) < 3:
         return None, f"only {len(pairs)} feature matches at scale {s:.3g}"
     a, b = pairs[:, 0], pairs[:, 1]
     try:
         est, rep = robust_estimate(
             src_f.points[a], tgt_f.points[b],
-            _match_covs(src_f, a, f.match_sigma * voxel / s),
-            _match_covs(tgt_f, b, f.match_sigma * voxel),
+            _match_covs(src_f, a, MATCH_SIGMA * voxel / s),
+            _match_covs(tgt_f, b, MATCH_SIGMA * voxel),
             model=cfg.estimation.model)
     except EstimationInputError as err:
         return None, f"scale {s:.3g}: {err}"
@@ -369,34 +371,15 @@ class _Fitness:
         return float(np.mean(np.isfinite(d)))
 
 
-def after_global_start(cfg: RegistrationConfig) -> RegistrationConfig:
-    """
-    Return the (derived) config for the local stage after a global start.
-
-    The start is good to about a voxel, so KISS-ICP's initial threshold
-    (the pair distance is 3x it) is cut to at most ``preprocess.voxel_size``:
-    wider pairs reach across the edges of a partial overlap and drag the
-    estimate off a start that was right (measured on the room fragment of
-    benchmarks/bench_global.py: 13 % of the extent with 0.5 m, 0.3 % with
-    0.05 m; the object and KITTI do not care).
-    """
-    c = cfg.correspondence
-    if 0 < c.initial_threshold <= cfg.preprocess.voxel_size:
-        return cfg
-    out = copy.deepcopy(cfg)
-    out.correspondence.initial_threshold = cfg.preprocess.voxel_size
-    return out
-
-
-def _features(cloud: Cloud, voxel: float, f, name: str) -> Features:
-    feats = fpfh(cloud, voxel, f.normal_radius, f.feature_radius,
-                 f.max_neighbours)
+def _features(cloud: Cloud, voxel: float, name: str) -> Features:
+    feats = fpfh(cloud, voxel, NORMAL_RADIUS, FEATURE_RADIUS,
+                 MAX_NEIGHBOURS)
     if len(feats.index) < MIN_FEATURES:
         raise GlobalStartError(
             f"only {len(feats.index)} {name} points have FPFH features at "
-            f"voxel {voxel:.3g} (neighbours within {f.feature_radius} "
+            f"voxel {voxel:.3g} (neighbours within {FEATURE_RADIUS} "
             f"voxels); at least {MIN_FEATURES} are needed: the cloud is "
-            "too sparse for features.voxel_size")
+            "too sparse for preprocess.voxel_size")
     return feats
 
 

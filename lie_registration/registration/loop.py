@@ -20,12 +20,34 @@ from lie_registration.estimation import so3
 from lie_registration.estimation.checks import (check_pair,
                                                 EstimationInputError, MODELS)
 from lie_registration.estimation.estimate import SimilarityEstimate
-from lie_registration.estimation.similarity import refine_similarity
+from lie_registration.estimation.similarity import (MAX_ITERATIONS,
+                                                    refine_similarity)
 from lie_registration.registration.anderson import Anderson
 from lie_registration.registration.association import Pairs
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.correspondence import gate_inflation
 from lie_registration.registration.errors import RegistrationError
+
+# The outer loop stops after OUTER_ITERATIONS, or when the estimate changes
+# by less than these (rotation rad, translation voxels, scale), or by less
+# than PRECISION_TOLERANCE of its standard deviations (given its pairs, a
+# lower bound of the real ones: iterating further moves it less than its
+# error).
+OUTER_ITERATIONS = 50
+ROTATION_TOLERANCE = 1e-4
+TRANSLATION_TOLERANCE = 0.01
+SCALE_TOLERANCE = 1e-5
+PRECISION_TOLERANCE = 1.0
+# The pair distance shrinks with the residuals (3 RMS), not below this many
+# voxels.
+DISTANCE_FLOOR = 2.0
+# Similarity model: KISS-ICP runs again on the rescaled source while the
+# ML stage still changes the scale by more than RESCALE_THRESHOLD
+# (relative), every ROUND_ITERATIONS outer iterations, KISS_ROUNDS times
+# at most in all (pipeline.py).
+KISS_ROUNDS = 4
+ROUND_ITERATIONS = 5
+RESCALE_THRESHOLD = 0.005
 
 
 @dataclass
@@ -46,14 +68,13 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
     Alternate symmetric nearest-neighbour pairs, gating and one LM step.
 
     The pair distance starts at KISS-ICP's 3 sigma and follows 3x the RMS
-    residual down to ``distance_floor`` voxels.  The first association is
+    residual down to ``DISTANCE_FLOOR`` voxels.  The first association is
     not gated unless ``gated`` (``current`` then carries sigma_hat).  Stops
     when the pair set and the estimate stop changing (or the estimate twice
     in a row).
     """
     cfg, timing = prob.cfg, prob.timing
-    outer = cfg.outer
-    floor = cfg.correspondence.distance_floor * prob.voxel
+    floor = DISTANCE_FLOOR * prob.voxel
     est = current if gated else None
     prev = None
     stable = 0
@@ -82,7 +103,7 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
                        cov_index=(si, ti))
         timing["estimation"] += time.perf_counter() - t0
         change = _change(est, current)
-        within = _in_sd(est, current) <= outer.precision_tolerance
+        within = _in_sd(est, current) <= PRECISION_TOLERANCE
         same = prev is not None and _same_pairs(prev, pairs)
         prev = pairs
         # The next estimate: Anderson's extrapolation of the plain steps
@@ -96,9 +117,9 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
                                      floor, max_distance))
         state = LoopState(est, pairs, iteration, False,
                           "outer iteration limit", max_distance)
-        small = within or (change[0] <= outer.rotation_tolerance
-                           and change[1] <= outer.translation_tolerance
-                           and change[2] <= outer.scale_tolerance)
+        small = within or (change[0] <= ROTATION_TOLERANCE
+                           and change[1] <= TRANSLATION_TOLERANCE * prob.voxel
+                           and change[2] <= SCALE_TOLERANCE)
         stable = stable + 1 if small else 0
         if small and same:
             state.converged, state.reason = True, ("pairs and estimate "
@@ -128,7 +149,7 @@ def estimate(src, tgt, src_cov, tgt_cov, cfg, start, absolute,
         return refine_similarity(
             src, tgt, src_cov, tgt_cov,
             (start.rotation, start.translation, start.scale), model=e.model,
-            max_iterations=max_iterations, ftol=e.ftol,
+            max_iterations=max_iterations,
             absolute_covariance=absolute, statistics=statistics,
             cov_index=cov_index)
     except EstimationInputError as err:
@@ -173,4 +194,4 @@ def estimate_on(prob, pairs: Pairs, start) -> SimilarityEstimate:
     si, ti = pairs.source, pairs.target
     return estimate(prob.src.points[si], prob.tgt.points[ti], prob.src_cov,
                     prob.tgt_cov, prob.cfg, start, prob.absolute,
-                    prob.cfg.estimation.max_iterations, cov_index=(si, ti))
+                    MAX_ITERATIONS, cov_index=(si, ti))

@@ -3,8 +3,8 @@ Registration of two clouds without given correspondences.
 
 ``register(source, target, config, initial)``:
 
-1. settings: lengths left at 0 are derived from the target cloud
-   (defaults.py: voxel from extent and spacing, KISS-ICP distances);
+1. settings: the voxel left at auto and KISS-ICP's lengths are derived
+   from the target cloud (defaults.py: from its extent and spacing);
 2. preprocess both clouds (preprocess.py: range filter, covariances from
    the configured model where the cloud has none, voxel downsampling that
    keeps a covariance per point), then one KD-tree and the pair model per
@@ -41,7 +41,6 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from lie_registration.clouds.cloud import Cloud
-from lie_registration.registration.features import after_global_start
 from lie_registration.estimation.checks import EstimationInputError
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.threads import single_blas_thread
@@ -55,9 +54,13 @@ from lie_registration.registration.frames import LocalFrame
 from lie_registration.registration.initial import (initial_kind,
                                                    InitialSpec,
                                                    resolve_initial)
+from lie_registration.estimation.similarity import MAX_ITERATIONS
 from lie_registration.registration.loop import (associate_and_estimate,
                                                 estimate, estimate_on,
-                                                min_pairs)
+                                                KISS_ROUNDS, min_pairs,
+                                                OUTER_ITERATIONS,
+                                                RESCALE_THRESHOLD,
+                                                ROUND_ITERATIONS)
 from lie_registration.registration.prepared import (check_size, kept_target,
                                                     PairProblem, prepare,
                                                     settings_key)
@@ -177,7 +180,7 @@ def _register(source, target, config, initial, front_end):
     start = resolve_initial(initial, src, tgt, cfg)
     timing["initial"] = time.perf_counter() - t0
     if initial_kind(initial, cfg) == "global":
-        cfg = after_global_start(cfg)
+        cfg = defaults.after_global_start(cfg)
     frame = LocalFrame.for_clouds(src, tgt)
     timing["preprocess"] = time.perf_counter() - t_start
     t0 = time.perf_counter()
@@ -228,7 +231,7 @@ def _register_index(source, target, cfg, initial, timing, t_start):
     else:
         est = estimate(src.points, tgt.points, src.covariances,
                        tgt.covariances, cfg, start, absolute,
-                       cfg.estimation.max_iterations)
+                       MAX_ITERATIONS)
         keep = np.ones(len(src), bool)
     timing["estimation"] = time.perf_counter() - t0
     status, reasons, evidence = verdict.judge_known_pairs(est, absolute, cfg)
@@ -262,17 +265,17 @@ def _register_unpaired(prob: PairProblem, start, front_end, t_start):
     kiss_pose = current
     total_iterations = 0
     state = None
-    rounds_left = cfg.outer.kiss_rounds - 1
+    rounds_left = KISS_ROUNDS - 1
     # KISS-ICP is rigid: when the ML stage finds a scale change, KISS-ICP
     # runs again on the rescaled source, and so on until the scale settles
     # (a scale error of 20 % moves points 30 m away by 6 m, beyond the
     # nearest-neighbour basin of a single rigid start).
     while rounds_left > 0 and cfg.estimation.model == "similarity":
         rounds_left -= 1
-        trial = loop(current, cfg.outer.round_iterations)
+        trial = loop(current, ROUND_ITERATIONS)
         total_iterations += trial.iterations
         moved = abs(trial.estimate.scale - current.scale)
-        if moved <= cfg.outer.rescale_threshold * current.scale:
+        if moved <= RESCALE_THRESHOLD * current.scale:
             state = trial
             break
         current = kiss(trial.estimate)
@@ -280,13 +283,12 @@ def _register_unpaired(prob: PairProblem, start, front_end, t_start):
     if state is not None and prob.revoxelize_source(state.estimate.scale):
         current, state = state.estimate, None   # new source: associate anew
     if state is None:
-        state = loop(current, max(1, cfg.outer.max_iterations
-                                  - total_iterations))
+        state = loop(current, max(1, OUTER_ITERATIONS - total_iterations))
         total_iterations += state.iterations
     elif not state.converged:
         # The scale has settled: go on where the trial round stopped, with
         # its pair distance and its gate (no fresh ungated association).
-        more = loop(state.estimate, max(1, cfg.outer.max_iterations
+        more = loop(state.estimate, max(1, OUTER_ITERATIONS
                                         - total_iterations),
                     state.max_distance, gated=True)
         total_iterations += more.iterations

@@ -28,8 +28,9 @@ from lie_registration.clouds.neighbours import NeighbourIndex
 from lie_registration.registration.association import (Pairs,
                                                        SymmetricAssociator)
 from lie_registration.registration.config import RegistrationConfig
-from lie_registration.registration.correspondence import (gate,
-                                                          surface_covariances)
+from lie_registration.registration.correspondence import (
+    gate, GATING_PROBABILITY, PAIR_K, PAIR_MODEL, SURFACE_SPREAD,
+    surface_covariances)
 from lie_registration.registration.errors import RegistrationError
 from lie_registration.registration.preprocess import preprocess
 
@@ -47,16 +48,15 @@ class PreparedCloud:
 
 def settings_key(cfg: RegistrationConfig, voxel: float) -> tuple:
     """Return what a prepared cloud depends on besides the cloud itself."""
-    c = cfg.correspondence
     return (voxel, tuple(vars(cfg.preprocess).values()),
-            tuple(vars(cfg.covariance).values()), c.pair_model, c.pair_k,
-            c.surface_spread, cfg.outer.threads)
+            tuple(vars(cfg.covariance).values()), PAIR_MODEL, PAIR_K,
+            SURFACE_SPREAD, cfg.outer.threads)
 
 
 def tree_for(points: np.ndarray, cfg: RegistrationConfig) -> NeighbourIndex:
     """Return a cloud's KD-tree (threads for large batches: outer.threads)."""
     threads = cfg.outer.threads
-    return NeighbourIndex(points, threads if threads > 0
+    return NeighbourIndex(points, threads if threads
                           else (os.cpu_count() or 1))
 
 
@@ -64,11 +64,10 @@ def prepare(cloud: Cloud, index: np.ndarray, cfg: RegistrationConfig,
             spacing: float, key: tuple = ()) -> PreparedCloud:
     """Tree and pair model of a preprocessed cloud (in its local frame)."""
     tree = tree_for(cloud.points, cfg)
-    c = cfg.correspondence
     pair_cov = cloud.covariances
-    if c.pair_model == "surface":
+    if PAIR_MODEL == "surface":
         pair_cov = pair_cov + surface_covariances(
-            cloud.points, spacing, c.surface_spread, c.pair_k, index=tree)
+            cloud.points, spacing, SURFACE_SPREAD, PAIR_K, index=tree)
     return PreparedCloud(cloud, index, tree, pair_cov, key)
 
 
@@ -148,7 +147,7 @@ class PairProblem:
         if gated and len(pairs.source):
             pairs = pairs.select(gate(
                 pairs, mapped, self.tgt.points, self.src_cov, self.tgt_cov,
-                est, self.cfg.correspondence.gating_probability, inflation))
+                est, GATING_PROBABILITY, inflation))
         return pairs
 
 

@@ -20,6 +20,11 @@ from lie_registration.clouds.cloud import Cloud, inside_range
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.errors import RegistrationError
 
+# What a voxel keeps: "mean" (centroid, covariance sum V / n^2), "first"
+# (the first point, KISS-ICP's rule) or "nearest" (the point nearest the
+# centroid), the last two with their own covariance.
+DOWNSAMPLE = "mean"
+
 
 def fill_covariances(cloud: Cloud, cfg: RegistrationConfig) -> Cloud:
     """Return the cloud with covariances, from the model if it has none."""
@@ -76,7 +81,7 @@ def preprocess(cloud: Cloud, cfg: RegistrationConfig, voxel: float,
         out, keep = cloud, np.arange(len(cloud))
     if not downsample or not len(out):
         return fill_covariances(out, cfg), keep
-    mode = cfg.preprocess.downsample
+    mode = DOWNSAMPLE
     if mode == "mean" and out.covariances is None:
         out, kept, counts = out.voxel_downsample(
             voxel, "mean", return_index=True, return_counts=True)

@@ -23,15 +23,14 @@ def robust_index_estimate(src, tgt, cfg, absolute) -> SimilarityEstimate:
     """Index pairs with outliers: robust_similarity (estimation.robust)."""
     # numba loads with robust.py: not at pipeline import (start-up time)
     from lie_registration.estimation.robust import robust_similarity
-    e = cfg.estimation
-    if not absolute and e.noise_bound == 0:
+    if not absolute:
         raise RegistrationError(
-            "estimation.robust with normalized covariances needs "
-            "estimation.noise_bound (their scale is unknown)")
+            "estimation.robust bounds inliers by chi-square on absolute "
+            "covariances; with normalized ones (their scale unknown) call "
+            "robust_similarity(..., noise_bound=...)")
     try:
         return robust_similarity(src.points, tgt.points, src.covariances,
-                                 tgt.covariances, model=e.model,
-                                 noise_bound=e.noise_bound or None)
+                                 tgt.covariances, model=cfg.estimation.model)
     except EstimationInputError as err:
         raise RegistrationError(f"robust estimation failed: {err}") from None
 

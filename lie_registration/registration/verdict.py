@@ -37,6 +37,7 @@ from scipy.stats import chi2
 
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.registration import defaults
+from lie_registration.registration.loop import KISS_ROUNDS
 
 # A right result is within these (the basin test's definition).
 RIGHT_ROTATION = np.radians(2.0)
@@ -180,7 +181,7 @@ def _limits_evidence(cfg, est, state, scale_settled, outer_iterations,
                        f"({est.stop_reason})")
     if not scale_settled:
         suspect.append("the scale was still changing after "
-                       f"{cfg.outer.kiss_rounds} KISS-ICP rounds")
+                       f"{KISS_ROUNDS} KISS-ICP rounds")
     change = est.scale / start_scale
     ev["scale_change"] = float(change)
     if est.model == "similarity" and not (

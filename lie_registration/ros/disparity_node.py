@@ -30,6 +30,7 @@ from stereo_msgs.msg import DisparityImage
 
 from lie_registration.clouds.cloud import CloudError
 from lie_registration.ros import qos
+from lie_registration.registration.config import ConfigError
 from lie_registration.ros.parameters import declare, StartupError
 from lie_registration.ros.spin import spin_node
 from lie_registration.rosmsg import messages
@@ -57,7 +58,10 @@ class DisparityNode(Node):
     def _set_up(self) -> None:
         self.config = DisparityConfig()
         for name, value, meta in self.config.parameters():
-            setattr(self.config, name, declare(self, name, value, meta))
+            try:
+                self.config.set(name, declare(self, name, value, meta))
+            except ConfigError as err:
+                raise StartupError(f"parameter {err}") from None
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.info = None
         self.counts = {"disparities": 0, "clouds_published": 0,
@@ -78,12 +82,18 @@ class DisparityNode(Node):
         self.create_timer(1.0, self._status)
 
     def _on_set_parameters(self, params):
+        staged = self.config.model_copy()
         for p in params:
-            if hasattr(self.config, p.name):
+            if p.name in staged.flat():
+                try:
+                    staged.set(p.name, p.value)
+                except ConfigError as err:
+                    return SetParametersResult(successful=False,
+                                               reason=str(err))
                 self.get_logger().info(f"parameter {p.name}: "
-                                       f"{getattr(self.config, p.name)!r} "
+                                       f"{self.config.get(p.name)!r} "
                                        f"-> {p.value!r}")
-                setattr(self.config, p.name, p.value)
+        self.config = staged
         return SetParametersResult(successful=True)
 
     def _on_info(self, msg: CameraInfo) -> None:

@@ -23,8 +23,8 @@ from typing import Dict, List, Optional
 
 import yaml
 
-from lie_registration.registration.config import (ConfigError,
-                                                  RegistrationConfig)
+from lie_registration.registration.config import ConfigError
+from lie_registration.rosmsg.node_config import NodeConfig
 
 NODE_NAME = "registration_node"
 NODE_ARGUMENTS = {
@@ -67,7 +67,7 @@ RVIZ_SEQUENTIAL_ONLY = ("Sequential input", "Odometry")
 def describe(argument: str) -> str:
     """Return the launch argument's description (from the parameter's)."""
     name = NODE_ARGUMENTS[argument]
-    meta = RegistrationConfig().metadata(name)
+    meta = NodeConfig.metadata(name)
     text = f"{name}: {meta['description']}"
     if meta.get("choices"):
         text += f" (one of: {', '.join(meta['choices'])})"
@@ -78,7 +78,7 @@ def describe(argument: str) -> str:
 
 def choices(argument: str) -> Optional[List[str]]:
     """Return the values a node argument takes (launch checks them)."""
-    meta = RegistrationConfig().metadata(NODE_ARGUMENTS[argument])
+    meta = NodeConfig.metadata(NODE_ARGUMENTS[argument])
     given = list(meta.get("choices") or ()) or (
         ["true", "false"] if meta["type"] in (bool, "bool") else [])
     if not given:
@@ -88,7 +88,7 @@ def choices(argument: str) -> Optional[List[str]]:
 
 def _parse(argument: str, text: str):
     name = NODE_ARGUMENTS[argument]
-    config = RegistrationConfig()
+    config = NodeConfig()
     kind = config.metadata(name)["type"]
     try:
         value = text if kind in (str, "str") else yaml.safe_load(text)

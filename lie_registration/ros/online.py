@@ -51,8 +51,10 @@ class OnlineRun:
 def node_parameters(config) -> list:
     """Return rclpy Parameters that give RegistrationNode ``config``."""
     from rclpy.parameter import Parameter
+
+    from lie_registration.registration.parameters import ros_value
     return [Parameter(name, value=list(value) if isinstance(value, list)
-                      else value)
+                      else ros_value(value))
             for name, value in config.flat().items()]
 
 

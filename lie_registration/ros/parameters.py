@@ -2,14 +2,17 @@
 The nodes' parameters: declared from config metadata, refused in one line.
 
 Both nodes declare their parameters from the metadata of their
-configuration (RegistrationConfig, DisparityConfig): the description with
-its unit and choices, the range (so ``ros2 param describe`` and rqt show
-them, and rclpy refuses a value outside it), and read-only for those that
-shape the node's wiring.  ``declare`` turns what rclpy raises for a start-
-up value of the wrong type or out of range into a ``StartupError`` whose
-one-line message names the parameter, what it takes and what it got;
-``spin_node`` (ros/spin.py) logs that line and exits with status 2 instead
-of a traceback.
+configuration (rosmsg.node_config.NodeConfig, DisparityConfig): the
+description with its unit and choices, the range (so ``ros2 param
+describe`` and rqt show them, and rclpy refuses a value outside it), and
+read-only for those that shape the node's wiring.  A parameter that may be
+``auto`` is declared with dynamic typing, default "auto", so that both
+``-p preprocess.voxel_size:=auto`` and ``:=0.3`` work.  ``declare`` turns
+what rclpy raises for a start-up value of the wrong type or out of range
+into a ``StartupError`` whose one-line message names the parameter, what
+it takes and what it got, and ``refuse_retired`` does the same for a
+parameter name that is no longer one; ``spin_node`` (ros/spin.py) logs
+that line and exits with status 2 instead of a traceback.
 """
 
 from typing import Any, Dict
@@ -20,6 +23,7 @@ from rclpy.exceptions import (InvalidParameterTypeException,
                               InvalidParameterValueException)
 
 from lie_registration.errors import LieRegistrationError
+from lie_registration.registration.parameters import ros_value
 
 # What a value of each type looks like on the command line.
 TYPE_TEXT = {float: "a number with a decimal point (e.g. 0.5)",
@@ -47,8 +51,11 @@ def descriptor(name: str, meta: Dict[str, Any],
     text = meta["description"] + unit
     if meta.get("choices"):
         text += f" (one of: {', '.join(meta['choices'])})"
+    if meta.get("auto"):
+        text += " (or auto)"
     desc = ParameterDescriptor(name=name, description=text,
-                               read_only=read_only)
+                               read_only=read_only,
+                               dynamic_typing=bool(meta.get("auto")))
     lo, hi = meta.get("range", (None, None))
     if lo is not None and meta["type"] is float:
         desc.floating_point_range = [FloatingPointRange(
@@ -75,7 +82,7 @@ def declare(node, name: str, default, meta: Dict[str, Any],
     """
     try:
         return node.declare_parameter(
-            name, default, descriptor(name, meta, read_only)).value
+            name, ros_value(default), descriptor(name, meta, read_only)).value
     except InvalidParameterTypeException:
         kind = list if isinstance(default, list) else meta["type"]
         raise StartupError(f"parameter {name} must be "
@@ -88,3 +95,11 @@ def declare(node, name: str, default, meta: Dict[str, Any],
             " valid"
         raise StartupError(f"parameter {name} must be{within}, got "
                            f"{_given(node, name)!r}") from None
+
+
+def refuse_retired(node, retired: Dict[str, str]) -> None:
+    """Raise StartupError when the node was given a retired parameter."""
+    given = sorted(set(getattr(node, "_parameter_overrides", {}))
+                   & set(retired))
+    if given:
+        raise StartupError(retired[given[0]])

@@ -8,9 +8,8 @@ Defaults (REP 2003, as image_pipeline does):
   reliable and best-effort publishers alike, so it connects to
   velodyne_pointcloud (reliable, depth 10), ouster-ros (sensor data, or
   reliable with ``use_system_default_qos``), stereo_image_proc (reliable,
-  depth 1) and ``ros2 bag play``.  ``node.reliable:=true`` asks for
-  reliable (depth ``node.queue_size``), which best-effort drivers do not
-  offer.
+  depth 1) and ``ros2 bag play``.  A reliable input (which best-effort
+  drivers do not offer) is an override, below.
 * outputs: reliable, volatile (keep last 10; clouds keep last 5), which
   reliable and best-effort subscribers both accept.
 
@@ -46,12 +45,11 @@ CHOICES = ("reliability: best_effort|reliable|system_default; durability: "
            "keep_last|keep_all|system_default; depth: an integer")
 
 
-def input_qos(reliable: bool = False, depth: int = 5) -> QoSProfile:
-    """Return the default input profile: sensor data, or reliable."""
+def input_qos(depth: int = 5) -> QoSProfile:
+    """Return the default input profile: sensor data (best effort)."""
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST, depth=int(depth),
-        reliability=(ReliabilityPolicy.RELIABLE if reliable
-                     else ReliabilityPolicy.BEST_EFFORT),
+        reliability=ReliabilityPolicy.BEST_EFFORT,
         durability=DurabilityPolicy.VOLATILE)
 
 

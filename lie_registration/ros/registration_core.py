@@ -6,10 +6,10 @@ which configures and activates itself at start) and the lifecycle node
 (ros/lifecycle_node.py, driven by configure/activate/deactivate/cleanup
 transitions), so the two run one implementation in five steps:
 
-* ``_declare_parameters``: every RegistrationConfig field as a parameter
-  ``<section>.<field>`` with its description, unit and range
-  (ros/parameters.py); a start-up value of the wrong type or out of range
-  is a StartupError, one line.
+* ``_declare_parameters``: every NodeConfig field (rosmsg/node_config.py)
+  as a parameter ``<section>.<field>`` with its description, unit and
+  range (ros/parameters.py); a start-up value of the wrong type or out of
+  range, or a retired parameter name, is a StartupError, one line.
 * ``configure``: validates the configuration (StartupError with the
   reason), creates the ROS-free session (rosmsg/session.py), the
   publishers, the /tf broadcasters, the steady status timer and the
@@ -42,12 +42,14 @@ from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import PointCloud2
 
 from lie_registration.registration import kernel_cache
-from lie_registration.registration.config import (ConfigError,
-                                                  RegistrationConfig)
+from lie_registration.registration.config import ConfigError
+from lie_registration.registration.parameter_files import value_text
 from lie_registration.ros import qos
-from lie_registration.ros.parameters import declare, plain, StartupError
+from lie_registration.ros.parameters import (declare, plain, refuse_retired,
+                                             StartupError)
 from lie_registration.ros.tf import tf_broadcaster
 from lie_registration.rosmsg import messages
+from lie_registration.rosmsg.node_config import NodeConfig
 from lie_registration.rosmsg.qos_events import QosEvents
 from lie_registration.rosmsg.session import (DIAGNOSTIC_NAME,
                                              RegistrationSession)
@@ -55,12 +57,7 @@ from lie_registration.rosmsg.status import StatusReport
 
 # Parameters that shape subscriptions, publishers, queues and frames: read
 # only after start (plain node), or while configured (lifecycle node).
-WIRING = {"node.mode", "node.reliable", "node.queue_size", "node.slop",
-          "node.worker_queue", "node.publish_aligned", "node.publish_tf",
-          "node.odom_frame", "node.queue_megabytes",
-          "node.diagnostics_period", "node.base_frame",
-          "node.sensor_to_base", "node.publish_odom_tf",
-          "node.publish_extrinsic_tf"}
+WIRING = {name for name in NodeConfig().flat() if name.startswith("node.")}
 INPUTS = {"pair": ("source/points", "target/points"),
           "sequential": ("points",)}
 
@@ -99,8 +96,9 @@ class RegistrationCore:
         self._worker: Optional[threading.Thread] = None
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
-    def _declare_parameters(self, read_only_wiring) -> RegistrationConfig:
-        config = RegistrationConfig()
+    def _declare_parameters(self, read_only_wiring) -> NodeConfig:
+        config = NodeConfig()
+        refuse_retired(self, NodeConfig.RETIRED)
         for name, value, meta in config.parameters():
             value = declare(self, name, value, meta,
                             read_only_wiring and name in WIRING)
@@ -157,16 +155,14 @@ class RegistrationCore:
     def activate(self) -> None:
         """Subscribe to the inputs of ``node.mode``."""
         cfg = self._config
-        profile = qos.input_qos(cfg.node.reliable,
-                                cfg.node.queue_size if cfg.node.reliable
-                                else 5)
+        profile = qos.input_qos()
         self._subs = [self._endpoints.subscription(
             PointCloud2, topic, lambda msg, i=index: self._on_cloud(i, msg),
             profile) for index, topic in enumerate(INPUTS[cfg.node.mode])]
         self.get_logger().info(
             f"ready: mode={cfg.node.mode}, model={cfg.estimation.model}, "
             + (f"voxel={cfg.preprocess.voxel_size} m"
-               if cfg.preprocess.voxel_size else
+               if cfg.preprocess.voxel_size is not None else
                "voxel derived from each cloud"))
 
     def deactivate(self) -> None:
@@ -247,8 +243,8 @@ class RegistrationCore:
             try:
                 old = staged.flat()[p.name]
                 staged.set(p.name, plain(p.value))
-                changes.append(f"{p.name}: {old!r} -> "
-                               f"{staged.flat()[p.name]!r}")
+                changes.append(f"{p.name}: {value_text(old)} -> "
+                               f"{value_text(staged.flat()[p.name])}")
             except ConfigError as err:
                 self.get_logger().warning(f"parameter refused: {err}")
                 return SetParametersResult(successful=False, reason=str(err))

@@ -25,9 +25,10 @@ Topics (remappable):
   with ``node.publish_extrinsic_tf``), through tf2_ros or tf2_msgs
   (ros/tf.py).  QoS defaults and ``qos_overrides.*``: ros/qos.py.
 
-Parameters: every RegistrationConfig field, named ``<section>.<field>``,
-declared with its description and range; the ``node.*`` ones that shape
-the node's wiring are read-only after start; every accepted change is
+Parameters: every NodeConfig field (rosmsg/node_config.py: the
+registration's sections and ``node.*``), named ``<section>.<field>``,
+declared with its description and range; the ``node.*`` ones shape the
+node's wiring and are read-only after start; every accepted change is
 logged.  ``registration_node --help`` prints them and exits before rclpy
 starts (no DDS).  A start-up value the node refuses is one logged line
 and exit status 2.
@@ -38,10 +39,10 @@ from typing import Callable, List, Optional
 
 from rclpy.node import Node
 
-from lie_registration.registration.config import RegistrationConfig
 from lie_registration.ros.parameters import StartupError
 from lie_registration.ros.registration_core import RegistrationCore, WIRING
 from lie_registration.ros.spin import spin_node
+from lie_registration.rosmsg.node_config import NodeConfig
 from lie_registration.rosmsg.usage import node_usage, wants_help
 
 NAME = "registration_node"
@@ -91,7 +92,7 @@ QoS: inputs best effort (sensor data), outputs reliable; override per topic
 def usage(executable: str = NAME, description: str = USAGE,
           read_only=WIRING) -> str:
     """Return the ``--help`` text of a registration node."""
-    return node_usage(executable, description, RegistrationConfig(),
+    return node_usage(executable, description, NodeConfig(),
                       read_only, TOPICS)
 
 

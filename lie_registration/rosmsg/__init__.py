@@ -10,8 +10,9 @@ and the offline bag tools (apps/) share it:
   diagnostics... for either message family.
 * sync.py: message_filters' approximate-time pairing rules.
 * bags.py: rosbag2 bags through rosbags (read, choose topics, write).
-* session.py: RegistrationSession, what the node does with each message;
-  status.py: its steady 1 Hz status; usage.py: the nodes' ``--help``.
+* session.py: RegistrationSession, what the node does with each message,
+  with node_config.py's NodeConfig (the registration's parameters and
+  ``node.*``); status.py: its steady 1 Hz status; usage.py: ``--help``.
 * disparity.py: DisparityImage + CameraInfo -> Cloud with covariances.
 """
 
@@ -23,6 +24,7 @@ _PUBLIC = {
     "CloudFormatError": __name__ + ".pointfields",
     "ApproximateTimePairer": __name__ + ".sync",
     "RegistrationSession": __name__ + ".session",
+    "NodeConfig": __name__ + ".node_config",
     "disparity_to_cloud": __name__ + ".disparity",
 }
 

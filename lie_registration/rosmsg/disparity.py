@@ -25,43 +25,35 @@ disparity error ``sigma_disparity / d`` exceeds ``max_relative_error``
 invalid pixels.  ``stride`` keeps every stride-th row and column.
 """
 
-from dataclasses import dataclass, field, fields
-from typing import Iterator, Tuple
+from typing import Tuple
 
 import numpy as np
+from pydantic import Field
 
 from lie_registration.clouds import covariance
 from lie_registration.clouds.cloud import Cloud
+from lie_registration.registration.parameters import (Count, Number,
+                                                      Parameters, unit)
 from lie_registration.rosmsg.pointfields import _data_bytes, CloudFormatError
 from lie_registration.rosmsg.sync import stamp_to_ns
 
 
-def _p(default, description, unit="", lo=None, hi=None):
-    return field(default=default, metadata={
-        "description": description, "unit": unit, "range": (lo, hi),
-        "choices": None})
-
-
-@dataclass
-class DisparityConfig:
+class DisparityConfig(Parameters):
     """The disparity node's parameters (names without a section)."""
 
-    sigma_disparity: float = _p(0.25, "disparity standard deviation (a "
-                                "block matcher's subpixel error)", "px",
-                                1e-6, 100.0)
-    sigma_px: float = _p(0.5, "image coordinate standard deviation", "px",
-                         1e-6, 100.0)
-    max_relative_error: float = _p(
-        0.1, "pixels whose sigma_disparity / disparity exceeds this are "
-        "dropped (the first-order covariance no longer holds)", "", 1e-4,
-        1.0)
-    stride: int = _p(1, "keep every stride-th row and column", "", 1, 64)
-
-    def parameters(self) -> Iterator[Tuple[str, object, dict]]:
-        """Yield (name, value, metadata) as RegistrationConfig does."""
-        for f in fields(self):
-            yield f.name, getattr(self, f.name), dict(f.metadata,
-                                                      type=f.type)
+    sigma_disparity: Number = Field(
+        0.25, ge=1e-6, le=100.0, json_schema_extra=unit("px"),
+        description="disparity standard deviation (a block matcher's "
+        "subpixel error)")
+    sigma_px: Number = Field(
+        0.5, ge=1e-6, le=100.0, json_schema_extra=unit("px"),
+        description="image coordinate standard deviation")
+    max_relative_error: Number = Field(
+        0.1, ge=1e-4, le=1.0, description="pixels whose sigma_disparity / "
+        "disparity exceeds this are dropped (the first-order covariance no "
+        "longer holds)")
+    stride: Count = Field(1, ge=1, le=64,
+                          description="keep every stride-th row and column")
 
 
 def _camera(info) -> Tuple[float, float, float, float]:

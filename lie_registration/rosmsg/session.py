@@ -49,7 +49,7 @@ from typing import Any, Dict, Optional, Tuple
 from lie_registration.estimation import so3
 from lie_registration.clouds.cloud import Cloud, CloudError
 from lie_registration.registration import defaults
-from lie_registration.registration.config import RegistrationConfig
+from lie_registration.rosmsg.node_config import NodeConfig
 from lie_registration.registration.pipeline import register, RegistrationError
 from lie_registration.rosmsg.pointcloud2 import (from_pointcloud2,
                                                  to_pointcloud2)
@@ -93,7 +93,7 @@ class Outcome:
 class RegistrationSession:
     """Pair clouds and register them as the node does (see module doc)."""
 
-    def __init__(self, config: RegistrationConfig,
+    def __init__(self, config: NodeConfig,
                  types: messages.MessageTypes, node_name: str =
                  "registration_node"):
         """Set up the pairing for ``config.node.mode``."""
@@ -117,8 +117,8 @@ class RegistrationSession:
         # node logs them when they first appear or change by over 10 %.
         self.derived_changed: Optional[Dict[str, float]] = None
         self._last_derived: Optional[Dict[str, float]] = None
-        self._derived_for: Optional[RegistrationConfig] = None
-        self._derived_config: Optional[RegistrationConfig] = None
+        self._derived_for: Optional[NodeConfig] = None
+        self._derived_config: Optional[NodeConfig] = None
         self.received = [0, 0]
         self.last_stamp: list = [None, None]
         self.nonfinite_dropped = 0
@@ -236,14 +236,14 @@ class RegistrationSession:
                 self.types, pose, stamp, n.odom_frame, base)
         return out
 
-    def _sequence_config(self, cloud: Cloud) -> RegistrationConfig:
+    def _sequence_config(self, cloud: Cloud) -> NodeConfig:
         """
         Return the configuration of a sequence, lengths derived once.
 
-        Settings left at 0 are derived from the first cloud registered (one
-        sensor, one voxel for the whole odometry, and one KISS-ICP map
-        voxel for the adaptive threshold it keeps), again after a reset or
-        a parameter change.
+        The voxel left at auto and KISS-ICP's lengths are derived from the
+        first cloud registered (one sensor, one voxel for the whole
+        odometry, and one KISS-ICP map voxel for the adaptive threshold it
+        keeps), again after a reset or a parameter change.
         """
         if self._derived_for is not self.config:
             self._derived_config, chosen = defaults.derive(self.config,

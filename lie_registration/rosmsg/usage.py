@@ -4,13 +4,13 @@
 ``wants_help(argv)`` looks at the node's own arguments (those before
 ``--ros-args``; ROS arguments after it, up to ``--``, are rclpy's), and
 ``node_usage`` lists every parameter with its default, unit, range or
-choices and description, from the RegistrationConfig metadata the node
-declares its parameters with.
+choices and description, from the configuration's metadata the node
+declares its parameters with (registration/parameters.py).
 """
 
 from typing import Iterable, List
 
-import yaml
+from lie_registration.registration.parameter_files import value_text
 
 
 def wants_help(argv: Iterable[str]) -> bool:
@@ -27,11 +27,6 @@ def wants_help(argv: Iterable[str]) -> bool:
     return "-h" in own or "--help" in own
 
 
-def _value(value) -> str:
-    return yaml.safe_dump(value, default_flow_style=True).replace(
-        "\n...\n", "").strip()
-
-
 def parameter_lines(config, read_only=()) -> List[str]:
     """Return one help entry per parameter of ``config``."""
     lines = []
@@ -41,12 +36,13 @@ def parameter_lines(config, read_only=()) -> List[str]:
             extra.append(meta["unit"])
         lo, hi = meta.get("range", (None, None))
         if lo is not None:
-            extra.append(f"{lo:g}..{hi:g}")
+            extra.append(f"{lo:g}..{hi:g}" + (" or auto" if meta.get("auto")
+                                              else ""))
         if meta.get("choices"):
             extra.append("|".join(meta["choices"]))
         if name in read_only:
             extra.append("read-only after start")
-        lines.append(f"  {name} (default {_value(value)}"
+        lines.append(f"  {name} (default {value_text(value)}"
                      + "".join(f"; {e}" for e in extra) + ")")
         lines.append(f"      {meta['description']}")
     return lines
