@@ -74,15 +74,11 @@ class Scene:
     cfg: RegistrationConfig
 
 
-def _config(voxel, kiss_voxel, threshold, sets=()):
+def _config(voxel):
     cfg = RegistrationConfig()
     cfg.set("preprocess.voxel_size", voxel)
     cfg.set("preprocess.max_range", 1e5)
-    cfg.set("correspondence.kiss_voxel_size", kiss_voxel)
-    cfg.set("correspondence.initial_threshold", threshold)
     cfg.set("outer.threads", 2)
-    for name, value in sets:
-        cfg.set(name, value)
     return cfg
 
 
@@ -98,7 +94,7 @@ def object_scene(rng) -> Scene:
     a = _noisy_cloud(meshes.sample(mesh, 20000, rng), rng, sd)
     b = _noisy_cloud(meshes.sample(mesh, 20000, rng), rng, sd)
     return Scene("object", a, b, SimilarityEstimate(), 0.2, 0.004,
-                 _config(0.004, 0.01, 0.02))
+                 _config(0.004))
 
 
 def indoor_scene(rng) -> Scene:
@@ -116,7 +112,7 @@ def indoor_scene(rng) -> Scene:
     b = b[b[:, 1] >= hi - cut]
     return Scene("indoor", _noisy_cloud(a, rng, sd), _noisy_cloud(b, rng, sd),
                  SimilarityEstimate(), 5.0, 0.1,
-                 _config(0.05, 0.2, 0.5, [("features.voxel_size", 0.1)]))
+                 _config(0.05))
 
 
 def street_scene(rng) -> Scene:
@@ -125,7 +121,7 @@ def street_scene(rng) -> Scene:
                                           outlier_fraction=0.1)
     ext = float(np.linalg.norm(np.ptp(src.points, axis=0)))
     return Scene("street", src, tgt, truth, ext, 0.5,
-                 _config(0.5, 1.0, 2.0, [("features.voxel_size", 1.0)]))
+                 _config(0.5))
 
 
 def kitti_scene(_rng):
@@ -136,7 +132,7 @@ def kitti_scene(_rng):
     src, tgt, ref = kitti
     ext = float(np.linalg.norm(np.ptp(src.points, axis=0)))
     return Scene("kitti", src, tgt, SimilarityEstimate.from_matrix(ref), ext,
-                 0.5, _config(0.5, 1.0, 2.0, [("features.voxel_size", 1.0)]))
+                 0.5, _config(0.5))
 
 
 def motion(rng, extent, scaled):

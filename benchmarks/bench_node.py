@@ -27,7 +27,8 @@ because Fast DDS reads its XML profile once per process:
   declaring a shared-memory transport with 64 MB segments (and UDP on
   127.0.0.1 only); no node parameter changes;
 * ``reliable``: default transports, reliable QoS on both sides (the node
-  with ``node.reliable:=true``, its only non-default parameter here).
+  with ``RELIABLE_INPUTS``, QoS overrides of its two inputs, its only
+  non-default parameters here).
 
 Per size (about 20k and 100k points a cloud) and set-up, three runs:
 
@@ -80,9 +81,9 @@ import numpy as np
 
 from lie_registration.clouds import simulate
 from lie_registration.estimation import so3
-from lie_registration.registration.config import RegistrationConfig
 from lie_registration.clouds.neighbours import NeighbourIndex
-from lie_registration.registration.correspondence import surface_covariances
+from lie_registration.registration.correspondence import (
+    PAIR_K, SURFACE_SPREAD, surface_covariances)
 from lie_registration.registration.pipeline import register
 from lie_registration.registration.preprocess import preprocess
 from lie_registration.rosmsg.pointcloud2 import (from_pointcloud2,
@@ -93,6 +94,11 @@ from lie_registration.estimation.estimate import SimilarityEstimate
 # Cloud sizes: (beams, azimuth steps) of the simulated LiDAR.
 SIZES = {"20k": (32, 690), "100k": (64, 1730)}
 CONFIGS = ("default", "shm64", "reliable")
+# The node's inputs reliable, keep last 10 (QoS overrides, ros/qos.py).
+RELIABLE_INPUTS = [f"qos_overrides./{side}/points.subscription.{policy}:="
+                   f"{value}" for side in ("source", "target")
+                   for policy, value in (("reliability", "reliable"),
+                                         ("depth", "10"))]
 MODES = ("10hz", "max", "echo")
 PERIOD = 0.1                    # s, the 10 Hz runs
 IN_FLIGHT = 2                   # pairs outstanding in the max-rate runs
@@ -191,8 +197,6 @@ def offline_breakdown(pairs, rounds=2):
     """Time deserialization, from_pointcloud2 and register()'s stages."""
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import PointCloud2
-    cfg = RegistrationConfig()
-    c = cfg.correspondence
     stages = {}
 
     def add(key, value):
@@ -223,8 +227,7 @@ def offline_breakdown(pairs, rounds=2):
             down = [preprocess(cl, used, voxel)[0] for cl in (source, target)]
             t0 = time.perf_counter()
             for cl in down:
-                surface_covariances(cl.points, voxel, c.surface_spread,
-                                    c.pair_k)
+                surface_covariances(cl.points, voxel, SURFACE_SPREAD, PAIR_K)
             t1 = time.perf_counter()
             NeighbourIndex(down[1].points)
             t2 = time.perf_counter()
@@ -527,8 +530,8 @@ def measure(harness, pairs, mode, args):
                              + (["--reliable"] if reliable else []), log)
         harness.listen("/echo_node", ("transform",), diagnostics=False)
     else:
-        extra = ["--ros-args", "-p", "node.reliable:=true"] if reliable \
-            else []
+        extra = ["--ros-args"] + [a for p in RELIABLE_INPUTS
+                                  for a in ("-p", p)] if reliable else []
         proc = start_process(["-m", "lie_registration.ros.registration_node"]
                              + extra, log)
         harness.listen("/registration_node", NODE_OUTPUTS, diagnostics=True)
@@ -699,7 +702,7 @@ def main():
                    "rmw": os.environ.get("RMW_IMPLEMENTATION",
                                          "rmw_fastrtps_cpp (default)"),
                    "node_parameters": "defaults (reliable set-up: "
-                                      "node.reliable:=true)",
+                                      + " ".join(RELIABLE_INPUTS) + ")",
                    "period_s": PERIOD, "in_flight_max_mode": IN_FLIGHT,
                    "load_processes": args.load,
                    "load_description": "each a Python busy loop "

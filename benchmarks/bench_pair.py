@@ -48,6 +48,7 @@ import pair_report
 import peers
 from lie_registration.clouds import simulate
 from lie_registration.clouds.cloud import Cloud
+from lie_registration.registration import defaults, prepared
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.correspondence import KissFrontEnd
 from lie_registration.registration.pipeline import register
@@ -90,12 +91,15 @@ def _ours(model: str, pair_model: str, voxel: float, threads: int) -> Method:
     cfg = RegistrationConfig()
     cfg.preprocess.voxel_size = voxel
     cfg.estimation.model = model
-    cfg.correspondence.pair_model = pair_model
     cfg.outer.threads = threads
     cfg.validate()
 
     def run(source: Cloud, target: Cloud):
-        result = register(source, target, cfg)
+        kept, prepared.PAIR_MODEL = prepared.PAIR_MODEL, pair_model
+        try:
+            result = register(source, target, cfg)
+        finally:
+            prepared.PAIR_MODEL = kept
         return result.estimate, {
             "num_inliers": int(result.num_inliers),
             "num_source": int(result.num_source),
@@ -106,22 +110,25 @@ def _ours(model: str, pair_model: str, voxel: float, threads: int) -> Method:
     suffix = "" if pair_model == "surface" else ", pairs: none"
     return Method(f"ours {model}{suffix}", run, model == "similarity",
                   "outer.threads (KISS-ICP, KD-tree queries)",
-                  {"config": cfg.to_dict()})
+                  {"config": cfg.to_dict(), "pair_model": pair_model})
 
 
 def _kiss(voxel: float, threads: int) -> Method:
     cfg = RegistrationConfig()
-    cfg.correspondence.kiss_voxel_size = voxel
+    cfg.preprocess.voxel_size = voxel
     cfg.outer.threads = threads
     cfg.validate()
 
     def run(source: Cloud, target: Cloud):
-        front = KissFrontEnd(cfg)
+        # KISS-ICP's map voxel at the voxel, its thresholds as derived.
+        derived = defaults.with_length(defaults.derive(cfg, target)[0],
+                                       "kiss_voxel_size", voxel)
+        front = KissFrontEnd(derived)
         return front.align(source.points, target.points,
                            SimilarityEstimate()), {}
 
     return Method("KISS-ICP", run, False, "max_num_threads",
-                  {"correspondence": cfg.to_dict()["correspondence"]})
+                  {"kiss_voxel_size": voxel})
 
 
 def methods(voxel: float, threads: int) -> List[Method]:
