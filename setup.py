@@ -83,6 +83,9 @@ setup(
         "numpy>=1.24",
         "scipy>=1.10",
         "pyyaml>=6",
+        # The configuration's models (registration/parameters.py); v2, which
+        # kiss-icp needs too (Ubuntu 24.04's python3-pydantic is 1.10).
+        "pydantic>=2",
         "open3d>=0.18",
         # PLY files (clouds/file_formats.py): checks a body against its
         # header, memory-maps binary bodies.

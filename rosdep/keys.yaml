@@ -5,7 +5,7 @@
 #
 # Checked by hand against ros/rosdistro at the commit below: ROS packages in
 # jazzy/distribution.yaml (release repository named), system and pip keys in
-# rosdep/base.yaml or rosdep/python.yaml; the four keys rosdistro lacks are
+# rosdep/base.yaml or rosdep/python.yaml; the keys rosdistro lacks are
 # defined in this repository's rosdep/lie_registration.yaml.
 rosdistro:
   commit: 8468e88ccd523427f9131e39d2af0938f1c298b2
@@ -44,3 +44,4 @@ keys:
   python3-kiss-icp-pip: {defined_in: rosdep/lie_registration.yaml, pip: kiss-icp, pypi: kiss-icp}
   python3-small-gicp-pip: {defined_in: rosdep/lie_registration.yaml, pip: small_gicp, pypi: small_gicp}
   python3-plyfile-pip: {defined_in: rosdep/lie_registration.yaml, pip: plyfile, pypi: plyfile}
+  python3-pydantic-pip: {defined_in: rosdep/lie_registration.yaml, pip: pydantic, pypi: pydantic}

@@ -17,6 +17,10 @@ python3-plyfile-pip:
   '*':
     pip:
       packages: [plyfile]
+python3-pydantic-pip:
+  '*':
+    pip:
+      packages: [pydantic]
 python3-threadpoolctl:
   debian: [python3-threadpoolctl]
   ubuntu: [python3-threadpoolctl]
