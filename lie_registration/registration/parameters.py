@@ -48,7 +48,7 @@ def _number(value):
 
 
 def auto(kind):
-    """Return the type of a parameter that is ``kind`` or auto (None)."""
+    """Build the type of a parameter that may also be derived (None)."""
     return Annotated[Optional[kind], BeforeValidator(_auto)]
 
 
