@@ -6,7 +6,7 @@ Clouds nobody here designed the method for, each with ``--runs`` random
 motions applied to the target (any rotation 0-180 deg about a random
 axis, a translation up to the cloud's extent):
 
-* ``object``: an object of Open3D primitives (0.2 m, clouds/scenes.py),
+* ``object``: an object of Open3D primitives (0.2 m, clouds/meshes.py),
   two independent samplings of 20,000 points, anisotropic noise (sd 0.1 %
   and 0.5 % of the extent, random long axis);
 * ``indoor``: a room fragment (5 m), two independent samplings of 40,000
@@ -48,7 +48,7 @@ from threadpoolctl import threadpool_limits
 
 import harness
 import peers
-from lie_registration.clouds import scenes as meshes
+from lie_registration.clouds import meshes
 from lie_registration.clouds import simulate
 from lie_registration.clouds.cloud import Cloud
 from lie_registration.estimation import so3

@@ -3,7 +3,7 @@
 Outliers among given pairs: robust_similarity beside its peers.
 
 N = 1000 pairs on an object composed of Open3D primitives (0.2 m,
-clouds/scenes.py): each pair is one surface point measured twice with
+clouds/meshes.py): each pair is one surface point measured twice with
 independent anisotropic noise (sd 0.05 % and 0.5 % of the extent, a random
 long axis per point), a random similarity (any rotation, s log-uniform in
 [0.5, 2]), and a fraction of the targets replaced by wrong matches that
@@ -37,7 +37,7 @@ from threadpoolctl import threadpool_limits
 
 import harness
 import peers
-from lie_registration.clouds import scenes
+from lie_registration.clouds import meshes
 from lie_registration.estimation.closed_form import closed_form_similarity
 from lie_registration.estimation.robust import robust_estimate
 from lie_registration.estimation.robust_kernels import warm_up
@@ -113,8 +113,8 @@ def run_rate(mesh, rate, trials, ransac_trials, rng, model, n):
     for k in range(trials):
         truth = None
         if model == "rigid":
-            truth = scenes.random_similarity(rng, 0.2, (1.0, 1.0))
-        c = scenes.correspondences(mesh, n, rng, outlier_rate=rate, sd=SD,
+            truth = meshes.random_similarity(rng, 0.2, (1.0, 1.0))
+        c = meshes.correspondences(mesh, n, rng, outlier_rate=rate, sd=SD,
                                    truth=truth)
         i = c.inliers
         runs = {
@@ -232,7 +232,7 @@ def main() -> None:
         args.trials, args.ransac_trials = 2, 1
         args.rates = [0.5, 0.95]
     warm_up()
-    mesh = scenes.object_mesh()
+    mesh = meshes.object_mesh()
     rng = np.random.default_rng(2026)
     sim_rows, rigid_rows, reports = [], [], {}
     with threadpool_limits(1):

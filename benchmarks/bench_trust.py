@@ -127,7 +127,7 @@ def random_motion(rng, extent: float) -> SimilarityEstimate:
     angle = np.radians(rng.uniform(5.0, 90.0))
     shift = rng.uniform(0.0, 0.5) * extent
     scale = float(np.exp(rng.uniform(np.log(0.7), np.log(2.0))))
-    return meshes.random_similarity(rng, angle, shift, scale)
+    return meshes.similarity_at(rng, angle, shift, scale)
 
 
 def errors(est: SimilarityEstimate, truth: SimilarityEstimate,
@@ -228,8 +228,8 @@ def calibration(runs: int, kitti: Kitti, seed: int = 200) -> dict:
         noise = 0.003
         ext = (meshes.extent(_MESHES.setdefault(kind, meshes.mesh(kind)))
                if kind in meshes.KINDS else 100.0)
-        motion = meshes.random_similarity(rng, np.radians(5.0), 0.02 * ext,
-                                          1.0)
+        motion = meshes.similarity_at(rng, np.radians(5.0), 0.02 * ext,
+                                      1.0)
         d7, d6, dg, rows = [], [], [], []
         for i in range(runs):
             src, tgt, truth, ext, _ = make_case(kind, rng, motion, noise,
@@ -273,8 +273,8 @@ def scale_study(runs: int, seed: int = 300) -> dict:
             rng = np.random.default_rng(seed + int(100 * s))
             errs = []
             for i in range(runs):
-                motion = meshes.random_similarity(rng, np.radians(5.0),
-                                                  0.02 * ext, s)
+                motion = meshes.similarity_at(rng, np.radians(5.0),
+                                              0.02 * ext, s)
                 # Each cloud with its own covariances: a model of one
                 # sigma for both would be wrong by s for one of them.
                 src, tgt, truth, _, _ = make_case(kind, rng, motion, 0.01,
@@ -320,8 +320,8 @@ def accuracy(runs: int, kitti: Kitti, seed: int = 400) -> dict:
         for i in range(runs if kind != "kitti" else 1):
             ext = (meshes.extent(_MESHES.setdefault(kind, meshes.mesh(kind)))
                    if kind in meshes.KINDS else 100.0)
-            motion = meshes.random_similarity(rng, np.radians(3.0),
-                                              0.01 * ext, 1.0)
+            motion = meshes.similarity_at(rng, np.radians(3.0),
+                                          0.01 * ext, 1.0)
             src, tgt, truth, ext, _ = make_case(kind, rng, motion, noise,
                                                 kitti, seed=2000 + i)
             cfg = config_for(kind, noise, ext)
@@ -343,7 +343,7 @@ def accuracy(runs: int, kitti: Kitti, seed: int = 400) -> dict:
     rng = np.random.default_rng(seed)
     errs = []
     for i in range(runs):
-        motion = meshes.random_similarity(rng, np.radians(10.0), 0.4, 1.0)
+        motion = meshes.similarity_at(rng, np.radians(10.0), 0.4, 1.0)
         ext = meshes.extent(_MESHES.setdefault("indoor",
                                                meshes.mesh("indoor")))
         src, tgt, truth, _, _ = make_case("indoor", rng, motion,

@@ -17,7 +17,7 @@ def object_pair():
     """Two independent noisy samplings of a 0.35 m object, 3 deg apart."""
     rng = np.random.default_rng(7)
     m = meshes.mesh("object")
-    truth = meshes.random_similarity(rng, np.radians(3.0), 0.005, 1.0)
+    truth = meshes.similarity_at(rng, np.radians(3.0), 0.005, 1.0)
     src, tgt = meshes.mesh_pair("object", truth, rng, n_points=12000,
                                 noise=0.002, mesh_=m)
     return Cloud(src.points), Cloud(tgt.points), truth, meshes.extent(m)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from lie_registration import Cloud, register, RegistrationConfig
-from lie_registration.clouds import scenes as meshes
+from lie_registration.clouds import meshes
 from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.registration import defaults, features

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from lie_registration import robust_similarity, SimilarityEstimate
-from lie_registration.clouds import scenes as meshes
+from lie_registration.clouds import meshes
 from lie_registration.estimation import so3
 from lie_registration.estimation.checks import EstimationInputError
 from lie_registration.estimation.robust import (robust_estimate,

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from lie_registration.clouds import scenes as meshes
+from lie_registration.clouds import meshes
 from lie_registration.estimation import cliques, invariants
 from lie_registration.estimation.robust_kernels import COMPILED, warm_up
 

@@ -24,7 +24,7 @@ from lie_registration.rosmsg.session import RegistrationSession
 def _object(seed, angle_deg, n=8000, noise=0.002):
     rng = np.random.default_rng(seed)
     m = meshes.mesh("object")
-    truth = meshes.random_similarity(rng, np.radians(angle_deg), 0.003, 1.0)
+    truth = meshes.similarity_at(rng, np.radians(angle_deg), 0.003, 1.0)
     src, tgt = meshes.mesh_pair("object", truth, rng, n_points=n,
                                 noise=noise, mesh_=m)
     return Cloud(src.points), Cloud(tgt.points), truth

@@ -8,9 +8,8 @@ Clouds with per-point covariances: the Cloud, covariance models, files.
   covariance_checks.py: validate, regularize, argument checks.
 * files.py: PLY / PCD (Open3D), CSV, NPZ.  simulate.py: simulated scenes,
   LiDAR scans and objects for tests, benchmarks, the demo and warm-up;
-  scenes.py: the robust and global-start benchmarks' object and room
-  fragment from Open3D's primitives, sampled independently, and known
-  pairs with outliers.
+  meshes.py: objects and rooms of Open3D's primitives, sampled
+  independently, pairs of clouds and known pairs with outliers.
 * Simulated LiDAR drives (docs/simulation.md): paths.py (filleted routes),
   world.py (labelled meshes, terrain, cars), streets.py (the town and the
   tunnel), lidar.py (spinning sensors), drive.py (trajectory, scans with
