@@ -32,6 +32,8 @@ from lie_registration.clouds.outputs import is_temporary
 from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.registration.config import RegistrationConfig
+from lie_registration.registration.errors import RegistrationInputError
+from lie_registration.registration.initial import parse_initial
 from test_bag import cloud_msg, write_bag
 
 SMALL = {"beams": 16, "azimuth_steps": 300}
@@ -460,7 +462,7 @@ def test_bags_in_a_directory_one_row_per_pair(tmp_path):
 ])
 def test_initial_cells(spec, expect):
     """Keywords, a 4x4 matrix, x y z qx qy qz qw."""
-    got = batch_tasks.parse_initial(spec)
+    got = parse_initial(spec)
     if expect is None or isinstance(expect, str):
         assert got == expect
     else:
@@ -474,11 +476,13 @@ def test_initial_cells(spec, expect):
     ("nan 0 0 0 0 0 1", "'nan' is not a finite number"),
     (" ".join(["nan"] * 16), "initial '[nan ]+': 'nan' is not a finite"),
     ("0 0 0 0  0 0 0 0  0 0 0 0  0 0 0 1", "determinant 0"),
+    ("1 2 3", "3 numbers; expected 16"),
+    ("no/such.json", "initial no/such.json: cannot read"),
 ])
 def test_bad_initial_cells(spec, message):
     """A bad transform names what is wrong."""
-    with pytest.raises(batch_tasks.ItemError, match=message):
-        batch_tasks.parse_initial(spec)
+    with pytest.raises(RegistrationInputError, match=message):
+        parse_initial(spec)
 
 
 def test_without_pyarrow_only_the_csv(monkeypatch, tmp_path):

@@ -79,7 +79,7 @@ def test_covariance_model_options_for_clouds_without_covariances(
     (["align", "{d}/source.ply", "{d}/target.ply", "--set", "a.b=1"],
      "unknown parameter 'a.b'"),
     (["align", "{d}/source.ply", "{d}/target.ply", "--initial",
-      "{d}/source_nocov.csv"], "--initial .*not a transform"),
+      "{d}/source_nocov.csv"], "initial .*not a transform"),
     (["align", "{d}/source.ply", "{d}/nothing.xyz"],
      "unknown cloud file type"),
     (["align", "{d}/source.ply", "{d}/target.ply", "--correspondences",

@@ -35,28 +35,6 @@ CONFIG_OPTIONS = {
     "sigma_angle": "covariance.sigma_angle",
     "sensor_origin": "covariance.origin",
 }
-KEYWORDS = ("identity", "centroid", "global")
-
-
-def read_initial(spec: str):
-    """Return ``--initial``: a keyword, or the transform of a JSON file."""
-    if spec in KEYWORDS:
-        return spec
-    from lie_registration.estimation.estimate import SimilarityEstimate
-
-    try:
-        with open(spec, encoding="utf-8") as f:
-            data = json.load(f)
-        if isinstance(data, list):
-            return SimilarityEstimate.from_matrix(data)
-        return SimilarityEstimate.from_dict(data)
-    except OSError as err:
-        raise CliError(f"--initial {spec}: cannot read: {err.strerror}") \
-            from None
-    except (ValueError, TypeError, KeyError, AttributeError) as err:
-        raise CliError(f"--initial {spec}: not a transform (JSON with "
-                       f"'matrix' or 'rotation'/'translation'/'scale'): "
-                       f"{err}") from None
 
 
 def summary(result) -> str:
@@ -95,11 +73,13 @@ def run(args) -> int:
     from lie_registration.clouds.files import (CloudFileError, extension,
                                                read_cloud_pair, write_cloud)
     from lie_registration.clouds.outputs import Outputs
+    from lie_registration.registration.errors import RegistrationInputError
+    from lie_registration.registration.initial import parse_initial
     from lie_registration.registration.pipeline import (register,
                                                         RegistrationError)
 
-    initial_file = None if args.initial in (None,) + KEYWORDS \
-        else args.initial
+    initial_file = args.initial if args.initial and os.path.isfile(
+        args.initial) else None
     outputs = Outputs(inputs=[args.source, args.target, initial_file,
                               args.params_file], overwrite=args.overwrite)
     params = None
@@ -115,7 +95,10 @@ def run(args) -> int:
         outputs.claim(args.aligned, "--aligned cloud")
     cfg = read_config(args, {name: getattr(args, dest)
                              for dest, name in CONFIG_OPTIONS.items()})
-    initial = read_initial(args.initial) if args.initial else None
+    try:
+        initial = parse_initial(args.initial)
+    except RegistrationInputError as err:
+        raise CliError(str(err)) from None
     try:
         source, target, dropped = read_cloud_pair(
             args.source, args.target,
@@ -186,7 +169,8 @@ def add_parser(sub) -> None:
                    help="kiss-icp: find pairs; index: point i <-> point i "
                    "(equal sizes)")
     g.add_argument("--initial", help="identity, centroid, global (FPFH "
-                   "features, robust, with scale: no guess needed), or a "
+                   "features, robust, with scale: no guess needed), 16 "
+                   "numbers (a 4x4 matrix), 7 (x y z qx qy qz qw), or a "
                    "JSON file with a transform ('matrix', or rotation/"
                    "translation/scale; a --json output works)")
     g.add_argument("--fallback", choices=("none", "global"),

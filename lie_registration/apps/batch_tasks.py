@@ -201,6 +201,8 @@ def _info(item: Item, rows: List[dict]) -> Dict[str, Any]:
 def _run_pair(item: Item, settings: Settings) -> dict:
     from lie_registration.apps.tables import estimate_columns
     from lie_registration.clouds.files import read_cloud_pair
+    from lie_registration.registration.errors import RegistrationInputError
+    from lie_registration.registration.initial import parse_initial
     from lie_registration.registration.pipeline import register
     from lie_registration.rosmsg.node_config import NodeConfig
 
@@ -210,7 +212,10 @@ def _run_pair(item: Item, settings: Settings) -> dict:
     for name in ("source", "target"):
         if not getattr(item, name):
             raise ItemError(f"the row has no {name} file")
-    initial = parse_initial(item.initial)
+    try:
+        initial = parse_initial(item.initial)
+    except RegistrationInputError as err:
+        raise ItemError(str(err)) from None
     source, target, dropped = read_cloud_pair(
         item.source, item.target,
         paired=cfg.correspondence.method == "index",
@@ -259,74 +264,6 @@ def _run_bag(item: Item, settings: Settings) -> dict:
            "bag_seconds": summary.seconds}
     doc["batch"] = _info(item, rows)
     return doc
-
-
-def parse_initial(spec: str):
-    """
-    Return the start a manifest cell asks for (None: the configuration's).
-
-    ``identity`` / ``centroid`` (or another keyword register() knows), 16
-    numbers (a 4x4 matrix [[s R, t], [0, 1]] row by row), 7 numbers
-    ``x y z qx qy qz qw`` (as node.sensor_to_base), or a JSON file with
-    ``matrix`` or rotation/translation/scale (an ``align --json`` or batch
-    result works).  Raises ItemError naming what is wrong.
-    """
-    import numpy as np
-
-    from lie_registration.estimation import so3
-    from lie_registration.estimation.estimate import SimilarityEstimate
-
-    if not spec:
-        return None
-    if spec.isalpha():
-        return spec
-    parts = spec.replace(";", " ").split()
-    try:
-        values = [float(p) for p in parts]
-    except ValueError:
-        values = None
-    try:
-        if values is None:
-            return _initial_file(spec)
-        if not np.all(np.isfinite(values)):
-            bad = dict.fromkeys(p for p, v in zip(parts, values)
-                                if not np.isfinite(v))
-            raise ItemError(f"{', '.join(repr(b) for b in bad)} is not a "
-                            f"finite number")
-        if len(values) == 16:
-            return SimilarityEstimate.from_matrix(
-                np.reshape(values, (4, 4)))
-        if len(values) == 7:
-            q = np.array(values[3:])
-            norm = float(np.linalg.norm(q))
-            if abs(norm - 1) >= 1e-3:
-                raise ItemError(f"the quaternion {values[3:]} has norm "
-                                f"{norm:.6g}, not 1 (within 1e-3)")
-            return SimilarityEstimate(rotation=so3.from_quaternion(q),
-                                      translation=np.array(values[:3]))
-    except ValueError as err:
-        raise ItemError(f"initial {spec!r}: {err}") from None
-    raise ItemError(f"initial {spec!r}: {len(values)} numbers; expected 16 "
-                    f"(a 4x4 matrix, row by row) or 7 (x y z qx qy qz qw)")
-
-
-def _initial_file(path: str):
-    from lie_registration.estimation.estimate import SimilarityEstimate
-
-    try:
-        with open(path) as f:
-            data = json.load(f)
-    except OSError as err:
-        raise ItemError(f"initial {path}: cannot read: {err.strerror}"
-                        ) from None
-    except json.JSONDecodeError as err:
-        raise ItemError(f"initial {path}: not JSON: {err}") from None
-    if isinstance(data, list):
-        return SimilarityEstimate.from_matrix(data)
-    if not isinstance(data, dict):
-        raise ItemError(f"initial {path}: expected an object with 'matrix' "
-                        f"or rotation/translation/scale")
-    return SimilarityEstimate.from_dict(data)
 
 
 def write_json(path: str, doc: dict) -> None:

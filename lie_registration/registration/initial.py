@@ -8,9 +8,12 @@ says which of "identity", "centroid", "global" or "given" a spec is, and
 ``resolve_initial`` turns it into the starting SimilarityEstimate (the
 global start registers features: registration/features.py).  A spec of
 any other form is a RegistrationInputError naming it; nothing else in the
-pipeline looks at the spec itself.
+pipeline looks at the spec itself.  ``parse_initial`` is the one grammar
+of a start written as text (``align --initial``, a manifest's ``initial``
+cell).
 """
 
+import json
 from typing import Sequence, Union
 
 import numpy as np
@@ -77,3 +80,63 @@ def resolve_initial(initial: InitialSpec, source: Cloud, target: Cloud,
         return SimilarityEstimate.from_matrix(spec)
     except EstimationInputError as err:
         raise RegistrationInputError(f"initial transform: {err}") from None
+
+
+def parse_initial(text: str) -> InitialSpec:
+    """
+    Return the start a text names (None for an empty one: the default).
+
+    A keyword (identity, centroid, global), 16 numbers (a 4x4 matrix
+    [[s R, t], [0, 1]] row by row), 7 numbers ``x y z qx qy qz qw`` (as
+    node.sensor_to_base), separated by spaces or ``;``, or a JSON file with
+    ``matrix`` or rotation/translation/scale (an ``align --json`` or batch
+    result works).  Raises RegistrationInputError naming what is wrong.
+    """
+    from lie_registration.estimation import so3
+
+    if not text:
+        return None
+    if text in KEYWORDS:
+        return text
+    parts = text.replace(";", " ").split()
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        return _transform_file(text)
+    try:
+        if not np.all(np.isfinite(values)):
+            bad = dict.fromkeys(p for p, v in zip(parts, values)
+                                if not np.isfinite(v))
+            raise ValueError(f"{', '.join(repr(b) for b in bad)} is not a "
+                             f"finite number")
+        if len(values) == 16:
+            return SimilarityEstimate.from_matrix(np.reshape(values, (4, 4)))
+        if len(values) == 7:
+            q = np.array(values[3:])
+            norm = float(np.linalg.norm(q))
+            if abs(norm - 1) >= 1e-3:
+                raise ValueError(f"the quaternion {values[3:]} has norm "
+                                 f"{norm:.6g}, not 1 (within 1e-3)")
+            return SimilarityEstimate(rotation=so3.from_quaternion(q),
+                                      translation=np.array(values[:3]))
+    except ValueError as err:
+        raise RegistrationInputError(f"initial {text!r}: {err}") from None
+    raise RegistrationInputError(
+        f"initial {text!r}: {len(values)} numbers; expected 16 (a 4x4 "
+        f"matrix, row by row) or 7 (x y z qx qy qz qw)")
+
+
+def _transform_file(path: str) -> SimilarityEstimate:
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = json.load(f)
+        if isinstance(data, list):
+            return SimilarityEstimate.from_matrix(data)
+        return SimilarityEstimate.from_dict(data)
+    except OSError as err:
+        raise RegistrationInputError(
+            f"initial {path}: cannot read: {err.strerror}") from None
+    except (ValueError, TypeError, KeyError, AttributeError) as err:
+        raise RegistrationInputError(
+            f"initial {path}: not a transform (JSON with 'matrix' or "
+            f"'rotation'/'translation'/'scale'): {err}") from None
