@@ -46,7 +46,8 @@ import time
 import numpy as np
 
 import harness
-from lie_registration.apps.executors import _loopback, listening_addresses
+from lie_registration.apps.ray_executor import (_loopback,
+                                                listening_addresses)
 from lie_registration.clouds import simulate
 from lie_registration.clouds.files import write_cloud
 

@@ -47,7 +47,7 @@ def main() -> None:
     from sensor_msgs.msg import PointCloud2
 
     from lie_registration.rosmsg.disparity import disparity_to_cloud
-    from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
+    from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
 
     parser = harness.arguments(__doc__.splitlines()[1], repeats=7)
     args = parser.parse_args()

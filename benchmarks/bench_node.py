@@ -86,8 +86,8 @@ from lie_registration.registration.correspondence import (
     PAIR_K, SURFACE_SPREAD, surface_covariances)
 from lie_registration.registration.pipeline import register
 from lie_registration.registration.preprocess import preprocess
-from lie_registration.rosmsg.pointcloud2 import (from_pointcloud2,
-                                                 to_pointcloud2)
+from lie_registration.rosmsg.pointcloud2 import from_pointcloud2
+from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
 from lie_registration.rosmsg.messages import estimate_from_messages
 from lie_registration.estimation.estimate import SimilarityEstimate
 

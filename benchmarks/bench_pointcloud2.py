@@ -30,6 +30,7 @@ import numpy as np
 
 import harness
 from lie_registration.rosmsg import pointcloud2 as pc2
+from lie_registration.rosmsg import pointcloud2_write as pc2_write
 from lie_registration.clouds.cloud import Cloud, covariances_from_upper
 from lie_registration.estimation.checks import check_covariances
 
@@ -84,7 +85,7 @@ def main() -> None:
         "sensor_msgs/msg/PointCloud2"]
     cloud = _cloud(args.points, np.random.default_rng(0))
     classes = {"rclpy": PointCloud2, "rosbags": rosbags_class}
-    msgs = {k: pc2.to_pointcloud2(cloud, c) for k, c in classes.items()}
+    msgs = {k: pc2_write.to_pointcloud2(cloud, c) for k, c in classes.items()}
     nbytes = len(msgs["rclpy"].data)
     names = ["x", "y", "z", *pc2.COV_FIELDS]
     assert [f.name for f in msgs["rclpy"].fields] == names
@@ -112,10 +113,10 @@ def main() -> None:
         lambda: check_covariances(cov, "c"), nbytes)
     for flavour, cls in classes.items():
         ops[f"write float32 ({flavour})"] = (
-            lambda c=cls: pc2.to_pointcloud2(cloud, c), nbytes)
+            lambda c=cls: pc2_write.to_pointcloud2(cloud, c), nbytes)
     for flavour, cls in classes.items():
         ops[f"write float64 ({flavour})"] = (
-            lambda c=cls: pc2.to_pointcloud2(cloud, c, dtype=np.float64),
+            lambda c=cls: pc2_write.to_pointcloud2(cloud, c, dtype=np.float64),
             2 * nbytes)
     ops["rclpy msg.data = array.array"] = (
         lambda: assign(data_array), nbytes)

@@ -25,7 +25,7 @@ from lie_registration.clouds import simulate
 from lie_registration.apps.cli import main
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.rosmsg.node_config import NodeConfig
-from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
+from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
 from lie_registration.rosmsg.sync import stamp_to_ns
 
 STRING = "std_msgs/msg/String"

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lie_registration.apps import (batch, batch_dir, batch_tasks, executors,
+from lie_registration.apps import (batch, batch_dir, batch_tasks, ray_executor,
                                    manifest)
 from lie_registration.apps.batch_tasks import run_item
 from lie_registration.apps.cli import main
@@ -524,13 +524,13 @@ def test_ray_runs_the_same_code_on_loopback_only(scans, tmp_path,
 
 def test_loopback_rule():
     """What counts as listening on loopback only."""
-    assert executors._loopback("127.0.0.1:5")
-    assert executors._loopback("::ffff:127.0.0.1:5")
-    assert executors._loopback("::1:5")
-    assert not executors._loopback("0.0.0.0:5")
-    assert not executors._loopback(":::5")
-    assert not executors._loopback("192.0.2.2:5")
-    assert executors._loopback_address("127.0.0.1:6379")
-    assert executors._loopback_address("ray://localhost:10001")
-    assert not executors._loopback_address("auto")
-    assert not executors._loopback_address("head.example:6379")
+    assert ray_executor._loopback("127.0.0.1:5")
+    assert ray_executor._loopback("::ffff:127.0.0.1:5")
+    assert ray_executor._loopback("::1:5")
+    assert not ray_executor._loopback("0.0.0.0:5")
+    assert not ray_executor._loopback(":::5")
+    assert not ray_executor._loopback("192.0.2.2:5")
+    assert ray_executor._loopback_address("127.0.0.1:6379")
+    assert ray_executor._loopback_address("ray://localhost:10001")
+    assert not ray_executor._loopback_address("auto")
+    assert not ray_executor._loopback_address("head.example:6379")

@@ -1,9 +1,9 @@
 """
 Compiled kernels against their numpy twins (agreement to 1e-12).
 
-Every numba kernel of estimation/kernels.py and clouds/kernels.py is
-compared with the numpy function it replaces on random inputs, including
-the cases where the twins take a special branch (singular weights,
+Every numba kernel of estimation/kernels.py, clouds/kernels.py and
+clouds/shape_kernels.py is compared with the numpy function it replaces
+on random inputs, including the cases where the twins take a special branch (singular weights,
 non-finite, asymmetric or indefinite covariances, duplicate and collinear
 neighbourhoods, voxels across the origin).  The KD-tree wrapper is checked
 against scipy's, and register() against itself with the twins.
@@ -15,6 +15,7 @@ from scipy.spatial import cKDTree
 
 from conftest import random_covariances, random_rotation
 from lie_registration.clouds import kernels as ck
+from lie_registration.clouds import shape_kernels as sk
 from lie_registration.clouds.cloud import (Cloud, group_sums_numpy,
                                            inside_range_numpy,
                                            voxel_groups_numpy)
@@ -230,10 +231,10 @@ def test_neighbourhood_kernels_match_numpy(rng):
     blob = rng.normal(size=(200, 3))
     pts = np.concatenate([plane, line + 50, dup + 100, blob - 50])
     nbr = cKDTree(pts).query(pts, k=10)[1]
-    covs = ck.neighbourhood_covariances(pts, nbr)
+    covs = sk.neighbourhood_covariances(pts, nbr)
     twin = neighbourhood_covariances_numpy(pts, nbr)
     _close(covs, twin)
-    normal, trace = ck.neighbourhood_normals(pts, nbr)
+    normal, trace = sk.neighbourhood_normals(pts, nbr)
     n2, t2 = smallest_eigenvector(twin)
     _close(trace, t2)
     # Normals agree up to sign where the smallest eigenvalue is simple.
@@ -256,7 +257,7 @@ def test_pair_shapes_match_numpy(rng):
     for pts in (plane, line, blob):
         nbr, _ = NeighbourIndex(pts).knn(pts, 10)
         for base2 in (1e-6, 0.01, 10.0):
-            _close(ck.pair_shapes(pts, nbr, base2, LINE_RATIO,
+            _close(sk.pair_shapes(pts, nbr, base2, LINE_RATIO,
                                   PLANE_EPSILON),
                    pair_shapes_numpy(pts, nbr, base2))
 
@@ -311,7 +312,7 @@ def test_plane_covariances_match_numpy(rng):
     normal = rng.normal(size=(300, 3))
     normal /= np.linalg.norm(normal, axis=1, keepdims=True)
     flat = rng.uniform(size=300) < 0.1
-    _close(ck.plane_covariances(normal, flat, 1e-3, 0.7),
+    _close(sk.plane_covariances(normal, flat, 1e-3, 0.7),
            plane_covariances_numpy(normal, flat, 1e-3, 0.7))
 
 
@@ -328,9 +329,9 @@ ENTRY_KERNELS = {ek: ("_cost_derivatives", "_weighted_sums",
                       "_point_gradients",
                       "_pair_mahalanobis2", "_covariance_status"),
                  ck: ("_voxel_groups", "_group_sums", "_inside_range",
-                      "_range_bearing", "_plane_covariances",
-                      "_neighbourhood_covariances", "_neighbourhood_normals",
-                      "_pair_shapes")}
+                      "_range_bearing"),
+                 sk: ("_plane_covariances", "_neighbourhood_covariances",
+                      "_neighbourhood_normals", "_pair_shapes")}
 
 
 def test_warm_up_compiles_every_kernel():

@@ -26,7 +26,15 @@ ROS_ONLY = ("rclpy", "rpyutils", "rosidl_runtime_py", "builtin_interfaces",
             "std_msgs", "sensor_msgs", "geometry_msgs", "diagnostic_msgs",
             "rcl_interfaces", "rosgraph_msgs", "nav_msgs", "stereo_msgs",
             "tf2_msgs", "tf2_ros")
-MAX_LINES = 600
+MAX_LINES = 400
+# Modules still over MAX_LINES, each in another engineer's hands, with the
+# length they may not grow past (the list goes once their splits land):
+# estimation/kernels.py (the one residual kernel), vision/bundle.py, and
+# rosmsg/session.py (sequential mode moves to rosmsg/sequential.py with
+# the odometry).
+OVER_MAX_LINES = {"lie_registration.estimation.kernels": 529,
+                  "lie_registration.vision.bundle": 402,
+                  "lie_registration.rosmsg.session": 416}
 
 
 def _modules():
@@ -134,4 +142,5 @@ def test_core_imports_with_rclpy_unimportable():
 def test_modules_read_in_one_sitting(module, path):
     """No module grows past one sitting (a sign it holds two ideas)."""
     lines = path.read_text().count("\n")
-    assert lines <= MAX_LINES, f"{module}: {lines} lines"
+    limit = OVER_MAX_LINES.get(module, MAX_LINES)
+    assert lines <= limit, f"{module}: {lines} lines (at most {limit})"

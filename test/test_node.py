@@ -23,7 +23,7 @@ from sensor_msgs.msg import PointCloud2
 from lie_registration.clouds import simulate
 from lie_registration.estimation import so3
 from lie_registration.clouds.cloud import Cloud
-from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
+from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
 from lie_registration.rosmsg import messages
 from lie_registration.ros.registration_node import RegistrationNode
 from lie_registration.estimation.estimate import SimilarityEstimate

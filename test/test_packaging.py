@@ -138,7 +138,7 @@ def test_build_compiled_the_kernels_into_the_installed_copy(workspace,
     """A fresh process of the installed copy loads every kernel, compiles none."""
     site = next((_prefix(workspace) / "lib").glob("python3*/site-packages"))
     for module in ("estimation/kernels", "estimation/robust_kernels",
-                   "clouds/kernels"):
+                   "clouds/kernels", "clouds/shape_kernels"):
         folder = site / PACKAGE / os.path.dirname(module) / "__pycache__"
         name = os.path.basename(module)
         assert list(folder.glob(f"{name}.*.nbi")), (folder, name)

@@ -18,8 +18,9 @@ from builtin_interfaces.msg import Time
 from hypothesis import HealthCheck, given, settings, strategies as st
 from lie_registration.clouds.cloud import Cloud, CloudError, COV_FIELDS
 from lie_registration.rosmsg import pointcloud2 as pc2
-from lie_registration.rosmsg.pointcloud2 import (from_pointcloud2,
-                                                 to_pointcloud2)
+from lie_registration.rosmsg import pointcloud2_write as pc2_write
+from lie_registration.rosmsg.pointcloud2 import from_pointcloud2
+from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
 from lie_registration.rosmsg.pointfields import (BLOCK, CloudFormatError,
                                                  pointcloud2_array,
                                                  pointcloud2_dtype)
@@ -51,12 +52,13 @@ BLOCKS = (1, 2, 3, 5, 8, BLOCK)
 
 @contextlib.contextmanager
 def block_size(points):
-    """Run the module with blocks of ``points`` points."""
-    saved, pc2.BLOCK = pc2.BLOCK, points
+    """Run the reading and the writing with blocks of ``points`` points."""
+    saved = pc2.BLOCK, pc2_write.BLOCK
+    pc2.BLOCK = pc2_write.BLOCK = points
     try:
         yield
     finally:
-        pc2.BLOCK = saved
+        pc2.BLOCK, pc2_write.BLOCK = saved
 
 
 def size_of(datatype):
@@ -790,7 +792,7 @@ def test_plain_dataclass_flavour(rng):
 
 
 def test_write_size_limit(monkeypatch):
-    monkeypatch.setattr(pc2, "UINT32_MAX", 100)
+    monkeypatch.setattr(pc2_write, "UINT32_MAX", 100)
     with pytest.raises(CloudFormatError, match="row_step is a uint32"):
         to_pointcloud2(Cloud(np.zeros((9, 3))), RB_CLOUD)
     assert to_pointcloud2(Cloud(np.zeros((8, 3))), RB_CLOUD).row_step == 96
@@ -875,7 +877,8 @@ def test_module_imports_without_ros():
         " 'rosbags'):\n"
         "    sys.modules[m] = None\n"
         "import lie_registration.rosmsg.pointcloud2 as p\n"
-        "assert p.from_pointcloud2 and p.to_pointcloud2\n")
+        "import lie_registration.rosmsg.pointcloud2_write as w\n"
+        "assert p.from_pointcloud2 and w.to_pointcloud2\n")
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

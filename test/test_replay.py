@@ -25,7 +25,7 @@ from lie_registration.apps import demo_bag as demo_data
 from lie_registration.rosmsg import bags
 from lie_registration.clouds import simulate
 from lie_registration.rosmsg.node_config import NodeConfig
-from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
+from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
 from lie_registration.ros.online import replay_through_node
 from lie_registration.ros.replay import BagReplayer
 

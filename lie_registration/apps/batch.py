@@ -130,8 +130,8 @@ def run_batch(manifest, output, *, config: Optional[NodeConfig] = None,
     :param inputs: other files the run reads (a parameter file).
     :raises ManifestError, BatchError, ExecutorError: before any work.
     """
-    from lie_registration.apps.executors import (InProcess, LocalProcesses,
-                                                 RayCluster)
+    from lie_registration.apps.executors import InProcess, LocalProcesses
+    from lie_registration.apps.ray_executor import RayCluster
 
     start = time.perf_counter()
     cfg = NodeConfig.from_dict((config or NodeConfig()).to_dict())

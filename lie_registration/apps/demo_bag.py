@@ -228,7 +228,7 @@ def write_demo_bag(path, *, storage: str = "mcap", seed: int = DEMO_SEED,
     """
     from lie_registration.rosmsg.bags import (AtomicBagWriter, POINTCLOUD2,
                                               typestore)
-    from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
+    from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
 
     store = typestore()
     cloud_class = store.types[POINTCLOUD2]

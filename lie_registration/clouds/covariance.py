@@ -36,7 +36,7 @@ from lie_registration.clouds.covariance_checks import (CHECKS, CovarianceError,
                                                        sigma_arg, validate,
                                                        vector3_arg)
 from lie_registration.clouds.covariance_checks import EYE
-from lie_registration.clouds import kernels
+from lie_registration.clouds import kernels, shape_kernels
 from lie_registration.clouds.neighbours import NeighbourIndex
 from lie_registration.clouds.stereo import fundamental_from_cameras, stereo
 
@@ -183,7 +183,7 @@ def local_shape(pts: np.ndarray, k: int, ratio: float, gicp: bool,
         # Eigenvalues (eps, 1, 1): only the normal (smallest eigenvector)
         # matters, I - (1 - eps) n n^T, so no full eigen-decomposition.
         if kernels.enabled():
-            normal, spread = kernels.neighbourhood_normals(pts, nbr)
+            normal, spread = shape_kernels.neighbourhood_normals(pts, nbr)
         else:
             normal, spread = smallest_eigenvector(
                 neighbourhood_covariances_numpy(pts, nbr))
@@ -192,10 +192,10 @@ def local_shape(pts: np.ndarray, k: int, ratio: float, gicp: bool,
                                   "not all identical")
         flat = spread <= 1e-12 * np.median(spread[spread > 0])
         if kernels.enabled():
-            return kernels.plane_covariances(normal, flat, ratio, scale)
+            return shape_kernels.plane_covariances(normal, flat, ratio, scale)
         return plane_covariances_numpy(normal, flat, ratio, scale)
     if kernels.enabled():
-        covs = kernels.neighbourhood_covariances(pts, nbr)
+        covs = shape_kernels.neighbourhood_covariances(pts, nbr)
     else:
         covs = neighbourhood_covariances_numpy(pts, nbr)
     values, vectors = np.linalg.eigh(covs)          # ascending
@@ -214,7 +214,7 @@ def local_shape(pts: np.ndarray, k: int, ratio: float, gicp: bool,
 def plane_covariances_numpy(normal: np.ndarray, flat: np.ndarray,
                             ratio: float, scale: float) -> np.ndarray:
     """
-    Numpy twin of kernels.plane_covariances: GICP's plane form.
+    Numpy twin of shape_kernels.plane_covariances: GICP's plane form.
 
     ``scale (I - (1 - ratio) n n^T)`` per unit normal n, ``scale I`` where
     ``flat`` (a neighbourhood without spread).
@@ -226,7 +226,7 @@ def plane_covariances_numpy(normal: np.ndarray, flat: np.ndarray,
 
 def neighbourhood_covariances_numpy(points: np.ndarray,
                                     neighbours: np.ndarray) -> np.ndarray:
-    """Numpy twin of kernels.neighbourhood_covariances (two-pass, / k)."""
+    """Numpy twin of shape_kernels.neighbourhood_covariances (two-pass, / k)."""
     group = points[neighbours]                       # (N, k, 3)
     d = group - group.mean(axis=1, keepdims=True)
     return np.einsum("nki,nkj->nij", d, d) / neighbours.shape[1]

@@ -10,22 +10,12 @@ Compiled per-point kernels of the clouds (numba), each with a numpy twin.
 * ``inside_range``: the range filter; twin: ``cloud.inside_range_numpy``.
 * ``range_bearing``: the LiDAR covariance model; twin:
   ``covariance.range_bearing_numpy``.
-* ``neighbourhood_covariances``: the covariance of each point's
-  k-neighbourhood (given as indices from a KD-tree); twin:
-  ``covariance.neighbourhood_covariances_numpy``.
-* ``neighbourhood_normals``: the same covariance and the unit eigenvector of
-  its smallest eigenvalue (closed form, as ``covariance.smallest_eigenvector``)
-  with the trace; twin: those two numpy functions in turn.
-  ``plane_covariances``: GICP's plane form from the normals; twin:
-  ``covariance.plane_covariances_numpy``.
-* ``pair_shapes``: the pipeline's pair model (the plane or, for a line, a
-  ball, sized by the local sampling); twin:
-  ``registration.correspondence.pair_shapes_numpy``.
+* The neighbourhood shape kernels (covariances, normals, GICP planes, the
+  pair model) are clouds/shape_kernels.py; ``warm_up`` loads both.
 
-The hash grid replaces an argsort of 70k keys (5x faster on the KITTI
-scans); the neighbourhood kernels replace (k, 3, 3) temporaries per point.
-As in estimation/kernels.py: cached on disk, ``warm_up()`` compiles or
-loads them, ``LIE_REGISTRATION_KERNELS=numpy`` selects the twins.
+The hash grid replaces an argsort of the packed keys.  As in
+estimation/kernels.py: cached on disk, ``warm_up()`` compiles or loads
+them, ``LIE_REGISTRATION_KERNELS=numpy`` selects the twins.
 """
 
 import math
@@ -35,6 +25,7 @@ import numpy as np
 
 from lie_registration.estimation.kernels import _c, _ci, jit
 from lie_registration.estimation import kernels as _estimation_kernels
+from lie_registration.clouds import shape_kernels
 
 # The spatial hash of Teschner et al. (2003), as in KISS-ICP's voxel map.
 _P1, _P2, _P3 = 73856093, 19349669, 83492791
@@ -194,209 +185,6 @@ def range_bearing(points, origin, sigma_range: float, sigma_angle: float):
                           float(sigma_angle) ** 2)
 
 
-@jit
-def _neighbourhood_covariances(points, nbr):
-    n, k = nbr.shape
-    out = np.empty((n, 3, 3))
-    for i in range(n):
-        mx = my = mz = 0.0
-        for j in range(k):
-            p = nbr[i, j]
-            mx += points[p, 0]
-            my += points[p, 1]
-            mz += points[p, 2]
-        mx /= k
-        my /= k
-        mz /= k
-        xx = xy = xz = yy = yz = zz = 0.0
-        for j in range(k):
-            p = nbr[i, j]
-            dx = points[p, 0] - mx
-            dy = points[p, 1] - my
-            dz = points[p, 2] - mz
-            xx += dx * dx
-            xy += dx * dy
-            xz += dx * dz
-            yy += dy * dy
-            yz += dy * dz
-            zz += dz * dz
-        out[i, 0, 0] = xx / k
-        out[i, 0, 1] = out[i, 1, 0] = xy / k
-        out[i, 0, 2] = out[i, 2, 0] = xz / k
-        out[i, 1, 1] = yy / k
-        out[i, 1, 2] = out[i, 2, 1] = yz / k
-        out[i, 2, 2] = zz / k
-    return out
-
-
-def neighbourhood_covariances(points, neighbours):
-    """
-    Covariance (divided by k) of each point's k neighbours.
-
-    ``neighbours`` (N, k) indices into ``points`` (M, 3), e.g. a KD-tree's
-    k nearest (the point itself among them); two-pass (mean first).
-    """
-    return _neighbourhood_covariances(_c(points), _ci(neighbours))
-
-
-@jit
-def _trig(a):
-    """Return (q, p, phi) of a symmetric 3x3: l_k = q + 2 p cos(phi + 2 pi k / 3)."""
-    q = (a[0, 0] + a[1, 1] + a[2, 2]) / 3.0
-    off = a[0, 1] ** 2 + a[0, 2] ** 2 + a[1, 2] ** 2
-    diag = (a[0, 0] - q) ** 2 + (a[1, 1] - q) ** 2 + (a[2, 2] - q) ** 2
-    p = math.sqrt((diag + 2.0 * off) / 6.0)
-    safe = p if p > 0 else 1.0
-    b00 = (a[0, 0] - q) / safe
-    b11 = (a[1, 1] - q) / safe
-    b22 = (a[2, 2] - q) / safe
-    b01 = a[0, 1] / safe
-    b02 = a[0, 2] / safe
-    b12 = a[1, 2] / safe
-    det = (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02)
-           + b02 * (b01 * b12 - b11 * b02))
-    return q, p, math.acos(min(max(det / 2.0, -1.0), 1.0)) / 3.0
-
-
-@jit
-def _smallest_eigenvector(a):
-    """Return the unit eigenvector of the smallest eigenvalue, and 3 q."""
-    q, p, phi = _trig(a)
-    smallest = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
-    m = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            m[i, j] = a[i, j] - (smallest if i == j else 0.0)
-    best = -1.0
-    vec = np.zeros(3)
-    for i, j in ((0, 1), (0, 2), (1, 2)):
-        cx = m[i, 1] * m[j, 2] - m[i, 2] * m[j, 1]
-        cy = m[i, 2] * m[j, 0] - m[i, 0] * m[j, 2]
-        cz = m[i, 0] * m[j, 1] - m[i, 1] * m[j, 0]
-        size = math.sqrt(cx * cx + cy * cy + cz * cz)
-        if size > best:
-            best = size
-            vec[0], vec[1], vec[2] = cx, cy, cz
-    scale = 0.0
-    for i in range(3):
-        for j in range(3):
-            scale = max(scale, abs(m[i, j]))
-    if not best > 1e-10 * max(scale, 1e-300) ** 2:
-        # rank(C - lambda I) <= 1: orthogonal to its dominant row.
-        row = 0
-        norm = -1.0
-        for i in range(3):
-            size = math.sqrt(m[i, 0] ** 2 + m[i, 1] ** 2 + m[i, 2] ** 2)
-            if size > norm:
-                norm = size
-                row = i
-        x, y, z = m[row, 0], m[row, 1], m[row, 2]
-        if abs(x) < 0.9:                    # row x (1, 0, 0)
-            vec[0], vec[1], vec[2] = 0.0, z, -y
-        else:                               # row x (0, 1, 0)
-            vec[0], vec[1], vec[2] = -z, 0.0, x
-        if not math.sqrt(vec[0] ** 2 + vec[1] ** 2 + vec[2] ** 2) > 0:
-            vec[0], vec[1], vec[2] = 0.0, 0.0, 1.0
-    size = math.sqrt(vec[0] ** 2 + vec[1] ** 2 + vec[2] ** 2)
-    return vec / size, 3.0 * q
-
-
-@jit
-def _neighbourhood_normals(points, nbr):
-    covs = _neighbourhood_covariances(points, nbr)
-    n = covs.shape[0]
-    normals = np.empty((n, 3))
-    traces = np.empty(n)
-    for i in range(n):
-        normals[i], traces[i] = _smallest_eigenvector(covs[i])
-    return normals, traces
-
-
-def neighbourhood_normals(points, neighbours):
-    """
-    Return (unit normal (N, 3), trace (N,)) of each point's neighbourhood.
-
-    The normal is the eigenvector of the smallest eigenvalue of the
-    neighbourhood covariance (``neighbourhood_covariances``), by the closed
-    form of ``covariance.smallest_eigenvector``; the trace is the total
-    spread.
-    """
-    return _neighbourhood_normals(_c(points), _ci(neighbours))
-
-
-@jit
-def _plane_covariances(normal, flat, ratio, scale):
-    n = normal.shape[0]
-    out = np.empty((n, 3, 3))
-    w = 1.0 - ratio
-    for i in range(n):
-        for a in range(3):
-            for b in range(3):
-                eye = 1.0 if a == b else 0.0
-                if flat[i]:
-                    out[i, a, b] = eye * scale
-                else:
-                    out[i, a, b] = (eye - w * normal[i, a] * normal[i, b]) \
-                        * scale
-    return out
-
-
-def plane_covariances(normal, flat, ratio: float, scale: float):
-    """
-    Return ``scale (I - (1 - ratio) n n^T)`` per normal, ``scale I`` if flat.
-
-    GICP's plane-shaped covariance (covariance.surface with gicp=True);
-    twin: ``covariance.plane_covariances_numpy``.
-    """
-    return _plane_covariances(_c(normal), np.ascontiguousarray(flat, bool),
-                              float(ratio), float(scale))
-
-
-@jit
-def _eigenvalues3(a):
-    """Return the eigenvalues (smallest, middle, largest) of a symmetric 3x3."""
-    q, p, phi = _trig(a)
-    largest = q + 2.0 * p * math.cos(phi)
-    smallest = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
-    return smallest, 3.0 * q - largest - smallest, largest
-
-
-@jit
-def _pair_shapes(points, nbr, base2, line_ratio, eps):
-    covs = _neighbourhood_covariances(points, nbr)
-    n = covs.shape[0]
-    out = np.empty((n, 3, 3))
-    for i in range(n):
-        _, l2, l1 = _eigenvalues3(covs[i])
-        sd2 = max(base2, l1)
-        if l2 < line_ratio * l1:
-            for a in range(3):
-                for b in range(3):
-                    out[i, a, b] = sd2 if a == b else 0.0
-            continue
-        normal, _ = _smallest_eigenvector(covs[i])
-        for a in range(3):
-            for b in range(3):
-                eye = 1.0 if a == b else 0.0
-                out[i, a, b] = (eye - (1.0 - eps) * normal[a] * normal[b]) \
-                    * sd2
-    return out
-
-
-def pair_shapes(points, neighbours, base2: float, line_ratio: float,
-                eps: float):
-    """
-    Return the pair model's covariances (registration/correspondence.py).
-
-    From each point's neighbourhood covariance (eigenvalues l3 <= l2 <=
-    l1, closed form): ``max(base2, l1) (I - (1 - eps) n n^T)`` with n the
-    normal, or ``max(base2, l1) I`` where ``l2 < line_ratio l1`` (a line);
-    twin: ``correspondence.pair_shapes_numpy``.
-    """
-    return _pair_shapes(_c(points), _ci(neighbours), float(base2),
-                        float(line_ratio), float(eps))
-
-
 def warm_up() -> float:
     """Compile (or load from the disk cache) every kernel; return seconds."""
     t0 = time.perf_counter()
@@ -405,11 +193,7 @@ def warm_up() -> float:
     group_sums(pts, group, len(first))
     inside_range(pts, 0.0, 1.0)
     range_bearing(pts, np.zeros(3), 0.02, 0.002)
-    nbr = np.tile(np.arange(4), (8, 1))
-    neighbourhood_covariances(pts, nbr)
-    normal, _ = neighbourhood_normals(pts, nbr)
-    plane_covariances(normal, np.zeros(8, dtype=bool), 1e-3, 1.0)
-    pair_shapes(pts, nbr, 0.01, 0.05, 1e-3)
+    shape_kernels.warm_up()
     return time.perf_counter() - t0
 
 

@@ -34,6 +34,7 @@ from scipy.stats import chi2
 
 from lie_registration.clouds import covariance
 from lie_registration.clouds import kernels as cloud_kernels
+from lie_registration.clouds import shape_kernels
 from lie_registration.clouds.neighbours import NeighbourIndex
 from lie_registration.registration.association import Pairs
 from lie_registration.registration.config import RegistrationConfig
@@ -222,14 +223,14 @@ def surface_covariances(points: np.ndarray, spacing: float, spread: float,
     index = index if index is not None else NeighbourIndex(pts)
     nbr, _ = index.knn(pts, min(k, len(pts)))
     if cloud_kernels.enabled():
-        return cloud_kernels.pair_shapes(pts, nbr, base ** 2, LINE_RATIO,
+        return shape_kernels.pair_shapes(pts, nbr, base ** 2, LINE_RATIO,
                                          PLANE_EPSILON)
     return pair_shapes_numpy(pts, nbr, base ** 2)
 
 
 def pair_shapes_numpy(points: np.ndarray, neighbours: np.ndarray,
                       base2: float) -> np.ndarray:
-    """Twin of clouds.kernels.pair_shapes: the pair model from neighbours."""
+    """Twin of clouds.shape_kernels.pair_shapes: the pair model from neighbours."""
     return _pair_shapes_from(
         covariance.neighbourhood_covariances_numpy(points, neighbours), base2)
 

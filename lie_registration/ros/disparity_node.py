@@ -36,7 +36,7 @@ from lie_registration.ros.spin import spin_node
 from lie_registration.rosmsg import messages
 from lie_registration.rosmsg.disparity import (DisparityConfig,
                                                disparity_to_cloud)
-from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
+from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
 from lie_registration.rosmsg.usage import node_usage, wants_help
 
 NAME = "disparity_node"

@@ -5,7 +5,8 @@ Everything here works on rclpy messages *and* rosbags messages (duck-typed
 or built from either's classes) and imports no rclpy, so the node (ros/)
 and the offline bag tools (apps/) share it:
 
-* pointfields.py, pointcloud2.py: sensor_msgs/PointCloud2 <-> Cloud.
+* pointfields.py, pointcloud2.py (reading), pointcloud2_write.py:
+  sensor_msgs/PointCloud2 <-> Cloud.
 * msgtypes.py, messages.py: building TransformStamped, PoseWithCovariance,
   diagnostics... for either message family.
 * sync.py: message_filters' approximate-time pairing rules.
@@ -20,7 +21,7 @@ from lie_registration._lazy import exports
 
 _PUBLIC = {
     "from_pointcloud2": __name__ + ".pointcloud2",
-    "to_pointcloud2": __name__ + ".pointcloud2",
+    "to_pointcloud2": __name__ + ".pointcloud2_write",
     "CloudFormatError": __name__ + ".pointfields",
     "ApproximateTimePairer": __name__ + ".sync",
     "RegistrationSession": __name__ + ".session",

@@ -22,7 +22,7 @@ from lie_registration.rosmsg.bags import (AtomicBagWriter, BagError,
                                           is_bag_directory, POINTCLOUD2,
                                           typestore)
 from lie_registration.rosmsg.msgtypes import build, time_values
-from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
+from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
 
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 

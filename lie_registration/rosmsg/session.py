@@ -51,8 +51,8 @@ from lie_registration.clouds.cloud import Cloud, CloudError
 from lie_registration.registration import defaults
 from lie_registration.rosmsg.node_config import NodeConfig
 from lie_registration.registration.pipeline import register, RegistrationError
-from lie_registration.rosmsg.pointcloud2 import (from_pointcloud2,
-                                                 to_pointcloud2)
+from lie_registration.rosmsg.pointcloud2 import from_pointcloud2
+from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
 from lie_registration.rosmsg import messages
 from lie_registration.rosmsg.sync import ApproximateTimePairer, stamp_to_ns
 from lie_registration.estimation.estimate import SimilarityEstimate
