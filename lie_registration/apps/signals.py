@@ -91,7 +91,7 @@ def _make_unraisable_hook(previous):
             _deliver_later(signal.SIGINT)
         else:
             if main_thread():
-                signal.signal(signal.SIGTERM, on_sigterm)   # was "once"
+                signal.signal(signal.SIGTERM, on_sigterm)   # re-armed
             _deliver_later(signal.SIGTERM)
     return hook
 

@@ -382,9 +382,9 @@ def _voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """
     Integer voxel coordinates floor(p / v), packed into one int64 if possible.
 
-    Packing 21 bits per axis makes the grouping a 1-D sort (several times
-    faster than rows); clouds wider than 2^21 voxels keep (N, 3) rows.
-    Per-column reductions: min(axis=0) over (N, 3) is 10x slower.
+    Packing 21 bits per axis makes the grouping a 1-D sort rather than a
+    sort of rows; clouds wider than 2^21 voxels keep (N, 3) rows.  The
+    reductions run per column, not as min(axis=0) over (N, 3).
     """
     keys = np.floor(points * (1.0 / voxel_size)).astype(np.int64)
     cols = [keys[:, j] for j in range(3)]

@@ -118,7 +118,7 @@ def rectified_stereo(points, baseline, focal_px, sigma_disparity: float = 0.5,
                               f"front of the camera (Z must be > 0)")
     # With d = f b / Z: dX/dx = dY/dy = b / d = Z / f,
     # dX/dd = -x b / d^2 = -X Z / (f b), likewise Y, dZ/dd = -Z^2 / (f b).
-    # J diag(p, p, q) J^T written out (a batched 3x3 product is 10x slower):
+    # J diag(p, p, q) J^T written out, without a batched 3x3 product:
     # the lateral part a^2 p on xx and yy, plus q c^2 (X, Y, Z)(X, Y, Z)^T.
     lateral = (z / f) ** 2 * sp ** 2
     k = (z / (f * b)) ** 2 * sd ** 2

@@ -1,21 +1,17 @@
 """
-Nearest-neighbour queries on a cloud: one KD-tree, chosen by measurement.
+Nearest-neighbour queries on a cloud: one KD-tree.
 
 ``NeighbourIndex(points)`` builds the tree once; ``nearest(queries)`` gives
 each query's nearest point and squared distance, ``knn(queries, k)`` the k
 nearest.  The tree is small_gicp's (``small_gicp.KdTree``, nanoflann-based
-C++), chosen by benchmarks/bench_kdtree.py: on the KITTI pair after 0.5 m
-voxels (2.7k points), one thread, the nearest neighbour of every source
-point took 0.59 ms against scipy cKDTree's 1.19 and Open3D tensor NNS's
-1.01 (on 6.7k-point clouds of 100k-point scans 1.5 against 13.4 and 5.9),
-the 10 nearest of every point 2.1 ms against 12.4 and 15.9, building alike
-(0.4 / 0.65 / 0.8 ms); a loaded machine, medians of 15.  Without
+C++), the fastest of the trees benchmarks/bench_kdtree.py compares
+(scipy's cKDTree, Open3D's tensor NNS) for both queries.  Without
 small_gicp installed, scipy's cKDTree serves (same answers up to ties).
 No tree is written here.
 
-Threads: 1 unless asked; small_gicp's OpenMP pool on a loaded 2-core
-machine turned a 0.4 ms query into 8 ms with 2 threads, so ``workers``
-applies only to batches of at least ``PARALLEL_QUERIES`` points.
+Threads: 1 unless asked; small_gicp's OpenMP pool costs more than it
+gains on small batches of a loaded machine, so ``workers`` applies only to
+batches of at least ``PARALLEL_QUERIES`` points.
 """
 
 from typing import Tuple

@@ -51,7 +51,7 @@ TOPIC_ARGUMENTS = (
      "sequential mode: the cloud stream (remaps points)"),
 )
 # bag_replay waits this long for the node to subscribe, then this long
-# for its warm-up (compiled kernels loaded: about 1-2 s) before playing.
+# for its warm-up (compiled kernels loaded from the cache) before playing.
 BAG_WAIT_FOR_NODE_S = 30.0
 BAG_START_DELAY_S = 2.0
 # Display names in config/registration.rviz and what each shows.

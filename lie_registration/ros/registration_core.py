@@ -181,7 +181,7 @@ class RegistrationCore:
         Stop the worker (finishing the pair in hand), destroy the outputs.
 
         A worker still warming up (compiling kernels into an empty cache
-        takes 15-25 s) is not waited for: it is a daemon thread with
+        takes long) is not waited for: it is a daemon thread with
         nothing to finish, and Ctrl-C must stop the node at once.
         """
         self.deactivate()

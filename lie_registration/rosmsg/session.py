@@ -317,9 +317,9 @@ class RegistrationSession:
         Load the compiled kernels, register two small scans, forget them.
 
         The first registration of a process pays for imports and start-up
-        (Open3D, KISS-ICP: about 0.4 s) and for loading the compiled
-        kernels from numba's disk cache (compiling them, 10-30 s, when the
-        cache is empty: a fresh install that skipped ``make venv``'s
+        (Open3D, KISS-ICP) and for loading the compiled kernels from
+        numba's disk cache (compiling them, when the cache is empty: a
+        fresh install that skipped ``make venv``'s
         compile step); a node calls this before its first real pair.
         Nothing of the session's state changes.  Returns the seconds taken.
         """
