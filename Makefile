@@ -38,7 +38,7 @@ $(STAMP): setup.py setup.cfg package.xml Makefile
 	@$(MAKE) --no-print-directory system-deps
 	@[ -x $(PY) ] || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[ros,test,interfaces]'
+	$(PY) -m pip install --quiet -e '.[vision,batch,ros,test,interfaces]'
 	@# Compile the numba kernels into their disk cache now, not at the
 	@# first registration (tests, the node and benchmarks then load them).
 	$(PY) -m lie_registration.estimation.kernels
@@ -74,7 +74,7 @@ demo: venv
 	$(RUN) $(PY) -m lie_registration.apps.demo
 
 $(BENCH_STAMP): $(STAMP) $(TF2_STAMP)
-	$(PY) -m pip install --quiet -e '.[ros,test,interfaces,bench]'
+	$(PY) -m pip install --quiet -e '.[all,test,interfaces]'
 	@touch $(BENCH_STAMP)
 
 bench: $(BENCH_STAMP)

@@ -110,12 +110,12 @@ def test_only_ros_imports_rclpy():
     assert not wrong, "ROS imports outside ros/:\n" + "\n".join(wrong)
 
 
-def test_core_imports_with_rclpy_unimportable():
-    """Every module outside ros/ imports while rclpy cannot be imported."""
+def _import_core(blocked, then: str = "") -> subprocess.CompletedProcess:
+    """Import every module outside ros/ with ``blocked`` unimportable."""
     core = [m for m, _ in _modules() if _room(m) != "ros"]
     code = textwrap.dedent(f"""
         import importlib, sys
-        BLOCKED = {ROS_ONLY!r}
+        BLOCKED = {tuple(blocked)!r}
 
         class Refuse:
             def find_spec(self, name, path=None, target=None):
@@ -130,11 +130,55 @@ def test_core_imports_with_rclpy_unimportable():
                         if m.split(".")[0] in BLOCKED)
         assert not loaded, loaded
         print(len({core!r}))
-    """)
+    """) + textwrap.dedent(then)
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True,
                           text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    assert int(proc.stdout.split()[-1]) == len(core) >= 25
+    assert int(proc.stdout.split()[0]) == len(core) >= 25
+    return proc
+
+
+def test_core_imports_with_rclpy_unimportable():
+    """Every module outside ros/ imports while rclpy cannot be imported."""
+    _import_core(ROS_ONLY)
+
+
+# What only the extras bring (setup.py): a core install has none of them.
+# gtsam is left out: the mapping room needs it at import.
+EXTRAS_ONLY = ("cv2", "pycolmap", "ray", "psutil", "pyarrow", "evo",
+               "matplotlib", "pyceres", "kiss_matcher")
+
+
+def test_core_imports_without_the_extras(tmp_path):
+    """A core install imports, and what needs an extra names it in one line."""
+    proc = _import_core(ROS_ONLY + EXTRAS_ONLY, f"""
+        import contextlib, io
+        from lie_registration.apps.cli import main
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err):
+            rc = main(["reconstruct", "m.csv", "--intrinsics", "600",
+                       "-o", {str(tmp_path / "out.ply")!r}])
+        print(rc, err.getvalue().strip())
+    """)
+    rc, message = proc.stdout.strip().splitlines()[-1].split(" ", 1)
+    assert rc == "1"
+    assert message == ("lie-registration: error: lie-registration reconstruct "
+                       "needs cv2, which is not installed: pip install "
+                       "'lie_registration[vision]'")
+
+
+def test_require_names_the_extra():
+    """require() returns the module when it is there, else names the extra."""
+    from lie_registration.errors import (LieRegistrationError,
+                                         MissingExtraError, require)
+
+    assert require("json", "vision", "x") is __import__("json")
+    with pytest.raises(MissingExtraError, match=r"^--ray needs "
+                       r"no_such_module_xyz, which is not installed: pip "
+                       r"install 'lie_registration\[batch\]'$") as info:
+        require("no_such_module_xyz.sub", "batch", "--ray")
+    assert isinstance(info.value, ImportError)
+    assert isinstance(info.value, LieRegistrationError)
 
 
 @pytest.mark.parametrize("module,path", list(_modules()),

@@ -23,6 +23,7 @@ import sys
 import time
 from typing import Any, Dict, List, Optional
 
+from lie_registration.errors import MissingExtraError, require
 from lie_registration.apps.batch_tasks import describe
 from lie_registration.apps.executors import DIED, Executor, ExecutorError
 
@@ -63,11 +64,9 @@ class RayCluster(Executor):
                 os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
         try:
-            import ray
-        except ImportError:
-            raise ExecutorError(
-                "--ray needs Ray: pip install 'ray>=2.9' (or this package's "
-                "'ray' extra)") from None
+            ray = require("ray", "batch", "--ray")
+        except MissingExtraError as err:
+            raise ExecutorError(str(err)) from None
         import logging
 
         options = dict(include_dashboard=False, log_to_driver=False,
