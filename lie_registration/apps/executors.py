@@ -107,6 +107,16 @@ def _terminated(signum, frame):
     raise SystemExit(128 + signum)
 
 
+def _outcome(future: cf.Future) -> tuple:
+    """Return (value, failure) of a finished item; DIED if its worker died."""
+    try:
+        return future.result(), None
+    except cf.process.BrokenProcessPool:
+        return None, DIED
+    except Exception as err:
+        return None, describe(err)
+
+
 class LocalProcesses(Executor):
     """Worker processes on this machine (spawned, recycled, restarted)."""
 
@@ -161,16 +171,12 @@ class LocalProcesses(Executor):
                                       return_when=cf.FIRST_COMPLETED)
                     for future in done:
                         item = inflight.pop(future)
-                        try:
-                            value = future.result()
-                        except cf.process.BrokenProcessPool:
+                        value, failure = _outcome(future)
+                        if failure is DIED:
                             broken = True
                             suspects.append(item)
-                            continue
-                        except Exception as err:
-                            yield item, None, describe(err)
-                            continue
-                        yield item, value, None
+                        else:
+                            yield item, value, failure
                     if broken:                  # the rest died with it
                         suspects.extend(inflight.values())
                         break
@@ -190,17 +196,11 @@ class LocalProcesses(Executor):
             for item in suspects:
                 self.retried += 1
                 pool = pool or self._pool(1)
-                try:
-                    value = pool.submit(fn, item, settings).result()
-                except cf.process.BrokenProcessPool:
+                value, failure = _outcome(pool.submit(fn, item, settings))
+                if failure is DIED:
                     self._stop(pool, terminate=True)
                     pool = None
-                    yield item, None, DIED
-                    continue
-                except Exception as err:
-                    yield item, None, describe(err)
-                    continue
-                yield item, value, None
+                yield item, value, failure
         except BaseException:
             if pool is not None:
                 self._stop(pool, terminate=True)

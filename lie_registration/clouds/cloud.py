@@ -174,20 +174,6 @@ class Cloud:
                             frame_id=self.frame_id if frame_id is None
                             else frame_id)
 
-    def voxel_indices(self, voxel_size: float) -> np.ndarray:
-        """
-        Return the index of the first point in each voxel, ascending.
-
-        The rule of KISS-ICP's voxel_down_sample (the first point inserted
-        into a voxel is kept), with indices so that covariances and
-        attributes follow the points.
-        """
-        if not (np.isfinite(voxel_size) and voxel_size > 0):
-            raise CloudError(f"voxel_size must be positive, got {voxel_size}")
-        if len(self) == 0:
-            return np.zeros(0, dtype=np.int64)
-        return np.sort(_VoxelGroups(self.points, voxel_size).first)
-
     def voxel_downsample(self, voxel_size: float, method: str = "nearest",
                          return_index: bool = False,
                          return_counts: bool = False):
@@ -200,8 +186,8 @@ class Cloud:
         ``sum V_i / n^2`` (the covariance of a mean of n independent
         measurements), averaged float attributes and the other attributes
         of the voxel's first point.  ``"first"`` keeps the first point
-        (KISS-ICP's rule, see voxel_indices).  ``return_index`` adds, per
-        kept voxel, the index of the point kept (for "mean": the first
+        inserted into each voxel (KISS-ICP's rule).  ``return_index`` adds,
+        per kept voxel, the index of the point kept (for "mean": the first
         point); ``return_counts`` the number of points in each voxel.
         "nearest" and "first" keep the points in input order, "mean" in
         the order of the voxels' coordinates.
