@@ -23,6 +23,8 @@ from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.registration import defaults
 from lie_registration.registration.config import ConfigError
+from lie_registration.registration.errors import RegistrationInputError
+from lie_registration.registration.initial import parse_initial
 from lie_registration.vision import read_bal
 from lie_registration.vision.formats import FormatError
 from conftest import one_line_error
@@ -171,9 +173,9 @@ def test_a_cloud_a_thousand_times_larger_derives_its_own_settings():
 
 def test_a_nan_translation_in_an_initial_cell_says_so():
     """Not "the quaternion [0, 0, 0, 1] has norm 1, not 1"."""
-    with pytest.raises(batch_tasks.ItemError,
+    with pytest.raises(RegistrationInputError,
                        match="'nan' is not a finite number"):
-        batch_tasks.parse_initial("nan 0 0 0 0 0 1")
+        parse_initial("nan 0 0 0 0 0 1")
 
 
 def test_a_worker_without_memory_says_out_of_memory(tmp_path):

@@ -10,7 +10,7 @@ import sys
 from lie_registration.clouds import simulate
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.rosmsg import bags
-from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
+from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
 from lie_registration.ros.online import replay_through_node
 
 src, tgt, _ = simulate.lidar_pair(0, beams=8, azimuth_steps=180)

@@ -40,7 +40,7 @@ def setup():
     from lie_registration.clouds.cloud import Cloud
     from lie_registration.clouds.files import write_cloud
     from lie_registration.rosmsg import bags
-    from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
+    from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
     from lie_registration.vision.simulate import two_view_scene
 
     shutil.rmtree(D, ignore_errors=True)
