@@ -17,14 +17,14 @@ from lie_registration.rosmsg.node_config import NodeConfig
 from lie_registration.registration.pipeline import register
 from lie_registration.rosmsg import messages
 from lie_registration.rosmsg.bags import typestore
-from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
+from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
 from lie_registration.rosmsg.session import RegistrationSession
 
 
 def _object(seed, angle_deg, n=8000, noise=0.002):
     rng = np.random.default_rng(seed)
     m = meshes.mesh("object")
-    truth = meshes.random_similarity(rng, np.radians(angle_deg), 0.003, 1.0)
+    truth = meshes.similarity_at(rng, np.radians(angle_deg), 0.003, 1.0)
     src, tgt = meshes.mesh_pair("object", truth, rng, n_points=n,
                                 noise=noise, mesh_=m)
     return Cloud(src.points), Cloud(tgt.points), truth
