@@ -23,7 +23,7 @@ from lie_registration.clouds.covariance import (
     neighbourhood_covariances_numpy, plane_covariances_numpy,
     range_bearing_numpy, smallest_eigenvector)
 from lie_registration.clouds.neighbours import NeighbourIndex
-from lie_registration.estimation import checks
+from lie_registration.estimation import check_kernels, checks, pair_kernels
 from lie_registration.estimation import kernels as ek
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.problem import Problem
@@ -83,11 +83,68 @@ def test_point_gradients_match_numpy(rng):
     from lie_registration.estimation.sandwich import point_gradients
     prob, rot = _problem(rng, 400)
     r, tn, s = random_rotation(rng, 0.2) @ rot, rng.normal(size=3), 1.2
-    bad, g = ek.point_gradients(r, tn, s, prob.src, prob.tgt, prob.c,
-                                prob.cp, prob.inv_l, prob.vs, prob.vt)
+    bad, g = pair_kernels.point_gradients(r, tn, s, prob.src, prob.tgt,
+                                          prob.c, prob.cp, prob.inv_l,
+                                          prob.vs, prob.vt)
     assert bad == -1
-    _close(g, point_gradients(prob.evaluate(r, tn, s), s))
+    twin = point_gradients(prob.evaluate(r, tn, s), s)
+    _close(g, twin)
     _close(g.sum(axis=1), prob.derivatives_numpy(r, tn, s).gradient)
+    groups = rng.integers(0, 7, len(prob.src))
+    bad, sums = pair_kernels.point_gradients(
+        r, tn, s, prob.src, prob.tgt, prob.c, prob.cp, prob.inv_l, prob.vs,
+        prob.vt, groups=groups, count=9)
+    assert bad == -1 and sums.shape == (7, 9) and not sums[:, 7:].any()
+    _close(sums, np.stack([np.bincount(groups, weights=row, minlength=9)
+                           for row in twin]))
+
+
+def _index_pairs(rng, n=300, m=200, pairs=900):
+    """Two clouds, their covariances and random index pairs between them."""
+    src = rng.normal(size=(n, 3)) * 3 + [40.0, -5.0, 2.0]
+    tgt = rng.normal(size=(m, 3)) * 3 + [41.0, -4.0, 2.5]
+    vs = random_covariances(rng, n, 50.0, 1e-2)
+    vt = random_covariances(rng, m, 50.0, 1e-2)
+    return (src, tgt, vs, vt, rng.integers(0, n, pairs),
+            rng.integers(0, m, pairs))
+
+
+@pytest.mark.parametrize("centre", [True, False])
+def test_index_pairs_read_in_place_as_gathered(centre, rng):
+    """Pairs indexing whole clouds: the gathered problem's J, g, H, W sums."""
+    src, tgt, vs, vt, si, ti = _index_pairs(rng)
+    indexed = Problem(src, tgt, vs, vt, centre, cov_index=(si, ti),
+                      point_index=(si, ti))
+    gathered = Problem(src[si], tgt[ti], vs[si], vt[ti], centre)
+    _close(indexed.c, gathered.c)
+    _close(indexed.cp, gathered.cp)
+    _close(indexed.length, gathered.length)
+    r, s = random_rotation(rng), 0.9
+    tn = rng.normal(size=3) * 0.1
+    a, b = indexed.derivatives(r, tn, s), gathered.derivatives(r, tn, s)
+    for x, y in ((a.cost, b.cost), (a.gradient, b.gradient),
+                 (a.hessian, b.hessian), (a.wtrace, b.wtrace)):
+        _close(x, y)
+    _close(indexed.best_translation(r, s, tn),
+           gathered.best_translation(r, s, tn))
+    twin = indexed.derivatives_numpy(r, tn, s)
+    _close(twin.gradient, a.gradient)
+    moments = pair_kernels.pair_moments(src, tgt, si, ti, centre)
+    assert moments[2] == pytest.approx(gathered.length ** 2 * len(si),
+                                       rel=1e-12)
+
+
+def test_index_pairs_checked_in_place(rng):
+    """Fewer than 3 pairs or one point for all: the errors of check_pair."""
+    src, tgt, _, _, si, ti = _index_pairs(rng)
+    checks.check_index_pairs(src, tgt, si, ti)
+    for a, b, what in ((si[:2], ti[:2], "at least 3"),
+                       (np.full(9, 4), ti[:9], "source points coincide"),
+                       (si[:9], np.full(9, 7), "target points coincide")):
+        with pytest.raises(checks.EstimationInputError, match=what):
+            checks.check_index_pairs(src, tgt, a, b)
+    assert check_kernels.coincide(src, np.full(5, 3))
+    assert not check_kernels.coincide(src, np.array([3, 3, 4]))
 
 
 def test_cost_derivatives_find_the_singular_point(rng):
@@ -117,8 +174,8 @@ def test_weighted_sums_give_the_numpy_best_translation(rng):
     _close(wsum, inv_sym(v6)[0].sum(axis=1))
 
 
-def test_pair_mahalanobis2_matches_numpy(rng):
-    """The gate's d^2 agree with the numpy twin; a singular pair is inf."""
+def test_gate_pairs_match_numpy(rng):
+    """The gate's d^2 test as the numpy twin; a singular pair is at inf."""
     n, m = 300, 200
     src = rng.normal(size=(n, 3)) * 3
     tgt = rng.normal(size=(m, 3)) * 3
@@ -132,13 +189,23 @@ def test_pair_mahalanobis2_matches_numpy(rng):
     pairs = Pairs(rng.integers(0, n, 1000), rng.integers(0, m, 1000))
     pairs.source[:3] = 5
     pairs.target[:3] = 9
-    d2 = ek.pair_mahalanobis2(mapped, tgt, pairs.source, pairs.target, vs,
-                              vt, est.rotation, est.scale)
     twin = pair_distances(pairs, mapped, tgt, vs, vt, est)
-    assert np.isinf(d2[:3]).all() and np.isinf(twin[:3]).all()
-    np.testing.assert_array_equal(np.isinf(d2), np.isinf(twin))
-    ok = np.isfinite(twin)
-    np.testing.assert_allclose(d2[ok], twin[ok], rtol=TIGHT)
+    assert np.isinf(twin[:3]).all()
+    for limit in (np.median(twin), np.inf):
+        keep, w_sum, we_sum = pair_kernels.gate_pairs(
+            mapped, tgt, pairs.source, pairs.target, vs, vt, est.rotation,
+            est.scale, limit)
+        np.testing.assert_array_equal(keep, twin <= limit)
+        assert keep[:3].all() == np.isinf(limit)
+    kept = pairs.select(twin <= np.median(twin))    # no singular pair
+    w_twin, we_twin = pair_kernels.translation_sums_numpy(
+        mapped, tgt, kept.source, kept.target, vs, vt, est.rotation,
+        est.scale)
+    keep, w_sum, we_sum = pair_kernels.gate_pairs(
+        mapped, tgt, pairs.source, pairs.target, vs, vt, est.rotation,
+        est.scale, np.median(twin))
+    _close(w_sum, w_twin)
+    _close(we_sum, we_twin)
 
 
 @pytest.mark.parametrize("faults", [[], [(40, "psd")], [(3, "symmetric")],
@@ -164,7 +231,7 @@ def test_covariance_status_matches_numpy(faults, rng):
         if bad is not None:
             expected = (start + bad, what)
             break
-    i, what = ek.covariance_status(flat, 1e-9, 1e-6, block)
+    i, what = check_kernels.covariance_status(flat, 1e-9, 1e-6, block)
     assert ((None if i < 0 else i), what) == expected
 
 
@@ -325,9 +392,10 @@ def test_range_bearing_matches_numpy(rng):
            range_bearing_numpy(pts, origin, 0.03, 0.004))
 
 
-ENTRY_KERNELS = {ek: ("_cost_derivatives", "_weighted_sums",
-                      "_point_gradients",
-                      "_pair_mahalanobis2", "_covariance_status"),
+ENTRY_KERNELS = {ek: ("_cost_derivatives", "_weighted_sums"),
+                 pair_kernels: ("_pair_moments", "_point_gradients",
+                                "_gate_pairs"),
+                 check_kernels: ("_covariance_status", "_coincide"),
                  ck: ("_voxel_groups", "_group_sums", "_inside_range",
                       "_range_bearing"),
                  sk: ("_plane_covariances", "_neighbourhood_covariances",
@@ -337,6 +405,8 @@ ENTRY_KERNELS = {ek: ("_cost_derivatives", "_weighted_sums",
 def test_warm_up_compiles_every_kernel():
     """warm_up runs every kernel (from the disk cache after the first)."""
     assert ek.warm_up() >= 0.0 and ck.warm_up() >= 0.0
+    pair_kernels.warm_up()
+    check_kernels.warm_up()
     for module, names in ENTRY_KERNELS.items():
         compiled = [name for name in dir(module)
                     if getattr(getattr(module, name), "signatures", None)]

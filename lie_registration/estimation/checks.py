@@ -12,7 +12,7 @@ from typing import Dict, Optional, Tuple
 import numpy as np
 
 from lie_registration.errors import LieRegistrationError
-from lie_registration.estimation import kernels
+from lie_registration.estimation import check_kernels, kernels
 
 Points = np.ndarray   # (N, 3)
 Covs = np.ndarray     # (N, 3, 3)
@@ -103,12 +103,13 @@ def _first_fault(flat: np.ndarray, rtol: float, psd_rtol: float):
     """
     Return (index, fault) of the first bad row, or (None, "").
 
-    The compiled kernels.covariance_status when kernels are enabled, else
+    The compiled check_kernels.covariance_status when kernels are enabled,
+    else
     its numpy twin: _check_block over blocks that stay in cache.
     """
     if kernels.ENABLED:
-        i, what = kernels.covariance_status(flat, rtol, psd_rtol,
-                                            _CHECK_BLOCK)
+        i, what = check_kernels.covariance_status(flat, rtol, psd_rtol,
+                                                  _CHECK_BLOCK)
         return (i, what) if i >= 0 else (None, "")
     for start in range(0, len(flat), _CHECK_BLOCK):
         bad, what = _check_block(flat[start:start + _CHECK_BLOCK], rtol,
@@ -175,11 +176,29 @@ def check_pair(src: Points, tgt: Points) -> None:
         raise EstimationInputError(
             f"source and target must have the same number of points, got "
             f"{src.shape[0]} and {tgt.shape[0]}")
-    if src.shape[0] < 3:
+    check_index_pairs(src, tgt)
+
+
+def check_index_pairs(src: Points, tgt: Points, si=None, ti=None) -> None:
+    """
+    Refuse fewer than 3 pairs, or pairs whose points are all one point.
+
+    The pairs are (src[si[a]], tgt[ti[a]]) of two clouds, read in place
+    (check_kernels.coincide when kernels are enabled), or (src[a], tgt[a])
+    without indices.
+    """
+    n = src.shape[0] if si is None else len(si)
+    if n < 3:
         raise EstimationInputError(
-            f"at least 3 point pairs are needed, got {src.shape[0]}")
-    for name, pts in (("source", src), ("target", tgt)):
-        if np.all(pts == pts[0]):
+            f"at least 3 point pairs are needed, got {n}")
+    for name, pts, idx in (("source", src, si), ("target", tgt, ti)):
+        if idx is None:
+            same = bool(np.all(pts == pts[0]))
+        elif kernels.ENABLED:
+            same = check_kernels.coincide(pts, idx)
+        else:
+            same = bool(np.all(pts[idx] == pts[idx[0]]))
+        if same:
             raise EstimationInputError(
                 f"all {name} points coincide: rotation and scale are "
                 "undefined")

@@ -11,15 +11,13 @@ to 1e-12 on random inputs, test/test_kernels.py):
   with the dW/ds term) and the Gauss-Newton Hessian (Eqs. (23)-(31)) in
   normalized coordinates; twin: ``Problem.evaluate`` + ``Problem.gradient``
   + ``gauss_newton_hessian`` (problem.py).
-* ``point_gradients``: the same gradient per point, unsummed (the
-  uncertainty of association, registration/uncertainty.py); twin:
-  ``sandwich.point_gradients`` on ``Problem.evaluate``.
 * ``weighted_sums``: ``sum W_a`` and ``sum W_a (r'_a - s R r_a)``, the
   best translation at fixed (R, s); twin: ``Problem.best_translation``.
-* ``pair_mahalanobis2``: the chi-square gate's ``e^T (s^2 R V R^T + V')^-1
-  e`` for index pairs; twin: ``apply_covariances`` + ``sym3.mahalanobis2``.
-* ``covariance_status``: finite, symmetric, PSD per matrix; twin:
-  ``checks._check_block``.
+Pairs are indices into whole clouds (``psi``, ``pti`` for the points,
+``vsi``, ``vti`` for the covariances), so that the pipeline's pairs are
+read where they lie and nothing is gathered per iteration.  The kernels of
+the pairs' normalization, per-pair gradients and the gate are in
+pair_kernels.py, the covariance checks' in check_kernels.py.
 
 Compilation is cached on disk (``cache=True``, in ``__pycache__`` beside
 this file or numba's user cache); ``warm_up()`` compiles or loads every
@@ -101,8 +99,8 @@ def _rotated9(r00, r01, r02, r10, r11, r12, r20, r21, r22, v, i, scale):
 
 
 @jit
-def _cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, l2, vs, vt, vsi,
-                      vti, derivatives):
+def _cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, l2, vs, vt, psi,
+                      pti, vsi, vti, derivatives):
     # Scalars only inside the loop: stores into arrays would make LLVM
     # reload every input after each point (it cannot rule out aliasing).
     # The W of Eq. (8) is written out here and in _weighted_sums rather
@@ -124,16 +122,18 @@ def _cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, l2, vs, vt, vsi,
     ht00 = ht01 = ht02 = ht11 = ht12 = ht22 = 0.0
     hq0 = hq1 = hq2 = 0.0
     hss = 0.0
-    for p in range(src.shape[0]):
-        x0 = (src[p, 0] - c0) * inv_l
-        x1 = (src[p, 1] - c1) * inv_l
-        x2 = (src[p, 2] - c2) * inv_l
+    for p in range(psi.shape[0]):
+        i = psi[p]
+        k = pti[p]
+        x0 = (src[i, 0] - c0) * inv_l
+        x1 = (src[i, 1] - c1) * inv_l
+        x2 = (src[i, 2] - c2) * inv_l
         q0 = r00 * x0 + r01 * x1 + r02 * x2
         q1 = r10 * x0 + r11 * x1 + r12 * x2
         q2 = r20 * x0 + r21 * x1 + r22 * x2
-        e0 = (tgt[p, 0] - p0) * inv_l - s * q0 - t0
-        e1 = (tgt[p, 1] - p1) * inv_l - s * q1 - t1
-        e2 = (tgt[p, 2] - p2) * inv_l - s * q2 - t2
+        e0 = (tgt[k, 0] - p0) * inv_l - s * q0 - t0
+        e1 = (tgt[k, 1] - p1) * inv_l - s * q1 - t1
+        e2 = (tgt[k, 2] - p2) * inv_l - s * q2 - t2
         ma, mb, mc, md, me, mf = _rotated9(
             r00, r01, r02, r10, r11, r12, r20, r21, r22, vs, vsi[p], l2)
         j = vti[p]
@@ -237,7 +237,7 @@ def _cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, l2, vs, vt, vsi,
 
 
 def cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, vs, vt, vsi=None,
-                     vti=None, derivatives=True):
+                     vti=None, derivatives=True, psi=None, pti=None):
     """
     J, its exact gradient, the Gauss-Newton H and sum of tr W, in one pass.
 
@@ -251,91 +251,20 @@ def cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, vs, vt, vsi=None,
     sum_a tr W_a)`` in (w, t^, s).  ``bad`` is -1, or the index of the
     first point whose ``s^2 R V R^T + V'`` is singular (the other values
     are then meaningless).  ``derivatives=False``: J and sum tr W only
-    (gradient and H come back zero), 40 % less work.
+    (gradient and H come back zero), 40 % less work.  ``psi``, ``pti``:
+    pair a is the points ``src[psi[a]]``, ``tgt[pti[a]]`` of whole clouds
+    (None: ``src[a]``, ``tgt[a]``).
     """
-    n = len(src)
+    psi, pti, n = _points(psi, pti, src)
     return _cost_derivatives(
         _c(rot), _c(tn), float(s), _c(src), _c(tgt), _c(c), _c(cp),
-        float(inv_l), float(inv_l) ** 2, _c(vs), _c(vt),
+        float(inv_l), float(inv_l) ** 2, _c(vs), _c(vt), psi, pti,
         _index(vsi, vs, n), _index(vti, vt, n), bool(derivatives))
 
 
 @jit
-def _point_gradients(rot, tn, s, src, tgt, c, cp, inv_l, l2, vs, vt, vsi,
-                     vti):
-    # The W of Eq. (8) written out again, as in _cost_derivatives (a shared
-    # helper returning it measured 25-70 % slower).
-    r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
-    r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
-    r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
-    c0, c1, c2 = c[0], c[1], c[2]
-    p0, p1, p2 = cp[0], cp[1], cp[2]
-    t0, t1, t2 = tn[0], tn[1], tn[2]
-    s2 = s * s
-    n = src.shape[0]
-    out = np.empty((7, n))
-    for p in range(n):
-        x0 = (src[p, 0] - c0) * inv_l
-        x1 = (src[p, 1] - c1) * inv_l
-        x2 = (src[p, 2] - c2) * inv_l
-        q0 = r00 * x0 + r01 * x1 + r02 * x2
-        q1 = r10 * x0 + r11 * x1 + r12 * x2
-        q2 = r20 * x0 + r21 * x1 + r22 * x2
-        e0 = (tgt[p, 0] - p0) * inv_l - s * q0 - t0
-        e1 = (tgt[p, 1] - p1) * inv_l - s * q1 - t1
-        e2 = (tgt[p, 2] - p2) * inv_l - s * q2 - t2
-        ma, mb, mc, md, me, mf = _rotated9(
-            r00, r01, r02, r10, r11, r12, r20, r21, r22, vs, vsi[p], l2)
-        j = vti[p]
-        a = s2 * ma + vt[j, 0, 0] * l2
-        b = s2 * mb + vt[j, 0, 1] * l2
-        cc = s2 * mc + vt[j, 0, 2] * l2
-        d = s2 * md + vt[j, 1, 1] * l2
-        e = s2 * me + vt[j, 1, 2] * l2
-        f = s2 * mf + vt[j, 2, 2] * l2
-        wa, wb, wc, wd, we, wf, det = _cofactors(a, b, cc, d, e, f)
-        tr = a + d + f
-        if not det > 1e-15 * (tr * tr * tr):
-            return p, out
-        inv = 1.0 / (det if det > 0 else 1.0)
-        u0 = (wa * e0 + wb * e1 + wc * e2) * inv
-        u1 = (wb * e0 + wd * e1 + we * e2) * inv
-        u2 = (wc * e0 + we * e1 + wf * e2) * inv
-        m0 = ma * u0 + mb * u1 + mc * u2
-        m1 = mb * u0 + md * u1 + me * u2
-        m2 = mc * u0 + me * u1 + mf * u2
-        y0 = q0 + s * m0
-        y1 = q1 + s * m1
-        y2 = q2 + s * m2
-        out[0, p] = s * (u1 * y2 - u2 * y1)
-        out[1, p] = s * (u2 * y0 - u0 * y2)
-        out[2, p] = s * (u0 * y1 - u1 * y0)
-        out[3, p] = -u0
-        out[4, p] = -u1
-        out[5, p] = -u2
-        out[6, p] = -(q0 * u0 + q1 * u1 + q2 * u2) - s * (
-            u0 * m0 + u1 * m1 + u2 * m2)
-    return -1, out
-
-
-def point_gradients(rot, tn, s, src, tgt, c, cp, inv_l, vs, vt, vsi=None,
-                    vti=None):
-    """
-    Return ``(bad, (7, N) per-point gradients dJ_a / d(w, t^, s))``.
-
-    The terms of cost_derivatives' gradient before the sum over the points
-    (arguments as there); twin: sandwich.point_gradients on
-    Problem.evaluate.  ``bad`` as in cost_derivatives.
-    """
-    n = len(src)
-    return _point_gradients(
-        _c(rot), _c(tn), float(s), _c(src), _c(tgt), _c(c), _c(cp),
-        float(inv_l), float(inv_l) ** 2, _c(vs), _c(vt),
-        _index(vsi, vs, n), _index(vti, vt, n))
-
-
-@jit
-def _weighted_sums(rot, s, src, tgt, c, cp, inv_l, l2, vs, vt, vsi, vti):
+def _weighted_sums(rot, s, src, tgt, c, cp, inv_l, l2, vs, vt, psi, pti, vsi,
+                   vti):
     r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
     r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
     r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
@@ -344,7 +273,7 @@ def _weighted_sums(rot, s, src, tgt, c, cp, inv_l, l2, vs, vt, vsi, vti):
     s2 = s * s
     sa = sb = sc = sd = se = sf = 0.0
     h0 = h1 = h2 = 0.0
-    for p in range(src.shape[0]):
+    for p in range(psi.shape[0]):
         ma, mb, mc, md, me, mf = _rotated9(
             r00, r01, r02, r10, r11, r12, r20, r21, r22, vs, vsi[p], l2)
         j = vti[p]
@@ -361,12 +290,14 @@ def _weighted_sums(rot, s, src, tgt, c, cp, inv_l, l2, vs, vt, vsi, vti):
         wd *= inv
         we *= inv
         wf *= inv
-        x0 = (src[p, 0] - c0) * inv_l
-        x1 = (src[p, 1] - c1) * inv_l
-        x2 = (src[p, 2] - c2) * inv_l
-        d0 = (tgt[p, 0] - p0) * inv_l - s * (r00 * x0 + r01 * x1 + r02 * x2)
-        d1 = (tgt[p, 1] - p1) * inv_l - s * (r10 * x0 + r11 * x1 + r12 * x2)
-        d2 = (tgt[p, 2] - p2) * inv_l - s * (r20 * x0 + r21 * x1 + r22 * x2)
+        i = psi[p]
+        k = pti[p]
+        x0 = (src[i, 0] - c0) * inv_l
+        x1 = (src[i, 1] - c1) * inv_l
+        x2 = (src[i, 2] - c2) * inv_l
+        d0 = (tgt[k, 0] - p0) * inv_l - s * (r00 * x0 + r01 * x1 + r02 * x2)
+        d1 = (tgt[k, 1] - p1) * inv_l - s * (r10 * x0 + r11 * x1 + r12 * x2)
+        d2 = (tgt[k, 2] - p2) * inv_l - s * (r20 * x0 + r21 * x1 + r22 * x2)
         sa += wa
         sb += wb
         sc += wc
@@ -380,7 +311,7 @@ def _weighted_sums(rot, s, src, tgt, c, cp, inv_l, l2, vs, vt, vsi, vti):
 
 
 def weighted_sums(rot, s, src, tgt, c, cp, inv_l, vs, vt, vsi=None,
-                  vti=None):
+                  vti=None, psi=None, pti=None):
     """
     Return ``(bad, sum W_a as 6 entries, sum W_a (r'^_a - s R r^_a))``.
 
@@ -388,105 +319,20 @@ def weighted_sums(rot, s, src, tgt, c, cp, inv_l, vs, vt, vsi=None,
     arguments as for ``cost_derivatives``.  ``bad`` is -1, or the first
     point whose matrix has no positive determinant.
     """
-    n = len(src)
+    psi, pti, n = _points(psi, pti, src)
     return _weighted_sums(_c(rot), float(s), _c(src), _c(tgt), _c(c),
                           _c(cp), float(inv_l), float(inv_l) ** 2, _c(vs),
-                          _c(vt), _index(vsi, vs, n), _index(vti, vt, n))
+                          _c(vt), psi, pti, _index(vsi, vs, n),
+                          _index(vti, vt, n))
 
 
-@jit
-def _pair_mahalanobis2(mapped, target, si, ti, src_cov, tgt_cov, rot, s):
-    r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
-    r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
-    r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
-    n = si.shape[0]
-    out = np.empty(n)
-    s2 = s * s
-    for p in range(n):
-        i = si[p]
-        k = ti[p]
-        m = _rotated9(r00, r01, r02, r10, r11, r12, r20, r21, r22, src_cov,
-                      i, 1.0)
-        wa, wb, wc, wd, we, wf, det = _cofactors(
-            s2 * m[0] + tgt_cov[k, 0, 0], s2 * m[1] + tgt_cov[k, 0, 1],
-            s2 * m[2] + tgt_cov[k, 0, 2], s2 * m[3] + tgt_cov[k, 1, 1],
-            s2 * m[4] + tgt_cov[k, 1, 2], s2 * m[5] + tgt_cov[k, 2, 2])
-        if not det > 0:
-            out[p] = np.inf
-            continue
-        inv = 1.0 / det
-        e0 = target[k, 0] - mapped[i, 0]
-        e1 = target[k, 1] - mapped[i, 1]
-        e2 = target[k, 2] - mapped[i, 2]
-        out[p] = (e0 * (wa * inv * e0 + wb * inv * e1 + wc * inv * e2)
-                  + e1 * (wb * inv * e0 + wd * inv * e1 + we * inv * e2)
-                  + e2 * (wc * inv * e0 + we * inv * e1 + wf * inv * e2))
-    return out
-
-
-def pair_mahalanobis2(mapped, target, si, ti, src_cov, tgt_cov, rot, s):
-    """
-    Return ``e^T (s^2 R V_i R^T + V'_k)^-1 e`` for pairs (i, k) = (si, ti).
-
-    ``e = target[k] - mapped[i]`` with ``mapped`` the source points already
-    mapped by (R, t, s); ``src_cov``, ``tgt_cov`` (N, 3, 3) symmetric (only
-    the upper triangle of ``V'`` is read).  A pair whose matrix has no
-    positive determinant gets inf.
-    """
-    return _pair_mahalanobis2(_c(mapped), _c(target), _ci(si), _ci(ti),
-                              _c(src_cov), _c(tgt_cov), _c(rot), float(s))
-
-
-@jit
-def _covariance_status(flat, rtol, psd_rtol, block):
-    tiny = np.finfo(np.float64).tiny
-    n = flat.shape[0]
-    for start in range(0, n, block):
-        stop = min(n, start + block)
-        for p in range(start, stop):            # the twin's order of tests
-            for k in range(9):
-                if not np.isfinite(flat[p, k]):
-                    return p, 1
-        for p in range(start, stop):
-            scale = abs(flat[p, 0]) + abs(flat[p, 4]) + abs(flat[p, 8]) + tiny
-            asym = max(max(abs(flat[p, 1] - flat[p, 3]),
-                           abs(flat[p, 2] - flat[p, 6])),
-                       abs(flat[p, 5] - flat[p, 7]))
-            if asym > rtol * scale:
-                return p, 2
-        for p in range(start, stop):
-            xx, xy, xz = flat[p, 0], flat[p, 1], flat[p, 2]
-            yy, yz, zz = flat[p, 4], flat[p, 5], flat[p, 8]
-            tr = max(xx + yy + zz, 0.0)
-            tol = psd_rtol * tr
-            tol2 = tol * tr
-            det = (xx * (yy * zz - yz * yz) - xy * (xy * zz - yz * xz)
-                   + xz * (xy * yz - yy * xz))
-            if not (xx >= -tol and yy >= -tol and zz >= -tol
-                    and xx * yy - xy * xy >= -tol2
-                    and xx * zz - xz * xz >= -tol2
-                    and yy * zz - yz * yz >= -tol2 and det >= -tol2 * tr):
-                return p, 3
-    return -1, 0
-
-
-# What covariance_status found at its index.
-COVARIANCE_FAULTS = ("", "finite", "symmetric", "psd")
-
-
-def covariance_status(flat, rtol, psd_rtol, block=8192):
-    """
-    Return ``(index, fault)`` of the first (N, 9) row that is not a covariance.
-
-    ``fault`` is "finite", "symmetric" or "psd": the tests of
-    checks._check_block, its numpy twin, with the same tolerances and in
-    the same order (per block of ``block`` rows: finiteness of every row,
-    then symmetry, then the principal minors); ``(-1, "")`` when every row
-    passes.
-    """
-    i, code = _covariance_status(_c(flat), float(rtol), float(psd_rtol),
-                                 int(block))
-    return int(i), COVARIANCE_FAULTS[code]
+def _points(psi, pti, src):
+    """Point indices of the pairs (None: pair a is point a) and their count."""
+    if psi is None:
+        n = len(src)
+        a = np.arange(n, dtype=np.int64)
+        return a, a, n
+    return _ci(psi), _ci(pti), len(psi)
 
 
 def _index(index, covs, n):
@@ -516,12 +362,7 @@ def warm_up() -> float:
     c, rot = np.zeros(3), np.eye(3)
     for covs in (np.eye(3)[None], np.tile(np.eye(3), (4, 1, 1))):
         cost_derivatives(rot, c, 1.0, a, b, c, c, 1.0, covs, covs)
-        point_gradients(rot, c, 1.0, a, b, c, c, 1.0, covs, covs)
         weighted_sums(rot, 1.0, a, b, c, c, 1.0, covs, covs)
-    idx = np.arange(4)
-    covs = np.tile(np.eye(3), (4, 1, 1))
-    pair_mahalanobis2(a, b, idx, idx, covs, covs, rot, 1.0)
-    covariance_status(covs.reshape(4, 9), 1e-9, 1e-6)
     return time.perf_counter() - t0
 
 

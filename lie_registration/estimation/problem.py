@@ -19,7 +19,7 @@ from typing import Optional
 
 import numpy as np
 
-from lie_registration.estimation import degeneracy, kernels, so3
+from lie_registration.estimation import degeneracy, kernels, pair_kernels, so3
 from lie_registration.estimation.checks import MODELS
 from lie_registration.estimation.estimate import (pull_back_hessian,
                                                   SimilarityEstimate)
@@ -121,27 +121,25 @@ class Problem:
     """
 
     def __init__(self, src: Points, tgt: Points, vs: Optional[Covs],
-                 vt: Optional[Covs], centre: bool, cov_index=None):
+                 vt: Optional[Covs], centre: bool, cov_index=None,
+                 point_index=None):
         """
         Centre and scale the pairs (src[a], tgt[a]).
 
-        ``cov_index``: None, or (si, ti) when ``vs`` and ``vt`` are the
-        covariances of whole clouds and pair a has ``vs[si[a]]`` and
-        ``vt[ti[a]]`` (the pipeline's pairs: nothing is gathered).
+        ``cov_index`` / ``point_index``: None, or (si, ti) when ``vs``,
+        ``vt`` / ``src``, ``tgt`` are whole clouds' and pair a has
+        ``vs[si[a]]``, ``vt[ti[a]]`` / ``src[si[a]]``, ``tgt[ti[a]]`` (the
+        pipeline's pairs: nothing is gathered).
         """
-        n = src.shape[0]
-        if centre:
-            self.c = centroid(src)
-            self.cp = centroid(tgt)
-        else:
-            self.c = np.zeros(3)
-            self.cp = np.zeros(3)
-        a = src - self.c
-        spread = float(np.sqrt(np.einsum("ij,ij->", a, a) / n))
-        self.length = spread if spread > 0 else 1.0
-        self.inv_l = 1.0 / self.length
         self.src = np.ascontiguousarray(src, dtype=np.float64)
         self.tgt = np.ascontiguousarray(tgt, dtype=np.float64)
+        self.psi, self.pti = (None, None) if point_index is None else (
+            np.ascontiguousarray(i, dtype=np.int64) for i in point_index)
+        self.n = n = src.shape[0] if point_index is None else len(self.psi)
+        self.c, self.cp, spread2 = self._moments(centre)
+        spread = float(np.sqrt(spread2 / n))
+        self.length = spread if spread > 0 else 1.0
+        self.inv_l = 1.0 / self.length
         self.identity = vs is None and vt is None
         if cov_index is None:
             self.vs, self.vt = _point_major(vs, n), _point_major(vt, n)
@@ -150,7 +148,25 @@ class Problem:
             self.vs = np.ascontiguousarray(vs, dtype=np.float64)
             self.vt = np.ascontiguousarray(vt, dtype=np.float64)
             self.vsi, self.vti = cov_index
-        self.n = n
+
+    def _moments(self, centre: bool):
+        """Return (c, c', sum |r - c|^2) of the pairs (pair_kernels)."""
+        if self.psi is not None and kernels.ENABLED:
+            return pair_kernels.pair_moments(self.src, self.tgt, self.psi,
+                                             self.pti, centre)
+        src, tgt = self.paired()
+        if centre:
+            c, cp = centroid(src), centroid(tgt)
+        else:
+            c, cp = np.zeros(3), np.zeros(3)
+        a = src - c
+        return c, cp, float(np.einsum("ij,ij->", a, a))
+
+    def paired(self):
+        """Return the (N, 3) source and target points of the pairs."""
+        if self.psi is None:
+            return self.src, self.tgt
+        return self.src[self.psi], self.tgt[self.pti]
 
     @property
     def compiled(self) -> bool:
@@ -160,12 +176,14 @@ class Problem:
     @cached_property
     def r(self) -> np.ndarray:
         """(3, N) normalized source points (numpy twins)."""
-        return np.ascontiguousarray(((self.src - self.c) * self.inv_l).T)
+        return np.ascontiguousarray(((self.paired()[0] - self.c)
+                                     * self.inv_l).T)
 
     @cached_property
     def rp(self) -> np.ndarray:
         """(3, N) normalized target points (numpy twins)."""
-        return np.ascontiguousarray(((self.tgt - self.cp) * self.inv_l).T)
+        return np.ascontiguousarray(((self.paired()[1] - self.cp)
+                                     * self.inv_l).T)
 
     @cached_property
     def v9(self) -> np.ndarray:
@@ -233,7 +251,7 @@ class Problem:
             return self.derivatives_numpy(r, tn, s, full)
         bad, cost, g, h, wtrace = kernels.cost_derivatives(
             r, tn, s, self.src, self.tgt, self.c, self.cp, self.inv_l,
-            self.vs, self.vt, self.vsi, self.vti, full)
+            self.vs, self.vt, self.vsi, self.vti, full, self.psi, self.pti)
         if bad >= 0:
             return None
         if not full:
@@ -266,7 +284,7 @@ class Problem:
             return self.best_translation_numpy(r, s, tn)
         bad, wsum, rhs = kernels.weighted_sums(
             r, s, self.src, self.tgt, self.c, self.cp, self.inv_l, self.vs,
-            self.vt, self.vsi, self.vti)
+            self.vt, self.vsi, self.vti, self.psi, self.pti)
         if bad >= 0:
             return tn
         return np.linalg.solve(wsum[FULL9].reshape(3, 3), rhs)

@@ -30,7 +30,7 @@ number of parameters several times (at least 4p is enforced).
 
 import numpy as np
 
-from lie_registration.estimation import kernels
+from lie_registration.estimation import pair_kernels
 from lie_registration.estimation.checks import (as_covariances, as_points,
                                                 check_model, check_pair,
                                                 EstimationInputError)
@@ -60,33 +60,42 @@ def point_gradients(ev: Evaluation, s: float) -> np.ndarray:
 
 
 def pair_gradients(source, target, source_cov, target_cov,
-                   estimate: SimilarityEstimate, cov_index=None
-                   ) -> np.ndarray:
+                   estimate: SimilarityEstimate, pairs=None, groups=None,
+                   count: int = 0) -> np.ndarray:
     """
-    Return the (7, N) per-pair gradients ``dJ_a/d(w, t, s)`` at ``estimate``.
+    Return the (7, K) gradients ``dJ_a/d(w, t, s)`` at ``estimate``.
 
     In original coordinates (the rotation perturbed about the source
     origin, ``R <- exp([w]x) R`` with t fixed), so that gradients of
     different pair sets at different estimates can be compared, as a
     finite difference over re-associated pairs needs.  Inputs are trusted
-    (checked arrays of equal length); the sum over pairs is the gradient
-    of cost_and_gradient.  ``cov_index`` = (si, ti): the covariances are
-    whole clouds' and pair a has ``source_cov[si[a]]`` and
-    ``target_cov[ti[a]]`` (nothing gathered; problem.Problem).
+    (checked arrays); the sum over pairs is the gradient of
+    cost_and_gradient.  ``pairs`` = (si, ti): the points and covariances
+    are whole clouds' and pair a is ``source[si[a]]``, ``target[ti[a]]``
+    with ``source_cov[si[a]]``, ``target_cov[ti[a]]`` (nothing gathered);
+    None: pair a is point a of equal-length arrays.  ``groups`` None: one
+    column a pair (K = N); else pair a is added to column ``groups[a]`` of
+    K = ``count`` (sums by group, as a sandwich's cells need).
     """
     prob = Problem(np.asarray(source, float), np.asarray(target, float),
-                   source_cov, target_cov, centre=False, cov_index=cov_index)
+                   source_cov, target_cov, centre=False, cov_index=pairs,
+                   point_index=pairs)
     r, s = estimate.rotation, estimate.scale
     tn = prob.to_normalized(r, estimate.translation, s)
-    if prob.compiled:                   # kernels.point_gradients: one pass
-        bad, g = kernels.point_gradients(
+    if prob.compiled:               # pair_kernels.point_gradients: one pass
+        bad, g = pair_kernels.point_gradients(
             r, tn, s, prob.src, prob.tgt, prob.c, prob.cp, prob.inv_l,
-            prob.vs, prob.vt, prob.vsi, prob.vti)
+            prob.vs, prob.vt, prob.vsi, prob.vti, prob.psi, prob.pti,
+            groups, count)
         singular = bad >= 0
     else:
         ev = prob.evaluate(r, tn, s)
         singular = ev is None
-        g = None if singular else point_gradients(ev, s)
+        if not singular:
+            g = point_gradients(ev, s)
+            if groups is not None:
+                g = np.stack([np.bincount(groups, weights=row,
+                                          minlength=count) for row in g])
     if singular:
         raise EstimationInputError("s^2 R V R^T + V' is singular at the "
                                    "estimate")

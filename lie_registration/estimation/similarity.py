@@ -130,8 +130,10 @@ def refine_similarity(source: np.ndarray, target: np.ndarray, source_cov,
                       target_cov, initial, *, model: str = "similarity",
                       max_iterations: int = MAX_ITERATIONS, ftol: float = FTOL,
                       xtol: float = 1e-12, absolute_covariance: bool = False,
-                      statistics: bool = True,
-                      cov_index=None) -> SimilarityEstimate:
+                      statistics: bool = True, cov_index=None,
+                      point_index=None,
+                      translation_optimal: bool = False
+                      ) -> SimilarityEstimate:
     """
     ``estimate_similarity`` on inputs that are already checked.
 
@@ -141,7 +143,10 @@ def refine_similarity(source: np.ndarray, target: np.ndarray, source_cov,
     (R, t, s) tuple.  Nothing is checked again; the LM iterations and the
     statistics are those of estimate_similarity.  ``cov_index`` = (si, ti):
     the covariances are whole clouds' and pair a has ``source_cov[si[a]]``
-    and ``target_cov[ti[a]]`` (problem.Problem).
+    and ``target_cov[ti[a]]``; ``point_index`` likewise for the points
+    (problem.Problem).  ``translation_optimal``: the initial t is already
+    the best at the initial (R, s) (the pipeline's gate found it), so the
+    pass that would find it is skipped.
     """
     r, t, s = initial
     if model != "similarity":
@@ -150,9 +155,10 @@ def refine_similarity(source: np.ndarray, target: np.ndarray, source_cov,
         t = np.zeros(3)
     with single_blas_thread():
         prob = Problem(source, target, source_cov, target_cov,
-                       centre=(model != "rotation"), cov_index=cov_index)
+                       centre=(model != "rotation"), cov_index=cov_index,
+                       point_index=point_index)
         tn = prob.to_normalized(r, t, s)
-        if model != "rotation":
+        if model != "rotation" and not translation_optimal:
             tn = prob.best_translation(r, s, tn)
         return _levenberg_marquardt(prob, model, MODELS[model], r, tn, s,
                                     max_iterations, ftol, xtol,

@@ -39,7 +39,7 @@ from lie_registration.clouds.neighbours import NeighbourIndex
 from lie_registration.registration.association import Pairs
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.defaults import length
-from lie_registration.estimation import kernels, so3
+from lie_registration.estimation import kernels, pair_kernels, so3
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.sym3 import mahalanobis2
 
@@ -256,25 +256,33 @@ PLANE_EPSILON = 1e-3
 
 def gate(pairs: Pairs, mapped_source, target_points, source_cov,
          target_cov, estimate: SimilarityEstimate, probability: float,
-         inflation: float = 1.0) -> np.ndarray:
+         inflation: float = 1.0, sums: bool = False):
     """
     Return the mask of pairs that pass the chi-square gate.
 
     ``d^2 = e^T (s^2 R V R^T + V')^-1 e <= inflation * chi2(p, 3)`` with
     the target covariances as given (measurement plus pair term);
     ``mapped_source`` is the source already mapped by ``estimate``.  The
-    distances come from estimation/kernels.py's pair_mahalanobis2 (one
-    pass, no (M, 3, 3) temporaries), or its numpy twin ``pair_distances``.
+    test is estimation/pair_kernels.py's gate_pairs (one pass, no (M, 3, 3)
+    temporaries), or the numpy twin ``pair_distances``.  ``sums``: return
+    (mask, (sum W, sum W e)) over the pairs kept, ``W = V^-1`` as 6
+    entries (pair_kernels.gate_pairs): the best translation at the
+    estimate's R and s from the same pass.
     """
     limit = inflation * chi2_quantile(probability, 3)
     if kernels.ENABLED:
-        d2 = kernels.pair_mahalanobis2(
+        keep, w_sum, we_sum = pair_kernels.gate_pairs(
             mapped_source, target_points, pairs.source, pairs.target,
-            source_cov, target_cov, estimate.rotation, estimate.scale)
-    else:
-        d2 = pair_distances(pairs, mapped_source, target_points, source_cov,
-                            target_cov, estimate)
-    return d2 <= limit
+            source_cov, target_cov, estimate.rotation, estimate.scale, limit)
+        return (keep, (w_sum, we_sum)) if sums else keep
+    keep = pair_distances(pairs, mapped_source, target_points, source_cov,
+                          target_cov, estimate) <= limit
+    if not sums:
+        return keep
+    kept = pairs.select(keep)
+    return keep, pair_kernels.translation_sums_numpy(
+        mapped_source, target_points, kept.source, kept.target, source_cov,
+        target_cov, estimate.rotation, estimate.scale)
 
 
 @functools.lru_cache(maxsize=64)
@@ -285,7 +293,7 @@ def chi2_quantile(probability: float, dof: int) -> float:
 
 def pair_distances(pairs: Pairs, mapped_source, target_points, source_cov,
                    target_cov, estimate: SimilarityEstimate) -> np.ndarray:
-    """Numpy twin of kernels.pair_mahalanobis2: the gate's d^2 per pair."""
+    """Numpy twin of pair_kernels.gate_pairs: the gate's d^2 per pair."""
     e = target_points[pairs.target] - mapped_source[pairs.source]
     v = estimate.apply_covariances(source_cov[pairs.source]) + \
         target_cov[pairs.target]

@@ -1,7 +1,8 @@
 """
 Every compiled kernel of the package, compiled into numba's disk cache.
 
-Five modules hold numba kernels: estimation/kernels.py,
+These modules hold numba kernels: estimation/kernels.py,
+estimation/pair_kernels.py, estimation/check_kernels.py,
 estimation/robust_kernels.py, clouds/kernels.py, clouds/shape_kernels.py
 and registration/kernels.py.  Each compiles with
 ``cache=True``, so numba keeps the machine code in the ``__pycache__``
@@ -26,12 +27,13 @@ from typing import Dict, Tuple
 
 from lie_registration.clouds import kernels as cloud_kernels
 from lie_registration.clouds import shape_kernels
+from lie_registration.estimation import check_kernels, pair_kernels
 from lie_registration.estimation import kernels as estimation_kernels
 from lie_registration.estimation import robust_kernels
 from lie_registration.registration import kernels as registration_kernels
 
-MODULES = (estimation_kernels, robust_kernels, cloud_kernels, shape_kernels,
-           registration_kernels)
+MODULES = (estimation_kernels, pair_kernels, check_kernels, robust_kernels,
+           cloud_kernels, shape_kernels, registration_kernels)
 
 
 def warm_up() -> float:

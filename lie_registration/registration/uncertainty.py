@@ -129,18 +129,16 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
     """
     idx = np.asarray(MODELS[estimate.model])
 
-    def gradient(est, pairs, per_pair=False):
-        si, ti = pairs
-        g = pair_gradients(source[si], target[ti], source_cov,
-                           target_cov, est, cov_index=(si, ti))
-        return g if per_pair else g.sum(axis=1)
+    def gradient(est, pairs, groups, count):
+        # The pairs' gradients at est summed by group (uncertainty's cells,
+        # a finite difference's two pair sets).
+        return pair_gradients(source, target, source_cov, target_cov, est,
+                              pairs, groups, count)
 
     pairs = associate(estimate, (None, None))
-    psi = gradient(estimate, pairs, per_pair=True)[idx]
     labels = grid_groups(target[pairs[1]], cell)
     count = int(labels.max()) + 1 if len(labels) else 0
-    sums = np.stack([np.bincount(labels, weights=row, minlength=count)
-                     for row in psi])
+    sums = gradient(estimate, pairs, labels, count)[idx]
     meat = (sums @ sums.T) * (count / max(count - 1.0, 1.0))
     h = hessian[np.ix_(idx, idx)]
     if stiffness is not None:
@@ -162,7 +160,7 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
     sub = a_inv @ meat @ a_inv
     cov[np.ix_(idx, idx)] = 0.5 * (sub + sub.T)
     newton = np.zeros(7)
-    newton[idx] = -a_inv @ psi.sum(axis=1)
+    newton[idx] = -a_inv @ sums.sum(axis=1)
     return Uncertainty(cov, stiff, count, stable, ratio, newton)
 
 
@@ -189,12 +187,13 @@ def _stiffness(source, target, estimate, associate, gradient, idx, voxel,
 
     def both(est):
         # The gradient on the pairs re-associated at est and on the base
-        # pairs, from one evaluation of the pairs' gradients.
+        # pairs, from one pass over the pairs' gradients.
         new = associate(est, subsets, False)
+        which = np.ones(len(new[0]) + len(base[0]), dtype=np.int64)
+        which[:len(new[0])] = 0
         g = gradient(est, (np.concatenate([new[0], base[0]]),
-                           np.concatenate([new[1], base[1]])), per_pair=True)
-        m = len(new[0])
-        return g[:, :m].sum(axis=1), g[:, m:].sum(axis=1)
+                           np.concatenate([new[1], base[1]])), which, 2)
+        return g[:, 0], g[:, 1]
 
     for k in idx:
         step = np.zeros(7)
