@@ -13,14 +13,14 @@ to first order (-0.02 %).
 A registration asks for the nearest neighbours of the same points many
 times, each time moved a little (an outer iteration, a step of the
 stiffness's finite differences, the verdict's overlap).  ``NearestCache``
-keeps each query's K nearest points from its last look-up in the tree
+keeps K candidates of each query from its last look-up in the tree
 (clouds/neighbours.py) and answers from them while it can prove the
 answer exact: a query that moved by delta from where it was looked up is
-at least ``reach - delta`` from every point outside its candidates
-(``reach``: the distance of the K-th), so the nearest candidate is the
-nearest point when it lies within that (registration/kernels.py,
-nearest_among).  Only the queries it cannot prove go back to the tree.
-The answers are those of a tree query of every point (up to exact ties).
+at least ``reach - delta`` from every point outside its candidates, so
+the nearest candidate is the nearest point when it lies within that
+(registration/kernels.py, nearest_among).  Only the queries it cannot
+prove go back to the tree.  The answers are those of a tree query of every
+point (up to exact ties).
 """
 
 from dataclasses import dataclass
@@ -43,6 +43,9 @@ class Pairs:
 
     source: np.ndarray          # (M,) indices into the source
     target: np.ndarray          # (M,) indices into the target
+    # (sum W, sum W e) at the estimate that gated them, when the gate had
+    # them (correspondence.gate): the best translation at its R and s.
+    translation_sums: Optional[tuple] = None
 
     def select(self, mask: np.ndarray) -> "Pairs":
         """Return the pairs where ``mask`` is true."""
@@ -62,55 +65,37 @@ class NearestCache:
         self.reach = np.full(num_queries, -1.0)
         self.lookups = 0                # queries answered by the tree
 
-    def nearest(self, positions: np.ndarray, rows=None,
+    def nearest(self, points: np.ndarray, a=None, b=None, rows=None,
                 max_distance: float = np.inf):
         """
-        Return (index, squared distance) of each query's nearest point.
+        Return (index, squared distance, position) of each query's nearest.
 
-        ``positions`` (Q, 3) are the queries ``rows`` (None: all, in order)
-        where they are now.  Exact where the distance is within
+        The queries are ``a @ points[rows[q]] + b`` (``a`` None: the
+        identity; ``b`` None: zero; ``rows`` None: all, in order), their
+        positions the last array.  Exact where the distance is within
         ``max_distance``; beyond it, only the fact is (kernels.py).
         """
-        sel = slice(None) if rows is None else rows
-        points = self.index.points
+        rows = (np.arange(len(points)) if rows is None
+                else np.asarray(rows, dtype=np.int64))
+        a = np.eye(3) if a is None else a
+        b = np.zeros(3) if b is None else b
         run = (kernels.nearest_among if kernels.enabled()
                else kernels.nearest_among_numpy)
-        idx, d2, ok = run(positions, self.base[sel], self.candidates[sel],
-                          self.reach[sel], points, max_distance)
+        idx, d2, ok, pos = run(points, rows, a, b, self.base,
+                               self.candidates, self.reach,
+                               self.index.points, max_distance)
         bad = np.flatnonzero(~ok)
         if len(bad):
-            nbr, dd = self.index.knn(positions[bad], self.k)
-            where = bad if rows is None else np.asarray(rows)[bad]
-            self.base[where] = positions[bad]
+            where = rows[bad]
+            nbr, dd = self.index.knn(pos[bad], self.k)
+            self.base[where] = pos[bad]
             self.candidates[where] = nbr
-            self.reach[where] = (np.sqrt(dd[:, -1]) if self.k < len(points)
-                                 else np.inf)
+            self.reach[where] = (np.sqrt(dd[:, -1]) if self.k < len(
+                self.index) else np.inf)
             idx[bad] = nbr[:, 0]
             d2[bad] = dd[:, 0]
             self.lookups += len(bad)
-        return idx, d2
-
-
-class Associator:
-    """Nearest-neighbour pairs of moving queries into one cloud's tree."""
-
-    def __init__(self, index: NeighbourIndex, num_queries: int):
-        """Pair queries 0..num_queries-1 with the points of ``index``."""
-        self.index = index
-        self.points = index.points
-        self.cache = NearestCache(index, num_queries)
-
-    def nearest(self, mapped: np.ndarray, max_distance: float, rows=None
-                ) -> Pairs:
-        """
-        Return the pairs whose nearest point lies within max_distance.
-
-        ``mapped`` are the queries ``rows`` (None: all) where they are now;
-        the pairs' first indices count positions in ``mapped``.
-        """
-        idx, d2 = self.cache.nearest(mapped, rows, max_distance)
-        ok = np.flatnonzero(d2 <= max_distance * max_distance)
-        return Pairs(ok, idx[ok])
+        return idx, d2, pos
 
 
 class SymmetricAssociator:
@@ -122,20 +107,22 @@ class SymmetricAssociator:
     nearest source within max_distance / s in the source frame, the same
     distance in the target frame): the forward pairs first, then the
     reverse pairs that are not already among them (mutual nearest
-    neighbours appear once).  ``mapped`` is the source already mapped by
-    ``estimate`` when the caller has it.
+    neighbours appear once).  ``mapped`` then holds the forward queries'
+    positions: the source points (the queried rows) mapped by the
+    estimate.
     """
 
     def __init__(self, source_index: NeighbourIndex,
                  target_index: NeighbourIndex):
         """Pair two clouds through their trees (built by the caller once)."""
-        self.forward = Associator(target_index, len(source_index))
-        self.reverse = Associator(source_index, len(target_index))
-        self.num_target = len(target_index)
+        self.forward = NearestCache(target_index, len(source_index))
+        self.reverse = NearestCache(source_index, len(target_index))
+        self.source = source_index.points
+        self.target = target_index.points
+        self.mapped = None
 
     def pairs(self, estimate: SimilarityEstimate, max_distance: float,
-              mapped: Optional[np.ndarray] = None, source_subset=None,
-              target_subset=None) -> Pairs:
+              source_subset=None, target_subset=None) -> Pairs:
         """
         Return the pooled pairs under ``estimate``.
 
@@ -144,32 +131,32 @@ class SymmetricAssociator:
         subsample for a cheaper estimate of how the pairs move,
         uncertainty.py).
         """
-        src_pts = self.reverse.points
-        tgt_pts = self.forward.points
-        src_q = source_subset
-        tgt_q = target_subset
-        if mapped is None:
-            mapped = estimate.apply(src_pts if src_q is None
-                                    else src_pts[src_q])
-        elif src_q is not None:
-            mapped = mapped[src_q]
-        fwd = self.forward.nearest(mapped, max_distance, src_q)
-        back = _unmap(estimate, tgt_pts if tgt_q is None else tgt_pts[tgt_q])
-        rev = self.reverse.nearest(back, max_distance / estimate.scale,
-                                   tgt_q)
-        # A reverse pair duplicates a forward one when the two points are
-        # each other's nearest neighbours: drop those (O(n), no sort).
-        src_fwd = fwd.source if src_q is None else src_q[fwd.source]
-        partner = np.full(len(src_pts), -1, dtype=np.int64)
-        partner[src_fwd] = fwd.target
-        rev_src = rev.target
-        rev_tgt = rev.source if tgt_q is None else tgt_q[rev.source]
-        new = partner[rev_src] != rev_tgt
-        return Pairs(np.concatenate([src_fwd, rev_src[new]]),
-                     np.concatenate([fwd.target, rev_tgt[new]]))
+        s = estimate.scale
+        fwd, back = maps(estimate)
+        f_idx, f_d2, self.mapped = self.forward.nearest(
+            self.source, *fwd, source_subset, max_distance)
+        r_idx, r_d2, _ = self.reverse.nearest(
+            self.target, *back, target_subset, max_distance / s)
+        f_rows = (np.arange(len(self.source)) if source_subset is None
+                  else source_subset)
+        r_rows = (np.arange(len(self.target)) if target_subset is None
+                  else target_subset)
+        pool = (kernels.pool_pairs if kernels.enabled()
+                else kernels.pool_pairs_numpy)
+        back_distance = max_distance / s
+        si, ti = pool((f_rows, f_idx, f_d2, max_distance * max_distance),
+                      (r_rows, r_idx, r_d2, back_distance * back_distance),
+                      len(self.source))
+        return Pairs(si, ti)
 
 
-def _unmap(estimate: SimilarityEstimate, points: np.ndarray) -> np.ndarray:
-    """Map target points into the source frame: R^T (r' - t) / s."""
-    return (points - estimate.translation) @ estimate.rotation \
-        / estimate.scale
+def maps(estimate: SimilarityEstimate):
+    """
+    Return ((A, b), (A', b')): the estimate and its inverse as affine maps.
+
+    ``A r + b = s R r + t`` maps source into target coordinates, ``A' r' +
+    b' = R^T (r' - t) / s`` back.
+    """
+    r, t, s = estimate.rotation, estimate.translation, estimate.scale
+    back = r.T / s
+    return (s * r, t), (back, -back @ t)

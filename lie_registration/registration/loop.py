@@ -17,11 +17,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from lie_registration.estimation import so3
-from lie_registration.estimation.checks import (check_pair,
+from lie_registration.estimation.checks import (check_index_pairs,
+                                                check_pair,
                                                 EstimationInputError, MODELS)
 from lie_registration.estimation.estimate import SimilarityEstimate
+from lie_registration.estimation.sym3 import FULL9
 from lie_registration.estimation.similarity import (MAX_ITERATIONS,
                                                     refine_similarity)
+from lie_registration.registration import kernels
 from lie_registration.registration.anderson import Anderson
 from lie_registration.registration.association import Pairs
 from lie_registration.registration.config import RegistrationConfig
@@ -82,11 +85,10 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
     accel = Anderson(current, radius * current.scale)
     state = LoopState(current, None, 0, False, "outer iteration limit",
                       max_distance)
-    mapped = current.apply(prob.src.points)
     for iteration in range(1, max_iterations + 1):
         t0 = time.perf_counter()
         pairs = prob.associate(current, max_distance,
-                               gate_inflation(est, prob.absolute), mapped)
+                               gate_inflation(est, prob.absolute))
         timing["association"] += time.perf_counter() - t0
         if len(pairs.source) < min_pairs(cfg):
             raise RegistrationError(
@@ -97,10 +99,9 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
         # One LM step per association (as ICP and GICP take one Gauss-
         # Newton step); the full ML solve runs once the pairs have settled.
         si, ti = pairs.source, pairs.target
-        est = estimate(prob.src.points[si], prob.tgt.points[ti],
-                       prob.src_cov, prob.tgt_cov, cfg, current,
-                       prob.absolute, 1, statistics=False,
-                       cov_index=(si, ti))
+        est = estimate(prob.src.points, prob.tgt.points, prob.src_cov,
+                       prob.tgt_cov, cfg, *_best_start(current, pairs, cfg),
+                       prob.absolute, 1, statistics=False, pairs=(si, ti))
         timing["estimation"] += time.perf_counter() - t0
         change = _change(est, current)
         within = _in_sd(est, current) <= PRECISION_TOLERANCE
@@ -109,12 +110,8 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
         # The next estimate: Anderson's extrapolation of the plain steps
         # (anderson.py), the plain step where it is refused.
         current = accel.step(current, est) or est
-        mapped = est.apply(prob.src.points)
-        residual = np.linalg.norm(prob.tgt.points[ti] - mapped[si], axis=1)
-        if current is not est:
-            mapped = current.apply(prob.src.points)
-        max_distance = float(np.clip(3.0 * np.sqrt(np.mean(residual ** 2)),
-                                     floor, max_distance))
+        rms = np.sqrt(_residual_sum(prob, pairs, est) / len(si))
+        max_distance = float(np.clip(3.0 * rms, floor, max_distance))
         state = LoopState(est, pairs, iteration, False,
                           "outer iteration limit", max_distance)
         small = within or (change[0] <= ROTATION_TOLERANCE
@@ -133,25 +130,48 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
     return state
 
 
-def estimate(src, tgt, src_cov, tgt_cov, cfg, start, absolute,
-             max_iterations, statistics=True, cov_index=None):
+def _best_start(current, pairs: Pairs, cfg):
+    """
+    Return (start, whether its translation is the best at its R and s).
+
+    The gate summed W and W e over the pairs it kept (Pairs): the best
+    translation is then ``t + (sum W)^-1 sum W e``, without a pass of its
+    own (estimation/problem.py's best_translation finds the same).
+    """
+    if pairs.translation_sums is None or cfg.estimation.model == "rotation":
+        return current, False
+    w_sum, we_sum = pairs.translation_sums
+    step = np.linalg.solve(w_sum[FULL9].reshape(3, 3), we_sum)
+    return SimilarityEstimate(rotation=current.rotation,
+                              translation=current.translation + step,
+                              scale=current.scale, model=current.model), True
+
+
+def estimate(src, tgt, src_cov, tgt_cov, cfg, start, optimal, absolute,
+             max_iterations, statistics=True, pairs=None):
     """
     ML estimate on pairs (points and covariances checked before).
 
-    ``cov_index`` = (si, ti): the covariances are whole clouds' and pair a
-    has ``src_cov[si[a]]``, ``tgt_cov[ti[a]]`` (refine_similarity).
+    ``optimal``: the start's translation is the best at its R and s
+    (refine_similarity's translation_optimal).  ``pairs`` = (si, ti): the
+    points and covariances are whole clouds' and pair a is ``src[si[a]]``,
+    ``tgt[ti[a]]`` with ``src_cov[si[a]]``, ``tgt_cov[ti[a]]``
+    (refine_similarity, nothing gathered); None: pair a is point a.
     """
     e = cfg.estimation
     try:
         # Points and covariances were checked once, when the clouds were
         # made: no second validation per outer iteration.
-        check_pair(src, tgt)
+        if pairs is None:
+            check_pair(src, tgt)
+        else:
+            check_index_pairs(src, tgt, *pairs)
         return refine_similarity(
             src, tgt, src_cov, tgt_cov,
             (start.rotation, start.translation, start.scale), model=e.model,
             max_iterations=max_iterations,
             absolute_covariance=absolute, statistics=statistics,
-            cov_index=cov_index)
+            cov_index=pairs, point_index=pairs, translation_optimal=optimal)
     except EstimationInputError as err:
         raise RegistrationError(f"estimation failed: {err}") from None
 
@@ -183,6 +203,14 @@ def _in_sd(est: SimilarityEstimate, previous: SimilarityEstimate) -> float:
     return float(np.sqrt(max(d @ est.hessian @ d, 0.0)) / est.noise_level)
 
 
+def _residual_sum(prob, pairs: Pairs, est: SimilarityEstimate) -> float:
+    """Return the sum of the pairs' squared distances under est."""
+    run = (kernels.residual_sum if kernels.enabled()
+           else kernels.residual_sum_numpy)
+    return run(prob.src.points, prob.tgt.points, pairs.source, pairs.target,
+               est.scale * est.rotation, est.translation)
+
+
 def _same_pairs(a, b) -> bool:
     return (len(a.source) == len(b.source)
             and np.array_equal(a.source, b.source)
@@ -191,7 +219,6 @@ def _same_pairs(a, b) -> bool:
 
 def estimate_on(prob, pairs: Pairs, start) -> SimilarityEstimate:
     """Solve the full ML estimate on the given pairs."""
-    si, ti = pairs.source, pairs.target
-    return estimate(prob.src.points[si], prob.tgt.points[ti], prob.src_cov,
-                    prob.tgt_cov, prob.cfg, start, prob.absolute,
-                    MAX_ITERATIONS, cov_index=(si, ti))
+    return estimate(prob.src.points, prob.tgt.points, prob.src_cov,
+                    prob.tgt_cov, prob.cfg, start, False, prob.absolute,
+                    MAX_ITERATIONS, pairs=(pairs.source, pairs.target))

@@ -230,7 +230,7 @@ def _register_index(source, target, cfg, initial, timing, t_start):
         keep = est.inliers
     else:
         est = estimate(src.points, tgt.points, src.covariances,
-                       tgt.covariances, cfg, start, absolute,
+                       tgt.covariances, cfg, start, False, absolute,
                        MAX_ITERATIONS)
         keep = np.ones(len(src), bool)
     timing["estimation"] = time.perf_counter() - t0

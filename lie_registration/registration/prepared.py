@@ -133,21 +133,23 @@ class PairProblem:
         return True
 
     def associate(self, est, max_distance: float, inflation: float,
-                  mapped=None, subsets=(None, None)) -> Pairs:
+                  subsets=(None, None)) -> Pairs:
         """
         Symmetric pairs within max_distance, gated (inflation inf: none).
 
         ``subsets``: (source, target) index arrays that restrict the
-        queries of each direction (SymmetricAssociator.pairs).
+        queries of each direction (SymmetricAssociator.pairs).  Gated
+        pairs carry the gate's translation sums (Pairs).
         """
-        gated = np.isfinite(inflation)
-        if mapped is None and (gated or subsets[0] is None):
-            mapped = est.apply(self.src.points)
-        pairs = self.assoc.pairs(est, max_distance, mapped, *subsets)
-        if gated and len(pairs.source):
-            pairs = pairs.select(gate(
+        pairs = self.assoc.pairs(est, max_distance, *subsets)
+        if np.isfinite(inflation) and len(pairs.source):
+            mapped = (self.assoc.mapped if subsets[0] is None
+                      else est.apply(self.src.points))
+            keep, sums = gate(
                 pairs, mapped, self.tgt.points, self.src_cov, self.tgt_cov,
-                est, GATING_PROBABILITY, inflation))
+                est, GATING_PROBABILITY, inflation, sums=True)
+            pairs = pairs.select(keep)
+            pairs.translation_sums = sums
         return pairs
 
 

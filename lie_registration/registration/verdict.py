@@ -37,6 +37,7 @@ from scipy.stats import chi2
 
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.registration import defaults
+from lie_registration.registration.association import maps
 from lie_registration.registration.loop import KISS_ROUNDS
 
 # A right result is within these (the basin test's definition).
@@ -77,11 +78,13 @@ def cell_size(points: np.ndarray, voxel: float) -> float:
 
 def _fitness(assoc, est: SimilarityEstimate, distance: float):
     """Fractions of source and target points within distance of the other."""
-    fwd = assoc.forward.nearest(est.apply(assoc.reverse.points), distance)
-    rev = assoc.reverse.nearest(est.inverse().apply(assoc.forward.points),
-                                distance / est.scale)
-    n_s, n_t = len(assoc.reverse.points), len(assoc.forward.points)
-    return len(fwd.source) / n_s, len(rev.source) / n_t
+    fwd, back = maps(est)
+    near = distance / est.scale
+    d2_f = assoc.forward.nearest(assoc.source, *fwd,
+                                 max_distance=distance)[1]
+    d2_r = assoc.reverse.nearest(assoc.target, *back, max_distance=near)[1]
+    return (np.count_nonzero(d2_f <= distance * distance) / len(d2_f),
+            np.count_nonzero(d2_r <= near * near) / len(d2_r))
 
 
 def _covariance_sd(covs: np.ndarray) -> float:
