@@ -78,6 +78,40 @@ def test_cost_derivatives_match_numpy(case, rng):
         assert cost_only.cost == cost and cost_only.hessian is None
 
 
+def test_residual_kernel_matches_numpy_and_one_singularity_test(rng):
+    """
+    The one pair kernel: q, e, M, W, u as Problem.evaluate; one singular rule.
+
+    A pair whose V is invertible in exact arithmetic but has det below
+    SINGULAR tr^3 (a flat source and target with the same normal) is
+    singular for the kernel, every pass that inlines it and the twins.
+    """
+    prob, rot = _problem(rng, 300)
+    r, tn, s = random_rotation(rng, 0.2) @ rot, rng.normal(size=3), 1.3
+    ok, q, e, u, m6, w6 = pair_kernels.residuals(
+        r, tn, s, prob.src, prob.tgt, prob.c, prob.cp, prob.inv_l, prob.vs,
+        prob.vt)
+    ev = prob.evaluate(r, tn, s)
+    assert ok.all()
+    for x, y in ((q, ev.q), (e, ev.e), (u, ev.u), (m6, ev.m6), (w6, ev.w6)):
+        _close(x, y)
+    prob, _ = _problem(rng, 300)            # fresh: no cached twins
+    flat = np.diag([1.0, 1.0, 1e-22])
+    prob.vs[41] = r.T @ flat @ r            # R V R^T = flat
+    prob.vt[41] = flat
+    ok = pair_kernels.residuals(r, tn, s, prob.src, prob.tgt, prob.c,
+                                prob.cp, prob.inv_l, prob.vs, prob.vt)[0]
+    assert np.flatnonzero(~ok).tolist() == [41] == [
+        prob.singular_point(r, s)]
+    args = (prob.src, prob.tgt, prob.c, prob.cp, prob.inv_l, prob.vs,
+            prob.vt)
+    assert ek.cost_derivatives(r, tn, s, *args)[0] == 41
+    assert ek.weighted_sums(r, s, *args)[0] == 41
+    assert pair_kernels.point_gradients(r, tn, s, *args)[0] == 41
+    assert prob.evaluate(r, tn, s) is None
+    np.testing.assert_array_equal(prob.best_translation_numpy(r, s, tn), tn)
+
+
 def test_point_gradients_match_numpy(rng):
     """Per-point gradients as sandwich.point_gradients, summing to g."""
     from lie_registration.estimation.sandwich import point_gradients

@@ -13,6 +13,11 @@ to 1e-12 on random inputs, test/test_kernels.py):
   + ``gauss_newton_hessian`` (problem.py).
 * ``weighted_sums``: ``sum W_a`` and ``sum W_a (r'_a - s R r_a)``, the
   best translation at fixed (R, s); twin: ``Problem.best_translation``.
+
+Both, and pair_kernels.point_gradients, get each pair's residual and
+weight from one inlined kernel, ``_residual`` (Eqs. (7)-(8), with the one
+singularity test ``SINGULAR``); pair_kernels.residuals runs it over all
+pairs for its test against ``Problem.evaluate``.
 Pairs are indices into whole clouds (``psi``, ``pti`` for the points,
 ``vsi``, ``vti`` for the covariances), so that the pipeline's pairs are
 read where they lie and nothing is gathered per iteration.  The kernels of
@@ -98,20 +103,80 @@ def _rotated9(r00, r01, r02, r10, r11, r12, r20, r21, r22, v, i, scale):
             t20 * r20 + t21 * r21 + t22 * r22)
 
 
+# A pair's V = s^2 R V R^T + V' (Eq. (8)) counts as singular unless
+# det V > SINGULAR tr(V)^3: free of the length unit (both sides scale as
+# length^6), and the one test of every kernel and of the numpy twins.
+SINGULAR = 1e-15
+
+
+def regular(det, tr):
+    """Whether V with this determinant and trace is invertible (numpy)."""
+    return det > SINGULAR * tr ** 3
+
+
+def _inline(function):
+    """Compile for inlining into the calling kernel (numba IR level)."""
+    if numba is None:               # pragma: no cover
+        return function
+    return numba.njit(inline="always", fastmath=False)(function)
+
+
+@_inline
+def _residual(rot9, s, tn3, c3, cp3, inv_l, l2, src, tgt, i, k, vs, vt, vi,
+              vj):
+    """
+    One pair's residual and weight in normalized coordinates: the kernel.
+
+    The pair is ``src[i]``, ``tgt[k]`` with ``vs[vi]``, ``vt[vj]``; ``r^ =
+    (r - c) inv_l``, ``q = R r^``, ``e = r'^ - s q - t^`` (Eq. (7)), ``M =
+    R V R^T``, ``W = (s^2 M + V')^-1`` (Eq. (8), covariances times ``l2 =
+    inv_l^2``), ``u = W e``.  Returns (regular, q, e, M, W, u) as 22
+    scalars (M and W as xx xy xz yy yz zz); W and u are meaningless when
+    not regular.  Inlined, so the caller's loop keeps them in registers.
+    """
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot9
+    t0, t1, t2 = tn3
+    x0 = (src[i, 0] - c3[0]) * inv_l
+    x1 = (src[i, 1] - c3[1]) * inv_l
+    x2 = (src[i, 2] - c3[2]) * inv_l
+    q0 = r00 * x0 + r01 * x1 + r02 * x2
+    q1 = r10 * x0 + r11 * x1 + r12 * x2
+    q2 = r20 * x0 + r21 * x1 + r22 * x2
+    e0 = (tgt[k, 0] - cp3[0]) * inv_l - s * q0 - t0
+    e1 = (tgt[k, 1] - cp3[1]) * inv_l - s * q1 - t1
+    e2 = (tgt[k, 2] - cp3[2]) * inv_l - s * q2 - t2
+    ma, mb, mc, md, me, mf = _rotated9(
+        r00, r01, r02, r10, r11, r12, r20, r21, r22, vs, vi, l2)
+    s2 = s * s
+    a = s2 * ma + vt[vj, 0, 0] * l2
+    b = s2 * mb + vt[vj, 0, 1] * l2
+    cc = s2 * mc + vt[vj, 0, 2] * l2
+    d = s2 * md + vt[vj, 1, 1] * l2
+    e = s2 * me + vt[vj, 1, 2] * l2
+    f = s2 * mf + vt[vj, 2, 2] * l2
+    wa, wb, wc, wd, we, wf, det = _cofactors(a, b, cc, d, e, f)
+    tr = a + d + f
+    ok = det > SINGULAR * (tr * tr * tr)
+    inv = 1.0 / (det if det > 0 else 1.0)
+    wa *= inv
+    wb *= inv
+    wc *= inv
+    wd *= inv
+    we *= inv
+    wf *= inv
+    u0 = wa * e0 + wb * e1 + wc * e2
+    u1 = wb * e0 + wd * e1 + we * e2
+    u2 = wc * e0 + we * e1 + wf * e2
+    return (ok, q0, q1, q2, e0, e1, e2, ma, mb, mc, md, me, mf,
+            wa, wb, wc, wd, we, wf, u0, u1, u2)
+
+
 @jit
-def _cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, l2, vs, vt, psi,
-                      pti, vsi, vti, derivatives):
-    # Scalars only inside the loop: stores into arrays would make LLVM
-    # reload every input after each point (it cannot rule out aliasing).
-    # The W of Eq. (8) is written out here and in _weighted_sums rather
-    # than shared through a helper returning it: that measured 25-70 %
-    # slower (numba does not flatten the returned tuple).
-    r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
-    r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
-    r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
-    c0, c1, c2 = c[0], c[1], c[2]
-    p0, p1, p2 = cp[0], cp[1], cp[2]
-    t0, t1, t2 = tn[0], tn[1], tn[2]
+def _cost_derivatives(rot9, tn3, s, src, tgt, c3, cp3, inv_l, l2, vs, vt,
+                      psi, pti, vsi, vti, derivatives):
+    # Scalars only inside the loop (R, t, c as tuples, _residual inlined):
+    # stores into arrays would make LLVM reload every input after each
+    # point (it cannot rule out aliasing).
     s2 = s * s
     cost = wtrace = 0.0
     g0 = g1 = g2 = g3 = g4 = g5 = g6 = 0.0
@@ -123,40 +188,12 @@ def _cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, l2, vs, vt, psi,
     hq0 = hq1 = hq2 = 0.0
     hss = 0.0
     for p in range(psi.shape[0]):
-        i = psi[p]
-        k = pti[p]
-        x0 = (src[i, 0] - c0) * inv_l
-        x1 = (src[i, 1] - c1) * inv_l
-        x2 = (src[i, 2] - c2) * inv_l
-        q0 = r00 * x0 + r01 * x1 + r02 * x2
-        q1 = r10 * x0 + r11 * x1 + r12 * x2
-        q2 = r20 * x0 + r21 * x1 + r22 * x2
-        e0 = (tgt[k, 0] - p0) * inv_l - s * q0 - t0
-        e1 = (tgt[k, 1] - p1) * inv_l - s * q1 - t1
-        e2 = (tgt[k, 2] - p2) * inv_l - s * q2 - t2
-        ma, mb, mc, md, me, mf = _rotated9(
-            r00, r01, r02, r10, r11, r12, r20, r21, r22, vs, vsi[p], l2)
-        j = vti[p]
-        a = s2 * ma + vt[j, 0, 0] * l2
-        b = s2 * mb + vt[j, 0, 1] * l2
-        cc = s2 * mc + vt[j, 0, 2] * l2
-        d = s2 * md + vt[j, 1, 1] * l2
-        e = s2 * me + vt[j, 1, 2] * l2
-        f = s2 * mf + vt[j, 2, 2] * l2
-        wa, wb, wc, wd, we, wf, det = _cofactors(a, b, cc, d, e, f)
-        tr = a + d + f
-        if not det > 1e-15 * (tr * tr * tr):
+        (ok, q0, q1, q2, e0, e1, e2, ma, mb, mc, md, me, mf, wa, wb, wc, wd,
+         we, wf, u0, u1, u2) = _residual(rot9, s, tn3, c3, cp3, inv_l, l2,
+                                         src, tgt, psi[p], pti[p], vs, vt,
+                                         vsi[p], vti[p])
+        if not ok:
             return p, 0.0, np.zeros(7), np.zeros((7, 7)), 0.0
-        inv = 1.0 / (det if det > 0 else 1.0)
-        wa *= inv
-        wb *= inv
-        wc *= inv
-        wd *= inv
-        we *= inv
-        wf *= inv
-        u0 = wa * e0 + wb * e1 + wc * e2
-        u1 = wb * e0 + wd * e1 + we * e2
-        u2 = wc * e0 + we * e1 + wf * e2
         cost += e0 * u0 + e1 * u1 + e2 * u2       # Eq. (9), times 2
         wtrace += wa + wd + wf
         if not derivatives:
@@ -257,56 +294,31 @@ def cost_derivatives(rot, tn, s, src, tgt, c, cp, inv_l, vs, vt, vsi=None,
     """
     psi, pti, n = _points(psi, pti, src)
     return _cost_derivatives(
-        _c(rot), _c(tn), float(s), _c(src), _c(tgt), _c(c), _c(cp),
+        _t9(rot), _t3(tn), float(s), _c(src), _c(tgt), _t3(c), _t3(cp),
         float(inv_l), float(inv_l) ** 2, _c(vs), _c(vt), psi, pti,
         _index(vsi, vs, n), _index(vti, vt, n), bool(derivatives))
 
 
 @jit
-def _weighted_sums(rot, s, src, tgt, c, cp, inv_l, l2, vs, vt, psi, pti, vsi,
-                   vti):
-    r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
-    r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
-    r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
-    c0, c1, c2 = c[0], c[1], c[2]
-    p0, p1, p2 = cp[0], cp[1], cp[2]
-    s2 = s * s
+def _weighted_sums(rot9, s, src, tgt, c3, cp3, inv_l, l2, vs, vt, psi, pti,
+                   vsi, vti):
     sa = sb = sc = sd = se = sf = 0.0
     h0 = h1 = h2 = 0.0
+    zero = (0.0, 0.0, 0.0)          # t^ = 0: e is r'^ - s R r^
     for p in range(psi.shape[0]):
-        ma, mb, mc, md, me, mf = _rotated9(
-            r00, r01, r02, r10, r11, r12, r20, r21, r22, vs, vsi[p], l2)
-        j = vti[p]
-        wa, wb, wc, wd, we, wf, det = _cofactors(
-            s2 * ma + vt[j, 0, 0] * l2, s2 * mb + vt[j, 0, 1] * l2,
-            s2 * mc + vt[j, 0, 2] * l2, s2 * md + vt[j, 1, 1] * l2,
-            s2 * me + vt[j, 1, 2] * l2, s2 * mf + vt[j, 2, 2] * l2)
-        if not det > 0:
+        r = _residual(rot9, s, zero, c3, cp3, inv_l, l2, src, tgt, psi[p],
+                      pti[p], vs, vt, vsi[p], vti[p])
+        if not r[0]:
             return p, np.zeros(6), np.zeros(3)
-        inv = 1.0 / det
-        wa *= inv
-        wb *= inv
-        wc *= inv
-        wd *= inv
-        we *= inv
-        wf *= inv
-        i = psi[p]
-        k = pti[p]
-        x0 = (src[i, 0] - c0) * inv_l
-        x1 = (src[i, 1] - c1) * inv_l
-        x2 = (src[i, 2] - c2) * inv_l
-        d0 = (tgt[k, 0] - p0) * inv_l - s * (r00 * x0 + r01 * x1 + r02 * x2)
-        d1 = (tgt[k, 1] - p1) * inv_l - s * (r10 * x0 + r11 * x1 + r12 * x2)
-        d2 = (tgt[k, 2] - p2) * inv_l - s * (r20 * x0 + r21 * x1 + r22 * x2)
-        sa += wa
-        sb += wb
-        sc += wc
-        sd += wd
-        se += we
-        sf += wf
-        h0 += wa * d0 + wb * d1 + wc * d2
-        h1 += wb * d0 + wd * d1 + we * d2
-        h2 += wc * d0 + we * d1 + wf * d2
+        sa += r[13]
+        sb += r[14]
+        sc += r[15]
+        sd += r[16]
+        se += r[17]
+        sf += r[18]
+        h0 += r[19]
+        h1 += r[20]
+        h2 += r[21]
     return -1, np.array([sa, sb, sc, sd, se, sf]), np.array([h0, h1, h2])
 
 
@@ -317,11 +329,11 @@ def weighted_sums(rot, s, src, tgt, c, cp, inv_l, vs, vt, vsi=None,
 
     ``W_a = (s^2 R V0[r_a] R^T + V0[r'_a])^-1`` in normalized coordinates;
     arguments as for ``cost_derivatives``.  ``bad`` is -1, or the first
-    point whose matrix has no positive determinant.
+    point whose matrix is singular (SINGULAR).
     """
     psi, pti, n = _points(psi, pti, src)
-    return _weighted_sums(_c(rot), float(s), _c(src), _c(tgt), _c(c),
-                          _c(cp), float(inv_l), float(inv_l) ** 2, _c(vs),
+    return _weighted_sums(_t9(rot), float(s), _c(src), _c(tgt), _t3(c),
+                          _t3(cp), float(inv_l), float(inv_l) ** 2, _c(vs),
                           _c(vt), psi, pti, _index(vsi, vs, n),
                           _index(vti, vt, n))
 
@@ -342,6 +354,17 @@ def _index(index, covs, n):
     if len(covs) == 1:
         return np.zeros(n, dtype=np.int64)
     return np.arange(n, dtype=np.int64)
+
+
+def _t9(rot):
+    """Return R as nine floats (a kernel keeps a tuple in registers)."""
+    r = np.asarray(rot, dtype=np.float64)
+    return tuple(float(x) for x in r.ravel())
+
+
+def _t3(v):
+    """Return a 3-vector as a tuple of floats."""
+    return tuple(float(x) for x in np.asarray(v, dtype=np.float64))
 
 
 def _c(x):

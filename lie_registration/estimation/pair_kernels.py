@@ -12,8 +12,12 @@ two (test/test_kernels.py):
 * ``pair_moments``: the centroids of the paired points and the source's
   spread about its own, the normalization of problem.Problem; twin:
   ``sym3.centroid`` and a sum of squares on the gathered points.
+* ``residuals``: each pair's residual and weight from kernels._residual,
+  the one pair kernel the estimator's passes inline; twin:
+  ``Problem.evaluate``.
 * ``point_gradients``: the per-pair gradients ``dJ_a/d(w, t^, s)`` (N&K
-  Eqs. (19)-(21) with the dW/ds term) in normalized coordinates, one column
+  Eqs. (19)-(21) with the dW/ds term; the pair's residual and weight from
+  kernels._residual) in normalized coordinates, one column
   a pair or summed by group (the sandwich's cells, a finite difference's
   two pair sets; registration/uncertainty.py); twin:
   ``sandwich.point_gradients`` on ``Problem.evaluate`` and ``np.bincount``.
@@ -27,7 +31,8 @@ two (test/test_kernels.py):
 import numpy as np
 
 from lie_registration.estimation.kernels import (_c, _ci, _cofactors, _index,
-                                                 _points, _rotated9, jit)
+                                                 _points, _residual, _rotated9,
+                                                 _t3, _t9, jit)
 
 
 @jit
@@ -68,47 +73,51 @@ def pair_moments(src, tgt, psi, pti, centre: bool = True):
 
 
 @jit
-def _point_gradients(rot, tn, s, src, tgt, c, cp, inv_l, l2, vs, vt, psi,
+def _residuals(rot9, s, tn3, c3, cp3, inv_l, l2, src, tgt, vs, vt, psi, pti,
+               vsi, vti):
+    n = psi.shape[0]
+    out = np.empty((22, n))
+    for p in range(n):
+        (ok, q0, q1, q2, e0, e1, e2, ma, mb, mc, md, me, mf, wa, wb, wc, wd,
+         we, wf, u0, u1, u2) = _residual(rot9, s, tn3, c3, cp3, inv_l, l2,
+                                         src, tgt, psi[p], pti[p], vs, vt,
+                                         vsi[p], vti[p])
+        row = (1.0 if ok else 0.0, q0, q1, q2, e0, e1, e2, ma, mb, mc, md,
+               me, mf, wa, wb, wc, wd, we, wf, u0, u1, u2)
+        for j in range(22):
+            out[j, p] = row[j]
+    return out
+
+
+def residuals(rot, tn, s, src, tgt, c, cp, inv_l, vs, vt, vsi=None,
+              vti=None, psi=None, pti=None):
+    """
+    Return (regular (N,), q, e, u (3, N), M, W (6, N)) of every pair.
+
+    kernels._residual, which kernels.cost_derivatives, weighted_sums and
+    point_gradients inline, run over all pairs (arguments as for
+    kernels.cost_derivatives); twin: ``Problem.evaluate``.
+    """
+    psi, pti, n = _points(psi, pti, src)
+    out = _residuals(_t9(rot), float(s), _t3(tn), _t3(c), _t3(cp),
+                     float(inv_l), float(inv_l) ** 2, _c(src), _c(tgt),
+                     _c(vs), _c(vt), psi, pti, _index(vsi, vs, n),
+                     _index(vti, vt, n))
+    return out[0] > 0.5, out[1:4], out[4:7], out[19:22], out[7:13], \
+        out[13:19]
+
+
+@jit
+def _point_gradients(rot9, tn3, s, src, tgt, c3, cp3, inv_l, l2, vs, vt, psi,
                      pti, vsi, vti, groups, count):
-    # The W of Eq. (8) written out again, as in kernels._cost_derivatives
-    # (a shared helper returning it measured 25-70 % slower).
-    r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
-    r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
-    r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
-    c0, c1, c2 = c[0], c[1], c[2]
-    p0, p1, p2 = cp[0], cp[1], cp[2]
-    t0, t1, t2 = tn[0], tn[1], tn[2]
-    s2 = s * s
     out = np.zeros((7, count))
     for p in range(psi.shape[0]):
-        i = psi[p]
-        k = pti[p]
-        x0 = (src[i, 0] - c0) * inv_l
-        x1 = (src[i, 1] - c1) * inv_l
-        x2 = (src[i, 2] - c2) * inv_l
-        q0 = r00 * x0 + r01 * x1 + r02 * x2
-        q1 = r10 * x0 + r11 * x1 + r12 * x2
-        q2 = r20 * x0 + r21 * x1 + r22 * x2
-        e0 = (tgt[k, 0] - p0) * inv_l - s * q0 - t0
-        e1 = (tgt[k, 1] - p1) * inv_l - s * q1 - t1
-        e2 = (tgt[k, 2] - p2) * inv_l - s * q2 - t2
-        ma, mb, mc, md, me, mf = _rotated9(
-            r00, r01, r02, r10, r11, r12, r20, r21, r22, vs, vsi[p], l2)
-        j = vti[p]
-        a = s2 * ma + vt[j, 0, 0] * l2
-        b = s2 * mb + vt[j, 0, 1] * l2
-        cc = s2 * mc + vt[j, 0, 2] * l2
-        d = s2 * md + vt[j, 1, 1] * l2
-        e = s2 * me + vt[j, 1, 2] * l2
-        f = s2 * mf + vt[j, 2, 2] * l2
-        wa, wb, wc, wd, we, wf, det = _cofactors(a, b, cc, d, e, f)
-        tr = a + d + f
-        if not det > 1e-15 * (tr * tr * tr):
+        (ok, q0, q1, q2, e0, e1, e2, ma, mb, mc, md, me, mf, wa, wb, wc, wd,
+         we, wf, u0, u1, u2) = _residual(rot9, s, tn3, c3, cp3, inv_l, l2,
+                                         src, tgt, psi[p], pti[p], vs, vt,
+                                         vsi[p], vti[p])
+        if not ok:
             return p, out
-        inv = 1.0 / (det if det > 0 else 1.0)
-        u0 = (wa * e0 + wb * e1 + wc * e2) * inv
-        u1 = (wb * e0 + wd * e1 + we * e2) * inv
-        u2 = (wc * e0 + we * e1 + wf * e2) * inv
         m0 = ma * u0 + mb * u1 + mc * u2
         m1 = mb * u0 + md * u1 + me * u2
         m2 = mc * u0 + me * u1 + mf * u2
@@ -141,7 +150,7 @@ def point_gradients(rot, tn, s, src, tgt, c, cp, inv_l, vs, vt, vsi=None,
     if groups is None:
         groups, count = np.arange(n, dtype=np.int64), n
     return _point_gradients(
-        _c(rot), _c(tn), float(s), _c(src), _c(tgt), _c(c), _c(cp),
+        _t9(rot), _t3(tn), float(s), _c(src), _c(tgt), _t3(c), _t3(cp),
         float(inv_l), float(inv_l) ** 2, _c(vs), _c(vt), psi, pti,
         _index(vsi, vs, n), _index(vti, vt, n), _ci(groups), int(count))
 
@@ -223,6 +232,7 @@ def warm_up() -> None:
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=(4, 3)), rng.normal(size=(4, 3))
     c, rot, idx = np.zeros(3), np.eye(3), np.arange(4)
+    residuals(rot, c, 1.0, a, b, c, c, 1.0, np.eye(3)[None], np.eye(3)[None])
     for centre in (True, False):
         pair_moments(a, b, idx, idx, centre)
     for covs in (np.eye(3)[None], np.tile(np.eye(3), (4, 1, 1))):

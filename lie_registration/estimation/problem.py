@@ -232,7 +232,7 @@ class Problem:
         v6 = (s * s) * m6 + self.vp6          # Eq. (8), before inversion
         w6, det = inv_sym(v6)
         tr = v6[0] + v6[3] + v6[5]
-        if not np.all(det > 1e-15 * tr ** 3):
+        if not np.all(kernels.regular(det, tr)):
             return None
         u = sym_matvec(w6, e)
         cost = 0.5 * float(np.einsum("ij,ij->", e, u))   # Eq. (9)
@@ -293,7 +293,7 @@ class Problem:
         """Numpy twin of ``best_translation``."""
         v6 = (s * s) * (kron6(r) @ self.v9) + self.vp6
         w6, det = inv_sym(v6)
-        if not np.all(det > 0):
+        if not np.all(kernels.regular(det, v6[0] + v6[3] + v6[5])):
             return tn
         d = self.rp - s * (r @ self.r)
         if w6.shape[1] == 1:
@@ -306,7 +306,7 @@ class Problem:
         v6 = (s * s) * (kron6(r) @ self.v9) + self.vp6
         _, det = inv_sym(v6)
         tr = v6[0] + v6[3] + v6[5]
-        return int(np.argmin(det > 1e-15 * tr ** 3))
+        return int(np.argmin(kernels.regular(det, tr)))
 
     @staticmethod
     def gradient(ev: Evaluation, s: float) -> np.ndarray:
