@@ -6,9 +6,11 @@ The associate-and-estimate loop: pairs under the estimate, one ML step.
 chi-square gate (correspondence.gate) and one Levenberg-Marquardt step of
 the ML estimator (estimation/similarity.py) on those pairs, accelerated
 by Anderson's extrapolation (anderson.py), until the pairs and the
-estimate stop changing: a fixed point of association.  ``estimate_on``
-is the full ML solve on settled pairs; ``estimate`` the one call into the
-estimator that every stage shares.
+estimate stop changing: a fixed point of association.  ``settle`` is the
+pipeline's stage around it: KISS-ICP's rigid start, its rounds while the
+scale moves, the loop to convergence and the full ML solve on the settled
+pairs (``estimate_on``); ``estimate`` is the one call into the estimator
+that every stage shares.
 """
 
 import time
@@ -51,6 +53,72 @@ DISTANCE_FLOOR = 2.0
 KISS_ROUNDS = 4
 ROUND_ITERATIONS = 5
 RESCALE_THRESHOLD = 0.005
+
+
+@dataclass
+class Fit:
+    """What the associate-and-estimate stage hands on (pipeline.py)."""
+
+    state: "LoopState"              # the loop's last pairs and estimate
+    final: SimilarityEstimate       # the full ML solve on those pairs
+    kiss_pose: SimilarityEstimate   # KISS-ICP's first rigid alignment
+    iterations: int                 # outer iterations in all
+    scale_settled: bool
+
+
+def settle(prob, start: SimilarityEstimate, front) -> Fit:
+    """
+    KISS-ICP from ``start``, the loop until the pairs settle, the ML solve.
+
+    KISS-ICP is rigid: when the ML stage finds a scale change, KISS-ICP
+    runs again on the rescaled source, and so on until the scale settles
+    (a scale error of 20 % moves points 30 m away by 6 m, beyond the
+    nearest-neighbour basin of a single rigid start).  ``front`` is the
+    KissFrontEnd (correspondence.py).
+    """
+    cfg, timing = prob.cfg, prob.timing
+
+    def kiss(guess):
+        # KISS-ICP downsamples again (1.5 and 0.5 of its voxel), so the
+        # preprocessed clouds serve as well as the raw ones, 2x faster.
+        t0 = time.perf_counter()
+        pose = front.align(prob.src.points, prob.tgt.points, guess)
+        timing["kiss_icp"] += time.perf_counter() - t0
+        return pose
+
+    def loop(guess, max_iterations, max_distance=None, gated=False):
+        return associate_and_estimate(
+            prob, guess,
+            3.0 * front.sigma if max_distance is None else max_distance,
+            max_iterations, gated)
+
+    current = kiss_pose = kiss(start)
+    total, state = 0, None
+    similarity = cfg.estimation.model == "similarity"
+    for _ in range(KISS_ROUNDS - 1 if similarity else 0):
+        trial = loop(current, ROUND_ITERATIONS)
+        total += trial.iterations
+        moved = abs(trial.estimate.scale - current.scale)
+        if moved <= RESCALE_THRESHOLD * current.scale:
+            state = trial
+            break
+        current = kiss(trial.estimate)
+    scale_settled = state is not None or not similarity
+    if state is not None and prob.revoxelize_source(state.estimate.scale):
+        current, state = state.estimate, None   # new source: associate anew
+    if state is None:
+        state = loop(current, max(1, OUTER_ITERATIONS - total))
+        total += state.iterations
+    elif not state.converged:
+        # The scale has settled: go on where the trial round stopped, with
+        # its pair distance and its gate (no fresh ungated association).
+        state = loop(state.estimate, max(1, OUTER_ITERATIONS - total),
+                     state.max_distance, gated=True)
+        total += state.iterations
+    t0 = time.perf_counter()
+    final = estimate_on(prob, state.pairs, state.estimate)
+    timing["estimation"] += time.perf_counter() - t0
+    return Fit(state, final, kiss_pose, total, scale_settled)
 
 
 @dataclass

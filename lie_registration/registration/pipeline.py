@@ -1,28 +1,32 @@
 """
 Registration of two clouds without given correspondences.
 
-``register(source, target, config, initial)``:
+``register(source, target, config, initial)`` is a driver of named stages
+(``_register_pair``), each a function with plain inputs and outputs:
 
-1. settings: the voxel left at auto and KISS-ICP's lengths are derived
-   from the target cloud (defaults.py: from its extent and spacing);
-2. preprocess both clouds (preprocess.py: range filter, covariances from
-   the configured model where the cloud has none, voxel downsampling that
-   keeps a covariance per point), then one KD-tree and the pair model per
-   cloud (prepared.py; in sequential mode the stream's last source is the
-   target, prepared already);
-3. start from ``initial`` (identity, centroid, or a given transform) and
-   refine it rigidly with KISS-ICP (correspondence.KissFrontEnd);
-4. outer loop (loop.py): nearest-neighbour pairs in both directions under
-   the current estimate (association.py) within KISS-ICP's 3-sigma
-   distance, chi-square gating, one ML step with measurement plus pair
-   covariances; repeat until the estimate and the pair set stop changing.
+1. settings (``_settings``, ``defaults.derive``): the voxel left at auto
+   and KISS-ICP's lengths are derived from the target cloud (defaults.py:
+   from its extent and spacing);
+2. preprocess both clouds (``_preprocess``; preprocess.py: range filter,
+   covariances from the configured model where the cloud has none, voxel
+   downsampling that keeps a covariance per point), then one KD-tree and
+   the pair model per cloud (``_pair_problem``, prepared.py; in sequential
+   mode the stream's last source is the target, prepared already);
+3. start (``_start``) from ``initial`` (identity, centroid, global or a
+   given transform), refined rigidly by KISS-ICP (correspondence.py);
+4. associate and estimate (loop.settle): nearest-neighbour pairs in both
+   directions under the current estimate (association.py) within
+   KISS-ICP's 3-sigma distance, chi-square gating, one ML step with
+   measurement plus pair covariances; repeat until the estimate and the
+   pair set stop changing.
    While the scale moves, KISS-ICP runs again on the rescaled source; once
    it has settled, the source is voxelized again at ``voxel / s`` so that
    both clouds are sampled alike relative to the scene (a fixed metric
    voxel on a target scaled by 2 would sample it twice as finely as the
    source and bias the scale);
 5. the full ML solve on the settled pairs, the covariance of a fixed point
-   of association (uncertainty.py) and the verdict (verdict.py).
+   of association (``_uncertainty``, uncertainty.py), the verdict
+   (verdict.judge) and the result, mapped out of the local frame.
 
 With ``correspondence.method = "index"`` the clouds must have equal size and
 point i pairs with point i: one ML estimate, its covariance given the
@@ -31,7 +35,8 @@ with ``estimation.robust``: robust_similarity, its inliers as the pairs.
 
 ``initial="global"`` (``outer.initial: global``) starts from FPFH matches
 and a robust estimate with scale (features.py); ``outer.fallback: global``
-registers again that way when the verdict is "failed".
+adds a stage (robust_paths.global_fallback): the stages again from that
+start when the verdict is "failed".
 """
 
 import time
@@ -55,12 +60,8 @@ from lie_registration.registration.initial import (initial_kind,
                                                    InitialSpec,
                                                    resolve_initial)
 from lie_registration.estimation.similarity import MAX_ITERATIONS
-from lie_registration.registration.loop import (associate_and_estimate,
-                                                estimate, estimate_on,
-                                                KISS_ROUNDS, min_pairs,
-                                                OUTER_ITERATIONS,
-                                                RESCALE_THRESHOLD,
-                                                ROUND_ITERATIONS)
+from lie_registration.registration.loop import (estimate, estimate_on, Fit,
+                                                min_pairs, settle)
 from lie_registration.registration.prepared import (check_size, kept_target,
                                                     PairProblem, prepare,
                                                     settings_key)
@@ -141,6 +142,19 @@ def register(source: Cloud, target: Cloud,
     :raises RegistrationInputError: a malformed argument (a ValueError).
     :raises RegistrationError: too few points or pairs, or no estimate.
     """
+    cfg = _settings(source, target, config, initial)
+    with single_blas_thread():          # see estimation/threads.py
+        if cfg.correspondence.method == "index":
+            return _register_index(source, target, cfg, initial)
+        if cfg.outer.fallback == "global":
+            return robust_paths.global_fallback(
+                lambda start: _register_pair(source, target, cfg, start,
+                                             front_end), initial, cfg)
+        return _register_pair(source, target, cfg, initial, front_end)
+
+
+def _settings(source, target, config, initial) -> RegistrationConfig:
+    """Check the arguments; return the validated configuration."""
     for name, value in (("source", source), ("target", target)):
         if not isinstance(value, Cloud):
             raise RegistrationInputError(
@@ -150,51 +164,95 @@ def register(source: Cloud, target: Cloud,
         raise RegistrationInputError(
             f"register(): config must be a RegistrationConfig or None, got "
             f"{type(config).__name__}")
-    initial_kind(initial, config or RegistrationConfig())
-    with single_blas_thread():          # see estimation/threads.py
-        return _register(source, target, config, initial, front_end)
-
-
-def _register(source, target, config, initial, front_end):
     cfg = config or RegistrationConfig()
+    initial_kind(initial, cfg)
     cfg.validate()
-    if cfg.outer.fallback == "global" and cfg.correspondence.method != \
-            "index":
-        return robust_paths.with_global_fallback(register, source, target,
-                                                 cfg, initial, front_end)
+    return cfg
+
+
+def _register_pair(source, target, cfg, initial, front_end
+                   ) -> RegistrationResult:
+    """One registration without given pairs: its stages, top to bottom."""
     t_start = time.perf_counter()
     timing: Dict[str, float] = {}
-    if cfg.correspondence.method == "index":
-        return _register_index(source, target, cfg, initial, timing,
-                               t_start)
     cfg, derived = defaults.derive(cfg, target)
-    voxel = cfg.preprocess.voxel_size
-    key = settings_key(cfg, voxel)
-    src, src_idx = preprocess(source, cfg, voxel)
-    kept = kept_target(front_end, target, key)
-    tgt, tgt_idx = ((kept.cloud, kept.index) if kept is not None
-                    else preprocess(target, cfg, voxel))
-    check_size(src, "source")
-    check_size(tgt, "target")
+    src, tgt, kept = _preprocess(source, target, cfg, front_end)
+    start, cfg = _start(initial, src, tgt, cfg, timing)
+    timing["preprocess"] = time.perf_counter() - t_start
+    prob = _pair_problem(source, src, tgt, kept, cfg, front_end, timing)
+    front = front_end or KissFrontEnd(cfg)
+    fit = settle(prob, prob.frame.to_local(start), front)
+    final, unc, given_pairs = _uncertainty(prob, fit)
     t0 = time.perf_counter()
-    start = resolve_initial(initial, src, tgt, cfg)
+    status, reasons, evidence = verdict.judge(
+        prob, final, fit.state, unc, fit.scale_settled, fit.iterations,
+        fit.kiss_pose.scale)
+    timing["verdict"] = time.perf_counter() - t0
+    timing["total"] = time.perf_counter() - t_start
+    pairs = fit.state.pairs
+    result = RegistrationResult(
+        estimate=final, pairs=np.stack([prob.src_idx[pairs.source],
+                                        prob.tgt_idx[pairs.target]], axis=1),
+        num_inliers=len(pairs.source),
+        inlier_ratio=len(np.unique(pairs.source)) / len(prob.src),
+        outer_iterations=fit.iterations,
+        converged=fit.state.converged and final.converged,
+        stop_reason=fit.state.reason, timing=timing,
+        num_source=len(prob.src), num_target=len(prob.tgt),
+        initial=fit.kiss_pose, config=cfg, status=status, reasons=reasons,
+        evidence=evidence, derived=derived,
+        covariance_given_pairs=given_pairs)
+    return _to_input_frame(result, prob.frame)
+
+
+def _preprocess(source, target, cfg, front_end):
+    """
+    Return the preprocessed (source, (target, its indices), kept target).
+
+    The kept target is the stream's last source, prepared already
+    (sequential mode), or None.
+    """
+    voxel = cfg.preprocess.voxel_size
+    src = preprocess(source, cfg, voxel)
+    kept = kept_target(front_end, target, settings_key(cfg, voxel))
+    tgt = ((kept.cloud, kept.index) if kept is not None
+           else preprocess(target, cfg, voxel))
+    check_size(src[0], "source")
+    check_size(tgt[0], "target")
+    return src, tgt, kept
+
+
+def _start(initial, src, tgt, cfg, timing):
+    """Return the start (identity, centroid, global or given) and cfg."""
+    t0 = time.perf_counter()
+    start = resolve_initial(initial, src[0], tgt[0], cfg)
     timing["initial"] = time.perf_counter() - t0
     if initial_kind(initial, cfg) == "global":
         cfg = defaults.after_global_start(cfg)
+    return start, cfg
+
+
+def _pair_problem(source, src, tgt, kept, cfg, front_end, timing
+                  ) -> PairProblem:
+    """Both clouds in a local frame, with their trees and pair models."""
+    (src, src_idx), (tgt, tgt_idx) = src, tgt
+    voxel = cfg.preprocess.voxel_size
     frame = LocalFrame.for_clouds(src, tgt)
-    timing["preprocess"] = time.perf_counter() - t_start
     t0 = time.perf_counter()
     if kept is None or np.any(frame.target):
         kept = prepare(frame.cloud(tgt, "target"), tgt_idx, cfg, voxel)
     prepared = prepare(frame.cloud(src, "source"), src_idx, cfg, voxel,
-                       key if not np.any(frame.source) else ())
+                       settings_key(cfg, voxel)
+                       if not np.any(frame.source) else ())
     timing["pair_model"] = time.perf_counter() - t0
     problem = PairProblem(source, prepared, kept, cfg, voxel, timing, frame)
     if front_end is not None:
         front_end.kept = (source, prepared)
-    result = _register_unpaired(problem, frame.to_local(start), front_end,
-                                t_start)
-    result.derived = derived
+    return problem
+
+
+def _to_input_frame(result: RegistrationResult, frame) -> RegistrationResult:
+    """Map the result's estimates and covariance out of the local frame."""
     if not frame.identity:
         result.covariance_given_pairs = frame.covariance(
             result.estimate, result.covariance_given_pairs)
@@ -203,7 +261,10 @@ def _register(source, target, config, initial, front_end):
     return result
 
 
-def _register_index(source, target, cfg, initial, timing, t_start):
+def _register_index(source, target, cfg, initial) -> RegistrationResult:
+    """Point i pairs with point i: one ML (or robust) estimate, a verdict."""
+    t_start = time.perf_counter()
+    timing: Dict[str, float] = {}
     if len(source) != len(target):
         raise RegistrationError(
             f"index correspondences need clouds of equal size, got "
@@ -236,71 +297,56 @@ def _register_index(source, target, cfg, initial, timing, t_start):
     timing["estimation"] = time.perf_counter() - t0
     status, reasons, evidence = verdict.judge_known_pairs(est, absolute, cfg)
     timing["total"] = time.perf_counter() - t_start
-    pairs = np.stack([common[keep], common[keep]], axis=1)
     return RegistrationResult(
-        est, pairs, int(keep.sum()), float(keep.mean()), 1, est.converged,
-        est.stop_reason, timing, len(src), len(tgt), start, cfg, status,
-        reasons, evidence, covariance_given_pairs=est.covariance.copy())
+        estimate=est, pairs=np.stack([common[keep], common[keep]], axis=1),
+        num_inliers=int(keep.sum()), inlier_ratio=float(keep.mean()),
+        outer_iterations=1, converged=est.converged,
+        stop_reason=est.stop_reason, timing=timing, num_source=len(src),
+        num_target=len(tgt), initial=start, config=cfg, status=status,
+        reasons=reasons, evidence=evidence,
+        covariance_given_pairs=est.covariance.copy())
 
 
-def _register_unpaired(prob: PairProblem, start, front_end, t_start):
-    cfg, timing = prob.cfg, prob.timing
-    front = front_end or KissFrontEnd(cfg)
+def _uncertainty(prob, fit: Fit):
+    """
+    Return (final estimate, Uncertainty or None, covariance given pairs).
 
-    def kiss(guess):
-        # KISS-ICP downsamples again (1.5 and 0.5 of its voxel), so the
-        # preprocessed clouds serve as well as the raw ones, 2x faster.
-        t0 = time.perf_counter()
-        pose = front.align(prob.src.points, prob.tgt.points, guess)
-        timing["kiss_icp"] += time.perf_counter() - t0
-        return pose
-
-    def loop(guess, max_iterations, max_distance=None, gated=False):
-        return associate_and_estimate(
-            prob, guess,
-            3.0 * front.sigma if max_distance is None else max_distance,
-            max_iterations, gated)
-
-    current = kiss(start)
-    kiss_pose = current
-    total_iterations = 0
-    state = None
-    rounds_left = KISS_ROUNDS - 1
-    # KISS-ICP is rigid: when the ML stage finds a scale change, KISS-ICP
-    # runs again on the rescaled source, and so on until the scale settles
-    # (a scale error of 20 % moves points 30 m away by 6 m, beyond the
-    # nearest-neighbour basin of a single rigid start).
-    while rounds_left > 0 and cfg.estimation.model == "similarity":
-        rounds_left -= 1
-        trial = loop(current, ROUND_ITERATIONS)
-        total_iterations += trial.iterations
-        moved = abs(trial.estimate.scale - current.scale)
-        if moved <= RESCALE_THRESHOLD * current.scale:
-            state = trial
-            break
-        current = kiss(trial.estimate)
-    scale_settled = state is not None or cfg.estimation.model != "similarity"
-    if state is not None and prob.revoxelize_source(state.estimate.scale):
-        current, state = state.estimate, None   # new source: associate anew
-    if state is None:
-        state = loop(current, max(1, OUTER_ITERATIONS - total_iterations))
-        total_iterations += state.iterations
-    elif not state.converged:
-        # The scale has settled: go on where the trial round stopped, with
-        # its pair distance and its gate (no fresh ungated association).
-        more = loop(state.estimate, max(1, OUTER_ITERATIONS
-                                        - total_iterations),
-                    state.max_distance, gated=True)
-        total_iterations += more.iterations
-        state = more
+    The covariance of the fixed point of association (uncertainty.py)
+    replaces the one given the pairs; where the loop stopped short of the
+    fixed point, one Newton step with the measured stiffness first (the
+    pairs there and the ML estimate on them replace fit's).
+    """
     t0 = time.perf_counter()
-    final = estimate_on(prob, state.pairs, state.estimate)
-    timing["estimation"] += time.perf_counter() - t0
-    return _finish(prob, state, final, kiss_pose, total_iterations,
-                   scale_settled, t_start)
+    state, final = fit.state, fit.final
+    inflation = gate_inflation(final, prob.absolute)
+
+    def associate(est, subsets=(None, None), gated=True):
+        p = prob.associate(est, state.max_distance,
+                           inflation if gated else np.inf, subsets=subsets)
+        return p.source, p.target
+
+    cell = verdict.cell_size(prob.tgt.points, prob.voxel)
+    unc = _association_covariance(prob, final, associate, cell)
+    if unc is not None and _sd_units(unc.newton_step, unc.covariance) > \
+            NEWTON_POLISH:
+        # The loop stopped short of the fixed point (it creeps where the
+        # association absorbs motion).
+        step = perturbed(final, unc.newton_step)
+        pairs = prob.associate(step, state.max_distance, inflation)
+        if len(pairs.source) >= min_pairs(prob.cfg):
+            state.pairs = pairs
+            final = estimate_on(prob, pairs, step)
+            unc = _association_covariance(prob, final, associate, cell,
+                                          unc.stiffness)
+    given_pairs = final.covariance.copy()
+    if unc is not None:
+        final.covariance = unc.covariance
+        final.covariance_absolute = None
+    prob.timing["uncertainty"] = time.perf_counter() - t0
+    return final, unc, given_pairs
 
 
-def _uncertainty(prob, est, associate, cell, stiffness=None):
+def _association_covariance(prob, est, associate, cell, stiffness=None):
     try:
         return association_covariance(
             prob.src.points, prob.tgt.points, prob.src_cov, prob.tgt_cov,
@@ -313,53 +359,3 @@ def _uncertainty(prob, est, associate, cell, stiffness=None):
 def _sd_units(step: np.ndarray, cov: np.ndarray) -> float:
     """Return sqrt(step^T cov^+ step): a step in standard deviations."""
     return float(np.sqrt(max(step @ np.linalg.pinv(cov) @ step, 0.0)))
-
-
-def _finish(prob, state, final, kiss_pose, total_iterations, scale_settled,
-            t_start):
-    """Covariance by association, verdict, and the result."""
-    cfg, timing = prob.cfg, prob.timing
-    t0 = time.perf_counter()
-    inflation = gate_inflation(final, prob.absolute)
-
-    def associate(est, subsets=(None, None), gated=True):
-        p = prob.associate(est, state.max_distance,
-                           inflation if gated else np.inf, subsets=subsets)
-        return p.source, p.target
-
-    cell = verdict.cell_size(prob.tgt.points, prob.voxel)
-    unc = _uncertainty(prob, final, associate, cell)
-    if unc is not None and _sd_units(unc.newton_step, unc.covariance) > \
-            NEWTON_POLISH:
-        # The loop stopped short of the fixed point (it creeps where the
-        # association absorbs motion): one Newton step with the measured
-        # stiffness, the pairs there, and the ML estimate on them.
-        step = perturbed(final, unc.newton_step)
-        pairs = prob.associate(step, state.max_distance, inflation)
-        if len(pairs.source) >= min_pairs(cfg):
-            state.pairs = pairs
-            final = estimate_on(prob, pairs, step)
-            unc = _uncertainty(prob, final, associate, cell, unc.stiffness)
-    given_pairs = final.covariance.copy()
-    if unc is not None:
-        final.covariance = unc.covariance
-        final.covariance_absolute = None
-    timing["uncertainty"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    status, reasons, evidence = verdict.judge(
-        prob, final, state, unc, scale_settled, total_iterations,
-        kiss_pose.scale)
-    timing["verdict"] = time.perf_counter() - t0
-    timing["total"] = time.perf_counter() - t_start
-    pairs = state.pairs
-    pairs_out = np.stack([prob.src_idx[pairs.source],
-                          prob.tgt_idx[pairs.target]], axis=1)
-    return RegistrationResult(
-        estimate=final, pairs=pairs_out, num_inliers=len(pairs_out),
-        inlier_ratio=len(np.unique(pairs.source)) / len(prob.src),
-        outer_iterations=total_iterations,
-        converged=state.converged and final.converged,
-        stop_reason=state.reason, timing=timing, num_source=len(prob.src),
-        num_target=len(prob.tgt), initial=kiss_pose, config=cfg,
-        status=status, reasons=reasons, evidence=evidence,
-        covariance_given_pairs=given_pairs)

@@ -4,14 +4,12 @@ The pipeline's robust paths: index pairs with outliers, a global fallback.
 * ``robust_index_estimate``: ``correspondence.method: index`` with
   ``estimation.robust``: robust_similarity on the given pairs (its inliers
   become the result's pairs);
-* ``with_global_fallback``: ``outer.fallback: global``: when a
+* ``global_fallback``: ``outer.fallback: global``: when a
   registration's verdict is "failed" (or it raised RegistrationError),
   register again from a global start (features.py) and report that one,
   its stop_reason saying why.  The node and the CLI (``--fallback
   global``) use it through the configuration.
 """
-
-import copy
 
 from lie_registration.estimation.checks import EstimationInputError
 from lie_registration.estimation.estimate import SimilarityEstimate
@@ -35,31 +33,30 @@ def robust_index_estimate(src, tgt, cfg, absolute) -> SimilarityEstimate:
         raise RegistrationError(f"robust estimation failed: {err}") from None
 
 
-def with_global_fallback(register, source, target, cfg, initial, front_end):
+def global_fallback(register_from, initial, cfg):
     """
-    Register; when the verdict is failed, again from a global start.
+    Register from ``initial``; when that fails, again from a global start.
 
-    ``register`` is pipeline.register (passed in: this module sits below
-    it).  The result from the global start is returned unless it failed
-    too, in which case the first result comes back with both reasons; a
-    first attempt that raised counts as failed.
+    The pipeline's fallback stage: ``register_from(start)`` runs the
+    stages of one registration from a start (pipeline.py).  The result
+    from the global start is returned unless it failed too, in which case
+    the first result comes back with both reasons; a first attempt that
+    raised counts as failed.
     """
-    once = copy.deepcopy(cfg)
-    once.outer.fallback = "none"
     first, why = None, ""
     try:
-        first = register(source, target, once, initial, front_end=front_end)
+        first = register_from(initial)
         if first.status != "failed":
             return first
         why = "; ".join(first.reasons)
     except RegistrationError as err:
         why = str(err)
-    if initial_kind(initial, once) == "global":
+    if initial_kind(initial, cfg) == "global":
         if first is None:
             raise RegistrationError(why)
         return first
     try:
-        again = register(source, target, once, "global", front_end=front_end)
+        again = register_from("global")
     except RegistrationError as err:
         if first is None:
             raise RegistrationError(f"{why}; global fallback: {err}") \
