@@ -127,9 +127,8 @@ class Problem:
         Centre and scale the pairs (src[a], tgt[a]).
 
         ``cov_index`` / ``point_index``: None, or (si, ti) when ``vs``,
-        ``vt`` / ``src``, ``tgt`` are whole clouds' and pair a has
-        ``vs[si[a]]``, ``vt[ti[a]]`` / ``src[si[a]]``, ``tgt[ti[a]]`` (the
-        pipeline's pairs: nothing is gathered).
+        ``vt`` / ``src``, ``tgt`` are whole clouds' and pair a has index
+        si[a] in the source's, ti[a] in the target's (nothing gathered).
         """
         self.src = np.ascontiguousarray(src, dtype=np.float64)
         self.tgt = np.ascontiguousarray(tgt, dtype=np.float64)
@@ -141,13 +140,12 @@ class Problem:
         self.length = spread if spread > 0 else 1.0
         self.inv_l = 1.0 / self.length
         self.identity = vs is None and vt is None
+        self.vsi, self.vti = (None, None) if cov_index is None else cov_index
         if cov_index is None:
             self.vs, self.vt = _point_major(vs, n), _point_major(vt, n)
-            self.vsi = self.vti = None
         else:
             self.vs = np.ascontiguousarray(vs, dtype=np.float64)
             self.vt = np.ascontiguousarray(vt, dtype=np.float64)
-            self.vsi, self.vti = cov_index
 
     def _moments(self, centre: bool):
         """Return (c, c', sum |r - c|^2) of the pairs (pair_kernels)."""
@@ -155,10 +153,8 @@ class Problem:
             return pair_kernels.pair_moments(self.src, self.tgt, self.psi,
                                              self.pti, centre)
         src, tgt = self.paired()
-        if centre:
-            c, cp = centroid(src), centroid(tgt)
-        else:
-            c, cp = np.zeros(3), np.zeros(3)
+        c, cp = ((centroid(src), centroid(tgt)) if centre
+                 else (np.zeros(3), np.zeros(3)))
         a = src - c
         return c, cp, float(np.einsum("ij,ij->", a, a))
 
