@@ -13,7 +13,7 @@ import pytest
 
 from lie_registration.estimation import so3
 from lie_registration.vision.hartley import compose, rank_two
-from lie_registration.vision.epipolar import svd_jacobian
+from lie_registration.vision.epipolar_lm import svd_jacobian
 from lie_registration.vision.matches import ImageFrame
 from lie_registration.vision.sampson import epipolar_values, sampson
 from lie_registration.vision.simulate import two_view_scene

@@ -3,10 +3,23 @@ Outliers among image matches, and when a homography explains them instead.
 
 ``magsac`` asks OpenCV's USAC framework (MAGSAC++ scoring) which
 matches agree with one fundamental matrix; the LM of epipolar.py then runs
-on those.  ``homography_preferred`` says when a homography H explains the
-matches within the noise (a plane, or a camera that only rotated): F is
-then not determined by them and the estimate says so (a degeneracy
-verdict, not an error).
+on those, and ``reselect`` re-selects the inliers from each refined F until
+the set is stable.  ``homography_preferred`` says when a homography H
+explains the matches within the noise (a plane, or a camera that only
+rotated): F is then not determined by them and the estimate says so (a
+degeneracy verdict, not an error).
+
+``reselect`` keeps a match whose studentized residual is within the
+noise, and, when the residuals show wrong matches, only if its leverage
+is moderate.  A random match lands within the noise of its epipolar line
+by chance (about 1 % of random matches at sigma = 1 px in a 640 x 480
+image); most such matches do little harm, but one whose implied depth is
+far from the scene's has a large leverage: it alone decides a direction
+of F that the true matches leave weak.  No test on F can see it (its
+exact deletion residual equals the studentized one); capping the leverage
+keeps the worst of them out.  Without wrong matches in sight the cap is
+not applied, since true matches across a depth edge have large leverage
+too and are the most informative ones.
 """
 
 import numpy as np
@@ -15,6 +28,21 @@ from lie_registration.vision.epipolar_covariance import (
     covariance_from_jacobian)
 from lie_registration.vision.matches import EpipolarInputError, ImageFrame
 from lie_registration.vision.sampson import sampson
+
+DEGREES_OF_FREEDOM = 7
+# A match is an inlier when its studentized Sampson residual is within
+# INLIER_SIGMAS robust standard deviations (two-sided 99.9 %) ...
+INLIER_SIGMAS = 3.29
+# ... and, when the residuals show wrong matches (chance_inliers expected
+# in the band at least MIN_CHANCE_INLIERS), its leverage h as a fitted
+# match is at most max(MAX_LEVERAGE, LEVERAGE_RATIO times the mean
+# leverage 7/n): a match that alone decides a direction of F cannot be
+# tested by the others.  On real pairs of 19-47 matches true matches have
+# h up to 0.97, so the cap acts only where such leverage is anomalous
+# (n >~ 100; benchmarks/bench_fundamental.py measured both).
+MAX_LEVERAGE = 0.5
+LEVERAGE_RATIO = 7.0
+MIN_CHANCE_INLIERS = 0.1
 
 
 def magsac(x1: np.ndarray, x2: np.ndarray, threshold: float,
@@ -65,6 +93,49 @@ def studentized_residuals(fmat: np.ndarray, x1: np.ndarray, x2: np.ndarray,
     h = np.einsum("ni,ij,nj->n", s.jacobian, w, s.jacobian)
     var = np.where(fitted, 1.0 - np.minimum(h, 1.0 - 1e-12), 1.0 + h)
     return s.residuals / np.sqrt(var), h
+
+
+def chance_inliers(x1: np.ndarray, x2: np.ndarray, residuals: np.ndarray,
+                   sigma: float) -> float:
+    """
+    Return how many wrong matches are expected within the inlier band.
+
+    Wrong matches' residuals (px, as matches F was not fitted to) are
+    spread nearly uniformly near zero (a random pair's Sampson residual is
+    flat to within 10 % up to about 60 px in a 640 x 480 image); their
+    density is counted between 6 sigma (beyond the inliers) and 6 sigma
+    plus the larger of 30 sigma and 5 % of the images' diagonal, and
+    times the band's width, ``2 INLIER_SIGMAS sigma``.
+    """
+    r = np.abs(residuals)
+    span = np.ptp(np.vstack([x1, x2]), axis=0)
+    lo, width = 6.0 * sigma, max(30.0 * sigma, 0.05 * float(np.hypot(*span)))
+    density = np.count_nonzero((r >= lo) & (r < lo + width)) / (2 * width)
+    return density * 2.0 * INLIER_SIGMAS * sigma
+
+
+def reselect(fmat: np.ndarray, x1: np.ndarray, x2: np.ndarray,
+             fitted: np.ndarray) -> np.ndarray:
+    """
+    Return the inliers of F (fitted to ``fitted``) by the tests above.
+
+    The noise is estimated robustly from the fitted matches, 1.4826 times
+    the median absolute studentized residual.  Leverages are those each
+    match would have as a fitted one (``h / (1 + h)`` from the leverage
+    ``h`` of a match F was not fitted to).
+    """
+    stud, lev = studentized_residuals(fmat, x1, x2, fitted)
+    stud = np.abs(stud)
+    scale = max(1.4826 * float(np.median(stud[fitted])), 1e-12)
+    lev = np.where(fitted, lev, lev / (1.0 + lev))
+    n_fit = int(fitted.sum())
+    mean = DEGREES_OF_FREEDOM / n_fit
+    new = stud <= INLIER_SIGMAS * scale
+    chance = chance_inliers(
+        x1, x2, stud / np.sqrt(np.maximum(1.0 - lev, 1e-12)), scale)
+    if chance >= MIN_CHANCE_INLIERS:
+        new &= lev <= max(MAX_LEVERAGE, LEVERAGE_RATIO * mean)
+    return new
 
 
 def homography_errors(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
