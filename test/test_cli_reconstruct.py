@@ -58,13 +58,17 @@ def test_reconstruct_reads_camera_info_yaml_and_bare_csv(matches, capsys):
     assert len(read_cloud(d / "bare.npz")) >= 55
 
 
+NINE = "".join(f"{i},2,3,{i}\n" for i in range(9))     # nine distinct
+
+
 @pytest.mark.parametrize("content,args,message", [
     ("x1,y1,x2,y2\n1,2,3\n", ["600", "320", "240"], "line 2: 3 fields, expected 4"),
     ("a,b,c,d\n1,2,3,4\n", ["600", "320", "240"], "lacks columns"),
     ("1,2,3,4\n" * 5, ["600", "320", "240"], "at least 8 are needed"),
-    ("1,2,3,4\n" * 9, ["600", "320"], "expects 3"),
-    ("1,2,3,4\n" * 9, ["-600", "320", "240"], "intrinsic matrix"),
-    ("1,2,3,4\n" * 9, ["missing.yaml"], "cannot read"),
+    (NINE, ["600", "320"], "expects 3"),
+    (NINE, ["-600", "320", "240"], "intrinsic matrix"),
+    (NINE, ["missing.yaml"], "cannot read"),
+    ("1,2,3,4\n" * 9, ["600", "320", "240"], "only 1 distinct"),
 ])
 def test_reconstruct_errors_are_one_line(tmp_path, capsys, content, args,
                                          message):
@@ -97,3 +101,41 @@ def test_reconstruct_checks_outputs_first_and_leaves_nothing(matches, capsys,
                         str(d / "late.json")]) == 1
     assert "cannot write the outputs" in capsys.readouterr().err
     assert not list(d.glob("*late*")) and not list(d.glob(".late*"))
+
+
+@pytest.mark.parametrize("robust", [[], ["--robust"]])
+def test_reconstruct_of_random_matches_is_not_ok(tmp_path, capsys, robust):
+    """100 random matches: a warning and status "suspect", not "ok"."""
+    rng = np.random.default_rng(8)
+    rows = np.column_stack([rng.uniform([0, 0], [640, 480], (100, 2)),
+                            rng.uniform([0, 0], [640, 480], (100, 2))])
+    np.savetxt(tmp_path / "random.csv", rows, delimiter=",")
+    main(["reconstruct", str(tmp_path / "random.csv"), "--intrinsics",
+          "600", "320", "240", "-o", str(tmp_path / "out.ply"), "--json",
+          str(tmp_path / "out.json")] + robust)
+    doc = json.loads((tmp_path / "out.json").read_text())
+    assert doc["status"] == "suspect"
+    assert "no better than random" in capsys.readouterr().err
+
+
+def test_reconstruct_counts_repeated_matches_once(tmp_path, capsys):
+    """Every match twice: the same F covariance and cloud as once."""
+    scene = two_view_scene(np.random.default_rng(3), n=60)
+    y1, y2 = scene.noisy(np.random.default_rng(4), 0.5)
+    rows = np.column_stack([y1, y2])
+    np.savetxt(tmp_path / "once.csv", rows, delimiter=",")
+    np.savetxt(tmp_path / "twice.csv", np.vstack([rows, rows]),
+               delimiter=",")
+    docs = []
+    for name in ("once", "twice"):
+        assert main(["reconstruct", str(tmp_path / f"{name}.csv"),
+                     "--intrinsics", "600", "320", "240", "-o",
+                     str(tmp_path / f"{name}.ply"), "--json",
+                     str(tmp_path / f"{name}.json")]) == 0
+        docs.append(json.loads((tmp_path / f"{name}.json").read_text()))
+    assert "60 of 120 matches repeat an earlier" in capsys.readouterr().out
+    assert docs[1]["fundamental"]["duplicates"] == 60
+    np.testing.assert_allclose(docs[1]["fundamental"]["covariance"],
+                               docs[0]["fundamental"]["covariance"],
+                               rtol=1e-6, atol=1e-18)
+    assert len(read_cloud(tmp_path / "twice.ply")) == 60

@@ -12,7 +12,8 @@ import pytest
 from lie_registration.vision import (eight_point, EpipolarInputError,
                                      fundamental_error,
                                      fundamental_kcr_bound,
-                                     fundamental_matrix, sampson_rms,
+                                     fundamental_matrix,
+                                     reconstruct_two_view, sampson_rms,
                                      transform_fundamental)
 from lie_registration.vision.simulate import two_view_scene
 
@@ -246,3 +247,91 @@ def test_real_pairs_beat_the_8_point_method_and_robust_keeps_them():
             assert sampson_rms(robust.matrix, x1, x2) < 1.05 * fe.rms
             pairs += 1
     assert pairs == 10
+
+
+def _random_matches(rng, n=100):
+    return (rng.uniform([0, 0], [640, 480], (n, 2)),
+            rng.uniform([0, 0], [640, 480], (n, 2)))
+
+
+@pytest.mark.parametrize("robust", [False, True])
+def test_random_matches_are_not_ok(rng, robust):
+    """100 random matches: F fits them, but no better than chance."""
+    x1, x2 = _random_matches(rng)
+    fe = fundamental_matrix(x1, x2, robust=robust)
+    assert fe.status == "suspect"
+    assert "no better than random" in fe.reasons[0]
+    assert f"of {len(x1)} inliers" in fe.reasons[0]
+    scene = two_view_scene(rng, n=100)
+    y1, y2 = scene.noisy(rng, 1.0)
+    good = fundamental_matrix(y1, y2, robust=robust)
+    assert good.status == "ok" and good.reasons == []
+
+
+def test_robust_on_random_matches_reconstructs_a_suspect_cloud(rng):
+    """USAC finds a dozen 'inliers' among random matches: not ok."""
+    x1, x2 = _random_matches(rng)
+    scene = two_view_scene(rng, n=20)
+    rec = reconstruct_two_view(x1, x2, scene.intrinsics, robust=True)
+    assert rec.fundamental.num_inliers < 30
+    assert rec.status != "ok"
+    assert any("no better than random" in r for r in rec.reasons)
+
+
+def test_residuals_beyond_the_given_noise_are_suspect(rng):
+    """sigma_px given: the Sampson residuals are tested against it."""
+    scene = two_view_scene(rng, n=100)
+    y1, y2 = scene.noisy(rng, 1.0)
+    assert reconstruct_two_view(y1, y2, scene.intrinsics,
+                                sigma_px=1.0).status == "ok"
+    rec = reconstruct_two_view(y1, y2, scene.intrinsics, sigma_px=0.3)
+    assert rec.status == "suspect"
+    assert "too large for a pixel noise of 0.3 px" in rec.reasons[0]
+
+
+@pytest.mark.parametrize("copies", [2, 10])
+def test_repeated_matches_count_once(rng, copies):
+    """Each match given k times: F and its covariance as given once."""
+    scene = two_view_scene(rng, n=40)
+    y1, y2 = scene.noisy(rng, 1.0)
+    once = fundamental_matrix(y1, y2)
+    jitter = rng.uniform(-0.2, 0.2, (copies * 40, 4))     # near-duplicates
+    jitter[:40] = 0.0
+    z1 = np.tile(y1, (copies, 1)) + jitter[:, :2]
+    z2 = np.tile(y2, (copies, 1)) + jitter[:, 2:]
+    fe = fundamental_matrix(z1, z2)
+    assert fe.duplicates == (copies - 1) * 40
+    assert fe.num_inliers == 40 and fe.distinct[:40].all()
+    np.testing.assert_allclose(fe.covariance, once.covariance, rtol=1e-6,
+                               atol=1e-12 * np.abs(once.covariance).max())
+    assert fe.noise_level == pytest.approx(once.noise_level, rel=1e-9)
+    np.testing.assert_allclose(fe.residuals, np.tile(once.residuals,
+                                                     copies), atol=1e-9)
+    rec = reconstruct_two_view(z1, z2, scene.intrinsics)
+    assert len(rec.cloud) == 40 and rec.valid.sum() == 40
+
+
+def test_too_few_distinct_matches_are_refused(rng):
+    """Five matches given twice each are five matches: refused."""
+    scene = two_view_scene(rng, n=5)
+    with pytest.raises(EpipolarInputError, match="only 5 distinct"):
+        fundamental_matrix(np.tile(scene.x1, (2, 1)),
+                           np.tile(scene.x2, (2, 1)))
+
+
+def test_robust_keeps_the_most_informative_true_matches():
+    """No wrong matches: a true match of leverage > 0.5 is not dropped."""
+    from lie_registration.vision.epipolar_robust import studentized_residuals
+
+    scene = two_view_scene(np.random.default_rng(3), n=100, angle_deg=10.0,
+                           depth=3.0)             # a shallow dome: F weak
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        y1, y2 = scene.noisy(rng, 1.0)
+        plain = fundamental_matrix(y1, y2)
+        _, lev = studentized_residuals(plain.matrix, y1, y2,
+                                       np.ones(100, bool))
+        assert lev.max() > 0.5
+        fe = fundamental_matrix(y1, y2, robust=True)
+        assert fe.inliers[np.argmax(lev)]
+        assert fe.inliers.sum() >= 98

@@ -103,6 +103,9 @@ def _run(args) -> int:
     except EpipolarInputError as err:
         raise ReconstructError(str(err)) from None
     axis, angle = so3.axis_angle(rec.rotation)
+    if fe.duplicates:
+        print(f"duplicates   {fe.duplicates} of {len(x1)} matches repeat an "
+              f"earlier match (within 0.5 px): counted once")
     print(f"matches      {len(x1)}, F inliers {fe.num_inliers}, Sampson RMS "
           f"{fe.rms:.3f} px, sigma_hat {fe.noise_level:.3f} px, "
           f"{fe.iterations} LM iterations (8-point J {fe.initial_cost:.4g} "

@@ -35,7 +35,9 @@ phi starts at pi/8, away from the form's singular point phi = pi/4
 (epipolar_lm.py's ``levenberg_marquardt`` says why).
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import List, Optional
+
 import numpy as np
 
 from lie_registration.vision.epipolar_covariance import pixel_covariance
@@ -43,8 +45,10 @@ from lie_registration.vision.epipolar_lm import (best_of_two_starts,
                                                  levenberg_marquardt)
 from lie_registration.vision.epipolar_robust import (
     DEGREES_OF_FREEDOM, homography_preferred, magsac, reselect)
+from lie_registration.vision.epipolar_verdict import chance_reason
 from lie_registration.vision.hartley import eight_point_internal, normalized
 from lie_registration.vision.matches import (check_matches, check_matrix,
+                                             distinct_matches, DUPLICATE_PX,
                                              EpipolarInputError, ImageFrame,
                                              MIN_MATCHES)
 from lie_registration.vision.sampson import residuals, sampson
@@ -70,7 +74,13 @@ class FundamentalEstimate:
     (its KCR form evaluated at the estimate; NaN when F is undetermined).
     ``initial_cost``: J of the
     8-point start.  ``degenerate`` and ``degeneracy``: F is not (or poorly)
-    determined by the matches, and why.
+    determined by the matches, and why.  ``distinct`` (N,) bool: False for
+    a match that repeats an earlier one (within DUPLICATE_PX in both
+    images); F, its cost and its covariance count each match once, and a
+    repeat has the residual and inlier flag of the match it repeats.
+    ``status``: "failed" (F undetermined), "suspect" (``reasons`` say why:
+    the degeneracy, or matches that fit F no better than random ones,
+    epipolar_verdict.py) or "ok".
     """
 
     matrix: np.ndarray
@@ -85,17 +95,37 @@ class FundamentalEstimate:
     initial_cost: float = 0.0
     degenerate: bool = False
     degeneracy: str = ""
+    distinct: Optional[np.ndarray] = None
+    reasons: List[str] = field(default_factory=list)
 
     @property
     def num_inliers(self) -> int:
-        """Return the number of matches F was fitted to."""
-        return int(np.count_nonzero(self.inliers))
+        """Return the number of distinct matches F was fitted to."""
+        return int(np.count_nonzero(self._fitted))
+
+    @property
+    def duplicates(self) -> int:
+        """Return how many matches repeat an earlier one."""
+        return 0 if self.distinct is None else int(np.sum(~self.distinct))
 
     @property
     def rms(self) -> float:
         """Return the RMS Sampson residual (px) over the inliers."""
-        r = self.residuals[self.inliers]
+        r = self.residuals[self._fitted]
         return float(np.sqrt(np.mean(r ** 2))) if len(r) else 0.0
+
+    @property
+    def status(self) -> str:
+        """Return "ok", "suspect" (reasons given) or "failed"."""
+        if self.stop_reason == UNDETERMINED:
+            return "failed"
+        return "suspect" if self.reasons else "ok"
+
+    @property
+    def _fitted(self) -> np.ndarray:
+        if self.distinct is None:
+            return self.inliers
+        return self.inliers & self.distinct
 
     def to_dict(self) -> dict:
         """Return the JSON-ready fields (docs/architecture.md names)."""
@@ -108,6 +138,8 @@ class FundamentalEstimate:
                 "initial_cost": self.initial_cost,
                 "degenerate": self.degenerate,
                 "degeneracy": self.degeneracy,
+                "duplicates": self.duplicates, "status": self.status,
+                "reasons": list(self.reasons),
                 "covariance": self.covariance.tolist()}
 
 
@@ -126,9 +158,9 @@ def fundamental_matrix(x1, x2, *, robust: bool = False,
         (``threshold`` px), then run LM on them and re-select the inliers
         from the refined F until the set is stable: the matches whose
         studentized residual is within 3.29 robust standard deviations
-        (1.4826 times the median), whose leverage is at most max(0.5,
-        49 / n), and which, when their leverage is above twice the mean,
-        their neighbours confirm (epipolar_robust.py).
+        (1.4826 times the median) and, when the residuals show wrong
+        matches, whose leverage is at most max(0.5, 49 / n)
+        (epipolar_robust.py).
     :param initial: a 3x3 F in pixels (our convention) to start from
         instead of the 8-point method.
     :param max_iterations: limit on accepted LM steps.
@@ -138,9 +170,12 @@ def fundamental_matrix(x1, x2, *, robust: bool = False,
     :returns: FundamentalEstimate.  Matches that leave F undetermined
         (fewer than 8 independent epipolar equations: points on a line, a
         plane seen by a pure rotation) or that a homography explains
-        within the noise give ``degenerate=True`` with the reason.
-    :raises EpipolarInputError: fewer than 8 matches, NaN/Inf pixels,
-        shapes other than (N, 2) or different lengths, a bad ``initial``.
+        within the noise give ``degenerate=True`` with the reason; matches
+        that fit F no better than random ones give status "suspect".
+        A match given more than once is counted once (``distinct``).
+    :raises EpipolarInputError: fewer than 8 distinct matches, NaN/Inf
+        pixels, shapes other than (N, 2) or different lengths, a bad
+        ``initial``.
     """
     x1, x2 = check_matches(x1, x2)
     if (isinstance(max_iterations, bool)
@@ -149,6 +184,27 @@ def fundamental_matrix(x1, x2, *, robust: bool = False,
         raise EpipolarInputError(f"max_iterations must be a non-negative "
                                  f"integer, got {max_iterations!r}")
     start = None if initial is None else check_matrix(initial, "initial")
+    rep = distinct_matches(x1, x2)
+    first = rep == np.arange(len(x1))
+    if first.sum() < MIN_MATCHES:
+        raise EpipolarInputError(
+            f"{len(x1)} matches given but only {int(first.sum())} distinct "
+            f"({int((~first).sum())} repeat another within {DUPLICATE_PX} "
+            f"px): at least {MIN_MATCHES} distinct matches are needed")
+    y1, y2 = x1[first], x2[first]
+    fe = _estimate(y1, y2, robust, threshold, start, max_iterations, ftol,
+                   xtol)
+    reasons = [fe.degeneracy] if fe.degenerate else []
+    if fe.stop_reason != UNDETERMINED:
+        reasons.append(chance_reason(fe.matrix, y1, y2, fe.num_inliers))
+    row = (np.cumsum(first) - 1)[rep]      # each match's distinct row
+    return replace(fe, residuals=fe.residuals[row], inliers=fe.inliers[row],
+                   distinct=first, reasons=[r for r in reasons if r])
+
+
+def _estimate(x1, x2, robust, threshold, start, max_iterations, ftol,
+              xtol) -> FundamentalEstimate:
+    """Run fundamental_matrix on distinct matches (arguments as there)."""
     n = len(x1)
     inliers = np.ones(n, dtype=bool)
     if robust:

@@ -28,6 +28,10 @@ class EpipolarInputError(LieRegistrationError, ValueError):
 
 
 MIN_MATCHES = 8
+# Two matches whose pixels differ by at most this in both images (every
+# coordinate) are one match given twice: the same feature, not a second
+# measurement of the epipolar geometry.
+DUPLICATE_PX = 0.5
 
 
 def check_matches(x1, x2, minimum: int = MIN_MATCHES):
@@ -62,6 +66,32 @@ def check_matches(x1, x2, minimum: int = MIN_MATCHES):
         raise EpipolarInputError(f"{len(out[0])} matches given, at least "
                                  f"{minimum} are needed")
     return out[0], out[1]
+
+
+def distinct_matches(x1: Pixels, x2: Pixels) -> np.ndarray:
+    """
+    Return, for every match, the index of the distinct match it repeats.
+
+    Matches within DUPLICATE_PX of each other in all four coordinates are
+    grouped (chains included); each group is represented by its first
+    row.  ``np.unique(result)`` are the rows to count once, and
+    ``result[i] == i`` marks them.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    n = len(x1)
+    pairs = cKDTree(np.column_stack([x1, x2])).query_pairs(
+        DUPLICATE_PX, p=np.inf, output_type="ndarray")
+    if not len(pairs):
+        return np.arange(n)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
+                       shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    first = np.full(label.max() + 1, n)
+    np.minimum.at(first, label, np.arange(n))
+    return first[label]
 
 
 def check_matrix(matrix, name: str = "matrix") -> np.ndarray:

@@ -37,6 +37,7 @@ from lie_registration.estimation import so3
 from lie_registration.vision.epipolar import (fundamental_matrix,
                                               FundamentalEstimate,
                                               UNDETERMINED)
+from lie_registration.vision.epipolar_verdict import noise_reason
 from lie_registration.vision.matches import check_matches, EpipolarInputError
 from lie_registration.vision.two_view_covariance import (
     pose_covariance_terms, similarity_covariance)
@@ -58,8 +59,9 @@ class TwoViewReconstruction:
     ``rotation``, ``translation``: camera 2's orientation and centre.
     ``essential``: ``[t]x R`` (``x1n^T E x2n = 0``).  ``cameras``: the two
     3x4 pixel projection matrices ``K (R^T, -R^T t)``.  ``valid`` (N,):
-    the matches that became points (F inliers, in front of both cameras,
-    with parallax).  ``sigma_px``: the pixel noise the covariances assume.
+    the matches that became points (F inliers, each counted once, in front
+    of both cameras, with parallax).  ``sigma_px``: the pixel noise the
+    covariances assume.
     ``reasons``: why the result may not be usable (empty when ok).
     ``independent_covariances`` (M, 3, 3): Appendix A's part of each
     point's error; ``pose_jacobians`` (M, 3, 5): how each point moves with
@@ -152,7 +154,8 @@ def reconstruct_two_view(x1, x2, intrinsics, intrinsics2=None, *,
     :param robust: passed to ``fundamental_matrix`` (USAC inliers).
     :param fundamental: an estimate of F on these matches to use instead.
     :param sigma_px: pixel noise for the covariances; None uses the F
-        fit's sigma_hat.
+        fit's sigma_hat.  Given, the Sampson residuals are tested against
+        it (chi-square, epipolar_verdict.py): "suspect" when too large.
     :param pose_uncertainty: add the relative pose's error to each
         point's covariance (two_view_covariance.py); False gives N&K
         Appendix A alone, the covariance given the two cameras.
@@ -181,10 +184,20 @@ def reconstruct_two_view(x1, x2, intrinsics, intrinsics2=None, *,
                                  f"{sigma_px!r}")
     if fe.stop_reason == UNDETERMINED:
         return _failed(fe, sigma, k1, k2, f0, fe.degeneracy)
+    reasons = list(fe.reasons)
+    if sigma_px is not None:
+        reasons.append(noise_reason(fe.residuals[_fitted(fe)], sigma))
+    reasons = [r for r in reasons if r]
     try:
-        return _reconstruct(x1, x2, k1, k2, fe, sigma, pose_uncertainty, f0)
+        return _reconstruct(x1, x2, k1, k2, fe, sigma, pose_uncertainty, f0,
+                            reasons)
     except CovarianceError as err:       # a match at the epipoles
         return _failed(fe, sigma, k1, k2, f0, str(err))
+
+
+def _fitted(fe: FundamentalEstimate) -> np.ndarray:
+    """Return the matches F was fitted to, each counted once."""
+    return fe.inliers if fe.distinct is None else fe.inliers & fe.distinct
 
 
 def _failed(fe, sigma, k1, k2, f0, reason) -> TwoViewReconstruction:
@@ -202,10 +215,10 @@ def _failed(fe, sigma, k1, k2, f0, reason) -> TwoViewReconstruction:
         pose_jacobians=np.zeros((0, 3, 5)), pose_covariance=np.zeros((5, 5)))
 
 
-def _reconstruct(x1, x2, k1, k2, fe, sigma, pose_uncertainty, f0):
+def _reconstruct(x1, x2, k1, k2, fe, sigma, pose_uncertainty, f0, reasons):
     """E, the pose by cheirality, points and covariances."""
     ess = essential_from_fundamental(fe.matrix, k1, k2)
-    idx = np.flatnonzero(fe.inliers)
+    idx = np.flatnonzero(_fitted(fe))
     best = None
     for rot, t in pose_candidates(ess):
         cams = (camera_matrix(np.eye(3), np.zeros(3), k1, f0),
@@ -216,7 +229,6 @@ def _reconstruct(x1, x2, k1, k2, fe, sigma, pose_uncertainty, f0):
             best = (front, rot, t, cams, pts)
     front, rot, t, cams, pts = best
     keep = front & (_parallax(pts, t) > MIN_PARALLAX)
-    reasons = [fe.degeneracy] if fe.degenerate else []
     if keep.sum() < 0.5 * len(idx):
         reasons.append(f"only {int(front.sum())} of {len(idx)} inlier "
                        f"matches are in front of both cameras (cheirality)")
