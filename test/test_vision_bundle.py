@@ -6,8 +6,10 @@ from scipy import stats
 
 from lie_registration.estimation import so3
 from lie_registration.vision import BundleProblem, cameras
-from lie_registration.vision.bundle import (BundleInputError, _Model,
-                                            _screen, _State, bundle_adjust)
+from lie_registration.vision.bundle import BundleInputError, bundle_adjust
+from lie_registration.vision.bundle_model import Model as _Model
+from lie_registration.vision.bundle_model import State as _State
+from lie_registration.vision.bundle_screen import screen as _screen
 from lie_registration.vision.bundle_covariance import _gauge_null_space
 
 
@@ -83,8 +85,12 @@ def test_printed_eq_10_88_against_central_differences(rng):
 
 
 def _jacobians(model, state):
-    res, parts = model.residuals(state)
+    res, _ = model.residuals(state)
     c = model.cam
+    parts = cameras.project(
+        state.rw[c], state.center[c], state.intr[c, 0], state.intr[c, 1],
+        state.intr[c, 2], state.intr[c, 3:5], state.points[model.pt],
+        model.sign, model.offsets)[1]
     return res, cameras.jacobians(state.rw[c], state.intr[c, 0],
                                   state.intr[c, 1], state.intr[c, 2],
                                   model.sign, parts, model.intrinsics)
@@ -405,14 +411,17 @@ def test_stereo_rig_offsets_and_camera0_gauge(rng):
 
 def test_sparse_reduced_system_equals_dense(rng, monkeypatch):
     """Take the dense Cholesky's steps with SuperLU on the sparse S."""
-    from lie_registration.vision import schur
+    from lie_registration.vision import schur, schur_blocks
     from lie_registration.vision.simulate import street_views
     start, _ = street_views(12, rng, points_per_camera=8)
     dense = bundle_adjust(start, max_iterations=3)
     monkeypatch.setattr(schur, "DENSE_LIMIT", 20)
+    monkeypatch.setattr(schur_blocks, "DENSE_LIMIT", 20)
     monkeypatch.setattr(schur, "CHUNK_OBSERVATIONS", 50)
     sparse = bundle_adjust(start, max_iterations=3)
-    assert sparse._model.pattern.slot is not None
+    pat = sparse._model.pattern      # the compiled path or its numpy twin
+    assert pat.blocks.solver == "sparse" if pat.blocks is not None else \
+        pat.slot is not None
     np.testing.assert_allclose(sparse.history, dense.history, rtol=1e-9)
     np.testing.assert_allclose(sparse.problem.points, dense.problem.points,
                                atol=1e-8)

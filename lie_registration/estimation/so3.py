@@ -93,7 +93,17 @@ def exp(w: np.ndarray) -> np.ndarray:
 
 def _exp_one(w: np.ndarray) -> np.ndarray:
     """``exp`` of one 3-vector in scalar arithmetic (10x less overhead)."""
-    x, y, z = float(w[0]), float(w[1]), float(w[2])
+    return np.array(exp_entries(float(w[0]), float(w[1]), float(w[2]))
+                    ).reshape(3, 3)
+
+
+def exp_entries(x: float, y: float, z: float):
+    """
+    Return the 9 entries of exp((x, y, z)), row by row, in scalar arithmetic.
+
+    The formula and small-angle branch of ``exp``; plain arithmetic, so
+    compiled kernels (vision/kernels.py) compile this very function.
+    """
     theta2 = x * x + y * y + z * z
     theta = math.sqrt(theta2)
     if theta < SMALL_ANGLE:
@@ -104,10 +114,9 @@ def _exp_one(w: np.ndarray) -> np.ndarray:
         half = math.sin(0.5 * theta) / theta
         b = 2.0 * half * half
     # I + a [w]x + b [w]x^2, with [w]x^2 = w w^T - theta^2 I.
-    return np.array([
-        [1.0 + b * (x * x - theta2), b * x * y - a * z, b * x * z + a * y],
-        [b * x * y + a * z, 1.0 + b * (y * y - theta2), b * y * z - a * x],
-        [b * x * z - a * y, b * y * z + a * x, 1.0 + b * (z * z - theta2)]])
+    return (1.0 + b * (x * x - theta2), b * x * y - a * z, b * x * z + a * y,
+            b * x * y + a * z, 1.0 + b * (y * y - theta2), b * y * z - a * x,
+            b * x * z - a * y, b * y * z + a * x, 1.0 + b * (z * z - theta2))
 
 
 def log(r: np.ndarray) -> np.ndarray:

@@ -29,6 +29,7 @@ import numpy as np
 
 from lie_registration.errors import LieRegistrationError
 from lie_registration.estimation import so3
+from lie_registration.vision.bundle_model import Model
 from lie_registration.vision.schur import ReducedSystem
 
 # Beyond this many camera unknowns the dense S^-1 would not fit (~290 MB).
@@ -73,13 +74,12 @@ def covariances(model, state, sigma2: float
     pixel variance that scales ``H^-1``.  Computed in the paper's gauge,
     then projected for the free gauge (module docstring).
     """
-    from lie_registration.vision.bundle import _Model
     prob = model.problem(state, model.source)
     # A fixed gauge to invert in: the model's own, or for "free" the
     # paper's (the stereo rig's camera0 when offsets fix the scale).
     fixed_gauge = model.gauge if model.gauge != "free" else \
         ("camera0" if model.rig else "paper")
-    paper = _Model(prob, model.intrinsics, fixed_gauge)
+    paper = Model(prob, model.intrinsics, fixed_gauge)
     n_cam, nc = prob.n_cameras, paper.nc
     if n_cam * nc > MAX_CAMERA_UNKNOWNS:
         raise CovarianceSizeError(

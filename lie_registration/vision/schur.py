@@ -17,7 +17,12 @@ seen by few cameras (points ordered by the mean index of the cameras that
 see them), each chunk one dense BLAS product on just those cameras: 16x
 faster than scipy.sparse's product on a 100-camera street.  S is then
 factorized dense (Cholesky) up to ``DENSE_LIMIT`` unknowns, else sparse
-(SuperLU); products with W and W^T are per-observation sums.
+(SuperLU); products with W and W^T are per-observation sums.  That is the
+numpy twin; the compiled path (kernels.py) forms S as 9 x 9 blocks of the
+camera pairs that share a point, point by point, and factorizes it dense
+(small S), banded (a band that reverse Cuthill-McKee ordering keeps
+narrow: streets, sequences; LAPACK's banded Cholesky) or sparse (SuperLU),
+whichever the structure makes cheapest (``Pattern.solver``).
 """
 
 from dataclasses import dataclass
@@ -27,11 +32,12 @@ import numpy as np
 import scipy.linalg
 import scipy.linalg.lapack
 import scipy.sparse
+import scipy.sparse.csgraph
 import scipy.sparse.linalg
 
-# Up to this many camera unknowns S is a dense matrix (2000: 32 MB);
-# beyond, sparse (a 300-camera street: 1.5x faster with SuperLU).
-DENSE_LIMIT = 2000
+from lie_registration.vision import kernels, schur_kernels
+from lie_registration.vision.schur_blocks import Blocks, DENSE_LIMIT
+
 # Observations per chunk of points in the product W V^-1 W^T.
 CHUNK_OBSERVATIONS = 2000
 
@@ -69,11 +75,22 @@ class Pattern:
     def __init__(self, cam: np.ndarray, pt: np.ndarray, n_cam: int,
                  n_pts: int, nc: int):
         """Index the observations ``(cam[m], pt[m])`` for blocks of nc."""
+        cam = np.ascontiguousarray(cam, dtype=np.int64)
+        pt = np.ascontiguousarray(pt, dtype=np.int64)
         self.cam, self.pt = cam, pt
         self.n_cam, self.n_pts, self.nc = n_cam, n_pts, nc
         self.by_cam, self.cam_starts = self._groups(cam, n_cam)
         self.by_pt, self.pt_starts = self._groups(pt, n_pts)
         self.unique = len(np.unique(cam * n_pts + pt)) == len(cam)
+        self.blocks: Optional[Blocks] = None     # the compiled path's S
+        if kernels.enabled():
+            self.blocks = Blocks(cam, pt, n_cam, n_pts, nc)
+        else:
+            self._chunk_structure()
+
+    def _chunk_structure(self) -> None:
+        """Group the points into chunks for the numpy twin's products."""
+        cam, pt, n_pts, nc = self.cam, self.pt, self.n_pts, self.nc
         mean_cam = np.bincount(pt, weights=cam, minlength=n_pts) / \
             np.bincount(pt, minlength=n_pts)
         order = np.argsort(mean_cam, kind="stable")
@@ -94,7 +111,7 @@ class Pattern:
             self.chunks.append((obs, np.searchsorted(cams, cam[obs]),
                                 rank[pt[obs]] - lo, len(cams), hi - lo,
                                 rows))
-        if n_cam * nc > DENSE_LIMIT:
+        if self.n_cam * nc > DENSE_LIMIT:
             self._sparse_structure()
 
     def _sparse_structure(self) -> None:
@@ -210,6 +227,16 @@ def normal_equations(pattern: Pattern, res: np.ndarray, j_cam: np.ndarray,
     return Normal(u, v, w, g_c, g_p, fixed)
 
 
+def damping_terms(normal: Normal, damping: float, mode: str):
+    """Return what LM adds to the diagonals of U (C, nc) and V (P, 3)."""
+    if mode == "additive":
+        return damping * (1.0 - normal.fixed), np.full((len(normal.v), 3),
+                                                       damping)
+    nc = normal.u.shape[1]
+    idx, idx3 = np.arange(nc), np.arange(3)
+    return damping * normal.u[:, idx, idx], damping * normal.v[:, idx3, idx3]
+
+
 class ReducedSystem:
     """
     The damped system reduced to the cameras, factorized once.
@@ -227,28 +254,52 @@ class ReducedSystem:
                  mode: str = "additive"):
         """Form S = U - W V^-1 W^T with damping and factorize it."""
         self.pattern, self.normal = pattern, normal
+        nc = normal.u.shape[1]
+        idx, idx3 = np.arange(nc), np.arange(3)
+        self.d_u, self.d_v = damping_terms(normal, damping, mode)
+        self.size = pattern.n_cam * nc
+        self.dense: Optional[np.ndarray] = None
+        self.band: Optional[np.ndarray] = None
+        self.lu = None
+        self.rhs: Optional[np.ndarray] = None
+        blk = pattern.blocks
+        if blk is not None:                     # the compiled path
+            blocks = np.zeros((len(blk.block_col), nc, nc))
+            self.rhs = np.empty(normal.g_c.shape)
+            self.v_inv = np.empty(normal.v.shape)
+            self.t = np.empty(normal.w.shape)
+            schur_kernels.reduced_blocks(
+                normal.u, normal.v, normal.w, normal.g_c, normal.g_p,
+                self.d_u + normal.fixed, self.d_v, pattern.cam,
+                pattern.by_pt, pattern.pt_starts, blk.block_ptr,
+                blk.block_col, blocks, self.rhs, self.v_inv, self.t)
+            self._factorize(blk.assemble(blocks))
+            return
         u = normal.u.copy()
         v = normal.v.copy()
-        nc = u.shape[1]
-        idx = np.arange(nc)
-        idx3 = np.arange(3)
-        if mode == "additive":
-            self.d_u = damping * (1.0 - normal.fixed)
-            self.d_v = np.full((len(v), 3), damping)
-        else:
-            self.d_u = damping * u[:, idx, idx]
-            self.d_v = damping * v[:, idx3, idx3]
         u[:, idx, idx] += self.d_u
         v[:, idx3, idx3] += self.d_v
         u[:, idx, idx] += normal.fixed          # fixed: unit diagonal
         self.v_inv = inv3(v)
         # T_m = W_m V^-1 of the observation's point.
         self.t = normal.w @ self.v_inv[pattern.pt]
-        s = pattern.reduced(u, self.t, normal.w)
-        self.size = s.shape[0]
-        self.dense: Optional[tuple] = None
-        self.lu = None
-        if isinstance(s, np.ndarray):
+        self._factorize(pattern.reduced(u, self.t, normal.w))
+
+    def _factorize(self, s) -> None:
+        """Cholesky (dense or banded) or SuperLU of S."""
+        if scipy.sparse.issparse(s):
+            self.lu = scipy.sparse.linalg.splu(
+                s, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                options={"SymmetricMode": True})
+        elif self.rhs is not None and self.pattern.blocks.solver == "banded":
+            try:
+                self.band = scipy.linalg.cholesky_banded(
+                    s, lower=True, check_finite=False)
+            except np.linalg.LinAlgError as err:
+                raise np.linalg.LinAlgError(
+                    f"reduced camera system not positive definite "
+                    f"({err})") from None
+        else:
             factor, info = scipy.linalg.lapack.dpotrf(s, lower=1,
                                                       overwrite_a=1)
             if info != 0:
@@ -256,21 +307,31 @@ class ReducedSystem:
                     f"reduced camera system not positive definite "
                     f"(minor {info})")
             self.dense = factor
-        else:
-            self.lu = scipy.sparse.linalg.splu(
-                s, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                options={"SymmetricMode": True})
 
     def solve_cameras(self, rhs: np.ndarray) -> np.ndarray:
         """Return S^-1 rhs for (n,) or (n, k) right-hand sides."""
         if self.dense is not None:
             out, info = scipy.linalg.lapack.dpotrs(self.dense, rhs, lower=1)
             return out
+        if self.band is not None:
+            rows = self.pattern.blocks.band_rows
+            permuted = np.empty_like(rhs, dtype=np.float64)
+            permuted[rows] = rhs
+            return scipy.linalg.cho_solve_banded(
+                (self.band, True), permuted, check_finite=False)[rows]
         return self.lu.solve(np.asarray(rhs, dtype=np.float64))
 
     def step(self):
         """Return the LM step of Eq. (10.90): cameras (C, nc), points (P, 3)."""
         n, pat = self.normal, self.pattern
+        if self.rhs is not None:
+            d_cam = self.solve_cameras(self.rhs.ravel()).reshape(
+                n.g_c.shape)
+            d_pt = np.empty(n.g_p.shape)
+            schur_kernels.back_substitute(self.v_inv, n.w, n.g_p, d_cam,
+                                          pat.cam, pat.by_pt, pat.pt_starts,
+                                          d_pt)
+            return d_cam, d_pt
         rhs = -n.g_c + pat.times_w(self.t, n.g_p)
         d_cam = self.solve_cameras(rhs.ravel()).reshape(n.g_c.shape)
         back = n.g_p + pat.times_wt(n.w, d_cam)
