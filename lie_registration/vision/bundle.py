@@ -52,6 +52,10 @@ BLAS_LIMIT_UNKNOWNS = 500
 # largest pixel coordinate stops the iterations (a noise-free problem;
 # dubrovnik-3-7-18 went on from 1.6e-13 px to 9e-14 px in 7 more steps).
 ROUNDING_FLOOR = 1e-12
+# Stop a creep (_creeping): decreases that shrink by less than this ratio
+# a step, once what is still to gain is below STOP_SHARE n sigma_hat^2.
+CREEP_RATIO = 0.5
+STOP_SHARE = 1e-4
 _BLAS = []                 # the ThreadpoolController, made on first use
 
 
@@ -115,7 +119,8 @@ def bundle_adjust(problem: BundleProblem, *, intrinsics=None,
     added to the diagonal (``damping="additive"``, Eq. (10.90)) or
     multiplying it (``"multiplicative"``, Marquardt; schur.py).
     It also stops when the RMS residual is at the rounding level of the
-    pixel coordinates (ROUNDING_FLOOR).  ``blas_threads`` limits BLAS
+    pixel coordinates (ROUNDING_FLOOR), and when LM creeps along a valley
+    to a gain that is statistically negligible (``_creeping``).  ``blas_threads`` limits BLAS
     threads while it runs (threadpoolctl; problems of 500 camera unknowns
     and more, where BLAS does the work).
     """
@@ -154,14 +159,15 @@ def _adjust(problem, intrinsics, gauge, max_iterations, function_tolerance,
     if damping not in ("additive", "multiplicative"):
         raise BundleInputError(f"damping must be 'additive' or "
                                f"'multiplicative', got {damping!r}")
+    unknowns = (model.nc * prob.n_cameras - int(model.fixed.sum()) +
+                3 * prob.n_points -
+                ((6 if model.rig else 7) if gauge == "free" else 0))
+    m = prob.n_observations
+    n_free = 2 * m - unknowns
     with _blas_threads(prob.n_cameras * model.nc, blas_threads):
         out = _iterate(model, state, max_iterations, function_tolerance,
-                       float(initial_damping), damping)
+                       float(initial_damping), damping, unknowns, n_free)
     state, res, cost, history, iterations, converged, t_setup = out
-    m = len(res)
-    n_free = m * 2 - (model.nc * prob.n_cameras - int(model.fixed.sum()) +
-                      3 * prob.n_points -
-                      ((6 if model.rig else 7) if gauge == "free" else 0))
     refined = model.problem(state, prob)
     return BundleResult(
         problem=refined, rms_reprojection_error=float(np.sqrt(cost / m)),
@@ -175,13 +181,34 @@ def _adjust(problem, intrinsics, gauge, max_iterations, function_tolerance,
         _model=model, _state=state)
 
 
+def _creeping(change, last, cost, unknowns, n_free) -> bool:
+    """
+    Return whether LM creeps along a valley to a negligible gain.
+
+    The decrease per step shrinks by less than CREEP_RATIO (linear
+    convergence that would take hundreds of steps) and the decrease still
+    to come, ``dE rho / (1 - rho)`` with ``rho`` the ratio of the last two
+    decreases, is below STOP_SHARE of ``n sigma_hat^2``: the estimate is
+    then nearer the minimum than 1 % of the minimum's own standard error
+    (``E - E_min = sigma^2 d^2`` for a Mahalanobis distance d, whose square
+    has the expectation n at the minimum).
+    """
+    if not (n_free > 0 and np.isfinite(last) and last > 0):
+        return False
+    rho = change / last
+    if not CREEP_RATIO < rho < 1.0:
+        return False
+    sigma2 = cost / n_free
+    return change * rho / (1.0 - rho) < STOP_SHARE * unknowns * sigma2
+
+
 def _sum_squares(res: np.ndarray) -> float:
     flat = res.ravel()
     return float(flat @ flat)
 
 
 def _iterate(model, state, max_iterations, function_tolerance, damping,
-             mode):
+             mode, unknowns, n_free):
     """Run steps 1-6 from ``state``; return what _adjust reports."""
     t0 = time.perf_counter()
     res, parts = model.residuals(state)
@@ -189,7 +216,7 @@ def _iterate(model, state, max_iterations, function_tolerance, damping,
     history = [cost]
     floor = len(res) * (ROUNDING_FLOOR * max(
         float(np.max(np.abs(model.obs))), 1.0)) ** 2
-    converged, iterations = cost <= floor, 0
+    converged, iterations, last = cost <= floor, 0, np.inf
     t_setup = time.perf_counter() - t0
     while iterations < max_iterations and not converged:
         normal = model.linearize(state, res, parts)          # step 2
@@ -213,7 +240,8 @@ def _iterate(model, state, max_iterations, function_tolerance, damping,
         # fair prediction, was measured: 9 against 5 iterations on
         # Balbianello, 52 against 13 on dubrovnik-3-7-18.)
         damping = max(damping / 10.0, 1e-12)
-        if change <= function_tolerance * max(cost, 1e-300) or \
-                cost <= floor:
-            converged = True
+        converged = (change <= function_tolerance * max(cost, 1e-300)
+                     or cost <= floor
+                     or _creeping(change, last, cost, unknowns, n_free))
+        last = change
     return state, res, cost, history, iterations, converged, t_setup

@@ -71,12 +71,15 @@ def reduced_blocks(u, v, w, g_c, g_p, d_u, d_v, cam, by_pt, pt_starts,
     n_pts = d_v.shape[0]
     m_obs = cam.shape[0]
     vd = np.empty((3, 3))
-    for c in range(n_cam):
-        for i in range(nc):
-            rhs[c, i] = -g_c[c, i]
+    widest = 0
+    for p in range(n_pts):
+        hi = pt_starts[p + 1] if p + 1 < n_pts else m_obs
+        widest = max(widest, hi - pt_starts[p])
+    wt = np.empty((widest, 3, nc))     # the point's W_m^T, rows contiguous
     for c in range(n_cam):
         b = _block(block_ptr, block_col, c, c)
         for i in range(nc):
+            rhs[c, i] = -g_c[c, i]
             for j in range(nc):
                 blocks[b, i, j] = u[c, i, j]
             blocks[b, i, i] += d_u[c, i]
@@ -95,22 +98,23 @@ def reduced_blocks(u, v, w, g_c, g_p, d_u, d_v, cam, by_pt, pt_starts,
                     t[a, i, j] = w[a, i, 0] * v_inv[p, 0, j] + \
                         w[a, i, 1] * v_inv[p, 1, j] + \
                         w[a, i, 2] * v_inv[p, 2, j]
+                    wt[k - lo, j, i] = w[a, i, j]
                 rhs[cam[a], i] += t[a, i, 0] * g_p[p, 0] + \
                     t[a, i, 1] * g_p[p, 1] + t[a, i, 2] * g_p[p, 2]
         for k in range(lo, hi):
             a = by_pt[k]
             ca = cam[a]
             for k2 in range(lo, hi):
-                bo = by_pt[k2]
-                cb = cam[bo]
+                cb = cam[by_pt[k2]]
                 if cb > ca:
                     continue
                 b = _block(block_ptr, block_col, ca, cb)
+                w0, w1, w2 = wt[k2 - lo, 0], wt[k2 - lo, 1], wt[k2 - lo, 2]
                 for i in range(nc):
+                    t0, t1, t2 = t[a, i, 0], t[a, i, 1], t[a, i, 2]
+                    row = blocks[b, i]
                     for j in range(nc):
-                        blocks[b, i, j] -= t[a, i, 0] * w[bo, j, 0] + \
-                            t[a, i, 1] * w[bo, j, 1] + \
-                            t[a, i, 2] * w[bo, j, 2]
+                        row[j] -= t0 * w0[j] + t1 * w1[j] + t2 * w2[j]
 
 
 @jit
