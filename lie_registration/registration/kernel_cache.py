@@ -1,9 +1,10 @@
 """
 Every compiled kernel of the package, compiled into numba's disk cache.
 
-Five modules hold numba kernels: estimation/kernels.py,
-estimation/robust_kernels.py, clouds/kernels.py, clouds/shape_kernels.py
-and registration/kernels.py.  Each compiles with
+Seven modules hold numba kernels: estimation/kernels.py,
+estimation/robust_kernels.py, clouds/kernels.py, clouds/shape_kernels.py,
+registration/kernels.py and bundle adjustment's vision/kernels.py and
+vision/schur_kernels.py.  Each compiles with
 ``cache=True``, so numba keeps the machine code in the ``__pycache__``
 folder beside the source file (or, where that folder is not writable, in
 numba's per-user cache) and loads it in milliseconds the next time, as
@@ -20,6 +21,7 @@ step; it prints how many kernel signatures came from the cache and how many
 were compiled now (``cache_counts``).
 """
 
+import importlib
 import os
 import time
 from typing import Dict, Tuple
@@ -32,23 +34,32 @@ from lie_registration.registration import kernels as registration_kernels
 
 MODULES = (estimation_kernels, robust_kernels, cloud_kernels, shape_kernels,
            registration_kernels)
+# vision/ is registration's peer room, which registration code does not
+# use: its kernel modules are named here and loaded only to be warmed.
+PEER_MODULES = ("lie_registration.vision.kernels",
+                "lie_registration.vision.schur_kernels")
+
+
+def _modules():
+    return MODULES + tuple(importlib.import_module(name)
+                           for name in PEER_MODULES)
 
 
 def warm_up() -> float:
     """Compile (or load from the disk cache) every kernel; return seconds."""
     t0 = time.perf_counter()
-    for module in MODULES:
+    for module in _modules():
         module.warm_up()
     return time.perf_counter() - t0
 
 
 def dispatchers() -> Dict[str, object]:
-    """Return the numba dispatchers of the modules by qualified name."""
+    """Return the numba dispatchers of the kernel modules by qualified name."""
     try:
         from numba.core.registry import CPUDispatcher
     except ImportError:             # pragma: no cover - numba is required
         return {}
-    return {f"{m.__name__}.{name}": obj for m in MODULES
+    return {f"{m.__name__}.{name}": obj for m in _modules()
             for name, obj in vars(m).items() if isinstance(obj, CPUDispatcher)}
 
 

@@ -120,9 +120,9 @@ def bundle_adjust(problem: BundleProblem, *, intrinsics=None,
     multiplying it (``"multiplicative"``, Marquardt; schur.py).
     It also stops when the RMS residual is at the rounding level of the
     pixel coordinates (ROUNDING_FLOOR), and when LM creeps along a valley
-    to a gain that is statistically negligible (``_creeping``).  ``blas_threads`` limits BLAS
-    threads while it runs (threadpoolctl; problems of 500 camera unknowns
-    and more, where BLAS does the work).
+    to a gain that is statistically negligible (``_creeping``).
+    ``blas_threads`` limits BLAS threads while it runs (threadpoolctl;
+    problems of 500 camera unknowns and more, where BLAS does the work).
     """
     return _adjust(problem, intrinsics, gauge, max_iterations,
                    function_tolerance, initial_damping, damping, behind,
