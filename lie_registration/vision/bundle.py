@@ -32,22 +32,18 @@ raises (``behind="drop"`` drops those observations instead); a view graph
 in several pieces raises, naming them.
 """
 
-import contextlib
 import time
 from functools import cached_property
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
 from lie_registration.vision import cameras
+from lie_registration.vision.bundle_covariance import covariances
 from lie_registration.vision.bundle_model import Model, State
 from lie_registration.vision.bundle_screen import BundleInputError, screen
 from lie_registration.vision.problem import BundleProblem
 
 GAUGES = ("paper", "free", "camera0")
-# BLAS threads are limited only for problems of at least this many camera
-# unknowns: below, S is factorized in microseconds, and looking up the
-# loaded BLAS libraries (threadpoolctl) took longer than the adjustment.
-BLAS_LIMIT_UNKNOWNS = 500
 # A fit exact to rounding: an RMS residual below this fraction of the
 # largest pixel coordinate stops the iterations (a noise-free problem;
 # dubrovnik-3-7-18 went on from 1.6e-13 px to 9e-14 px in 7 more steps).
@@ -56,7 +52,7 @@ ROUNDING_FLOOR = 1e-12
 # a step, once what is still to gain is below STOP_SHARE n sigma_hat^2.
 CREEP_RATIO = 0.5
 STOP_SHARE = 1e-4
-_BLAS = []                 # the ThreadpoolController, made on first use
+_BLAS = []                # the ThreadpoolController, made on first use
 
 
 class BundleResult:
@@ -81,8 +77,9 @@ class BundleResult:
 
     @cached_property
     def _covariances(self):
-        from lie_registration.vision.bundle_covariance import covariances
-        return covariances(self._model, self._state, self.noise_level ** 2)
+        with _blas_threads(self._blas_threads):
+            return covariances(self._model, self._state,
+                               self.noise_level ** 2)
 
     @property
     def point_covariances(self) -> np.ndarray:
@@ -121,19 +118,18 @@ def bundle_adjust(problem: BundleProblem, *, intrinsics=None,
     It also stops when the RMS residual is at the rounding level of the
     pixel coordinates (ROUNDING_FLOOR), and when LM creeps along a valley
     to a gain that is statistically negligible (``_creeping``).
-    ``blas_threads`` limits BLAS threads while it runs (threadpoolctl;
-    problems of 500 camera unknowns and more, where BLAS does the work).
+    ``blas_threads`` limits BLAS threads while it runs and while the
+    covariances are computed (threadpoolctl: OpenBLAS's own threads spin
+    on a busy machine, even for an S of a few hundred unknowns).
     """
     return _adjust(problem, intrinsics, gauge, max_iterations,
                    function_tolerance, initial_damping, damping, behind,
                    blas_threads)
 
 
-def _blas_threads(unknowns: int, threads: int):
-    """Return a context that limits BLAS threads for large problems."""
-    if unknowns < BLAS_LIMIT_UNKNOWNS:
-        return contextlib.nullcontext()
-    if not _BLAS:
+def _blas_threads(threads: int):
+    """Return a context that limits BLAS threads (one cached controller)."""
+    if not _BLAS:              # its look-up of the libraries takes ms
         _BLAS.append(ThreadpoolController())
     return _BLAS[0].limit(limits=threads, user_api="blas")
 
@@ -164,7 +160,7 @@ def _adjust(problem, intrinsics, gauge, max_iterations, function_tolerance,
                 ((6 if model.rig else 7) if gauge == "free" else 0))
     m = prob.n_observations
     n_free = 2 * m - unknowns
-    with _blas_threads(prob.n_cameras * model.nc, blas_threads):
+    with _blas_threads(blas_threads):
         out = _iterate(model, state, max_iterations, function_tolerance,
                        float(initial_damping), damping, unknowns, n_free)
     state, res, cost, history, iterations, converged, t_setup = out
@@ -178,7 +174,7 @@ def _adjust(problem, intrinsics, gauge, max_iterations, function_tolerance,
         camera_ids=cam_ids, point_ids=pt_ids, dropped=dropped,
         timing=dict(setup=t_setup + t1 - t0,
                     total=time.perf_counter() - t0),
-        _model=model, _state=state)
+        _model=model, _state=state, _blas_threads=blas_threads)
 
 
 def _creeping(change, last, cost, unknowns, n_free) -> bool:
