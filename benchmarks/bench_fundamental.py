@@ -13,15 +13,19 @@ Sections (all in one process, methods interleaved on the same data):
   photographs): for each pair of views the points both see, pixels as the
   file gives them; Sampson RMS of ours, ours robust, Hartley, OpenCV
   FM_8POINT and USAC_MAGSAC, pycolmap; median time of 5 runs.
-* ``outliers``: 0-50 % random matches added; RMS error over the clean KCR
-  bound of ours (robust=True), OpenCV USAC_MAGSAC and pycolmap.
+* ``outliers``: 0-50 % random matches added; RMS error of F over the clean
+  KCR bound and over the clean fit's error (the same trials), and the
+  Sampson RMS on the true matches over the clean fit's, for ours
+  (robust=True), OpenCV USAC_MAGSAC and pycolmap.
 * ``cloud``: two-view clouds (|t| = 1): the points' Monte Carlo spread
   against the reported covariances, with and without the pose's share.
 * ``register``: the two-view cloud registered to a LiDAR's metric cloud
   by the ML similarity; scale error against the estimator's sd and the sd
   with the common pose error (registration_covariance).
 
-Prints tables; writes benchmarks/results/bench_fundamental.json and .png.
+Writes benchmarks/results/bench_fundamental.json (and .png) and publishes
+the tables to docs/two-views.md and benchmarks/RESULTS.md (harness.py);
+``--quick``: few trials, nothing published.
 """
 
 import os
@@ -29,13 +33,13 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # small products
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import platform  # noqa: E402
-import time  # noqa: E402
+import sys  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import harness  # noqa: E402
 
 from lie_registration import estimate_similarity  # noqa: E402
 from lie_registration.vision import (eight_point, fundamental_error,  # noqa
@@ -84,9 +88,8 @@ METHODS = {
 
 
 def _timed(fn, *a):
-    t0 = time.perf_counter()
-    out = fn(*a)
-    return out, time.perf_counter() - t0
+    out, wall, _ = harness.timed(fn, *a)
+    return out, wall
 
 
 def _ratio(errors, kcr_frame):
@@ -138,7 +141,15 @@ def bench_kcr(trials, rng):
 
 
 def _bundler_pairs():
+    """
+    Yield (name, x1, x2) of every pair of views, each match once.
+
+    The file holds tracks given twice (the same pixels in every view, e.g.
+    points 15 and 16): 5-30 of a pair's matches.  Every method gets the
+    distinct matches, so that no Sampson RMS counts a match twice.
+    """
     from lie_registration.vision.formats import gtsam_data_path, read_bundler
+    from lie_registration.vision.matches import distinct_matches
 
     problem = read_bundler(gtsam_data_path("Balbianello.out"))
     cams, pts = problem.camera_index, problem.point_index
@@ -150,8 +161,11 @@ def _bundler_pairs():
             common = sorted(set(ia) & set(ib))
             if len(common) < 8:
                 continue
-            yield (f"{a}-{b}", problem.observations[[ia[q] for q in common]],
-                   problem.observations[[ib[q] for q in common]])
+            x1 = problem.observations[[ia[q] for q in common]]
+            x2 = problem.observations[[ib[q] for q in common]]
+            rep = distinct_matches(x1, x2)
+            first = rep == np.arange(len(rep))
+            yield f"{a}-{b}", x1[first], x2[first]
 
 
 def bench_real(repeats=5):
@@ -180,7 +194,7 @@ def bench_real(repeats=5):
 
 
 def bench_outliers(trials, rng):
-    """RMS / KCR (clean) with 0-50 % random matches added."""
+    """Error of F and Sampson RMS with 0-50 % random matches added."""
     scene = two_view_scene(np.random.default_rng(3), n=100, angle_deg=20.0,
                            depth=6.0)
     kcr = fundamental_kcr_bound(scene.fundamental, scene.x1, scene.x2)
@@ -196,6 +210,7 @@ def bench_outliers(trials, rng):
     for frac in (0.0, 0.1, 0.2, 0.3, 0.4, 0.5):
         m = int(round(frac / (1 - frac) * 100))
         errs = {k: [] for k in methods}
+        sampson = {k: [] for k in methods}
         recall = {k: [] for k in methods}
         wrong = {k: [] for k in methods}
         for _ in range(trials):
@@ -213,13 +228,21 @@ def bench_outliers(trials, rng):
                     continue
                 errs[k].append(fundamental_error(transform_fundamental(
                     f, PAPER_FRAME, PAPER_FRAME)[0], truth))
+                sampson[k].append(sampson_rms(f, y1, y2) ** 2)
                 if mask is not None:
                     recall[k].append(mask[:100].mean())
                     wrong[k].append(mask[100:].sum())
+        clean_err = _ratio(errs["ours, clean matches only"], kcr_p)
+        clean_sampson = np.sqrt(np.mean(sampson["ours, clean matches only"]))
         rows.append({
             "outlier_fraction": frac, "trials": trials,
             "rms_over_clean_kcr": {k: _ratio(v, kcr_p)
                                    for k, v in errs.items() if v},
+            "error_over_clean_fit": {k: _ratio(v, kcr_p) / clean_err
+                                     for k, v in errs.items() if v},
+            "sampson_over_clean_fit": {
+                k: float(np.sqrt(np.mean(v)) / clean_sampson)
+                for k, v in sampson.items() if v},
             "inlier_recall": {k: float(np.mean(v))
                               for k, v in recall.items() if v},
             "outliers_kept": {k: float(np.mean(v))
@@ -297,64 +320,81 @@ def bench_register(trials, rng):
             "mean_z2_with_pose_error": float(np.mean(z_full))}
 
 
-def _print(res):
+def _tables(res) -> str:
+    """Return the sections' Markdown tables."""
+    out = []
     for row in res.get("kcr", []):
-        print(f"\nKCR Monte Carlo: {row['scene']}, {row['trials']} trials, "
-              f"100 points, sigma 1 px (sqrt tr KCR {row['sqrt_trace_kcr']:.2g})")
-        print(f"{'method':22s} {'RMS/KCR':>8s} {'ms':>7s}")
-        for m, v in row["rms_over_kcr"].items():
-            print(f"{m:22s} {v:8.3f} {row['median_ms'][m]:7.2f}")
-        print(f"ours: mean d^2 {row['ours_mean_d2']:.2f} (7 expected), "
-              f"sigma_hat {row['ours_mean_sigma_hat']:.3f}, reported "
-              f"trace / KCR {row['ours_reported_trace_over_kcr']:.3f}")
+        names = list(row["rms_over_kcr"])
+        out += [f"Monte Carlo, {row['scene']}: {row['trials']} trials, 100 "
+                f"points, sigma 1 px (sqrt tr KCR "
+                f"{row['sqrt_trace_kcr']:.2g}); ours: mean d^2 "
+                f"{row['ours_mean_d2']:.2f} (7 expected), sigma_hat "
+                f"{row['ours_mean_sigma_hat']:.3f}, reported trace / KCR "
+                f"{row['ours_reported_trace_over_kcr']:.3f}", "",
+                harness.markdown_table(
+                    [{"method": n, "rms": row["rms_over_kcr"][n],
+                      "ms": row["median_ms"][n]} for n in names],
+                    ["method", "rms", "ms"],
+                    ["method", "RMS error / KCR", "median ms"]), ""]
     if res.get("real"):
         names = list(res["real"][0]["rms_px"])
-        print("\nBalbianello (Bundler, gtsam wheel): Sampson RMS (px) / "
-              "median ms")
-        print(f"{'pair':6s} {'N':>4s} " + " ".join(f"{n[:18]:>18s}"
-                                                   for n in names))
-        for r in res["real"]:
-            print(f"{r['pair']:6s} {r['points']:4d} " + " ".join(
-                f"{r['rms_px'][n]:8.4f}/{r['median_ms'][n]:7.2f}ms"
-                for n in names))
+        out += ["Balbianello (Bundler file of the gtsam wheel), every pair "
+                "of views: Sampson RMS (px) / median ms", "",
+                harness.markdown_table(
+                    [dict(pair=r["pair"], points=r["points"],
+                          **{n: f"{r['rms_px'][n]:.4f} / "
+                             f"{r['median_ms'][n]:.2f}" for n in names})
+                     for r in res["real"]], ["pair", "points"] + names), ""]
     if res.get("outliers"):
-        print("\nOutliers: RMS error / clean KCR (outliers kept per trial)")
-        for r in res["outliers"]:
-            print(f"{100 * r['outlier_fraction']:4.0f} %  " + "  ".join(
-                f"{k} {v:.3f}" + (f" ({r['outliers_kept'][k]:.2f})"
-                                  if k in r["outliers_kept"] else "")
-                for k, v in r["rms_over_clean_kcr"].items()))
+        rows = res["outliers"]
+        names = [k for k in rows[0]["rms_over_clean_kcr"]]
+        out += [f"Random matches added (the 20 deg dome, {rows[0]['trials']} "
+                "trials a rate): RMS error of F over the clean KCR bound, "
+                "over the clean fit's, and the Sampson RMS on the true "
+                "matches over the clean fit's (wrong matches kept per "
+                "trial):", "",
+                harness.markdown_table(
+                    [dict(outliers=f"{100 * r['outlier_fraction']:.0f} %",
+                          **{n: (f"{r['rms_over_clean_kcr'][n]:.3f}; "
+                                 f"{r['error_over_clean_fit'][n]:.3f}; "
+                                 f"{r['sampson_over_clean_fit'][n]:.4f}"
+                                 + (f" ({r['outliers_kept'][n]:.2f})"
+                                    if n in r["outliers_kept"] else ""))
+                             for n in names}) for r in rows],
+                    ["outliers"] + names), ""]
     if res.get("cloud"):
         c = res["cloud"]
-        print(f"\nTwo-view cloud covariances, {c['trials']} trials:")
-        for k in ("with pose share", "Appendix A alone"):
-            v = c[k]
-            print(f"  {k:18s} spread/reported trace median "
-                  f"{v['median_trace_ratio']:.3f} (5-95 %: "
-                  f"{v['trace_ratio_5_95'][0]:.2f}-"
-                  f"{v['trace_ratio_5_95'][1]:.2f}), mean d^2/3 "
-                  f"{v['mean_d2_over_3']:.3f}")
+        out += [f"Two-view clouds, {c['trials']} trials, {c['points']} "
+                f"points: Monte Carlo spread over the reported covariance",
+                "", harness.markdown_table(
+                    [dict(kind=k, trace=c[k]["median_trace_ratio"],
+                          band="{:.2f}-{:.2f}".format(
+                              *c[k]["trace_ratio_5_95"]),
+                          d2=c[k]["mean_d2_over_3"])
+                     for k in ("with pose share", "Appendix A alone")],
+                    ["kind", "trace", "band", "d2"],
+                    ["covariances", "spread / reported trace (median)",
+                     "5-95 %", "mean d^2 / 3"]), ""]
     if res.get("register"):
         r = res["register"]
-        print(f"\nRegistration to the metric cloud, {r['trials']} trials, "
-              f"baseline {r['baseline_m']:.3f} m: RMS scale error "
-              f"{100 * r['rms_relative_scale_error']:.2f} % (Appendix-A "
-              f"weights {100 * r['rms_relative_scale_error_appendix_a_weights']:.2f} %, "
-              f"closed form {100 * r['rms_relative_scale_error_closed_form']:.2f} %); "
-              f"reported sd {100 * r['mean_reported_relative_sd']:.2f} %; "
-              f"mean z^2: estimator's sd {r['mean_z2_estimator_sd']:.1f}, "
-              f"with the pose error {r['mean_z2_with_pose_error']:.2f}")
+        out += [f"Registration to a LiDAR's metric cloud, {r['trials']} "
+                f"trials, baseline {r['baseline_m']:.3f} m: RMS scale error "
+                f"{100 * r['rms_relative_scale_error']:.2f} % (Appendix-A "
+                f"weights "
+                f"{100 * r['rms_relative_scale_error_appendix_a_weights']:.2f}"
+                f" %, closed form "
+                f"{100 * r['rms_relative_scale_error_closed_form']:.2f} %); "
+                f"reported sd {100 * r['mean_reported_relative_sd']:.2f} %; "
+                f"mean z^2: the estimator's sd "
+                f"{r['mean_z2_estimator_sd']:.1f}, with the pose error "
+                f"{r['mean_z2_with_pose_error']:.2f}."]
+    return "\n".join(out)
 
 
-def _plot(res, path):
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return None
+def _plot(res, args):
+    plt = harness.pyplot()
     rows = res.get("outliers")
-    if not rows:
+    if plt is None or not rows:
         return None
     fig, ax = plt.subplots(figsize=(6, 4))
     fr = [100 * r["outlier_fraction"] for r in rows]
@@ -365,31 +405,28 @@ def _plot(res, path):
     ax.set_xlabel("random matches added (%)")
     ax.set_ylabel("RMS error of F / KCR bound (clean)")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    return path
+    return harness.save_figure(fig, "bench_fundamental", args)
 
 
 def main() -> None:
-    """Run the sections and write the JSON (and PNG)."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    """Run the sections; print, publish and store the tables."""
+    parser = harness.arguments(__doc__.splitlines()[1])
     parser.add_argument("--sections", nargs="+", default=[
         "kcr", "real", "outliers", "cloud", "register"])
     parser.add_argument("--trials", type=int, default=1000,
                         help="Monte Carlo trials of kcr and cloud")
-    parser.add_argument("--outlier-trials", type=int, default=200)
+    parser.add_argument("--outlier-trials", type=int, default=500)
     parser.add_argument("--register-trials", type=int, default=300)
-    parser.add_argument("--out", default=os.path.join(
-        os.path.dirname(__file__), "results", "bench_fundamental.json"))
     args = parser.parse_args()
+    if args.quick:
+        args.trials, args.outlier_trials, args.register_trials = 50, 40, 30
     rng = np.random.default_rng(0)
-    res = {"benchmark": "fundamental", "machine": platform.platform(),
-           "cpus": os.cpu_count(), "opencv": cv2.__version__}
+    res = {"opencv": cv2.__version__}
     if "kcr" in args.sections:
         res["kcr"] = bench_kcr(args.trials, rng)
     if "real" in args.sections:
         try:
-            res["real"] = bench_real()
+            res["real"] = bench_real(3 if args.quick else args.repeats)
         except FileNotFoundError as err:
             print(f"real pairs skipped: {err}")
     if "outliers" in args.sections:
@@ -398,12 +435,10 @@ def main() -> None:
         res["cloud"] = bench_cloud(args.trials, rng)
     if "register" in args.sections:
         res["register"] = bench_register(args.register_trials, rng)
-    _print(res)
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(res, f, indent=2)
-    png = _plot(res, os.path.splitext(args.out)[0] + ".png")
-    print(f"\nwrote {args.out}" + (f" and {png}" if png else ""))
+    res["figure"] = _plot(res, args)
+    res["load_average"] = harness.load_average()
+    harness.report("bench_fundamental", args, res, _tables(res),
+                   "Two views", "two-views.md")
 
 
 if __name__ == "__main__":

@@ -335,7 +335,7 @@ def markdown_table(rows: Sequence[dict], columns: Sequence[str],
 DOCS = {"speed.md": "Speed", "accuracy.md": "Accuracy and trust",
         "cli.md": "Command line and batch", "node.md": "The ROS 2 node",
         "clouds.md": "Clouds and covariances",
-        "bundle-adjustment.md": "Bundle adjustment"}
+        "bundle-adjustment.md": "Bundle adjustment", "two-views.md": "Two views"}
 
 
 def result_name(name: str, args) -> str:
