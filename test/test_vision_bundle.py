@@ -425,3 +425,30 @@ def test_sparse_reduced_system_equals_dense(rng, monkeypatch):
     np.testing.assert_allclose(sparse.history, dense.history, rtol=1e-9)
     np.testing.assert_allclose(sparse.problem.points, dense.problem.points,
                                atol=1e-8)
+
+
+def test_a_noise_free_problem_stops_at_the_rounding_floor(rng):
+    """Once the fit is exact to rounding, no further LM step is taken."""
+    from lie_registration.vision import bundle
+    prob, truth = make_problem(rng, 4, 30, "pinhole", 0.0)
+    start = perturbed(truth, rng)
+    ba = bundle_adjust(start, intrinsics=())
+    floor = ba.problem.n_observations * (
+        bundle.ROUNDING_FLOOR * np.abs(start.observations).max()) ** 2
+    assert ba.converged and ba.history[-1] <= floor
+    assert np.all(ba.history[:-1] > floor)      # the first step below it
+    assert ba.iterations == len(ba.history) - 1
+
+
+def test_the_creep_rule_stops_only_a_slow_creep_at_a_negligible_gain():
+    """Ratio 0.975 and 1 sigma^2 to go of 38k unknowns: stop; else go on."""
+    from lie_registration.vision.bundle import _creeping
+    sigma2, n_free, unknowns = 1.0, 290000, 38000
+    cost = sigma2 * n_free
+    assert _creeping(0.028, 0.028 / 0.975, cost, unknowns, n_free)
+    # Fast linear convergence (ratio 0.5) is finished by the tolerance.
+    assert not _creeping(2e-4, 4e-4, cost, unknowns, n_free)
+    # A creep with much still to gain goes on.
+    assert not _creeping(1.0, 1.0 / 0.975, cost, unknowns, n_free)
+    # More unknowns than equations: no sigma_hat, no statistical stop.
+    assert not _creeping(0.028, 0.028 / 0.975, cost, unknowns, -3)

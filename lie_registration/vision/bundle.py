@@ -48,9 +48,11 @@ GAUGES = ("paper", "free", "camera0")
 # largest pixel coordinate stops the iterations (a noise-free problem;
 # dubrovnik-3-7-18 went on from 1.6e-13 px to 9e-14 px in 7 more steps).
 ROUNDING_FLOOR = 1e-12
-# Stop a creep (_creeping): decreases that shrink by less than this ratio
-# a step, once what is still to gain is below STOP_SHARE n sigma_hat^2.
-CREEP_RATIO = 0.5
+# Stop a creep (_creeping): decreases whose ratio from one step to the next
+# is above CREEP_RATIO, once what is still to gain is below STOP_SHARE n
+# sigma_hat^2.  (At 0.5 a 300-camera street, whose ratio rises to 0.51
+# near the end, stopped 5 steps early, 3e-9 above the minimum.)
+CREEP_RATIO = 0.9
 STOP_SHARE = 1e-4
 _BLAS = []                # the ThreadpoolController, made on first use
 
@@ -181,13 +183,14 @@ def _creeping(change, last, cost, unknowns, n_free) -> bool:
     """
     Return whether LM creeps along a valley to a negligible gain.
 
-    The decrease per step shrinks by less than CREEP_RATIO (linear
-    convergence that would take hundreds of steps) and the decrease still
-    to come, ``dE rho / (1 - rho)`` with ``rho`` the ratio of the last two
-    decreases, is below STOP_SHARE of ``n sigma_hat^2``: the estimate is
-    then nearer the minimum than 1 % of the minimum's own standard error
-    (``E - E_min = sigma^2 d^2`` for a Mahalanobis distance d, whose square
-    has the expectation n at the minimum).
+    The decrease per step shrinks by less than a tenth (a ratio above
+    CREEP_RATIO: linear convergence that would take hundreds of steps) and
+    the decrease still to come, ``dE rho / (1 - rho)`` with ``rho`` the
+    ratio of the last two decreases, is below STOP_SHARE of
+    ``n sigma_hat^2``: the estimate is then nearer the minimum than 1 % of
+    the minimum's own standard error (``E - E_min = sigma^2 d^2`` for a
+    Mahalanobis distance d, whose square has the expectation n at the
+    minimum).
     """
     if not (n_free > 0 and np.isfinite(last) and last > 0):
         return False
