@@ -14,6 +14,7 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
 import pytest
 
 PACKAGE = pathlib.Path(__file__).resolve().parents[1] / "lie_registration"
@@ -188,3 +189,48 @@ def test_modules_read_in_one_sitting(module, path):
     lines = path.read_text().count("\n")
     limit = OVER_MAX_LINES.get(module, MAX_LINES)
     assert lines <= limit, f"{module}: {lines} lines (at most {limit})"
+
+
+def _imported_modules(path: pathlib.Path, known):
+    """Yield the package's modules a file imports (``from a import b`` too)."""
+    tree = ast.parse(path.read_text(), str(path))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            targets = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and \
+                node.level == 0:
+            targets = [f"{node.module}.{alias.name}" for alias in node.names]
+        else:
+            continue
+        for target in targets:           # b may be a module or a name in a
+            while target and target not in known:
+                target = target.rpartition(".")[0]
+            if target:
+                yield target
+
+
+# Rooms whose modules still import each other in a circle: apps/'s
+# subcommands take CliError from cli.py, which imports them (issue 22).
+CIRCLES_LEFT = {"apps"}
+
+
+def test_no_import_circle_inside_a_room():
+    """The module graph has no cycle: within a room imports point one way."""
+    import scipy.sparse
+    import scipy.sparse.csgraph
+
+    modules = {m: p for m, p in _modules() if _room(m) not in CIRCLES_LEFT}
+    names = sorted(modules)
+    index = {m: i for i, m in enumerate(names)}
+    edges = {(index[module], index[target])
+             for module, path in modules.items()
+             for target in _imported_modules(path, index)
+             if target != module and not module.startswith(target + ".")}
+    rows, cols = zip(*edges)
+    graph = scipy.sparse.coo_matrix(([1] * len(rows), (rows, cols)),
+                                    shape=(len(names), len(names)))
+    count, label = scipy.sparse.csgraph.connected_components(
+        graph, directed=True, connection="strong")
+    circles = [[n for n, c in zip(names, label) if c == k]
+               for k in range(count) if np.sum(label == k) > 1]
+    assert not circles, f"modules that import each other: {circles}"
