@@ -34,12 +34,10 @@ DEGREES_OF_FREEDOM = 7
 # INLIER_SIGMAS robust standard deviations (two-sided 99.9 %) ...
 INLIER_SIGMAS = 3.29
 # ... and, when the residuals show wrong matches (chance_inliers expected
-# in the band at least MIN_CHANCE_INLIERS), its leverage h (reselect says
-# which) is at most max(MAX_LEVERAGE, LEVERAGE_RATIO times the mean
+# in the band at least MIN_CHANCE_INLIERS), its leverage h as a fitted
+# match is at most max(MAX_LEVERAGE, LEVERAGE_RATIO times the mean
 # leverage 7/n): a match that alone decides a direction of F cannot be
-# tested by the others.  Without wrong matches in sight the cap is off:
-# it dropped a true match of h = 0.52 on a shallow dome (22 % of the
-# error of F).  On real pairs of 19-47 matches true matches have
+# tested by the others.  On real pairs of 19-47 matches true matches have
 # h up to 0.97, so the cap acts only where such leverage is anomalous
 # (n >~ 100; benchmarks/bench_fundamental.py measured both).
 MAX_LEVERAGE = 0.5
@@ -122,20 +120,20 @@ def reselect(fmat: np.ndarray, x1: np.ndarray, x2: np.ndarray,
     Return the inliers of F (fitted to ``fitted``) by the tests above.
 
     The noise is estimated robustly from the fitted matches, 1.4826 times
-    the median absolute studentized residual.  The leverage cap reads, for
-    a fitted match, its share h in its own fit, and for one left out the
-    variance ``h`` with which the fit predicts it: a match comes back only
-    when the others can check it.
+    the median absolute studentized residual.  Leverages are those each
+    match would have as a fitted one (``h / (1 + h)`` from the leverage
+    ``h`` of a match F was not fitted to).
     """
     stud, lev = studentized_residuals(fmat, x1, x2, fitted)
     stud = np.abs(stud)
     scale = max(1.4826 * float(np.median(stud[fitted])), 1e-12)
-    mean = DEGREES_OF_FREEDOM / int(fitted.sum())
+    lev = np.where(fitted, lev, lev / (1.0 + lev))
+    n_fit = int(fitted.sum())
+    mean = DEGREES_OF_FREEDOM / n_fit
     new = stud <= INLIER_SIGMAS * scale
-    # Residuals as of matches F was not fitted to: r / (1 - h) if fitted.
-    deleted = np.where(fitted, stud / np.sqrt(np.maximum(1.0 - lev, 1e-12)),
-                       stud * np.sqrt(1.0 + lev))
-    if chance_inliers(x1, x2, deleted, scale) >= MIN_CHANCE_INLIERS:
+    chance = chance_inliers(
+        x1, x2, stud / np.sqrt(np.maximum(1.0 - lev, 1e-12)), scale)
+    if chance >= MIN_CHANCE_INLIERS:
         new &= lev <= max(MAX_LEVERAGE, LEVERAGE_RATIO * mean)
     return new
 
