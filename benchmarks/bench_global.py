@@ -16,8 +16,21 @@ axis, a translation up to the cloud's extent):
 * ``street``: two simulated 16-beam LiDAR scans of a street from poses
   1.5 m apart (clouds/simulate.py, range-bearing noise, 10 % spurious
   returns);
+* ``room third``: a third of a closed room (the furnished 6 x 5 x 2.7 m
+  room of clouds/meshes.py, the end of its long side up to a third of its
+  length, end wall included) against the whole room, two independent
+  samplings of 40,000 points over the room (the fragment keeps its
+  third), anisotropic noise (sd 2 and 8 mm): the fragment's walls fit the
+  room's other end as well, only the furniture tells them apart;
 * ``kitti``: the real KITTI pair in ../shared/data/kitti_pair (its
   reference transform composed with each motion).
+
+A third study, ``starts``: the KITTI pair from perturbed starts (rotation
+up to 40 deg about a random axis, translation up to 12 m), the default
+configuration (which falls back to a global start on a "failed" verdict)
+and the same with ``outer.fallback: none``, beside small_gicp's GICP from
+the same starts; right: rotation < 0.05 rad and translation < 0.05 m
+against the reference (small_gicp's own test tolerance for this pair).
 
 Two sets per cloud: **rigid** (s = 1), where the peers run, and
 **similarity** (s log-uniform in [0.5, 2] as well), ours only beside
@@ -112,6 +125,20 @@ def indoor_scene(rng) -> Scene:
     b = b[b[:, 1] >= hi - cut]
     return Scene("indoor", _noisy_cloud(a, rng, sd), _noisy_cloud(b, rng, sd),
                  SimilarityEstimate(), 5.0, 0.1,
+                 _config(0.05))
+
+
+def room_third_scene(rng) -> Scene:
+    """Return a third of the closed room against the whole room."""
+    mesh = meshes.mesh("indoor")
+    sd = (0.002, 0.008)
+    a = meshes.sample(mesh, 40000, rng)
+    b = meshes.sample(mesh, 40000, rng)
+    lo, hi = a[:, 0].min(), a[:, 0].max()
+    a = a[a[:, 0] <= lo + (hi - lo) / 3.0]
+    ext = meshes.extent(mesh)
+    return Scene("room third", _noisy_cloud(a, rng, sd),
+                 _noisy_cloud(b, rng, sd), SimilarityEstimate(), ext, 0.1,
                  _config(0.05))
 
 
@@ -271,12 +298,118 @@ def table(results) -> str:
     return harness.markdown_table(cells, ["cloud", *names])
 
 
+# -- perturbed starts of the KITTI pair ----------------------------------------
+
+START_RIGHT = (float(np.degrees(0.05)), 0.05)     # deg, m
+START_LIMITS = (40.0, 12.0)                       # deg, m
+
+
+def perturbed_starts(truth, count, rng):
+    """Return ``count`` starts: truth o a motion of 0-40 deg and 0-12 m."""
+    out = []
+    for k in range(count):
+        angle = np.radians(START_LIMITS[0] * (k + 0.5) / count)
+        shift = START_LIMITS[1] * rng.uniform()
+        out.append(truth @ meshes.similarity_at(rng, angle, shift))
+    return out
+
+
+def _small_gicp_from(source, target, start):
+    import small_gicp
+    res = small_gicp.align(target.points, source.points, start.matrix(),
+                           registration_type="GICP",
+                           downsampling_resolution=0.5,
+                           max_correspondence_distance=1.0, num_threads=1)
+    return peers.to_estimate(res.T_target_source), bool(res.converged)
+
+
+def starts_study(count, rng):
+    """Run the ``starts`` study (module doc); None without the data."""
+    kitti = harness.kitti_pair()
+    if kitti is None or count <= 0:
+        return None
+    source, target, ref = kitti
+    truth = SimilarityEstimate.from_matrix(ref)
+    none = RegistrationConfig()
+    none.set("outer.fallback", "none")
+    methods = {"ours (defaults)": RegistrationConfig(),
+               "ours, outer.fallback: none": none}
+    rows = {name: [] for name in (*methods, "small_gicp GICP")}
+    for start in perturbed_starts(truth, count, rng):
+        for name, cfg in methods.items():
+            (res, why), sec, _ = harness.timed(_register_from, source,
+                                               target, cfg, start)
+            rows[name].append(_start_row(res, truth, sec, why))
+        (est, conv), sec, _ = harness.timed(_small_gicp_from, source,
+                                            target, start)
+        row = _start_row(None, truth, sec, "")
+        if est is not None:
+            row.update(_start_errors(est, truth), status=(
+                "converged" if conv else "not converged"))
+        rows["small_gicp GICP"].append(row)
+    return {"right": START_RIGHT, "limits": START_LIMITS,
+            "rows": rows, "summary": {n: _start_summary(r)
+                                      for n, r in rows.items()}}
+
+
+def _register_from(source, target, cfg, start):
+    try:
+        res = register(source, target, cfg, initial=start)
+    except RegistrationError as err:
+        return None, str(err)
+    return res, res.stop_reason
+
+
+def _start_errors(est, truth):
+    e = harness.pose_errors(est, truth)
+    return {"rotation_deg": e["rotation_deg"],
+            "translation_m": e["translation_m"],
+            "right": bool(e["rotation_deg"] < START_RIGHT[0]
+                          and e["translation_m"] < START_RIGHT[1])}
+
+
+def _start_row(res, truth, sec, why):
+    row = {"right": False, "status": "error", "seconds": sec, "why": why,
+           "global": "global start" in why}
+    if res is not None:
+        row.update(_start_errors(res.estimate, truth), status=res.status)
+    return row
+
+
+def _start_summary(rows):
+    right = [r for r in rows if r["right"]]
+    wrong = [r for r in rows if not r["right"]]
+    secs = [r["seconds"] for r in rows]
+    fell = [r["seconds"] for r in rows if r["global"]]
+    return {"runs": len(rows), "right": len(right),
+            "wrong_ok": sum(r["status"] in ("ok", "converged")
+                            for r in wrong),
+            "median_s": float(np.median(secs)), "max_s": float(max(secs)),
+            "fell_back": len(fell),
+            "fallback_max_s": float(max(fell)) if fell else None}
+
+
+def starts_table(study) -> str:
+    """Return the markdown table of the ``starts`` study."""
+    cells = [{"method": n, "right": f"{v['right']}/{v['runs']}",
+              "wrong, yet ok/converged": v["wrong_ok"],
+              "median s": f"{v['median_s']:.2f}",
+              "max s": f"{v['max_s']:.2f}",
+              "fell back (max s)": "-" if not v["fell_back"] else
+              f"{v['fell_back']} ({v['fallback_max_s']:.2f})"}
+             for n, v in study["summary"].items()]
+    return harness.markdown_table(cells, list(cells[0]))
+
+
 def main() -> None:
     """Run the benchmark, print and publish the tables, write the JSON."""
     parser = harness.arguments(__doc__.splitlines()[1])
     parser.add_argument("--runs", type=int, default=30)
     parser.add_argument("--clouds", nargs="+",
-                        default=["object", "indoor", "street", "kitti"])
+                        default=["object", "indoor", "room third", "street",
+                                 "kitti"])
+    parser.add_argument("--starts", type=int, default=24,
+                        help="perturbed starts of the KITTI pair (0: none)")
     parser.add_argument("--no-peers", action="store_true")
     args = parser.parse_args()
     if args.quick:
@@ -284,7 +417,8 @@ def main() -> None:
     warm_up()
     rng = np.random.default_rng(11)
     makers = {"object": object_scene, "indoor": indoor_scene,
-              "street": street_scene, "kitti": kitti_scene}
+              "room third": room_third_scene, "street": street_scene,
+              "kitti": kitti_scene}
     rigid_peers = {} if args.no_peers else {
         "O3D RANSAC": o3d_peer("ransac"), "O3D FGR": o3d_peer("fgr"),
         "KISS-Matcher": kiss_matcher_peer}
@@ -304,13 +438,21 @@ def main() -> None:
             print(f"{name}: ours rigid {rigid[name]['ours']['success']}/"
                   f"{args.runs}, scaled {scaled[name]['ours']['success']}/"
                   f"{args.runs}", flush=True)
+    with threadpool_limits(1):
+        starts = starts_study(2 if args.quick else args.starts, rng)
     text = (f"{args.runs} random motions per cloud (any rotation); cells: "
             f"successes / runs, median wall time per run from the raw "
             f"clouds.\n\nRigid set (s = 1)\n\n{table(rigid)}\n\n"
             f"Similarity set (s in [0.5, 2])\n\n{table(scaled)}")
+    if starts is not None:
+        runs = len(starts["rows"]["small_gicp GICP"])
+        text += (f"\n\nThe KITTI pair from {runs} perturbed starts (0-{START_LIMITS[0]:g} deg, "
+                 f"0-{START_LIMITS[1]:g} m); right: rotation < 0.05 rad and "
+                 f"translation < 0.05 m; seconds per call, fallback "
+                 f"included\n\n{starts_table(starts)}")
     harness.report("bench_global", args, {
-        "success": SUCCESS, "rigid": rigid, "similarity": scaled}, text,
-        heading="Global start", docs="accuracy.md")
+        "success": SUCCESS, "rigid": rigid, "similarity": scaled,
+        "starts": starts}, text, heading="Global start", docs="accuracy.md")
 
 
 if __name__ == "__main__":

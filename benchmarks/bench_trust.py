@@ -2,7 +2,7 @@
 """
 Registration you can trust: verdict, uncertainty, scale, accuracy (issue 10).
 
-Four studies on clouds nobody here shaped for the algorithm, every source and
+Studies on clouds nobody here shaped for the algorithm, every source and
 target sampled and noised independently (never the same points moved):
 
 * ``basin``: rotations 5-90 deg about random axes, translations up to half
@@ -22,6 +22,8 @@ target sampled and noised independently (never the same points moved):
 * ``accuracy``: median rotation and translation errors beside Open3D GICP on
   the same inputs (same voxel, same start), s = 1, and the room with 1 cm
   noise under default parameters (target <= 5 mm).
+* ``scans`` (trust_scans.py) and ``mixed`` (trust_mixed.py): scale on
+  range scans, accuracy at defaults on mixed shapes beside Open3D GICP.
 
 Every run's evidence is kept in benchmarks/results/bench_trust_<study>.json
 so that the verdict's thresholds can be studied offline.  ``--quick`` is a
@@ -38,7 +40,9 @@ from scipy.stats import chi2
 from threadpoolctl import threadpool_limits
 
 import harness
+import trust_mixed
 import trust_report
+import trust_scans
 
 from lie_registration.apps.datasets import shared_data_dir
 from lie_registration.clouds import meshes, simulate
@@ -368,18 +372,22 @@ def main(argv=None) -> int:
                         "thresholds; the default 500 checks them)")
     args = parser.parse_args(argv)
     kitti = Kitti()
-    defaults = {"basin": 50, "calibration": 100, "scale": 20, "accuracy": 10}
+    defaults = {"basin": 50, "calibration": 100, "scale": 20, "accuracy": 10,
+                "scans": 12, "mixed": 10}
     studies = {"basin": lambda n: basin(n, kitti, seed=args.seed),
                "calibration": lambda n: calibration(n, kitti),
-               "scale": scale_study, "accuracy": lambda n: accuracy(n, kitti)}
+               "scale": scale_study, "accuracy": lambda n: accuracy(n, kitti),
+               "scans": trust_scans.scans, "mixed": trust_mixed.mixed}
     for study in args.studies:
         runs = args.runs or (2 if args.quick else defaults[study])
         load = harness.load_average()
         with threadpool_limits(1):
             t0 = time.perf_counter()
             data = studies[study](runs)
-        text = (f"{runs} runs a kind, load average {load:.1f}.\n\n"
-                + trust_report.TABLES[study](data))
+        table = {**trust_report.TABLES, "scans": trust_scans.scans_table,
+                 "mixed": trust_mixed.mixed_table}[study]
+        text = f"{runs} runs a kind, load average {load:.1f}.\n\n" + \
+            table(data)
         harness.report(f"bench_trust_{study}", args, {
             "study": study, "runs": runs,
             "seconds": time.perf_counter() - t0, "data": data}, text,

@@ -36,7 +36,7 @@
     outer:
       # start: identity, centroid (centroids and spreads, for two scans of one whole object) or global (FPFH feature matches and a robust estimate with scale, no guess needed)
       initial: identity
-      # global: when the verdict is failed (or no estimate could be made), register again from a global start and report that one
+      # global: when the verdict is failed (or no estimate could be made), register again from a global start and report that one; none: report the failure (the node's default: a stream does not wait for a global start unless asked)
       fallback: none
       # worker threads for KISS-ICP and KD-tree queries (auto: all cores)
       threads: auto

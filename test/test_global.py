@@ -7,7 +7,7 @@ from lie_registration import Cloud, register, RegistrationConfig
 from lie_registration.clouds import meshes
 from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
-from lie_registration.registration import defaults, features
+from lie_registration.registration import defaults, descriptors, features
 from lie_registration.registration.pipeline import RegistrationError
 from lie_registration.registration.preprocess import preprocess as _prep
 
@@ -74,6 +74,17 @@ def test_rigid_model_tries_scale_one_only(clouds):
     assert meshes.pose_errors(res.estimate, truth, EXTENT)[0] < 1.0
 
 
+def test_feature_voxel_is_a_50th_of_the_extent(clouds):
+    """The feature voxel: extent / 50, never below the voxel."""
+    cfg = RegistrationConfig()
+    cfg.set("preprocess.voxel_size", 0.001)
+    extent = features.defaults.extent(clouds[1].points)
+    assert features.feature_voxel(cfg, clouds[1]) == pytest.approx(
+        extent / features.FEATURE_ACROSS)
+    cfg.set("preprocess.voxel_size", 0.01)
+    assert features.feature_voxel(cfg, clouds[1]) == 0.01
+
+
 def test_scale_hypotheses_and_spread():
     """Hypotheses prior * factor^k, nearest first; spread: RMS radius."""
     assert features.scale_hypotheses(2.0, 2, 2.0) == [2.0, 4.0, 1.0, 8.0,
@@ -87,7 +98,7 @@ def test_nearest_descriptors_match_a_brute_force_loop():
     rng = np.random.default_rng(0)
     a = rng.random((300, 33))
     b = rng.random((250, 33))
-    near, score, back = features.nearest_descriptors(a, b, block=64)
+    near, score, back = descriptors.nearest_descriptors(a, b, block=64)
     d = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
     assert np.array_equal(near, d.argmin(axis=1))
     assert np.array_equal(back, d.argmin(axis=0))
@@ -99,27 +110,27 @@ def test_match_mutual_and_ratio():
     """Mutual matches only; the ratio test drops ambiguous ones."""
     rng = np.random.default_rng(1)
     desc = rng.random((50, 33))
-    src = features.Features(np.arange(50), rng.random((50, 3)), None, desc,
-                            1.0)
+    src = descriptors.Features(np.arange(50), rng.random((50, 3)), None, desc,
+                               1.0)
     noisy = desc + rng.normal(scale=1e-3, size=desc.shape)
-    tgt = features.Features(np.arange(50), rng.random((50, 3)), None, noisy,
-                            1.0)
-    pairs = features.match(src, tgt)
+    tgt = descriptors.Features(np.arange(50), rng.random((50, 3)), None, noisy,
+                               1.0)
+    pairs = descriptors.match(src, tgt)
     assert np.array_equal(pairs[:, 0], pairs[:, 1])
     assert len(pairs) == 50
     # each descriptor twice, the copies as near as the noise: ambiguous
     twins = np.vstack([noisy, desc + rng.normal(scale=1e-3,
                                                 size=desc.shape)])
-    tgt2 = features.Features(np.arange(100), rng.random((100, 3)), None,
-                             twins, 1.0)
-    assert len(features.match(src, tgt2, mutual=False)) == 50
-    assert len(features.match(src, tgt2, mutual=False, ratio=0.5)) <= 5
+    tgt2 = descriptors.Features(np.arange(100), rng.random((100, 3)), None,
+                                twins, 1.0)
+    assert len(descriptors.match(src, tgt2, mutual=False)) == 50
+    assert len(descriptors.match(src, tgt2, mutual=False, ratio=0.5)) <= 5
 
 
 def test_too_few_features_is_a_clear_error():
-    """A sparse cloud has no neighbours within the FPFH radius."""
+    """A sparse cloud has too few points with neighbours for FPFH."""
     rng = np.random.default_rng(3)
-    sparse = Cloud(rng.uniform(-10, 10, size=(40, 3)))
+    sparse = Cloud(rng.uniform(-10, 10, size=(9, 3)))
     cfg = RegistrationConfig()
     cfg.set("preprocess.voxel_size", 0.01)
     cfg.set("covariance.model", "isotropic")
@@ -214,12 +225,14 @@ def test_cli_global_start_and_robust_index(tmp_path, clouds, capsys):
 
 
 def test_failed_verdict_falls_back_to_a_global_start(clouds):
-    """outer.fallback = global: a hopeless identity start is redone."""
+    """outer.fallback = global (the default): a hopeless start is redone."""
     truth = SimilarityEstimate(rotation=so3.exp([0.0, 0.0, 2.8]),
                                translation=np.array([0.5, 0.2, 0.0]),
                                scale=1.4)
     target = clouds[1].transformed(truth)
     cfg = _config()
+    assert cfg.outer.fallback == "global"
+    cfg.set("outer.fallback", "none")
     first = None
     try:
         first = register(clouds[0], target, cfg, initial="identity")

@@ -5,7 +5,7 @@ import yaml
 
 from lie_registration.registration.config import (ConfigError,
                                                   RegistrationConfig)
-from lie_registration.rosmsg.node_config import NodeConfig
+from lie_registration.rosmsg.node_config import BatchConfig, NodeConfig
 
 INSTALLED_YAML = "config/registration.yaml"
 
@@ -18,15 +18,29 @@ def test_installed_yaml_is_the_defaults_written_by_the_models():
     params = yaml.safe_load(text)["/**"]["ros__parameters"]
     flat = {f"{sec}.{k}" for sec, block in params.items() for k in block}
     assert flat == set(NodeConfig().flat())
-    # The registration alone reads the same file, node.* left out.
-    assert RegistrationConfig.from_yaml(INSTALLED_YAML) == \
-        RegistrationConfig()
+    # The registration alone reads the same file, node.* left out: the
+    # node's defaults, which differ from register()'s in the fallback only.
+    reg = RegistrationConfig()
+    reg.set("outer.fallback", "none")
+    assert RegistrationConfig.from_yaml(INSTALLED_YAML) == reg
+
+
+def test_only_callers_that_can_wait_fall_back_to_a_global_start():
+    """register() and batch fall back by default; the node and bag not."""
+    assert RegistrationConfig().outer.fallback == "global"
+    assert BatchConfig().outer.fallback == "global"
+    assert NodeConfig().outer.fallback == "none"
+    # a file that says nothing of it leaves each at its own default
+    assert BatchConfig.from_dict({"node.mode": "pair"}).outer.fallback == \
+        "global"
+    assert NodeConfig.from_dict({"node.mode": "pair"}).outer.fallback == \
+        "none"
 
 
 def test_node_section_adds_to_the_registration_sections():
     """Every RegistrationConfig parameter, then node.*; same names."""
     flat = NodeConfig().flat()
-    reg = RegistrationConfig().flat()
+    reg = dict(RegistrationConfig().flat(), **{"outer.fallback": "none"})
     assert {k: v for k, v in flat.items() if k in reg} == reg
     node = [k for k in flat if k not in reg]
     assert node and all(k.startswith("node.") for k in node)

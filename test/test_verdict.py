@@ -72,12 +72,21 @@ def test_a_right_result_is_ok_with_no_reasons(right):
 def test_a_wrong_basin_is_not_ok():
     """120 deg from the identity start: a local minimum, never "ok"."""
     src, tgt, truth = _object(2, 120.0)
-    res = register(src, tgt)
+    cfg = RegistrationConfig()
+    cfg.set("outer.fallback", "none")
+    res = register(src, tgt, cfg)
     wrong = np.degrees(so3.angle(res.estimate.rotation
                                  @ truth.rotation.T)) > 2.0
     assert wrong
     assert res.status in ("suspect", "failed"), res.evidence
     assert res.reasons
+    # by default a failed verdict falls back to a global start
+    if res.status == "failed":
+        again = register(src, tgt)
+        assert "global start" in again.stop_reason
+        assert np.degrees(so3.angle(again.estimate.rotation
+                                    @ truth.rotation.T)) < 2.0
+        assert again.status != "failed"
 
 
 def test_a_free_rotation_is_not_ok_and_is_named():

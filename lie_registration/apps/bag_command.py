@@ -46,7 +46,7 @@ def run(args) -> int:
     from lie_registration.apps.bag import process_bag
     from lie_registration.rosmsg.bags import BagError
 
-    cfg = read_config(args, {"node.mode": args.mode}, node=True)
+    cfg = read_config(args, {"node.mode": args.mode}, node="bag")
     # Open3D (which registration needs) before any output exists: a signal
     # inside its initialization leaves the process exiting 1 whatever the
     # handler says.

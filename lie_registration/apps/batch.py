@@ -59,7 +59,7 @@ from lie_registration.apps.manifest import Item, read_manifest
 from lie_registration.apps.options import version
 from lie_registration.apps.tables import write_csv, write_parquet
 from lie_registration.clouds.outputs import atomic
-from lie_registration.rosmsg.node_config import NodeConfig
+from lie_registration.rosmsg.node_config import BatchConfig, NodeConfig
 
 KEY_VERSION = 1
 
@@ -134,7 +134,7 @@ def run_batch(manifest, output, *, config: Optional[NodeConfig] = None,
     from lie_registration.apps.ray_executor import RayCluster
 
     start = time.perf_counter()
-    cfg = NodeConfig.from_dict((config or NodeConfig()).to_dict())
+    cfg = BatchConfig.from_dict((config or BatchConfig()).to_dict())
     if cfg.outer.threads is None:
         cfg.set("outer.threads", threads)
     man = read_manifest(manifest)
@@ -273,7 +273,7 @@ def _check_config(out: str, cfg: NodeConfig, overwrite: bool):
     if overwrite or not os.path.exists(path):
         return
     try:
-        before = json.loads(_normalized(NodeConfig.from_yaml(path)))
+        before = json.loads(_normalized(BatchConfig.from_yaml(path)))
     except ConfigError as err:
         raise BatchError(f"{path}: unreadable ({err}); use --overwrite to "
                          f"start this directory again") from None

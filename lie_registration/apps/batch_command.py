@@ -82,7 +82,7 @@ def run(args) -> int:
         if value is not None and value < (1 if name == "threads" else 0):
             raise CliError(f"--{name.replace('_', '-')} must be at least "
                            f"{1 if name == 'threads' else 0}, got {value}")
-    cfg = read_config(args, {"node.mode": args.mode}, node=True)
+    cfg = read_config(args, {"node.mode": args.mode}, node="batch")
     bag_options = {k: getattr(args, k) for k in (
         "source_topic", "target_topic", "topic", "storage")
         if getattr(args, k) is not None}

@@ -62,20 +62,23 @@ def add_overwrite(parser, what: str) -> None:
 
 
 def read_config(args, options: Optional[Dict[str, object]] = None,
-                node: bool = False):
+                node: str = ""):
     """
     Return the configuration of ``--params-file``, options, ``--set``.
 
-    A RegistrationConfig, or with ``node`` the NodeConfig that bags are
-    processed with (``node.*`` too).  ``options`` maps parameter names to
+    A RegistrationConfig, or with ``node="bag"`` the NodeConfig that bags
+    are processed with (``node.*`` too), with ``node="batch"`` the
+    BatchConfig (the same, falling back to a global start by default:
+    rosmsg/node_config.py).  ``options`` maps parameter names to
     values given by dedicated options (None: not given); ``--set`` items
     come last.  Raises CliError.
     """
     from lie_registration.registration.config import (ConfigError,
                                                       RegistrationConfig)
-    from lie_registration.rosmsg.node_config import NodeConfig
+    from lie_registration.rosmsg.node_config import BatchConfig, NodeConfig
 
-    kind = NodeConfig if node else RegistrationConfig
+    kind = {"": RegistrationConfig, "bag": NodeConfig,
+            "batch": BatchConfig}[node]
     try:
         cfg = (kind.from_yaml(args.params_file) if args.params_file
                else kind())

@@ -7,8 +7,10 @@ Registration of two clouds without given correspondences.
 * correspondence.py: KISS-ICP start and threshold, nearest-neighbour pairs,
   the pair model, chi-square gating.
 * pipeline.py: register(), the outer associate-and-estimate loop.
-* features.py: the global start (FPFH matches, robust estimate with scale);
-  robust_paths.py: index pairs with outliers, the global fallback.
+* features.py: the global start (FPFH matches of descriptors.py, robust
+  estimate with scale); robust_paths.py: index pairs with outliers, the
+  global fallback; ambiguity.py: a second pose a symmetric scene allows.
+* surface.py: voxel centroids moved onto the surface they sample.
 """
 
 from lie_registration._lazy import exports

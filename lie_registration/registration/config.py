@@ -115,9 +115,10 @@ class OuterLoopConfig(Section):
         "spreads, for two scans of one whole object) or global (FPFH "
         "feature matches and a robust estimate with scale, no guess needed)")
     fallback: Literal["none", "global"] = Field(
-        "none", description="global: when the verdict is failed (or no "
+        "global", description="global: when the verdict is failed (or no "
         "estimate could be made), register again from a global start and "
-        "report that one")
+        "report that one; none: report the failure (the node's default: a "
+        "stream does not wait for a global start unless asked)")
     threads: AutoCount = Field(
         None, ge=1, le=256, description="worker threads for KISS-ICP and "
         "KD-tree queries (auto: all cores)")
@@ -174,8 +175,9 @@ RETIRED = {name: text for name, text in [
         ("round_iterations", "ROUND_ITERATIONS", 5),
         ("rescale_threshold", "RESCALE_THRESHOLD", 0.005))],
     ("features.voxel_size", retired(
-        "features.voxel_size", "the feature clouds use "
-        "preprocess.voxel_size (registration/features.py)")),
+        "features.voxel_size", "the feature voxel is a FEATURE_ACROSS-th "
+        "of the target's extent, at least preprocess.voxel_size "
+        "(registration/features.py)")),
     *[(f"features.{k}", _fixed(f"features.{k}", c, v, _FEAT))
       for k, c, v in (
           ("normal_radius", "NORMAL_RADIUS", 2.0),
@@ -184,7 +186,7 @@ RETIRED = {name: text for name, text in [
           ("mutual", "MUTUAL", True),
           ("ratio", "RATIO", 1.0),
           ("max_matches", "MAX_MATCHES", 3000),
-          ("match_sigma", "MATCH_SIGMA", 0.5),
+          ("match_sigma", "MATCH_SIGMA", 0.25),
           ("scale_hypotheses", "SCALE_HYPOTHESES", 2),
           ("scale_factor", "SCALE_FACTOR", 1.25))],
 ]}

@@ -6,14 +6,15 @@ A global start without an initial guess, scale included: FPFH matches.
 
 1. FPFH features (Open3D: normals from a radius of ``NORMAL_RADIUS``
    voxels, histograms over ``FEATURE_RADIUS`` voxels) of the target at the
-   feature voxel ``v`` (``preprocess.voxel_size``), and of the source for each scale hypothesis
-   ``s_k`` at ``v / s_k`` with radii divided by ``s_k``: FPFH is not
+   feature voxel ``v`` (``feature_voxel``: a FEATURE_ACROSS-th of the
+   target's extent), and of the source for each scale hypothesis ``s_k``
+   at ``v / s_k`` with radii divided by ``s_k``: FPFH is not
    scale-invariant, its neighbourhoods must cover the same surface in both
    clouds.  The hypotheses are ``s0 * SCALE_FACTOR^k``, ``k = 0, +-1,
-   ..., +-SCALE_HYPOTHESES``, nearest first, with ``s0`` the ratio of the clouds'
-   RMS spreads about their centroids (exact for two views of one whole
+   ..., +-SCALE_HYPOTHESES``, nearest first, with ``s0`` the ratio of the
+   clouds' RMS spreads about their centroids (exact for two views of one whole
    object, rough for scans); model "rigid" / "rotation": s = 1 only;
-2. matches: nearest neighbours in feature space (exact, by blocks), kept
+2. matches (descriptors.py): nearest neighbours in feature space, kept
    when mutual (``MUTUAL``) and when the nearest is clearly nearer than the
    second (Lowe's ``RATIO``), at most ``MAX_MATCHES`` by that ratio;
 3. robust_similarity on the matched points (estimation/robust.py): a
@@ -47,36 +48,33 @@ from lie_registration.clouds.cloud import Cloud
 from lie_registration.estimation.checks import EstimationInputError
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.similarity import estimate_similarity
+from lie_registration.registration import defaults
 from lie_registration.registration.config import RegistrationConfig
+from lie_registration.registration.descriptors import Features, fpfh, match
 
-ORIENT = True
-MAX_FEATURES = 6000      # at most this many descriptors per cloud are matched
 MIN_FEATURES = 10        # usable FPFH points needed in each cloud
 MIN_INLIERS = 6          # below this, a consistent set proves little
+FEATURE_ACROSS = 50.0    # the derived feature voxel: extent / this
 # A hypothesis counts when its consistent set is this many times the clique
 # a random graph of the same density would have: measured on unrelated
 # clouds (an object against noise or another mesh) chance sets reached 2.1
 # times it, right ones on the room fragment 2.9 and more.
 ABOVE_CHANCE = 2.5
+# A hypothesis below that but with this many times the chance clique still
+# hints at the scale: its estimate's scale is tried next (features made at
+# a scale 10 % off match too poorly to pass, but their consistent few
+# estimate the scale; a fragment's spread ratio to the whole misleads).
+FOLLOW = 1.5
 # The steps' settings (module docstring; radii and sigma in voxels).
 NORMAL_RADIUS, FEATURE_RADIUS, MAX_NEIGHBOURS = 2.0, 5.0, 100
-MUTUAL, RATIO, MAX_MATCHES, MATCH_SIGMA = True, 1.0, 3000, 0.5
+# MATCH_SIGMA: the other grid's voxel centroid lies anywhere in a voxel,
+# 1/sqrt(12) of it along each axis.
+MUTUAL, RATIO, MAX_MATCHES, MATCH_SIGMA = True, 1.0, 3000, 0.25
 SCALE_HYPOTHESES, SCALE_FACTOR = 2, 1.25
 
 
 class GlobalStartError(LieRegistrationError, ValueError):
     """No global start could be found; the message says why."""
-
-
-@dataclass
-class Features:
-    """FPFH descriptors of the usable voxel centroids of a cloud."""
-
-    index: np.ndarray         # (M,) a cloud index per centroid (its first)
-    points: np.ndarray        # (M, 3) voxel centroids
-    covariances: Optional[np.ndarray]   # (M, 3, 3) of the centroids
-    descriptors: np.ndarray   # (M, 33)
-    voxel: float
 
 
 @dataclass
@@ -89,105 +87,6 @@ class GlobalStart:
     scale_prior: float
     hypotheses: List[Tuple[float, int]] = field(default_factory=list)
     timing: Dict[str, float] = field(default_factory=dict)
-
-
-def fpfh(cloud: Cloud, voxel: float, normal_radius: float,
-         feature_radius: float, max_nn: int = 100) -> Features:
-    """
-    Return FPFH descriptors (Open3D) of the cloud's voxel centroids.
-
-    Cloud.voxel_downsample ("mean": centroids with covariance sum V / n^2)
-    first; radii are in voxels.  A centroid with no neighbour within the
-    feature radius has an all-zero histogram and is dropped; of more than
-    MAX_FEATURES usable centroids a seeded random sample is kept (the
-    exact matching costs their product).
-    """
-    import open3d as o3d
-    down, index = cloud.voxel_downsample(voxel, "mean", return_index=True)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(down.points))
-    search = o3d.geometry.KDTreeSearchParamHybrid
-    pcd.estimate_normals(search(radius=normal_radius * voxel, max_nn=30))
-    if ORIENT:
-        pcd.orient_normals_towards_camera_location(down.points.mean(axis=0))
-    feat = o3d.pipelines.registration.compute_fpfh_feature(
-        pcd, search(radius=feature_radius * voxel, max_nn=max_nn))
-    desc = np.asarray(feat.data).T
-    usable = np.flatnonzero(np.any(desc != 0.0, axis=1))
-    if len(usable) > MAX_FEATURES:          # bound the matching's cost
-        rng = np.random.default_rng(len(usable))
-        usable = np.sort(rng.choice(usable, MAX_FEATURES, replace=False))
-    covs = None if down.covariances is None else down.covariances[usable]
-    if covs is not None and cloud.covariance_kind != "absolute":
-        covs = None
-    return Features(index[usable], down.points[usable], covs,
-                    np.ascontiguousarray(desc[usable]), voxel)
-
-
-def match(src: Features, tgt: Features, mutual: bool = True,
-          ratio: float = 1.0, max_matches: int = 3000) -> np.ndarray:
-    """
-    Return (M, 2) indices into src / tgt features of the kept matches.
-
-    Nearest neighbours in descriptor space; ``mutual``: the target's
-    nearest source must be the same point; ``ratio`` < 1: Lowe's test
-    ``d1 < ratio d2``.  At most ``max_matches``, best ratio first.
-    """
-    near, score, back = nearest_descriptors(src.descriptors,
-                                            tgt.descriptors)
-    keep = np.ones(len(near), bool)
-    if mutual:
-        keep &= back[near] == np.arange(len(near))
-    if ratio < 1.0:
-        keep &= score < ratio
-    idx = np.flatnonzero(keep)
-    idx = idx[np.argsort(score[idx], kind="stable")[:max_matches]]
-    return np.stack([idx, near[idx]], axis=1)
-
-
-def nearest_descriptors(a: np.ndarray, b: np.ndarray, block: int = 512):
-    """
-    Exact nearest neighbours both ways between descriptor sets, by blocks.
-
-    Returns (nearest b of each a, its distance over the second nearest's,
-    nearest a of each b).  Squared distances ``|a|^2 + |b|^2 - 2 a.b`` in
-    float32 blocks of ``block`` rows, one matrix product each, on one BLAS
-    thread (two threads on this shared 2-core machine were 3x slower):
-    about 65 ms for 3,600 x 3,500 FPFH descriptors, where scipy's cKDTree
-    in 33 dimensions took 200-290 ms.
-    """
-    a32 = np.ascontiguousarray(a, dtype=np.float32)
-    bt = np.ascontiguousarray(np.asarray(b, dtype=np.float32).T)
-    na = np.einsum("ij,ij->i", a32, a32)
-    nb = np.einsum("ij,ji->i", bt.T, bt)
-    near = np.zeros(len(a), np.int64)
-    score = np.zeros(len(a))
-    col_best = np.full(len(nb), np.inf, np.float32)
-    col_arg = np.zeros(len(nb), np.int64)
-    cols_all = np.arange(len(nb))
-    from lie_registration.estimation.robust_kernels import one_blas_thread
-    with one_blas_thread():
-        for start in range(0, len(a), block):
-            d2 = a32[start:start + block] @ bt
-            d2 *= -2.0
-            d2 += nb
-            d2 += na[start:start + block, None]
-            r = np.arange(len(d2))
-            j1 = d2.argmin(axis=1)
-            v1 = d2[r, j1].copy()
-            if d2.shape[1] > 1:
-                d2[r, j1] = np.inf
-                v2 = d2.min(axis=1)
-                d2[r, j1] = v1
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    score[start:start + block] = np.where(
-                        v2 > 0, np.sqrt(np.maximum(v1, 0.0) / v2), 0.0)
-            near[start:start + block] = j1
-            rows = d2.argmin(axis=0)
-            vals = d2[rows, cols_all]
-            better = vals < col_best
-            col_best[better] = vals[better]
-            col_arg[better] = rows[better] + start
-    return near, score, col_arg
 
 
 def spread(points: np.ndarray) -> float:
@@ -228,7 +127,8 @@ def global_start(source: Cloud, target: Cloud,
     ABOVE_CHANCE times the clique a random graph of that density would
     have (robust.py).  A hypothesis whose estimate's scale differs from it by
     more than 3 % is followed by one at the estimated scale (better matched
-    features); the search stops at a hypothesis that its own estimate
+    features), also one below the bar with FOLLOW times the chance clique;
+    the search stops at a hypothesis that its own estimate
     confirms with three times the chance clique.  The fittest wins.
 
     :param source: the (preprocessed) source cloud.
@@ -240,7 +140,7 @@ def global_start(source: Cloud, target: Cloud,
     """
     cfg = config or RegistrationConfig()
     t0 = time.perf_counter()
-    voxel = cfg.preprocess.voxel_size
+    voxel = feature_voxel(cfg, target)
     tgt_f = _features(target, voxel, "target")
     prior = spread(target.points) / max(spread(source.points), 1e-300)
     if cfg.estimation.model == "similarity":
@@ -267,6 +167,10 @@ def global_start(source: Cloud, target: Cloud,
                 or h.estimate.degenerate:
             why = (f"scale {s:.3g}: {h.inliers} consistent matches, chance "
                    f"{h.chance:.1f}")
+            if h.inliers >= max(MIN_INLIERS, FOLLOW * h.chance) and not \
+                    h.estimate.degenerate and \
+                    abs(np.log(h.estimate.scale / s)) > 0.03:
+                queue.insert(0, h.estimate.scale)  # a hint of the scale
             continue
         h.fitness = fit(h.estimate)
         found.append(h)
@@ -287,6 +191,20 @@ def global_start(source: Cloud, target: Cloud,
                           cfg.estimation.model)
     out.timing["total"] = time.perf_counter() - t0
     return out
+
+
+def feature_voxel(cfg: RegistrationConfig, target: Cloud) -> float:
+    """
+    Return the feature voxel: a FEATURE_ACROSS-th of the target's extent.
+
+    Not finer than the registration's voxel (``preprocess.voxel_size``).
+    FPFH describes a neighbourhood of FEATURE_RADIUS feature voxels: a
+    tenth of the scene holds enough shape to tell places apart, where the
+    registration's voxel (a 300th) gives descriptors of flat patches that
+    match anywhere and cost 10-20 times more to compute and match.
+    """
+    return max(cfg.preprocess.voxel_size,
+               defaults.extent(target.points) / FEATURE_ACROSS)
 
 
 def refine(est: SimilarityEstimate, source: Cloud, target: Cloud,
@@ -379,7 +297,7 @@ def _features(cloud: Cloud, voxel: float, name: str) -> Features:
             f"only {len(feats.index)} {name} points have FPFH features at "
             f"voxel {voxel:.3g} (neighbours within {FEATURE_RADIUS} "
             f"voxels); at least {MIN_FEATURES} are needed: the cloud is "
-            "too sparse for preprocess.voxel_size")
+            "too sparse for the feature voxel")
     return feats
 
 

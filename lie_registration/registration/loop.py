@@ -27,6 +27,7 @@ from lie_registration.registration.association import Pairs
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.correspondence import gate_inflation
 from lie_registration.registration.errors import RegistrationError
+from lie_registration.registration.hopeless import no_overlap_in_sight
 
 # The outer loop stops after OUTER_ITERATIONS, or when the estimate changes
 # by less than these (rotation rad, translation voxels, scale), or by less
@@ -129,6 +130,10 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
             state.converged, state.reason = True, (
                 "estimate unchanged (pair set still changes at the gate "
                 "boundary)")
+            break
+        hopeless = no_overlap_in_sight(prob, iteration, residual, si, ti)
+        if hopeless:
+            state.reason = hopeless
             break
     return state
 

@@ -95,6 +95,9 @@ class RegistrationResult:
     derived: Dict[str, float] = field(default_factory=dict)
     # The ML covariance as if the pairs were true correspondences.
     covariance_given_pairs: Optional[np.ndarray] = None
+    # A second pose that fits nearly as well (a symmetric scene), named by
+    # an "ambiguous" reason; None when there is none.
+    alternative: Optional[SimilarityEstimate] = None
 
     @property
     def ok(self) -> bool:
@@ -119,6 +122,8 @@ class RegistrationResult:
                   "config": self.config.to_dict()})
         if self.covariance_given_pairs is not None:
             d["covariance_given_pairs"] = self.covariance_given_pairs.tolist()
+        if self.alternative is not None:
+            d["alternative_matrix"] = self.alternative.matrix().tolist()
         return d
 
 
@@ -200,6 +205,8 @@ def _register(source, target, config, initial, front_end):
             result.estimate, result.covariance_given_pairs)
         frame.from_local(result.estimate)
         frame.from_local(result.initial)
+        if result.alternative is not None:
+            frame.from_local(result.alternative)
     return result
 
 
@@ -346,7 +353,7 @@ def _finish(prob, state, final, kiss_pose, total_iterations, scale_settled,
         final.covariance_absolute = None
     timing["uncertainty"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    status, reasons, evidence = verdict.judge(
+    status, reasons, evidence, alternative = verdict.judge(
         prob, final, state, unc, scale_settled, total_iterations,
         kiss_pose.scale)
     timing["verdict"] = time.perf_counter() - t0
@@ -362,4 +369,4 @@ def _finish(prob, state, final, kiss_pose, total_iterations, scale_settled,
         stop_reason=state.reason, timing=timing, num_source=len(prob.src),
         num_target=len(prob.tgt), initial=kiss_pose, config=cfg,
         status=status, reasons=reasons, evidence=evidence,
-        covariance_given_pairs=given_pairs)
+        covariance_given_pairs=given_pairs, alternative=alternative)

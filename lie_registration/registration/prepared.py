@@ -3,7 +3,8 @@ The preprocessed pair of a registration: clouds, pair model, one tree each.
 
 ``PreparedCloud`` is what the registration needs of one cloud and computes
 once: the cloud preprocessed (preprocess.py) in its local frame
-(frames.py), its KD-tree (clouds/neighbours.py), shared by the pair model
+(frames.py) with its centroids moved onto the surface (surface.py), its
+KD-tree (clouds/neighbours.py), shared by the pair model
 and the association, and its covariances with the pair model added
 (correspondence.surface_covariances).  In sequential mode the source of
 one registration is the target of the next: the stream's KissFrontEnd
@@ -33,6 +34,7 @@ from lie_registration.registration.correspondence import (
     surface_covariances)
 from lie_registration.registration.errors import RegistrationError
 from lie_registration.registration.preprocess import preprocess
+from lie_registration.registration.surface import surface_positions
 
 
 @dataclass
@@ -62,8 +64,21 @@ def tree_for(points: np.ndarray, cfg: RegistrationConfig) -> NeighbourIndex:
 
 def prepare(cloud: Cloud, index: np.ndarray, cfg: RegistrationConfig,
             spacing: float, key: tuple = ()) -> PreparedCloud:
-    """Tree and pair model of a preprocessed cloud (in its local frame)."""
+    """
+    Tree and pair model of a preprocessed cloud (in its local frame).
+
+    The centroids are first moved onto the surface they sample
+    (surface.py: the noisy shell that biases nearest neighbours thinned),
+    ``spacing`` being the voxel the cloud was sampled at.
+    """
     tree = tree_for(cloud.points, cfg)
+    moved, covs = surface_positions(cloud.points, cloud.covariances,
+                                    spacing, tree)
+    if moved is not cloud.points:
+        cloud = Cloud.trusted(moved, covs, frame_id=cloud.frame_id,
+                              stamp=cloud.stamp,
+                              covariance_kind=cloud.covariance_kind)
+        tree = tree_for(moved, cfg)
     pair_cov = cloud.covariances
     if PAIR_MODEL == "surface":
         pair_cov = pair_cov + surface_covariances(

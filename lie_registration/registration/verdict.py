@@ -23,20 +23,24 @@ estimate into ``RegistrationResult.evidence``:
 * **conditioning**: a rank-deficient Hessian (collinear points, a plane,
   a corridor) and absurd point covariances (larger than the cloud);
 * **limits**: iteration limits, a scale that never settled, a scale
-  implausibly far from the start.
+  implausibly far from the start;
+* **ambiguity**: a second, distinct pose that a symmetry of the scene
+  gives (a room turned by 180 deg) and that fits nearly as many points
+  (ambiguity.py): "suspect", the reason naming that pose.
 
-``judge`` returns the status, the reasons (empty when "ok") and the
-evidence.  Thresholds are the named constants below, chosen on a basin
-test of three scene kinds and checked on another (bench_trust.py).
+``judge`` returns the status, the reasons (empty when "ok"), the
+evidence and the ambiguous alternative pose (None when there is none).
+Thresholds are the named constants below, chosen on a basin test of three
+scene kinds and checked on another (bench_trust.py).
 """
 
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 from scipy.stats import chi2
 
 from lie_registration.estimation.estimate import SimilarityEstimate
-from lie_registration.registration import defaults
+from lie_registration.registration import ambiguity, defaults
 from lie_registration.registration.loop import KISS_ROUNDS
 
 # A right result is within these (the basin test's definition).
@@ -92,8 +96,9 @@ def _covariance_sd(covs: np.ndarray) -> float:
 
 def judge(prob, est: SimilarityEstimate, state, unc, scale_settled: bool,
           outer_iterations: int, start_scale: float = 1.0
-          ) -> Tuple[str, List[str], Dict[str, float]]:
-    """Return (status, reasons, evidence) for a registration (module doc)."""
+          ) -> Tuple[str, List[str], Dict[str, float],
+                     Optional[SimilarityEstimate]]:
+    """Return (status, reasons, evidence, alternative) (module doc)."""
     cfg = prob.cfg
     voxel = prob.voxel
     span = defaults.extent(prob.tgt.points)
@@ -146,11 +151,16 @@ def judge(prob, est: SimilarityEstimate, state, unc, scale_settled: bool,
                            f"{_fmt(name, limit)}")
     if est.degenerate:
         suspect.append(f"degenerate geometry: {est.degeneracy}")
+    alt, ev["ambiguity"] = ambiguity.alternative(
+        prob.src.points, prob.assoc.forward.index, est, voxel)
+    if alt is not None:
+        suspect.append(alt.reason())
     _covariance_evidence(prob, span, ev, suspect)
     _limits_evidence(cfg, est, state, scale_settled, outer_iterations,
                      start_scale, ev, suspect)
     _residual_evidence(est, prob.absolute, ev, suspect)
-    return _status(failed, suspect), failed + suspect, ev
+    return (_status(failed, suspect), failed + suspect, ev,
+            None if alt is None else alt.estimate)
 
 
 def _fmt(name: str, value: float) -> str:
@@ -174,8 +184,8 @@ def _covariance_evidence(prob, span, ev, suspect) -> None:
 def _limits_evidence(cfg, est, state, scale_settled, outer_iterations,
                      start_scale, ev, suspect) -> None:
     if not state.converged:
-        suspect.append(f"the outer loop stopped at its limit "
-                       f"({outer_iterations} iterations) before settling")
+        suspect.append(f"the outer loop stopped before settling "
+                       f"({state.reason}; {outer_iterations} iterations)")
     if not est.converged:
         suspect.append(f"the final ML solve did not converge "
                        f"({est.stop_reason})")

@@ -5,8 +5,11 @@ The node's configuration: RegistrationConfig plus its own ``node.*``.
 what ``lie-registration bag`` and ``batch`` read to process a bag as the
 node would (rosmsg/session.py): every section of RegistrationConfig, and
 ``node`` (``NodeSection``): the pairing or sequence of clouds, the
-outputs and /tf, the queues.  Declared, checked and written like the
-registration's (registration/parameters.py).  QoS is not here: the node
+outputs and /tf, the queues.  One default differs from register()'s:
+``outer.fallback`` is ``none`` (a stream does not wait for a global
+start); ``batch``, which can wait, takes ``BatchConfig``'s ``global``.
+Declared, checked and written like the registration's
+(registration/parameters.py).  QoS is not here: the node
 takes ``qos_overrides.<topic>...`` (ros/qos.py).
 """
 
@@ -15,12 +18,14 @@ from typing import Literal
 
 from pydantic import Field
 
-from lie_registration.registration.config import ConfigError, RegistrationConfig
+from lie_registration.registration.config import (ConfigError,
+                                                  OuterLoopConfig,
+                                                  RegistrationConfig)
 from lie_registration.registration.parameters import (Count, Flag, Number,
                                                       retired, Section, unit,
                                                       vector)
 
-__all__ = ["ConfigError", "NodeConfig", "NodeSection"]
+__all__ = ["BatchConfig", "ConfigError", "NodeConfig", "NodeSection"]
 
 
 class NodeSection(Section):
@@ -80,6 +85,9 @@ class NodeConfig(RegistrationConfig):
             "qos_overrides./points.subscription.reliability:=reliable")})
 
     node: NodeSection = Field(default_factory=NodeSection)
+    # A stream of pairs is not held up by a global start unless asked.
+    outer: OuterLoopConfig = Field(
+        default_factory=lambda: OuterLoopConfig(fallback="none"))
 
     def relations(self) -> None:
         """Also: node.sensor_to_base holds a unit quaternion."""
@@ -90,3 +98,9 @@ class NodeConfig(RegistrationConfig):
             raise ConfigError(
                 f"node.sensor_to_base: the quaternion {q} has norm {norm:.9g}"
                 f", not 1 (within 1e-3)")
+
+
+class BatchConfig(NodeConfig):
+    """The node's parameters as ``batch`` takes them: it can wait."""
+
+    outer: OuterLoopConfig = Field(default_factory=OuterLoopConfig)

@@ -1,0 +1,141 @@
+"""
+The surface a noisy voxel cloud samples: each centroid moved onto it.
+
+Nearest neighbours between two noisy samplings of a curved surface are
+biased: the nearest noisy point of the other cloud lies on the side where
+that cloud's points are densest, and how far it reaches for it depends on
+the cloud's density.  Pooling both directions cancels the two biases only
+when the clouds are equally dense; a range scan subsampled to 70 % and
+50 % (or two scans from different distances) is not, and the fixed point
+of the association amplifies what is left by H / A (uncertainty.py):
+-0.24 % of scale at noise 1 % of the extent and an explicit voxel of
+extent / 60 on a scanned object, +0.15 % with the densities swapped,
+nothing at noise 0.1 %.  The voxel grid adds its own share: a cloud
+voxelized at a step finer than its noise fills a shell of off-surface
+voxels, more of them the denser it is, and on a convex surface the outer
+shell holds more voxels than the inner one.
+
+``surface_positions`` removes the cause, the noisy shell: each centroid
+moves along the normal of its neighbourhood (the centroids within
+``RADIUS`` voxels, at most ``K``) to the neighbourhood's mean offset
+weighted by the inverse normal variances ``1 / n^T V_k n`` (for voxel means
+``V / n``: each centroid counts by the points it stands for, so the mean is
+that of the points, whatever their density), and its covariance along the
+normal becomes that mean's, ``(I - n n^T) V (I - n n^T) + n n^T / sum w``.
+Both clouds then sample the same thin surface (the source at ``voxel / s``:
+the neighbourhood is the same part of the scene), and nearest neighbours
+on it have no side to prefer: +0.02 %, -0.06 %, +0.02 % at s = 0.5, 1, 2
+on that scan.  RADIUS reaches across a shell as thick as the noise allows
+at the coarse voxels users set (1.5 voxels left -0.07 % to -0.10 %).
+Neighbourhoods of fewer than MIN_NEIGHBOURS centroids, lines (one ring of
+a spinning LiDAR: ``l2 < LINE_RATIO l1``) and creases (a normal spread
+beyond CREASE times what the noise explains) stay where they are; a cloud
+whose shell is thinner than THIN voxels (a LiDAR scan at its voxel: its
+noise is centimetres, its voxel decimetres) is returned as it is.
+"""
+
+from typing import Optional, Tuple
+
+import numpy as np
+
+from lie_registration.clouds.neighbours import NeighbourIndex
+from lie_registration.registration import kernels
+from lie_registration.registration.correspondence import LINE_RATIO
+
+RADIUS = 2.5          # voxels: the neighbourhood a centroid is moved within
+K = 60                # at most this many neighbours
+MIN_NEIGHBOURS = 6    # fewer: the normal is not known well enough
+# A neighbourhood whose spread along its normal exceeds this many times the
+# mean normal variance of its centroids (plus a tenth of a voxel squared,
+# what sampling a curved patch leaves) is a crease or an edge: left alone.
+CREASE = 4.0
+THIN = 0.15           # a shell thinner than this many voxels stays
+PROBE = 400           # points whose neighbourhoods measure the shell
+
+
+def surface_positions(points: np.ndarray, covariances: np.ndarray,
+                      voxel: float, index: Optional[NeighbourIndex] = None
+                      ) -> Tuple[np.ndarray, np.ndarray]:
+    """
+    Return (points, covariances) moved onto the surface (module doc).
+
+    ``covariances`` (N, 3, 3) of the points (absolute or normalized: only
+    their ratios weigh); ``index`` a NeighbourIndex over the points to
+    reuse.  Inputs are not modified; a cloud whose shell is thinner than
+    THIN voxels (``shell_thickness``) is returned itself.
+    """
+    pts = np.asarray(points, dtype=float)
+    covs = np.asarray(covariances, dtype=float)
+    if len(pts) < MIN_NEIGHBOURS:
+        return pts, covs
+    index = index if index is not None else NeighbourIndex(pts)
+    if shell_thickness(pts, index, voxel) < THIN * voxel:
+        return pts, covs
+    nbr, d2 = index.knn(pts, min(K, len(pts)))
+    run = (kernels.surface_positions if kernels.enabled()
+           else surface_positions_numpy)
+    moved, out, _ = run(pts, covs, nbr, d2, (RADIUS * voxel) ** 2,
+                        MIN_NEIGHBOURS, LINE_RATIO, CREASE,
+                        (0.1 * voxel) ** 2)
+    return moved, out
+
+
+def shell_thickness(points: np.ndarray, index: NeighbourIndex,
+                    voxel: float) -> float:
+    """
+    Return the median normal spread of the cloud's surface neighbourhoods.
+
+    On PROBE points (every k-th): the square root of the smallest
+    eigenvalue of the scatter of the centroids within RADIUS voxels, over
+    the neighbourhoods that are planes (not lines, MIN_NEIGHBOURS or
+    more); 0 when there are none.  A LiDAR scan at its voxel measures a few
+    hundredths of a voxel, a cloud voxelized finer than its noise half a
+    voxel and more.
+    """
+    probe = points[::max(1, len(points) // PROBE)]
+    nbr, d2 = index.knn(probe, min(K, len(points)))
+    inside = d2 <= (RADIUS * voxel) ** 2
+    count = inside.sum(axis=1)
+    w = inside.astype(float)
+    near = points[nbr]
+    mean = np.einsum("nk,nki->ni", w, near) / count[:, None]
+    dev = (near - mean[:, None, :]) * w[:, :, None]
+    values = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", dev, dev)
+                                / count[:, None, None])
+    plane = (count >= MIN_NEIGHBOURS) & (values[:, 1] >=
+                                         LINE_RATIO * values[:, 2])
+    if not plane.any():
+        return 0.0
+    return float(np.sqrt(max(np.median(values[plane, 0]), 0.0)))
+
+
+def surface_positions_numpy(points, covs, neighbours, d2, radius2: float,
+                            min_count: int, line_ratio: float,
+                            crease: float, floor2: float):
+    """Numpy twin of kernels.surface_positions: (points, covs, moved)."""
+    inside = d2 <= radius2
+    w0 = inside.astype(float)
+    count = inside.sum(axis=1)
+    near = points[neighbours]                          # (N, K, 3)
+    mean = np.einsum("nk,nki->ni", w0, near) / np.maximum(count, 1)[:, None]
+    dev = (near - mean[:, None, :]) * w0[:, :, None]
+    scatter = np.einsum("nki,nkj->nij", dev, dev) / \
+        np.maximum(count, 1)[:, None, None]
+    values, vectors = np.linalg.eigh(scatter)          # ascending
+    normal = vectors[:, :, 0]
+    var = np.maximum(np.einsum("ni,nkij,nj->nk", normal, covs[neighbours],
+                               normal), 1e-300)
+    w = w0 / var
+    wsum = np.maximum(w.sum(axis=1), 1e-300)
+    mean_var = np.einsum("nk,nk->n", w0, var) / np.maximum(count, 1)
+    shell = ((count >= min_count)
+             & ~(values[:, 1] < line_ratio * values[:, 2])
+             & ~(values[:, 0] > crease * (mean_var + floor2)))
+    offset = np.einsum("nki,ni->nk", near - points[:, None, :], normal)
+    delta = np.where(shell, np.einsum("nk,nk->n", w, offset) / wsum, 0.0)
+    moved = points + delta[:, None] * normal
+    nn = normal[:, :, None] * normal[:, None, :]
+    proj = np.eye(3) - nn
+    out = np.einsum("nij,njk,nkl->nil", proj, covs, proj) + \
+        nn / wsum[:, None, None]
+    return moved, np.where(shell[:, None, None], out, covs), shell

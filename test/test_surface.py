@@ -1,0 +1,171 @@
+"""Voxel centroids moved onto the surface: the density-dependent shell."""
+
+import numpy as np
+import pytest
+
+from lie_registration.clouds import meshes
+from lie_registration.clouds.cloud import Cloud
+from lie_registration.clouds.neighbours import NeighbourIndex
+from lie_registration.registration import surface
+from lie_registration.registration.config import RegistrationConfig
+from lie_registration.registration.pipeline import register
+
+R, SIGMA, VOXEL = 0.03, 0.003, 0.005
+
+
+def _sphere(n, rng, sigma=SIGMA):
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return R * d + sigma * rng.normal(size=(n, 3))
+
+
+def _voxels(points, sigma=SIGMA):
+    """Voxel means with their covariances sigma^2 I / n."""
+    out, _, counts = Cloud(points).voxel_downsample(
+        VOXEL, "mean", return_index=True, return_counts=True)
+    covs = np.eye(3) * sigma ** 2 / counts[:, None, None]
+    return out.points, covs, counts
+
+
+def _radius(points, weights=None):
+    return float(np.average(np.linalg.norm(points, axis=1), weights=weights))
+
+
+def test_the_voxel_shell_depends_on_density_and_the_surface_not():
+    """
+    A denser cloud's centroids sit farther out; on the surface they do not.
+
+    A denser cloud fills more off-surface voxels.  Moved onto the surface,
+    both densities give the same radius (the mean of the points within
+    RADIUS voxels, each centroid counting by its points: on a sphere of six
+    voxels' radius that lies inside it).
+    """
+    rng = np.random.default_rng(0)
+    raw, moved, points = {}, {}, {}
+    for n in (2000, 8000):
+        r0, r1, rp = [], [], []
+        for _ in range(6):
+            p = _sphere(n, rng)
+            c, covs, counts = _voxels(p)
+            m, _ = surface.surface_positions(c, covs, VOXEL)
+            r0.append(_radius(c))
+            r1.append(_radius(m))
+            rp.append(_radius(p))
+        raw[n], moved[n], points[n] = (np.mean(r) for r in (r0, r1, rp))
+    assert raw[8000] - raw[2000] > 2e-4           # 0.7 % of the radius
+    assert abs(moved[8000] - moved[2000]) < 0.2 * (raw[8000] - raw[2000])
+    for n in (2000, 8000):
+        assert points[n] - 2e-3 < moved[n] < points[n]
+
+
+def test_a_noisy_plane_is_thinned_and_its_covariances_say_so():
+    """
+    A noisy plane's shell shrinks along its normal; its mean stays.
+
+    Within reach of RADIUS voxels (the outer edge of a shell two voxels
+    thick keeps part of its offset); centroids move along the plane's
+    normal; covariances stay PSD and shrink.
+    """
+    rng = np.random.default_rng(1)
+    p = np.c_[rng.uniform(0, 0.2, (20000, 2)), SIGMA * rng.normal(
+        size=20000)]
+    c, covs, _ = _voxels(p)
+    m, out = surface.surface_positions(c, covs, VOXEL)
+    assert np.std(m[:, 2]) < 0.8 * np.std(c[:, 2])
+    assert abs(np.mean(m[:, 2])) < 3e-4
+    step = m - c
+    size = np.linalg.norm(step, axis=1)
+    moved = size > 1e-6
+    assert moved.mean() > 0.8
+    assert np.median(np.abs(step[moved, 2]) / size[moved]) > 0.9
+    assert np.all(np.linalg.eigvalsh(out) > -1e-18)
+    assert np.all(np.einsum("nii->n", out) <= np.einsum("nii->n", covs)
+                  * (1 + 1e-9))
+
+
+def test_noiseless_points_lines_and_sparse_clouds_stay():
+    """Clean planes, lines, few points, LiDAR-like noise: left as they are."""
+    rng = np.random.default_rng(2)
+    g = np.arange(0.0, 0.1, VOXEL)
+    plane = np.array([[x, y, 0.0] for x in g for y in g])
+    tiny = np.broadcast_to(np.eye(3) * 1e-12, (len(plane), 3, 3))
+    m, _ = surface.surface_positions(plane, tiny, VOXEL)
+    assert m is plane                       # no shell: left as it is
+    line = np.c_[g, np.zeros((len(g), 2))]
+    covs = np.broadcast_to(np.eye(3) * SIGMA ** 2, (len(g), 3, 3))
+    m, out = surface.surface_positions(line, covs, VOXEL)
+    np.testing.assert_array_equal(m, line)
+    np.testing.assert_array_equal(out, covs)
+    few = rng.normal(size=(4, 3))
+    assert surface.surface_positions(few, covs[:4], VOXEL)[0] is few
+    lidar = plane + 0.02 * VOXEL * rng.normal(size=plane.shape)
+    covs = np.broadcast_to(np.eye(3) * (0.02 * VOXEL) ** 2,
+                           (len(plane), 3, 3))
+    m, _ = surface.surface_positions(lidar, covs, VOXEL)
+    assert m is lidar
+    assert surface.shell_thickness(
+        lidar, NeighbourIndex(lidar), VOXEL) < surface.THIN * VOXEL
+
+
+def _scan(views=6):
+    mesh = meshes.object_mesh()
+    centre = mesh.get_axis_aligned_bounding_box().get_center()
+    out = []
+    for k in range(views):
+        az = 2 * np.pi * k / views
+        eye = centre + 0.6 * np.array([np.cos(az), np.sin(az), 0.5])
+        out.append(meshes.depth_view(mesh, meshes.look_at(eye, centre),
+                                     width=400, height=300))
+    return np.concatenate(out)
+
+
+@pytest.mark.parametrize("scale", [0.5, 2.0])
+def test_scale_on_a_range_scan_subsampled_unevenly(scale):
+    """
+    Scale on a range scan subsampled 70 % and 50 %: within 0.15 %.
+
+    The object seen from six places, independent subsamples, noise 1 % of
+    the extent, an explicit voxel of extent / 60: the median of six scale
+    errors (it was -0.24 % at s = 1; benchmarks/bench_trust.py measures the
+    0.1 % target on more runs).
+    """
+    points = _scan()
+    ext = meshes.extent(meshes.object_mesh())
+    sigma = 0.01 * ext
+    rng = np.random.default_rng(int(10 * scale))
+    errors = []
+    for _ in range(6):
+        truth = meshes.similarity_at(rng, np.radians(10.0), 0.0, scale)
+        a = points[rng.random(len(points)) < 0.7]
+        b = points[rng.random(len(points)) < 0.5]
+        src = truth.inverse().apply(a) + rng.normal(size=a.shape) * \
+            sigma / scale
+        tgt = b + rng.normal(size=b.shape) * sigma
+        cfg = RegistrationConfig()
+        cfg.set("preprocess.voxel_size", ext / 60)
+        res = register(
+            Cloud(src, np.broadcast_to(np.eye(3) * (sigma / scale) ** 2,
+                                       (len(src), 3, 3))),
+            Cloud(tgt, np.broadcast_to(np.eye(3) * sigma ** 2,
+                                       (len(tgt), 3, 3))),
+            cfg, initial="centroid")
+        errors.append(res.estimate.scale / scale - 1.0)
+    assert abs(np.median(errors)) < 0.0015, errors
+
+
+def test_the_kernel_and_its_numpy_twin_agree():
+    """Compiled and numpy surface positions: same points, covariances."""
+    from lie_registration.registration import kernels
+    rng = np.random.default_rng(6)
+    c, covs, _ = _voxels(_sphere(6000, rng))
+    a = rng.normal(size=(len(c), 3, 3)) * 1e-4
+    covs = covs + np.einsum("nij,nkj->nik", a, a)       # anisotropic
+    nbr, d2 = NeighbourIndex(c).knn(c, surface.K)
+    args = (c, covs, nbr, d2, (surface.RADIUS * VOXEL) ** 2,
+            surface.MIN_NEIGHBOURS, 0.05, surface.CREASE, (0.1 * VOXEL) ** 2)
+    m1, v1, s1 = kernels.surface_positions(*args)
+    m2, v2, s2 = surface.surface_positions_numpy(*args)
+    np.testing.assert_array_equal(s1, s2)
+    assert s1.mean() > 0.5
+    np.testing.assert_allclose(m1, m2, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(v1, v2, rtol=1e-9, atol=1e-20)
