@@ -303,7 +303,7 @@ def main() -> None:
     """Run the benchmark, print and publish the tables, write the JSON."""
     parser = harness.arguments(__doc__.splitlines()[1])
     parser.add_argument("--runs", type=int, default=30)
-    parser.add_argument("--clouds", nargs="+",
+    parser.add_argument("--clouds", nargs="*",
                         default=["object", "indoor", "room third", "street",
                                  "kitti"])
     parser.add_argument("--starts", type=int, default=24,
@@ -338,10 +338,11 @@ def main() -> None:
                   f"{args.runs}", flush=True)
     with threadpool_limits(1):
         starts = starts_study(2 if args.quick else args.starts, rng)
-    text = (f"{args.runs} random motions per cloud (any rotation); cells: "
-            f"successes / runs, median wall time per run from the raw "
-            f"clouds.\n\nRigid set (s = 1)\n\n{table(rigid)}\n\n"
-            f"Similarity set (s in [0.5, 2])\n\n{table(scaled)}")
+    text = "" if not rigid else (
+        f"{args.runs} random motions per cloud (any rotation); cells: "
+        f"successes / runs, median wall time per run from the raw "
+        f"clouds.\n\nRigid set (s = 1)\n\n{table(rigid)}\n\n"
+        f"Similarity set (s in [0.5, 2])\n\n{table(scaled)}")
     if starts is not None:
         runs = len(starts["rows"]["small_gicp GICP"])
         text += (f"\n\nThe KITTI pair from {runs} perturbed starts (0-{START_LIMITS[0]:g} deg, "

@@ -60,6 +60,9 @@ def starts_study(count, rng):
             (res, why), sec, _ = harness.timed(_register_from, source,
                                                target, cfg, start)
             rows[name].append(_start_row(res, truth, sec, why))
+            print(f"start {len(rows[name])} {name}: {rows[name][-1]['status']}"
+                  f", right {rows[name][-1]['right']}, {sec:.2f} s",
+                  flush=True)
         (est, conv), sec, _ = harness.timed(_small_gicp_from, source,
                                             target, start)
         row = _start_row(None, truth, sec, "")
@@ -93,6 +96,8 @@ def _start_row(res, truth, sec, why):
            "global": "global start" in why}
     if res is not None:
         row.update(_start_errors(res.estimate, truth), status=res.status)
+        if row["global"]:      # the global stage of the second attempt
+            row["global_stage_s"] = float(res.timing.get("initial", 0.0))
     return row
 
 
@@ -106,7 +111,10 @@ def _start_summary(rows):
                             for r in wrong),
             "median_s": float(np.median(secs)), "max_s": float(max(secs)),
             "fell_back": len(fell),
-            "fallback_max_s": float(max(fell)) if fell else None}
+            "fallback_max_s": float(max(fell)) if fell else None,
+            "global_stage_max_s": max((r["global_stage_s"] for r in rows
+                                       if "global_stage_s" in r),
+                                      default=None)}
 
 
 def starts_table(study) -> str:
@@ -116,6 +124,8 @@ def starts_table(study) -> str:
               "median s": f"{v['median_s']:.2f}",
               "max s": f"{v['max_s']:.2f}",
               "fell back (max s)": "-" if not v["fell_back"] else
-              f"{v['fell_back']} ({v['fallback_max_s']:.2f})"}
+              f"{v['fell_back']} ({v['fallback_max_s']:.2f})",
+              "global stage max s": "-" if v["global_stage_max_s"] is None
+              else f"{v['global_stage_max_s']:.2f}"}
              for n, v in study["summary"].items()]
     return harness.markdown_table(cells, list(cells[0]))

@@ -174,8 +174,9 @@ def add_parser(sub) -> None:
                    "JSON file with a transform ('matrix', or rotation/"
                    "translation/scale; a --json output works)")
     g.add_argument("--fallback", choices=("none", "global"),
-                   help="global: when the verdict is failed, register "
-                   "again from a global start (outer.fallback)")
+                   help="global (the default): when the verdict is "
+                   "failed, register again from a global start; none: report "
+                   "the failure (outer.fallback)")
     g.add_argument("--robust", action="store_const", const=True,
                    help="with --correspondences index: outliers among the "
                    "pairs (estimation.robust)")
