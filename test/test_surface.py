@@ -64,7 +64,8 @@ def test_a_noisy_plane_is_thinned_and_its_covariances_say_so():
 
     Within reach of RADIUS voxels (the outer edge of a shell two voxels
     thick keeps part of its offset); centroids move along the plane's
-    normal; covariances stay PSD and shrink.
+    normal; covariances are kept (the mean's variance along the normal is
+    the twin's third output, PSD and smaller).
     """
     rng = np.random.default_rng(1)
     p = np.c_[rng.uniform(0, 0.2, (20000, 2)), SIGMA * rng.normal(
@@ -78,9 +79,16 @@ def test_a_noisy_plane_is_thinned_and_its_covariances_say_so():
     moved = size > 1e-6
     assert moved.mean() > 0.8
     assert np.median(np.abs(step[moved, 2]) / size[moved]) > 0.9
-    assert np.all(np.linalg.eigvalsh(out) > -1e-18)
-    assert np.all(np.einsum("nii->n", out) <= np.einsum("nii->n", covs)
-                  * (1 + 1e-9))
+    assert out is covs or np.array_equal(out, covs)
+    index = surface.NeighbourIndex(c)
+    nbr, d2 = index.knn(c, min(surface.K, len(c)))
+    _, mean_covs, _ = surface.surface_positions_numpy(
+        c, covs, nbr, d2, (surface.RADIUS * VOXEL) ** 2,
+        surface.MIN_NEIGHBOURS, surface.LINE_RATIO, surface.CREASE,
+        (0.1 * VOXEL) ** 2)
+    assert np.all(np.linalg.eigvalsh(mean_covs) > -1e-18)
+    assert np.all(np.einsum("nii->n", mean_covs) <=
+                  np.einsum("nii->n", covs) * (1 + 1e-9))
 
 
 def test_noiseless_points_lines_and_sparse_clouds_stay():

@@ -20,8 +20,12 @@ moves along the normal of its neighbourhood (the centroids within
 ``RADIUS`` voxels, at most ``K``) to the neighbourhood's mean offset
 weighted by the inverse normal variances ``1 / n^T V_k n`` (for voxel means
 ``V / n``: each centroid counts by the points it stands for, so the mean is
-that of the points, whatever their density), and its covariance along the
-normal becomes that mean's, ``(I - n n^T) V (I - n n^T) + n n^T / sum w``.
+that of the points, whatever their density).  Its covariance is kept: the
+mean's variance along the normal, ``1 / sum w`` (``(I - n n^T) V (I - n
+n^T) + n n^T / sum w``, the kernels' third output), holds for independent
+neighbours, but neighbouring centroids share their neighbours, and the
+registration's covariance came out about twice too small in d^2 on the
+object and the room with it (bench_trust.py calibration).
 Both clouds then sample the same thin surface (the source at ``voxel / s``:
 the neighbourhood is the same part of the scene), and nearest neighbours
 on it have no side to prefer: +0.02 %, -0.06 %, +0.02 % at s = 0.5, 1, 2
@@ -57,10 +61,10 @@ def surface_positions(points: np.ndarray, covariances: np.ndarray,
                       voxel: float, index: Optional[NeighbourIndex] = None
                       ) -> Tuple[np.ndarray, np.ndarray]:
     """
-    Return (points, covariances) moved onto the surface (module doc).
+    Return (points moved onto the surface, their covariances) (module doc).
 
     ``covariances`` (N, 3, 3) of the points (absolute or normalized: only
-    their ratios weigh); ``index`` a NeighbourIndex over the points to
+    their ratios weigh), returned as they are; ``index`` a NeighbourIndex over the points to
     reuse.  Inputs are not modified; a cloud whose shell is thinner than
     THIN voxels (``shell_thickness``) is returned itself.
     """
@@ -74,10 +78,9 @@ def surface_positions(points: np.ndarray, covariances: np.ndarray,
     nbr, d2 = index.knn(pts, min(K, len(pts)))
     run = (kernels.surface_positions if kernels.enabled()
            else surface_positions_numpy)
-    moved, out, _ = run(pts, covs, nbr, d2, (RADIUS * voxel) ** 2,
-                        MIN_NEIGHBOURS, LINE_RATIO, CREASE,
-                        (0.1 * voxel) ** 2)
-    return moved, out
+    moved, _, _ = run(pts, covs, nbr, d2, (RADIUS * voxel) ** 2,
+                      MIN_NEIGHBOURS, LINE_RATIO, CREASE, (0.1 * voxel) ** 2)
+    return moved, covs
 
 
 def shell_thickness(points: np.ndarray, index: NeighbourIndex,
