@@ -139,8 +139,21 @@ def global_start(source: Cloud, target: Cloud,
         consistent set of matches at any scale hypothesis.
     """
     cfg = config or RegistrationConfig()
-    t0 = time.perf_counter()
     voxel = feature_voxel(cfg, target)
+    try:
+        return _global_start_at(source, target, cfg, voxel)
+    except GlobalStartError:
+        if voxel <= cfg.preprocess.voxel_size:
+            raise
+    # a cloud too sparse or too small for the coarse features: the
+    # registration's voxel, as fine as the clouds were prepared at
+    return _global_start_at(source, target, cfg, cfg.preprocess.voxel_size)
+
+
+def _global_start_at(source: Cloud, target: Cloud, cfg: RegistrationConfig,
+                     voxel: float) -> GlobalStart:
+    """Return global_start's result with features at ``voxel``."""
+    t0 = time.perf_counter()
     tgt_f = _features(target, voxel, "target")
     prior = spread(target.points) / max(spread(source.points), 1e-300)
     if cfg.estimation.model == "similarity":
@@ -197,7 +210,8 @@ def feature_voxel(cfg: RegistrationConfig, target: Cloud) -> float:
     """
     Return the feature voxel: a FEATURE_ACROSS-th of the target's extent.
 
-    Not finer than the registration's voxel (``preprocess.voxel_size``).
+    Not finer than the registration's voxel (``preprocess.voxel_size``),
+    which global_start falls back to when no start is found at this one.
     FPFH describes a neighbourhood of FEATURE_RADIUS feature voxels: a
     tenth of the scene holds enough shape to tell places apart, where the
     registration's voxel (a 300th) gives descriptors of flat patches that
