@@ -18,8 +18,8 @@ import time
 
 import numpy as np
 
-from lie_registration.clouds.kernels import (_eigenvalues3,
-                                             _smallest_eigenvector)
+from lie_registration.clouds.shape_kernels import (_eigenvalues3,
+                                                   _smallest_eigenvector)
 from lie_registration.estimation import kernels as _estimation_kernels
 from lie_registration.estimation.kernels import _c, _ci, jit
 
