@@ -47,7 +47,7 @@ def _views(mesh, eyes_and_targets, **kw):
 
 def object_scan() -> np.ndarray:
     """Return the object seen from six places around it."""
-    mesh = meshes.object_mesh()
+    mesh = meshes.mesh("object")
     c = mesh.get_axis_aligned_bounding_box().get_center()
     eyes = [c + 0.6 * np.array([np.cos(a), np.sin(a), 0.5])
             for a in np.linspace(0.0, 2 * np.pi, 6, endpoint=False)]
@@ -56,7 +56,7 @@ def object_scan() -> np.ndarray:
 
 def room_scan() -> np.ndarray:
     """Return the room seen from four places inside it, two ways each."""
-    mesh = meshes.indoor_mesh()
+    mesh = meshes.mesh("indoor")
     pairs = []
     for x, y in ((-1.8, -1.2), (1.6, -1.0), (1.4, 1.6), (-1.5, 1.2)):
         eye = np.array([x, y, 1.5])

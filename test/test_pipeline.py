@@ -189,7 +189,7 @@ def test_failures_are_clear_registration_errors():
     """Clouds that do not overlap, or have too few points, raise clearly."""
     src, tgt, _ = simulate.lidar_pair(0)
     far = Cloud(tgt.points + [500.0, 0.0, 0.0], tgt.covariances)
-    cfg = _config(preprocess__max_range=1000.0)
+    cfg = _config(preprocess__max_range=1000.0, outer__fallback="none")
     with pytest.raises(RegistrationError, match="do not overlap"):
         register(src, far, cfg)
     with pytest.raises(RegistrationError, match="at least 3 are needed"):

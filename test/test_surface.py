@@ -116,7 +116,7 @@ def test_noiseless_points_lines_and_sparse_clouds_stay():
 
 
 def _scan(views=6):
-    mesh = meshes.object_mesh()
+    mesh = meshes.mesh("object")
     centre = mesh.get_axis_aligned_bounding_box().get_center()
     out = []
     for k in range(views):
@@ -138,7 +138,7 @@ def test_scale_on_a_range_scan_subsampled_unevenly(scale):
     0.1 % target on more runs).
     """
     points = _scan()
-    ext = meshes.extent(meshes.object_mesh())
+    ext = meshes.extent(meshes.mesh("object"))
     sigma = 0.01 * ext
     rng = np.random.default_rng(int(10 * scale))
     errors = []

@@ -201,6 +201,49 @@ def noisy(points: Points, covs: Covs, rng: np.random.Generator) -> Points:
                               rng.normal(size=points.shape))
 
 
+def depth_view(mesh_, camera_from_world: np.ndarray, *, width: int = 160,
+               height: int = 120, fov_deg: float = 70.0,
+               max_range: float = 10.0) -> np.ndarray:
+    """
+    Return the points a depth camera sees (world frame), no noise yet.
+
+    The camera looks along its +z axis; ``camera_from_world`` is 4x4.
+    Rays through a ``width x height`` pixel grid are cast with Open3D's
+    RaycastingScene; misses and hits beyond max_range are left out.
+    """
+    o3d = _o3d()
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh_))
+    f = 0.5 * width / np.tan(np.radians(fov_deg) / 2)
+    u, v = np.meshgrid(np.arange(width) + 0.5 - width / 2,
+                       np.arange(height) + 0.5 - height / 2)
+    dirs_c = np.stack([u / f, v / f, np.ones_like(u)], -1).reshape(-1, 3)
+    dirs_c /= np.linalg.norm(dirs_c, axis=1, keepdims=True)
+    world_from_camera = np.linalg.inv(camera_from_world)
+    dirs = dirs_c @ world_from_camera[:3, :3].T
+    origin = np.broadcast_to(world_from_camera[:3, 3], dirs.shape)
+    rays = np.concatenate([origin, dirs], axis=1).astype(np.float32)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    keep = np.isfinite(hit) & (hit <= max_range)
+    return origin[keep] + hit[keep, None] * dirs[keep]
+
+
+def look_at(eye, centre, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """Return camera_from_world for a camera at ``eye`` looking at centre."""
+    eye, centre, up = (np.asarray(x, dtype=float) for x in (eye, centre, up))
+    z = centre - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:
+        x = np.cross(z, (1.0, 0.0, 0.0))
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    m = np.eye(4)
+    m[:3, :3] = np.stack([x, y, z])
+    m[:3, 3] = -m[:3, :3] @ eye
+    return m
+
+
 def random_similarity(rng: np.random.Generator, extent: float,
                       scale_range=(0.5, 2.0),
                       max_angle: float = np.pi) -> SimilarityEstimate:
