@@ -16,8 +16,21 @@ axis, a translation up to the cloud's extent):
 * ``street``: two simulated 16-beam LiDAR scans of a street from poses
   1.5 m apart (clouds/simulate.py, range-bearing noise, 10 % spurious
   returns);
+* ``room third``: a third of a closed room (the furnished 6 x 5 x 2.7 m
+  room of clouds/meshes.py, the end of its long side up to a third of its
+  length, end wall included) against the whole room, two independent
+  samplings of 40,000 points over the room (the fragment keeps its
+  third), anisotropic noise (sd 2 and 8 mm): the fragment's walls fit the
+  room's other end as well, only the furniture tells them apart;
 * ``kitti``: the real KITTI pair in ../shared/data/kitti_pair (its
   reference transform composed with each motion).
+
+A third study, ``starts``: the KITTI pair from perturbed starts (rotation
+up to 40 deg about a random axis, translation up to 12 m), the default
+configuration (which falls back to a global start on a "failed" verdict)
+and the same with ``outer.fallback: none``, beside small_gicp's GICP from
+the same starts; right: rotation < 0.05 rad and translation < 0.05 m
+against the reference (small_gicp's own test tolerance for this pair).
 
 Two sets per cloud: **rigid** (s = 1), where the peers run, and
 **similarity** (s log-uniform in [0.5, 2] as well), ours only beside
@@ -48,6 +61,7 @@ from threadpoolctl import threadpool_limits
 
 import harness
 import peers
+from global_starts import START_LIMITS, starts_study, starts_table
 from lie_registration.clouds import meshes
 from lie_registration.clouds import simulate
 from lie_registration.clouds.cloud import Cloud
@@ -112,6 +126,20 @@ def indoor_scene(rng) -> Scene:
     b = b[b[:, 1] >= hi - cut]
     return Scene("indoor", _noisy_cloud(a, rng, sd), _noisy_cloud(b, rng, sd),
                  SimilarityEstimate(), 5.0, 0.1,
+                 _config(0.05))
+
+
+def room_third_scene(rng) -> Scene:
+    """Return a third of the closed room against the whole room."""
+    mesh = meshes.mesh("indoor")
+    sd = (0.002, 0.008)
+    a = meshes.sample(mesh, 40000, rng)
+    b = meshes.sample(mesh, 40000, rng)
+    lo, hi = a[:, 0].min(), a[:, 0].max()
+    a = a[a[:, 0] <= lo + (hi - lo) / 3.0]
+    ext = meshes.extent(mesh)
+    return Scene("room third", _noisy_cloud(a, rng, sd),
+                 _noisy_cloud(b, rng, sd), SimilarityEstimate(), ext, 0.1,
                  _config(0.05))
 
 
@@ -275,8 +303,11 @@ def main() -> None:
     """Run the benchmark, print and publish the tables, write the JSON."""
     parser = harness.arguments(__doc__.splitlines()[1])
     parser.add_argument("--runs", type=int, default=30)
-    parser.add_argument("--clouds", nargs="+",
-                        default=["object", "indoor", "street", "kitti"])
+    parser.add_argument("--clouds", nargs="*",
+                        default=["object", "indoor", "room third", "street",
+                                 "kitti"])
+    parser.add_argument("--starts", type=int, default=24,
+                        help="perturbed starts of the KITTI pair (0: none)")
     parser.add_argument("--no-peers", action="store_true")
     args = parser.parse_args()
     if args.quick:
@@ -284,7 +315,8 @@ def main() -> None:
     warm_up()
     rng = np.random.default_rng(11)
     makers = {"object": object_scene, "indoor": indoor_scene,
-              "street": street_scene, "kitti": kitti_scene}
+              "room third": room_third_scene, "street": street_scene,
+              "kitti": kitti_scene}
     rigid_peers = {} if args.no_peers else {
         "O3D RANSAC": o3d_peer("ransac"), "O3D FGR": o3d_peer("fgr"),
         "KISS-Matcher": kiss_matcher_peer}
@@ -304,13 +336,22 @@ def main() -> None:
             print(f"{name}: ours rigid {rigid[name]['ours']['success']}/"
                   f"{args.runs}, scaled {scaled[name]['ours']['success']}/"
                   f"{args.runs}", flush=True)
-    text = (f"{args.runs} random motions per cloud (any rotation); cells: "
-            f"successes / runs, median wall time per run from the raw "
-            f"clouds.\n\nRigid set (s = 1)\n\n{table(rigid)}\n\n"
-            f"Similarity set (s in [0.5, 2])\n\n{table(scaled)}")
+    with threadpool_limits(1):
+        starts = starts_study(2 if args.quick else args.starts, rng)
+    text = "" if not rigid else (
+        f"{args.runs} random motions per cloud (any rotation); cells: "
+        f"successes / runs, median wall time per run from the raw "
+        f"clouds.\n\nRigid set (s = 1)\n\n{table(rigid)}\n\n"
+        f"Similarity set (s in [0.5, 2])\n\n{table(scaled)}")
+    if starts is not None:
+        runs = len(starts["rows"]["small_gicp GICP"])
+        text += (f"\n\nThe KITTI pair from {runs} perturbed starts (0-{START_LIMITS[0]:g} deg, "
+                 f"0-{START_LIMITS[1]:g} m); right: rotation < 0.05 rad and "
+                 f"translation < 0.05 m; seconds per call, fallback "
+                 f"included\n\n{starts_table(starts)}")
     harness.report("bench_global", args, {
-        "success": SUCCESS, "rigid": rigid, "similarity": scaled}, text,
-        heading="Global start", docs="accuracy.md")
+        "success": SUCCESS, "rigid": rigid, "similarity": scaled,
+        "starts": starts}, text, heading="Global start", docs="accuracy.md")
 
 
 if __name__ == "__main__":

@@ -96,6 +96,9 @@ class RegistrationResult:
     derived: Dict[str, float] = field(default_factory=dict)
     # The ML covariance as if the pairs were true correspondences.
     covariance_given_pairs: Optional[np.ndarray] = None
+    # A second pose that fits nearly as well (a symmetric scene), named by
+    # an "ambiguous" reason; None when there is none.
+    alternative: Optional[SimilarityEstimate] = None
 
     @property
     def ok(self) -> bool:
@@ -120,6 +123,8 @@ class RegistrationResult:
                   "config": self.config.to_dict()})
         if self.covariance_given_pairs is not None:
             d["covariance_given_pairs"] = self.covariance_given_pairs.tolist()
+        if self.alternative is not None:
+            d["alternative_matrix"] = self.alternative.matrix().tolist()
         return d
 
 
@@ -184,7 +189,7 @@ def _register_pair(source, target, cfg, initial, front_end
     fit = settle(prob, prob.frame.to_local(start), front)
     final, unc, given_pairs = _uncertainty(prob, fit)
     t0 = time.perf_counter()
-    status, reasons, evidence = verdict.judge(
+    status, reasons, evidence, alternative = verdict.judge(
         prob, final, fit.state, unc, fit.scale_settled, fit.iterations,
         fit.kiss_pose.scale)
     timing["verdict"] = time.perf_counter() - t0
@@ -201,7 +206,7 @@ def _register_pair(source, target, cfg, initial, front_end
         num_source=len(prob.src), num_target=len(prob.tgt),
         initial=fit.kiss_pose, config=cfg, status=status, reasons=reasons,
         evidence=evidence, derived=derived,
-        covariance_given_pairs=given_pairs)
+        covariance_given_pairs=given_pairs, alternative=alternative)
     return _to_input_frame(result, prob.frame)
 
 
@@ -258,6 +263,8 @@ def _to_input_frame(result: RegistrationResult, frame) -> RegistrationResult:
             result.estimate, result.covariance_given_pairs)
         frame.from_local(result.estimate)
         frame.from_local(result.initial)
+        if result.alternative is not None:
+            frame.from_local(result.alternative)
     return result
 
 
