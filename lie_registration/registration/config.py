@@ -33,8 +33,10 @@ class ConfigError(ValueError):
 
 def _f(default, description: str, unit: str = "", lo=None, hi=None,
        choices: Optional[Tuple[str, ...]] = None, length: Optional[int] = None):
+    # A list whose default is empty is optional: empty means "not given".
     meta = {"description": description, "unit": unit, "range": (lo, hi),
-            "choices": choices, "length": length}
+            "choices": choices, "length": length,
+            "optional": isinstance(default, list) and not default}
     if isinstance(default, list):
         return field(default_factory=lambda: list(default), metadata=meta)
     return field(default=default, metadata=meta)
@@ -262,8 +264,10 @@ class NodeConfig:
                           "/tf (tf2_ros, or the tf2_msgs make venv builds)")
     publish_aligned: bool = _f(False, "publish the source cloud mapped into "
                                "the target frame on ~/aligned")
-    odom_frame: str = _f("odom", "sequential mode: parent frame of the "
-                         "accumulated pose (the first cloud's pose)")
+    odom_frame: str = _f(
+        "odom_lidar", "sequential mode: parent frame of the odometry (the "
+        "base frame's pose at the first cloud); not odom, which wheel "
+        "odometry or an EKF publishes")
     worker_queue: int = _f(2, "pairs waiting for the registration worker; "
                            "newest win, older ones are dropped and counted",
                            "", 1, 1000)
@@ -273,18 +277,41 @@ class NodeConfig:
     diagnostics_period: float = _f(
         1.0, "period of the steady /diagnostics status with the counters "
         "(each pair also gets its own)", "s", 0.05, 3600.0)
-    base_frame: str = _f("", "sequential mode: child frame of ~/odom and of "
-                         "the odometry on /tf (empty: the cloud's frame)")
+    base_frame: str = _f("", "sequential mode: the frame whose motion every "
+                         "output gives, child of odom_frame (empty: the "
+                         "cloud's frame); its mount comes from tf (tf2_ros) "
+                         "or else from sensor_to_base")
     sensor_to_base: List[float] = _f(
-        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0], "sequential mode: pose of the "
-        "sensor in base_frame, x y z qx qy qz qw (m, unit quaternion)", "",
-        -1e8, 1e8, length=7)
+        [], "sequential mode: pose of the sensor in base_frame, x y z qx qy "
+        "qz qw (m, unit quaternion), where tf2_ros is not importable; empty: "
+        "not given", "", -1e8, 1e8, length=7)
     publish_odom_tf: bool = _f(True, "sequential mode: broadcast "
                                "odom_frame -> base_frame on /tf")
+    invert_odom_tf: bool = _f(
+        False, "sequential mode: broadcast base_frame -> odom_frame instead "
+        "(for a base that already has a parent, e.g. from an EKF)")
+    prior_frame: str = _f(
+        "", "sequential mode: a frame whose tf to base_frame (e.g. an EKF's "
+        "odom) gives the motion prior between clouds (needs tf2_ros); empty: "
+        "constant velocity")
     publish_extrinsic_tf: bool = _f(
         False, "sequential mode: broadcast sensor_to_base on /tf_static "
         "(base_frame -> cloud frame), for set-ups without "
         "robot_state_publisher")
+
+
+@dataclass
+class OdometryConfig:
+    """Sequential mode: each cloud registered to a local map (odometry.py)."""
+
+    model: str = _f(
+        "rigid", "what each frame estimates: rigid (LiDAR) or similarity "
+        "(visual and monocular clouds whose scale drifts; the accumulated "
+        "scale goes on ~/scale)", choices=("rigid", "similarity"))
+    deskew: bool = _f(
+        True, "correct the motion during a sweep from per-point times (field "
+        "t, time, timestamp or offset_time) with the constant-velocity "
+        "motion; clouds without times are registered as they are")
 
 
 # Lengths whose default 0 means "derived from the cloud"
@@ -294,7 +321,7 @@ AUTO = ("preprocess.voxel_size", "correspondence.kiss_voxel_size",
         "correspondence.min_motion_threshold", "outer.translation_tolerance")
 
 SECTIONS = ("preprocess", "covariance", "correspondence", "estimation",
-            "outer", "features", "node")
+            "outer", "features", "odometry", "node")
 
 
 @dataclass
@@ -308,6 +335,7 @@ class RegistrationConfig:
     estimation: EstimationConfig = field(default_factory=EstimationConfig)
     outer: OuterLoopConfig = field(default_factory=OuterLoopConfig)
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
     node: NodeConfig = field(default_factory=NodeConfig)
 
     # -- introspection -------------------------------------------------
@@ -416,7 +444,7 @@ class RegistrationConfig:
             check_value(name, value, meta)
         q = self.node.sensor_to_base[3:]
         norm = math.sqrt(sum(v * v for v in q))
-        if abs(norm - 1.0) > 1e-3:
+        if q and abs(norm - 1.0) > 1e-3:
             raise ConfigError(
                 f"node.sensor_to_base: the quaternion {q} has norm {norm:.9g}"
                 f", not 1 (within 1e-3)")
@@ -455,9 +483,11 @@ def check_value(name: str, value: Any, meta: dict) -> Any:
             raise ConfigError(f"{name} must be a list of numbers, got "
                               f"{value!r}")
         value = [float(v) for v in value]
-        if meta.get("length") and len(value) != meta["length"]:
-            raise ConfigError(f"{name} must have {meta['length']} values, "
-                              f"got {len(value)}")
+        empty = meta.get("optional") and not value
+        if meta.get("length") and len(value) != meta["length"] and not empty:
+            raise ConfigError(f"{name} must have {meta['length']} values"
+                              + (" (or none)" if meta.get("optional")
+                                 else "") + f", got {len(value)}")
         for k, v in enumerate(value):
             if not math.isfinite(v):
                 raise ConfigError(f"{name}[{k}] must be finite, got {v!r}")

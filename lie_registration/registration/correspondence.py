@@ -182,7 +182,7 @@ def surface_covariances(points: np.ndarray, spacing: float, spread: float,
         return covariance.local_shape(pts, k, 1e-3, True, index, base ** 2)
     if len(pts) < 3:
         local = covariance.surface(pts, k=k, min_eigenvalue_ratio=1e-6)
-        return _pair_shapes_from(local, base ** 2)
+        return pair_shapes_from(local, base ** 2)
     index = index if index is not None else NeighbourIndex(pts)
     nbr, _ = index.knn(pts, min(k, len(pts)))
     if cloud_kernels.enabled():
@@ -194,11 +194,19 @@ def surface_covariances(points: np.ndarray, spacing: float, spread: float,
 def pair_shapes_numpy(points: np.ndarray, neighbours: np.ndarray,
                       base2: float) -> np.ndarray:
     """Twin of clouds.kernels.pair_shapes: the pair model from neighbours."""
-    return _pair_shapes_from(
+    return pair_shapes_from(
         covariance.neighbourhood_covariances_numpy(points, neighbours), base2)
 
 
-def _pair_shapes_from(local: np.ndarray, base2: float) -> np.ndarray:
+def pair_shapes_from(local: np.ndarray, base2: float) -> np.ndarray:
+    """
+    Return the pair model's covariances from neighbourhood spreads.
+
+    ``local`` (N, 3, 3): the covariance of each point's neighbourhood (or
+    of a map voxel's points); the plane through its two largest
+    eigenvectors with variance ``max(base2, l1)`` along it and
+    PLANE_EPSILON of that across, or ``max(base2, l1) I`` for a line.
+    """
     values, vectors = np.linalg.eigh(local)            # ascending
     l1, l2 = values[:, 2], values[:, 1]
     sd2 = np.maximum(base2, l1)

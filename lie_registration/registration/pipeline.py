@@ -342,7 +342,7 @@ def _register_unpaired(prob: _Problem, start, front_end, t_start):
         return pose
 
     def loop(guess, max_iterations, max_distance=None, gated=False):
-        return _associate_and_estimate(
+        return associate_and_estimate(
             prob, guess,
             3.0 * front.sigma if max_distance is None else max_distance,
             max_iterations, gated)
@@ -381,13 +381,13 @@ def _register_unpaired(prob: _Problem, start, front_end, t_start):
         total_iterations += more.iterations
         state = more
     t0 = time.perf_counter()
-    final = _estimate_on(prob, state.pairs, state.estimate)
+    final = estimate_on(prob, state.pairs, state.estimate)
     timing["estimation"] += time.perf_counter() - t0
     return _finish(prob, state, final, kiss_pose, total_iterations,
                    scale_settled, t_start)
 
 
-def _estimate_on(prob: _Problem, pairs: Pairs, start) -> SimilarityEstimate:
+def estimate_on(prob: _Problem, pairs: Pairs, start) -> SimilarityEstimate:
     """Solve the full ML estimate on the given pairs."""
     si, ti = pairs.source, pairs.target
     return _estimate(prob.src.points[si], prob.tgt.points[ti],
@@ -410,11 +410,20 @@ def _sd_units(step: np.ndarray, cov: np.ndarray) -> float:
     return float(np.sqrt(max(step @ np.linalg.pinv(cov) @ step, 0.0)))
 
 
-def _finish(prob, state, final, kiss_pose, total_iterations, scale_settled,
-            t_start):
-    """Covariance by association, verdict, and the result."""
-    cfg, timing = prob.cfg, prob.timing
-    t0 = time.perf_counter()
+def settle(prob, state: "_Loop", final: SimilarityEstimate, cell: float,
+           stiffness: Optional[np.ndarray] = None):
+    """
+    Return (final estimate, Uncertainty or None, covariance given pairs).
+
+    The covariance of association (uncertainty.py) under the loop's final
+    pair rule; when the loop stopped short of the fixed point by more than
+    NEWTON_POLISH standard deviations (it creeps where the association
+    absorbs motion), one Newton step with the measured stiffness, the
+    pairs there (``state.pairs`` is updated), the ML estimate on them and
+    its covariance.  ``final.covariance`` becomes the honest one, the ML
+    covariance given the pairs is returned beside it.  ``stiffness``: A
+    measured before, reused instead of measured.
+    """
     inflation = gate_inflation(final, prob.absolute)
 
     def associate(est, subsets=(None, None), gated=True):
@@ -422,23 +431,29 @@ def _finish(prob, state, final, kiss_pose, total_iterations, scale_settled,
                            inflation if gated else np.inf, subsets=subsets)
         return p.source, p.target
 
-    cell = verdict.cell_size(prob.tgt.points, prob.voxel)
-    unc = _uncertainty(prob, final, associate, cell)
+    unc = _uncertainty(prob, final, associate, cell, stiffness)
     if unc is not None and _sd_units(unc.newton_step, unc.covariance) > \
             NEWTON_POLISH:
-        # The loop stopped short of the fixed point (it creeps where the
-        # association absorbs motion): one Newton step with the measured
-        # stiffness, the pairs there, and the ML estimate on them.
         step = perturbed(final, unc.newton_step)
         pairs = prob.associate(step, state.max_distance, inflation)
-        if len(pairs.source) >= _min_pairs(cfg):
+        if len(pairs.source) >= _min_pairs(prob.cfg):
             state.pairs = pairs
-            final = _estimate_on(prob, pairs, step)
+            final = estimate_on(prob, pairs, step)
             unc = _uncertainty(prob, final, associate, cell, unc.stiffness)
     given_pairs = final.covariance.copy()
     if unc is not None:
         final.covariance = unc.covariance
         final.covariance_absolute = None
+    return final, unc, given_pairs
+
+
+def _finish(prob, state, final, kiss_pose, total_iterations, scale_settled,
+            t_start):
+    """Covariance by association, verdict, and the result."""
+    cfg, timing = prob.cfg, prob.timing
+    t0 = time.perf_counter()
+    cell = verdict.cell_size(prob.tgt.points, prob.voxel)
+    final, unc, given_pairs = settle(prob, state, final, cell)
     timing["uncertainty"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     status, reasons, evidence = verdict.judge(
@@ -460,8 +475,8 @@ def _finish(prob, state, final, kiss_pose, total_iterations, scale_settled,
         covariance_given_pairs=given_pairs)
 
 
-def _associate_and_estimate(prob: _Problem, current, max_distance,
-                            max_iterations, gated=False) -> _Loop:
+def associate_and_estimate(prob: _Problem, current, max_distance,
+                           max_iterations, gated=False) -> _Loop:
     """
     Alternate symmetric nearest-neighbour pairs, gating and one LM step.
 

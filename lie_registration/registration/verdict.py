@@ -107,8 +107,29 @@ def judge(prob, est: SimilarityEstimate, state, unc, scale_settled: bool,
     ev["rms_voxels"] = float(np.sqrt(np.mean(np.sum(residual ** 2, 1)))
                              / voxel)
     ev["noise_level"] = float(est.noise_level)
-    # The better-covered cloud decides: a scan inside a map covers little
-    # of the map but all of itself.
+    overlap_evidence(fit_s, fit_t, ev, failed, suspect)
+    if unc is not None:
+        ev["stable"] = float(unc.stable)
+        ev["stiffness_ratio"] = float(unc.stiffness_ratio)
+        ev["groups"] = float(unc.groups)
+    else:
+        suspect.append("no covariance by association could be computed")
+    precision_evidence(est, span, ev, failed, suspect)
+    _covariance_evidence(prob, span, ev, suspect)
+    limits_evidence(cfg, est, state, scale_settled, outer_iterations,
+                    start_scale, ev, suspect)
+    residual_evidence(est, prob.absolute, ev, suspect)
+    return status(failed, suspect), failed + suspect, ev
+
+
+def overlap_evidence(fit_s: float, fit_t: float, ev, failed, suspect
+                     ) -> None:
+    """
+    Judge the overlap fractions and the pairs' RMS (``ev["rms_voxels"]``).
+
+    The better-covered cloud decides: a scan inside a map covers little of
+    the map but all of itself.
+    """
     overlap = max(fit_s, fit_t)
     if overlap < FAILED_OVERLAP:
         failed.append(f"only {100 * overlap:.0f} % of either cloud lies "
@@ -121,12 +142,11 @@ def judge(prob, est: SimilarityEstimate, state, unc, scale_settled: bool,
     if ev["rms_voxels"] > SUSPECT_RMS_VOXELS:
         suspect.append(f"the pairs are {ev['rms_voxels']:.2f} voxels apart "
                        "(RMS): the surfaces do not meet")
-    if unc is not None:
-        ev["stable"] = float(unc.stable)
-        ev["stiffness_ratio"] = float(unc.stiffness_ratio)
-        ev["groups"] = float(unc.groups)
-    else:
-        suspect.append("no covariance by association could be computed")
+
+
+def precision_evidence(est: SimilarityEstimate, span: float, ev, failed,
+                       suspect) -> None:
+    """Judge the standard deviations against a right result's tolerances."""
     sd = est.standard_deviations
     ev["sd_rotation_deg"] = float(np.degrees(np.linalg.norm(sd[:3])))
     ev["sd_translation"] = float(np.linalg.norm(sd[3:6]))
@@ -145,11 +165,6 @@ def judge(prob, est: SimilarityEstimate, state, unc, scale_settled: bool,
                            f"{_fmt(name, limit)}")
     if est.degenerate:
         suspect.append(f"degenerate geometry: {est.degeneracy}")
-    _covariance_evidence(prob, span, ev, suspect)
-    _limits_evidence(cfg, est, state, scale_settled, outer_iterations,
-                     start_scale, ev, suspect)
-    _residual_evidence(est, prob.absolute, ev, suspect)
-    return _status(failed, suspect), failed + suspect, ev
 
 
 def _fmt(name: str, value: float) -> str:
@@ -170,8 +185,9 @@ def _covariance_evidence(prob, span, ev, suspect) -> None:
                        f"{span:.3g} m")
 
 
-def _limits_evidence(cfg, est, state, scale_settled, outer_iterations,
-                     start_scale, ev, suspect) -> None:
+def limits_evidence(cfg, est, state, scale_settled, outer_iterations,
+                    start_scale, ev, suspect) -> None:
+    """Judge iteration limits and a scale implausibly far from the start."""
     if not state.converged:
         suspect.append(f"the outer loop stopped at its limit "
                        f"({outer_iterations} iterations) before settling")
@@ -190,7 +206,8 @@ def _limits_evidence(cfg, est, state, scale_settled, outer_iterations,
                        "right")
 
 
-def _residual_evidence(est, absolute, ev, suspect) -> None:
+def residual_evidence(est, absolute, ev, suspect) -> None:
+    """Judge sigma_hat against absolute covariances (chi-square)."""
     if not absolute:
         return
     dof = 3 * est.num_points - int(np.count_nonzero(np.diag(est.hessian)))
@@ -204,7 +221,8 @@ def _residual_evidence(est, absolute, ev, suspect) -> None:
                        "m^2?")
 
 
-def _status(failed: List[str], suspect: List[str]) -> str:
+def status(failed: List[str], suspect: List[str]) -> str:
+    """Return "failed", "suspect" or "ok" from the two lists of reasons."""
     if failed:
         return "failed"
     return "suspect" if suspect else "ok"
@@ -219,5 +237,5 @@ def judge_known_pairs(est: SimilarityEstimate, absolute: bool, cfg
         suspect.append(f"degenerate geometry: {est.degeneracy}")
     if not est.converged:
         suspect.append(f"the ML solve did not converge ({est.stop_reason})")
-    _residual_evidence(est, absolute, ev, suspect)
-    return _status([], suspect), suspect, ev
+    residual_evidence(est, absolute, ev, suspect)
+    return status([], suspect), suspect, ev

@@ -50,6 +50,7 @@ from lie_registration.estimation import so3
 from lie_registration.clouds.cloud import Cloud, CloudError
 from lie_registration.registration import defaults
 from lie_registration.registration.config import RegistrationConfig
+from lie_registration.registration.odometry import scaled_motion
 from lie_registration.registration.pipeline import register, RegistrationError
 from lie_registration.rosmsg.pointcloud2 import (from_pointcloud2,
                                                  to_pointcloud2)
@@ -398,19 +399,3 @@ class RegistrationSession:
         self._previous = None
         self._last_dt = 0
         self._derived_for = None
-
-
-def scaled_motion(motion: SimilarityEstimate,
-                  factor: float) -> SimilarityEstimate:
-    """
-    Return the constant-velocity prediction of a motion over factor x time.
-
-    ``exp(factor log R)``, ``factor t``, ``s^factor``: the previous motion
-    stretched to the new time gap (a busy worker may skip clouds).
-    """
-    if factor == 1.0:
-        return motion
-    return SimilarityEstimate(
-        rotation=so3.exp(factor * so3.log(motion.rotation)),
-        translation=factor * motion.translation,
-        scale=float(motion.scale ** factor))

@@ -1,0 +1,214 @@
+"""
+Compiled kernels of the local map (numba), each with a numpy twin.
+
+The map (localmap.py) is a hash of voxels, each accumulating the points
+that fall into it (at most a capacity) as sums: count, sum of offsets from
+the voxel's corner, sum of their outer products, sum of their measurement
+covariances.  The kernels work on those arrays in place:
+
+* ``insert``: add points with their covariances, a new voxel for a new
+  key, nothing to a full voxel; twin: ``localmap.insert_numpy``.
+* ``remove_far``: free the voxels whose mean lies beyond a radius of a
+  point (the sensor); twin: ``localmap.remove_far_numpy``.
+* ``rebuild``: refill the open-addressing table from the live voxels
+  (after removals, or when the table grew).
+* ``nearest``: for each query the valid voxel whose mean is nearest,
+  among the voxels its ball of ``max_distance`` touches (at most the 27
+  around it); twin: ``localmap.nearest_numpy``.  It reads one row of
+  ``cells`` per voxel (key, valid, mean: one cache line), since the
+  lookups of a query scatter over the map.
+
+Keys hash with Teschner et al.'s spatial hash (KISS-ICP's), as in
+clouds/kernels.py; the table is open addressing with linear probing, kept
+at most half full by the caller (localmap.py grows it before inserting).
+As in estimation/kernels.py: cached on disk, ``warm_up()`` compiles or
+loads them, ``LIE_REGISTRATION_KERNELS=numpy`` selects the twins.
+"""
+
+import math
+import time
+
+import numpy as np
+
+from lie_registration.clouds.kernels import _slot
+from lie_registration.estimation.kernels import _c, jit
+
+# Upper-triangle order of the 3x3 sums: xx xy xz yy yz zz.
+_UPPER_A = (0, 0, 0, 1, 1, 2)
+_UPPER_B = (0, 1, 2, 1, 2, 2)
+
+
+@jit
+def _place(table, kx, ky, kz, mask, g):
+    h = _slot(kx, ky, kz, mask)
+    while table[h] >= 0:
+        h = (h + np.uint64(1)) & mask
+    table[h] = g
+
+
+@jit
+def _insert(table, cells, count, s1, s2, s3, dirty, alive, free, nfree,
+            nused, points, covs, inv_voxel, voxel, capacity, mask):
+    added = 0
+    for i in range(points.shape[0]):
+        kx = np.int64(math.floor(points[i, 0] * inv_voxel))
+        ky = np.int64(math.floor(points[i, 1] * inv_voxel))
+        kz = np.int64(math.floor(points[i, 2] * inv_voxel))
+        g = _find_cell(table, cells, float(kx), float(ky), float(kz), mask)
+        if g < 0:
+            if nfree > 0:
+                nfree -= 1
+                g = free[nfree]
+            else:
+                g = nused
+                nused += 1
+            cells[g, 0], cells[g, 1], cells[g, 2] = kx, ky, kz
+            cells[g, 3] = 0.0
+            count[g] = 0
+            for a in range(3):
+                s1[g, a] = 0.0
+            for a in range(6):
+                s2[g, a] = 0.0
+                s3[g, a] = 0.0
+            alive[g] = True
+            _place(table, kx, ky, kz, mask, g)
+        if count[g] >= capacity:
+            continue
+        d0 = points[i, 0] - kx * voxel
+        d1 = points[i, 1] - ky * voxel
+        d2 = points[i, 2] - kz * voxel
+        d = (d0, d1, d2)
+        s1[g, 0] += d0
+        s1[g, 1] += d1
+        s1[g, 2] += d2
+        for a in range(6):
+            ia, ib = _UPPER_A[a], _UPPER_B[a]
+            s2[g, a] += d[ia] * d[ib]
+            s3[g, a] += covs[i, ia, ib]
+        count[g] += 1
+        dirty[g] = True
+        added += 1
+    return nused, nfree, added
+
+
+def insert(state, points, covs):
+    """Add points (M, 3) and covariances (M, 3, 3) to the map arrays."""
+    s = state
+    s.nused, s.nfree, added = _insert(
+        s.table, s.cells, s.count, s.s1, s.s2, s.s3, s.dirty, s.alive,
+        s.free, s.nfree, s.nused, _c(points), _c(covs), 1.0 / s.voxel,
+        s.voxel, s.capacity, np.uint64(len(s.table) - 1))
+    return added
+
+
+@jit
+def _remove_far(cells, count, s1, alive, free, nfree, nused, origin,
+                radius2, voxel):
+    removed = 0
+    for g in range(nused):
+        if not alive[g]:
+            continue
+        n = max(count[g], 1)
+        dx = cells[g, 0] * voxel + s1[g, 0] / n - origin[0]
+        dy = cells[g, 1] * voxel + s1[g, 1] / n - origin[1]
+        dz = cells[g, 2] * voxel + s1[g, 2] / n - origin[2]
+        if dx * dx + dy * dy + dz * dz > radius2:
+            alive[g] = False
+            cells[g, 3] = 0.0
+            free[nfree] = g
+            nfree += 1
+            removed += 1
+    return nfree, removed
+
+
+def remove_far(state, origin, radius):
+    """Free the voxels whose mean is farther than radius from origin."""
+    s = state
+    s.nfree, removed = _remove_far(
+        s.cells, s.count, s.s1, s.alive, s.free, s.nfree, s.nused,
+        _c(origin), float(radius) ** 2, s.voxel)
+    return removed
+
+
+@jit
+def _rebuild(table, cells, alive, nused, mask):
+    table[:] = -1
+    for g in range(nused):
+        if alive[g]:
+            _place(table, np.int64(cells[g, 0]), np.int64(cells[g, 1]),
+                   np.int64(cells[g, 2]), mask, g)
+
+
+def rebuild(state):
+    """Refill the hash table from the live voxels."""
+    s = state
+    _rebuild(s.table, s.cells, s.alive, s.nused, np.uint64(len(s.table) - 1))
+
+
+@jit
+def _find_cell(table, cells, kx, ky, kz, mask):
+    """Return the voxel of key (kx, ky, kz) from the cell rows, or -1."""
+    h = _slot(np.int64(kx), np.int64(ky), np.int64(kz), mask)
+    while True:
+        g = table[h]
+        if g < 0:
+            return -1
+        if cells[g, 0] == kx and cells[g, 1] == ky and cells[g, 2] == kz:
+            return g
+        h = (h + np.uint64(1)) & mask
+
+
+@jit
+def _nearest(table, cells, queries, inv_voxel, max_distance, mask):
+    q = queries.shape[0]
+    best = np.full(q, -1, dtype=np.int64)
+    best_d2 = np.full(q, np.inf)
+    limit = max_distance * max_distance
+    for i in range(q):
+        x, y, z = queries[i, 0], queries[i, 1], queries[i, 2]
+        cx = math.floor(x * inv_voxel)
+        cy = math.floor(y * inv_voxel)
+        cz = math.floor(z * inv_voxel)
+        lo = (max(math.floor((x - max_distance) * inv_voxel), cx - 1),
+              max(math.floor((y - max_distance) * inv_voxel), cy - 1),
+              max(math.floor((z - max_distance) * inv_voxel), cz - 1))
+        hi = (min(math.floor((x + max_distance) * inv_voxel), cx + 1),
+              min(math.floor((y + max_distance) * inv_voxel), cy + 1),
+              min(math.floor((z + max_distance) * inv_voxel), cz + 1))
+        found = -1
+        found_d2 = np.inf
+        for kx in range(lo[0], hi[0] + 1):
+            for ky in range(lo[1], hi[1] + 1):
+                for kz in range(lo[2], hi[2] + 1):
+                    g = _find_cell(table, cells, float(kx), float(ky),
+                                   float(kz), mask)
+                    if g < 0 or cells[g, 3] == 0.0:
+                        continue
+                    d2 = ((cells[g, 4] - x) ** 2 + (cells[g, 5] - y) ** 2
+                          + (cells[g, 6] - z) ** 2)
+                    if d2 <= limit and d2 < found_d2:
+                        found, found_d2 = g, d2
+        if found >= 0:
+            best[i] = found
+            best_d2[i] = found_d2
+    return best, best_d2
+
+
+def nearest(state, queries, max_distance):
+    """Return (voxel (Q,) or -1, squared distance (Q,)) of each query."""
+    s = state
+    return _nearest(s.table, s.cells, _c(queries), 1.0 / s.voxel,
+                    float(max_distance), np.uint64(len(s.table) - 1))
+
+
+def warm_up() -> float:
+    """Compile (or load from the disk cache) every kernel; return seconds."""
+    from lie_registration.registration.localmap import LocalMap
+
+    t0 = time.perf_counter()
+    pts = np.random.default_rng(0).normal(size=(16, 3))
+    m = LocalMap(0.5, 4, 10.0)
+    m.insert(pts, np.tile(np.eye(3) * 1e-4, (16, 1, 1)))
+    m.remove_far(np.zeros(3))
+    m.nearest(pts, 1.0)
+    return time.perf_counter() - t0

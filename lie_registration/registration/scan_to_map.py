@@ -1,0 +1,205 @@
+"""
+One scan registered to the local map: the ML stage, its uncertainty, a verdict.
+
+The stages are the pair registration's (pipeline.py), run on a scan and the
+map's voxel Gaussians (localmap.py) instead of two clouds:
+
+1. pairs: each mapped scan point with the nearest voxel mean within the
+   pair distance (the map's hash lookup in place of a KD-tree, one
+   direction: the map is the larger cloud), chi-square gated with the
+   scan point's measurement covariance and the voxel's pair covariance
+   (correspondence.gate);
+2. the associate-and-estimate loop (``pipeline.associate_and_estimate``:
+   one LM step per association, Anderson acceleration, the pair distance
+   following 3x the RMS residual), then the full ML solve on the settled
+   pairs (``pipeline.estimate_on``);
+3. the covariance of the fixed point of association and the Newton polish
+   (``pipeline.settle`` -> uncertainty.py), optionally with the stiffness
+   of an earlier frame carried over;
+4. a verdict from the shared pieces (verdict.py): the fraction of the scan
+   that the map covers, the pairs' RMS, precision, iteration limits and
+   sigma_hat.
+
+The estimate maps scan points (sensor frame) into the map (odometry frame):
+S_odom_sensor.
+"""
+
+import time
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional
+
+import numpy as np
+
+from lie_registration.clouds.cloud import Cloud
+from lie_registration.estimation.checks import MODELS
+from lie_registration.estimation.estimate import SimilarityEstimate
+from lie_registration.registration import defaults, pipeline, verdict
+from lie_registration.registration.correspondence import gate, Pairs
+from lie_registration.registration.localmap import LocalMap
+
+# Iterations of the associate-and-estimate loop (a frame starts from the
+# constant-velocity prediction, a few voxels off at most).
+MAX_ITERATIONS = 30
+
+
+@dataclass
+class MapRegistration:
+    """A scan's pose in the map, its covariance, and how it went."""
+
+    estimate: SimilarityEstimate    # S_odom_sensor, honest covariance
+    num_pairs: int
+    iterations: int
+    converged: bool
+    status: str
+    reasons: List[str]
+    evidence: Dict[str, float]
+    timing: Dict[str, float]
+    stiffness: Optional[np.ndarray] = None     # A (7, 7) at the estimate
+    covariance_given_pairs: Optional[np.ndarray] = None
+    extent: float = 0.0                         # of the scan (m)
+    pairs: Optional[Pairs] = field(default=None, repr=False)
+
+
+class _Points:
+    """The ``.points`` a pipeline problem reads from its target."""
+
+    def __init__(self, points: np.ndarray):
+        self.points = points
+
+
+class MapProblem:
+    """A scan and the map, as the pipeline's stages read a cloud pair."""
+
+    def __init__(self, scan: Cloud, lmap: LocalMap, cfg, voxel: float):
+        """Pair ``scan`` (sensor frame, covariances) with ``lmap``."""
+        self.src = scan
+        self.src_cov = scan.covariances
+        self.lmap = lmap
+        self.tgt = _Points(lmap.means)
+        self.tgt_cov = lmap.covariances
+        self.cfg = cfg
+        self.voxel = voxel
+        self.absolute = scan.covariance_kind == "absolute"
+        self.timing = {"association": 0.0, "estimation": 0.0}
+
+    def associate(self, est: SimilarityEstimate, max_distance: float,
+                  inflation: float, mapped=None, subsets=(None, None)
+                  ) -> Pairs:
+        """
+        Pairs (scan index, voxel) under ``est``, gated (inflation inf: not).
+
+        ``subsets[0]`` restricts the queries to those scan points (the
+        uncertainty's subsample); ``subsets[1]`` is ignored (no queries
+        from the map).  ``mapped``: the scan already mapped by est.
+        """
+        query = subsets[0]
+        if query is None:
+            pts = est.apply(self.src.points) if mapped is None else mapped
+            cov = self.src_cov
+        else:
+            query = np.asarray(query)
+            pts = est.apply(self.src.points[query]) if mapped is None \
+                else mapped[query]
+            cov = self.src_cov[query]
+        voxel, _ = self.lmap.nearest(pts, max_distance)
+        local = np.flatnonzero(voxel >= 0)
+        pairs = Pairs(local, voxel[local])
+        if np.isfinite(inflation) and len(local):
+            pairs = pairs.select(gate(
+                pairs, pts, self.tgt.points, cov, self.tgt_cov, est,
+                self.cfg.correspondence.gating_probability, inflation))
+        if query is not None:
+            pairs = Pairs(query[pairs.source], pairs.target)
+        return pairs
+
+
+def register_to_map(scan: Cloud, lmap: LocalMap, guess: SimilarityEstimate,
+                    max_distance: float, cfg, voxel: float,
+                    previous: Optional["MapRegistration"] = None
+                    ) -> MapRegistration:
+    """
+    Register a preprocessed scan to the map from ``guess`` (module doc).
+
+    :param scan: the scan in its sensor frame, downsampled, covariances
+        filled (registration/preprocess.py).
+    :param lmap: the local map (odometry frame), not empty.
+    :param guess: S_odom_sensor to start from (the prediction).
+    :param max_distance: the first pairs' distance (KISS-ICP's 3 sigma).
+    :param cfg: the configuration, lengths derived (``estimation.model``
+        is the odometry's model).
+    :param voxel: the scan's voxel (m): the unit of the pair distance's
+        floor and of the uncertainty's steps.
+    :param previous: an earlier frame's registration whose loss of
+        stiffness is carried over (``carried_stiffness``) instead of
+        measured again; None measures it.
+    :raises RegistrationError: too few pairs (the scan is off the map).
+    """
+    t0 = time.perf_counter()
+    prob = MapProblem(scan, lmap, cfg, voxel)
+    state = pipeline.associate_and_estimate(prob, guess, max_distance,
+                                            MAX_ITERATIONS)
+    t1 = time.perf_counter()
+    final = pipeline.estimate_on(prob, state.pairs, state.estimate)
+    extent = defaults.extent(scan.points)
+    cell = verdict.cell_size(scan.points, voxel)
+    stiffness = None if previous is None or previous.stiffness is None \
+        else carried_stiffness(previous, final.hessian, final.model)
+    final, unc, given = pipeline.settle(prob, state, final, cell, stiffness)
+    t2 = time.perf_counter()
+    status, reasons, evidence = judge(prob, final, state, unc, guess,
+                                      extent)
+    timing = dict(prob.timing, loop=t1 - t0, uncertainty=t2 - t1,
+                  verdict=time.perf_counter() - t2)
+    return MapRegistration(
+        final, len(state.pairs.source), state.iterations,
+        bool(state.converged and final.converged), status, reasons, evidence,
+        timing, None if unc is None else unc.stiffness, given, extent,
+        state.pairs)
+
+
+def carried_stiffness(previous: MapRegistration,
+                      hessian: np.ndarray, model: str) -> np.ndarray:
+    """
+    Return A for a new Hessian from an earlier frame's loss of stiffness.
+
+    The fraction of H that re-association leaves, ``H_prev^-1 A_prev``,
+    changes slowly along a drive; applied to the new H it gives the new A
+    without the finite differences.
+    """
+    idx = np.asarray(MODELS[model])
+    sub = np.ix_(idx, idx)
+    loss = np.linalg.lstsq(previous.estimate.hessian[sub],
+                           previous.stiffness[sub], rcond=None)[0]
+    out = np.zeros((7, 7))
+    out[sub] = hessian[sub] @ loss
+    return out
+
+
+def judge(prob: MapProblem, est: SimilarityEstimate, state, unc,
+          guess: SimilarityEstimate, extent: float):
+    """Return (status, reasons, evidence) of a scan-to-map registration."""
+    ev: Dict[str, float] = {}
+    failed: List[str] = []
+    suspect: List[str] = []
+    reach = verdict.FITNESS_VOXELS * prob.voxel
+    near, _ = prob.lmap.nearest(est.apply(prob.src.points), reach)
+    covered = float(np.mean(near >= 0)) if len(near) else 0.0
+    ev["overlap_source"] = covered
+    pairs = state.pairs
+    residual = (prob.tgt.points[pairs.target]
+                - est.apply(prob.src.points[pairs.source]))
+    ev["rms_voxels"] = float(np.sqrt(np.mean(np.sum(residual ** 2, 1)))
+                             / prob.voxel)
+    ev["noise_level"] = float(est.noise_level)
+    # The map covers the scan's surroundings: the scan's fraction decides.
+    verdict.overlap_evidence(covered, 0.0, ev, failed, suspect)
+    if unc is not None:
+        ev["stiffness_ratio"] = float(unc.stiffness_ratio)
+        ev["groups"] = float(unc.groups)
+    else:
+        suspect.append("no covariance by association could be computed")
+    verdict.precision_evidence(est, extent, ev, failed, suspect)
+    verdict.limits_evidence(prob.cfg, est, state, True, state.iterations,
+                            guess.scale, ev, suspect)
+    verdict.residual_evidence(est, prob.absolute, ev, suspect)
+    return verdict.status(failed, suspect), failed + suspect, ev
