@@ -1,0 +1,373 @@
+"""
+A spinning multi-beam LiDAR driven through a World: scans with the truth.
+
+Sensor.  ``Sensor`` holds the beams' elevations, the azimuth steps of one
+revolution, the range limits and the noise; ``vlp16`` (16 beams, +-15 deg)
+and ``hdl64`` (64 beams, +2 to -24.8 deg, HDL-64E's two blocks) make the
+usual ones.  The head turns clockwise seen from above (as Velodyne's),
+starting behind the vehicle: column k of N fires at azimuth
+``pi - 2 pi k / N`` and at time ``k T / N`` into the sweep of period
+``T = 1 / rate``.  Ring 0 is the lowest beam.
+
+Motion.  ``Trajectory`` is the continuous-time pose of the sensor: a Path
+driven at constant speed (yaw rate v/radius in turns), z the terrain
+height plus the mount height, pitch and roll from the terrain's slope plus
+a small suspension sway.  With ``distortion`` each azimuth column is cast
+from the pose at its own time, so the scan is skewed by the motion during
+the sweep, as a real one is; without it every column is cast from the
+pose at the stamp.  Moving cars are posed at each column's time too (rays
+are taken into each car's body frame), so they move within a sweep and
+between sweeps.
+
+Noise.  Along each ray ``sigma_range``, across it ``sigma_angle`` (rad) in
+both directions: the covariance ``V = sr^2 u u^T + (rho sa)^2 (I - u u^T)``
+of covariance.range_bearing, drawn exactly: ``e = sr z0 u + rho sa (I -
+u u^T) z`` with z0, z standard normal.
+
+Truth conventions (``Frame``).  ``stamp_ns`` is the reference time, the
+start (default), middle or end of the sweep (``reference``); the point
+field ``time`` (float32 s) is the time each point was cast at minus the
+stamp (so in [0, T) for "start", [-T, 0) for "end", all 0 without
+distortion); each point is in the sensor frame at its own time, so
+``trajectory.matrix(frame.time_s + time) @ point`` is in the world frame.
+``Frame.pose`` is world_from_sensor (4x4) at the stamp.  Points come in
+firing order (column by column).  Hits are re-intersected in float64 with
+the triangle that Open3D's float32 ray caster found, so a noise-free point
+lies on its triangle to rounding.
+"""
+
+from dataclasses import dataclass
+from typing import Iterator, Optional
+
+import numpy as np
+
+from lie_registration.clouds import covariance
+from lie_registration.clouds.cloud import Cloud
+from lie_registration.clouds.paths import Path
+from lie_registration.clouds.world import LABELS, World
+
+REFERENCES = ("start", "middle", "end")
+EPOCH_S = 1_700_000_000          # stamp of the drive's t = 0 (ROS time, s)
+SWAY = 0.003                     # suspension pitch/roll amplitude (rad)
+SWAY_HZ = (1.3, 1.7)
+CAR_RADIUS = 3.0                 # bounding radius of a car shape (m)
+# Reflectivity by label, for the intensity field (times |cos incidence|).
+REFLECTIVITY = np.zeros(256)
+REFLECTIVITY[[LABELS[k] for k in ("ground", "building", "parked_car",
+                                  "moving_car", "pole", "vegetation",
+                                  "wall")]] = (0.25, 0.5, 0.7, 0.7, 0.6,
+                                               0.35, 0.4)
+
+
+class DriveError(ValueError):
+    """A sensor, route or drive setting is out of range."""
+
+
+@dataclass(frozen=True)
+class Sensor:
+    """A spinning LiDAR: beam elevations (rad, ascending), steps, limits."""
+
+    elevations: tuple
+    azimuth_steps: int = 1024
+    rate_hz: float = 10.0
+    min_range: float = 1.0
+    max_range: float = 120.0
+    sigma_range: float = 0.02
+    sigma_angle: float = 0.001
+
+    def __post_init__(self):
+        """Check the values."""
+        el = np.asarray(self.elevations, dtype=float)
+        if el.ndim != 1 or len(el) == 0 or np.any(np.diff(el) <= 0):
+            raise DriveError("elevations must be a non-empty ascending "
+                             "sequence (rad)")
+        if self.azimuth_steps < 1 or not self.rate_hz > 0:
+            raise DriveError("azimuth_steps must be >= 1, rate_hz > 0")
+        if not 0 <= self.min_range < self.max_range:
+            raise DriveError("ranges must satisfy 0 <= min_range < "
+                             "max_range")
+        if self.sigma_range < 0 or self.sigma_angle < 0:
+            raise DriveError("sigma_range and sigma_angle must be >= 0")
+
+    @property
+    def period(self) -> float:
+        """Return the sweep duration T = 1 / rate (s)."""
+        return 1.0 / self.rate_hz
+
+    def column_times(self) -> np.ndarray:
+        """Return each column's firing time in the sweep (s), (N,)."""
+        return np.arange(self.azimuth_steps) * (self.period /
+                                                self.azimuth_steps)
+
+    def directions(self) -> np.ndarray:
+        """Return the unit rays (N columns, B beams, 3) in the sensor frame."""
+        az = np.pi - 2 * np.pi * np.arange(self.azimuth_steps) / \
+            self.azimuth_steps
+        el = np.asarray(self.elevations)
+        ce = np.cos(el)[None, :]
+        return np.stack([ce * np.cos(az)[:, None], ce * np.sin(az)[:, None],
+                         np.broadcast_to(np.sin(el), (len(az), len(el)))],
+                        axis=-1)
+
+
+def vlp16(azimuth_steps: int = 1800, **kw) -> Sensor:
+    """Return a VLP-16-like sensor: 16 beams from -15 to +15 deg, 100 m."""
+    kw.setdefault("max_range", 100.0)
+    return Sensor(tuple(np.radians(np.linspace(-15.0, 15.0, 16))),
+                  azimuth_steps, **kw)
+
+
+def hdl64(azimuth_steps: int = 1024, **kw) -> Sensor:
+    """
+    Return an HDL-64E-like sensor: 64 beams from -24.8 to +2 deg, 120 m.
+
+    The upper block of 32 beams spans +2 to -8.33 deg (1/3 deg apart), the
+    lower block -8.83 to -24.8 deg (about 1/2 deg apart).
+    """
+    upper = np.linspace(2.0, -8.33, 32)
+    lower = np.linspace(-8.83, -24.8, 32)
+    el = np.sort(np.radians(np.concatenate([upper, lower])))
+    return Sensor(tuple(el), azimuth_steps, **kw)
+
+
+def _rotations(yaw, pitch, roll) -> np.ndarray:
+    """Return Rz(yaw) Ry(pitch) Rx(roll), (n, 3, 3)."""
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cr, sr = np.cos(roll), np.sin(roll)
+    return np.stack([
+        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
+        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
+        np.stack([-sp, cp * sr, cp * cr], -1)], axis=-2)
+
+
+class Trajectory:
+    """
+    The sensor's continuous-time pose along a Path at constant speed.
+
+    ``pose(t)`` gives world_from_sensor (R (n, 3, 3), p (n, 3)) at drive
+    times t (s): position on the path at arc length ``start + speed t``,
+    z = terrain + ``height``, yaw the path heading, pitch and roll from the
+    terrain slope along and across the heading plus a sway of SWAY rad.
+    """
+
+    def __init__(self, path: Path, terrain, speed: float = 10.0,
+                 height: float = 1.8, start: float = 0.0, seed: int = 0):
+        """Store the path and draw the sway's phases from ``seed``."""
+        if not speed > 0:
+            raise DriveError(f"speed must be > 0, got {speed}")
+        self.path, self.terrain = path, terrain
+        self.speed, self.height, self.start = speed, height, start
+        self.sway_phase = np.random.default_rng(seed).uniform(0, 2 * np.pi, 2)
+
+    def pose(self, t):
+        """Return (R (n, 3, 3), p (n, 3)) at times t (s)."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        xy, yaw, _ = self.path.evaluate(self.start + self.speed * t)
+        grad = self.terrain.gradient(xy)
+        fwd = np.stack([np.cos(yaw), np.sin(yaw)], 1)
+        left = np.stack([-fwd[:, 1], fwd[:, 0]], 1)
+        w = 2 * np.pi * np.asarray(SWAY_HZ)
+        pitch = -np.arctan(np.sum(grad * fwd, 1)) + SWAY * np.sin(
+            w[0] * t + self.sway_phase[0])
+        roll = np.arctan(np.sum(grad * left, 1)) + SWAY * np.sin(
+            w[1] * t + self.sway_phase[1])
+        z = self.terrain.height(xy) + self.height
+        return _rotations(yaw, pitch, roll), np.column_stack([xy, z])
+
+    def matrix(self, t) -> np.ndarray:
+        """Return world_from_sensor 4x4 matrices (n, 4, 4) at times t."""
+        rot, pos = self.pose(t)
+        m = np.zeros((len(rot), 4, 4))
+        m[:, :3, :3], m[:, :3, 3], m[:, 3, 3] = rot, pos, 1.0
+        return m
+
+
+@dataclass
+class Frame:
+    """
+    One scan and its truth (conventions in the module docstring).
+
+    ``cloud``: points in the sensor frame at each point's time, absolute
+    range-bearing covariances, attributes ``time`` (float32 s from the
+    stamp), ``ring`` (uint16), ``intensity`` (float32), ``label`` (uint8,
+    world.LABELS).  ``clean``: the noise-free points; ``cast_time``: the
+    drive time (s, float64) each point was cast at, whose pose
+    ``trajectory.matrix(cast_time)`` maps it into the world; ``car``: the
+    moving car each point hit (-1: the static world); ``triangle``: the
+    triangle hit (in the static mesh, or in that car's shape); ``rays``:
+    how many rays were cast (hits and misses).
+    """
+
+    index: int
+    time_s: float
+    stamp_ns: int
+    pose: np.ndarray
+    cloud: Cloud
+    clean: np.ndarray
+    cast_time: np.ndarray
+    car: np.ndarray
+    triangle: np.ndarray
+    rays: int
+
+
+def _refine(t, o, d, verts, tris):
+    """Re-intersect rays o + t d (float64) with their hit triangles' planes."""
+    a, b, c = (verts[tris[:, k]] for k in range(3))
+    n = np.cross(b - a, c - a)
+    nd = np.einsum("ij,ij->i", n, d)
+    ok = np.abs(nd) > 1e-12 * np.linalg.norm(n, axis=1)
+    exact = np.einsum("ij,ij->i", n, a - o) / np.where(ok, nd, 1.0)
+    return np.where(ok, exact, t)
+
+
+def _cast(scene, o, d):
+    import open3d as o3d
+    rays = np.hstack([o, d]).astype(np.float32)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))
+    return (hit["t_hit"].numpy().astype(np.float64),
+            hit["primitive_ids"].numpy().astype(np.int64),
+            hit["primitive_normals"].numpy().astype(np.float64))
+
+
+class Drive:
+    """
+    A drive of ``frames`` sweeps through ``world`` along ``route``.
+
+    ``frame(i)`` makes sweep i (random access; noise drawn from
+    ``seed`` and i only, so frames are reproducible in any order);
+    iterating yields them in order without keeping them.  ``stamps_ns()``
+    and ``poses()`` give the truth at every frame's reference time.
+    """
+
+    def __init__(self, world: World, sensor: Optional[Sensor] = None, *,
+                 route: str = "figure8", frames: int = 300,
+                 speed: float = 10.0, seed: int = 0, distortion: bool = True,
+                 reference: str = "start", noise: bool = True):
+        """Set up the trajectory; nothing is cast yet."""
+        if route not in world.routes:
+            raise DriveError(f"route must be one of {sorted(world.routes)}, "
+                             f"got {route!r}")
+        if reference not in REFERENCES:
+            raise DriveError(f"reference must be one of {REFERENCES}, got "
+                             f"{reference!r}")
+        if frames < 1:
+            raise DriveError(f"frames must be >= 1, got {frames}")
+        self.world = world
+        self.sensor = sensor or hdl64()
+        self.frames, self.seed = int(frames), seed
+        self.distortion, self.reference, self.noise = distortion, reference, \
+            noise
+        self.trajectory = Trajectory(world.routes[route], world.terrain,
+                                     speed, seed=seed)
+        self._dirs = self.sensor.directions()
+        self._columns = self.sensor.column_times()
+        self._offset = REFERENCES.index(reference) * 0.5 * self.sensor.period
+
+    def __len__(self) -> int:
+        """Return the number of frames."""
+        return self.frames
+
+    def __iter__(self) -> Iterator[Frame]:
+        """Yield the frames in order."""
+        return (self.frame(i) for i in range(self.frames))
+
+    def times(self) -> np.ndarray:
+        """Return each frame's reference time (drive time, s)."""
+        return np.arange(self.frames) * self.sensor.period + self._offset
+
+    def stamps_ns(self) -> np.ndarray:
+        """Return each frame's stamp (ns, ROS time)."""
+        return np.round((self.times() + EPOCH_S) * 1e9).astype(np.int64)
+
+    def poses(self) -> np.ndarray:
+        """Return world_from_sensor (frames, 4, 4) at the stamps."""
+        return self.trajectory.matrix(self.times())
+
+    def frame(self, i: int) -> Frame:
+        """Cast sweep i and return it with its truth."""
+        if not 0 <= i < self.frames:
+            raise DriveError(f"frame index {i} outside [0, {self.frames})")
+        sensor, world = self.sensor, self.world
+        t_ref = self.times()[i]
+        t_col = (i * sensor.period + self._columns if self.distortion
+                 else np.full(len(self._columns), t_ref))
+        rot, pos = self.trajectory.pose(t_col)
+        nb = self._dirs.shape[1]
+        d_s = self._dirs.reshape(-1, 3)
+        d = np.einsum("kij,kbj->kbi", rot, self._dirs).reshape(-1, 3)
+        o = np.repeat(pos, nb, axis=0)
+        t, tri, normal = _cast(world.scene(), o, d)
+        hit = np.flatnonzero(np.isfinite(t))
+        t[hit] = _refine(t[hit], o[hit], d[hit], world.static.vertices,
+                         world.static.triangles[tri[hit]])
+        label = np.zeros(len(t), np.uint8)
+        label[hit] = world.static.labels[tri[hit]]
+        car = np.full(len(t), -1, np.int64)
+        cos_inc = np.abs(np.einsum("ij,ij->i", normal, d))
+        for k, mover in enumerate(world.cars):
+            self._cast_car(k, mover, t_col, pos, o, d, nb, t, tri, car,
+                           cos_inc)
+        label = np.where(car >= 0, LABELS["moving_car"], label)
+        keep = np.isfinite(t) & (t >= sensor.min_range) & \
+            (t <= sensor.max_range)
+        return self._frame(i, t_ref, t_col, keep, t, d_s, tri, car, label,
+                           cos_inc)
+
+    def _cast_car(self, k, mover, t_col, pos, o, d, nb, t, tri, car, cos_inc):
+        """Cast the rays that pass near car k in its body frame (in place)."""
+        c_rot, c_pos = mover.pose(self.world.terrain, t_col)
+        centre = c_pos + [0.0, 0.0, 1.0]
+        if np.min(np.linalg.norm(centre - pos, axis=1)) > \
+                self.sensor.max_range + CAR_RADIUS:
+            return
+        v = np.repeat(centre - pos, nb, axis=0)
+        along = np.einsum("ij,ij->i", v, d)
+        perp2 = np.einsum("ij,ij->i", v, v) - along ** 2
+        near = np.flatnonzero((perp2 < CAR_RADIUS ** 2) & (along > -CAR_RADIUS)
+                              & (along - CAR_RADIUS < t))
+        if len(near) == 0:
+            return
+        col = near // nb
+        r_t = c_rot[col].transpose(0, 2, 1)
+        o_b = np.einsum("nij,nj->ni", r_t, o[near] - c_pos[col])
+        d_b = np.einsum("nij,nj->ni", r_t, d[near])
+        shape = self.world.car_shapes[mover.shape]
+        tc, tric, nc = _cast(self.world.scene(mover.shape), o_b, d_b)
+        hit = np.isfinite(tc) & (tc < t[near])
+        if not np.any(hit):
+            return
+        idx, tric = near[hit], tric[hit]
+        t[idx] = _refine(tc[hit], o_b[hit], d_b[hit], shape.vertices,
+                         shape.triangles[tric])
+        tri[idx], car[idx] = tric, k
+        cos_inc[idx] = np.abs(np.einsum("ij,ij->i", nc[hit], d_b[hit]))
+
+    def _frame(self, i, t_ref, t_col, keep, t, d_s, tri, car, label, cos_inc):
+        sensor = self.sensor
+        nb = self._dirs.shape[1]
+        clean = d_s[keep] * t[keep, None]
+        rng = np.random.default_rng([self.seed, i])
+        covs = covariance.range_bearing(clean, np.zeros(3), sensor.sigma_range,
+                                        sensor.sigma_angle)
+        points = clean
+        if self.noise:
+            u = d_s[keep]
+            z0 = rng.normal(size=len(u))
+            z = rng.normal(size=(len(u), 3))
+            across = z - u * np.einsum("ij,ij->i", u, z)[:, None]
+            points = clean + sensor.sigma_range * z0[:, None] * u + \
+                (t[keep] * sensor.sigma_angle)[:, None] * across
+        lab = label[keep]
+        intensity = np.clip(REFLECTIVITY[lab] * cos_inc[keep] * rng.uniform(
+            0.9, 1.1, size=len(lab)), 0.0, 1.0).astype(np.float32)
+        cast_time = np.repeat(t_col, nb)[keep]
+        attrs = {"time": (cast_time - t_ref).astype(np.float32),
+                 "ring": np.tile(np.arange(nb, dtype=np.uint16),
+                                 len(t_col))[keep],
+                 "intensity": intensity, "label": lab.astype(np.uint8)}
+        stamp = int(self.stamps_ns()[i])
+        cloud = Cloud.trusted(points, covs, frame_id="lidar", stamp=stamp,
+                              attributes=attrs)
+        return Frame(i, float(t_ref), stamp, self.trajectory.matrix(t_ref)[0],
+                     cloud, clean, cast_time, car[keep], tri[keep], len(t))
