@@ -12,18 +12,15 @@ load average, and writes benchmarks/results/bench_drive.json.
 ``--quick``: 30 frames.
 """
 
-import argparse
-import json
 import os
-import platform
 import tempfile
 import time
 
 import numpy as np
 
+from harness import (ROOT, arguments, load_average, markdown_table, publish,
+                     write_json)
 from lie_registration.clouds import drive, streets
-
-HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def run(frames: int, write: bool) -> dict:
@@ -65,31 +62,32 @@ def run(frames: int, write: bool) -> dict:
 
 
 def main(argv=None) -> None:
-    """Run and print the table; write the JSON."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    """Run, print the table, write the JSON and docs/simulation.md's table."""
+    ap = arguments(__doc__.splitlines()[1])
     ap.add_argument("--frames", type=int, default=300)
-    ap.add_argument("--quick", action="store_true", help="30 frames")
     ap.add_argument("--write", action="store_true",
                     help="also time writing the HDL-64 drive to a bag")
     args = ap.parse_args(argv)
     frames = 30 if args.quick else args.frames
-    load = os.getloadavg()
+    load = load_average()
     res = run(frames, args.write)
-    res.update(load_average=load, machine=platform.platform(),
-               cpus=os.cpu_count())
+    res["load_before"], res["load_after"] = load, load_average()
     print(f"world {res['world_s']:.2f} s ({res['triangles']} triangles), "
-          f"first cast {res['first_cast_s']:.2f} s; load {load[0]:.2f}")
-    print(f"{'sensor':16} {'frames':>6} {'ms/frame':>9} {'total s':>8} "
-          f"{'points (min/median/max)':>26}")
-    for r in res["sensors"]:
-        print(f"{r['sensor']:16} {r['frames']:6d} {r['median_ms']:9.1f} "
-              f"{r['total_s']:8.1f} {r['points_min']:8d}/"
-              f"{r['points_median']}/{r['points_max']}")
+          f"first cast {res['first_cast_s']:.2f} s; load "
+          f"{load:.2f} -> {res['load_after']:.2f}")
+    table = markdown_table(
+        res["sensors"], ["sensor", "frames", "median_ms", "total_s",
+                         "points_min", "points_median", "points_max"],
+        ["sensor x azimuth steps", "frames", "ms a frame (median)",
+         "total s", "points min", "median", "max"])
     if "bag_hdl64_s" in res:
-        print(f"HDL-64 drive to a bag: {res['bag_hdl64_s']:.1f} s")
-    os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
-    with open(os.path.join(HERE, "results", "bench_drive.json"), "w") as f:
-        json.dump(res, f, indent=2)
+        table += (f"\n\nThe HDL-64 x 1024 drive written to a bag: "
+                  f"{res['bag_hdl64_s']:.1f} s.")
+    print(table)
+    write_json("bench_drive", res)
+    if not args.no_publish:
+        publish(os.path.join(ROOT, "docs", "simulation.md"), "drive speed",
+                table)
 
 
 if __name__ == "__main__":

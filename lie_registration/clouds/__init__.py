@@ -11,6 +11,10 @@ Clouds with per-point covariances: the Cloud, covariance models, files.
   scenes.py: the robust and global-start benchmarks' object and room
   fragment from Open3D's primitives, sampled independently, and known
   pairs with outliers.
+* Simulated LiDAR drives (docs/simulation.md): paths.py (filleted routes),
+  world.py (labelled meshes, terrain, cars), streets.py (the town and the
+  tunnel), drive.py (spinning sensor, trajectory, scans with their truth),
+  drive_files.py (PLY / KITTI .bin directories, TUM truth).
 """
 
 from lie_registration._lazy import exports

@@ -41,6 +41,7 @@ from typing import Iterator, Optional
 
 import numpy as np
 
+from lie_registration.errors import LieRegistrationError
 from lie_registration.clouds import covariance
 from lie_registration.clouds.cloud import Cloud
 from lie_registration.clouds.paths import Path
@@ -59,7 +60,7 @@ REFLECTIVITY[[LABELS[k] for k in ("ground", "building", "parked_car",
                                                0.35, 0.4)
 
 
-class DriveError(ValueError):
+class DriveError(LieRegistrationError, ValueError):
     """A sensor, route or drive setting is out of range."""
 
 

@@ -22,11 +22,12 @@ from typing import Tuple
 
 import numpy as np
 
+from lie_registration.errors import LieRegistrationError
 # Below this turn angle (rad) a node is a straight pass-through.
 STRAIGHT_TURN = 1e-9
 
 
-class PathError(ValueError):
+class PathError(LieRegistrationError, ValueError):
     """The nodes or the radius cannot make a filleted path."""
 
 

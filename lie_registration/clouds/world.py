@@ -16,6 +16,7 @@ from typing import Dict, List, Sequence
 
 import numpy as np
 
+from lie_registration.errors import LieRegistrationError
 from lie_registration.clouds.paths import Path
 
 LABELS = {"ground": 1, "building": 2, "parked_car": 3, "moving_car": 4,
@@ -24,7 +25,7 @@ GROUND_CELL = 1.0          # ground grid spacing (m)
 GROUND_ROUGHNESS = 0.015   # per-vertex height noise (m)
 
 
-class WorldError(ValueError):
+class WorldError(LieRegistrationError, ValueError):
     """A world's size or layout is out of range."""
 
 

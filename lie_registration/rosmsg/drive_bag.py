@@ -11,7 +11,7 @@ complete (bags.AtomicBagWriter).
 """
 
 from pathlib import Path
-from typing import Optional, Tuple
+from typing import Tuple
 
 import numpy as np
 
@@ -38,11 +38,14 @@ def pose_stamped(cls, matrix: np.ndarray, stamp_ns: int, frame_id: str,
 def write_drive_bag(drive, path, *, topic: str = "/points",
                     truth_topic: str = "/truth/pose",
                     storage: str = "sqlite3", tum_path=None,
-                    overwrite: bool = False) -> Tuple[Path, Optional[Path]]:
+                    covariances: bool = True, overwrite: bool = False
+                    ) -> Tuple[Path, Path]:
     """
     Write ``drive`` to a new bag at ``path`` and its truth as TUM.
 
-    Returns (bag path, TUM path).  Frames are cast one at a time.  Raises
+    Returns (bag path, TUM path).  Frames are cast one at a time;
+    ``covariances=False`` leaves the cov_* fields out (a real sensor's
+    message, a sixth of the size).  Raises
     BagError when the bag or the TUM file exists (without ``overwrite``)
     or cannot be written.
     """
@@ -55,6 +58,7 @@ def write_drive_bag(drive, path, *, topic: str = "/points",
                          store=store) as out:
         for frame in drive:
             msg = to_pointcloud2(frame.cloud, cloud_cls,
+                                 with_covariance=covariances,
                                  covariance_dtype=np.float64, typestore=store)
             out.write(topic, POINTCLOUD2, frame.stamp_ns, msg)
             out.write(truth_topic, POSE_STAMPED, frame.stamp_ns,
