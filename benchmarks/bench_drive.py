@@ -20,7 +20,7 @@ import numpy as np
 
 from harness import (ROOT, arguments, load_average, markdown_table, publish,
                      write_json)
-from lie_registration.clouds import drive, streets
+from lie_registration.clouds import drive, lidar, streets
 
 
 def run(frames: int, write: bool) -> dict:
@@ -30,12 +30,12 @@ def run(frames: int, write: bool) -> dict:
     out = {"world_s": time.perf_counter() - t0,
            "triangles": int(len(town.static.triangles))}
     t0 = time.perf_counter()
-    drive.Drive(town, drive.vlp16(), frames=1).frame(0)
+    drive.Drive(town, lidar.vlp16(), frames=1).frame(0)
     out["first_cast_s"] = time.perf_counter() - t0
     rows = []
-    for name, sensor in (("VLP-16 x 1800", drive.vlp16()),
-                         ("HDL-64 x 1024", drive.hdl64()),
-                         ("HDL-64 x 2048", drive.hdl64(2048))):
+    for name, sensor in (("VLP-16 x 1800", lidar.vlp16()),
+                         ("HDL-64 x 1024", lidar.hdl64()),
+                         ("HDL-64 x 2048", lidar.hdl64(2048))):
         dr = drive.Drive(town, sensor, frames=frames)
         times, sizes = [], []
         start = time.perf_counter()
@@ -55,7 +55,7 @@ def run(frames: int, write: bool) -> dict:
         from lie_registration.rosmsg.drive_bag import write_drive_bag
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
-            write_drive_bag(drive.Drive(town, drive.hdl64(), frames=frames),
+            write_drive_bag(drive.Drive(town, lidar.hdl64(), frames=frames),
                             os.path.join(tmp, "drive"))
             out["bag_hdl64_s"] = time.perf_counter() - t0
     return out

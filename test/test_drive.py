@@ -13,7 +13,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from lie_registration.clouds import drive, drive_files, streets, world
+from lie_registration.clouds import drive, drive_files, lidar, streets, world
 from lie_registration.clouds.files import CloudFileError, read_cloud
 from lie_registration.clouds.paths import Path, PathError
 
@@ -50,7 +50,7 @@ def _static_distance(w, points):
 
 @pytest.mark.parametrize("distortion", [True, False])
 def test_noise_free_points_lie_on_their_triangles(busy, distortion):
-    dr = drive.Drive(busy, drive.vlp16(900), frames=40, route="block",
+    dr = drive.Drive(busy, lidar.vlp16(900), frames=40, route="block",
                      distortion=distortion)
     seen_car = False
     for i in (0, 13, 31):
@@ -73,7 +73,7 @@ def test_noise_free_points_lie_on_their_triangles(busy, distortion):
 
 
 def test_fields_ring_time_and_reference(town):
-    sensor = drive.vlp16(600)
+    sensor = lidar.vlp16(600)
     period = sensor.period
     for reference, lo, hi in (("start", 0.0, period),
                               ("middle", -period / 2, period / 2),
@@ -95,20 +95,22 @@ def test_fields_ring_time_and_reference(town):
                                atol=1e-9)
 
 
-def test_deterministic_by_seed(town):
-    a = drive.Drive(town, drive.vlp16(600), frames=5, seed=7).frame(4)
-    b = drive.Drive(town, drive.vlp16(600), frames=5, seed=7).frame(4)
-    c = drive.Drive(town, drive.vlp16(600), frames=5, seed=8).frame(4)
+def test_deterministic_by_seed(town, busy):
+    a = drive.Drive(town, lidar.vlp16(600), frames=5, seed=7).frame(4)
+    b = drive.Drive(town, lidar.vlp16(600), frames=5, seed=7).frame(4)
+    c = drive.Drive(town, lidar.vlp16(600), frames=5, seed=8).frame(4)
     np.testing.assert_array_equal(a.cloud.points, b.cloud.points)
     np.testing.assert_array_equal(a.cloud.covariances, b.cloud.covariances)
     assert a.cloud.points.shape != c.cloud.points.shape or \
         not np.allclose(a.cloud.points, c.cloud.points)
-    again = streets.street_world(seed=3)
-    np.testing.assert_array_equal(again.static.vertices, town.static.vertices)
+    again = streets.street_world(seed=1, blocks=(2, 1), block_size=60.0,
+                                 moving_cars=40)
+    np.testing.assert_array_equal(again.static.vertices, busy.static.vertices)
+    assert [c.phase for c in again.cars] == [c.phase for c in busy.cars]
 
 
 def test_moving_cars_move_between_scans(busy):
-    dr = drive.Drive(busy, drive.vlp16(900), frames=40, route="block")
+    dr = drive.Drive(busy, lidar.vlp16(900), frames=40, route="block")
     f0, f1 = dr.frame(0), dr.frame(5)
     both = np.intersect1d(f0.car[f0.car >= 0], f1.car[f1.car >= 0])
     assert len(both)
@@ -124,8 +126,8 @@ def test_moving_cars_move_between_scans(busy):
 
 
 def test_distortion_skews_the_scan_and_off_is_a_snapshot(town):
-    on = drive.Drive(town, drive.vlp16(900), frames=3, noise=False)
-    off = drive.Drive(town, drive.vlp16(900), frames=3, noise=False,
+    on = drive.Drive(town, lidar.vlp16(900), frames=3, noise=False)
+    off = drive.Drive(town, lidar.vlp16(900), frames=3, noise=False,
                       distortion=False)
     for dr, skewed in ((on, True), (off, False)):
         f = dr.frame(1)
@@ -139,7 +141,7 @@ def test_distortion_skews_the_scan_and_off_is_a_snapshot(town):
 
 
 @pytest.mark.parametrize("sensor, lo, hi", [
-    (drive.vlp16(), 20000, 28800), (drive.hdl64(), 60000, 65536)])
+    (lidar.vlp16(), 20000, 28800), (lidar.hdl64(), 60000, 65536)])
 def test_scan_sizes(town, sensor, lo, hi):
     f = drive.Drive(town, sensor, frames=1).frame(0)
     assert f.rays == len(sensor.elevations) * sensor.azimuth_steps
@@ -149,7 +151,7 @@ def test_scan_sizes(town, sensor, lo, hi):
 
 
 def test_one_64_beam_scan_time_and_memory(town):
-    dr = drive.Drive(town, drive.hdl64(), frames=3)
+    dr = drive.Drive(town, lidar.hdl64(), frames=3)
     dr.frame(0)                                     # BVH built
     tracemalloc.start()
     t0 = time.perf_counter()
@@ -163,7 +165,7 @@ def test_one_64_beam_scan_time_and_memory(town):
 
 
 def test_noise_matches_its_covariance(town):
-    f = drive.Drive(town, drive.hdl64(), frames=1, seed=2).frame(0)
+    f = drive.Drive(town, lidar.hdl64(), frames=1, seed=2).frame(0)
     e = f.cloud.points - f.clean
     d2 = np.einsum("ni,nij,nj->n", e, np.linalg.inv(f.cloud.covariances), e)
     assert np.mean(d2) == pytest.approx(3.0, abs=0.05)
@@ -186,9 +188,30 @@ def test_routes_revisit_the_start(town):
     assert np.linalg.norm(v) / 1e-6 == pytest.approx(10.0, rel=1e-6)
 
 
+def test_a_second_drive_starts_elsewhere_later(town):
+    first = drive.Drive(town, lidar.vlp16(300), frames=2)
+    second = drive.Drive(town, lidar.vlp16(300), frames=2, start=150.0,
+                         time0=1000.0)
+    xy = town.routes["figure8"].evaluate([0.0, 150.0])[0]
+    np.testing.assert_allclose(first.poses()[0][:2, 3], xy[0])
+    np.testing.assert_allclose(second.poses()[0][:2, 3], xy[1])
+    assert second.stamps_ns()[0] - first.stamps_ns()[0] == 1000 * 10 ** 9
+    f = second.frame(1)
+    pw = _world_points(second, f)[f.car < 0]
+    d = _plane_distance(pw, town.static.vertices,
+                        town.static.triangles[f.triangle[f.car < 0]])
+    assert d.max() < 1e-6
+
+
+def test_dropout_removes_that_share_of_returns(town):
+    sizes = [len(drive.Drive(town, lidar.vlp16(900, dropout=p),
+                             frames=1).frame(0).cloud) for p in (0.0, 0.2)]
+    assert sizes[1] / sizes[0] == pytest.approx(0.8, abs=0.015)
+
+
 def test_tunnel_is_featureless_along_its_axis():
     tunnel = streets.tunnel_world(length=120.0)
-    f = drive.Drive(tunnel, drive.vlp16(600), route="tunnel",
+    f = drive.Drive(tunnel, lidar.vlp16(600), route="tunnel",
                     frames=2).frame(1)
     v, tri = tunnel.static.vertices, tunnel.static.triangles[f.triangle]
     n = np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]])
@@ -201,8 +224,8 @@ def test_bad_settings_are_named(town):
         drive.Drive(town, route="nowhere")
     with pytest.raises(drive.DriveError, match="reference"):
         drive.Drive(town, reference="later")
-    with pytest.raises(drive.DriveError, match="elevations"):
-        drive.Sensor(elevations=(0.1, 0.0))
+    with pytest.raises(lidar.SensorError, match="elevations"):
+        lidar.Sensor(elevations=(0.1, 0.0))
     with pytest.raises(PathError, match="too short"):
         Path([(0, 0), (10, 0), (10, 10), (0, 10)], radius=8.0)
     with pytest.raises(world.WorldError, match="blocks"):
@@ -210,7 +233,7 @@ def test_bad_settings_are_named(town):
 
 
 def test_directory_writers_round_trip(town, tmp_path):
-    dr = drive.Drive(town, drive.vlp16(300), frames=2)
+    dr = drive.Drive(town, lidar.vlp16(300), frames=2)
     out = drive_files.write_drive(dr, tmp_path / "ply")
     cloud = read_cloud(out / "000001.ply")
     f = dr.frame(1)
@@ -232,7 +255,7 @@ def test_bag_carries_clouds_times_and_truth(town, tmp_path):
     from lie_registration.rosmsg.drive_bag import write_drive_bag
     from lie_registration.rosmsg.pointcloud2 import from_pointcloud2
 
-    dr = drive.Drive(town, drive.vlp16(300), frames=2)
+    dr = drive.Drive(town, lidar.vlp16(300), frames=2)
     bag, tum = write_drive_bag(dr, tmp_path / "drive")
     reader = open_reader(bag)
     try:

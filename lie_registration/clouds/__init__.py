@@ -13,7 +13,8 @@ Clouds with per-point covariances: the Cloud, covariance models, files.
   pairs with outliers.
 * Simulated LiDAR drives (docs/simulation.md): paths.py (filleted routes),
   world.py (labelled meshes, terrain, cars), streets.py (the town and the
-  tunnel), drive.py (spinning sensor, trajectory, scans with their truth),
+  tunnel), lidar.py (spinning sensors), drive.py (trajectory, scans with
+  their truth),
   drive_files.py (PLY / KITTI .bin directories, TUM truth).
 """
 

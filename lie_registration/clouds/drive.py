@@ -1,13 +1,6 @@
 """
-A spinning multi-beam LiDAR driven through a World: scans with the truth.
-
-Sensor.  ``Sensor`` holds the beams' elevations, the azimuth steps of one
-revolution, the range limits and the noise; ``vlp16`` (16 beams, +-15 deg)
-and ``hdl64`` (64 beams, +2 to -24.8 deg, HDL-64E's two blocks) make the
-usual ones.  The head turns clockwise seen from above (as Velodyne's),
-starting behind the vehicle: column k of N fires at azimuth
-``pi - 2 pi k / N`` and at time ``k T / N`` into the sweep of period
-``T = 1 / rate``.  Ring 0 is the lowest beam.
+A spinning multi-beam LiDAR (lidar.py) driven through a World: scans with
+their truth.
 
 Motion.  ``Trajectory`` is the continuous-time pose of the sensor: a Path
 driven at constant speed (yaw rate v/radius in turns), z the terrain
@@ -22,14 +15,16 @@ between sweeps.
 Noise.  Along each ray ``sigma_range``, across it ``sigma_angle`` (rad) in
 both directions: the covariance ``V = sr^2 u u^T + (rho sa)^2 (I - u u^T)``
 of covariance.range_bearing, drawn exactly: ``e = sr z0 u + rho sa (I -
-u u^T) z`` with z0, z standard normal.
+u u^T) z`` with z0, z standard normal.  A hit returns nothing with the
+sensor's ``dropout`` probability, or when the ray grazes the surface
+(|cos incidence| < GRAZING).
 
 Truth conventions (``Frame``).  ``stamp_ns`` is the reference time, the
 start (default), middle or end of the sweep (``reference``); the point
 field ``time`` (float32 s) is the time each point was cast at minus the
 stamp (so in [0, T) for "start", [-T, 0) for "end", all 0 without
 distortion); each point is in the sensor frame at its own time, so
-``trajectory.matrix(frame.time_s + time) @ point`` is in the world frame.
+``trajectory.matrix(frame.cast_time)`` maps it into the world frame.
 ``Frame.pose`` is world_from_sensor (4x4) at the stamp.  Points come in
 firing order (column by column).  Hits are re-intersected in float64 with
 the triangle that Open3D's float32 ray caster found, so a noise-free point
@@ -44,6 +39,7 @@ import numpy as np
 from lie_registration.errors import LieRegistrationError
 from lie_registration.clouds import covariance
 from lie_registration.clouds.cloud import Cloud
+from lie_registration.clouds.lidar import Sensor, hdl64
 from lie_registration.clouds.paths import Path
 from lie_registration.clouds.world import LABELS, World
 
@@ -51,84 +47,18 @@ REFERENCES = ("start", "middle", "end")
 EPOCH_S = 1_700_000_000          # stamp of the drive's t = 0 (ROS time, s)
 SWAY = 0.003                     # suspension pitch/roll amplitude (rad)
 SWAY_HZ = (1.3, 1.7)
+GRAZING = 0.01                   # no return below this |cos incidence|
 CAR_RADIUS = 3.0                 # bounding radius of a car shape (m)
 # Reflectivity by label, for the intensity field (times |cos incidence|).
 REFLECTIVITY = np.zeros(256)
 REFLECTIVITY[[LABELS[k] for k in ("ground", "building", "parked_car",
                                   "moving_car", "pole", "vegetation",
-                                  "wall")]] = (0.25, 0.5, 0.7, 0.7, 0.6,
-                                               0.35, 0.4)
+                                  "wall", "furniture")]] = (
+    0.25, 0.5, 0.7, 0.7, 0.6, 0.35, 0.4, 0.3)
 
 
 class DriveError(LieRegistrationError, ValueError):
-    """A sensor, route or drive setting is out of range."""
-
-
-@dataclass(frozen=True)
-class Sensor:
-    """A spinning LiDAR: beam elevations (rad, ascending), steps, limits."""
-
-    elevations: tuple
-    azimuth_steps: int = 1024
-    rate_hz: float = 10.0
-    min_range: float = 1.0
-    max_range: float = 120.0
-    sigma_range: float = 0.02
-    sigma_angle: float = 0.001
-
-    def __post_init__(self):
-        """Check the values."""
-        el = np.asarray(self.elevations, dtype=float)
-        if el.ndim != 1 or len(el) == 0 or np.any(np.diff(el) <= 0):
-            raise DriveError("elevations must be a non-empty ascending "
-                             "sequence (rad)")
-        if self.azimuth_steps < 1 or not self.rate_hz > 0:
-            raise DriveError("azimuth_steps must be >= 1, rate_hz > 0")
-        if not 0 <= self.min_range < self.max_range:
-            raise DriveError("ranges must satisfy 0 <= min_range < "
-                             "max_range")
-        if self.sigma_range < 0 or self.sigma_angle < 0:
-            raise DriveError("sigma_range and sigma_angle must be >= 0")
-
-    @property
-    def period(self) -> float:
-        """Return the sweep duration T = 1 / rate (s)."""
-        return 1.0 / self.rate_hz
-
-    def column_times(self) -> np.ndarray:
-        """Return each column's firing time in the sweep (s), (N,)."""
-        return np.arange(self.azimuth_steps) * (self.period /
-                                                self.azimuth_steps)
-
-    def directions(self) -> np.ndarray:
-        """Return the unit rays (N columns, B beams, 3) in the sensor frame."""
-        az = np.pi - 2 * np.pi * np.arange(self.azimuth_steps) / \
-            self.azimuth_steps
-        el = np.asarray(self.elevations)
-        ce = np.cos(el)[None, :]
-        return np.stack([ce * np.cos(az)[:, None], ce * np.sin(az)[:, None],
-                         np.broadcast_to(np.sin(el), (len(az), len(el)))],
-                        axis=-1)
-
-
-def vlp16(azimuth_steps: int = 1800, **kw) -> Sensor:
-    """Return a VLP-16-like sensor: 16 beams from -15 to +15 deg, 100 m."""
-    kw.setdefault("max_range", 100.0)
-    return Sensor(tuple(np.radians(np.linspace(-15.0, 15.0, 16))),
-                  azimuth_steps, **kw)
-
-
-def hdl64(azimuth_steps: int = 1024, **kw) -> Sensor:
-    """
-    Return an HDL-64E-like sensor: 64 beams from -24.8 to +2 deg, 120 m.
-
-    The upper block of 32 beams spans +2 to -8.33 deg (1/3 deg apart), the
-    lower block -8.83 to -24.8 deg (about 1/2 deg apart).
-    """
-    upper = np.linspace(2.0, -8.33, 32)
-    lower = np.linspace(-8.83, -24.8, 32)
-    el = np.sort(np.radians(np.concatenate([upper, lower])))
-    return Sensor(tuple(el), azimuth_steps, **kw)
+    """A route or drive setting is out of range."""
 
 
 def _rotations(yaw, pitch, roll) -> np.ndarray:
@@ -147,7 +77,8 @@ class Trajectory:
     The sensor's continuous-time pose along a Path at constant speed.
 
     ``pose(t)`` gives world_from_sensor (R (n, 3, 3), p (n, 3)) at drive
-    times t (s): position on the path at arc length ``start + speed t``,
+    times t (s): position on the path at arc length ``start + speed t``
+    (``start`` in metres along the path, where the drive is at t = 0),
     z = terrain + ``height``, yaw the path heading, pitch and roll from the
     terrain slope along and across the heading plus a sway of SWAY rad.
     """
@@ -239,12 +170,16 @@ class Drive:
     ``seed`` and i only, so frames are reproducible in any order);
     iterating yields them in order without keeping them.  ``stamps_ns()``
     and ``poses()`` give the truth at every frame's reference time.
+    ``start`` (m along the route) is where the first sweep begins and
+    ``time0`` (s) the clock then: the moving cars follow that clock, so a
+    second drive with another ``time0`` meets them elsewhere.
     """
 
     def __init__(self, world: World, sensor: Optional[Sensor] = None, *,
                  route: str = "figure8", frames: int = 300,
                  speed: float = 10.0, seed: int = 0, distortion: bool = True,
-                 reference: str = "start", noise: bool = True):
+                 reference: str = "start", noise: bool = True,
+                 start: float = 0.0, time0: float = 0.0):
         """Set up the trajectory; nothing is cast yet."""
         if route not in world.routes:
             raise DriveError(f"route must be one of {sorted(world.routes)}, "
@@ -259,8 +194,11 @@ class Drive:
         self.frames, self.seed = int(frames), seed
         self.distortion, self.reference, self.noise = distortion, reference, \
             noise
-        self.trajectory = Trajectory(world.routes[route], world.terrain,
-                                     speed, seed=seed)
+        path = world.routes[route]
+        self.time0 = float(time0)
+        self.trajectory = Trajectory(path, world.terrain, speed,
+                                     start=start - speed * self.time0,
+                                     seed=seed)
         self._dirs = self.sensor.directions()
         self._columns = self.sensor.column_times()
         self._offset = REFERENCES.index(reference) * 0.5 * self.sensor.period
@@ -275,7 +213,8 @@ class Drive:
 
     def times(self) -> np.ndarray:
         """Return each frame's reference time (drive time, s)."""
-        return np.arange(self.frames) * self.sensor.period + self._offset
+        return self.time0 + np.arange(self.frames) * self.sensor.period + \
+            self._offset
 
     def stamps_ns(self) -> np.ndarray:
         """Return each frame's stamp (ns, ROS time)."""
@@ -291,7 +230,8 @@ class Drive:
             raise DriveError(f"frame index {i} outside [0, {self.frames})")
         sensor, world = self.sensor, self.world
         t_ref = self.times()[i]
-        t_col = (i * sensor.period + self._columns if self.distortion
+        t_col = (self.time0 + i * sensor.period + self._columns
+                 if self.distortion
                  else np.full(len(self._columns), t_ref))
         rot, pos = self.trajectory.pose(t_col)
         nb = self._dirs.shape[1]
@@ -310,10 +250,12 @@ class Drive:
             self._cast_car(k, mover, t_col, pos, o, d, nb, t, tri, car,
                            cos_inc)
         label = np.where(car >= 0, LABELS["moving_car"], label)
+        rng = np.random.default_rng([self.seed, i])
         keep = np.isfinite(t) & (t >= sensor.min_range) & \
-            (t <= sensor.max_range)
+            (t <= sensor.max_range) & (cos_inc > GRAZING) & \
+            (rng.random(len(t)) >= sensor.dropout)
         return self._frame(i, t_ref, t_col, keep, t, d_s, tri, car, label,
-                           cos_inc)
+                           cos_inc, rng)
 
     def _cast_car(self, k, mover, t_col, pos, o, d, nb, t, tri, car, cos_inc):
         """Cast the rays that pass near car k in its body frame (in place)."""
@@ -344,11 +286,11 @@ class Drive:
         tri[idx], car[idx] = tric, k
         cos_inc[idx] = np.abs(np.einsum("ij,ij->i", nc[hit], d_b[hit]))
 
-    def _frame(self, i, t_ref, t_col, keep, t, d_s, tri, car, label, cos_inc):
+    def _frame(self, i, t_ref, t_col, keep, t, d_s, tri, car, label, cos_inc,
+               rng):
         sensor = self.sensor
         nb = self._dirs.shape[1]
         clean = d_s[keep] * t[keep, None]
-        rng = np.random.default_rng([self.seed, i])
         covs = covariance.range_bearing(clean, np.zeros(3), sensor.sigma_range,
                                         sensor.sigma_angle)
         points = clean

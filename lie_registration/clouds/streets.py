@@ -6,7 +6,9 @@ The worlds of simulated drives: a town of street blocks, and a tunnel.
   centimetre roughness; building blocks along every street with gaps and
   an occasional tower on top; parked cars along the kerbs; poles; trees
   whose crowns are rough (a noisy sphere plus loose leaf triangles that
-  rays pass between); moving cars circling blocks in both directions, on
+  rays pass between); facades with ledges and pilasters; street sides
+  that are parks (trees and a hedge, no buildings); bins and benches;
+  moving cars circling blocks in both directions, on
   the right-hand lane.  Routes: ``"block"`` (one block, each lap revisits
   the start) and ``"figure8"`` (around two neighbouring blocks, through
   the start twice a lap; left and right turns).
@@ -29,6 +31,8 @@ from lie_registration.clouds.world import (CAR_SIZES, LABELS, Mesh,
 # Street layout (m): setback of the facades from the street centreline,
 # lane offset of moving cars, kerb offset of parked cars, poles, trees.
 FACADE, LANE, KERB, POLE, TREE = 9.0, 3.5, 5.5, 7.0, 7.6
+STOREY = 3.2               # storey height: facade ledges (m)
+PARK = 0.15                # share of street sides that are parks
 MARGIN = 50.0              # ground beyond the outer streets (m)
 TURN_RADIUS = 12.0         # fillet radius of the routes (m)
 CAR_TURN_RADIUS = 6.0
@@ -49,26 +53,49 @@ def _street_row(rng, a, b, offset, normal, along, spacing, make) -> list:
     return parts
 
 
+def _building(rng, centre, run, depth, height, yaw, front) -> List[Mesh]:
+    """
+    Return a building block: a box, an odd tower, facade relief.
+
+    Relief on the street side (``front`` is the unit vector from the
+    building towards the street): storey ledges (0.35 m deep) on half of
+    the buildings, pilasters (vertical strips) every few metres on a
+    third, so facades are not bare planes.
+    """
+    parts = [box((run, depth, height), centre, -0.5, yaw, "building")]
+    if rng.random() < 0.25 and run > 10:
+        parts.append(box((0.6 * run, 0.6 * depth, rng.uniform(3, 10)),
+                         centre - front * 0.2 * depth, height - 0.5, yaw,
+                         "building"))
+    face = centre + front * depth / 2
+    if rng.random() < 0.5:
+        for z in np.arange(STOREY, height - 1.0, STOREY):
+            parts.append(box((run, 0.7, 0.25), face, z, yaw, "building"))
+    if rng.random() < 0.35:
+        along = np.array([np.cos(yaw), np.sin(yaw)])
+        for u in np.arange(-run / 2 + 0.5, run / 2, rng.uniform(3.0, 5.0)):
+            parts.append(box((0.5, 0.4, height), face + along * u, -0.5, yaw,
+                             "building"))
+    return parts
+
+
 def _street_side(rng, p0, p1, side: float, trees: bool) -> List[Mesh]:
-    """Return the buildings, parked cars, poles and trees of a street side."""
+    """Return the buildings (or a park), cars, poles, trees of a street side."""
     d = p1 - p0
     length = np.linalg.norm(d)
     along = d / length
     normal = side * np.array([-along[1], along[0]])
     yaw = np.arctan2(along[1], along[0])
     parts = []
+    park = rng.random() < PARK
     s = FACADE + rng.uniform(0, 3)
-    while s < length - FACADE:                          # buildings
+    while not park and s < length - FACADE:             # buildings
         run = min(rng.uniform(8, 25), length - FACADE - s)
         depth, height = rng.uniform(8, 15), rng.choice([
             rng.uniform(4, 9), rng.uniform(9, 16), rng.uniform(16, 25)])
         centre = p0 + along * (s + run / 2) + normal * (
             FACADE + rng.uniform(0, 1.5) + depth / 2)
-        parts.append(box((run, depth, height), centre, -0.5, yaw, "building"))
-        if rng.random() < 0.25 and run > 10:
-            parts.append(box((0.6 * run, 0.6 * depth, rng.uniform(3, 10)),
-                             centre + normal * 0.2 * depth, height - 0.5, yaw,
-                             "building"))
+        parts += _building(rng, centre, run, depth, height, yaw, -normal)
         gap = rng.uniform(0, 5) if rng.random() > 0.15 else rng.uniform(10, 20)
         s += run + gap
     lo, hi = TURN_RADIUS + 2, length - TURN_RADIUS - 2
@@ -78,16 +105,26 @@ def _street_side(rng, p0, p1, side: float, trees: bool) -> List[Mesh]:
             size = CAR_SIZES[rng.integers(len(CAR_SIZES))]
             parts.append(_car_at(size, p0 + w, yaw + rng.normal(0, .03),
                                  "parked_car"))
-    parts += _street_row(rng, lo, hi, POLE, normal, along, 30.0, lambda q, _:
-                         cylinder(rng.uniform(0.08, 0.15), rng.uniform(5, 8),
-                                  p0 + q, -0.3, "pole"))
-    if trees:
+    for q in _street_row(rng, lo, hi, POLE, normal, along, 30.0,
+                         lambda q, _: p0 + q):
+        parts.append(cylinder(rng.uniform(0.08, 0.15), rng.uniform(5, 8), q,
+                              -0.3, "pole"))
+        if rng.random() < 0.4:                          # a bin or a bench
+            parts.append(cylinder(0.3, 1.0, q + along * 1.5, -0.3,
+                                  "furniture") if rng.random() < 0.5 else
+                         box((1.8, 0.5, 0.8), q - along * 2.5 + normal * 0.5,
+                             -0.3, yaw, "furniture"))
+    if trees or park:
         for q in _street_row(rng, lo, hi, TREE, normal, along, 11.0,
-                             lambda q, _: q):
+                             lambda q, _: p0 + q):
             h, r = rng.uniform(2.2, 3.5), rng.uniform(1.5, 2.8)
-            parts.append(cylinder(rng.uniform(0.12, 0.3), h + r * 0.5,
-                                  p0 + q, -0.3, "vegetation"))
-            parts.append(crown(np.r_[p0 + q, h + r], r, rng))
+            parts.append(cylinder(rng.uniform(0.12, 0.3), h + r * 0.5, q,
+                                  -0.3, "vegetation"))
+            parts.append(crown(np.r_[q, h + r], r, rng))
+    if park:                                            # a hedge behind
+        for u in np.arange(lo, hi, 1.2):
+            parts.append(crown(np.r_[p0 + along * u + normal * (FACADE + 1),
+                                     0.6], 0.8, rng, leaves=40))
     return parts
 
 

@@ -20,7 +20,7 @@ from lie_registration.errors import LieRegistrationError
 from lie_registration.clouds.paths import Path
 
 LABELS = {"ground": 1, "building": 2, "parked_car": 3, "moving_car": 4,
-          "pole": 5, "vegetation": 6, "wall": 7}
+          "pole": 5, "vegetation": 6, "wall": 7, "furniture": 8}
 GROUND_CELL = 1.0          # ground grid spacing (m)
 GROUND_ROUGHNESS = 0.015   # per-vertex height noise (m)
 
