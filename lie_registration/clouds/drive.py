@@ -1,6 +1,5 @@
 """
-A spinning multi-beam LiDAR (lidar.py) driven through a World: scans with
-their truth.
+A spinning LiDAR (lidar.py) driven through a World: scans and their truth.
 
 Motion.  ``Trajectory`` is the continuous-time pose of the sensor: a Path
 driven at constant speed (yaw rate v/radius in turns), z the terrain
