@@ -41,7 +41,7 @@
     correspondence:
       # kiss-icp (find pairs) or index (clouds of equal size, pair i with i)
       method: kiss-icp
-      # voxel of the KISS-ICP map and of its source downsampling; 0: twice preprocess.voxel_size (KISS-ICP's 1 m for a 100 m street) [m]
+      # voxel of the KISS-ICP map and of its source downsampling; 0: the larger of twice preprocess.voxel_size and a 40th of the target's extent [m]
       kiss_voxel_size: 0.0
       # KISS-ICP adaptive threshold before any motion is seen; pairs farther than 3x the threshold are not formed; 0: the larger of 4 voxels and a 20th of the target's extent [m]
       initial_threshold: 0.0
@@ -118,6 +118,11 @@
       scale_hypotheses: 2
       # ratio between scale hypotheses
       scale_factor: 1.25
+    odometry:
+      # what each frame estimates: rigid (LiDAR) or similarity (visual and monocular clouds whose scale drifts; the accumulated scale goes on ~/scale)
+      model: rigid
+      # correct the motion during a sweep from per-point times (field t, time, timestamp or offset_time) with the constant-velocity motion; clouds without times are registered as they are
+      deskew: true
     node:
       # pair: register source/points to target/points; sequential: each points cloud to the previous one
       mode: pair
@@ -131,19 +136,23 @@
       publish_tf: true
       # publish the source cloud mapped into the target frame on ~/aligned
       publish_aligned: false
-      # sequential mode: parent frame of the accumulated pose (the first cloud's pose)
-      odom_frame: odom
+      # sequential mode: parent frame of the odometry (the base frame's pose at the first cloud); not odom, which wheel odometry or an EKF publishes
+      odom_frame: odom_lidar
       # pairs waiting for the registration worker; newest win, older ones are dropped and counted
       worker_queue: 2
       # largest total size of the clouds waiting to be paired; beyond it the oldest are dropped and counted [MB]
       queue_megabytes: 256.0
       # period of the steady /diagnostics status with the counters (each pair also gets its own) [s]
       diagnostics_period: 1.0
-      # sequential mode: child frame of ~/odom and of the odometry on /tf (empty: the cloud's frame)
+      # sequential mode: the frame whose motion every output gives, child of odom_frame (empty: the cloud's frame); its mount comes from tf (tf2_ros) or else from sensor_to_base
       base_frame: ''
-      # sequential mode: pose of the sensor in base_frame, x y z qx qy qz qw (m, unit quaternion)
-      sensor_to_base: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+      # sequential mode: pose of the sensor in base_frame, x y z qx qy qz qw (m, unit quaternion), where tf2_ros is not importable; empty: not given
+      sensor_to_base: []
       # sequential mode: broadcast odom_frame -> base_frame on /tf
       publish_odom_tf: true
+      # sequential mode: broadcast base_frame -> odom_frame instead (for a base that already has a parent, e.g. from an EKF)
+      invert_odom_tf: false
+      # sequential mode: a frame whose tf to base_frame (e.g. an EKF's odom) gives the motion prior between clouds (needs tf2_ros); empty: constant velocity
+      prior_frame: ''
       # sequential mode: broadcast sensor_to_base on /tf_static (base_frame -> cloud frame), for set-ups without robot_state_publisher
       publish_extrinsic_tf: false

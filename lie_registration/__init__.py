@@ -8,7 +8,7 @@ here imports rclpy::
     from lie_registration import (estimate_similarity, closed_form_similarity,
                                   robust_similarity, SimilarityEstimate,
                                   Cloud, register, RegistrationConfig,
-                                  RegistrationResult)
+                                  RegistrationResult, Odometry)
 
 The package's rooms, imports pointing down only (test/test_layout.py):
 apps -> ros -> rosmsg -> registration, vision -> clouds -> estimation.
@@ -31,6 +31,8 @@ if TYPE_CHECKING:    # what editors and type checkers resolve (py.typed)
     from lie_registration.estimation.robust import robust_similarity
     from lie_registration.estimation.similarity import estimate_similarity
     from lie_registration.registration.config import RegistrationConfig
+    from lie_registration.registration.odometry import (Odometry,
+                                                        OdometryStep)
     from lie_registration.registration.pipeline import (RegistrationError,
                                                         RegistrationResult,
                                                         register)
@@ -48,12 +50,16 @@ _PUBLIC = {
     "RegistrationResult": "lie_registration.registration.pipeline",
     "RegistrationError": "lie_registration.registration.pipeline",
     "RegistrationConfig": "lie_registration.registration.config",
+    "Odometry": "lie_registration.registration.odometry",
+    "OdometryStep": "lie_registration.registration.odometry",
 }
 
 __all__ = [
     "Cloud",
     "EstimationInputError",
     "LieRegistrationError",
+    "Odometry",
+    "OdometryStep",
     "RegistrationConfig",
     "RegistrationError",
     "RegistrationResult",

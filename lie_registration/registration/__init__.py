@@ -8,6 +8,8 @@ Registration of two clouds without given correspondences.
 * pipeline.py: register(), the outer associate-and-estimate loop.
 * features.py: the global start (FPFH matches, robust estimate with scale);
   robust_paths.py: index pairs with outliers, the global fallback.
+* odometry.py: Odometry, each cloud of a sequence registered to a local map
+  (localmap.py, scan_to_map.py; deskew.py, motion.py, degeneracy.py).
 """
 
 from lie_registration._lazy import exports
@@ -18,6 +20,8 @@ _PUBLIC = {
     "RegistrationError": __name__ + ".pipeline",
     "RegistrationConfig": __name__ + ".config",
     "ConfigError": __name__ + ".config",
+    "Odometry": __name__ + ".odometry",
+    "OdometryStep": __name__ + ".odometry",
 }
 
 __all__ = sorted(_PUBLIC)

@@ -10,11 +10,10 @@ mapped into the sensor frame at the reference instant:
     p_ref = T(tau_i) p_i,    T(tau) = exp((tau / dt) log(M))
 
 with M the motion of the last step (previous <- current over dt seconds,
-constant velocity) and exp/log those of SE(3): ``T(tau)`` rotates by
-``exp((tau/dt) w)`` and translates by ``V((tau/dt) w) (tau/dt) v`` with
-``(w, v)`` the twist of M (``t = V(w) v``, V the left Jacobian of SO(3)).
-Every point shares the axis of w, so Rodrigues' formula is evaluated per
-point without a (N, 3, 3) array.
+constant velocity) and exp/log those of SE(3) (motion.py): ``T(tau)``
+rotates by ``exp((tau/dt) w)`` and translates by ``V((tau/dt) w) (tau/dt)
+v``.  Every point shares the axis of w, so Rodrigues' formula is evaluated
+per point without a (N, 3, 3) array.
 
 Times (``point_times``) come from the first per-point field named ``t``,
 ``time``, ``timestamp`` or ``offset_time`` (Ouster, Velodyne, Hesai,
@@ -31,16 +30,16 @@ from typing import Optional
 
 import numpy as np
 
-from lie_registration.estimation import so3
+from lie_registration.estimation import kernels as _switch
 from lie_registration.estimation.estimate import SimilarityEstimate
+from lie_registration.registration import kernels
+from lie_registration.registration.motion import SMALL_ANGLE, twist
 
 TIME_FIELDS = ("t", "time", "timestamp", "offset_time")
 # A float time field spanning more than this is in nanoseconds.
 MAX_SWEEP_S = 10.0
 # Times beyond this many seconds count from an epoch, not from the stamp.
 MIN_ABSOLUTE_S = 1e6
-# Below this rotation (rad) the Taylor branch of V is used.
-SMALL_ANGLE = 1e-6
 
 
 class TimeFieldError(ValueError):
@@ -101,21 +100,6 @@ def seconds(values: np.ndarray, stamp_ns: Optional[int],
     return rel + (offset - int(stamp_ns) * 1e-9)
 
 
-def twist(motion: SimilarityEstimate):
-    """Return (w, v) of a rigid motion: R = exp(w), t = V(w) v."""
-    w = so3.log(motion.rotation)
-    return w, np.linalg.solve(_left_jacobian(w), motion.translation)
-
-
-def _left_jacobian(w: np.ndarray) -> np.ndarray:
-    theta = float(np.linalg.norm(w))
-    k = so3.hat(w)
-    if theta < SMALL_ANGLE:
-        return np.eye(3) + 0.5 * k + k @ k / 6.0
-    return (np.eye(3) + (1.0 - np.cos(theta)) / theta ** 2 * k
-            + (theta - np.sin(theta)) / theta ** 3 * k @ k)
-
-
 def deskew(points: np.ndarray, times: np.ndarray, motion: SimilarityEstimate,
            dt: float) -> np.ndarray:
     """
@@ -129,8 +113,16 @@ def deskew(points: np.ndarray, times: np.ndarray, motion: SimilarityEstimate,
     """
     a = np.asarray(times, dtype=np.float64) / float(dt)
     w, v = twist(motion)
-    theta = float(np.linalg.norm(w))
     p = np.asarray(points, dtype=np.float64)
+    if _switch.ENABLED and float(np.linalg.norm(w)) >= SMALL_ANGLE:
+        return kernels.deskew(p, a, w, v)
+    return deskew_numpy(p, a, w, v)
+
+
+def deskew_numpy(p: np.ndarray, a: np.ndarray, w: np.ndarray,
+                 v: np.ndarray) -> np.ndarray:
+    """Twin of kernels.deskew: ``exp(a_i (w, v)) p_i`` for every point."""
+    theta = float(np.linalg.norm(w))
     if theta < SMALL_ANGLE:
         # R = I + a [w]x, t = a v + a^2 / 2 w x v (first order in w).
         wxv = np.cross(w, v)
@@ -151,3 +143,59 @@ def deskew(points: np.ndarray, times: np.ndarray, motion: SimilarityEstimate,
     shift = (a[:, None] * v + ((1.0 - c) / theta ** 2)[:, None] * wxv
              + ((phi - s) / theta ** 3)[:, None] * wxwxv)
     return rotated + shift
+
+
+def deskew_covariance(points: np.ndarray, tau: np.ndarray, dt: float,
+                      estimate: SimilarityEstimate, points_cov: np.ndarray,
+                      map_means: np.ndarray, map_cov: np.ndarray, pairs,
+                      stiffness: np.ndarray, motion_cov: np.ndarray,
+                      sample: int = 2000, seed: int = 0) -> np.ndarray:
+    """
+    Return the (7, 7) covariance a sweep's unknown motion leaves in its pose.
+
+    Deskewing assumes the last step's velocity; the sweep's own differs by
+    ``delta`` (covariance ``motion_cov``, 6x6 of (w, v) per frame), which
+    moves point i by ``a_i [-[p_i]x, I] delta`` (``a_i = tau_i / dt``, its
+    time from the sweep's middle in frames).  To first order the fixed
+    point of the registration moves by ``A^-1 G delta`` with
+
+        G = sum_i a_i J_i^T W_i R [-[p_i]x, I],   J_i = [[R p_i]x, -I]
+
+    (the change of the gradient of J over the pairs, W_i the pair's
+    weight) and A the stiffness of association (uncertainty.py), so the
+    pose gains ``A^-1 G Q G^T A^-T``.  All points move together, so this is
+    no noise the sandwich of the residuals could see.  G is summed over a
+    random ``sample`` of the pairs and scaled to all of them.
+
+    :param points: (N, 3) the scan (sensor frame) as registered.
+    :param tau: (N,) each point's time from the sweep's middle (s).
+    :param pairs: the final pairs (``.source`` into points, ``.target``
+        into the map's means).
+    :param stiffness: (7, 7) A, regularized, of the estimate.
+    """
+    from lie_registration.estimation import so3
+    si, ti = np.asarray(pairs.source), np.asarray(pairs.target)
+    if len(si) > sample:
+        pick = np.random.default_rng(seed).choice(len(si), sample,
+                                                  replace=False)
+        si, ti, scale = si[pick], ti[pick], len(pairs.source) / sample
+    else:
+        scale = 1.0
+    r, s = estimate.rotation, estimate.scale
+    p = points[si]
+    q = s * p @ r.T
+    w = np.linalg.inv(estimate.apply_covariances(points_cov[si])
+                      + map_cov[ti])
+    a = tau[si] / dt
+    jac = np.concatenate([so3.hat(q), np.broadcast_to(-np.eye(3),
+                                                      q.shape + (3,))], 2)
+    move = np.concatenate([-so3.hat(p), np.broadcast_to(np.eye(3),
+                                                        p.shape + (3,))], 2)
+    rm = np.einsum("ij,njk->nik", s * r, move)
+    g = scale * np.einsum("n,nji,njk,nkl->il", a, jac, w, rm)
+    idx = np.flatnonzero(np.diag(stiffness))
+    a_inv = np.linalg.inv(stiffness[np.ix_(idx, idx)])
+    resp = a_inv @ g[idx]
+    out = np.zeros((7, 7))
+    out[np.ix_(idx, idx)] = resp @ motion_cov @ resp.T
+    return 0.5 * (out + out.T)

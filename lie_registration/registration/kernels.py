@@ -12,9 +12,12 @@ covariances.  The kernels work on those arrays in place:
   point (the sensor); twin: ``localmap.remove_far_numpy``.
 * ``rebuild``: refill the open-addressing table from the live voxels
   (after removals, or when the table grew).
+* ``deskew``: each point moved by the twist scaled to its time; twin:
+  ``deskew.deskew_numpy``.
 * ``nearest``: for each query the valid voxel whose mean is nearest,
   among the voxels its ball of ``max_distance`` touches (at most the 27
-  around it); twin: ``localmap.nearest_numpy``.  It reads one row of
+  around it, 125 for far distances: ``reach``); twin:
+  ``localmap.nearest_numpy``.  It reads one row of
   ``cells`` per voxel (key, valid, mean: one cache line), since the
   lookups of a query scatter over the map.
 
@@ -33,6 +36,8 @@ import numpy as np
 from lie_registration.clouds.kernels import _slot
 from lie_registration.estimation.kernels import _c, jit
 
+# Pair distances beyond this many voxels search two cells each way.
+FAR_DISTANCE = 1.5
 # Upper-triangle order of the 3x3 sums: xx xy xz yy yz zz.
 _UPPER_A = (0, 0, 0, 1, 1, 2)
 _UPPER_B = (0, 1, 2, 1, 2, 2)
@@ -48,7 +53,7 @@ def _place(table, kx, ky, kz, mask, g):
 
 @jit
 def _insert(table, cells, count, s1, s2, s3, dirty, alive, free, nfree,
-            nused, points, covs, inv_voxel, voxel, capacity, mask):
+            nused, points, covs, inv_voxel, voxel, capacity, mask, frame):
     added = 0
     for i in range(points.shape[0]):
         kx = np.int64(math.floor(points[i, 0] * inv_voxel))
@@ -64,6 +69,7 @@ def _insert(table, cells, count, s1, s2, s3, dirty, alive, free, nfree,
                 nused += 1
             cells[g, 0], cells[g, 1], cells[g, 2] = kx, ky, kz
             cells[g, 3] = 0.0
+            cells[g, 7] = frame
             count[g] = 0
             for a in range(3):
                 s1[g, a] = 0.0
@@ -74,6 +80,8 @@ def _insert(table, cells, count, s1, s2, s3, dirty, alive, free, nfree,
             _place(table, kx, ky, kz, mask, g)
         if count[g] >= capacity:
             continue
+        # The mean frame of the voxel's points (the frames its error is of).
+        cells[g, 7] = (cells[g, 7] * count[g] + frame) / (count[g] + 1)
         d0 = points[i, 0] - kx * voxel
         d1 = points[i, 1] - ky * voxel
         d2 = points[i, 2] - kz * voxel
@@ -91,13 +99,13 @@ def _insert(table, cells, count, s1, s2, s3, dirty, alive, free, nfree,
     return nused, nfree, added
 
 
-def insert(state, points, covs):
-    """Add points (M, 3) and covariances (M, 3, 3) to the map arrays."""
+def insert(state, points, covs, frame=0):
+    """Add points (M, 3) and covariances (M, 3, 3); new voxels get frame."""
     s = state
     s.nused, s.nfree, added = _insert(
         s.table, s.cells, s.count, s.s1, s.s2, s.s3, s.dirty, s.alive,
         s.free, s.nfree, s.nused, _c(points), _c(covs), 1.0 / s.voxel,
-        s.voxel, s.capacity, np.uint64(len(s.table) - 1))
+        s.voxel, s.capacity, np.uint64(len(s.table) - 1), float(frame))
     return added
 
 
@@ -159,7 +167,7 @@ def _find_cell(table, cells, kx, ky, kz, mask):
 
 
 @jit
-def _nearest(table, cells, queries, inv_voxel, max_distance, mask):
+def _nearest(table, cells, queries, inv_voxel, max_distance, reach, mask):
     q = queries.shape[0]
     best = np.full(q, -1, dtype=np.int64)
     best_d2 = np.full(q, np.inf)
@@ -169,12 +177,12 @@ def _nearest(table, cells, queries, inv_voxel, max_distance, mask):
         cx = math.floor(x * inv_voxel)
         cy = math.floor(y * inv_voxel)
         cz = math.floor(z * inv_voxel)
-        lo = (max(math.floor((x - max_distance) * inv_voxel), cx - 1),
-              max(math.floor((y - max_distance) * inv_voxel), cy - 1),
-              max(math.floor((z - max_distance) * inv_voxel), cz - 1))
-        hi = (min(math.floor((x + max_distance) * inv_voxel), cx + 1),
-              min(math.floor((y + max_distance) * inv_voxel), cy + 1),
-              min(math.floor((z + max_distance) * inv_voxel), cz + 1))
+        lo = (max(math.floor((x - max_distance) * inv_voxel), cx - reach),
+              max(math.floor((y - max_distance) * inv_voxel), cy - reach),
+              max(math.floor((z - max_distance) * inv_voxel), cz - reach))
+        hi = (min(math.floor((x + max_distance) * inv_voxel), cx + reach),
+              min(math.floor((y + max_distance) * inv_voxel), cy + reach),
+              min(math.floor((z + max_distance) * inv_voxel), cz + reach))
         found = -1
         found_d2 = np.inf
         for kx in range(lo[0], hi[0] + 1):
@@ -198,7 +206,56 @@ def nearest(state, queries, max_distance):
     """Return (voxel (Q,) or -1, squared distance (Q,)) of each query."""
     s = state
     return _nearest(s.table, s.cells, _c(queries), 1.0 / s.voxel,
-                    float(max_distance), np.uint64(len(s.table) - 1))
+                    float(max_distance), reach(max_distance, s.voxel),
+                    np.uint64(len(s.table) - 1))
+
+
+def reach(max_distance: float, voxel: float) -> int:
+    """
+    Return how many cells each way a query's search spans.
+
+    One (the 27 around it, KISS-ICP's search) while the pair distance is
+    within FAR_DISTANCE voxels; two (125) beyond: a frame that starts far
+    off (a turn's first sweep, 5 deg of yaw: 2 m at 25 m) finds its
+    surfaces there, where one cell each way left it crawling.
+    """
+    return 2 if max_distance > FAR_DISTANCE * voxel else 1
+
+
+@jit
+def _deskew(points, a, axis, theta, v, wxv, wxwxv):
+    n = points.shape[0]
+    out = np.empty((n, 3))
+    for i in range(n):
+        phi = a[i] * theta
+        c, s = math.cos(phi), math.sin(phi)
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        kx = axis[1] * z - axis[2] * y
+        ky = axis[2] * x - axis[0] * z
+        kz = axis[0] * y - axis[1] * x
+        kd = (x * axis[0] + y * axis[1] + z * axis[2]) * (1.0 - c)
+        f1 = (1.0 - c) / (theta * theta)
+        f2 = (phi - s) / (theta * theta * theta)
+        out[i, 0] = (x * c + kx * s + kd * axis[0] + a[i] * v[0]
+                     + f1 * wxv[0] + f2 * wxwxv[0])
+        out[i, 1] = (y * c + ky * s + kd * axis[1] + a[i] * v[1]
+                     + f1 * wxv[1] + f2 * wxwxv[1])
+        out[i, 2] = (z * c + kz * s + kd * axis[2] + a[i] * v[2]
+                     + f1 * wxv[2] + f2 * wxwxv[2])
+    return out
+
+
+def deskew(points, a, w, v):
+    """
+    Return ``exp(a_i (w, v)) p_i`` per point: SE(3) of a shared twist.
+
+    Rodrigues about the twist's axis and ``V(a w) a v`` (deskew.py); twin:
+    ``deskew.deskew_numpy``.  Needs |w| >= deskew.SMALL_ANGLE.
+    """
+    theta = float(np.linalg.norm(w))
+    wxv = np.cross(w, v)
+    return _deskew(_c(points), _c(a), _c(w / theta), theta, _c(v), wxv,
+                   np.cross(w, wxv))
 
 
 def warm_up() -> float:
@@ -211,4 +268,5 @@ def warm_up() -> float:
     m.insert(pts, np.tile(np.eye(3) * 1e-4, (16, 1, 1)))
     m.remove_far(np.zeros(3))
     m.nearest(pts, 1.0)
+    deskew(pts, np.zeros(16), np.array([0.0, 0.0, 0.1]), np.ones(3))
     return time.perf_counter() - t0

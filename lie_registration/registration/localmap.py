@@ -60,7 +60,7 @@ class _State:
     dirty: np.ndarray      # (V,) changed since the Gaussians were made
     alive: np.ndarray      # (V,)
     free: np.ndarray       # (V,) ids of freed voxels (the first nfree)
-    cells: np.ndarray      # (V, 8) key (integers), valid (1/0), mean
+    cells: np.ndarray      # (V, 8) key (integers), valid, mean, frame
     mean: np.ndarray       # (V, 3)
     pair: np.ndarray       # (V, 3, 3)
     valid: np.ndarray      # (V,) alive with >= MIN_POINTS points
@@ -136,16 +136,32 @@ class LocalMap:
         if _switch.ENABLED:
             kernels.rebuild(self._s)
 
-    def insert(self, points: np.ndarray, covariances: np.ndarray) -> int:
-        """Add points (odometry frame) and covariances; return how many."""
+    def insert(self, points: np.ndarray, covariances: np.ndarray,
+               frame: int = 0) -> int:
+        """
+        Add points (odometry frame) and covariances; return how many.
+
+        Each voxel keeps the mean of its points' ``frame`` (``frames``).
+        """
         points = np.ascontiguousarray(points, dtype=np.float64)
         self._reserve(len(points))
         if _switch.ENABLED:
-            added = kernels.insert(self._s, points, covariances)
+            added = kernels.insert(self._s, points, covariances, frame)
         else:
-            added = insert_numpy(self._s, points, covariances)
+            added = insert_numpy(self._s, points, covariances, frame)
         self._refresh()
         return added
+
+    def frames(self, voxels: np.ndarray) -> np.ndarray:
+        """Return each voxel's mean frame, rounded: whose pose it carries."""
+        return np.rint(self._s.cells[np.asarray(voxels), 7]).astype(np.int64)
+
+    def oldest(self) -> int:
+        """Return the earliest mean frame of a live voxel."""
+        s = self._s
+        live = s.alive[:s.nused]
+        return int(np.rint(s.cells[:s.nused, 7][live].min())) \
+            if live.any() else 0
 
     def remove_far(self, origin: np.ndarray) -> int:
         """Drop the voxels farther than radius from origin; return how many."""
@@ -227,7 +243,7 @@ def _pack(keys: np.ndarray) -> np.ndarray:
     return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
 
 
-def insert_numpy(s: _State, points, covs) -> int:
+def insert_numpy(s: _State, points, covs, frame=0) -> int:
     """Twin of kernels.insert (one point at a time, in order)."""
     keys = np.floor(points / s.voxel).astype(np.int64)
     added = 0
@@ -242,11 +258,14 @@ def insert_numpy(s: _State, points, covs) -> int:
                 s.nused += 1
             s.cells[g, :3] = keys[i]
             s.cells[g, 3] = 0.0
+            s.cells[g, 7] = frame
             s.count[g] = 0
             s.s1[g] = s.s2[g] = s.s3[g] = 0.0
             s.alive[g] = True
         if s.count[g] >= s.capacity:
             continue
+        s.cells[g, 7] = (s.cells[g, 7] * s.count[g] + frame) / (s.count[g]
+                                                                + 1)
         d = points[i] - keys[i] * s.voxel
         s.s1[g] += d
         s.s2[g] += [d[a] * d[b] for a, b in _UPPER]
@@ -271,7 +290,7 @@ def remove_far_numpy(s: _State, origin, radius) -> int:
 
 
 def nearest_numpy(s: _State, queries, max_distance):
-    """Twin of kernels.nearest (all 27 neighbours, ball-clipped)."""
+    """Twin of kernels.nearest (the neighbours of kernels.reach, clipped)."""
     queries = np.asarray(queries, dtype=np.float64)
     q = len(queries)
     best = np.full(q, -1, np.int64)
@@ -279,10 +298,12 @@ def nearest_numpy(s: _State, queries, max_distance):
     if not q:
         return best, best_d2
     cell = np.floor(queries / s.voxel).astype(np.int64)
-    lo = np.maximum(np.floor((queries - max_distance) / s.voxel), cell - 1)
-    hi = np.minimum(np.floor((queries + max_distance) / s.voxel), cell + 1)
+    r = kernels.reach(max_distance, s.voxel)
+    lo = np.maximum(np.floor((queries - max_distance) / s.voxel), cell - r)
+    hi = np.minimum(np.floor((queries + max_distance) / s.voxel), cell + r)
     limit = max_distance ** 2
-    for off in np.stack(np.meshgrid(*[[-1, 0, 1]] * 3, indexing="ij"),
+    steps = np.arange(-r, r + 1)
+    for off in np.stack(np.meshgrid(steps, steps, steps, indexing="ij"),
                         -1).reshape(-1, 3):
         k = cell + off
         inside = np.all((k >= lo) & (k <= hi), axis=1)

@@ -36,14 +36,15 @@ that instant (point times are offsets from it), so ``step.stamp_ns`` is the
 stamp.  A sequence without stamps (files) is taken as equally spaced.
 """
 
+import collections
 import time
-from dataclasses import dataclass, field
 from typing import Dict, List, Optional
 
 import numpy as np
 
 from lie_registration.clouds.cloud import Cloud
 from lie_registration.estimation import so3
+from lie_registration.estimation.checks import MODELS
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.threads import single_blas_thread
 from lie_registration.registration import defaults, degeneracy, deskew
@@ -51,9 +52,13 @@ from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.correspondence import KissFrontEnd
 from lie_registration.registration.errors import RegistrationError
 from lie_registration.registration.localmap import LocalMap
+from lie_registration.registration.motion import (as_estimate, bare, over,
+                                                  scaled_motion, twist)
+from lie_registration.registration.uncertainty import regularized
+from lie_registration.registration.odometry_step import OdometryStep
 from lie_registration.registration.preprocess import preprocess
-from lie_registration.registration.scan_to_map import (MapRegistration,
-                                                       register_to_map)
+from lie_registration.registration.scan_to_map import (align_to_map, finish,
+                                                       MapRegistration)
 
 # Derived voxels: the map's is the scan's extent over this, the scan's half
 # of it (KISS-ICP: a 1 m map for a 100 m sweep, points added at 0.5 m).
@@ -63,33 +68,16 @@ MAP_VOXELS_ACROSS = 100.0
 STIFFNESS_EVERY = 5
 # The time gap assumed where stamps are missing (s).
 NOMINAL_DT = 0.1
-
-
-@dataclass
-class OdometryStep:
-    """One frame of the odometry (see the module docstring for frames)."""
-
-    pose: SimilarityEstimate            # odom <- base, accumulated cov
-    motion: SimilarityEstimate          # previous <- current: the step
-    status: str                         # "ok" | "suspect" | "failed"
-    reasons: List[str]
-    stamp_ns: Optional[int]             # the instant the pose refers to
-    index: int                          # frames since the (re)start
-    registration: Optional[MapRegistration] = None
-    timing: Dict[str, float] = field(default_factory=dict)
-    deskewed: bool = False
-    reset: bool = False                 # the odometry restarted here
-
-    @property
-    def ok(self) -> bool:
-        """Whether the verdict is "ok"."""
-        return self.status == "ok"
-
-    @property
-    def covariance(self) -> np.ndarray:
-        """Return the pose's covariance: 6x6 of (w, t), 7x7 with s."""
-        n = 7 if self.pose.model == "similarity" else 6
-        return self.pose.covariance[:n, :n]
+# Deviations of the motion from the prediction kept (frames), and how many
+# make their spread count (before: the constant-velocity spread).
+DEVIATIONS = 20
+MIN_DEVIATIONS = 5
+# A frame whose motion differs from the one its sweep was deskewed with by
+# more than this (rad, m per frame) is deskewed and registered again: a
+# turn's first and last sweeps (5 deg a frame at 12 m radius), not the
+# suspension's sway (0.05-0.2 deg, the simulated drives).
+REDESKEW = (np.radians(0.5), 0.05)
+REDESKEW_ROUNDS = 2
 
 
 def odometry_voxels(cfg: RegistrationConfig, cloud: Cloud):
@@ -102,39 +90,9 @@ def odometry_voxels(cfg: RegistrationConfig, cloud: Cloud):
     return 0.5 * cell, cell
 
 
-def scaled_motion(motion: SimilarityEstimate,
-                  factor: float) -> SimilarityEstimate:
-    """
-    Return the constant-velocity prediction of a motion over factor x time.
-
-    ``exp(factor log R)``, ``factor t``, ``s^factor``: the previous motion
-    stretched to the new time gap (a busy worker may skip clouds).
-    """
-    if factor == 1.0:
-        return motion
-    return SimilarityEstimate(
-        rotation=so3.exp(factor * so3.log(motion.rotation)),
-        translation=factor * motion.translation,
-        scale=float(motion.scale ** factor), model=motion.model)
-
-
-def bare(est: SimilarityEstimate, model: Optional[str] = None
-         ) -> SimilarityEstimate:
-    """Return the motion of ``est`` alone (rotation re-orthogonalized)."""
-    return SimilarityEstimate(rotation=so3.project(est.rotation),
-                              translation=np.array(est.translation, float),
-                              scale=float(est.scale),
-                              model=model or est.model)
-
-
-def as_estimate(value, name: str) -> Optional[SimilarityEstimate]:
-    """Return a SimilarityEstimate from one or a 4x4 matrix (None stays)."""
-    if value is None or isinstance(value, SimilarityEstimate):
-        return value
-    try:
-        return SimilarityEstimate.from_matrix(value, model="rigid")
-    except ValueError as err:
-        raise ValueError(f"{name}: {err}") from None
+def _spread(times: Optional[np.ndarray]) -> bool:
+    """Whether per-point times say anything about motion in a sweep."""
+    return times is not None and len(times) > 0 and np.ptp(times) > 0
 
 
 class Odometry:
@@ -169,13 +127,27 @@ class Odometry:
         self._cfg = None
         self._voxel = 0.0
         self._front = None
-        self._pose = None           # odom <- sensor, accumulated covariance
-        self._registered = None     # the same, its registration covariance
+        # Poses odom <- sensor at each sweep's middle (module doc): the
+        # accumulated covariance, the registration's; the motion between
+        # the last two middles over dt (s); the shift middle -> stamp.
+        self._pose = None
+        self._registered = None
         self._motion = SimilarityEstimate(model=self.model)
-        self._last_stamp: Optional[int] = None
         self._last_dt: Optional[float] = None
+        self._back = SimilarityEstimate(model=self.model)
+        self._last_stamp: Optional[int] = None
+        self._last_mid = 0.0
         self._previous: Optional[MapRegistration] = None
         self._since_stiffness = STIFFNESS_EVERY
+        self._start = None          # the first cloud, times, middle
+        # Recent deviations of the motion from the prediction, (w, v) per
+        # frame: the spread of a sweep's motion around the one deskewing
+        # assumes.
+        self._deviations = collections.deque(maxlen=DEVIATIONS)
+        # Frame index -> (position, accumulated covariance) of the frames
+        # whose voxels are in the map.
+        self._history: Dict[int, tuple] = {}
+        self._first_stamp: Optional[int] = None
 
     def register_frame(self, cloud: Cloud, timestamps=None,
                        prior: Optional[SimilarityEstimate] = None
@@ -215,33 +187,86 @@ class Odometry:
                 reasons.append(f"time jumped back by {back:.3f} s (a bag "
                                f"looped or replayed?): the odometry "
                                f"restarted at this cloud")
-        dt = None if stamp is None or self._last_stamp is None else \
-            (stamp - self._last_stamp) * 1e-9
         timing: Dict[str, float] = {}
         try:
-            cloud, deskewed = self._deskew(cloud, timestamps, timing)
-            scan = self._preprocess(cloud, timing)
+            times = self._times(cloud, timestamps)
+            mid = float(np.mean(times)) if _spread(times) else 0.0
+            moving = self._pose is not None
+            scan = self._scan(cloud, times if moving else None, mid,
+                              self._motion, self._last_dt, timing)
         except (RegistrationError, ValueError) as err:
             return self._failed(stamp, str(err))
-        if self._pose is None:
+        if not moving:
             step = self._first(scan, stamp, reasons, timing)
+            self._start = (cloud, times, mid) if _spread(times) else None
         else:
-            step = self._register(scan, stamp, dt, prior, reasons, timing)
-        step.deskewed, step.reset = deskewed, restarted
+            dt = self._gap(stamp, mid, times)
+            self._sweep = (cloud, times, mid)
+            step = self._register(scan, stamp, mid, dt, prior, reasons,
+                                  timing)
+            if self._start is not None and step.status != "failed":
+                step = self._restart(cloud, times, mid, stamp, prior,
+                                     reasons, timing)
+            self._start = None
+        step.deskewed, step.reset = moving and _spread(times), restarted
         step.timing["total"] = time.perf_counter() - t_start
         return step
 
     # -- stages ------------------------------------------------------------
-    def _deskew(self, cloud: Cloud, timestamps, timing):
+    def _gap(self, stamp, mid, times) -> float:
+        """Return the seconds between the last sweep's middle and this one."""
+        if stamp is None or self._last_stamp is None:
+            return self._last_dt or (float(np.ptp(times)) if _spread(times)
+                                     else NOMINAL_DT)
+        return (stamp - self._last_stamp) * 1e-9 + mid - self._last_mid
+
+    def _scan(self, cloud: Cloud, times, mid, motion, dt, timing) -> Cloud:
+        """
+        Deskew to the sweep's middle (when times spread), preprocess.
+
+        A deskewed scan carries each point's time from the middle as the
+        attribute ``tau`` (s), for the covariance deskewing leaves.
+        """
+        if not _spread(times):
+            return self._preprocess(cloud, timing)[0]
         t0 = time.perf_counter()
-        times = self._times(cloud, timestamps)
-        if times is None or self._pose is None:
-            return cloud, False
-        span = self._last_dt or float(np.ptp(times)) or NOMINAL_DT
-        points = deskew.deskew(cloud.points, times, self._motion, span)
+        span = dt or float(np.ptp(times))
+        points = deskew.deskew(cloud.points, times - mid, motion, span)
+        cloud = Cloud.trusted(points, cloud.covariances, cloud.frame_id,
+                              cloud.stamp, cloud.covariance_kind)
         timing["deskew"] = time.perf_counter() - t0
-        return Cloud.trusted(points, cloud.covariances, cloud.frame_id,
-                             cloud.stamp, cloud.covariance_kind), True
+        scan, idx = self._preprocess(cloud, timing)
+        scan.attributes["tau"] = times[idx] - mid
+        return scan
+
+    def _restart(self, cloud, times, mid, stamp, prior, reasons, timing
+                 ) -> OdometryStep:
+        """
+        Register the first two clouds again, both deskewed.
+
+        The first sweep went into the map as it was (no motion known yet):
+        its distortion would stay in the map's full voxels for good.  With
+        the motion the second frame found, the map starts again from the
+        first cloud deskewed, and the second registers to it deskewed.
+        """
+        first, first_times, first_mid = self._start
+        motion = bare(self._motion)
+        self._last_stamp, self._last_mid = self._first_stamp, first_mid
+        dt = self._gap(stamp, mid, times)
+        self.map.clear()
+        self._history.clear()
+        self.index = 0
+        # Sweep 0's middle, from its stamp (the odometry frame's origin).
+        self._pose = over(motion, first_mid, dt)
+        self._registered = bare(self._pose)
+        self._back = over(motion, -first_mid, dt)
+        self._insert(self._scan(first, first_times, first_mid, motion, dt,
+                                timing), self._pose, timing)
+        self._motion, self._last_dt = motion, dt
+        self._sweep = (cloud, times, mid)
+        return self._register(self._scan(cloud, times, mid, motion, dt,
+                                         timing), stamp, mid, dt, prior,
+                              reasons, timing)
 
     def _times(self, cloud: Cloud, timestamps) -> Optional[np.ndarray]:
         if not self.config.odometry.deskew:
@@ -266,31 +291,35 @@ class Odometry:
                                 cfg.correspondence.max_points_per_voxel,
                                 cfg.preprocess.max_range)
             self._front = KissFrontEnd(self._cfg)
-        scan, _ = preprocess(cloud, self._cfg, self._voxel)
+        scan, idx = preprocess(cloud, self._cfg, self._voxel)
         timing["preprocess"] = time.perf_counter() - t0
         if len(scan) < 3:
             raise RegistrationError(f"the cloud has {len(scan)} points after "
                                     f"range filtering and downsampling")
-        return scan
+        return scan, idx
 
     def _first(self, scan, stamp, reasons, timing) -> OdometryStep:
         self._pose = SimilarityEstimate(model=self.model)
         self._registered = SimilarityEstimate(model=self.model)
+        self._back = SimilarityEstimate(model=self.model)
         self._insert(scan, self._pose, timing)
-        self._last_stamp = stamp
+        self._last_stamp = self._first_stamp = stamp
+        self._last_mid = 0.0
         return self._step(self._pose, SimilarityEstimate(model=self.model),
                           "suspect" if reasons else "ok", reasons, stamp,
                           None, timing)
 
-    def _register(self, scan, stamp, dt, prior, reasons, timing
+    def _register(self, scan, stamp, mid, dt, prior, reasons, timing
                   ) -> OdometryStep:
         guess, guess_cov, source = self._prediction(dt, prior)
         carry = self._previous if self._since_stiffness < STIFFNESS_EVERY \
             else None
         try:
-            reg = register_to_map(scan, self.map, guess,
-                                  3.0 * self._front.sigma, self._cfg,
-                                  self._voxel, carry)
+            aligned = align_to_map(scan, self.map, guess,
+                                   3.0 * self._front.sigma, self._cfg,
+                                   self._voxel)
+            scan, aligned = self._redeskew(scan, aligned, dt, timing)
+            reg = finish(aligned, carry)
         except RegistrationError as err:
             return self._failed(stamp, f"registration to the map: {err}")
         timing.update(reg.timing)
@@ -302,6 +331,12 @@ class Odometry:
             est = degeneracy.fuse(est, guess, guess_cov, weak)
             reasons += degeneracy.describe(weak, est.rotation, scan.frame_id,
                                            source)
+        tau = scan.attributes.get("tau")
+        if tau is not None and reg.stiffness is not None:
+            # After the geometric test: the sweep's motion is no direction
+            # the scene leaves free.
+            est.covariance = est.covariance + self._deskew_covariance(
+                scan, tau, dt, reg)
         if reasons and status == "ok":
             status = "suspect"
         if status == "failed":
@@ -310,8 +345,51 @@ class Odometry:
         self._since_stiffness = 0 if carry is None else \
             self._since_stiffness + 1
         self._previous = reg
-        return self._accept(scan, est, guess, stamp, dt, reg, status,
+        return self._accept(scan, est, guess, stamp, mid, dt, reg, status,
                             reasons, timing)
+
+    def _redeskew(self, scan, aligned, dt, timing):
+        """
+        Deskew again with the motion the frame found, while it differs.
+
+        The sweep was deskewed with the last step's motion; where the car
+        starts or ends a turn the sweep's own differs by degrees, the
+        scan is bent by it and registers to a wrong place.  With the
+        motion the registration found, deskew and align again (at most
+        REDESKEW_ROUNDS times) until the two agree within REDESKEW.
+        """
+        if "tau" not in scan.attributes:
+            return scan, aligned
+        cloud, times, mid = self._sweep
+        used = scaled_motion(self._motion, dt / self._last_dt
+                             if self._last_dt else 1.0)
+        for _ in range(REDESKEW_ROUNDS):
+            found = bare(self._pose).inverse() @ bare(aligned.estimate)
+            w, v = twist(bare(used).inverse() @ found)
+            if np.linalg.norm(w) < REDESKEW[0] and \
+                    np.linalg.norm(v) < REDESKEW[1]:
+                break
+            scan = self._scan(cloud, times, mid, found, dt, timing)
+            aligned = align_to_map(scan, self.map, bare(aligned.estimate),
+                                   3.0 * self._front.sigma, self._cfg,
+                                   self._voxel)
+            used = found
+        return scan, aligned
+
+    def _deskew_covariance(self, scan, tau, dt, reg) -> np.ndarray:
+        """The pose's covariance from the sweep's unknown motion (deskew.py)."""
+        idx = np.asarray(MODELS[self.model])
+        sub = np.ix_(idx, idx)
+        a = np.zeros((7, 7))
+        a[sub] = regularized(reg.stiffness[sub], reg.estimate.hessian[sub])[0]
+        if len(self._deviations) >= MIN_DEVIATIONS:
+            d = np.array(self._deviations)
+            q = d.T @ d / len(d)
+        else:
+            q = degeneracy.constant_velocity_covariance(dt)[:6, :6]
+        return deskew.deskew_covariance(
+            scan.points, tau, dt, reg.estimate, scan.covariances,
+            self.map.means, self.map.covariances, reg.pairs, a, q)
 
     def _prediction(self, dt, prior):
         """Return (guess, its covariance, what it is) for this frame."""
@@ -321,40 +399,71 @@ class Odometry:
             move = self.extrinsic.inverse() @ prior @ self.extrinsic
             cov = move.covariance
             if not np.any(cov):
-                cov = degeneracy.constant_velocity_covariance(
-                    dt or NOMINAL_DT)
+                cov = degeneracy.constant_velocity_covariance(dt)
             return bare(last @ bare(move, self.model)), cov, "prior"
-        factor = dt / self._last_dt if dt and self._last_dt else 1.0
+        factor = dt / self._last_dt if self._last_dt else 1.0
         move = scaled_motion(self._motion, factor)
         return (bare(last @ move),
-                degeneracy.constant_velocity_covariance(dt or NOMINAL_DT),
+                degeneracy.constant_velocity_covariance(dt),
                 "constant-velocity prediction")
 
-    def _accept(self, scan, est, guess, stamp, dt, reg, status, reasons,
-                timing) -> OdometryStep:
+    def _accept(self, scan, est, guess, stamp, mid, dt, reg, status,
+                reasons, timing) -> OdometryStep:
         """Chain an accepted registration: threshold, motion, map."""
         self._front.update(guess, bare(est))
-        previous = bare(self._pose)
-        # The step given the past (for the accumulated covariance) and the
-        # step between two independent registrations (the step's own).
-        given_past = previous.inverse() @ est
+        self._deviations.append(np.concatenate(twist(bare(guess).inverse()
+                                                     @ bare(est))))
+        # The step between two independent registrations (the step's own
+        # covariance); the pose's accumulated one from the map's frames.
         motion = self._registered.inverse() @ est
-        self._pose = self._pose @ given_past
-        self._pose.rotation = so3.project(self._pose.rotation)
+        self._pose = bare(est)
+        self._pose.covariance = self._map_covariance(est, reg) + \
+            est.covariance
         self._registered = est
         self._motion = bare(motion)
-        self._last_stamp = stamp
-        if dt:
-            self._last_dt = dt
+        back = over(self._motion, -mid, dt)
+        # Outputs at the stamps: middle -> stamp shifts with zero covariance.
+        step_out = self._back.inverse() @ motion @ back
+        self._back = back
+        self._last_stamp, self._last_mid, self._last_dt = stamp, mid, dt
         self._insert(scan, est, timing)
-        return self._step(self._pose, motion, status, reasons, stamp, reg,
-                          timing)
+        return self._step(self._pose @ back, step_out, status, reasons,
+                          stamp, reg, timing)
+
+    def _map_covariance(self, est, reg) -> np.ndarray:
+        """
+        Return the covariance of the map's frame where the scan met it.
+
+        A voxel sits where the frames that filled it put it: it carries
+        their pose error (rotation ``dw``, translation ``dt``; the voxel's
+        mean frame stands for them), which here, ``d`` away from that
+        frame, is ``(dw, dt - [d]x dw)``.
+        The scan registers to the pairs' voxels, so the map's frame under
+        it has the pair-weighted mean of those frames' covariances (mostly
+        old voxels: the error grows with how fast the map renews, not with
+        the frames).
+        """
+        frames, counts = np.unique(self.map.frames(reg.pairs.target),
+                                   return_counts=True)
+        out = np.zeros((7, 7))
+        for j, weight in zip(frames, counts / counts.sum()):
+            where, cov = self._history.get(int(j), self._history[min(
+                self._history)])
+            g = np.eye(7)
+            g[3:6, :3] = -so3.hat(est.translation - where)
+            out += weight * (g @ cov @ g.T)
+        return out
 
     def _insert(self, scan: Cloud, pose: SimilarityEstimate, timing) -> None:
         t0 = time.perf_counter()
         self.map.insert(pose.apply(scan.points),
-                        pose.apply_covariances(scan.covariances))
+                        pose.apply_covariances(scan.covariances), self.index)
         self.map.remove_far(pose.translation)
+        self._history[self.index] = (np.array(pose.translation, float),
+                                     self._pose.covariance.copy())
+        oldest = self.map.oldest()
+        for j in [j for j in self._history if j < oldest]:
+            del self._history[j]
         self.index += 1
         timing["map"] = time.perf_counter() - t0
 
@@ -369,7 +478,7 @@ class Odometry:
                             reasons, stamp, self.index, reg, timing)
 
     def _failed(self, stamp, reason: str) -> OdometryStep:
-        pose = bare(self._pose) if self._pose is not None else \
+        pose = bare(self._pose @ self._back) if self._pose is not None else \
             SimilarityEstimate(model=self.model)
         return self._step(pose, SimilarityEstimate(model=self.model),
                           "failed", [reason], stamp, None, {})

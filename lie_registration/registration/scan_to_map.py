@@ -40,6 +40,12 @@ from lie_registration.registration.localmap import LocalMap
 # Iterations of the associate-and-estimate loop (a frame starts from the
 # constant-velocity prediction, a few voxels off at most).
 MAX_ITERATIONS = 30
+# sigma_hat (absolute covariances) above which a frame is suspect.  The
+# voxels' pair covariances model where a partner lies on the surface, not
+# an exact noise: the benchmark drives give 0.95-1.1, a chi-square test
+# at 5,000 pairs refuses 1.03; residuals half again as large as the model
+# are a frame registered to something else (moving cars, a wrong basin).
+MAX_NOISE_LEVEL = 1.5
 
 
 @dataclass
@@ -113,12 +119,21 @@ class MapProblem:
         return pairs
 
 
-def register_to_map(scan: Cloud, lmap: LocalMap, guess: SimilarityEstimate,
-                    max_distance: float, cfg, voxel: float,
-                    previous: Optional["MapRegistration"] = None
-                    ) -> MapRegistration:
+@dataclass
+class Alignment:
+    """The loop's result on one scan, before its uncertainty and verdict."""
+
+    prob: MapProblem
+    state: object                   # pipeline's loop state
+    estimate: SimilarityEstimate    # the ML estimate on the settled pairs
+    guess: SimilarityEstimate
+    timing: Dict[str, float]
+
+
+def align_to_map(scan: Cloud, lmap: LocalMap, guess: SimilarityEstimate,
+                 max_distance: float, cfg, voxel: float) -> Alignment:
     """
-    Register a preprocessed scan to the map from ``guess`` (module doc).
+    Run the associate-and-estimate loop and the ML solve (stages 1-2).
 
     :param scan: the scan in its sensor frame, downsampled, covariances
         filled (registration/preprocess.py).
@@ -129,26 +144,38 @@ def register_to_map(scan: Cloud, lmap: LocalMap, guess: SimilarityEstimate,
         is the odometry's model).
     :param voxel: the scan's voxel (m): the unit of the pair distance's
         floor and of the uncertainty's steps.
-    :param previous: an earlier frame's registration whose loss of
-        stiffness is carried over (``carried_stiffness``) instead of
-        measured again; None measures it.
     :raises RegistrationError: too few pairs (the scan is off the map).
     """
     t0 = time.perf_counter()
     prob = MapProblem(scan, lmap, cfg, voxel)
     state = pipeline.associate_and_estimate(prob, guess, max_distance,
                                             MAX_ITERATIONS)
-    t1 = time.perf_counter()
     final = pipeline.estimate_on(prob, state.pairs, state.estimate)
+    return Alignment(prob, state, final, guess,
+                     dict(prob.timing, loop=time.perf_counter() - t0))
+
+
+def finish(alignment: Alignment,
+           previous: Optional[MapRegistration] = None) -> MapRegistration:
+    """
+    Return the registration with its uncertainty and verdict (stages 3-4).
+
+    :param previous: an earlier frame's registration whose loss of
+        stiffness is carried over (``carried_stiffness``) instead of
+        measured again; None measures it.
+    """
+    t1 = time.perf_counter()
+    prob, state, final = alignment.prob, alignment.state, alignment.estimate
+    scan, voxel = prob.src, prob.voxel
     extent = defaults.extent(scan.points)
     cell = verdict.cell_size(scan.points, voxel)
     stiffness = None if previous is None or previous.stiffness is None \
         else carried_stiffness(previous, final.hessian, final.model)
     final, unc, given = pipeline.settle(prob, state, final, cell, stiffness)
     t2 = time.perf_counter()
-    status, reasons, evidence = judge(prob, final, state, unc, guess,
-                                      extent)
-    timing = dict(prob.timing, loop=t1 - t0, uncertainty=t2 - t1,
+    status, reasons, evidence = judge(prob, final, state, unc,
+                                      alignment.guess, extent)
+    timing = dict(alignment.timing, uncertainty=t2 - t1,
                   verdict=time.perf_counter() - t2)
     return MapRegistration(
         final, len(state.pairs.source), state.iterations,
@@ -181,18 +208,19 @@ def judge(prob: MapProblem, est: SimilarityEstimate, state, unc,
     ev: Dict[str, float] = {}
     failed: List[str] = []
     suspect: List[str] = []
-    reach = verdict.FITNESS_VOXELS * prob.voxel
-    near, _ = prob.lmap.nearest(est.apply(prob.src.points), reach)
-    covered = float(np.mean(near >= 0)) if len(near) else 0.0
-    ev["overlap_source"] = covered
     pairs = state.pairs
-    residual = (prob.tgt.points[pairs.target]
-                - est.apply(prob.src.points[pairs.source]))
-    ev["rms_voxels"] = float(np.sqrt(np.mean(np.sum(residual ** 2, 1)))
-                             / prob.voxel)
+    residual = np.sqrt(np.sum((prob.tgt.points[pairs.target] - est.apply(
+        prob.src.points[pairs.source])) ** 2, axis=1))
+    # The scan's fraction within FITNESS_VOXELS of the map, from the final
+    # pairs (their distance is at least that: the pair distance's floor).
+    reach = verdict.FITNESS_VOXELS * prob.voxel
+    covered = float(np.count_nonzero(residual <= reach)) / max(
+        len(prob.src.points), 1)
+    ev["overlap_source"] = covered
+    ev["rms_voxels"] = float(np.sqrt(np.mean(residual ** 2)) / prob.voxel)
     ev["noise_level"] = float(est.noise_level)
     # The map covers the scan's surroundings: the scan's fraction decides.
-    verdict.overlap_evidence(covered, 0.0, ev, failed, suspect)
+    verdict.overlap_evidence(covered, None, ev, failed, suspect)
     if unc is not None:
         ev["stiffness_ratio"] = float(unc.stiffness_ratio)
         ev["groups"] = float(unc.groups)
@@ -201,5 +229,7 @@ def judge(prob: MapProblem, est: SimilarityEstimate, state, unc,
     verdict.precision_evidence(est, extent, ev, failed, suspect)
     verdict.limits_evidence(prob.cfg, est, state, True, state.iterations,
                             guess.scale, ev, suspect)
-    verdict.residual_evidence(est, prob.absolute, ev, suspect)
+    if prob.absolute and est.noise_level > MAX_NOISE_LEVEL:
+        suspect.append(f"residuals exceed the map's model: sigma_hat = "
+                       f"{est.noise_level:.3g} (1 expected)")
     return verdict.status(failed, suspect), failed + suspect, ev

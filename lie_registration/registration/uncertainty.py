@@ -140,17 +140,17 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
     h = hessian[np.ix_(idx, idx)]
     if stiffness is not None:
         stiff = stiffness
-        a, ratio = _regularized(stiff[np.ix_(idx, idx)], h)
+        a, ratio = regularized(stiff[np.ix_(idx, idx)], h)
     else:
         stiff = _stiffness(source, target, estimate, associate, gradient,
                            idx, voxel, hessian, queries, seed)
-        a, ratio = _regularized(stiff[np.ix_(idx, idx)], h)
+        a, ratio = regularized(stiff[np.ix_(idx, idx)], h)
         if not ratio >= RETRY_RATIO and max(len(source), len(target)) > \
                 queries:
             stiff = _stiffness(source, target, estimate, associate,
                                gradient, idx, voxel, hessian,
                                RETRY_FACTOR * queries, seed + 1)
-            a, ratio = _regularized(stiff[np.ix_(idx, idx)], h)
+            a, ratio = regularized(stiff[np.ix_(idx, idx)], h)
     stable = ratio > 0
     a_inv = np.linalg.inv(a)
     cov = np.zeros((7, 7))
@@ -200,7 +200,7 @@ def _stiffness(source, target, estimate, associate, gradient, idx, voxel,
     return stiff
 
 
-def _regularized(a: np.ndarray, h: np.ndarray):
+def regularized(a: np.ndarray, h: np.ndarray):
     """
     Return (A symmetrized and floored, its smallest stiffness ratio).
 

@@ -30,7 +30,7 @@ evidence.  Thresholds are the named constants below, chosen on a basin
 test of three scene kinds and checked on another (bench_trust.py).
 """
 
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 from scipy.stats import chi2
@@ -122,23 +122,29 @@ def judge(prob, est: SimilarityEstimate, state, unc, scale_settled: bool,
     return status(failed, suspect), failed + suspect, ev
 
 
-def overlap_evidence(fit_s: float, fit_t: float, ev, failed, suspect
-                     ) -> None:
+def overlap_evidence(fit_s: float, fit_t: Optional[float], ev, failed,
+                     suspect) -> None:
     """
     Judge the overlap fractions and the pairs' RMS (``ev["rms_voxels"]``).
 
     The better-covered cloud decides: a scan inside a map covers little of
-    the map but all of itself.
+    the map but all of itself.  ``fit_t`` None: the target is a map, only
+    the scan's fraction is known.
     """
-    overlap = max(fit_s, fit_t)
+    overlap = fit_s if fit_t is None else max(fit_s, fit_t)
+    within = f"within {FITNESS_VOXELS:g} voxels of the"
     if overlap < FAILED_OVERLAP:
-        failed.append(f"only {100 * overlap:.0f} % of either cloud lies "
-                      f"within {FITNESS_VOXELS:g} voxels of the other: the "
-                      "clouds do not overlap under the estimate")
+        failed.append(
+            f"only {100 * overlap:.0f} % of "
+            + ("the scan lies " + within + " map" if fit_t is None else
+               "either cloud lies " + within + " other")
+            + ": the clouds do not overlap under the estimate")
     elif overlap < SUSPECT_OVERLAP:
-        suspect.append(f"low overlap: {100 * fit_s:.0f} % of the source and "
-                       f"{100 * fit_t:.0f} % of the target lie within "
-                       f"{FITNESS_VOXELS:g} voxels of the other")
+        suspect.append(
+            f"low overlap: {100 * fit_s:.0f} % of the "
+            + ("scan lies " + within + " map" if fit_t is None else
+               f"source and {100 * fit_t:.0f} % of the target lie "
+               + within + " other"))
     if ev["rms_voxels"] > SUSPECT_RMS_VOXELS:
         suspect.append(f"the pairs are {ev['rms_voxels']:.2f} voxels apart "
                        "(RMS): the surfaces do not meet")

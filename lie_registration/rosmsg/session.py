@@ -10,14 +10,11 @@ the same numbers:
   approximate-time rules of rosmsg/sync.py (queue_size, slop); each pair is
   registered source -> target; outputs have the target frame as parent,
   the source frame as child and the source stamp.
-* sequential mode: one stream; each cloud (source) is registered to the
-  last cloud processed (target), starting from the previous motion
-  stretched to the time gap (constant velocity, as KISS-ICP does) with
-  KISS-ICP's adaptive threshold carried along; clouds older than the last
-  one are dropped and counted; the outputs are the accumulated pose ``odom_frame <- sensor``
-  at the current stamp, with its covariance propagated through the
-  compositions (and the scale accumulated, for sensors that drift in
-  scale).
+* sequential mode: one stream through lie_registration.Odometry (each
+  cloud registered to a local map, deskewed, rosmsg/sequential.py); every
+  output is the pose of ``node.base_frame`` in ``node.odom_frame`` (REP
+  105) at the cloud's stamp, the first cloud's included (the origin);
+  a stamp older than the last resets the odometry (counted, WARN).
 
 ``add(index, msg)`` returns jobs; ``process(job)`` returns an ``Outcome``:
 the result or the error, and the output messages of the given
@@ -25,15 +22,9 @@ MessageTypes (rclpy or rosbags).  Its ``level`` and ``reasons`` are what
 the pair's diagnostics say (OK, WARN with the reasons, ERROR: nothing
 else published); ``messages["tf"]``, when present, is the transform to
 broadcast on /tf (pair mode: target <- source when ``node.publish_tf``;
-sequential mode: ``odom_frame <- base_frame`` when
-``node.publish_odom_tf``).
-
-Sequential mode also gives ``messages["odom"]`` (nav_msgs/Odometry of
-``base_frame``, the cloud's frame when empty, through the extrinsic
-``node.sensor_to_base``: ``odom <- base = E S E^-1``, so the odom frame is
-the base's pose at the first cloud) and, with
-``node.publish_extrinsic_tf``, ``static_tf`` (base <- sensor) once the
-sensor frame is known.
+sequential mode: see rosmsg/sequential.py).  Sequential mode also gives
+``messages["odom"]`` (nav_msgs/Odometry) and, with
+``node.publish_extrinsic_tf``, ``static_tf`` (base <- sensor) once.
 
 Rough input is counted, not silent (``counters()``): NaN/Inf points
 dropped, clouds with an empty ``frame_id`` (their frame is named
@@ -46,15 +37,13 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Dict, Optional, Tuple
 
-from lie_registration.estimation import so3
 from lie_registration.clouds.cloud import Cloud, CloudError
-from lie_registration.registration import defaults
 from lie_registration.registration.config import RegistrationConfig
-from lie_registration.registration.odometry import scaled_motion
 from lie_registration.registration.pipeline import register, RegistrationError
 from lie_registration.rosmsg.pointcloud2 import (from_pointcloud2,
                                                  to_pointcloud2)
 from lie_registration.rosmsg import messages
+from lie_registration.rosmsg.sequential import Sequence
 from lie_registration.rosmsg.sync import ApproximateTimePairer, stamp_to_ns
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.threads import single_blas_thread
@@ -76,9 +65,9 @@ class Outcome:
 
     stamp_ns: int
     messages: Dict[str, Any] = field(default_factory=dict)
-    result: Any = None                  # RegistrationResult on success
+    result: Any = None      # RegistrationResult, or OdometryStep
     error: Optional[str] = None
-    relative: Optional[SimilarityEstimate] = None   # sequential: S_prev_cur
+    relative: Optional[SimilarityEstimate] = None   # sequential: the step
     # What transform/pose/scale carry: the pair's estimate, or in
     # sequential mode the accumulated pose.
     published: Optional[SimilarityEstimate] = None
@@ -96,8 +85,14 @@ class RegistrationSession:
 
     def __init__(self, config: RegistrationConfig,
                  types: messages.MessageTypes, node_name: str =
-                 "registration_node"):
-        """Set up the pairing for ``config.node.mode``."""
+                 "registration_node", mount_lookup=None, prior_lookup=None):
+        """
+        Set up the pairing for ``config.node.mode``.
+
+        ``mount_lookup`` and ``prior_lookup``: sequential mode's tf look-ups
+        (rosmsg/sequential.py), None without tf.  Raises ConfigError when
+        sequential mode has a base frame and no way to the sensor's mount.
+        """
         config.validate()
         self.config = config
         self.types = types
@@ -106,11 +101,8 @@ class RegistrationSession:
         self.pairer = ApproximateTimePairer(
             2, n.queue_size, n.slop, max_bytes=int(n.queue_megabytes * 1e6),
             size_of=message_bytes)
-        self.front_end = None           # sequential: KISS-ICP state
-        self.odometry: Optional[SimilarityEstimate] = None
-        self.motion = SimilarityEstimate()
-        self._previous: Optional[Tuple[int, Cloud]] = None
-        self._last_dt = 0
+        self.sequence = Sequence(config, types, mount_lookup, prior_lookup) \
+            if n.mode == "sequential" else None
         self.processed = 0
         self.failed = 0
         self.out_of_order = 0
@@ -118,14 +110,11 @@ class RegistrationSession:
         # node logs them when they first appear or change by over 10 %.
         self.derived_changed: Optional[Dict[str, float]] = None
         self._last_derived: Optional[Dict[str, float]] = None
-        self._derived_for: Optional[RegistrationConfig] = None
-        self._derived_config: Optional[RegistrationConfig] = None
         self.received = [0, 0]
         self.last_stamp: list = [None, None]
         self.nonfinite_dropped = 0
         self.unnamed_frames = 0
         self.worker_dropped = 0         # the node's worker queue
-        self.static_tf = None           # sequential: base <- sensor, once
         self._warnings: list = []
 
     # -- pairing ---------------------------------------------------------
@@ -153,8 +142,6 @@ class RegistrationSession:
         """
         Register one job from ``add`` and build the outputs.
 
-        Returns None when a sequential job only starts the chain (the
-        first cloud) or is older than the last one (dropped and counted).
         Never raises for bad data: a malformed cloud or a failed
         registration comes back as ``Outcome.error`` with an ERROR
         diagnostic, and the session goes on with the next job.
@@ -181,77 +168,44 @@ class RegistrationSession:
         return self._outcome(stamp, result, result.estimate, target.frame_id,
                              source, target, received)
 
+    @property
+    def odometry(self):
+        """Return sequential mode's Odometry (None before the first cloud)."""
+        return None if self.sequence is None else self.sequence.odometry
+
+    @property
+    def static_tf(self):
+        """Return the mount base -> sensor to put on /tf_static, once."""
+        return None if self.sequence is None else self.sequence.static_tf
+
+    @static_tf.setter
+    def static_tf(self, value) -> None:
+        if self.sequence is not None:
+            self.sequence.static_tf = value
+
     def _process_sequential(self, msg, received) -> Optional[Outcome]:
         stamp = stamp_to_ns(msg.header.stamp)
-        if self._previous is not None and stamp < self._previous[0]:
+        last = self.sequence.odometry
+        if last is not None and last._last_stamp is not None and \
+                stamp < last._last_stamp:
             self.out_of_order += 1
-            return None
         try:
             cloud = self._cloud(msg, "sensor")
         except CloudError as err:
             self.failed += 1
             return self._failure(stamp, str(err))
-        if self._previous is None:
-            self._previous = (stamp, cloud)
-            if self.config.node.publish_extrinsic_tf:
-                self.static_tf = messages.transform_stamped(
-                    self.types, self.extrinsic(), stamp,
-                    self._base_frame(cloud), cloud.frame_id)
-            return None
-        from lie_registration.registration.correspondence import KissFrontEnd
-
-        config = self._sequence_config(cloud)
-        if self.front_end is None:
-            self.front_end = KissFrontEnd(config)
-        prev_stamp, target = self._previous
-        guess = scaled_motion(self.motion, (stamp - prev_stamp)
-                              / self._last_dt if self._last_dt else 1.0)
-        try:
-            result = register(cloud, target, config, initial=guess,
-                              front_end=self.front_end)
-        except (RegistrationError, ValueError) as err:
+        step, why = self.sequence.register(cloud, stamp)
+        if step is None:
             self.failed += 1
-            return self._failure(stamp, str(err))
-        if result.status == "failed":
-            # Not chained: the next cloud registers to the last good one.
-            return self._rejected(stamp, result)
-        est = result.estimate
-        self.front_end.update(guess, est)
-        self.motion = est
-        self._last_dt = stamp - prev_stamp
-        self._previous = (stamp, cloud)
-        self.odometry = est if self.odometry is None else self.odometry @ est
-        n = self.config.node
-        out = self._outcome(stamp, result, self.odometry, n.odom_frame, cloud,
-                            target, received)
-        out.relative = est
-        e = self.extrinsic()
-        base = self._base_frame(cloud)
-        pose = e @ self.odometry @ e.inverse()
-        out.messages["odom"] = messages.odometry(
-            self.types, pose, stamp, n.odom_frame, base,
-            step=e @ est @ e.inverse(), dt_s=(stamp - prev_stamp) * 1e-9)
-        out.messages.pop("tf", None)
-        if n.publish_odom_tf:
-            out.messages["tf"] = messages.transform_stamped(
-                self.types, pose, stamp, n.odom_frame, base)
+            return self._failure(stamp, why)
+        if step.status == "failed":
+            return self._rejected(stamp, step)
+        out = self._outcome(stamp, step, step.pose,
+                            self.config.node.odom_frame, cloud, cloud,
+                            received)
+        out.messages.update(self.sequence.messages(step, cloud, stamp))
+        out.relative = step.motion
         return out
-
-    def _sequence_config(self, cloud: Cloud) -> RegistrationConfig:
-        """
-        Return the configuration of a sequence, lengths derived once.
-
-        Settings left at 0 are derived from the first cloud registered (one
-        sensor, one voxel for the whole odometry, and one KISS-ICP map
-        voxel for the adaptive threshold it keeps), again after a reset or
-        a parameter change.
-        """
-        if self._derived_for is not self.config:
-            self._derived_config, chosen = defaults.derive(self.config,
-                                                           cloud)
-            self._derived_for = self.config
-            self.derived_changed = chosen or None
-        return self._derived_config
 
     def _note_derived(self, result) -> None:
         """Remember what register() derived; flag it when it changed."""
@@ -263,15 +217,6 @@ class RegistrationSession:
                               for k in result.derived):
             self.derived_changed = dict(result.derived)
         self._last_derived = dict(result.derived)
-
-    def extrinsic(self) -> SimilarityEstimate:
-        """Return node.sensor_to_base as the rigid motion base <- sensor."""
-        v = self.config.node.sensor_to_base
-        return SimilarityEstimate(rotation=so3.from_quaternion(v[3:]),
-                                  translation=list(v[:3]), model="rigid")
-
-    def _base_frame(self, cloud: Cloud) -> str:
-        return self.config.node.base_frame or cloud.frame_id
 
     def _outcome(self, stamp, result, published, parent, source, target,
                  received) -> Outcome:
@@ -288,9 +233,10 @@ class RegistrationSession:
             t, published, stamp, parent)
         out.messages["scale"] = messages.scale_stamped(t, published, stamp,
                                                        parent)
-        if cfg.node.publish_tf:
+        pair = cfg.node.mode == "pair"      # sequential: sequential.py
+        if pair and cfg.node.publish_tf:
             out.messages["tf"] = out.messages["transform"]
-        if cfg.node.publish_aligned:
+        if pair and cfg.node.publish_aligned:
             aligned = source.transformed(result.estimate,
                                          frame_id=target.frame_id)
             out.messages["aligned"] = to_pointcloud2(
@@ -388,14 +334,12 @@ class RegistrationSession:
                 "clouds_out_of_order": str(self.out_of_order),
                 "clouds_without_frame_id": str(self.unnamed_frames),
                 "points_dropped_nonfinite": str(self.nonfinite_dropped),
-                "pairs_dropped_by_worker": str(self.worker_dropped)}
+                "pairs_dropped_by_worker": str(self.worker_dropped),
+                "odometry_resets": str(0 if self.sequence is None
+                                       else self.sequence.resets)}
 
     def reset(self) -> None:
-        """Forget queued clouds and sequential state (e.g. a time jump)."""
+        """Forget queued clouds; sequential mode starts again (counted)."""
         self.pairer.reset()
-        self.front_end = None
-        self.odometry = None
-        self.motion = SimilarityEstimate()
-        self._previous = None
-        self._last_dt = 0
-        self._derived_for = None
+        if self.sequence is not None:
+            self.sequence.reset()
