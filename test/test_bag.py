@@ -174,21 +174,21 @@ def sequential_bag(tmp_path_factory):
                       cloud_msg(scan, stamp0 + k * 10 ** 8)))
     path = tmp_path_factory.mktemp("seq") / "seq_bag"
     write_bag(path, items)
-    truth = [np.linalg.inv(poses[0]) @ p for p in poses[1:]]
+    truth = [np.linalg.inv(poses[0]) @ p for p in poses]
     return path, truth
 
 
 def test_sequential_mode_accumulates_the_pose(sequential_bag, tmp_path):
-    """Sequential mode: odom <- sensor at each stamp, from the only topic."""
+    """Sequential mode: odom_lidar <- sensor at each stamp, the only topic."""
     path, truth = sequential_bag
     cfg = RegistrationConfig()
     cfg.set("node.mode", "sequential")
     summary = bag.process_bag(path, tmp_path / "out", config=cfg,
                               csv_path=tmp_path / "seq.csv", progress=False)
-    assert summary.topics == ("/lidar/points",) and summary.pairs == 3
+    assert summary.topics == ("/lidar/points",) and summary.pairs == 4
     outputs = bag.read_outputs(summary.output)
     for out, true in zip(outputs, truth):
-        assert out.parent_frame == "odom" and out.child_frame == "lidar"
+        assert out.parent_frame == "odom_lidar" and out.child_frame == "lidar"
         assert np.linalg.norm(out.estimate.translation - true[:3, 3]) < 0.05
         rot = out.estimate.rotation.T @ true[:3, :3]
         assert np.degrees(np.arccos(min(1.0, (np.trace(rot) - 1) / 2))) < 0.3

@@ -161,10 +161,7 @@ def test_node_feeds_the_registration_node_through_dds():
         remap = ["--ros-args", "-r", "points:=/stereo/points"]
         disp_node = DisparityNode(context=ctx, cli_args=remap)
         reg = RegistrationNode(context=ctx, parameter_overrides=[
-            Parameter("node.mode", value="sequential"),
-            Parameter("preprocess.voxel_size", value=0.1),
-            Parameter("correspondence.kiss_voxel_size", value=0.2),
-            Parameter("estimation.model", value="rigid")],
+            Parameter("node.mode", value="sequential")],
             cli_args=remap)
         helper = rclpy.create_node("helper", context=ctx)
         clouds, outs = [], []
@@ -201,12 +198,15 @@ def test_node_feeds_the_registration_node_through_dds():
                 time.sleep(0.05)
         end = time.monotonic() + 30
         while time.monotonic() < end and not any(
-                o.child_frame_id == "left_optical" for o in outs):
+                o.child_frame_id == "left_optical" and o.header.stamp.sec
+                == 11 for o in outs):
             time.sleep(0.05)
         cloud = from_pointcloud2(clouds[0])
         assert cloud.covariances is not None and len(cloud) > 1000
-        mine = [o for o in outs if o.child_frame_id == "left_optical"]
-        assert mine and mine[0].header.stamp.sec == 11
+        # The first cloud is the odometry's origin, the second its motion.
+        mine = [o for o in outs if o.child_frame_id == "left_optical"
+                and o.header.stamp.sec == 11]
+        assert mine
         tr = mine[0].transform
         # The second camera is 0.2 m along +x of the first.
         assert tr.translation.x == pytest.approx(0.2, abs=0.03)

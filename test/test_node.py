@@ -199,7 +199,7 @@ def test_pair_mode_lidar_scans_with_kiss_icp_correspondences(harness):
 
 @pytest.mark.params([("node.mode", "sequential")])
 def test_sequential_mode_accumulates_odometry(harness):
-    """Each cloud registered to the previous one; odom <- sensor published."""
+    """Each cloud registered to the map; odom_lidar <- sensor published."""
     scene = simulate.urban_scene(2)
     rng = np.random.default_rng(2)
     poses = [simulate.pose(0.02 * k, (1.0 * k, 0.05 * k, 1.8))
@@ -210,23 +210,23 @@ def test_sequential_mode_accumulates_odometry(harness):
         scan = simulate.lidar_scan(scene, p, rng, outlier_fraction=0.05,
                                    frame_id="lidar", **SMALL)
         h.pubs["points"].publish(_msg(scan, (10 + k) * 10 ** 9))
-        # wait for this pair before the next cloud (the worker keeps only
-        # the newest pairs: this test wants all of them)
-        if k:
-            h.wait_for("transform", k)
-    assert len(h.got["transform"]) == 3
+        # wait for this cloud's outputs before the next cloud (the worker
+        # keeps only the newest jobs: this test wants all of them)
+        h.wait_for("transform", k + 1)
+    assert len(h.got["transform"]) == 4
     first_inv = np.linalg.inv(poses[0])
-    for k, tr in enumerate(h.got["transform"], start=1):
-        assert tr.header.frame_id == "odom" and tr.child_frame_id == "lidar"
+    for k, tr in enumerate(h.got["transform"]):
+        assert tr.header.frame_id == "odom_lidar"
+        assert tr.child_frame_id == "lidar"
         assert tr.header.stamp.sec == 10 + k
-        est = _estimate(h, k - 1)
+        est = _estimate(h, k)
         true = first_inv @ poses[k]            # odom (= first scan) <- k
-        assert np.linalg.norm(est.translation - true[:3, 3]) < 0.05 * k
-        assert so3.angle(est.rotation @ true[:3, :3].T) < 4e-3 * k
-    # covariance grows along the chain
+        assert np.linalg.norm(est.translation - true[:3, 3]) < 0.05 * k + 1e-9
+        assert so3.angle(est.rotation @ true[:3, :3].T) < 4e-3 * k + 1e-9
+    # the first pose is the origin; the covariance grows along the chain
     c = [np.trace(np.asarray(p.pose.covariance).reshape(6, 6)[:3, :3])
          for p in h.got["pose"]]
-    assert c[0] < c[1] < c[2]
+    assert c[0] == 0.0 and c[1] < c[3]
 
 
 def test_bad_messages_interleaved_with_good_ones(harness):
@@ -341,7 +341,7 @@ def test_sequential_burst_skips_clouds_without_breaking_the_chain(harness):
     # the worker take it before the burst, which may otherwise drop it too.
     h.pubs["points"].publish(_msg(scans[0], 20 * 10 ** 9))
     end = time.monotonic() + 10
-    while time.monotonic() < end and h.node._session._previous is None:
+    while time.monotonic() < end and h.node._session.odometry is None:
         time.sleep(0.01)
     for k, scan in enumerate(scans[1:], start=1):   # as fast as DDS goes
         h.pubs["points"].publish(_msg(scan, (20 + k) * 10 ** 9))
@@ -353,7 +353,7 @@ def test_sequential_burst_skips_clouds_without_breaking_the_chain(harness):
     last = h.got["transform"][-1]
     assert last.header.stamp.sec == 25
     stamps = [t.header.stamp.sec for t in h.got["transform"]]
-    assert stamps == sorted(stamps) and len(stamps) < 5
+    assert stamps == sorted(stamps) and len(stamps) < 6
     assert h.node.pairs_dropped >= 1            # the chain skipped clouds
     est = _estimate(h, len(stamps) - 1)
     true = np.linalg.inv(poses[0]) @ poses[5]

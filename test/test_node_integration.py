@@ -157,7 +157,7 @@ def test_nan_points_and_empty_frame_ids_are_counted_and_warned(make_harness):
 
 def test_sequential_odometry_with_base_frame_extrinsic_and_real_tf(
         make_harness):
-    """~/odom of base_link = E S E^-1; odom -> base_link on /tf (TFMessage)."""
+    """~/odom of base_link = E S E^-1; odom_lidar -> base_link on /tf."""
     sensor_to_base = SimilarityEstimate(
         rotation=so3.exp([0.0, 0.0, np.pi / 2]),
         translation=np.array([0.3, -0.1, 1.2]), model="rigid")
@@ -187,12 +187,11 @@ def test_sequential_odometry_with_base_frame_extrinsic_and_real_tf(
         scan = simulate.lidar_scan(scene, p, rng, outlier_fraction=0.05,
                                    frame_id="lidar", **SMALL)
         h.pubs["points"].publish(_msg(scan, (10 + k) * 10 ** 9))
-        if k:
-            assert _wait(lambda: len(odoms) >= k)
-    assert _wait(lambda: len(tfs) >= 2 and statics)
+        assert _wait(lambda: len(odoms) >= k + 1)
+    assert _wait(lambda: len(tfs) >= 3 and statics)
     e = sensor_to_base.matrix()
-    for k, od in enumerate(odoms, start=1):
-        assert (od.header.frame_id, od.child_frame_id) == ("odom",
+    for k, od in enumerate(odoms[1:], start=1):
+        assert (od.header.frame_id, od.child_frame_id) == ("odom_lidar",
                                                            "base_link")
         sensor = np.linalg.inv(poses[0]) @ poses[k]
         base = e @ sensor @ np.linalg.inv(e)
@@ -204,7 +203,8 @@ def test_sequential_odometry_with_base_frame_extrinsic_and_real_tf(
         # Twist: about 1 m/s forward in the sensor's x, i.e. base's y.
         assert od.twist.twist.linear.y == pytest.approx(1.0, abs=0.1)
     tr = tfs[-1].transforms[0]
-    assert (tr.header.frame_id, tr.child_frame_id) == ("odom", "base_link")
+    assert (tr.header.frame_id, tr.child_frame_id) == ("odom_lidar",
+                                                       "base_link")
     assert tr.transform.translation.x == pytest.approx(
         odoms[-1].pose.pose.position.x)
     st = statics[-1].transforms[0]

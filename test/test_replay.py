@@ -217,6 +217,6 @@ def test_offline_and_online_agree_in_sequential_mode(tmp_path):
                               progress=False)
     run = replay_through_node(tmp_path / "seq", cfg, rate=2.0,
                               expected=summary.pairs)
-    assert summary.pairs == 3
+    assert summary.pairs == 4                   # the first is the origin
     _assert_same(run.outputs, bag.read_outputs(summary.output))
-    assert run.outputs[-1].transform.header.frame_id == "odom"
+    assert run.outputs[-1].transform.header.frame_id == "odom_lidar"

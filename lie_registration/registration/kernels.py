@@ -270,3 +270,7 @@ def warm_up() -> float:
     m.nearest(pts, 1.0)
     deskew(pts, np.zeros(16), np.array([0.0, 0.0, 0.1]), np.ones(3))
     return time.perf_counter() - t0
+
+
+if __name__ == "__main__":
+    print(f"map kernels ready in {warm_up():.2f} s")

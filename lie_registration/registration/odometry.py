@@ -56,18 +56,23 @@ from lie_registration.registration.motion import (as_estimate, bare, over,
                                                   scaled_motion, twist)
 from lie_registration.registration.uncertainty import regularized
 from lie_registration.registration.odometry_step import OdometryStep
-from lie_registration.registration.preprocess import preprocess
+from lie_registration.registration.preprocess import (fill_covariances,
+                                                      preprocess)
 from lie_registration.registration.scan_to_map import (align_to_map, finish,
                                                        MapRegistration)
 
 # Derived voxels: the map's is the scan's extent over this, the scan's half
 # of it (KISS-ICP: a 1 m map for a 100 m sweep, points added at 0.5 m).
 MAP_VOXELS_ACROSS = 100.0
+NOISE_VOXELS = 2.0
 # The stiffness of association is measured on every this many frames and
 # carried over between them (scan_to_map.carried_stiffness).
 STIFFNESS_EVERY = 5
 # The time gap assumed where stamps are missing (s).
 NOMINAL_DT = 0.1
+# A time gap this many times the last one (clouds skipped) starts from
+# KISS-ICP's alignment, as the second cloud of a sequence does.
+GAP = 1.5
 # Deviations of the motion from the prediction kept (frames), and how many
 # make their spread count (before: the constant-velocity spread).
 DEVIATIONS = 20
@@ -81,12 +86,27 @@ REDESKEW_ROUNDS = 2
 
 
 def odometry_voxels(cfg: RegistrationConfig, cloud: Cloud):
-    """Return (scan voxel, map voxel) in m (module constants)."""
+    """
+    Return (scan voxel, map voxel) in m.
+
+    The map's voxel is the scan's extent over MAP_VOXELS_ACROSS, and at
+    least NOISE_VOXELS times the points' typical standard deviation (the
+    largest of each point's covariance, median): a voxel's mean stands for
+    its surface only when the noise stays within the voxel (stereo depth,
+    0.5 m at 5 m, would otherwise fill a shell of voxel centres).  The
+    scan's voxel is half of it, or ``preprocess.voxel_size`` when set.
+    """
     v = cfg.preprocess.voxel_size
-    if v > 0:
-        return v, 2.0 * v
     span = defaults.extent(cloud.points)
     cell = span / MAP_VOXELS_ACROSS if span > 0 else 1.0
+    if len(cloud):
+        some = cloud.select(np.arange(0, len(cloud),
+                                      max(len(cloud) // 2000, 1)))
+        covs = fill_covariances(some, cfg).covariances
+        sd = float(np.sqrt(np.median(np.linalg.eigvalsh(covs)[:, 2])))
+        cell = max(cell, NOISE_VOXELS * sd)
+    if v > 0:
+        return v, max(2.0 * v, cell)
     return 0.5 * cell, cell
 
 
@@ -312,6 +332,14 @@ class Odometry:
     def _register(self, scan, stamp, mid, dt, prior, reasons, timing
                   ) -> OdometryStep:
         guess, guess_cov, source = self._prediction(dt, prior)
+        if prior is None and (self._last_dt is None
+                              or dt > GAP * self._last_dt):
+            # No motion known yet, or clouds were skipped: KISS-ICP's
+            # robust ICP against the map's means finds the basin first.
+            t0 = time.perf_counter()
+            guess = bare(self._front.align(scan.points, self.map.gaussians()[0],
+                                           guess), self.model)
+            timing["kiss_icp"] = time.perf_counter() - t0
         carry = self._previous if self._since_stiffness < STIFFNESS_EVERY \
             else None
         try:

@@ -56,6 +56,7 @@ from sensor_msgs.msg import PointCloud2
 
 from lie_registration.registration.config import (ConfigError,
                                                   RegistrationConfig)
+from lie_registration.ros import odometry_ros
 from lie_registration.ros.spin import spin_node
 from lie_registration.ros.tf import tf_broadcaster
 from lie_registration.rosmsg import messages
@@ -70,7 +71,8 @@ READ_ONLY = {"node.mode", "node.reliable", "node.queue_size", "node.slop",
              "node.odom_frame", "node.queue_megabytes",
              "node.diagnostics_period", "node.base_frame",
              "node.sensor_to_base", "node.publish_odom_tf",
-             "node.publish_extrinsic_tf"}
+             "node.publish_extrinsic_tf", "node.invert_odom_tf",
+             "node.prior_frame"}
 
 
 def _malloc_trim():
@@ -104,8 +106,10 @@ def _descriptor(name: str, meta: dict) -> ParameterDescriptor:
     text = meta["description"] + unit
     if choices:
         text += f" (one of: {', '.join(choices)})"
+    # A list whose default is empty ("not given") takes its type when set.
     desc = ParameterDescriptor(name=name, description=text,
-                               read_only=name in READ_ONLY)
+                               read_only=name in READ_ONLY,
+                               dynamic_typing=bool(meta.get("optional")))
     lo, hi = meta.get("range", (None, None))
     if lo is not None and meta["type"] is float:
         desc.floating_point_range = [FloatingPointRange(
@@ -139,8 +143,15 @@ class RegistrationNode(Node):
                 raise ValueError(f"parameter {err}") from None
         self._config.validate()
         cfg = self._config
-        self._session = RegistrationSession(
-            cfg, messages.rclpy_types(), self.get_fully_qualified_name())
+        sequential = cfg.node.mode == "sequential"
+        try:
+            mount, prior, _ = odometry_ros.lookups(self, cfg) \
+                if sequential else (None, None, "")
+            self._session = RegistrationSession(
+                cfg, messages.rclpy_types(), self.get_fully_qualified_name(),
+                mount_lookup=mount, prior_lookup=prior)
+        except ConfigError as err:
+            raise ValueError(f"parameters: {err}") from None
         self._lock = threading.Lock()
         self.add_on_set_parameters_callback(self._on_set_parameters)
         qos = qos_profile_sensor_data
@@ -169,9 +180,10 @@ class RegistrationNode(Node):
         if cfg.node.publish_aligned:
             self._pub["aligned"] = self.create_publisher(
                 PointCloud2, "~/aligned", qos_profile_sensor_data)
-        sequential = cfg.node.mode == "sequential"
         if sequential:
             self._pub["odom"] = self.create_publisher(Odometry, "~/odom", 10)
+            self._odometry_io = odometry_ros.attach(
+                self, lambda: self._session, self._lock)
         self._tf = self._static_tf = None
         if cfg.node.publish_odom_tf if sequential else cfg.node.publish_tf:
             factory = tf_broadcaster_factory or default_tf_broadcaster
@@ -197,7 +209,8 @@ class RegistrationNode(Node):
                                         daemon=True)
         self._worker.start()
         self.get_logger().info(
-            f"ready: mode={cfg.node.mode}, model={cfg.estimation.model}, "
+            f"ready: mode={cfg.node.mode}, model="
+            f"{cfg.odometry.model if sequential else cfg.estimation.model}, "
             + (f"voxel={cfg.preprocess.voxel_size} m"
                if cfg.preprocess.voxel_size else
                "voxel derived from each cloud"))
@@ -272,6 +285,7 @@ class RegistrationNode(Node):
                 self._report_error(f"unexpected failure: {err!r}")
 
     def _publish(self, out) -> None:
+        odometry_ros.log_notices(self.get_logger(), self._session)
         derived = self._session.derived_changed
         if derived:
             self._session.derived_changed = None

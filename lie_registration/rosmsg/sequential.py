@@ -11,6 +11,9 @@ cloud's stamp, the instant the pose refers to (odometry.py):
   accumulated covariance on the pose, the step's on the twist;
 * ``tf`` (``node.publish_odom_tf``): odom_frame -> base, or base ->
   odom_frame with ``node.invert_odom_tf`` (a base that has a parent);
+  never a second parent: a child that already has one on /tf_static
+  (``note_parent``; robot_state_publisher's base_link -> velodyne) gets no
+  odometry transform, and ``parent_notice`` says once what to set;
 * ``static_tf`` (``node.publish_extrinsic_tf``): base -> sensor, once.
 
 The sensor's mount ``base <- sensor`` (``mount_source``): none when
@@ -23,7 +26,7 @@ no covariance of its own (odometry.py then takes the constant-velocity
 guess's spread).
 """
 
-from typing import Callable, Optional
+from typing import Callable, Dict, Optional
 
 from lie_registration.clouds.cloud import Cloud
 from lie_registration.estimation import so3
@@ -84,8 +87,17 @@ class Sequence:
         self.static_tf = None
         self.no_times_notice: Optional[str] = None
         self._told_no_times = False
+        # child -> parent of the static transforms seen (/tf_static): a
+        # frame that has a parent gets no second one from the odometry.
+        self.parents: Dict[str, str] = {}
+        self.parent_notice: Optional[str] = None
+        self._told_parent = False
         self._last_stamp: Optional[int] = None
         self._last_dt = 0.0
+
+    def note_parent(self, parent: str, child: str) -> None:
+        """Remember a static transform parent -> child seen on /tf_static."""
+        self.parents[child] = parent
 
     def base_frame(self, cloud: Cloud) -> str:
         """Return the frame whose motion the outputs give."""
@@ -160,9 +172,21 @@ class Sequence:
                                       step=step.motion,
                                       dt_s=self._last_dt)}
         if n.publish_odom_tf:
-            out["tf"] = (messages.transform_stamped(
-                t, pose.inverse(), stamp, base, n.odom_frame)
-                if n.invert_odom_tf else out["transform"])
+            child = n.odom_frame if n.invert_odom_tf else base
+            parent = self.parents.get(child)
+            if parent is None or parent == (base if n.invert_odom_tf
+                                            else n.odom_frame):
+                out["tf"] = (messages.transform_stamped(
+                    t, pose.inverse(), stamp, base, n.odom_frame)
+                    if n.invert_odom_tf else out["transform"])
+            elif not self._told_parent:
+                self._told_parent = True
+                self.parent_notice = (
+                    f"not broadcasting {base if n.invert_odom_tf else n.odom_frame}"
+                    f" -> {child} on /tf: {child} already has the parent "
+                    f"{parent} (on /tf_static), and a frame has one parent; "
+                    f"set node.base_frame:={parent} (the odometry then "
+                    f"moves {parent}), or node.invert_odom_tf:=true")
         if n.publish_aligned:
             sensor = self.odometry.extrinsic.inverse() @ pose @ \
                 self.odometry.extrinsic

@@ -273,14 +273,23 @@ class RegistrationSession:
         from lie_registration.clouds import kernels as cloud_kernels
         from lie_registration.clouds import simulate
         from lie_registration.estimation import kernels
+        from lie_registration.registration import kernels as map_kernels
+        from lie_registration.registration.odometry import Odometry
 
         t0 = time.perf_counter()
         kernels.warm_up()
         cloud_kernels.warm_up()
+        map_kernels.warm_up()
         src, tgt, _ = simulate.lidar_pair(0, beams=8, azimuth_steps=180,
                                           outlier_fraction=0.0)
         try:
-            register(src, tgt, self.config)
+            if self.sequence is None:
+                register(src, tgt, self.config)
+            else:
+                odometry = Odometry(self.config)
+                for stamp, cloud in enumerate((tgt, src)):
+                    cloud.stamp = stamp * 100_000_000
+                    odometry.register_frame(cloud)
         except (RegistrationError, ValueError):
             pass
         return time.perf_counter() - t0
