@@ -10,6 +10,9 @@ parameter file the node and ``--params-file`` accept).
 registers the point clouds of a rosbag2 bag offline, as the node would,
 and writes the node's outputs into a new bag (lie_registration.apps.bag).
 
+``lie-registration odometry BAG_OR_DIR --output poses.txt`` runs the
+odometry over a bag or a directory of clouds (lie_registration.apps.odometry).
+
 ``lie-registration demo`` generates the demo bag, runs the node on it
 through DDS and prints estimated against true transforms
 (lie_registration.apps.demo).
@@ -65,18 +68,27 @@ class CliError(LieRegistrationError):
 
 
 def _config_from_args(args):
+    return config_from(args.params_file, args.set,
+                       {name: getattr(args, dest)
+                        for dest, name in CONFIG_OPTIONS.items()})
+
+
+def config_from(params_file, sets, values=None):
+    """
+    Return the configuration of a parameter file, values and ``--set``s.
+
+    ``values``: {name: value} applied first (None values skipped).
+    """
     from lie_registration.registration.config import (ConfigError,
                                                       RegistrationConfig)
 
     try:
-        cfg = (RegistrationConfig.from_yaml(args.params_file)
-               if args.params_file else RegistrationConfig())
-        options = {name: getattr(args, dest)
-                   for dest, name in CONFIG_OPTIONS.items()}
-        for name, value in options.items():
+        cfg = (RegistrationConfig.from_yaml(params_file) if params_file
+               else RegistrationConfig())
+        for name, value in (values or {}).items():
             if value is not None:
                 cfg.set(name, value)
-        apply_sets(cfg, args.set)
+        apply_sets(cfg, sets)
         cfg.validate()
     except ConfigError as err:
         raise CliError(str(err)) from None
@@ -272,18 +284,8 @@ def cmd_bag(args) -> int:
     """Register the clouds of a bag offline; write the outputs."""
     from lie_registration.apps.bag import process_bag
     from lie_registration.rosmsg.bags import BagError
-    from lie_registration.registration.config import (ConfigError,
-                                                      RegistrationConfig)
 
-    try:
-        cfg = (RegistrationConfig.from_yaml(args.params_file)
-               if args.params_file else RegistrationConfig())
-        if args.mode is not None:
-            cfg.set("node.mode", args.mode)
-        apply_sets(cfg, args.set)
-        cfg.validate()
-    except ConfigError as err:
-        raise CliError(str(err)) from None
+    cfg = config_from(args.params_file, args.set, {"node.mode": args.mode})
     # Open3D (which registration needs) before any output exists: a signal
     # inside its initialization leaves the process exiting 1 whatever the
     # handler says.
@@ -424,6 +426,8 @@ def build_parser() -> argparse.ArgumentParser:
     reconstruct.add_parser(sub)
     from lie_registration.apps import batch
     batch.add_parser(sub)
+    from lie_registration.apps import odometry
+    odometry.add_parser(sub)
     return parser
 
 

@@ -1,5 +1,5 @@
 """
-Cloud files: PLY and PCD through Open3D, CSV and NPZ.
+Cloud files: PLY and PCD through Open3D, CSV and NPZ; KITTI .bin read.
 
 PLY and PCD use Open3D's tensor API, with the covariances as the per-point
 properties ``cov_xx cov_xy cov_xz cov_yy cov_yz cov_zz`` (the names of the
@@ -83,6 +83,27 @@ def read_cloud(path, covariance_kind: str = "absolute",
     except CloudError as err:
         raise CloudFileError(f"{path}: {err}") from None
     return (cloud, dropped) if return_dropped else cloud
+
+
+def read_kitti_bin(path, frame_id: str = "") -> Cloud:
+    """
+    Read a KITTI Velodyne scan: float32 x y z intensity a point (.bin).
+
+    The format is a bare array (no header), as KITTI's devkit writes it;
+    intensity becomes the attribute ``intensity``.  Rows with a NaN or
+    infinite value are dropped.
+    """
+    path = str(path)
+    if not os.path.isfile(path):
+        raise CloudFileError(f"{path}: no such file")
+    raw = np.fromfile(path, dtype="<f4")
+    if raw.size % 4:
+        raise CloudFileError(f"{path}: {raw.size * 4} bytes is not a whole "
+                             f"number of 16-byte KITTI points")
+    rows = raw.reshape(-1, 4).astype(np.float64)
+    rows = rows[np.isfinite(rows).all(axis=1)]
+    return Cloud(rows[:, :3], frame_id=frame_id,
+                 attributes={"intensity": rows[:, 3]})
 
 
 def write_cloud(cloud: Cloud, path) -> None:

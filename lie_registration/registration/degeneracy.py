@@ -6,10 +6,13 @@ pair resists a slide along it: the registration's covariance is many times
 wider along that direction than along the others, and its estimate there
 is noise (or the start, where the Hessian has no information at all).
 
-``weak_directions`` finds them: the covariance of (w, t, s) is compared in
-a metric where every parameter is a displacement in metres (rotation
-times the scan's RMS range, scale times that range), and an eigen-direction
-whose standard deviation exceeds WEAK_RATIO times the median one is weak.
+``weak_directions`` finds them in ``geometric_covariance``, the inverse of
+what the surfaces under the pairs constrain (each pair only across the
+directions its scan neighbourhood extends along: the grid's pull along a
+surface is no information), in a
+metric where every parameter is a displacement in metres (rotation times
+the scan's RMS range, scale times that range): an eigen-direction whose
+standard deviation exceeds WEAK_RATIO times the median one is weak.
 
 ``fuse`` then combines, along the weak directions only, the registration
 with a prediction that carries its own covariance (the constant-velocity
@@ -34,9 +37,17 @@ from lie_registration.estimation import so3
 from lie_registration.estimation.checks import MODELS
 from lie_registration.estimation.estimate import SimilarityEstimate
 
-# A direction is weak when its standard deviation exceeds this many times
-# the median of the others (the street scans of the benchmarks: below 4).
-WEAK_RATIO = 10.0
+# A direction is weak when its standard deviation from the surfaces
+# alone exceeds this many times the median of the others: 7-14 along a
+# featureless tunnel, at most 3.9 (64 beams) and 6.8 (16 beams) on the
+# streets of the simulated town.
+WEAK_RATIO = 7.0
+# A scan point's neighbours constrain the directions in which they spread
+# less than this fraction of their largest spread (a plane's thickness:
+# 1e-3-1e-2 of its width); SHAPE_K of them make the shape (10 left the
+# normals tilted by the noise enough to fake a tunnel's axis).
+THIN = 0.5
+SHAPE_K = 20
 # Spread of the constant-velocity prediction per frame at 10 Hz (a car's
 # change of speed and yaw rate within 0.1 s): m, rad.
 CONSTANT_VELOCITY = (0.05, np.radians(0.5))
@@ -80,6 +91,56 @@ def weak_directions(covariance: np.ndarray, radius: float,
                 else median, d)
 
 
+def local_shapes(points: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """
+    Return the (n, 3, 3) covariance of the SHAPE_K nearest scan points.
+
+    For the scan points ``rows`` of the (downsampled) scan ``points``: at
+    the scan's voxel the neighbours span several of a spinning sensor's
+    rings, so a wall is a plane, not the line of one ring.
+    """
+    from lie_registration.clouds import covariance, kernels
+    from lie_registration.clouds.neighbours import NeighbourIndex
+    k = min(SHAPE_K, len(points))
+    nbr, _ = NeighbourIndex(points).knn(points[rows], k)
+    if kernels.enabled():
+        return kernels.neighbourhood_covariances(points, nbr)
+    return covariance.neighbourhood_covariances_numpy(points, nbr)
+
+
+def geometric_covariance(terms, rotation: np.ndarray, shapes: np.ndarray,
+                         model: str) -> np.ndarray:
+    """
+    Return the (7, 7) covariance from what the surfaces constrain alone.
+
+    The scan's local shape (``local_shapes``, sensor frame) tells what a
+    pair can say: where it is a plane (its smallest variance below THIN
+    of the middle one, the middle one not below THIN of the largest) only
+    where along the normal n the point belongs, so the pair counts
+    ``n n^T / (n^T C n)`` (C the pair's covariance), as in the classic
+    degeneracy analysis of point-to-plane ICP; along the plane only the
+    voxel grid's cell decides, which is no information.  A line (one
+    ring of the sensor, or an edge) and a blob (leaves) give no direction
+    that can be told from the sampling's, and count nothing.  A tunnel's
+    walls and floor then leave its axis free, as they do; a street's
+    facades facing along it, car bodies, trunks and poles do not.
+    """
+    idx = np.asarray(MODELS[model])
+    values, vectors = np.linalg.eigh(shapes)
+    normal = rotation @ vectors[:, :, 0].T           # (3, n), odom frame
+    plane = (values[:, 0] < THIN * values[:, 1]) & \
+        (values[:, 1] >= THIN * values[:, 2])
+    cov = np.linalg.inv(terms.weight)
+    gain = plane / np.einsum("in,nij,jn->n", normal, cov, normal)
+    w = gain[:, None, None] * normal.T[:, :, None] * normal.T[:, None, :]
+    h = terms.scale * np.einsum("nji,njk,nkl->il", terms.jacobian, w,
+                                terms.jacobian)
+    out = np.zeros((7, 7))
+    out[np.ix_(idx, idx)] = np.linalg.pinv(h[np.ix_(idx, idx)],
+                                           rcond=1e-12, hermitian=True)
+    return out
+
+
 def constant_velocity_covariance(dt: float) -> np.ndarray:
     """Return the (7, 7) covariance of the constant-velocity prediction."""
     sd_t, sd_r = CONSTANT_VELOCITY
@@ -112,14 +173,17 @@ def fuse(estimate: SimilarityEstimate, prediction: SimilarityEstimate,
         return estimate
     d = weak.metric
     u = weak.vectors
-    c = np.diag(weak.sd ** 2)
+    scaled = estimate.covariance * d[:, None] * d[None, :]
+    # The registration's spread along the weak directions: its own, or
+    # what the surfaces leave free, whichever is wider.
+    c = np.diag(np.maximum(np.diag(u.T @ scaled @ u), weak.sd ** 2))
     q = u.T @ (prediction_cov * d[:, None] * d[None, :]) @ u
     delta = u.T @ (offset(estimate, prediction) * d)
     gain = c @ np.linalg.inv(c + q)
     move = (u @ (gain @ delta)) / d
     fused_c = c - gain @ c
-    scaled = estimate.covariance * d[:, None] * d[None, :]
-    scaled = scaled + u @ (fused_c - c) @ u.T
+    rest = np.eye(7) - u @ u.T
+    scaled = rest @ scaled @ rest + u @ fused_c @ u.T
     out = SimilarityEstimate(
         rotation=so3.exp(move[:3]) @ estimate.rotation,
         translation=estimate.translation + move[3:6],
@@ -147,6 +211,7 @@ def describe(weak: Weak, rotation: np.ndarray, frame: str,
         else:
             axis = rotation.T @ v[3 * kind:3 * kind + 3]
             axis = axis / np.linalg.norm(axis)
+            axis = axis * np.sign(axis[np.argmax(np.abs(axis))])
             where = (f"{NAMES[kind]} {'about' if kind == 0 else 'along'} "
                      f"({axis[0]:+.2f}, {axis[1]:+.2f}, {axis[2]:+.2f}) of "
                      f"{frame or 'the sensor frame'}")

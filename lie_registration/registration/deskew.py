@@ -145,11 +145,9 @@ def deskew_numpy(p: np.ndarray, a: np.ndarray, w: np.ndarray,
     return rotated + shift
 
 
-def deskew_covariance(points: np.ndarray, tau: np.ndarray, dt: float,
-                      estimate: SimilarityEstimate, points_cov: np.ndarray,
-                      map_means: np.ndarray, map_cov: np.ndarray, pairs,
-                      stiffness: np.ndarray, motion_cov: np.ndarray,
-                      sample: int = 2000, seed: int = 0) -> np.ndarray:
+def deskew_covariance(terms, estimate: SimilarityEstimate, tau: np.ndarray,
+                      dt: float, stiffness: np.ndarray,
+                      motion_cov: np.ndarray) -> np.ndarray:
     """
     Return the (7, 7) covariance a sweep's unknown motion leaves in its pose.
 
@@ -159,43 +157,27 @@ def deskew_covariance(points: np.ndarray, tau: np.ndarray, dt: float,
     time from the sweep's middle in frames).  To first order the fixed
     point of the registration moves by ``A^-1 G delta`` with
 
-        G = sum_i a_i J_i^T W_i R [-[p_i]x, I],   J_i = [[R p_i]x, -I]
+        G = sum_i a_i J_i^T W_i s R [-[p_i]x, I]
 
-    (the change of the gradient of J over the pairs, W_i the pair's
-    weight) and A the stiffness of association (uncertainty.py), so the
-    pose gains ``A^-1 G Q G^T A^-T``.  All points move together, so this is
-    no noise the sandwich of the residuals could see.  G is summed over a
-    random ``sample`` of the pairs and scaled to all of them.
+    (the change of the gradient of J over the pairs; J_i, W_i the pair's
+    Jacobian and weight, scan_to_map.pair_terms) and A the stiffness of
+    association (uncertainty.py), so the pose gains ``A^-1 G Q G^T
+    A^-T``.  All points move together, so this is no noise the sandwich of
+    the residuals could see.
 
-    :param points: (N, 3) the scan (sensor frame) as registered.
-    :param tau: (N,) each point's time from the sweep's middle (s).
-    :param pairs: the final pairs (``.source`` into points, ``.target``
-        into the map's means).
+    :param tau: (N,) each scan point's time from the sweep's middle (s).
     :param stiffness: (7, 7) A, regularized, of the estimate.
     """
     from lie_registration.estimation import so3
-    si, ti = np.asarray(pairs.source), np.asarray(pairs.target)
-    if len(si) > sample:
-        pick = np.random.default_rng(seed).choice(len(si), sample,
-                                                  replace=False)
-        si, ti, scale = si[pick], ti[pick], len(pairs.source) / sample
-    else:
-        scale = 1.0
-    r, s = estimate.rotation, estimate.scale
-    p = points[si]
-    q = s * p @ r.T
-    w = np.linalg.inv(estimate.apply_covariances(points_cov[si])
-                      + map_cov[ti])
-    a = tau[si] / dt
-    jac = np.concatenate([so3.hat(q), np.broadcast_to(-np.eye(3),
-                                                      q.shape + (3,))], 2)
+    p = terms.points
     move = np.concatenate([-so3.hat(p), np.broadcast_to(np.eye(3),
                                                         p.shape + (3,))], 2)
-    rm = np.einsum("ij,njk->nik", s * r, move)
-    g = scale * np.einsum("n,nji,njk,nkl->il", a, jac, w, rm)
+    rm = np.einsum("ij,njk->nik", estimate.scale * estimate.rotation, move)
+    a = tau[terms.source] / dt
+    g = terms.scale * np.einsum("n,nji,njk,nkl->il", a, terms.jacobian,
+                                terms.weight, rm)
     idx = np.flatnonzero(np.diag(stiffness))
-    a_inv = np.linalg.inv(stiffness[np.ix_(idx, idx)])
-    resp = a_inv @ g[idx]
+    resp = np.linalg.inv(stiffness[np.ix_(idx, idx)]) @ g[idx]
     out = np.zeros((7, 7))
     out[np.ix_(idx, idx)] = resp @ motion_cov @ resp.T
     return 0.5 * (out + out.T)

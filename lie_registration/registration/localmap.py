@@ -152,6 +152,15 @@ class LocalMap:
         self._refresh()
         return added
 
+    def spreads(self, voxels: np.ndarray) -> np.ndarray:
+        """Return the (K, 3, 3) covariance of each voxel's own points."""
+        s = self._s
+        v = np.asarray(voxels)
+        n = np.maximum(s.count[v], 1).astype(float)
+        off = s.s1[v] / n[:, None]
+        return _from_upper(s.s2[v]) / n[:, None, None] - \
+            off[:, :, None] * off[:, None, :]
+
     def frames(self, voxels: np.ndarray) -> np.ndarray:
         """Return each voxel's mean frame, rounded: whose pose it carries."""
         return np.rint(self._s.cells[np.asarray(voxels), 7]).astype(np.int64)
@@ -214,8 +223,7 @@ class LocalMap:
         n = s.count[idx].astype(float)
         off = s.s1[idx] / n[:, None]
         s.mean[idx] = s.cells[idx, :3] * s.voxel + off
-        spread = _from_upper(s.s2[idx]) / n[:, None, None] - \
-            off[:, :, None] * off[:, None, :]
+        spread = self.spreads(idx)
         meas = _from_upper(s.s3[idx]) / (n * n)[:, None, None]
         s.pair[idx] = pair_shapes_from(spread, s.voxel ** 2 / 12.0) + meas
         s.valid[idx] = s.count[idx] >= MIN_POINTS

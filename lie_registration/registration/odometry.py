@@ -59,7 +59,8 @@ from lie_registration.registration.odometry_step import OdometryStep
 from lie_registration.registration.preprocess import (fill_covariances,
                                                       preprocess)
 from lie_registration.registration.scan_to_map import (align_to_map, finish,
-                                                       MapRegistration)
+                                                       MapRegistration,
+                                                       pair_terms)
 
 # Derived voxels: the map's is the scan's extent over this, the scan's half
 # of it (KISS-ICP: a 1 m map for a 100 m sweep, points added at 0.5 m).
@@ -354,7 +355,10 @@ class Odometry:
         est, status = reg.estimate, reg.status
         reasons = reasons + list(reg.reasons)
         radius = float(np.sqrt(np.mean(np.sum(scan.points ** 2, axis=1))))
-        weak = degeneracy.weak_directions(est.covariance, radius, self.model)
+        terms = pair_terms(reg, scan, self.map)
+        shapes = degeneracy.local_shapes(scan.points, terms.source)
+        weak = degeneracy.weak_directions(degeneracy.geometric_covariance(
+            terms, est.rotation, shapes, self.model), radius, self.model)
         if len(weak):
             est = degeneracy.fuse(est, guess, guess_cov, weak)
             reasons += degeneracy.describe(weak, est.rotation, scan.frame_id,
@@ -364,7 +368,7 @@ class Odometry:
             # After the geometric test: the sweep's motion is no direction
             # the scene leaves free.
             est.covariance = est.covariance + self._deskew_covariance(
-                scan, tau, dt, reg)
+                terms, tau, dt, reg)
         if reasons and status == "ok":
             status = "suspect"
         if status == "failed":
@@ -404,7 +408,7 @@ class Odometry:
             used = found
         return scan, aligned
 
-    def _deskew_covariance(self, scan, tau, dt, reg) -> np.ndarray:
+    def _deskew_covariance(self, terms, tau, dt, reg) -> np.ndarray:
         """The pose's covariance from the sweep's unknown motion (deskew.py)."""
         idx = np.asarray(MODELS[self.model])
         sub = np.ix_(idx, idx)
@@ -415,9 +419,7 @@ class Odometry:
             q = d.T @ d / len(d)
         else:
             q = degeneracy.constant_velocity_covariance(dt)[:6, :6]
-        return deskew.deskew_covariance(
-            scan.points, tau, dt, reg.estimate, scan.covariances,
-            self.map.means, self.map.covariances, reg.pairs, a, q)
+        return deskew.deskew_covariance(terms, reg.estimate, tau, dt, a, q)
 
     def _prediction(self, dt, prior):
         """Return (guess, its covariance, what it is) for this frame."""

@@ -31,6 +31,7 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from lie_registration.clouds.cloud import Cloud
+from lie_registration.estimation import so3
 from lie_registration.estimation.checks import MODELS
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.registration import defaults, pipeline, verdict
@@ -233,3 +234,43 @@ def judge(prob: MapProblem, est: SimilarityEstimate, state, unc,
         suspect.append(f"residuals exceed the map's model: sigma_hat = "
                        f"{est.noise_level:.3g} (1 expected)")
     return verdict.status(failed, suspect), failed + suspect, ev
+
+
+@dataclass
+class PairTerms:
+    """Per-pair Jacobians and weights of a registration, on a sample."""
+
+    source: np.ndarray      # (n,) scan indices
+    target: np.ndarray      # (n,) voxel indices
+    scale: float            # pairs / sample: sums scale to all pairs
+    jacobian: np.ndarray    # (n, 3, 7) d e / d(w, t, s), e = m - (sRp + t)
+    weight: np.ndarray      # (n, 3, 3) (s^2 R V R^T + V_voxel)^-1
+    points: np.ndarray      # (n, 3) the scan points (sensor frame)
+
+
+def pair_terms(reg: MapRegistration, scan: Cloud, lmap: LocalMap,
+               sample: int = 2000, seed: int = 0) -> PairTerms:
+    """
+    Return the Jacobians and weights of the final pairs (a random sample).
+
+    ``J = [s [R p]x, -I, -R p]`` (left rotation perturbation; the scale
+    column zero for a rigid model) and ``W`` the pair's inverse
+    covariance: what the ML stage weighs each pair with.
+    """
+    si, ti = np.asarray(reg.pairs.source), np.asarray(reg.pairs.target)
+    scale = 1.0
+    if len(si) > sample:
+        pick = np.random.default_rng(seed).choice(len(si), sample,
+                                                  replace=False)
+        si, ti, scale = si[pick], ti[pick], len(reg.pairs.source) / sample
+    est = reg.estimate
+    p = scan.points[si]
+    q = p @ est.rotation.T
+    jac = np.zeros((len(si), 3, 7))
+    jac[:, :, :3] = est.scale * so3.hat(q)
+    jac[:, :, 3:6] = -np.eye(3)
+    if est.model == "similarity":
+        jac[:, :, 6] = -q
+    weight = np.linalg.inv(est.apply_covariances(scan.covariances[si])
+                           + lmap.covariances[ti])
+    return PairTerms(si, ti, scale, jac, weight, p)
