@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from typing import List
 
 import numpy as np
+import scipy.linalg
 
 from lie_registration.estimation import so3
 from lie_registration.estimation.checks import MODELS
@@ -74,20 +75,45 @@ def metric(radius: float) -> np.ndarray:
     return np.array([radius] * 3 + [1.0] * 3 + [radius])
 
 
-def weak_directions(covariance: np.ndarray, radius: float,
+def weak_directions(geometric: np.ndarray, covariance: np.ndarray,
+                    prediction_cov: np.ndarray, radius: float,
                     model: str) -> Weak:
-    """Return the weak eigen-directions of a (7, 7) covariance (module doc)."""
+    """
+    Return the weak directions of a registration (module doc).
+
+    Those the surfaces leave free (the eigen-directions of ``geometric``
+    wider than WEAK_RATIO times its median), and those along which the
+    registration's own ``covariance`` is wider than the prediction's
+    (the generalized eigenvalues of the pair above 1: a tight prior
+    from an IMU or wheels knows more there than the scan does).
+    """
     idx = np.asarray(MODELS[model])
     d = metric(radius)
-    scaled = covariance * d[:, None] * d[None, :]
-    values, vectors = np.linalg.eigh(scaled[np.ix_(idx, idx)])
+    sub = np.ix_(idx, idx)
+    g = (geometric * d[:, None] * d[None, :])[sub]
+    values, vectors = np.linalg.eigh(g)
     sd = np.sqrt(np.maximum(values, 0.0))
     median = float(np.median(sd))
-    weak = sd > WEAK_RATIO * max(median, np.finfo(float).tiny)
-    full = np.zeros((7, int(weak.sum())))
-    full[idx] = vectors[:, weak]
-    rest = sd[~weak]
-    return Weak(full, sd[weak], float(np.median(rest)) if len(rest)
+    picked = [vectors[:, sd > WEAK_RATIO * max(median, np.finfo(
+        float).tiny)]]
+    c = (covariance * d[:, None] * d[None, :])[sub]
+    q = (prediction_cov * d[:, None] * d[None, :])[sub]
+    try:
+        ratio, dirs = scipy.linalg.eigh(c, q + 1e-18 * np.eye(len(idx)))
+        picked.append(dirs[:, ratio > 1.0])
+    except np.linalg.LinAlgError:
+        pass
+    cand = np.concatenate(picked, axis=1)
+    if cand.shape[1]:
+        u_, s_, _ = np.linalg.svd(cand / np.linalg.norm(cand, axis=0),
+                                  full_matrices=False)
+        cand = u_[:, s_ > 1e-6]
+    full = np.zeros((7, cand.shape[1]))
+    full[idx] = cand
+    along = np.sqrt(np.maximum(np.einsum("ik,ij,jk->k", cand, g, cand),
+                               np.einsum("ik,ij,jk->k", cand, c, cand)))
+    rest = sd[sd <= WEAK_RATIO * max(median, np.finfo(float).tiny)]
+    return Weak(full, along, float(np.median(rest)) if len(rest)
                 else median, d)
 
 

@@ -44,23 +44,22 @@ import numpy as np
 
 from lie_registration.clouds.cloud import Cloud
 from lie_registration.estimation import so3
-from lie_registration.estimation.checks import MODELS
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.threads import single_blas_thread
-from lie_registration.registration import defaults, degeneracy, deskew
+from lie_registration.registration import defaults, degeneracy
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.correspondence import KissFrontEnd
 from lie_registration.registration.errors import RegistrationError
 from lie_registration.registration.localmap import LocalMap
 from lie_registration.registration.motion import (as_estimate, bare, over,
                                                   scaled_motion, twist)
-from lie_registration.registration.uncertainty import regularized
 from lie_registration.registration.odometry_step import OdometryStep
 from lie_registration.registration.preprocess import (fill_covariances,
                                                       preprocess)
 from lie_registration.registration.scan_to_map import (align_to_map, finish,
                                                        MapRegistration,
                                                        pair_terms)
+from lie_registration.registration.sweeps import DEVIATIONS, spread, Sweeps
 
 # Derived voxels: the map's is the scan's extent over this, the scan's half
 # of it (KISS-ICP: a 1 m map for a 100 m sweep, points added at 0.5 m).
@@ -69,21 +68,9 @@ NOISE_VOXELS = 2.0
 # The stiffness of association is measured on every this many frames and
 # carried over between them (scan_to_map.carried_stiffness).
 STIFFNESS_EVERY = 5
-# The time gap assumed where stamps are missing (s).
-NOMINAL_DT = 0.1
 # A time gap this many times the last one (clouds skipped) starts from
 # KISS-ICP's alignment, as the second cloud of a sequence does.
 GAP = 1.5
-# Deviations of the motion from the prediction kept (frames), and how many
-# make their spread count (before: the constant-velocity spread).
-DEVIATIONS = 20
-MIN_DEVIATIONS = 5
-# A frame whose motion differs from the one its sweep was deskewed with by
-# more than this (rad, m per frame) is deskewed and registered again: a
-# turn's first and last sweeps (5 deg a frame at 12 m radius), not the
-# suspension's sway (0.05-0.2 deg, the simulated drives).
-REDESKEW = (np.radians(0.5), 0.05)
-REDESKEW_ROUNDS = 2
 
 
 def odometry_voxels(cfg: RegistrationConfig, cloud: Cloud):
@@ -111,12 +98,7 @@ def odometry_voxels(cfg: RegistrationConfig, cloud: Cloud):
     return 0.5 * cell, cell
 
 
-def _spread(times: Optional[np.ndarray]) -> bool:
-    """Whether per-point times say anything about motion in a sweep."""
-    return times is not None and len(times) > 0 and np.ptp(times) > 0
-
-
-class Odometry:
+class Odometry(Sweeps):
     """Scan-to-map odometry with a covariance per frame (module doc)."""
 
     def __init__(self, config: Optional[RegistrationConfig] = None,
@@ -211,7 +193,7 @@ class Odometry:
         timing: Dict[str, float] = {}
         try:
             times = self._times(cloud, timestamps)
-            mid = float(np.mean(times)) if _spread(times) else 0.0
+            mid = float(np.mean(times)) if spread(times) else 0.0
             moving = self._pose is not None
             scan = self._scan(cloud, times if moving else None, mid,
                               self._motion, self._last_dt, timing)
@@ -219,7 +201,7 @@ class Odometry:
             return self._failed(stamp, str(err))
         if not moving:
             step = self._first(scan, stamp, reasons, timing)
-            self._start = (cloud, times, mid) if _spread(times) else None
+            self._start = (cloud, times, mid) if spread(times) else None
         else:
             dt = self._gap(stamp, mid, times)
             self._sweep = (cloud, times, mid)
@@ -229,77 +211,11 @@ class Odometry:
                 step = self._restart(cloud, times, mid, stamp, prior,
                                      reasons, timing)
             self._start = None
-        step.deskewed, step.reset = moving and _spread(times), restarted
+        step.deskewed, step.reset = moving and spread(times), restarted
         step.timing["total"] = time.perf_counter() - t_start
         return step
 
     # -- stages ------------------------------------------------------------
-    def _gap(self, stamp, mid, times) -> float:
-        """Return the seconds between the last sweep's middle and this one."""
-        if stamp is None or self._last_stamp is None:
-            return self._last_dt or (float(np.ptp(times)) if _spread(times)
-                                     else NOMINAL_DT)
-        return (stamp - self._last_stamp) * 1e-9 + mid - self._last_mid
-
-    def _scan(self, cloud: Cloud, times, mid, motion, dt, timing) -> Cloud:
-        """
-        Deskew to the sweep's middle (when times spread), preprocess.
-
-        A deskewed scan carries each point's time from the middle as the
-        attribute ``tau`` (s), for the covariance deskewing leaves.
-        """
-        if not _spread(times):
-            return self._preprocess(cloud, timing)[0]
-        t0 = time.perf_counter()
-        span = dt or float(np.ptp(times))
-        points = deskew.deskew(cloud.points, times - mid, motion, span)
-        cloud = Cloud.trusted(points, cloud.covariances, cloud.frame_id,
-                              cloud.stamp, cloud.covariance_kind)
-        timing["deskew"] = time.perf_counter() - t0
-        scan, idx = self._preprocess(cloud, timing)
-        scan.attributes["tau"] = times[idx] - mid
-        return scan
-
-    def _restart(self, cloud, times, mid, stamp, prior, reasons, timing
-                 ) -> OdometryStep:
-        """
-        Register the first two clouds again, both deskewed.
-
-        The first sweep went into the map as it was (no motion known yet):
-        its distortion would stay in the map's full voxels for good.  With
-        the motion the second frame found, the map starts again from the
-        first cloud deskewed, and the second registers to it deskewed.
-        """
-        first, first_times, first_mid = self._start
-        motion = bare(self._motion)
-        self._last_stamp, self._last_mid = self._first_stamp, first_mid
-        dt = self._gap(stamp, mid, times)
-        self.map.clear()
-        self._history.clear()
-        self.index = 0
-        # Sweep 0's middle, from its stamp (the odometry frame's origin).
-        self._pose = over(motion, first_mid, dt)
-        self._registered = bare(self._pose)
-        self._back = over(motion, -first_mid, dt)
-        self._insert(self._scan(first, first_times, first_mid, motion, dt,
-                                timing), self._pose, timing)
-        self._motion, self._last_dt = motion, dt
-        self._sweep = (cloud, times, mid)
-        return self._register(self._scan(cloud, times, mid, motion, dt,
-                                         timing), stamp, mid, dt, prior,
-                              reasons, timing)
-
-    def _times(self, cloud: Cloud, timestamps) -> Optional[np.ndarray]:
-        if not self.config.odometry.deskew:
-            return None
-        if timestamps is None:
-            return deskew.point_times(cloud)
-        values = np.asarray(timestamps)
-        if values.shape != (len(cloud),):
-            raise ValueError(f"timestamps must have one value per point "
-                             f"({len(cloud)}), got shape {values.shape}")
-        return deskew.seconds(values, cloud.stamp, "timestamps")
-
     def _preprocess(self, cloud: Cloud, timing) -> Cloud:
         t0 = time.perf_counter()
         if self._cfg is None:
@@ -357,8 +273,10 @@ class Odometry:
         radius = float(np.sqrt(np.mean(np.sum(scan.points ** 2, axis=1))))
         terms = pair_terms(reg, scan, self.map)
         shapes = degeneracy.local_shapes(scan.points, terms.source)
-        weak = degeneracy.weak_directions(degeneracy.geometric_covariance(
-            terms, est.rotation, shapes, self.model), radius, self.model)
+        weak = degeneracy.weak_directions(
+            degeneracy.geometric_covariance(terms, est.rotation, shapes,
+                                            self.model),
+            est.covariance, guess_cov, radius, self.model)
         if len(weak):
             est = degeneracy.fuse(est, guess, guess_cov, weak)
             reasons += degeneracy.describe(weak, est.rotation, scan.frame_id,
@@ -379,47 +297,6 @@ class Odometry:
         self._previous = reg
         return self._accept(scan, est, guess, stamp, mid, dt, reg, status,
                             reasons, timing)
-
-    def _redeskew(self, scan, aligned, dt, timing):
-        """
-        Deskew again with the motion the frame found, while it differs.
-
-        The sweep was deskewed with the last step's motion; where the car
-        starts or ends a turn the sweep's own differs by degrees, the
-        scan is bent by it and registers to a wrong place.  With the
-        motion the registration found, deskew and align again (at most
-        REDESKEW_ROUNDS times) until the two agree within REDESKEW.
-        """
-        if "tau" not in scan.attributes:
-            return scan, aligned
-        cloud, times, mid = self._sweep
-        used = scaled_motion(self._motion, dt / self._last_dt
-                             if self._last_dt else 1.0)
-        for _ in range(REDESKEW_ROUNDS):
-            found = bare(self._pose).inverse() @ bare(aligned.estimate)
-            w, v = twist(bare(used).inverse() @ found)
-            if np.linalg.norm(w) < REDESKEW[0] and \
-                    np.linalg.norm(v) < REDESKEW[1]:
-                break
-            scan = self._scan(cloud, times, mid, found, dt, timing)
-            aligned = align_to_map(scan, self.map, bare(aligned.estimate),
-                                   3.0 * self._front.sigma, self._cfg,
-                                   self._voxel)
-            used = found
-        return scan, aligned
-
-    def _deskew_covariance(self, terms, tau, dt, reg) -> np.ndarray:
-        """The pose's covariance from the sweep's unknown motion (deskew.py)."""
-        idx = np.asarray(MODELS[self.model])
-        sub = np.ix_(idx, idx)
-        a = np.zeros((7, 7))
-        a[sub] = regularized(reg.stiffness[sub], reg.estimate.hessian[sub])[0]
-        if len(self._deviations) >= MIN_DEVIATIONS:
-            d = np.array(self._deviations)
-            q = d.T @ d / len(d)
-        else:
-            q = degeneracy.constant_velocity_covariance(dt)[:6, :6]
-        return deskew.deskew_covariance(terms, reg.estimate, tau, dt, a, q)
 
     def _prediction(self, dt, prior):
         """Return (guess, its covariance, what it is) for this frame."""
@@ -500,7 +377,9 @@ class Odometry:
     # -- outputs -----------------------------------------------------------
     def _base(self, est: SimilarityEstimate) -> SimilarityEstimate:
         """Return ``E est E^-1``: a sensor pose or motion as the base's."""
-        return self.extrinsic @ est @ self.extrinsic.inverse()
+        out = self.extrinsic @ est @ self.extrinsic.inverse()
+        out.model = est.model
+        return out
 
     def _step(self, pose, motion, status, reasons, stamp, reg, timing
               ) -> OdometryStep:
