@@ -238,3 +238,54 @@ def test_pair_mode_tf_is_a_real_tfmessage_and_parameter_changes_log(
     err = capfd.readouterr().err
     assert "parameter preprocess.voxel_size: 0.0 -> 0.6" in err
     assert "parameter refused: covariance.origin[1]" in err
+
+
+def test_sequential_node_refuses_a_base_frame_without_a_mount():
+    """No tf2_ros, no node.sensor_to_base: an error, not a silent identity."""
+    import rclpy
+    from rclpy.parameter import Parameter
+    from lie_registration.ros.registration_node import RegistrationNode
+    pytest.importorskip("std_srvs.srv")
+    try:
+        import tf2_ros  # noqa: F401
+        pytest.skip("tf2_ros is importable: the mount comes from tf")
+    except ImportError:
+        pass
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        with pytest.raises(ValueError, match="sensor's mount is unknown"):
+            RegistrationNode(context=ctx, parameter_overrides=[
+                Parameter("node.mode", value="sequential"),
+                Parameter("node.base_frame", value="base_link")])
+    finally:
+        ctx.try_shutdown()
+
+
+def test_reset_service_restarts_the_odometry(make_harness):
+    """~/reset (std_srvs/Trigger): counted, the next cloud is the origin."""
+    srv = pytest.importorskip("std_srvs.srv")
+    h = make_harness([("node.mode", "sequential")])
+    scene = simulate.urban_scene(2)
+    rng = np.random.default_rng(3)
+    h.wait_matched(["points"])
+    assert h.node.wait_ready(30)
+    for k in range(2):
+        scan = simulate.lidar_scan(scene, simulate.pose(0.0, (1.0 * k, 0, 1.8)),
+                                   rng, frame_id="lidar", **SMALL)
+        h.pubs["points"].publish(_msg(scan, (30 + k) * 10 ** 9))
+        h.wait_for("transform", k + 1)
+    client = h.helper.create_client(srv.Trigger,
+                                    "/registration_node/reset")
+    assert client.wait_for_service(timeout_sec=10.0)
+    future = client.call_async(srv.Trigger.Request())
+    assert _wait(future.done)
+    assert future.result().success and "1 resets" in \
+        future.result().message
+    scan = simulate.lidar_scan(scene, simulate.pose(0.0, (2.0, 0, 1.8)), rng,
+                               frame_id="lidar", **SMALL)
+    h.pubs["points"].publish(_msg(scan, 32 * 10 ** 9))
+    h.wait_for("transform", 3)
+    t = h.got["transform"][2].transform.translation
+    assert (t.x, t.y, t.z) == (0.0, 0.0, 0.0)        # the new origin
+    assert h.node._session.counters()["odometry_resets"] == "1"
