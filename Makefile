@@ -43,7 +43,7 @@ $(STAMP): setup.py setup.cfg package.xml Makefile
 	@# first registration (tests, the node and benchmarks then load them).
 	$(PY) -m lie_registration.estimation.kernels
 	$(PY) -m lie_registration.clouds.kernels
-	$(PY) -m lie_registration.registration.kernels
+	$(PY) -m lie_registration.registration.map_kernels
 	@touch $(STAMP)
 
 # tf2_msgs (TFMessage, for /tf and /tf_static) has no wheel: build it into

@@ -14,7 +14,8 @@ import pytest
 from lie_registration.clouds.cloud import Cloud
 from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
-from lie_registration.registration import deskew, kernels, motion
+from lie_registration.registration import deskew, motion
+from lie_registration.registration import map_kernels as kernels
 
 STAMP = 1_700_000_000_123_456_789
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from lie_registration.estimation import kernels as switch
-from lie_registration.registration import kernels
+from lie_registration.registration import map_kernels as kernels
 from lie_registration.registration.localmap import LocalMap, MIN_POINTS
 
 

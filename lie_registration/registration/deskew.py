@@ -32,7 +32,7 @@ import numpy as np
 
 from lie_registration.estimation import kernels as _switch
 from lie_registration.estimation.estimate import SimilarityEstimate
-from lie_registration.registration import kernels
+from lie_registration.registration import map_kernels as kernels
 from lie_registration.registration.motion import SMALL_ANGLE, twist
 
 TIME_FIELDS = ("t", "time", "timestamp", "offset_time")

@@ -24,7 +24,7 @@ of any length.  Coordinates are those of the odometry frame.
 
 No library does this with covariances: KISS-ICP's VoxelHashMap keeps
 points only, small_gicp's voxel maps expose no query from Python.  The
-kernels are in kernels.py; the ``*_numpy`` functions here are their
+kernels are in map_kernels.py; the ``*_numpy`` functions here are their
 twins (tests compare them).
 """
 
@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lie_registration.estimation import kernels as _switch
-from lie_registration.registration import kernels
+from lie_registration.registration import map_kernels as kernels
 from lie_registration.registration.correspondence import pair_shapes_from
 
 # A voxel stands for a surface once it holds this many points.

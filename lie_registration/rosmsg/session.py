@@ -273,7 +273,7 @@ class RegistrationSession:
         from lie_registration.clouds import kernels as cloud_kernels
         from lie_registration.clouds import simulate
         from lie_registration.estimation import kernels
-        from lie_registration.registration import kernels as map_kernels
+        from lie_registration.registration import map_kernels
         from lie_registration.registration.odometry import Odometry
 
         t0 = time.perf_counter()
