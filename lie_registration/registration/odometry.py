@@ -65,6 +65,8 @@ from lie_registration.registration.sweeps import DEVIATIONS, spread, Sweeps
 # of it (KISS-ICP: a 1 m map for a 100 m sweep, points added at 0.5 m).
 MAP_VOXELS_ACROSS = 100.0
 NOISE_VOXELS = 2.0
+# KISS-ICP's adaptive threshold starts at this many map voxels.
+INITIAL_THRESHOLD_VOXELS = 2.0
 # The stiffness of association is measured on every this many frames and
 # carried over between them (scan_to_map.carried_stiffness).
 STIFFNESS_EVERY = 5
@@ -223,6 +225,13 @@ class Odometry(Sweeps):
             cfg.estimation.model = self.model
             self._voxel, map_voxel = odometry_voxels(cfg, cloud)
             cfg.preprocess.voxel_size = self._voxel
+            if cfg.correspondence.initial_threshold == 0.0:
+                # A frame starts from its prediction, not from anywhere:
+                # KISS-ICP's 2 m for its 1 m map (the pair registration's
+                # derived threshold, a 20th of the extent, kept the first
+                # pairs of a frame 5-20 m apart for dozens of frames).
+                cfg.correspondence.initial_threshold = \
+                    INITIAL_THRESHOLD_VOXELS * map_voxel
             self._cfg, _ = defaults.derive(cfg, cloud)
             self.map = LocalMap(map_voxel,
                                 cfg.correspondence.max_points_per_voxel,
