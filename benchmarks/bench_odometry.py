@@ -11,7 +11,7 @@ frame is cast once and handed to every method in turn (interleaved, so
 that load hits them alike); each keeps its own state:
 
 * ours: ``lie_registration.Odometry`` with the defaults (deskew on), and on
-  the 64-beam drive again with ``odometry.deskew`` off;
+  the 64-beam drive again without the per-point times (not deskewed);
 * KISS-ICP: its Python pipeline (``KissICP``, default configuration,
   deskewing from the same per-point times);
 * small_gicp: VGICP against a Gaussian voxel map (1 m, LRU 100), scans
@@ -63,13 +63,14 @@ class Ours:
 
     def __init__(self, deskew: bool = True):
         from lie_registration import Odometry, RegistrationConfig
-        cfg = RegistrationConfig()
-        cfg.odometry.deskew = deskew
-        self.odom = Odometry(cfg)
+        self.odom = Odometry(RegistrationConfig())
+        self.deskew = deskew
         self.steps = []
 
     def __call__(self, cloud):
-        step = self.odom.register_frame(cloud)
+        from lie_registration.registration.deskew import without_times
+        step = self.odom.register_frame(
+            cloud if self.deskew else without_times(cloud))
         self.steps.append(step)
         return step.pose.matrix()
 

@@ -13,9 +13,10 @@ import pytest
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 100 + 1))
-os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", os.path.join(
-    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "config",
-    "fastdds_large_data.xml"))
+# Large clouds, UDP on loopback only, whatever profile the caller exported.
+os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = os.path.join(
+    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tools",
+    "fastdds_loopback.xml")
 
 from lie_registration.estimation import so3  # noqa: E402
 
@@ -63,6 +64,15 @@ def shared_data(*parts: str) -> str:
         return os.path.join(shared_data_dir(), *parts)
     except FileNotFoundError as err:
         pytest.skip(f"needs ../shared/data: {err}")
+
+
+def one_line_error(capsys, *words) -> str:
+    """Return stderr, checking it is one line holding every word."""
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    for word in words:
+        assert word in err, err
+    return err
 
 
 @pytest.fixture

@@ -35,7 +35,7 @@ def test_align_writes_json_params_and_aligned_cloud(pair_files, capsys):
     assert rc == 0
     text = capsys.readouterr().out
     for word in ("rotation", "deg about", "translation", "scale", "+-",
-                 "sigma_hat", "J =", "inliers", "time"):
+                 "sigma_hat", "J =", "source points paired", "time"):
         assert word in text
     doc = json.loads(out.read_text())
     est = SimilarityEstimate.from_dict(doc)
@@ -60,14 +60,14 @@ def test_covariance_model_options_for_clouds_without_covariances(
     """A CSV without covariance columns takes the model given on the line."""
     d, _ = pair_files
     rc = main(["align", str(d / "source_nocov.csv"), str(d / "target.ply"),
-               "--covariance-model", "range_bearing", "--sigma-range",
+               "--covariance-model", "range_bearing", "--sigma",
                "0.03", "--sigma-angle", "0.002", "--sensor-origin", "0", "0",
-               "0", "--set", "outer.max_iterations=60", "--json",
+               "0", "--set", "preprocess.min_range=0.1", "--json",
                str(d / "r2.json")])
     assert rc == 0
     doc = json.loads((d / "r2.json").read_text())
-    assert doc["config"]["covariance"]["sigma_range"] == 0.03
-    assert doc["config"]["outer"]["max_iterations"] == 60
+    assert doc["config"]["covariance"]["sigma"] == 0.03
+    assert doc["config"]["preprocess"]["min_range"] == 0.1
 
 
 @pytest.mark.parametrize("argv,message", [
@@ -83,8 +83,8 @@ def test_covariance_model_options_for_clouds_without_covariances(
     (["align", "{d}/source.ply", "{d}/nothing.xyz"],
      "unknown cloud file type"),
     (["align", "{d}/source.ply", "{d}/target.ply", "--correspondences",
-      "index"], "registration failed: index correspondences need clouds "
-     "of equal size"),
+      "index"], "index correspondences pair row i of .* but they have "
+     "13029 and 13090 rows"),
 ])
 def test_bad_files_and_options_give_one_line_and_exit_1(pair_files, capsys,
                                                         argv, message):
@@ -105,7 +105,7 @@ def test_help_is_complete():
                           "align", "--help"], capture_output=True, text=True)
     assert out.returncode == 0
     for opt in ("--params-file", "--model", "--correspondences", "--initial",
-                "--voxel-size", "--covariance-model", "--sigma-range",
+                "--voxel-size", "--covariance-model", "--sigma",
                 "--sensor-origin", "--json", "--aligned", "--set"):
         assert opt in out.stdout
     bad = subprocess.run([sys.executable, "-m", "lie_registration.apps.cli",

@@ -161,7 +161,9 @@ def test_node_feeds_the_registration_node_through_dds():
         remap = ["--ros-args", "-r", "points:=/stereo/points"]
         disp_node = DisparityNode(context=ctx, cli_args=remap)
         reg = RegistrationNode(context=ctx, parameter_overrides=[
-            Parameter("node.mode", value="sequential")],
+            Parameter("node.mode", value="sequential"),
+            Parameter("preprocess.voxel_size", value=0.1),
+            Parameter("estimation.model", value="rigid")],
             cli_args=remap)
         helper = rclpy.create_node("helper", context=ctx)
         clouds, outs = [], []

@@ -16,6 +16,7 @@ from lie_registration import Odometry, RegistrationConfig
 from lie_registration.clouds import drive, lidar, streets
 from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
+from lie_registration.registration.deskew import without_times
 
 FRAMES = 24
 
@@ -99,9 +100,7 @@ def test_deskewing_halves_the_drift_of_a_distorted_drive(town):
     truth = _truth(dr)
     errors = []
     for on in (True, False):
-        cfg = RegistrationConfig()
-        cfg.odometry.deskew = on
-        _, steps = _run(clouds, cfg)
+        _, steps = _run(clouds if on else [without_times(c) for c in clouds])
         errors.append(np.mean(_position_errors(steps, truth)[1:]))
     assert errors[0] < 0.5 * errors[1]
 
@@ -180,8 +179,7 @@ def test_similarity_model_accumulates_the_scale(town):
               for k, c in enumerate(clouds)]
     cfg = RegistrationConfig()
     cfg.odometry.model = "similarity"
-    cfg.odometry.deskew = False
-    _, steps = _run(scaled, cfg)
+    _, steps = _run([without_times(c) for c in scaled], cfg)
     assert steps[-1].pose.model == "similarity"
     assert steps[-1].covariance.shape == (7, 7)
     assert steps[-1].pose.scale == pytest.approx(1.003 ** 7, rel=3e-3)

@@ -28,7 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
-from lie_registration.rosmsg.bags import AtomicText, BagError, check_output
+from lie_registration.apps.options import (add_config_options,
+                                           add_overwrite, CliError,
+                                           EXIT_FAILED, read_config)
+from lie_registration.clouds.outputs import Outputs, write_text
+from lie_registration.rosmsg.bags import BagError
 
 FORMATS = ("tum", "kitti")
 CLOUD_FILES = (".ply", ".pcd", ".bin")
@@ -47,15 +51,11 @@ def add_parser(sub) -> None:
     p.add_argument("--format", choices=FORMATS, default="tum")
     p.add_argument("--csv", help="also one row a frame: stamp, status, "
                    "reasons")
-    p.add_argument("--params-file", help="ROS 2 parameter YAML, as for "
-                   "the node")
-    p.add_argument("--set", action="append", metavar="NAME=VALUE",
-                   help="any parameter, e.g. --set odometry.deskew=false")
+    add_config_options(p, "odometry.model=similarity")
     p.add_argument("--topic", help="the bag's cloud stream")
     p.add_argument("--rate", type=float, default=10.0,
                    help="frames a second of a directory without times.txt")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace existing outputs")
+    add_overwrite(p, "the outputs")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar (it shows only on a terminal)")
     p.set_defaults(func=run)
@@ -64,15 +64,15 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     """Run the subcommand; return the exit status."""
     from lie_registration.apps.bag import _progress_bar
-    from lie_registration.apps.cli import CliError, config_from
     from lie_registration.registration.odometry import Odometry
     from lie_registration.rosmsg.sequential import extrinsic
 
-    cfg = config_from(args.params_file, args.set)
-    outputs = [Path(args.output)] + ([Path(args.csv)] if args.csv else [])
+    cfg = read_config(args, node=True)
+    outputs = Outputs([args.input], args.overwrite)
+    outputs.claim(args.output, "poses")
+    if args.csv:
+        outputs.claim(args.csv, "table")
     try:
-        for path in outputs:
-            check_output(path, args.overwrite, "output")
         frames = frames_of(Path(args.input), args.topic, args.rate, cfg)
     except (BagError, ValueError) as err:
         raise CliError(str(err)) from None
@@ -95,17 +95,15 @@ def run(args) -> int:
         bar.close()
     if not rows:
         raise CliError(f"{args.input}: no clouds")
-    try:
-        with AtomicText(args.output, args.overwrite) as f:
-            f.writelines(pose_lines(rows, args.format))
+    with outputs:
+        write_text(outputs.temporary(args.output),
+                   "".join(pose_lines(rows, args.format)))
         if args.csv:
-            with AtomicText(args.csv, args.overwrite) as f:
+            with open(outputs.temporary(args.csv), "w", newline="") as f:
                 table = csv.writer(f)
                 table.writerow(("stamp_ns", "status", "reasons"))
                 table.writerows((s, st.status, "; ".join(st.reasons))
                                 for s, st in rows)
-    except (BagError, OSError) as err:
-        raise CliError(f"cannot write the outputs: {err}") from None
     print(f"{len(rows)} frames: {stats['ok']} ok, {stats['suspect']} "
           f"suspect, {stats['failed']} failed; {stats['unreadable']} "
           f"unreadable; {odom.resets} resets")
@@ -113,7 +111,7 @@ def run(args) -> int:
     if stats["failed"] == len(rows) - 1 and len(rows) > 1:
         print("lie-registration: error: every frame after the first failed",
               file=sys.stderr)
-        return 3
+        return EXIT_FAILED
     return 0
 
 
@@ -147,7 +145,7 @@ def frames_of(path: Path, topic, rate: float, cfg) -> _Frames:
 
 def _directory(path: Path, rate: float, cfg) -> _Frames:
     from lie_registration.clouds.cloud import CloudError
-    from lie_registration.clouds.files import read_cloud, read_kitti_bin
+    from lie_registration.clouds.files import read_cloud
     files = sorted(p for p in path.iterdir()
                    if p.suffix.lower() in CLOUD_FILES)
     if not files:
@@ -157,9 +155,7 @@ def _directory(path: Path, rate: float, cfg) -> _Frames:
     def items():
         for stamp, name in zip(stamps, files):
             try:
-                cloud = read_kitti_bin(name) if name.suffix.lower() == \
-                    ".bin" else read_cloud(
-                        name, covariance_kind=cfg.covariance.kind)
+                cloud = read_cloud(name, covariance_kind=cfg.covariance.kind)
             except CloudError as err:
                 yield int(stamp), str(err)
                 continue

@@ -6,7 +6,8 @@ pipeline, the ROS outputs and the JSON results carry: R, t, s, J, the 7x7
 covariance of ``(w, t, s)`` (conventions in estimation/similarity.py), the
 Gauss-Newton Hessian and how the solver ended.  It composes (``a @ b``),
 inverts with its covariance propagated, maps points and covariances, and
-round-trips through dicts (DESIGN.md field names) and 4x4 matrices.
+round-trips through dicts (the field names of docs/architecture.md) and
+4x4 matrices.
 ``as_initial`` turns the accepted forms of a starting guess into (R, t, s).
 """
 
@@ -140,11 +141,20 @@ class SimilarityEstimate:
         The scale is ``det(A)^(1/3)`` of the upper-left block A, and R is the
         rotation nearest to A / s (the matrix may carry rounding).
         """
-        m = np.asarray(m, dtype=float)
-        if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        try:
+            m = np.asarray(m, dtype=float)
+        except (TypeError, ValueError):
+            raise EstimationInputError(
+                f"a transform must be a finite 4x4 matrix, got "
+                f"{type(m).__name__} {m!r:.60}") from None
+        if m.shape != (4, 4):
             raise EstimationInputError(
                 f"a transform must be a finite 4x4 matrix, got shape "
                 f"{m.shape}")
+        if not np.all(np.isfinite(m)):
+            raise EstimationInputError(
+                f"a transform must be a finite 4x4 matrix, got "
+                f"{int(np.size(m) - np.isfinite(m).sum())} NaN/Inf entries")
         a = m[:3, :3]
         det = np.linalg.det(a)
         if det <= 0:
@@ -161,7 +171,7 @@ class SimilarityEstimate:
                    model=model)
 
     def to_dict(self) -> dict:
-        """Return a JSON-ready dict with the DESIGN.md field names."""
+        """Return a JSON-ready dict with the documented field names."""
         d = {
             "rotation": self.rotation.tolist(),
             "translation": self.translation.tolist(),

@@ -55,6 +55,17 @@ def time_field(cloud) -> Optional[str]:
     return None
 
 
+def without_times(cloud):
+    """
+    Return the cloud without its per-point time fields (not deskewed).
+
+    The odometry deskews every sweep that carries times; a sensor whose
+    time field is wrong is registered as it is once the field is gone.
+    """
+    return cloud._derive(attributes={
+        k: v for k, v in cloud.attributes.items() if k not in TIME_FIELDS})
+
+
 def point_times(cloud, stamp_ns: Optional[int] = None) -> Optional[np.ndarray]:
     """
     Return each point's time in seconds relative to the reference, or None.

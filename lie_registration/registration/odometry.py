@@ -7,7 +7,7 @@ cloud of a sequence, in time order.  A frame goes through, in turn:
 1. time: a stamp older than the last one (a bag looped or replayed)
    resets the odometry (``resets`` counts it, the step says why); the same
    stamp again is skipped;
-2. deskew (``odometry.deskew``, deskew.py): per-point times and the
+2. deskew (deskew.py), where the cloud has per-point times: they and the
    constant-velocity motion map the sweep to the stamp's instant;
 3. preprocess (preprocess.py): range filter, covariances from the model
    where the cloud has none, voxels (``odometry_voxels``);
@@ -48,7 +48,8 @@ from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.threads import single_blas_thread
 from lie_registration.registration import defaults, degeneracy
 from lie_registration.registration.config import RegistrationConfig
-from lie_registration.registration.correspondence import KissFrontEnd
+from lie_registration.registration.correspondence import (
+    KissFrontEnd, MAX_POINTS_PER_VOXEL)
 from lie_registration.registration.errors import RegistrationError
 from lie_registration.registration.localmap import LocalMap
 from lie_registration.registration.motion import (as_estimate, bare, over,
@@ -95,7 +96,7 @@ def odometry_voxels(cfg: RegistrationConfig, cloud: Cloud):
         covs = fill_covariances(some, cfg).covariances
         sd = float(np.sqrt(np.median(np.linalg.eigvalsh(covs)[:, 2])))
         cell = max(cell, NOISE_VOXELS * sd)
-    if v > 0:
+    if v is not None:
         return v, max(2.0 * v, cell)
     return 0.5 * cell, cell
 
@@ -221,20 +222,18 @@ class Odometry(Sweeps):
     def _preprocess(self, cloud: Cloud, timing) -> Cloud:
         t0 = time.perf_counter()
         if self._cfg is None:
-            cfg = RegistrationConfig.from_dict(self.config.to_dict())
+            cfg = self.config.model_copy(deep=True)
             cfg.estimation.model = self.model
             self._voxel, map_voxel = odometry_voxels(cfg, cloud)
             cfg.preprocess.voxel_size = self._voxel
-            if cfg.correspondence.initial_threshold == 0.0:
-                # A frame starts from its prediction, not from anywhere:
-                # KISS-ICP's 2 m for its 1 m map (the pair registration's
-                # derived threshold, a 20th of the extent, kept the first
-                # pairs of a frame 5-20 m apart for dozens of frames).
-                cfg.correspondence.initial_threshold = \
-                    INITIAL_THRESHOLD_VOXELS * map_voxel
-            self._cfg, _ = defaults.derive(cfg, cloud)
-            self.map = LocalMap(map_voxel,
-                                cfg.correspondence.max_points_per_voxel,
+            # A frame starts from its prediction, not from anywhere:
+            # KISS-ICP's 2 m for its 1 m map (the pair registration's
+            # derived threshold, a 20th of the extent, kept the first pairs
+            # of a frame 5-20 m apart for dozens of frames).
+            cfg, _ = defaults.derive(cfg, cloud)
+            self._cfg = defaults.with_length(
+                cfg, "initial_threshold", INITIAL_THRESHOLD_VOXELS * map_voxel)
+            self.map = LocalMap(map_voxel, MAX_POINTS_PER_VOXEL,
                                 cfg.preprocess.max_range)
             self._front = KissFrontEnd(self._cfg)
         scan, idx = preprocess(cloud, self._cfg, self._voxel)

@@ -3,22 +3,24 @@ Registration of two clouds without given correspondences.
 
 ``register(source, target, config, initial)``:
 
-1. settings: lengths left at 0 are derived from the target cloud
-   (defaults.py: voxel from extent and spacing, KISS-ICP distances);
+1. settings: the voxel left at auto and KISS-ICP's lengths are derived
+   from the target cloud (defaults.py: from its extent and spacing);
 2. preprocess both clouds (preprocess.py: range filter, covariances from
    the configured model where the cloud has none, voxel downsampling that
-   keeps a covariance per point);
+   keeps a covariance per point), then one KD-tree and the pair model per
+   cloud (prepared.py; in sequential mode the stream's last source is the
+   target, prepared already);
 3. start from ``initial`` (identity, centroid, or a given transform) and
    refine it rigidly with KISS-ICP (correspondence.KissFrontEnd);
-4. outer loop: nearest-neighbour pairs in both directions under the
-   current estimate (correspondence.SymmetricAssociator) within KISS-ICP's
-   3-sigma distance, chi-square gating, one ML step with measurement plus
-   pair covariances; repeat until the estimate and the pair set stop
-   changing.  While the scale moves, KISS-ICP runs again on the rescaled
-   source; once it has settled, the source is voxelized again at
-   ``voxel / s`` so that both clouds are sampled alike relative to the
-   scene (a fixed metric voxel on a target scaled by 2 would sample it
-   twice as finely as the source and bias the scale);
+4. outer loop (loop.py): nearest-neighbour pairs in both directions under
+   the current estimate (association.py) within KISS-ICP's 3-sigma
+   distance, chi-square gating, one ML step with measurement plus pair
+   covariances; repeat until the estimate and the pair set stop changing.
+   While the scale moves, KISS-ICP runs again on the rescaled source; once
+   it has settled, the source is voxelized again at ``voxel / s`` so that
+   both clouds are sampled alike relative to the scene (a fixed metric
+   voxel on a target scaled by 2 would sample it twice as finely as the
+   source and bias the scale);
 5. the full ML solve on the settled pairs, the covariance of a fixed point
    of association (uncertainty.py) and the verdict (verdict.py).
 
@@ -34,28 +36,34 @@ registers again that way when the verdict is "failed".
 
 import time
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Union
+from typing import Dict, List, Optional
 
 import numpy as np
 
 from lie_registration.clouds.cloud import Cloud
-from lie_registration.registration.features import (after_global_start,
-                                                    global_start,
-                                                    GlobalStartError)
-from lie_registration.estimation import so3
-from lie_registration.estimation.checks import (check_pair,
-                                                EstimationInputError, MODELS)
+from lie_registration.estimation.checks import EstimationInputError
 from lie_registration.estimation.estimate import SimilarityEstimate
-from lie_registration.estimation.similarity import refine_similarity
 from lie_registration.estimation.threads import single_blas_thread
 from lie_registration.registration import defaults, robust_paths, verdict
-from lie_registration.registration.anderson import Anderson
 from lie_registration.registration.config import RegistrationConfig
-from lie_registration.registration.correspondence import (
-    gate, gate_inflation, KissFrontEnd, Pairs, surface_covariances,
-    SymmetricAssociator)
-from lie_registration.registration.errors import RegistrationError
+from lie_registration.registration.correspondence import (gate_inflation,
+                                                          KissFrontEnd)
+from lie_registration.registration.errors import (RegistrationError,
+                                                  RegistrationInputError)
 from lie_registration.registration.frames import LocalFrame
+from lie_registration.registration.initial import (initial_kind,
+                                                   InitialSpec,
+                                                   resolve_initial)
+from lie_registration.estimation.similarity import MAX_ITERATIONS
+from lie_registration.registration.loop import (associate_and_estimate,
+                                                estimate, estimate_on,
+                                                KISS_ROUNDS, min_pairs,
+                                                OUTER_ITERATIONS,
+                                                RESCALE_THRESHOLD,
+                                                ROUND_ITERATIONS)
+from lie_registration.registration.prepared import (check_size, kept_target,
+                                                    PairProblem, prepare,
+                                                    settings_key)
 from lie_registration.registration.preprocess import preprocess
 from lie_registration.registration.uncertainty import (association_covariance,
                                                        perturbed)
@@ -114,39 +122,6 @@ class RegistrationResult:
         return d
 
 
-InitialSpec = Union[None, str, SimilarityEstimate, np.ndarray]
-
-
-def resolve_initial(initial: InitialSpec, source: Cloud, target: Cloud,
-                    cfg: RegistrationConfig) -> SimilarityEstimate:
-    """Turn identity / centroid / global / a transform into an estimate."""
-    spec = cfg.outer.initial if initial is None else initial
-    if isinstance(spec, SimilarityEstimate):
-        return spec
-    if isinstance(spec, str):
-        if spec == "identity":
-            return SimilarityEstimate()
-        if spec == "global":
-            try:
-                return global_start(source, target, cfg).estimate
-            except GlobalStartError as err:
-                raise RegistrationError(str(err)) from None
-        if spec == "centroid":
-            c, cp = source.points.mean(axis=0), target.points.mean(axis=0)
-            a = np.sqrt(np.mean(np.sum((source.points - c) ** 2, axis=1)))
-            b = np.sqrt(np.mean(np.sum((target.points - cp) ** 2, axis=1)))
-            s = float(b / a) if a > 0 else 1.0
-            if cfg.estimation.model != "similarity":
-                s = 1.0
-            return SimilarityEstimate(translation=cp - s * c, scale=s)
-        raise RegistrationError(f"initial must be identity, centroid, "
-                                f"global or a transform, got {spec!r}")
-    try:
-        return SimilarityEstimate.from_matrix(spec)
-    except EstimationInputError as err:
-        raise RegistrationError(f"initial transform: {err}") from None
-
-
 def register(source: Cloud, target: Cloud,
              config: Optional[RegistrationConfig] = None,
              initial: InitialSpec = None, *,
@@ -163,8 +138,19 @@ def register(source: Cloud, target: Cloud,
     :param front_end: a KissFrontEnd to reuse (sequential mode keeps its
         adaptive threshold); None builds one.
     :returns: RegistrationResult; its ``status`` says whether to use it.
+    :raises RegistrationInputError: a malformed argument (a ValueError).
     :raises RegistrationError: too few points or pairs, or no estimate.
     """
+    for name, value in (("source", source), ("target", target)):
+        if not isinstance(value, Cloud):
+            raise RegistrationInputError(
+                f"register(): {name} must be a Cloud (e.g. Cloud(points, "
+                f"covariances)), got {type(value).__name__}")
+    if config is not None and not isinstance(config, RegistrationConfig):
+        raise RegistrationInputError(
+            f"register(): config must be a RegistrationConfig or None, got "
+            f"{type(config).__name__}")
+    initial_kind(initial, config or RegistrationConfig())
     with single_blas_thread():          # see estimation/threads.py
         return _register(source, target, config, initial, front_end)
 
@@ -183,20 +169,29 @@ def _register(source, target, config, initial, front_end):
                                t_start)
     cfg, derived = defaults.derive(cfg, target)
     voxel = cfg.preprocess.voxel_size
+    key = settings_key(cfg, voxel)
     src, src_idx = preprocess(source, cfg, voxel)
-    tgt, tgt_idx = preprocess(target, cfg, voxel)
-    _check_size(src, "source")
-    _check_size(tgt, "target")
+    kept = kept_target(front_end, target, key)
+    tgt, tgt_idx = ((kept.cloud, kept.index) if kept is not None
+                    else preprocess(target, cfg, voxel))
+    check_size(src, "source")
+    check_size(tgt, "target")
     t0 = time.perf_counter()
     start = resolve_initial(initial, src, tgt, cfg)
     timing["initial"] = time.perf_counter() - t0
-    if (cfg.outer.initial if initial is None else initial) == "global":
-        cfg = after_global_start(cfg)
+    if initial_kind(initial, cfg) == "global":
+        cfg = defaults.after_global_start(cfg)
     frame = LocalFrame.for_clouds(src, tgt)
     timing["preprocess"] = time.perf_counter() - t_start
-    problem = _Problem(source, frame.cloud(src, "source"), src_idx,
-                       frame.cloud(tgt, "target"), tgt_idx, cfg, voxel,
-                       timing, frame)
+    t0 = time.perf_counter()
+    if kept is None or np.any(frame.target):
+        kept = prepare(frame.cloud(tgt, "target"), tgt_idx, cfg, voxel)
+    prepared = prepare(frame.cloud(src, "source"), src_idx, cfg, voxel,
+                       key if not np.any(frame.source) else ())
+    timing["pair_model"] = time.perf_counter() - t0
+    problem = PairProblem(source, prepared, kept, cfg, voxel, timing, frame)
+    if front_end is not None:
+        front_end.kept = (source, prepared)
     result = _register_unpaired(problem, frame.to_local(start), front_end,
                                 t_start)
     result.derived = derived
@@ -221,9 +216,10 @@ def _register_index(source, target, cfg, initial, timing, t_start):
     common = np.intersect1d(src_idx, tgt_idx)
     src = src.select(np.searchsorted(src_idx, common))
     tgt = tgt.select(np.searchsorted(tgt_idx, common))
-    _check_size(src, "source")
-    _check_size(tgt, "target")
-    absolute = _absolute(src, tgt)
+    check_size(src, "source")
+    check_size(tgt, "target")
+    absolute = (src.covariance_kind == "absolute"
+                and tgt.covariance_kind == "absolute")
     robust = cfg.estimation.robust
     start = (SimilarityEstimate() if robust else
              resolve_initial(initial, src, tgt, cfg))
@@ -233,9 +229,9 @@ def _register_index(source, target, cfg, initial, timing, t_start):
         est = robust_paths.robust_index_estimate(src, tgt, cfg, absolute)
         keep = est.inliers
     else:
-        est = _estimate(src.points, tgt.points, src.covariances,
-                        tgt.covariances, cfg, start, absolute,
-                        cfg.estimation.max_iterations)
+        est = estimate(src.points, tgt.points, src.covariances,
+                       tgt.covariances, cfg, start, absolute,
+                       MAX_ITERATIONS)
         keep = np.ones(len(src), bool)
     timing["estimation"] = time.perf_counter() - t0
     status, reasons, evidence = verdict.judge_known_pairs(est, absolute, cfg)
@@ -247,89 +243,7 @@ def _register_index(source, target, cfg, initial, timing, t_start):
         reasons, evidence, covariance_given_pairs=est.covariance.copy())
 
 
-def _absolute(src: Cloud, tgt: Cloud) -> bool:
-    return (src.covariance_kind == "absolute"
-            and tgt.covariance_kind == "absolute")
-
-
-class _Problem:
-    """The preprocessed pair: clouds, covariances with the pair model, trees."""
-
-    def __init__(self, source_raw, src, src_idx, tgt, tgt_idx, cfg, voxel,
-                 timing, frame: LocalFrame):
-        t0 = time.perf_counter()
-        self.source_raw = source_raw
-        self.frame = frame
-        self.cfg = cfg
-        self.voxel = voxel
-        self.timing = timing
-        self.absolute = _absolute(src, tgt)
-        self.tgt, self.tgt_idx = tgt, tgt_idx
-        self.tgt_cov = self._pair_model(tgt, voxel)
-        self.source_voxel_scale = 1.0
-        self._set_source(src, src_idx)
-        timing["association"] = time.perf_counter() - t0
-        timing["estimation"] = 0.0
-        timing["kiss_icp"] = 0.0
-
-    def _pair_model(self, cloud: Cloud, spacing: float) -> np.ndarray:
-        c = self.cfg.correspondence
-        if c.pair_model != "surface":
-            return cloud.covariances
-        return cloud.covariances + surface_covariances(
-            cloud.points, spacing, c.surface_spread, c.pair_k)
-
-    def _set_source(self, src, src_idx):
-        self.src, self.src_idx = src, src_idx
-        self.src_cov = self._pair_model(
-            src, self.voxel / self.source_voxel_scale)
-        self.assoc = SymmetricAssociator(src.points, self.tgt.points,
-                                         self.cfg.outer.threads)
-
-    def revoxelize_source(self, scale: float) -> bool:
-        """Voxelize the source at voxel / scale; False if nothing changed."""
-        if abs(scale / self.source_voxel_scale - 1.0) < 0.02:
-            return False
-        t0 = time.perf_counter()
-        self.source_voxel_scale = scale
-        src, idx = preprocess(self.source_raw, self.cfg, self.voxel / scale)
-        _check_size(src, "source")
-        self._set_source(self.frame.cloud(src, "source"), idx)
-        self.timing["association"] += time.perf_counter() - t0
-        return True
-
-    def associate(self, est: SimilarityEstimate, max_distance: float,
-                  inflation: float, mapped=None, subsets=(None, None)
-                  ) -> Pairs:
-        """
-        Symmetric pairs within max_distance, gated (inflation inf: none).
-
-        ``subsets``: (source, target) index arrays that restrict the
-        queries of each direction (SymmetricAssociator.pairs).
-        """
-        if mapped is None:
-            mapped = est.apply(self.src.points)
-        pairs = self.assoc.pairs(est, max_distance, mapped, *subsets)
-        if np.isfinite(inflation) and len(pairs.source):
-            pairs = pairs.select(gate(
-                pairs, mapped, self.tgt.points, self.src_cov, self.tgt_cov,
-                est, self.cfg.correspondence.gating_probability, inflation))
-        return pairs
-
-
-@dataclass
-class _Loop:
-    """State of the associate-and-estimate loop."""
-
-    estimate: SimilarityEstimate
-    pairs: Pairs
-    iterations: int
-    converged: bool
-    reason: str
-    max_distance: float
-
-
-def _register_unpaired(prob: _Problem, start, front_end, t_start):
+def _register_unpaired(prob: PairProblem, start, front_end, t_start):
     cfg, timing = prob.cfg, prob.timing
     front = front_end or KissFrontEnd(cfg)
 
@@ -351,17 +265,17 @@ def _register_unpaired(prob: _Problem, start, front_end, t_start):
     kiss_pose = current
     total_iterations = 0
     state = None
-    rounds_left = cfg.outer.kiss_rounds - 1
+    rounds_left = KISS_ROUNDS - 1
     # KISS-ICP is rigid: when the ML stage finds a scale change, KISS-ICP
     # runs again on the rescaled source, and so on until the scale settles
     # (a scale error of 20 % moves points 30 m away by 6 m, beyond the
     # nearest-neighbour basin of a single rigid start).
     while rounds_left > 0 and cfg.estimation.model == "similarity":
         rounds_left -= 1
-        trial = loop(current, cfg.outer.round_iterations)
+        trial = loop(current, ROUND_ITERATIONS)
         total_iterations += trial.iterations
         moved = abs(trial.estimate.scale - current.scale)
-        if moved <= cfg.outer.rescale_threshold * current.scale:
+        if moved <= RESCALE_THRESHOLD * current.scale:
             state = trial
             break
         current = kiss(trial.estimate)
@@ -369,13 +283,12 @@ def _register_unpaired(prob: _Problem, start, front_end, t_start):
     if state is not None and prob.revoxelize_source(state.estimate.scale):
         current, state = state.estimate, None   # new source: associate anew
     if state is None:
-        state = loop(current, max(1, cfg.outer.max_iterations
-                                  - total_iterations))
+        state = loop(current, max(1, OUTER_ITERATIONS - total_iterations))
         total_iterations += state.iterations
     elif not state.converged:
         # The scale has settled: go on where the trial round stopped, with
         # its pair distance and its gate (no fresh ungated association).
-        more = loop(state.estimate, max(1, cfg.outer.max_iterations
+        more = loop(state.estimate, max(1, OUTER_ITERATIONS
                                         - total_iterations),
                     state.max_distance, gated=True)
         total_iterations += more.iterations
@@ -385,14 +298,6 @@ def _register_unpaired(prob: _Problem, start, front_end, t_start):
     timing["estimation"] += time.perf_counter() - t0
     return _finish(prob, state, final, kiss_pose, total_iterations,
                    scale_settled, t_start)
-
-
-def estimate_on(prob: _Problem, pairs: Pairs, start) -> SimilarityEstimate:
-    """Solve the full ML estimate on the given pairs."""
-    si, ti = pairs.source, pairs.target
-    return _estimate(prob.src.points[si], prob.tgt.points[ti],
-                     prob.src_cov[si], prob.tgt_cov[ti], prob.cfg, start,
-                     prob.absolute, prob.cfg.estimation.max_iterations)
 
 
 def _uncertainty(prob, est, associate, cell, stiffness=None):
@@ -410,7 +315,7 @@ def _sd_units(step: np.ndarray, cov: np.ndarray) -> float:
     return float(np.sqrt(max(step @ np.linalg.pinv(cov) @ step, 0.0)))
 
 
-def settle(prob, state: "_Loop", final: SimilarityEstimate, cell: float,
+def settle(prob, state, final: SimilarityEstimate, cell: float,
            stiffness: Optional[np.ndarray] = None):
     """
     Return (final estimate, Uncertainty or None, covariance given pairs).
@@ -436,7 +341,7 @@ def settle(prob, state: "_Loop", final: SimilarityEstimate, cell: float,
             NEWTON_POLISH:
         step = perturbed(final, unc.newton_step)
         pairs = prob.associate(step, state.max_distance, inflation)
-        if len(pairs.source) >= _min_pairs(prob.cfg):
+        if len(pairs.source) >= min_pairs(prob.cfg):
             state.pairs = pairs
             final = estimate_on(prob, pairs, step)
             unc = _uncertainty(prob, final, associate, cell, unc.stiffness)
@@ -473,129 +378,3 @@ def _finish(prob, state, final, kiss_pose, total_iterations, scale_settled,
         num_target=len(prob.tgt), initial=kiss_pose, config=cfg,
         status=status, reasons=reasons, evidence=evidence,
         covariance_given_pairs=given_pairs)
-
-
-def associate_and_estimate(prob: _Problem, current, max_distance,
-                           max_iterations, gated=False) -> _Loop:
-    """
-    Alternate symmetric nearest-neighbour pairs, gating and one LM step.
-
-    The pair distance starts at KISS-ICP's 3 sigma and follows 3x the RMS
-    residual down to ``distance_floor`` voxels.  The first association is
-    not gated unless ``gated`` (``current`` then carries sigma_hat).  Stops
-    when the pair set and the estimate stop changing (or the estimate twice
-    in a row).
-    """
-    cfg, timing = prob.cfg, prob.timing
-    outer = cfg.outer
-    floor = cfg.correspondence.distance_floor * prob.voxel
-    est = current if gated else None
-    prev = None
-    stable = 0
-    radius = float(np.sqrt(np.mean(np.sum(prob.src.points ** 2, axis=1))))
-    accel = Anderson(current, radius * current.scale)
-    state = _Loop(current, None, 0, False, "outer iteration limit",
-                  max_distance)
-    mapped = current.apply(prob.src.points)
-    for iteration in range(1, max_iterations + 1):
-        t0 = time.perf_counter()
-        pairs = prob.associate(current, max_distance,
-                               gate_inflation(est, prob.absolute), mapped)
-        timing["association"] += time.perf_counter() - t0
-        if len(pairs.source) < _min_pairs(cfg):
-            raise RegistrationError(
-                f"only {len(pairs.source)} point pairs within "
-                f"{max_distance:.3g} m after gating: the clouds do not "
-                f"overlap under the current estimate")
-        t0 = time.perf_counter()
-        # One LM step per association (as ICP and GICP take one Gauss-
-        # Newton step); the full ML solve runs once the pairs have settled.
-        si, ti = pairs.source, pairs.target
-        est = _estimate(prob.src.points[si], prob.tgt.points[ti],
-                        prob.src_cov[si], prob.tgt_cov[ti], cfg, current,
-                        prob.absolute, max_iterations=1)
-        timing["estimation"] += time.perf_counter() - t0
-        change = _change(est, current)
-        within = _in_sd(est, current) <= outer.precision_tolerance
-        same = prev is not None and _same_pairs(prev, pairs)
-        prev = pairs
-        # The next estimate: Anderson's extrapolation of the plain steps
-        # (anderson.py), the plain step where it is refused.
-        current = accel.step(current, est) or est
-        mapped = est.apply(prob.src.points)
-        residual = np.linalg.norm(prob.tgt.points[ti] - mapped[si], axis=1)
-        if current is not est:
-            mapped = current.apply(prob.src.points)
-        max_distance = float(np.clip(3.0 * np.sqrt(np.mean(residual ** 2)),
-                                     floor, max_distance))
-        state = _Loop(est, pairs, iteration, False, "outer iteration limit",
-                      max_distance)
-        small = within or (change[0] <= outer.rotation_tolerance
-                           and change[1] <= outer.translation_tolerance
-                           and change[2] <= outer.scale_tolerance)
-        stable = stable + 1 if small else 0
-        if small and same:
-            state.converged, state.reason = True, ("pairs and estimate "
-                                                   "unchanged")
-            break
-        if stable >= 2:
-            state.converged, state.reason = True, (
-                "estimate unchanged (pair set still changes at the gate "
-                "boundary)")
-            break
-    return state
-
-
-def _estimate(src, tgt, src_cov, tgt_cov, cfg, start, absolute,
-              max_iterations, statistics=True):
-    e = cfg.estimation
-    try:
-        # Points and covariances were checked once, when the clouds were
-        # made: no second validation per outer iteration.
-        check_pair(src, tgt)
-        return refine_similarity(
-            src, tgt, src_cov, tgt_cov,
-            (start.rotation, start.translation, start.scale), model=e.model,
-            max_iterations=max_iterations, ftol=e.ftol,
-            absolute_covariance=absolute, statistics=statistics)
-    except EstimationInputError as err:
-        raise RegistrationError(f"estimation failed: {err}") from None
-
-
-def _min_pairs(cfg: RegistrationConfig) -> int:
-    return max(3, len(MODELS[cfg.estimation.model]))
-
-
-def _check_size(cloud: Cloud, name: str) -> None:
-    if len(cloud) < 3:
-        raise RegistrationError(
-            f"the {name} cloud has {len(cloud)} points after range filtering "
-            "and downsampling; at least 3 are needed")
-
-
-def _change(a: SimilarityEstimate, b: SimilarityEstimate):
-    return (float(so3.angle(a.rotation @ b.rotation.T)),
-            float(np.linalg.norm(a.translation - b.translation)),
-            abs(a.scale - b.scale))
-
-
-def _in_sd(est: SimilarityEstimate, previous: SimilarityEstimate) -> float:
-    """
-    Return the change from ``previous`` in standard deviations of ``est``.
-
-    ``sqrt(d^T H d) / sigma_hat`` with d = (w, t, s) of the change and H
-    the Gauss-Newton Hessian at est: the Mahalanobis length of the change
-    under the covariance given the pairs.
-    """
-    if est.noise_level <= 0:
-        return np.inf
-    d = np.concatenate([so3.log(est.rotation @ previous.rotation.T),
-                        est.translation - previous.translation,
-                        [est.scale - previous.scale]])
-    return float(np.sqrt(max(d @ est.hessian @ d, 0.0)) / est.noise_level)
-
-
-def _same_pairs(a, b) -> bool:
-    return (len(a.source) == len(b.source)
-            and np.array_equal(a.source, b.source)
-            and np.array_equal(a.target, b.target))

@@ -16,21 +16,21 @@ import copy
 from lie_registration.estimation.checks import EstimationInputError
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.registration.errors import RegistrationError
+from lie_registration.registration.initial import initial_kind
 
 
 def robust_index_estimate(src, tgt, cfg, absolute) -> SimilarityEstimate:
     """Index pairs with outliers: robust_similarity (estimation.robust)."""
     # numba loads with robust.py: not at pipeline import (start-up time)
     from lie_registration.estimation.robust import robust_similarity
-    e = cfg.estimation
-    if not absolute and e.noise_bound == 0:
+    if not absolute:
         raise RegistrationError(
-            "estimation.robust with normalized covariances needs "
-            "estimation.noise_bound (their scale is unknown)")
+            "estimation.robust bounds inliers by chi-square on absolute "
+            "covariances; with normalized ones (their scale unknown) call "
+            "robust_similarity(..., noise_bound=...)")
     try:
         return robust_similarity(src.points, tgt.points, src.covariances,
-                                 tgt.covariances, model=e.model,
-                                 noise_bound=e.noise_bound or None)
+                                 tgt.covariances, model=cfg.estimation.model)
     except EstimationInputError as err:
         raise RegistrationError(f"robust estimation failed: {err}") from None
 
@@ -54,7 +54,7 @@ def with_global_fallback(register, source, target, cfg, initial, front_end):
         why = "; ".join(first.reasons)
     except RegistrationError as err:
         why = str(err)
-    if (once.outer.initial if initial is None else initial) == "global":
+    if initial_kind(initial, once) == "global":
         if first is None:
             raise RegistrationError(why)
         return first

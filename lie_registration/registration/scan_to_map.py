@@ -9,10 +9,10 @@ map's voxel Gaussians (localmap.py) instead of two clouds:
    direction: the map is the larger cloud), chi-square gated with the
    scan point's measurement covariance and the voxel's pair covariance
    (correspondence.gate);
-2. the associate-and-estimate loop (``pipeline.associate_and_estimate``:
+2. the associate-and-estimate loop (``loop.associate_and_estimate``:
    one LM step per association, Anderson acceleration, the pair distance
    following 3x the RMS residual), then the full ML solve on the settled
-   pairs (``pipeline.estimate_on``);
+   pairs (``loop.estimate_on``);
 3. the covariance of the fixed point of association and the Newton polish
    (``pipeline.settle`` -> uncertainty.py), optionally with the stiffness
    of an earlier frame carried over;
@@ -34,8 +34,10 @@ from lie_registration.clouds.cloud import Cloud
 from lie_registration.estimation import so3
 from lie_registration.estimation.checks import MODELS
 from lie_registration.estimation.estimate import SimilarityEstimate
-from lie_registration.registration import defaults, pipeline, verdict
-from lie_registration.registration.correspondence import gate, Pairs
+from lie_registration.registration import defaults, loop, pipeline, verdict
+from lie_registration.registration.association import Pairs
+from lie_registration.registration.correspondence import (gate,
+                                                          GATING_PROBABILITY)
 from lie_registration.registration.localmap import LocalMap
 
 # Iterations of the associate-and-estimate loop (a frame starts from the
@@ -114,7 +116,7 @@ class MapProblem:
         if np.isfinite(inflation) and len(local):
             pairs = pairs.select(gate(
                 pairs, pts, self.tgt.points, cov, self.tgt_cov, est,
-                self.cfg.correspondence.gating_probability, inflation))
+                GATING_PROBABILITY, inflation))
         if query is not None:
             pairs = Pairs(query[pairs.source], pairs.target)
         return pairs
@@ -149,9 +151,9 @@ def align_to_map(scan: Cloud, lmap: LocalMap, guess: SimilarityEstimate,
     """
     t0 = time.perf_counter()
     prob = MapProblem(scan, lmap, cfg, voxel)
-    state = pipeline.associate_and_estimate(prob, guess, max_distance,
-                                            MAX_ITERATIONS)
-    final = pipeline.estimate_on(prob, state.pairs, state.estimate)
+    state = loop.associate_and_estimate(prob, guess, max_distance,
+                                        MAX_ITERATIONS)
+    final = loop.estimate_on(prob, state.pairs, state.estimate)
     return Alignment(prob, state, final, guess,
                      dict(prob.timing, loop=time.perf_counter() - t0))
 

@@ -124,8 +124,6 @@ class Sweeps:
                                 timing), self._pose, timing)
 
     def _times(self, cloud: Cloud, timestamps) -> Optional[np.ndarray]:
-        if not self.config.odometry.deskew:
-            return None
         if timestamps is None:
             return deskew.point_times(cloud)
         values = np.asarray(timestamps)

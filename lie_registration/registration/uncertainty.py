@@ -77,6 +77,11 @@ def grid_groups(points: np.ndarray, cell: float) -> np.ndarray:
     keys -= keys.min(axis=0)
     span = keys.max(axis=0) + 1
     packed = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    if np.prod(span.astype(float)) <= 8.0 * len(packed):
+        # The rank of each occupied cell, as np.unique's inverse numbers
+        # them, without its sort.
+        occupied = np.bincount(packed) > 0
+        return (np.cumsum(occupied) - 1)[packed]
     _, labels = np.unique(packed, return_inverse=True)
     return labels.ravel()
 
@@ -126,8 +131,8 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
 
     def gradient(est, pairs, per_pair=False):
         si, ti = pairs
-        g = pair_gradients(source[si], target[ti], source_cov[si],
-                           target_cov[ti], est)
+        g = pair_gradients(source[si], target[ti], source_cov,
+                           target_cov, est, cov_index=(si, ti))
         return g if per_pair else g.sum(axis=1)
 
     pairs = associate(estimate, (None, None))
@@ -181,15 +186,23 @@ def _stiffness(source, target, estimate, associate, gradient, idx, voxel,
                      + [0.5 * voxel * estimate.scale / radius])
     a_sub = np.zeros((7, 7))
     h_sub = np.zeros((7, 7))
+
+    def both(est):
+        # The gradient on the pairs re-associated at est and on the base
+        # pairs, from one evaluation of the pairs' gradients.
+        new = associate(est, subsets, False)
+        g = gradient(est, (np.concatenate([new[0], base[0]]),
+                           np.concatenate([new[1], base[1]])), per_pair=True)
+        m = len(new[0])
+        return g[:, :m].sum(axis=1), g[:, m:].sum(axis=1)
+
     for k in idx:
         step = np.zeros(7)
         step[k] = steps[k]
-        plus, minus = perturbed(estimate, step), perturbed(estimate, -step)
-        a_sub[:, k] = (gradient(plus, associate(plus, subsets, False))
-                       - gradient(minus, associate(minus, subsets, False))
-                       ) / (2.0 * steps[k])
-        h_sub[:, k] = (gradient(plus, base) - gradient(minus, base)
-                       ) / (2.0 * steps[k])
+        (a_plus, h_plus), (a_minus, h_minus) = (
+            both(perturbed(estimate, step)), both(perturbed(estimate, -step)))
+        a_sub[:, k] = (a_plus - a_minus) / (2.0 * steps[k])
+        h_sub[:, k] = (h_plus - h_minus) / (2.0 * steps[k])
     sub = np.ix_(idx, idx)
     stiff = np.zeros((7, 7))
     try:

@@ -118,8 +118,7 @@ def summary(cfg, session) -> str:
              "sensor_to_base": "node.sensor_to_base "
              "(tf2_ros not importable)"}[seq.source]
     return (f"sequential mode: the odometry of {base} in {n.odom_frame}, "
-            f"model {cfg.odometry.model}, deskew "
-            f"{'on' if cfg.odometry.deskew else 'off'}; the sensor's mount: "
+            f"model {cfg.odometry.model}; the sensor's mount: "
             f"{mount}; prior: {n.prior_frame or 'constant velocity'}; "
             f"~/reset restarts it")
 
@@ -144,6 +143,17 @@ def attach(node, session: Callable, lock) -> tuple:
 
     node.get_logger().info(summary(session().config, session()))
     return reset_endpoint(node, reset), watch_tf_static(node, note)
+
+
+def detach(node, endpoints) -> None:
+    """Destroy what ``attach`` created (the node's cleanup)."""
+    for endpoint in endpoints:
+        if endpoint is None:
+            continue
+        if hasattr(endpoint, "srv_type"):
+            node.destroy_service(endpoint)
+        else:
+            node.destroy_subscription(endpoint)
 
 
 def log_notices(logger, session) -> None:

@@ -125,8 +125,7 @@ class Sequence:
                 self.static_tf = messages.transform_stamped(
                     self.types, mount, stamp, self.base_frame(cloud),
                     cloud.frame_id)
-        if not self._told_no_times and self.config.odometry.deskew and \
-                deskew.time_field(cloud) is None:
+        if not self._told_no_times and deskew.time_field(cloud) is None:
             self._told_no_times = True
             self.no_times_notice = (
                 f"clouds on {cloud.frame_id or 'the stream'} have no "

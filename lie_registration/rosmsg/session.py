@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 from typing import Any, Dict, Optional, Tuple
 
 from lie_registration.clouds.cloud import Cloud, CloudError
-from lie_registration.registration.config import RegistrationConfig
+from lie_registration.rosmsg.node_config import NodeConfig
 from lie_registration.registration.pipeline import register, RegistrationError
 from lie_registration.rosmsg.pointcloud2 import (from_pointcloud2,
                                                  to_pointcloud2)
@@ -83,7 +83,7 @@ class Outcome:
 class RegistrationSession:
     """Pair clouds and register them as the node does (see module doc)."""
 
-    def __init__(self, config: RegistrationConfig,
+    def __init__(self, config: NodeConfig,
                  types: messages.MessageTypes, node_name: str =
                  "registration_node", mount_lookup=None, prior_lookup=None):
         """
