@@ -221,12 +221,12 @@ def kitti_smoke(methods):
 def memory(frames: int) -> dict:
     """RSS of the node's core over a long 16-beam drive (module doc)."""
     from lie_registration.clouds import drive, lidar, streets
-    from lie_registration.registration.config import RegistrationConfig
     from lie_registration.rosmsg import messages
     from lie_registration.rosmsg.bags import typestore
+    from lie_registration.rosmsg.node_config import NodeConfig
     from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
     from lie_registration.rosmsg.session import RegistrationSession
-    cfg = RegistrationConfig()
+    cfg = NodeConfig()
     cfg.node.mode = "sequential"
     store = typestore()
     types = messages.rosbags_types(store)

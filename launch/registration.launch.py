@@ -49,7 +49,7 @@ ARGUMENTS = (
     ("rviz", "true", "start RViz with rviz_config", BOOL),
     ("rviz_config", None, "RViz configuration (its topics are set from "
      "these arguments)", None),
-    ("fixed_frame", "odom", "RViz's fixed frame (the target cloud's frame "
+    ("fixed_frame", "odom_lidar", "RViz's fixed frame (the target cloud's frame "
      "in pair mode)", None),
 )
 

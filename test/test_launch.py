@@ -205,7 +205,7 @@ def test_defaults_start_the_installed_node_with_installed_files(
     assert reg.kwargs["additional_env"] is None
     rviz = nodes["rviz2"]
     flag, path, fixed, frame = rviz.kwargs["arguments"]
-    assert (flag, fixed, frame) == ("-d", "-f", "odom")
+    assert (flag, fixed, frame) == ("-d", "-f", "odom_lidar")
     assert os.path.dirname(os.path.dirname(path)) == str(tmp_path)
     assert os.path.basename(os.path.dirname(path)).startswith(
         "lie_registration_rviz_")

@@ -13,10 +13,10 @@ import pytest
 from lie_registration.clouds import drive, lidar, streets
 from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
-from lie_registration.registration.config import (ConfigError,
-                                                  RegistrationConfig)
+from lie_registration.registration.config import ConfigError
 from lie_registration.rosmsg import messages
 from lie_registration.rosmsg.bags import typestore
+from lie_registration.rosmsg.node_config import NodeConfig
 from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
 from lie_registration.rosmsg.session import RegistrationSession
 from lie_registration.rosmsg.sync import stamp_to_ns
@@ -40,7 +40,7 @@ def sweeps():
 
 
 def _session(**values):
-    cfg = RegistrationConfig()
+    cfg = NodeConfig()
     cfg.node.mode = "sequential"
     for name, value in values.items():
         cfg.set(name, value)
@@ -99,7 +99,7 @@ def test_a_base_frame_without_a_mount_is_an_error():
 def test_a_mount_from_tf_is_waited_for(sweeps):
     """The node's tf look-up (a fake one here) gives the mount when known."""
     clouds, _ = sweeps
-    cfg = RegistrationConfig()
+    cfg = NodeConfig()
     cfg.node.mode = "sequential"
     cfg.node.base_frame = "base_link"
     store = typestore()
@@ -185,7 +185,7 @@ def test_lidar_odometry_is_rigid_by_default(sweeps):
 
 def test_a_prior_from_tf_reaches_the_odometry(sweeps):
     clouds, truth = sweeps
-    cfg = RegistrationConfig()
+    cfg = NodeConfig()
     cfg.node.mode = "sequential"
     store = typestore()
     types = messages.rosbags_types(store)

@@ -124,13 +124,15 @@ class KissFrontEnd:
         return float(self._threshold.get_threshold())
 
     def align(self, source_points: np.ndarray, target_points: np.ndarray,
-              initial: SimilarityEstimate) -> SimilarityEstimate:
+              initial: SimilarityEstimate, sigma: Optional[float] = None
+              ) -> SimilarityEstimate:
         """
         Return the rigid KISS-ICP pose, keeping the initial scale.
 
         The source is first scaled by the initial scale s0 about its own
         origin, so the rigid ICP aligns ``s0 * source`` to the target and
-        the result is (R, t, s0).
+        the result is (R, t, s0).  ``sigma``: the threshold to use instead
+        of the adaptive one (pairs within 3 sigma).
         """
         from kiss_icp.mapping import get_voxel_hash_map
         from kiss_icp.voxelization import voxel_down_sample
@@ -145,7 +147,7 @@ class KissFrontEnd:
         guess = np.eye(4)
         guess[:3, :3] = initial.rotation
         guess[:3, 3] = initial.translation
-        sigma = self.sigma
+        sigma = self.sigma if sigma is None else sigma
         pose = self._registration.align_points_to_map(
             points=source, voxel_map=vmap, initial_guess=guess,
             max_correspondance_distance=3.0 * sigma, kernel=sigma)

@@ -112,9 +112,8 @@ class Odometry(Sweeps):
         :param sensor_to_base: the mount base <- sensor (SimilarityEstimate
             or 4x4); None: the sensor is the base.
         """
-        cfg = config or RegistrationConfig()
-        cfg.validate()
-        self.config = cfg
+        self.config = config or RegistrationConfig()
+        self.config.validate()
         self.extrinsic = bare(as_estimate(sensor_to_base, "sensor_to_base")
                               or SimilarityEstimate(), "rigid")
         self.resets = 0
@@ -165,10 +164,9 @@ class Odometry(Sweeps):
             orders the sequence and is the instant the pose refers to.
         :param timestamps: per-point times (N,), read by the rules of
             deskew.seconds; None: the cloud's time field, if any.
-        :param prior: the motion ``previous <- current`` of the base (of
-            the sensor without a mount) from another source, with its
-            (7, 7) covariance of (w, t, s); all zero: as uncertain as the
-            constant-velocity guess.
+        :param prior: the base's motion ``previous <- current`` from
+            another source, with its (7, 7) covariance of (w, t, s); all
+            zero: as uncertain as the constant-velocity guess.
         :returns: OdometryStep.  A bad cloud or a registration that cannot
             run is a "failed" step; nothing is raised for them.
         """
@@ -191,8 +189,7 @@ class Odometry(Sweeps):
                 self.resets += 1
                 restarted = True
                 reasons.append(f"time jumped back by {back:.3f} s (a bag "
-                               f"looped or replayed?): the odometry "
-                               f"restarted at this cloud")
+                               f"looped or replayed?): restarted here")
         timing: Dict[str, float] = {}
         try:
             times = self._times(cloud, timestamps)
@@ -226,11 +223,12 @@ class Odometry(Sweeps):
             cfg.estimation.model = self.model
             self._voxel, map_voxel = odometry_voxels(cfg, cloud)
             cfg.preprocess.voxel_size = self._voxel
-            # A frame starts from its prediction, not from anywhere:
-            # KISS-ICP's 2 m for its 1 m map (the pair registration's
-            # derived threshold, a 20th of the extent, kept the first pairs
-            # of a frame 5-20 m apart for dozens of frames).
-            cfg, _ = defaults.derive(cfg, cloud)
+            # A frame starts from its prediction: KISS-ICP's 2 m for its 1 m
+            # map (the pair registration's 20th of the extent kept the first
+            # pairs 5-20 m apart for dozens of frames); only KISS-ICP's start
+            # without a known motion reaches as far (``_start_sigma``).
+            cfg = defaults.derive(cfg, cloud)[0]
+            self._start_sigma = defaults.length(cfg, "initial_threshold")
             self._cfg = defaults.with_length(
                 cfg, "initial_threshold", INITIAL_THRESHOLD_VOXELS * map_voxel)
             self.map = LocalMap(map_voxel, MAX_POINTS_PER_VOXEL,
@@ -262,8 +260,9 @@ class Odometry(Sweeps):
             # No motion known yet, or clouds were skipped: KISS-ICP's
             # robust ICP against the map's means finds the basin first.
             t0 = time.perf_counter()
-            guess = bare(self._front.align(scan.points, self.map.gaussians()[0],
-                                           guess), self.model)
+            guess = bare(self._front.align(
+                scan.points, self.map.gaussians()[0], guess,
+                max(self._start_sigma, self._front.sigma)), self.model)
             timing["kiss_icp"] = time.perf_counter() - t0
         carry = self._previous if self._since_stiffness < STIFFNESS_EVERY \
             else None
@@ -350,10 +349,9 @@ class Odometry(Sweeps):
         Return the covariance of the map's frame where the scan met it.
 
         A voxel sits where the frames that filled it put it: it carries
-        their pose error (rotation ``dw``, translation ``dt``; the voxel's
-        mean frame stands for them), which here, ``d`` away from that
-        frame, is ``(dw, dt - [d]x dw)``.
-        The scan registers to the pairs' voxels, so the map's frame under
+        their pose error (rotation ``dw``, translation ``dt``), which here,
+        ``d`` away from that frame, is ``(dw, dt - [d]x dw)``.  The scan
+        registers to the pairs' voxels, so the map's frame under
         it has the pair-weighted mean of those frames' covariances (mostly
         old voxels: the error grows with how fast the map renews, not with
         the frames).
