@@ -230,8 +230,9 @@ def test_each_argument_sets_its_parameter_with_the_declared_type(
     name = la.NODE_ARGUMENTS[argument]
     assert params[name] == value
     default = NodeConfig().flat()[name]
-    assert type(params[name]) is type(default)
-    if isinstance(default, list):
+    # An auto parameter (default None) is declared with dynamic typing.
+    assert type(params[name]) is type(value if default is None else default)
+    if isinstance(params[name], list):
         assert all(type(v) is float for v in params[name])
 
 
