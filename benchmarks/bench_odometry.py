@@ -10,7 +10,7 @@ fills them, as for a real sensor) and with their per-point ``time``.  Each
 frame is cast once and handed to every method in turn (interleaved, so
 that load hits them alike); each keeps its own state:
 
-* ours: ``lie_registration.Odometry`` with the defaults (deskew on), and on
+* ours: ``lie_registration.Odometry`` with the defaults (sweeps deskewed), and on
   the 64-beam drive again without the per-point times (not deskewed);
 * KISS-ICP: its Python pipeline (``KissICP``, default configuration,
   deskewing from the same per-point times);
