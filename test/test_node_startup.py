@@ -48,9 +48,8 @@ def context():
      "correspondence.py)"),
     ("node.reliable", True, "node.reliable is no longer a parameter: set "
      "qos_overrides.<input topic>.subscription.reliability:=reliable"),
-    ("node.sensor_to_base", [0, 0, 0, 0, 0, 0, 1],
-     "parameter node.sensor_to_base must be a list of numbers with decimal "
-     "points"),
+    ("node.sensor_to_base", [0.0, 0.0, 0.0],
+     "parameter node.sensor_to_base must have 7 values, got 3"),
     ("covariance.sigma", 0.0, "parameter covariance.sigma must be within"),
     ("node.publish_tf", "yes",
      "parameter node.publish_tf must be true or false, got 'yes'"),

@@ -30,6 +30,7 @@ from typing import Optional
 
 import numpy as np
 
+from lie_registration.errors import LieRegistrationError
 from lie_registration.estimation import kernels as _switch
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.registration import map_kernels as kernels
@@ -42,7 +43,7 @@ MAX_SWEEP_S = 10.0
 MIN_ABSOLUTE_S = 1e6
 
 
-class TimeFieldError(ValueError):
+class TimeFieldError(LieRegistrationError, ValueError):
     """A per-point time field cannot be read as times."""
 
 

@@ -1,8 +1,9 @@
 """
 Every compiled kernel of the package, compiled into numba's disk cache.
 
-Four modules hold numba kernels: estimation/kernels.py,
-estimation/robust_kernels.py, clouds/kernels.py and registration/kernels.py.  Each compiles with
+Five modules hold numba kernels: estimation/kernels.py,
+estimation/robust_kernels.py, clouds/kernels.py, registration/kernels.py
+and registration/map_kernels.py (the odometry's map).  Each compiles with
 ``cache=True``, so numba keeps the machine code in the ``__pycache__``
 folder beside the source file (or, where that folder is not writable, in
 numba's per-user cache) and loads it in milliseconds the next time, as
@@ -27,9 +28,10 @@ from lie_registration.clouds import kernels as cloud_kernels
 from lie_registration.estimation import kernels as estimation_kernels
 from lie_registration.estimation import robust_kernels
 from lie_registration.registration import kernels as registration_kernels
+from lie_registration.registration import map_kernels
 
 MODULES = (estimation_kernels, robust_kernels, cloud_kernels,
-           registration_kernels)
+           registration_kernels, map_kernels)
 
 
 def warm_up() -> float:

@@ -87,7 +87,7 @@ class LocalMap:
     """Voxel Gaussians with covariances around the sensor (module doc)."""
 
     def __init__(self, voxel: float, capacity: int, radius: float):
-        """A map of ``voxel`` m cells, ``capacity`` points, ``radius`` m."""
+        """Set up a map of ``voxel`` m cells, ``capacity`` points, ``radius`` m."""
         if not (voxel > 0 and capacity >= MIN_POINTS and radius > 0):
             raise ValueError(f"LocalMap needs voxel > 0, capacity >= "
                              f"{MIN_POINTS} and radius > 0, got {voxel}, "
@@ -199,7 +199,7 @@ class LocalMap:
 
     @property
     def means(self) -> np.ndarray:
-        """Return the (V, 3) voxel means (rows of dead voxels included)."""
+        """Return the voxels' (V, 3) mean points, dead voxels' rows included."""
         return self._s.mean
 
     @property

@@ -46,7 +46,7 @@ class OdometryStep:
     # -- read as a registration result (module doc) ------------------------
     @property
     def estimate(self) -> SimilarityEstimate:
-        """Return the frame's registration estimate (the pose without)."""
+        """Return the frame's registration estimate, else the pose."""
         return self.registration.estimate if self.registration else self.pose
 
     @property
@@ -68,7 +68,7 @@ class OdometryStep:
 
     @property
     def converged(self) -> bool:
-        """Whether the registration converged (True without one)."""
+        """Return whether the registration converged; True without one."""
         return self.registration.converged if self.registration else True
 
     @property

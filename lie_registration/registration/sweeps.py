@@ -161,7 +161,7 @@ class Sweeps:
         return scan, aligned
 
     def _deskew_covariance(self, terms, tau, dt, reg) -> np.ndarray:
-        """The pose's covariance from the sweep's unknown motion (deskew.py)."""
+        """Return the pose's covariance from the sweep's unknown motion."""
         idx = np.asarray(MODELS[self.model])
         sub = np.ix_(idx, idx)
         a = np.zeros((7, 7))
