@@ -174,20 +174,6 @@ class Cloud:
                             frame_id=self.frame_id if frame_id is None
                             else frame_id)
 
-    def voxel_indices(self, voxel_size: float) -> np.ndarray:
-        """
-        Return the index of the first point in each voxel, ascending.
-
-        The rule of KISS-ICP's voxel_down_sample (the first point inserted
-        into a voxel is kept), with indices so that covariances and
-        attributes follow the points.
-        """
-        if not (np.isfinite(voxel_size) and voxel_size > 0):
-            raise CloudError(f"voxel_size must be positive, got {voxel_size}")
-        if len(self) == 0:
-            return np.zeros(0, dtype=np.int64)
-        return np.sort(_VoxelGroups(self.points, voxel_size).first)
-
     def voxel_downsample(self, voxel_size: float, method: str = "nearest",
                          return_index: bool = False,
                          return_counts: bool = False):
@@ -200,8 +186,8 @@ class Cloud:
         ``sum V_i / n^2`` (the covariance of a mean of n independent
         measurements), averaged float attributes and the other attributes
         of the voxel's first point.  ``"first"`` keeps the first point
-        (KISS-ICP's rule, see voxel_indices).  ``return_index`` adds, per
-        kept voxel, the index of the point kept (for "mean": the first
+        inserted into each voxel (KISS-ICP's rule).  ``return_index`` adds,
+        per kept voxel, the index of the point kept (for "mean": the first
         point); ``return_counts`` the number of points in each voxel.
         "nearest" and "first" keep the points in input order, "mean" in
         the order of the voxels' coordinates.
@@ -382,9 +368,9 @@ def _voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """
     Integer voxel coordinates floor(p / v), packed into one int64 if possible.
 
-    Packing 21 bits per axis makes the grouping a 1-D sort (several times
-    faster than rows); clouds wider than 2^21 voxels keep (N, 3) rows.
-    Per-column reductions: min(axis=0) over (N, 3) is 10x slower.
+    Packing 21 bits per axis makes the grouping a 1-D sort rather than a
+    sort of rows; clouds wider than 2^21 voxels keep (N, 3) rows.  The
+    reductions run per column, not as min(axis=0) over (N, 3).
     """
     keys = np.floor(points * (1.0 / voxel_size)).astype(np.int64)
     cols = [keys[:, j] for j in range(3)]

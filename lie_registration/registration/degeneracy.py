@@ -125,12 +125,12 @@ def local_shapes(points: np.ndarray, rows: np.ndarray) -> np.ndarray:
     the scan's voxel the neighbours span several of a spinning sensor's
     rings, so a wall is a plane, not the line of one ring.
     """
-    from lie_registration.clouds import covariance, kernels
+    from lie_registration.clouds import covariance, kernels, shape_kernels
     from lie_registration.clouds.neighbours import NeighbourIndex
     k = min(SHAPE_K, len(points))
     nbr, _ = NeighbourIndex(points).knn(points[rows], k)
     if kernels.enabled():
-        return kernels.neighbourhood_covariances(points, nbr)
+        return shape_kernels.neighbourhood_covariances(points, nbr)
     return covariance.neighbourhood_covariances_numpy(points, nbr)
 
 

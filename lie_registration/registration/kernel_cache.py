@@ -1,9 +1,10 @@
 """
 Every compiled kernel of the package, compiled into numba's disk cache.
 
-Five modules hold numba kernels: estimation/kernels.py,
-estimation/robust_kernels.py, clouds/kernels.py, registration/kernels.py
-and registration/map_kernels.py (the odometry's map).  Each compiles with
+Six modules hold numba kernels: estimation/kernels.py,
+estimation/robust_kernels.py, clouds/kernels.py, clouds/shape_kernels.py,
+registration/kernels.py and registration/map_kernels.py (the odometry's
+map).  Each compiles with
 ``cache=True``, so numba keeps the machine code in the ``__pycache__``
 folder beside the source file (or, where that folder is not writable, in
 numba's per-user cache) and loads it in milliseconds the next time, as
@@ -25,12 +26,13 @@ import time
 from typing import Dict, Tuple
 
 from lie_registration.clouds import kernels as cloud_kernels
+from lie_registration.clouds import shape_kernels
 from lie_registration.estimation import kernels as estimation_kernels
 from lie_registration.estimation import robust_kernels
 from lie_registration.registration import kernels as registration_kernels
 from lie_registration.registration import map_kernels
 
-MODULES = (estimation_kernels, robust_kernels, cloud_kernels,
+MODULES = (estimation_kernels, robust_kernels, cloud_kernels, shape_kernels,
            registration_kernels, map_kernels)
 
 

@@ -40,8 +40,8 @@ from typing import Any, Dict, Optional, Tuple
 from lie_registration.clouds.cloud import Cloud, CloudError
 from lie_registration.rosmsg.node_config import NodeConfig
 from lie_registration.registration.pipeline import register, RegistrationError
-from lie_registration.rosmsg.pointcloud2 import (from_pointcloud2,
-                                                 to_pointcloud2)
+from lie_registration.rosmsg.pointcloud2 import from_pointcloud2
+from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
 from lie_registration.rosmsg import messages
 from lie_registration.rosmsg.sequential import Sequence
 from lie_registration.rosmsg.sync import ApproximateTimePairer, stamp_to_ns
@@ -264,9 +264,9 @@ class RegistrationSession:
         Load the compiled kernels, register two small scans, forget them.
 
         The first registration of a process pays for imports and start-up
-        (Open3D, KISS-ICP: about 0.4 s) and for loading the compiled
-        kernels from numba's disk cache (compiling them, 10-30 s, when the
-        cache is empty: a fresh install that skipped ``make venv``'s
+        (Open3D, KISS-ICP) and for loading the compiled kernels from
+        numba's disk cache (compiling them, when the cache is empty: a
+        fresh install that skipped ``make venv``'s
         compile step); a node calls this before its first real pair.
         Nothing of the session's state changes.  Returns the seconds taken.
         """
