@@ -224,7 +224,7 @@ def memory(frames: int) -> dict:
     from lie_registration.rosmsg import messages
     from lie_registration.rosmsg.bags import typestore
     from lie_registration.rosmsg.node_config import NodeConfig
-    from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
+    from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
     from lie_registration.rosmsg.session import RegistrationSession
     cfg = NodeConfig()
     cfg.node.mode = "sequential"

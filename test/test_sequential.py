@@ -17,7 +17,7 @@ from lie_registration.registration.config import ConfigError
 from lie_registration.rosmsg import messages
 from lie_registration.rosmsg.bags import typestore
 from lie_registration.rosmsg.node_config import NodeConfig
-from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
+from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
 from lie_registration.rosmsg.session import RegistrationSession
 from lie_registration.rosmsg.sync import stamp_to_ns
 

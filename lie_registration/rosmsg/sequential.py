@@ -189,7 +189,7 @@ class Sequence:
         if n.publish_aligned:
             sensor = self.odometry.extrinsic.inverse() @ pose @ \
                 self.odometry.extrinsic
-            from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
+            from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
             out["aligned"] = to_pointcloud2(
                 cloud.transformed(sensor, frame_id=n.odom_frame),
                 t.PointCloud2, typestore=t.typestore)
