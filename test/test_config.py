@@ -14,11 +14,12 @@ PUBLIC = {"preprocess.voxel_size", "preprocess.min_range",
           "preprocess.max_range", "covariance.model", "covariance.kind",
           "covariance.sigma", "covariance.sigma_angle", "covariance.origin",
           "correspondence.method", "estimation.model", "estimation.robust",
-          "outer.initial", "outer.fallback", "outer.threads"}
+          "outer.initial", "outer.fallback", "outer.threads",
+          "odometry.model"}
 
 
 def test_the_public_parameters_are_the_ones_people_set():
-    """Fourteen parameters in five sections; auto where the data decide."""
+    """Fifteen parameters in six sections; auto where the data decide."""
     cfg = RegistrationConfig()
     assert set(cfg.flat()) == PUBLIC
     assert [n for n, v in cfg.flat().items() if v is None] == [

@@ -205,7 +205,7 @@ def test_defaults_start_the_installed_node_with_installed_files(
     assert reg.kwargs["additional_env"] is None
     rviz = nodes["rviz2"]
     flag, path, fixed, frame = rviz.kwargs["arguments"]
-    assert (flag, fixed, frame) == ("-d", "-f", "odom")
+    assert (flag, fixed, frame) == ("-d", "-f", "odom_lidar")
     assert os.path.dirname(os.path.dirname(path)) == str(tmp_path)
     assert os.path.basename(os.path.dirname(path)).startswith(
         "lie_registration_rviz_")
@@ -230,8 +230,9 @@ def test_each_argument_sets_its_parameter_with_the_declared_type(
     name = la.NODE_ARGUMENTS[argument]
     assert params[name] == value
     default = NodeConfig().flat()[name]
-    assert type(params[name]) is type(default)
-    if isinstance(default, list):
+    # An auto parameter (default None) is declared with dynamic typing.
+    assert type(params[name]) is type(value if default is None else default)
+    if isinstance(params[name], list):
         assert all(type(v) is float for v in params[name])
 
 

@@ -162,7 +162,7 @@ def test_nan_points_and_empty_frame_ids_are_counted_and_warned(make_harness):
 
 def test_sequential_odometry_with_base_frame_extrinsic_and_real_tf(
         make_harness):
-    """~/odom of base_link = E S E^-1; odom -> base_link on /tf (TFMessage)."""
+    """~/odom of base_link = E S E^-1; odom_lidar -> base_link on /tf."""
     sensor_to_base = SimilarityEstimate(
         rotation=so3.exp([0.0, 0.0, np.pi / 2]),
         translation=np.array([0.3, -0.1, 1.2]), model="rigid")
@@ -193,12 +193,11 @@ def test_sequential_odometry_with_base_frame_extrinsic_and_real_tf(
         scan = simulate.lidar_scan(scene, p, rng, outlier_fraction=0.05,
                                    frame_id="lidar", **SMALL)
         h.pubs["points"].publish(_msg(scan, (10 + k) * 10 ** 9))
-        if k:
-            assert _wait(lambda: len(odoms) >= k)
-    assert _wait(lambda: len(tfs) >= 2 and statics)
+        assert _wait(lambda: len(odoms) >= k + 1)
+    assert _wait(lambda: len(tfs) >= 3 and statics)
     e = sensor_to_base.matrix()
-    for k, od in enumerate(odoms, start=1):
-        assert (od.header.frame_id, od.child_frame_id) == ("odom",
+    for k, od in enumerate(odoms[1:], start=1):
+        assert (od.header.frame_id, od.child_frame_id) == ("odom_lidar",
                                                            "base_link")
         sensor = np.linalg.inv(poses[0]) @ poses[k]
         base = e @ sensor @ np.linalg.inv(e)
@@ -210,7 +209,8 @@ def test_sequential_odometry_with_base_frame_extrinsic_and_real_tf(
         # Twist: about 1 m/s forward in the sensor's x, i.e. base's y.
         assert od.twist.twist.linear.y == pytest.approx(1.0, abs=0.1)
     tr = tfs[-1].transforms[0]
-    assert (tr.header.frame_id, tr.child_frame_id) == ("odom", "base_link")
+    assert (tr.header.frame_id, tr.child_frame_id) == ("odom_lidar",
+                                                       "base_link")
     assert tr.transform.translation.x == pytest.approx(
         odoms[-1].pose.pose.position.x)
     st = statics[-1].transforms[0]
@@ -244,3 +244,54 @@ def test_pair_mode_tf_is_a_real_tfmessage_and_parameter_changes_log(
     err = capfd.readouterr().err
     assert "parameter preprocess.voxel_size: auto -> 0.6" in err
     assert "parameter refused: covariance.origin[1]" in err
+
+
+def test_sequential_node_refuses_a_base_frame_without_a_mount():
+    """No tf2_ros, no node.sensor_to_base: an error, not a silent identity."""
+    import rclpy
+    from rclpy.parameter import Parameter
+    from lie_registration.ros.registration_node import RegistrationNode
+    pytest.importorskip("std_srvs.srv")
+    try:
+        import tf2_ros  # noqa: F401
+        pytest.skip("tf2_ros is importable: the mount comes from tf")
+    except ImportError:
+        pass
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        with pytest.raises(ValueError, match="sensor's mount is unknown"):
+            RegistrationNode(context=ctx, parameter_overrides=[
+                Parameter("node.mode", value="sequential"),
+                Parameter("node.base_frame", value="base_link")])
+    finally:
+        ctx.try_shutdown()
+
+
+def test_reset_service_restarts_the_odometry(make_harness):
+    """~/reset (std_srvs/Trigger): counted, the next cloud is the origin."""
+    srv = pytest.importorskip("std_srvs.srv")
+    h = make_harness([("node.mode", "sequential")])
+    scene = simulate.urban_scene(2)
+    rng = np.random.default_rng(3)
+    h.wait_matched(["points"])
+    assert h.node.wait_ready(30)
+    for k in range(2):
+        scan = simulate.lidar_scan(scene, simulate.pose(0.0, (1.0 * k, 0, 1.8)),
+                                   rng, frame_id="lidar", **SMALL)
+        h.pubs["points"].publish(_msg(scan, (30 + k) * 10 ** 9))
+        h.wait_for("transform", k + 1)
+    client = h.helper.create_client(srv.Trigger,
+                                    "/registration_node/reset")
+    assert client.wait_for_service(timeout_sec=10.0)
+    future = client.call_async(srv.Trigger.Request())
+    assert _wait(future.done)
+    assert future.result().success and "1 resets" in \
+        future.result().message
+    scan = simulate.lidar_scan(scene, simulate.pose(0.0, (2.0, 0, 1.8)), rng,
+                               frame_id="lidar", **SMALL)
+    h.pubs["points"].publish(_msg(scan, 32 * 10 ** 9))
+    h.wait_for("transform", 3)
+    t = h.got["transform"][2].transform.translation
+    assert (t.x, t.y, t.z) == (0.0, 0.0, 0.0)        # the new origin
+    assert h.node._session.counters()["odometry_resets"] == "1"

@@ -11,6 +11,8 @@ Registration of two clouds without given correspondences.
   estimate with scale); robust_paths.py: index pairs with outliers, the
   global fallback; ambiguity.py: a second pose a symmetric scene allows.
 * surface.py: voxel centroids moved onto the surface they sample.
+* odometry.py: Odometry, each cloud of a sequence registered to a local map
+  (localmap.py, scan_to_map.py; deskew.py, motion.py, degeneracy.py).
 """
 
 from lie_registration._lazy import exports
@@ -21,6 +23,8 @@ _PUBLIC = {
     "RegistrationError": __name__ + ".pipeline",
     "RegistrationConfig": __name__ + ".config",
     "ConfigError": __name__ + ".config",
+    "Odometry": __name__ + ".odometry",
+    "OdometryStep": __name__ + ".odometry",
 }
 
 __all__ = sorted(_PUBLIC)

@@ -1,10 +1,11 @@
 """
-Registration configuration: the parameters people set, in five sections.
+Registration configuration: the parameters people set, in six sections.
 
 ``RegistrationConfig`` holds what a user chooses about a registration:
 which points count (``preprocess``), where covariances come from when a
 cloud has none (``covariance``), how pairs are found (``correspondence``),
-what is estimated (``estimation``) and how it starts (``outer``).  Field
+what is estimated (``estimation``) and how it starts (``outer``); in
+sequence, what each frame estimates (``odometry``).  Field
 ``config.<section>.<field>`` is the ROS parameter ``<section>.<field>``
 (the node adds its own ``node.*``: rosmsg/node_config.py); each is
 declared once below with its default, range, unit and description, which
@@ -124,6 +125,15 @@ class OuterLoopConfig(Section):
         "KD-tree queries (auto: all cores)")
 
 
+class OdometryConfig(Section):
+    """Sequential mode: each cloud registered to a local map (odometry.py)."""
+
+    model: Literal["rigid", "similarity"] = Field(
+        "rigid", description="what each frame estimates: rigid (LiDAR) or "
+        "similarity (visual and monocular clouds whose scale drifts; the "
+        "accumulated scale goes on ~/scale)")
+
+
 _CORR, _LOOP, _FEAT = ("registration/correspondence.py",
                        "registration/loop.py", "registration/features.py")
 _DERIVED = ("derived from the target cloud and the voxel in "
@@ -203,6 +213,7 @@ class RegistrationConfig(Parameters):
         default_factory=CorrespondenceConfig)
     estimation: EstimationConfig = Field(default_factory=EstimationConfig)
     outer: OuterLoopConfig = Field(default_factory=OuterLoopConfig)
+    odometry: OdometryConfig = Field(default_factory=OdometryConfig)
 
     # Lengths derived from the target cloud for one registration (KISS-ICP's
     # map voxel and thresholds, defaults.derive): not parameters.

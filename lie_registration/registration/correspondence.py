@@ -125,13 +125,15 @@ class KissFrontEnd:
         return float(self._threshold.get_threshold())
 
     def align(self, source_points: np.ndarray, target_points: np.ndarray,
-              initial: SimilarityEstimate) -> SimilarityEstimate:
+              initial: SimilarityEstimate, sigma: Optional[float] = None
+              ) -> SimilarityEstimate:
         """
         Return the rigid KISS-ICP pose, keeping the initial scale.
 
         The source is first scaled by the initial scale s0 about its own
         origin, so the rigid ICP aligns ``s0 * source`` to the target and
-        the result is (R, t, s0).
+        the result is (R, t, s0).  ``sigma``: the threshold to use instead
+        of the adaptive one (pairs within 3 sigma).
         """
         from kiss_icp.mapping import get_voxel_hash_map
         from kiss_icp.voxelization import voxel_down_sample
@@ -146,7 +148,7 @@ class KissFrontEnd:
         guess = np.eye(4)
         guess[:3, :3] = initial.rotation
         guess[:3, 3] = initial.translation
-        sigma = self.sigma
+        sigma = self.sigma if sigma is None else sigma
         pose = self._registration.align_points_to_map(
             points=source, voxel_map=vmap, initial_guess=guess,
             max_correspondance_distance=3.0 * sigma, kernel=sigma)
@@ -219,7 +221,7 @@ def surface_covariances(points: np.ndarray, spacing: float, spread: float,
         return covariance.local_shape(pts, k, 1e-3, True, index, base ** 2)
     if len(pts) < 3:
         local = covariance.surface(pts, k=k, min_eigenvalue_ratio=1e-6)
-        return _pair_shapes_from(local, base ** 2)
+        return pair_shapes_from(local, base ** 2)
     index = index if index is not None else NeighbourIndex(pts)
     nbr, _ = index.knn(pts, min(k, len(pts)))
     if cloud_kernels.enabled():
@@ -231,11 +233,19 @@ def surface_covariances(points: np.ndarray, spacing: float, spread: float,
 def pair_shapes_numpy(points: np.ndarray, neighbours: np.ndarray,
                       base2: float) -> np.ndarray:
     """Twin of clouds.shape_kernels.pair_shapes: the pair model from neighbours."""
-    return _pair_shapes_from(
+    return pair_shapes_from(
         covariance.neighbourhood_covariances_numpy(points, neighbours), base2)
 
 
-def _pair_shapes_from(local: np.ndarray, base2: float) -> np.ndarray:
+def pair_shapes_from(local: np.ndarray, base2: float) -> np.ndarray:
+    """
+    Return the pair model's covariances from neighbourhood spreads.
+
+    ``local`` (N, 3, 3): the covariance of each point's neighbourhood (or
+    of a map voxel's points); the plane through its two largest
+    eigenvectors with variance ``max(base2, l1)`` along it and
+    PLANE_EPSILON of that across, or ``max(base2, l1) I`` for a line.
+    """
     values, vectors = np.linalg.eigh(local)            # ascending
     l1, l2 = values[:, 2], values[:, 1]
     sd2 = np.maximum(base2, l1)

@@ -315,16 +315,29 @@ def _register_index(source, target, cfg, initial) -> RegistrationResult:
 
 
 def _uncertainty(prob, fit: Fit):
+    """Run the uncertainty stage: fixed_point_uncertainty on the fit."""
+    t0 = time.perf_counter()
+    cell = verdict.cell_size(prob.tgt.points, prob.voxel)
+    out = fixed_point_uncertainty(prob, fit.state, fit.final, cell)
+    prob.timing["uncertainty"] = time.perf_counter() - t0
+    return out
+
+
+def fixed_point_uncertainty(prob, state, final: SimilarityEstimate,
+                            cell: float,
+                            stiffness: Optional[np.ndarray] = None):
     """
     Return (final estimate, Uncertainty or None, covariance given pairs).
 
     The covariance of the fixed point of association (uncertainty.py)
-    replaces the one given the pairs; where the loop stopped short of the
-    fixed point, one Newton step with the measured stiffness first (the
-    pairs there and the ML estimate on them replace fit's).
+    under the loop's final pair rule replaces the one given the pairs;
+    where the loop stopped short of the fixed point by more than
+    NEWTON_POLISH standard deviations (it creeps where the association
+    absorbs motion), one Newton step with the measured stiffness first (the
+    pairs there, written to ``state.pairs``, and the ML estimate on them).
+    ``stiffness``: A measured before (odometry's scan-to-map), reused
+    instead of measured.
     """
-    t0 = time.perf_counter()
-    state, final = fit.state, fit.final
     inflation = gate_inflation(final, prob.absolute)
 
     def associate(est, subsets=(None, None), gated=True):
@@ -332,12 +345,9 @@ def _uncertainty(prob, fit: Fit):
                            inflation if gated else np.inf, subsets=subsets)
         return p.source, p.target
 
-    cell = verdict.cell_size(prob.tgt.points, prob.voxel)
-    unc = _association_covariance(prob, final, associate, cell)
+    unc = _association_covariance(prob, final, associate, cell, stiffness)
     if unc is not None and _sd_units(unc.newton_step, unc.covariance) > \
             NEWTON_POLISH:
-        # The loop stopped short of the fixed point (it creeps where the
-        # association absorbs motion).
         step = perturbed(final, unc.newton_step)
         pairs = prob.associate(step, state.max_distance, inflation)
         if len(pairs.source) >= min_pairs(prob.cfg):
@@ -349,7 +359,6 @@ def _uncertainty(prob, fit: Fit):
     if unc is not None:
         final.covariance = unc.covariance
         final.covariance_absolute = None
-    prob.timing["uncertainty"] = time.perf_counter() - t0
     return final, unc, given_pairs
 
 

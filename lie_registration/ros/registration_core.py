@@ -44,7 +44,7 @@ from sensor_msgs.msg import PointCloud2
 from lie_registration.registration import kernel_cache
 from lie_registration.registration.config import ConfigError
 from lie_registration.registration.parameter_files import value_text
-from lie_registration.ros import qos
+from lie_registration.ros import odometry_ros, qos
 from lie_registration.ros.parameters import (declare, plain, refuse_retired,
                                              StartupError)
 from lie_registration.ros.tf import tf_broadcaster
@@ -116,8 +116,15 @@ class RegistrationCore:
         except ConfigError as err:
             raise StartupError(f"parameters: {err}") from None
         cfg = self._config
-        self._session = RegistrationSession(
-            cfg, messages.rclpy_types(), self.get_fully_qualified_name())
+        sequential = cfg.node.mode == "sequential"
+        try:
+            mount, prior, _ = odometry_ros.lookups(self, cfg) \
+                if sequential else (None, None, "")
+            self._session = RegistrationSession(
+                cfg, messages.rclpy_types(), self.get_fully_qualified_name(),
+                mount_lookup=mount, prior_lookup=prior)
+        except ConfigError as err:
+            raise StartupError(f"parameters: {err}") from None
         out = qos.output_qos()
         topics = {"transform": (TransformStamped, "~/transform", out),
                   "pose": (PoseWithCovarianceStamped, "~/pose", out),
@@ -126,12 +133,14 @@ class RegistrationCore:
         if cfg.node.publish_aligned:
             topics["aligned"] = (PointCloud2, "~/aligned",
                                  qos.output_qos(qos.CLOUD_OUTPUT_DEPTH))
-        sequential = cfg.node.mode == "sequential"
         if sequential:
             topics["odom"] = (Odometry, "~/odom", out)
         self._pub = {key: self._endpoints.publisher(
             *spec, create=self._publisher_factory())
             for key, spec in topics.items()}
+        if sequential:
+            self._odometry_io = odometry_ros.attach(
+                self, lambda: self._session, self._lock)
         self._tf = self._static_tf = None
         if cfg.node.publish_odom_tf if sequential else cfg.node.publish_tf:
             self._tf = self._tf_factory(self)
@@ -156,11 +165,13 @@ class RegistrationCore:
         """Subscribe to the inputs of ``node.mode``."""
         cfg = self._config
         profile = qos.input_qos()
+        model = cfg.odometry.model if cfg.node.mode == "sequential" else \
+            cfg.estimation.model
         self._subs = [self._endpoints.subscription(
             PointCloud2, topic, lambda msg, i=index: self._on_cloud(i, msg),
             profile) for index, topic in enumerate(INPUTS[cfg.node.mode])]
         self.get_logger().info(
-            f"ready: mode={cfg.node.mode}, model={cfg.estimation.model}, "
+            f"ready: mode={cfg.node.mode}, model={model}, "
             + (f"voxel={cfg.preprocess.voxel_size} m"
                if cfg.preprocess.voxel_size is not None else
                "voxel derived from each cloud"))
@@ -196,6 +207,8 @@ class RegistrationCore:
         for pub in self._pub.values():
             self._destroy_publisher(pub)
         self._pub = {}
+        odometry_ros.detach(self, getattr(self, "_odometry_io", ()))
+        self._odometry_io = ()
         self._session = None
 
     def _publisher_factory(self) -> Callable:
@@ -288,6 +301,7 @@ class RegistrationCore:
                 self._report_error(f"unexpected failure: {err!r}")
 
     def _publish(self, session, out) -> None:
+        odometry_ros.log_notices(self.get_logger(), session)
         derived = session.derived_changed
         if derived:
             session.derived_changed = None

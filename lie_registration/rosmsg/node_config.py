@@ -21,9 +21,9 @@ from pydantic import Field
 from lie_registration.registration.config import (ConfigError,
                                                   OuterLoopConfig,
                                                   RegistrationConfig)
-from lie_registration.registration.parameters import (Count, Flag, Number,
-                                                      retired, Section, unit,
-                                                      vector)
+from lie_registration.registration.parameters import (auto, Count, Flag,
+                                                      Number, retired,
+                                                      Section, unit, vector)
 
 __all__ = ["BatchConfig", "ConfigError", "NodeConfig", "NodeSection"]
 
@@ -46,8 +46,9 @@ class NodeSection(Section):
         False, description="publish the source cloud mapped into the target "
         "frame on ~/aligned")
     odom_frame: str = Field(
-        "odom", description="sequential mode: parent frame of the "
-        "accumulated pose (the first cloud's pose)")
+        "odom_lidar", description="sequential mode: parent frame of the "
+        "odometry (the base frame's pose at the first cloud); not odom, "
+        "which wheel odometry or an EKF publishes")
     worker_queue: Count = Field(
         2, ge=1, le=1000, description="pairs waiting for the registration "
         "worker; newest win, older ones are dropped and counted")
@@ -60,15 +61,24 @@ class NodeSection(Section):
         description="period of the steady /diagnostics status with the "
         "counters (each pair also gets its own)")
     base_frame: str = Field(
-        "", description="sequential mode: child frame of ~/odom and of the "
-        "odometry on /tf (empty: the cloud's frame)")
-    sensor_to_base: vector(7, -1e8, 1e8) = Field(
-        default_factory=lambda: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
-        description="sequential mode: pose of the sensor in base_frame, x y "
-        "z qx qy qz qw (m, unit quaternion)")
+        "", description="sequential mode: the frame whose motion every "
+        "output gives, child of odom_frame (empty: the cloud's frame); its "
+        "mount comes from tf (tf2_ros) or else from sensor_to_base")
+    sensor_to_base: auto(vector(7, -1e8, 1e8)) = Field(
+        None, description="sequential mode: pose of the sensor in "
+        "base_frame, x y z qx qy qz qw (m, unit quaternion); auto: looked "
+        "up on tf (needs tf2_ros)")
     publish_odom_tf: Flag = Field(
         True, description="sequential mode: broadcast odom_frame -> "
         "base_frame on /tf")
+    invert_odom_tf: Flag = Field(
+        False, description="sequential mode: broadcast base_frame -> "
+        "odom_frame instead (for a base that already has a parent, e.g. "
+        "from an EKF)")
+    prior_frame: str = Field(
+        "", description="sequential mode: a frame whose tf to base_frame "
+        "(e.g. an EKF's odom) gives the motion prior between clouds (needs "
+        "tf2_ros); empty: constant velocity")
     publish_extrinsic_tf: Flag = Field(
         False, description="sequential mode: broadcast sensor_to_base on "
         "/tf_static (base_frame -> cloud frame), for set-ups without "
@@ -92,6 +102,8 @@ class NodeConfig(RegistrationConfig):
     def relations(self) -> None:
         """Also: node.sensor_to_base holds a unit quaternion."""
         super().relations()
+        if self.node.sensor_to_base is None:
+            return
         q = self.node.sensor_to_base[3:]
         norm = math.sqrt(sum(v * v for v in q))
         if abs(norm - 1.0) > 1e-3:
