@@ -104,14 +104,34 @@ def test_disparity_node_refuses_in_one_line(context, name, value, expected):
 ])
 def test_main_logs_one_line_and_exits_2(module, args, expected):
     """``ros2 run`` of a bad value: one ERROR line, status 2, no traceback."""
+    out = run_main(module, ["--ros-args"] + args)
+    assert out[0].endswith(f"[{module}]: {expected}"), out
+
+
+def run_main(module: str, args) -> list:
+    """Run a node's main as ``ros2 run`` does; return its one output line."""
     proc = subprocess.run(
-        [sys.executable, "-m", f"lie_registration.ros.{module}",
-         "--ros-args"] + args, capture_output=True, text=True, timeout=120,
+        [sys.executable, "-m", f"lie_registration.ros.{module}"] + args,
+        capture_output=True, text=True, timeout=120,
         env=dict(os.environ, RCUTILS_COLORIZED_OUTPUT="0"))
     out = (proc.stdout + proc.stderr).strip().splitlines()
     assert proc.returncode == 2, out
     assert len(out) == 1 and out[0].startswith("[ERROR]"), out
-    assert out[0].endswith(f"[{module}]: {expected}"), out
+    return out
+
+
+@pytest.mark.parametrize("module,name", [
+    ("registration_node", "registration_node"),
+    ("lifecycle_node", "registration_node"),
+    ("disparity_node", "disparity_node")])
+def test_main_of_each_node_refuses_a_bad_params_file(tmp_path, module, name):
+    """The console scripts: a non-UTF-8 --params-file, one line, exit 2."""
+    path = params_file(tmp_path, "not UTF-8")
+    out = run_main(module, ["--ros-args", "-p", "use_sim_time:=false",
+                            "--params-file", path])
+    assert out[0].endswith(f"[{name}]: --params-file {path}: not UTF-8 "
+                           f"text (byte 56); a parameter file is YAML "
+                           f"(node_name: ros__parameters: ...)"), out
 
 
 def test_a_refused_node_leaves_the_graph(context):
@@ -140,3 +160,78 @@ def test_a_refused_node_leaves_the_graph(context):
             assert gone(), make
     finally:
         probe.destroy_node()
+
+
+# -- the command line's --params-file, before rclpy.init ---------------------
+PARAMS_FILES = {   # name: (file content or None for no file, expected text)
+    "bad YAML": (b"registration_node:\n  ros__parameters:\n"
+                 b"    node.mode: [unclosed\n",
+                 "not valid YAML at line 4, column 1: expected ',' or ']', "
+                 "but got '<stream end>' (while parsing a flow sequence "
+                 "from line 3, column 16)"),
+    "not UTF-8": (b"registration_node:\n  ros__parameters:\n"
+                  b"    node.mode: caf\xe9\n",
+                  "not UTF-8 text (byte 56); a parameter file is YAML"),
+    "missing": (None, "cannot read it: No such file or directory"),
+    "a directory": ("dir", "is a directory, not a file"),
+    "a scalar": (b"just a string\n",
+                 "the top level must map node names to ros__parameters"),
+    "mixed list (rcl's rule)": (
+        b"/**:\n  ros__parameters:\n    node.sensor_to_base: [0.0, 'a']\n",
+        "Couldn't parse params file: '--params-file {path}'. Error: "
+        "Sequence should be of same type. Value type 'string' do not "
+        "belong at line_num 3"),
+    "wrong type": (b"/**:\n  ros__parameters:\n    node:\n      slop: abc\n"
+                   b"    stride: abc\n",
+                   "parameter {name} must be {kind}, got 'abc' (from "
+                   "--params-file {path})"),
+}
+WRONG_TYPE = {"disparity_node": ("stride", "an integer")}
+
+
+def params_file(tmp_path, case: str) -> str:
+    """Write the parameter file of ``case``; return its path."""
+    content = PARAMS_FILES[case][0]
+    path = tmp_path / "params.yaml"
+    if content == "dir":
+        path.mkdir()
+    elif content is not None:
+        path.write_bytes(content)
+    return str(path)
+
+
+def node_class(module: str):
+    """Return the node class of ``lie_registration.ros.<module>``."""
+    from lie_registration.ros import (disparity_node, lifecycle_node,
+                                      registration_node)
+    return {"registration_node": registration_node.RegistrationNode,
+            "registration_lifecycle_node":
+                lifecycle_node.RegistrationLifecycleNode,
+            "disparity_node": disparity_node.DisparityNode}[module]
+
+
+@pytest.mark.parametrize("case", list(PARAMS_FILES))
+@pytest.mark.parametrize("module", ["registration_node",
+                                    "registration_lifecycle_node",
+                                    "disparity_node"])
+def test_a_bad_params_file_is_one_line_naming_it(tmp_path, capfd, case,
+                                                 module):
+    """spin_node: each malformed --params-file is one line, exit 2."""
+    from lie_registration.ros.spin import spin_node
+    path = params_file(tmp_path, case)
+
+    def accepted():
+        raise AssertionError(f"the node was built: {case} accepted")
+    # Only a refused value needs the node; the rest end before rclpy.init.
+    make = node_class(module) if case == "wrong type" else accepted
+    status = spin_node(make, [module, "--ros-args", "--params-file", path],
+                       module)
+    err = capfd.readouterr().err.strip().splitlines()
+    assert status == 2, err
+    assert len(err) == 1 and "Traceback" not in err[0], err
+    name, kind = WRONG_TYPE.get(module, (
+        "node.slop", "a number with a decimal point (e.g. 0.5)"))
+    expected = PARAMS_FILES[case][1].format(path=path, name=name, kind=kind)
+    assert f"[{module}]: " in err[0] and expected in err[0], err
+    assert path in err[0], err
+    assert not rclpy.ok()                 # no context left behind
