@@ -29,7 +29,7 @@ with bags.AtomicBagWriter(path, "sqlite3") as out:
             out.write(topic, bags.POINTCLOUD2, stamp + (k * 10 ** 8), msg)
 cfg = RegistrationConfig()
 cfg.set("node.worker_queue", 4)
-run = replay_through_node(path, cfg, expected=1, timeout=90)
+run = replay_through_node(path, cfg, expected=2, timeout=90)
 print(f"outputs {len(run.outputs)}, errors {len(run.errors)}: "
       f"{[e.get('error', e) for e in run.errors][:1]}")
 sys.exit(0 if len(run.outputs) == 1 and run.errors else 1)

@@ -81,7 +81,11 @@ def replay_through_node(bag, config, *, rate: float = 1.0,
     Outputs are matched by the transform's header stamp (the source
     stamp), diagnostics by their ``source_stamp_ns`` value (or, from a
     node that does not report it, by order: the node's worker publishes
-    a pair's transform and then its diagnostics).
+    a pair's transform and then its diagnostics).  Only the pairs'
+    diagnostics count as outputs or errors: the steady status (ERROR
+    while the last pair failed) repeats a pair's error, not a new one.
+    The collection waits for the node's warm-up (compiling the kernels
+    into an empty cache takes 15-25 s) within ``timeout``.
     """
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import (PoseWithCovarianceStamped,
@@ -91,6 +95,7 @@ def replay_through_node(bag, config, *, rate: float = 1.0,
 
     from lie_registration.rosmsg.bags import bag_topics, select_cloud_topics
     from lie_registration.rosmsg import messages
+    from lie_registration.rosmsg.session import DIAGNOSTIC_NAME
     from lie_registration.ros.registration_node import RegistrationNode
     from lie_registration.rosmsg.sync import stamp_to_ns
 
@@ -137,6 +142,8 @@ def replay_through_node(bag, config, *, rate: float = 1.0,
         def on_diag(msg):
             with lock:
                 got["diag_stamps"].append(stamp_to_ns(msg.header.stamp))
+                if msg.status[0].name != DIAGNOSTIC_NAME:
+                    return      # the steady status, not a pair's outcome
                 if messages.status_level(msg) == messages.ERROR:
                     got["errors"].append(messages.status_values(msg))
                 else:
@@ -162,8 +169,10 @@ def replay_through_node(bag, config, *, rate: float = 1.0,
         if not replayer.wait_for_subscribers(timeout=10.0):
             raise BagError(f"the node did not subscribe to "
                            f"{', '.join(selected)} within 10 s")
-        node.wait_ready(timeout=30.0)   # start-up registration done
         end = time.monotonic() + timeout
+        # The idle clock must not run while the worker still compiles.
+        if not node.wait_ready(timeout=timeout):
+            raise BagError(f"the node did not warm up within {timeout:g} s")
         stats = replayer.play()
         last_count, last_change = -1, time.monotonic()
         while time.monotonic() < end:
