@@ -8,7 +8,7 @@ out and the bad one was reported as an error.
 
 import sys
 from lie_registration.clouds import simulate
-from lie_registration.registration.config import RegistrationConfig
+from lie_registration.rosmsg.node_config import NodeConfig
 from lie_registration.rosmsg import bags
 from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
 from lie_registration.ros.online import replay_through_node
@@ -27,7 +27,7 @@ with bags.AtomicBagWriter(path, "sqlite3") as out:
             if bad and topic == "/target/points":
                 msg.data = msg.data[:len(msg.data) // 2]
             out.write(topic, bags.POINTCLOUD2, stamp + (k * 10 ** 8), msg)
-cfg = RegistrationConfig()
+cfg = NodeConfig()
 cfg.set("node.worker_queue", 4)
 run = replay_through_node(path, cfg, expected=2, timeout=90)
 print(f"outputs {len(run.outputs)}, errors {len(run.errors)}: "
