@@ -172,6 +172,10 @@ PARAMS_FILES = {   # name: (file content or None for no file, expected text)
     "not UTF-8": (b"registration_node:\n  ros__parameters:\n"
                   b"    node.mode: caf\xe9\n",
                   "not UTF-8 text (byte 56); a parameter file is YAML"),
+    "a key twice": (b"/**:\n  ros__parameters:\n    covariance:\n"
+                    b"      sigma: 0.05\n      sigma: 5.0\n",
+                    "not valid YAML at line 5, column 7: the key 'sigma' is "
+                    "given twice in one mapping"),
     "missing": (None, "cannot read it: No such file or directory"),
     "a directory": ("dir", "is a directory, not a file"),
     "a scalar": (b"just a string\n",

@@ -6,7 +6,8 @@ the command line's ``--ros-args`` sections and lets rcl parse all the
 ROS arguments (``rclpy.utilities.remove_ros_args``, which raises instead
 of logging), so that a missing, unreadable, non-UTF-8 or malformed file
 ends the start with one line naming the file and what is wrong rather
-than rclpy.init's RCLError traceback.
+than rclpy.init's RCLError traceback.  A key given twice in one mapping
+is refused too: rcl and PyYAML would both keep the last silently.
 """
 
 import os
@@ -48,12 +49,29 @@ def params_files(args: List[str]) -> Iterator[str]:
                 yield path
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing a key given twice in one mapping."""
+
+    def construct_mapping(self, node, deep=False):
+        """Build a mapping; raise ConstructorError at a repeated key."""
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"the key {key!r} is given twice in one "
+                    f"mapping", key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
 def read_params_file(path: str) -> Dict[str, str]:
     """
     Read one parameter file; return {parameter name: path} of what it sets.
 
     Raises StartupError naming the file: missing, not a regular file,
-    implausibly large, not UTF-8, not YAML, or not a mapping of node names.
+    implausibly large, not UTF-8, not YAML (or a key given twice), or not
+    a mapping of node names.
     """
     where = f"--params-file {path}"
     try:
@@ -72,7 +90,7 @@ def read_params_file(path: str) -> Dict[str, str]:
         raise StartupError(f"{where}: cannot read it: "
                            f"{err.strerror or err}") from None
     try:
-        doc = yaml.safe_load(raw.decode("utf-8"))
+        doc = yaml.load(raw.decode("utf-8"), Loader=_UniqueKeyLoader)
     except UnicodeDecodeError as err:
         raise StartupError(f"{where}: not UTF-8 text (byte {err.start}); a "
                            f"parameter file is YAML (node_name: "
