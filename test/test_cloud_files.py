@@ -233,3 +233,19 @@ def test_more_hostile_headers_and_columns(files, tmp_path, capsys):
     (tmp_path / "h.csv").write_text("x,y,z\n")
     assert len(read_cloud(tmp_path / "h.csv")) == 0
     assert capsys.readouterr().err == ""          # no numpy warning
+
+
+def test_columns_of_different_lengths_and_a_pair_of_no_points(tmp_path):
+    """One line naming the file: not numpy's traceback, not "0 points"."""
+    np.savez(tmp_path / "ragged.npz", x=np.zeros(10), y=np.zeros(9),
+             z=np.zeros(10))
+    with pytest.raises(CloudFileError, match=r"ragged.npz: its columns have "
+                       r"different lengths \(x 10, y 9, z 10\)"):
+        read_cloud(tmp_path / "ragged.npz")
+    np.savez(tmp_path / "none.npz", x=np.zeros(0), y=np.zeros(0),
+             z=np.zeros(0))
+    np.savez(tmp_path / "three.npz", x=np.arange(3.0), y=np.ones(3),
+             z=np.zeros(3))
+    assert len(read_cloud(tmp_path / "none.npz")) == 0
+    with pytest.raises(CloudFileError, match="none.npz: holds no points"):
+        read_cloud_pair(tmp_path / "three.npz", tmp_path / "none.npz")

@@ -12,9 +12,10 @@ Rows with a NaN or infinite coordinate or covariance entry are dropped and
 counted, as ``from_pointcloud2`` does (``return_dropped=True`` returns the
 count); ``read_cloud_pair`` reads the two clouds of a registration and,
 for index correspondences (row i of one file pairs with row i of the
-other), drops a pair whole.  An empty, truncated or corrupt file, a
-directory, or a file whose every point is non-finite is a
-``CloudFileError`` naming the file and the problem.
+other), drops a pair whole, and refuses a file of no points.  An empty,
+truncated or corrupt file, a directory, columns of different lengths, or
+a file whose every point is non-finite is a ``CloudFileError`` naming the
+file and the problem.
 """
 
 import os
@@ -78,9 +79,13 @@ def read_cloud_pair(source, target, *, paired: bool = False,
     "target": m}``.  With ``paired`` (index correspondences) the files
     must have as many rows, a row bad in either file is dropped from both
     (its pair is gone, the others stay paired), and ``dropped`` is
-    ``{"pairs": n}``.
+    ``{"pairs": n}``.  A file of no points is refused: nothing to register.
     """
     rows = [_read_rows(str(p)) for p in (source, target)]
+    for path, (pts, _, _) in zip((source, target), rows):
+        if not len(pts):
+            raise CloudFileError(f"{path}: holds no points; a registration "
+                                 f"needs at least 3")
     masks = [_finite(pts, upper) for pts, upper, _ in rows]
     if paired:
         if len(masks[0]) != len(masks[1]):
@@ -151,6 +156,12 @@ def _read_rows(path: str):
         raise CloudFileError(
             f"{path}: missing columns {missing}; expected x y z and "
             f"optionally {' '.join(cov_names)}")
+    lengths = {k: np.shape(v)[:1] for k, v in cols.items()}
+    if len(set(lengths.values())) > 1:
+        shown = ", ".join(f"{k} {n[0] if n else 'a scalar'}"
+                          for k, n in lengths.items())
+        raise CloudFileError(f"{path}: its columns have different lengths "
+                             f"({shown})")
     pts = np.column_stack([np.asarray(cols[c], dtype=np.float64)
                            for c in "xyz"]).reshape(-1, 3)
     present = [c for c in cov_names if c in cols]
