@@ -9,6 +9,7 @@ replaced; batch removes only the temporaries it can prove are its own.
 
 import json
 import os
+import stat
 
 import numpy as np
 import pytest
@@ -145,6 +146,19 @@ def test_align_refuses_an_existing_output_unless_overwrite(inputs, tmp_path,
     assert json.loads(out.read_text())["status"] in ("ok", "suspect")
     assert sorted(p.name for p in tmp_path.iterdir()) == [
         "r.json", "r.params.yaml"]
+
+
+def test_a_fifo_or_device_is_never_replaced(inputs, tmp_path, capsys):
+    """--overwrite replaces a file, never a FIFO or a device (/dev/null)."""
+    fifo = tmp_path / "r.json"
+    os.mkfifo(fifo)
+    with pytest.raises(OutputError, match="is an existing character device"):
+        check_output("/dev/null", overwrite=True)
+    assert main(["align", str(inputs / "s.npz"), str(inputs / "t.npz"),
+                 "--json", str(fifo), "--overwrite"]) == 1
+    one_line_error(capsys, str(fifo), "is an existing FIFO, not a file")
+    assert stat.S_ISFIFO(os.lstat(fifo).st_mode)
+    assert [p.name for p in tmp_path.iterdir()] == ["r.json"]
 
 
 def test_reconstruct_refuses_to_write_over_its_matches(inputs, tmp_path,

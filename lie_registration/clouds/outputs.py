@@ -10,7 +10,8 @@ The rule, for every command (align, reconstruct, bag, batch, demo):
 * an output that exists is refused unless ``overwrite`` (the user's
   ``--overwrite``), and even then only a file, or a directory that holds
   nothing but what the command writes there (``replaceable``, e.g. a
-  rosbag2 bag), is replaced: never a directory with other content;
+  rosbag2 bag), is replaced: never a directory with other content, never
+  a device, FIFO or socket (``/dev/full``, a named pipe);
 * the output's directory must exist (checked before any work).
 
 Writes are atomic: content goes to a hidden temporary beside the output,
@@ -28,6 +29,7 @@ import contextlib
 import os
 import shutil
 import socket
+import stat
 from pathlib import Path
 from typing import Callable, Dict, Iterable, Iterator, List, Optional, Tuple
 
@@ -105,10 +107,25 @@ def check_output(path, *, overwrite: bool = False, inputs: Iterable = (),
     elif path.is_dir() and not path.is_symlink():
         raise OutputError(f"{path}: the {what} is an existing directory: "
                           f"not replaced, even with --overwrite")
+    elif not path.is_symlink() and not path.is_file():
+        raise OutputError(f"{path}: the {what} is an existing "
+                          f"{_special_kind(path)}, not a file: not replaced, "
+                          f"even with --overwrite")
     if not overwrite:
         raise OutputError(f"{path}: the {what} exists already (use "
                           f"--overwrite to replace it)")
     return path
+
+
+def _special_kind(path: Path) -> str:
+    """Name what a path that is neither file nor directory is."""
+    mode = path.lstat().st_mode
+    for test, kind in ((stat.S_ISCHR, "character device"),
+                       (stat.S_ISBLK, "block device"),
+                       (stat.S_ISFIFO, "FIFO"), (stat.S_ISSOCK, "socket")):
+        if test(mode):
+            return kind
+    return "special file"
 
 
 def _remove(path: Path) -> None:
