@@ -121,7 +121,7 @@ def test_registration_node_receives_clouds_that_grow_and_shrink(ros):
 
     from lie_registration.clouds import simulate
     from lie_registration.rosmsg import messages
-    from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
+    from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
     from lie_registration.rosmsg.status import STATUS_NAME
 
     ctx, helper = ros
