@@ -155,8 +155,19 @@ def test_bad_files(tmp_path):
         RegistrationConfig.from_yaml(tmp_path / "missing.yaml")
     bad = tmp_path / "bad.yaml"
     bad.write_text("a: [1, 2\n")
-    with pytest.raises(ConfigError, match="not valid YAML"):
+    with pytest.raises(ConfigError, match="not valid YAML") as err:
         RegistrationConfig.from_yaml(bad)
+    assert "\n" not in str(err.value)
+
+
+def test_a_key_given_twice_is_refused_not_silently_the_last(tmp_path):
+    """PyYAML keeps the last of two equal keys; a parameter file may not."""
+    twice = tmp_path / "twice.yaml"
+    twice.write_text("/**:\n  ros__parameters:\n    preprocess:\n"
+                     "      voxel_size: 0.2\n      voxel_size: 0.5\n")
+    with pytest.raises(ConfigError,
+                       match="line 5.*'voxel_size' is given twice"):
+        RegistrationConfig.from_yaml(twice)
 
 
 def test_covariance_model_spec_follows_the_chosen_model():

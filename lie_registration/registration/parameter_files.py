@@ -40,11 +40,43 @@ def flatten(values: Dict[str, Any], prefix: str = "") -> Dict[str, Any]:
     return out
 
 
+class UniqueKeyLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing a key given twice in one mapping."""
+
+    def construct_mapping(self, node, deep=False):
+        """Build a mapping; raise ConstructorError at a repeated key."""
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"the key {key!r} is given twice in one "
+                    f"mapping", key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+def yaml_text(err: yaml.YAMLError) -> str:
+    """Return PyYAML's multi-line error as one line: where, what, context."""
+    def at(mark) -> str:
+        return f"line {mark.line + 1}, column {mark.column + 1}"
+    mark = getattr(err, "problem_mark", None)
+    problem = getattr(err, "problem", None)
+    if mark is None or problem is None:
+        return f": {str(err).splitlines()[0]}"
+    text = f" at {at(mark)}: {problem}"
+    context, start = getattr(err, "context", None), getattr(
+        err, "context_mark", None)
+    if context and start is not None:
+        text += f" ({context} from {at(start)})"
+    return text
+
+
 def load(path) -> Any:
     """Return the YAML document of ``path``; ConfigError in one line."""
     try:
         with open(path, encoding="utf-8") as f:
-            return yaml.safe_load(f)
+            return yaml.load(f, Loader=UniqueKeyLoader)
     except UnicodeDecodeError as err:
         raise ConfigError(f"{path}: not a UTF-8 text file (byte "
                           f"{err.start}): a parameter file is YAML "
@@ -52,7 +84,8 @@ def load(path) -> Any:
     except OSError as err:
         raise ConfigError(f"{path}: cannot read: {err}") from None
     except yaml.YAMLError as err:
-        raise ConfigError(f"{path}: not valid YAML: {err}") from None
+        raise ConfigError(f"{path}: not valid YAML{yaml_text(err)}") \
+            from None
 
 
 def read(path, node_name: Optional[str] = None) -> Dict[str, Any]:

@@ -23,6 +23,8 @@ from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.logging import get_logger
 from rclpy.node import Node
 
+from lie_registration.registration.parameter_files import (
+    UniqueKeyLoader, yaml_text)
 from lie_registration.ros.parameters import StartupError
 
 # Exit status of a node that refused its start-up arguments or parameters.
@@ -47,22 +49,6 @@ def params_files(args: List[str]) -> Iterator[str]:
             path = next(words, None)
             if path is not None:        # rcl names a trailing flag itself
                 yield path
-
-
-class _UniqueKeyLoader(yaml.SafeLoader):
-    """PyYAML's safe loader, refusing a key given twice in one mapping."""
-
-    def construct_mapping(self, node, deep=False):
-        """Build a mapping; raise ConstructorError at a repeated key."""
-        seen = set()
-        for key_node, _ in node.value:
-            key = self.construct_object(key_node, deep=deep)
-            if key in seen:
-                raise yaml.constructor.ConstructorError(
-                    None, None, f"the key {key!r} is given twice in one "
-                    f"mapping", key_node.start_mark)
-            seen.add(key)
-        return super().construct_mapping(node, deep=deep)
 
 
 def read_params_file(path: str) -> Dict[str, str]:
@@ -90,13 +76,13 @@ def read_params_file(path: str) -> Dict[str, str]:
         raise StartupError(f"{where}: cannot read it: "
                            f"{err.strerror or err}") from None
     try:
-        doc = yaml.load(raw.decode("utf-8"), Loader=_UniqueKeyLoader)
+        doc = yaml.load(raw.decode("utf-8"), Loader=UniqueKeyLoader)
     except UnicodeDecodeError as err:
         raise StartupError(f"{where}: not UTF-8 text (byte {err.start}); a "
                            f"parameter file is YAML (node_name: "
                            f"ros__parameters: ...)") from None
     except yaml.YAMLError as err:
-        raise StartupError(f"{where}: not valid YAML{_yaml_text(err)}") \
+        raise StartupError(f"{where}: not valid YAML{yaml_text(err)}") \
             from None
     if doc is None:
         return {}
@@ -110,22 +96,6 @@ def read_params_file(path: str) -> Dict[str, str]:
                 block.get("ros__parameters"), dict):
             names.update(dict.fromkeys(_flat(block["ros__parameters"]), path))
     return names
-
-
-def _yaml_text(err: yaml.YAMLError) -> str:
-    """Return PyYAML's multi-line error as one line: where, what, context."""
-    def at(mark) -> str:
-        return f"line {mark.line + 1}, column {mark.column + 1}"
-    mark = getattr(err, "problem_mark", None)
-    problem = getattr(err, "problem", None)
-    if mark is None or problem is None:
-        return f": {str(err).splitlines()[0]}"
-    text = f" at {at(mark)}: {problem}"
-    context, start = getattr(err, "context", None), getattr(
-        err, "context_mark", None)
-    if context and start is not None:
-        text += f" ({context} from {at(start)})"
-    return text
 
 
 def _flat(values: dict, prefix: str = "") -> Iterator[str]:
