@@ -44,6 +44,7 @@
   <exec_depend>python3-small-gicp-pip</exec_depend>
   <exec_depend>python3-plyfile-pip</exec_depend>
   <exec_depend>python3-pydantic-pip</exec_depend>
+  <exec_depend>python3-gtsam-pip</exec_depend>
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>

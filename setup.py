@@ -115,6 +115,10 @@ setup(
         "numba>=0.58",
         "small_gicp>=1.0",
         "threadpoolctl>=3.1",
+        # Pose graphs (mapping/, lie-registration map, the node's map
+        # side): Pose3 / Similarity3 factors, graduated non-convexity,
+        # marginals, g2o files.
+        "gtsam>=4.3",
     ],
     extras_require={
         "ros": ROS,

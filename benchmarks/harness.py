@@ -335,7 +335,8 @@ def markdown_table(rows: Sequence[dict], columns: Sequence[str],
 DOCS = {"speed.md": "Speed", "accuracy.md": "Accuracy and trust",
         "cli.md": "Command line and batch", "node.md": "The ROS 2 node",
         "clouds.md": "Clouds and covariances",
-        "bundle-adjustment.md": "Bundle adjustment", "two-views.md": "Two views"}
+        "bundle-adjustment.md": "Bundle adjustment", "two-views.md": "Two views",
+        "mapping.md": "Mapping: many clouds, one map"}
 
 
 def result_name(name: str, args) -> str:

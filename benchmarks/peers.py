@@ -155,3 +155,63 @@ def drive_pair(seed: int = 0, **scan_kw):
     rel = np.linalg.inv(p0) @ p1                  # T_target_source
     return source, target, SimilarityEstimate(rotation=rel[:3, :3],
                                               translation=rel[:3, 3])
+
+
+def open3d_multiway(points, voxel: float, loops):
+    """
+    Return Open3D's multiway registration of clouds (its tutorial recipe).
+
+    As Open3D's "Multiway registration" tutorial: clouds voxel-downsampled
+    with normals (radius 2 voxels, 30 neighbours); for each pair, point-to-
+    plane ICP from identity within 15 voxels, then within 1.5 voxels, and
+    the information matrix from get_information_matrix_from_point_clouds;
+    consecutive pairs are odometry edges (certain), ``loops`` (target,
+    source) pairs uncertain edges; global_optimization with
+    Levenberg-Marquardt, max_correspondence_distance 1.5 voxels,
+    edge_prune_threshold 0.25, reference node 0.  The tutorial registers
+    every pair (index i < j, cloud i registered to cloud j); ``loops``
+    gives it the candidate pairs ours registered.
+    Returns (poses (n, 4, 4) world <- cloud, the pose graph).
+    """
+    import open3d as o3d
+    reg = o3d.pipelines.registration
+    coarse, fine = 15 * voxel, 1.5 * voxel
+    clouds = []
+    for p in points:
+        c = o3d_cloud(p, voxel)
+        c.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
+            radius=2 * voxel, max_nn=30))
+        clouds.append(c)
+
+    def pairwise(source, target):
+        est = reg.TransformationEstimationPointToPlane()
+        icp = reg.registration_icp(clouds[source], clouds[target], coarse,
+                                   np.eye(4), est)
+        icp = reg.registration_icp(clouds[source], clouds[target], fine,
+                                   icp.transformation, est)
+        info = reg.get_information_matrix_from_point_clouds(
+            clouds[source], clouds[target], fine, icp.transformation)
+        return icp.transformation, info
+
+    graph = reg.PoseGraph()
+    odom = np.eye(4)
+    graph.nodes.append(reg.PoseGraphNode(odom))
+    for k in range(len(clouds) - 1):
+        t, info = pairwise(k, k + 1)        # maps cloud k into cloud k + 1
+        odom = t @ odom
+        graph.nodes.append(reg.PoseGraphNode(np.linalg.inv(odom)))
+        graph.edges.append(reg.PoseGraphEdge(k, k + 1, t, info,
+                                             uncertain=False))
+    for pair in loops:
+        i, j = sorted(int(k) for k in pair)
+        t, info = pairwise(i, j)
+        graph.edges.append(reg.PoseGraphEdge(i, j, t, info, uncertain=True))
+    option = reg.GlobalOptimizationOption(
+        max_correspondence_distance=fine, edge_prune_threshold=0.25,
+        reference_node=0)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        reg.global_optimization(graph,
+                                reg.GlobalOptimizationLevenbergMarquardt(),
+                                reg.GlobalOptimizationConvergenceCriteria(),
+                                option)
+    return np.array([n.pose for n in graph.nodes]), graph

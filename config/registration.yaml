@@ -67,3 +67,7 @@
       publish_odom_tf: true
       # sequential mode: broadcast sensor_to_base on /tf_static (base_frame -> cloud frame), for set-ups without robot_state_publisher
       publish_extrinsic_tf: false
+      # sequential mode: loop closures on the odometry; the correction map -> odom_frame on /tf, the optimized path on ~/path
+      mapping: false
+      # sequential mode: localize in this map (a directory written by lie-registration map): map -> odom_frame on /tf, the pose in the map with its covariance on ~/map_pose; empty: no map
+      map_file: ''

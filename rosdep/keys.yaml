@@ -45,3 +45,4 @@ keys:
   python3-small-gicp-pip: {defined_in: rosdep/lie_registration.yaml, pip: small_gicp, pypi: small_gicp}
   python3-plyfile-pip: {defined_in: rosdep/lie_registration.yaml, pip: plyfile, pypi: plyfile}
   python3-pydantic-pip: {defined_in: rosdep/lie_registration.yaml, pip: pydantic, pypi: pydantic}
+  python3-gtsam-pip: {defined_in: rosdep/lie_registration.yaml, pip: gtsam, pypi: gtsam}

@@ -21,6 +21,12 @@ python3-pydantic-pip:
   '*':
     pip:
       packages: [pydantic]
+
+python3-gtsam-pip:
+  '*':
+    pip:
+      packages: [gtsam]
+
 python3-threadpoolctl:
   debian: [python3-threadpoolctl]
   ubuntu: [python3-threadpoolctl]

@@ -19,8 +19,8 @@ import pytest
 
 PACKAGE = pathlib.Path(__file__).resolve().parents[1] / "lie_registration"
 RANK = {"_lazy": -1, "errors": -1, "estimation": 0, "clouds": 1,
-        "registration": 2,
-        "vision": 2, "rosmsg": 3, "ros": 4, "apps": 5}
+        "registration": 2, "vision": 2, "mapping": 3, "rosmsg": 4, "ros": 5,
+        "apps": 6}
 # ROS client library and the rosidl-generated message packages: what the
 # core must not need (rosbags' own message classes are not ROS 2).
 ROS_ONLY = ("rclpy", "rpyutils", "rosidl_runtime_py", "builtin_interfaces",

@@ -5,6 +5,7 @@ The ``lie-registration`` command: its subcommands, errors and exit status.
 (apps/bag_command.py) the point clouds of a rosbag2 bag, offline, as the
 node would; ``batch`` (apps/batch_command.py) many pairs or bags;
 ``reconstruct`` (apps/reconstruct.py) two images' matches into a cloud;
+``map`` (apps/map.py) many clouds into one map with loop closures;
 ``demo`` (apps/demo.py) runs the node on a generated bag.  docs/cli.md
 describes each command, its outputs and what it does with an existing one.
 
@@ -29,7 +30,7 @@ from lie_registration.apps.signals import EXIT_INTERRUPTED, EXIT_TERMINATED
 def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser (all subcommands)."""
     from lie_registration.apps import (align, bag_command, batch_command,
-                                       demo, reconstruct)
+                                       demo, map as map_command, reconstruct)
 
     parser = argparse.ArgumentParser(
         prog="lie-registration",
@@ -40,7 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
                         version=f"%(prog)s {version()}")
     sub = parser.add_subparsers(dest="command", required=True,
                                 metavar="COMMAND")
-    for command in (align, bag_command, demo, reconstruct, batch_command):
+    for command in (align, bag_command, demo, reconstruct, batch_command,
+                    map_command):
         command.add_parser(sub)
     return parser
 

@@ -37,7 +37,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import (PoseWithCovarianceStamped, TransformStamped,
                                Vector3Stamped)
-from nav_msgs.msg import Odometry
+from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import PointCloud2
 
@@ -129,11 +129,17 @@ class RegistrationCore:
         sequential = cfg.node.mode == "sequential"
         if sequential:
             topics["odom"] = (Odometry, "~/odom", out)
+        mapped = self._session.map_session is not None
+        if mapped:                          # rosmsg/map_session.py
+            topics["path"] = (Path, "~/path", out)
+            topics["map_pose"] = (PoseWithCovarianceStamped, "~/map_pose",
+                                  out)
         self._pub = {key: self._endpoints.publisher(
             *spec, create=self._publisher_factory())
             for key, spec in topics.items()}
         self._tf = self._static_tf = None
-        if cfg.node.publish_odom_tf if sequential else cfg.node.publish_tf:
+        if mapped or (cfg.node.publish_odom_tf if sequential
+                      else cfg.node.publish_tf):
             self._tf = self._tf_factory(self)
             if self._tf is None:
                 self.get_logger().warning(
@@ -315,11 +321,12 @@ class RegistrationCore:
             session.static_tf = None
         diag = out.messages.pop("diagnostics")
         diag.header.stamp = self.get_clock().now().to_msg()
-        tf = out.messages.pop("tf", None)
+        tfs = [t for t in (out.messages.pop("tf", None),
+                           out.messages.pop("map_tf", None)) if t is not None]
         for key, msg in out.messages.items():
             self._pub[key].publish(msg)
-        if self._tf is not None and tf is not None:
-            self._tf.sendTransform(tf)
+        if self._tf is not None and tfs:
+            self._tf.sendTransform(tfs)
         if self._static_tf is not None and static is not None:
             self._static_tf.sendTransform(static)
         self._pub["diagnostics"].publish(diag)

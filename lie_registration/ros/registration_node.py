@@ -21,9 +21,13 @@ Topics (remappable):
   and every ``node.diagnostics_period`` the steady status with counters,
   rosmsg/status.py), ``/tf`` (pair mode: target <- source with
   ``node.publish_tf``; sequential: odom <- base with
-  ``node.publish_odom_tf``) and ``/tf_static`` (``node.sensor_to_base``
-  with ``node.publish_extrinsic_tf``), through tf2_ros or tf2_msgs
-  (ros/tf.py).  QoS defaults and ``qos_overrides.*``: ros/qos.py.
+  ``node.publish_odom_tf``, map <- odom with ``node.mapping`` or
+  ``node.map_file``) and ``/tf_static`` (``node.sensor_to_base`` with
+  ``node.publish_extrinsic_tf``), through tf2_ros or tf2_msgs
+  (ros/tf.py); ``~/path`` (nav_msgs/Path, ``node.mapping``) and
+  ``~/map_pose`` (PoseWithCovarianceStamped in ``map``,
+  ``node.map_file``): rosmsg/map_session.py.  QoS defaults and
+  ``qos_overrides.*``: ros/qos.py.
 
 Parameters: every NodeConfig field (rosmsg/node_config.py: the
 registration's sections and ``node.*``), named ``<section>.<field>``,
@@ -84,6 +88,7 @@ TOPICS = """topics (remap with -r NAME:=TOPIC):
   in  source/points, target/points  (node.mode:=pair)
   in  points                        (node.mode:=sequential)
   out ~/transform ~/pose ~/scale ~/aligned ~/odom /diagnostics /tf /tf_static
+  out ~/path (node.mapping), ~/map_pose (node.map_file)
 QoS: inputs best effort (sensor data), outputs reliable; override per topic
   with -p qos_overrides.<topic>.<subscription|publisher>.<reliability|
   durability|history|depth>:=VALUE (topic fully resolved, e.g. /points)"""

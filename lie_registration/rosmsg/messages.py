@@ -14,6 +14,7 @@ Conventions (docs/architecture.md): outputs carry the *source* cloud's stamp, th
 * ``Vector3Stamped``: (s, s, s).
 * ``nav_msgs/Odometry`` (sequential mode): the pose (R, t) with the same
   6x6 covariance, and a twist from the last step, in the child frame.
+* ``nav_msgs/Path`` (mapping): poses at their own stamps.
 * ``DiagnosticArray``: one DiagnosticStatus with key/value pairs.
 
 Nothing here imports rclpy: message classes are passed in (``types``),
@@ -46,6 +47,7 @@ class MessageTypes:
     PointCloud2: Any
     typestore: Any = None
     Odometry: Any = None
+    Path: Any = None
 
 
 def rclpy_types() -> MessageTypes:
@@ -53,12 +55,12 @@ def rclpy_types() -> MessageTypes:
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import (PoseWithCovarianceStamped,
                                    TransformStamped, Vector3Stamped)
-    from nav_msgs.msg import Odometry
+    from nav_msgs.msg import Odometry, Path
     from sensor_msgs.msg import PointCloud2
 
     return MessageTypes(TransformStamped, PoseWithCovarianceStamped,
                         Vector3Stamped, DiagnosticArray, PointCloud2,
-                        Odometry=Odometry)
+                        Odometry=Odometry, Path=Path)
 
 
 def rosbags_types(typestore) -> MessageTypes:
@@ -69,7 +71,8 @@ def rosbags_types(typestore) -> MessageTypes:
                         t["geometry_msgs/msg/Vector3Stamped"],
                         t["diagnostic_msgs/msg/DiagnosticArray"],
                         t["sensor_msgs/msg/PointCloud2"], typestore,
-                        Odometry=t["nav_msgs/msg/Odometry"])
+                        Odometry=t["nav_msgs/msg/Odometry"],
+                        Path=t["nav_msgs/msg/Path"])
 
 
 def _header(stamp_ns: int, frame_id: str) -> dict:
@@ -146,6 +149,16 @@ def odometry(types: MessageTypes, pose: SimilarityEstimate, stamp_ns: int,
         "twist": {"twist": {"linear": _vec(linear), "angular": _vec(angular)},
                   "covariance": np.asarray(twist_cov, dtype=np.float64)}}
     return build(types.Odometry, values, types.typestore)
+
+
+def path(types: MessageTypes, poses, stamps_ns, stamp_ns: int, parent: str):
+    """Return nav_msgs/Path of poses (parent <- each) at their stamps."""
+    return build(types.Path, {
+        "header": _header(stamp_ns, parent),
+        "poses": [{"header": _header(t, parent),
+                   "pose": {"position": _vec(p.translation),
+                            "orientation": _quat(p.rotation)}}
+                  for p, t in zip(poses, stamps_ns)]}, types.typestore)
 
 
 def scale_stamped(types: MessageTypes, estimate: SimilarityEstimate,

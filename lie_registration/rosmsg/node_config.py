@@ -68,6 +68,14 @@ class NodeSection(Section):
         False, description="sequential mode: broadcast sensor_to_base on "
         "/tf_static (base_frame -> cloud frame), for set-ups without "
         "robot_state_publisher")
+    mapping: Flag = Field(
+        False, description="sequential mode: loop closures on the odometry; "
+        "the correction map -> odom_frame on /tf, the optimized path on "
+        "~/path")
+    map_file: str = Field(
+        "", description="sequential mode: localize in this map (a directory "
+        "written by lie-registration map): map -> odom_frame on /tf, the "
+        "pose in the map with its covariance on ~/map_pose; empty: no map")
 
 
 class NodeConfig(RegistrationConfig):

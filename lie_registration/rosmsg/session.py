@@ -54,6 +54,7 @@ from lie_registration.registration.pipeline import register, RegistrationError
 from lie_registration.rosmsg.pointcloud2 import from_pointcloud2
 from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
 from lie_registration.rosmsg import messages
+from lie_registration.rosmsg.map_session import map_session_for
 from lie_registration.rosmsg.sync import ApproximateTimePairer, stamp_to_ns
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.threads import single_blas_thread
@@ -126,6 +127,7 @@ class RegistrationSession:
         self.worker_dropped = 0         # the node's worker queue
         self.static_tf = None           # sequential: base <- sensor, once
         self._warnings: list = []
+        self.map_session = map_session_for(config, types)   # or None
 
     # -- pairing ---------------------------------------------------------
     def add(self, index: int, msg) -> Optional[Tuple[Any, ...]]:
@@ -192,6 +194,8 @@ class RegistrationSession:
             return self._failure(stamp, str(err))
         if self._previous is None:
             self._previous = (stamp, cloud)
+            if self.map_session is not None:    # the map's first node
+                self.map_session.first(cloud, stamp, self.extrinsic())
             if self.config.node.publish_extrinsic_tf:
                 self.static_tf = messages.transform_stamped(
                     self.types, self.extrinsic(), stamp,
@@ -234,6 +238,10 @@ class RegistrationSession:
         if n.publish_odom_tf:
             out.messages["tf"] = messages.transform_stamped(
                 self.types, pose, stamp, n.odom_frame, base)
+        if self.map_session is not None:
+            out.messages.update(self.map_session.step(
+                cloud, self.odometry, est, result.status, stamp, e,
+                n.odom_frame, base))
         return out
 
     def _sequence_config(self, cloud: Cloud) -> NodeConfig:
@@ -398,6 +406,8 @@ class RegistrationSession:
         self._previous = None
         self._last_dt = 0
         self._derived_for = None
+        if self.map_session is not None:
+            self.map_session.reset()
 
 
 def scaled_motion(motion: SimilarityEstimate,
