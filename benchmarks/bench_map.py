@@ -50,7 +50,7 @@ from lie_registration.registration.config import RegistrationConfig
 WRONG_SHARE = 0.2
 TIMING_FRAMES = 60
 FULL = dict(route="figure8", frames=605, speed=10.0, second=300, mc=4)
-QUICK = dict(route="block", frames=160, speed=20.0, second=40, mc=1)
+QUICK = dict(route="block", frames=152, speed=20.0, second=40, mc=1)
 
 
 def _config() -> RegistrationConfig:

@@ -192,3 +192,53 @@ def test_bad_edges_are_refused():
         PoseGraph().optimize()
     with pytest.raises(GraphInputError, match="SE\\(3\\)"):
         PoseGraph("similarity").write_g2o("x.g2o")
+
+
+def test_similarity_graph_corrects_scale_drift():
+    """Sim(3) edges whose scale wanders: a closure restores it and the place."""
+    rng = np.random.default_rng(6)
+    truth = _circle(40)
+    g = PoseGraph("similarity")
+    pose = SimilarityEstimate(rotation=truth[0].rotation,
+                              translation=truth[0].translation)
+    g.add_node(pose)
+    sigma = np.concatenate([SIGMA, [0.02]])     # 2 % of scale a step
+    cov = np.diag(sigma ** 2)
+    for k in range(1, 40):
+        z = truth[k - 1].inverse() @ truth[k]
+        e = rng.normal(size=7) * sigma
+        z = SimilarityEstimate(rotation=so3.exp(-e[:3]) @ z.rotation,
+                               translation=z.translation - e[3:6],
+                               scale=1.0 - e[6], covariance=cov.copy())
+        pose = pose @ z
+        g.add_node(pose)
+        g.add_edge(k - 1, k, z, "odometry")
+    loop = truth[0].inverse() @ truth[39]
+    loop = SimilarityEstimate(rotation=loop.rotation,
+                              translation=loop.translation,
+                              covariance=np.diag(sigma ** 2) * 1e-2)
+    g.add_edge(0, 39, loop, "loop")
+    before = abs(g.nodes[39].scale - 1.0)
+    sol = g.optimize()
+    assert sol.inlier.all()
+    assert abs(sol.poses[39].scale - 1.0) < 0.1 * before
+    assert sol.poses[39].covariance[6, 6] > 0
+    assert np.linalg.norm(sol.poses[39].translation
+                          - truth[39].translation) < 0.1
+
+
+def test_confident_wrong_closures_are_gated_by_the_odometry():
+    """Two places 40 m apart claimed the same, at mm: dropped before GNC."""
+    rng = np.random.default_rng(8)
+    g, truth = _loop_graph(rng)
+    for i, j in ((10, 40), (25, 55)):
+        z = SimilarityEstimate(model="rigid")     # "the same place"
+        z.covariance[:6, :6] = np.diag((SIGMA * 1e-2) ** 2)
+        g.add_edge(i, j, z, "loop")
+    keep = g.gate()
+    assert list(keep[-2:]) == [False, False] and keep[:-2].all()
+    sol = g.optimize()
+    clean = PoseGraph("rigid", g.nodes, g.edges[:-2]).optimize()
+    np.testing.assert_allclose(_position_errors(sol.poses, truth),
+                               _position_errors(clean.poses, truth),
+                               atol=1e-6)

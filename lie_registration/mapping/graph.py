@@ -13,6 +13,9 @@ trusted) and ``"loop"`` (closures, which may be wrong).
 ``optimize`` anchors the first node of each connected part of the graph
 at its initial pose (a prior of ANCHOR_SIGMA), then
 
+0. gate: a loop edge that disagrees with the odometry alone by metres and
+   by many standard deviations is dropped (``gate``): it would bend the
+   graph before the robust step could weigh it;
 1. robust step: GTSAM's graduated non-convexity (GncLMOptimizer, truncated
    least squares) with the odometry edges and anchors as known inliers; a
    loop edge whose whitened error stays beyond the chi-square quantile
@@ -42,6 +45,9 @@ KINDS = ("odometry", "loop")
 ANCHOR_SIGMA = 1e-6
 # A loop edge is an outlier when its error exceeds this chi-square quantile.
 CLOSURE_PROBABILITY = 0.999
+# The odometry gate (PoseGraph.gate): chi-square tail and metres.
+GATE_TAIL = 1e-6
+GATE_METRES = 1.0
 # Smallest eigenvalue of an edge covariance relative to its largest (an
 # edge the registration reports as exact would otherwise be singular).
 MIN_EIGEN_RATIO = 1e-12
@@ -155,17 +161,68 @@ class PoseGraph:
             values.insert(i, tangent.to_gtsam(node, self.model))
         return graph, values
 
-    def anchors(self) -> List[int]:
-        """Return the first node of each connected part of the graph."""
+    def parts(self, edges: Optional[List[Edge]] = None) -> np.ndarray:
+        """Return the connected part (a label) of each node, by ``edges``."""
         from scipy.sparse import coo_matrix
         from scipy.sparse.csgraph import connected_components
+        edges = self.edges if edges is None else edges
         n = len(self.nodes)
-        rows = [e.target for e in self.edges]
-        cols = [e.source for e in self.edges]
+        rows = [e.target for e in edges]
+        cols = [e.source for e in edges]
         adj = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
-        _, label = connected_components(adj, directed=False)
-        _, first = np.unique(label, return_index=True)
+        return connected_components(adj, directed=False)[1]
+
+    def anchors(self, edges: Optional[List[Edge]] = None) -> List[int]:
+        """Return the first node of each connected part of the graph."""
+        _, first = np.unique(self.parts(edges), return_index=True)
         return sorted(int(i) for i in first)
+
+    def gate(self) -> np.ndarray:
+        """
+        Return, per edge, whether it agrees with the odometry (loops only).
+
+        A loop edge i <- j is compared with the odometry alone: its
+        misclosure ``r = Log(Z^-1 X_i^-1 X_j)`` at the odometry's poses
+        against ``S = C_Z + H C_ij H^T`` (C_ij the joint marginal of the two
+        nodes in the odometry-only graph, ``H = [-Ad(h^-1), I]`` the
+        Jacobian of ``h = X_i^-1 X_j``).  It fails when d^2 exceeds the
+        chi-square quantile 1 - GATE_TAIL *and* its translation misclosure
+        exceeds GATE_METRES: a wrong closure metres off, which would bend
+        the graph before the robust step could weigh it.  Edges between
+        parts the odometry does not join pass.
+        """
+        import gtsam
+        from scipy.stats import chi2
+        keep = np.ones(len(self.edges), bool)
+        odo = [e for e in self.edges if e.kind == "odometry"]
+        loops = [k for k, e in enumerate(self.edges) if e.kind == "loop"]
+        part = self.parts(odo)
+        loops = [k for k in loops
+                 if part[self.edges[k].target] == part[self.edges[k].source]]
+        if not loops:
+            return keep
+        graph, values = self.factor_graph(odo, self.anchors(odo))
+        marg = gtsam.Marginals(graph, values)
+        d = tangent.dof(self.model)
+        bound = chi2.isf(GATE_TAIL, d)
+        for k in loops:
+            e = self.edges[k]
+            xi, xj = (values.atPose3(n) if self.model == "rigid"
+                      else values.atSimilarity3(n)
+                      for n in (e.target, e.source))
+            h = xi.between(xj)
+            z = tangent.to_gtsam(e.measurement, self.model)
+            r = z.localCoordinates(h)
+            jac = np.hstack([-h.inverse().AdjointMap(), np.eye(d)])
+            keys = gtsam.KeyVector([e.target, e.source])
+            cij = marg.jointMarginalCovariance(keys).fullMatrix()
+            s = tangent.covariance_to_gtsam(e.measurement, model=self.model) \
+                + jac @ cij @ jac.T
+            d2 = float(r @ np.linalg.solve(s, r))
+            metres = float(np.linalg.norm(z.transformFrom(np.zeros(3))
+                                          - h.transformFrom(np.zeros(3))))
+            keep[k] = d2 <= bound or metres <= GATE_METRES
+        return keep
 
     def optimize(self, robust: bool = True,
                  marginals: bool = True) -> GraphSolution:
@@ -175,11 +232,14 @@ class PoseGraph:
             raise GraphInputError("the pose graph has no nodes")
         anchors = self.anchors()
         values = self.factor_graph([], anchors)[1]
-        inlier = np.ones(len(self.edges), bool)
+        inlier = self.gate() if robust else np.ones(len(self.edges), bool)
         iterations = 0
-        loops = [k for k, e in enumerate(self.edges) if e.kind == "loop"]
+        loops = [k for k, e in enumerate(self.edges)
+                 if e.kind == "loop" and inlier[k]]
         if robust and loops:
-            graph, _ = self.factor_graph(None, anchors)
+            gated = [e for e, ok in zip(self.edges, inlier) if ok]
+            graph, _ = self.factor_graph(gated, anchors)
+            loops = [k for k, e in enumerate(gated) if e.kind == "loop"]
             params = gtsam.GncLMParams()
             params.setLossType(gtsam.GncLossType.TLS)
             known = [k for k in range(graph.size()) if k not in set(loops)]
@@ -188,7 +248,8 @@ class PoseGraph:
             gnc.setInlierCostThresholdsAtProbability(CLOSURE_PROBABILITY)
             values = gnc.optimize()
             weights = np.asarray(gnc.getWeights())
-            inlier[loops] = weights[loops] > 0.5
+            kept = np.flatnonzero(inlier)
+            inlier[kept[loops]] = weights[loops] > 0.5
         kept = [e for e, ok in zip(self.edges, inlier) if ok]
         graph, _ = self.factor_graph(kept, anchors)
         initial = graph.error(values) if kept else 0.0
