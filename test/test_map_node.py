@@ -75,7 +75,7 @@ def _feed(session, types, frames):
 
 
 def test_localization_in_a_saved_map(street, saved):
-    """map <- odom on /tf and ~/map_pose: the base in the map, as the truth."""
+    """The base in the map on ~/map_pose, and map <- odom on /tf, as truth."""
     types = messages.rosbags_types(bags.typestore())
     session = RegistrationSession(_config(map_file=str(saved)), types)
     assert session.map_session.mode == "localization"
