@@ -31,6 +31,7 @@ Monte Carlo drives, one timed run.  Drives are cast once into --cache
 (a temporary directory by default).
 """
 
+import os
 import shutil
 import tempfile
 import time
@@ -317,7 +318,8 @@ def main() -> None:
     repeats = 1 if args.quick else args.repeats
     cache_dir = args.cache or tempfile.mkdtemp(prefix="bench_map.")
     try:
-        cache = md.DriveCache(cache_dir)
+        cache = md.DriveCache(os.path.join(cache_dir, "{route}-{frames}-"
+                                           "{speed:g}-{second}".format(**plan)))
         town = streets.street_world(seed=0)
         names = _drives(cache, town, plan)
         steps, seconds = {}, {}
