@@ -19,6 +19,7 @@ from lie_registration.mapping.mapfile import write_map
 from lie_registration.mapping.mapper import MapBuilder
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.rosmsg import bags, messages
+from lie_registration.rosmsg.node_config import NodeConfig
 from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
 from lie_registration.rosmsg.session import RegistrationSession
 
@@ -57,7 +58,7 @@ def _second(street, n=4):
 
 
 def _config(**node):
-    cfg = RegistrationConfig()
+    cfg = NodeConfig()
     cfg.estimation.model = "rigid"
     cfg.set("node.mode", "sequential")
     for k, v in node.items():

@@ -74,7 +74,7 @@ class Localizer:
                                             ).to_dict())
         if cfg.estimation.model == "rotation":
             cfg.estimation.model = "rigid"
-        if cfg.preprocess.voxel_size == 0.0:
+        if cfg.preprocess.voxel_size is None:
             cfg.preprocess.voxel_size = saved_map.voxel
         cfg.validate()
         self.config = cfg

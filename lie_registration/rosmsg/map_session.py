@@ -57,7 +57,9 @@ class MapSession:
         from lie_registration.mapping.mapfile import read_map
         from lie_registration.mapping.mapper import MapBuilder
         self.types = types
-        cfg = RegistrationConfig.from_dict(config.to_dict())
+        cfg = RegistrationConfig.from_dict({     # without node.*
+            k: v for k, v in config.to_dict().items()
+            if k in RegistrationConfig.sections()})
         if cfg.estimation.model != "similarity":
             cfg.estimation.model = "rigid"
         self.localizer = self.builder = None
