@@ -10,7 +10,7 @@ registration starts from the previous motion (constant velocity, times
 the frames since the last good one) with
 KISS-ICP's adaptive threshold carried along, as the node's sequential mode
 does (a failed registration is tried once more with the threshold at its
-start); lengths left at 0 in the configuration are derived once, from the
+start); lengths left at auto in the configuration are derived once, from the
 first cloud, so the whole sequence shares one voxel.  A "failed" frame
 leaves the chain as it was: the next cloud is registered to the last good
 one, and its motion spans the gap.
