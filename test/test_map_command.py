@@ -6,6 +6,7 @@ writes them as PLY with covariances, their truth and stamps), mapped as a
 sequence, as loose scans and through a manifest of pairs.
 """
 
+import importlib.util
 import json
 
 import numpy as np
@@ -137,3 +138,27 @@ def test_a_manifest_of_pairs_on_worker_processes(clouds, tmp_path):
     record = json.loads((out / "map.json").read_text())
     assert record["scans"] == 4 and record["parts"] == 1
     assert record["closures"]["accepted"] == 3
+
+
+def test_ray_registers_the_same_pairs(clouds, tmp_path):
+    """--ray (a local instance on loopback): the poses of local workers.
+
+    Both register in worker processes of one thread each, so the numbers
+    agree to the last digit (in this process, more BLAS threads may sum in
+    another order).
+    """
+    if importlib.util.find_spec("ray") is None:   # not imported: see Ray
+        pytest.skip("ray is not installed (the ray extra)")
+    rows = ["source,target,initial"] + [
+        f"{clouds / f'{k + 1:06d}.ply'},{clouds / f'{k:06d}.ply'},identity"
+        for k in range(2)]
+    manifest = tmp_path / "pairs.csv"
+    manifest.write_text("\n".join(rows) + "\n")
+    poses = {}
+    for name, extra in (("here", ("--workers", "1")),
+                        ("ray", ("--ray", "--workers", "1"))):
+        assert _run(manifest, *extra, "--output", tmp_path / name) == 0
+        record = json.loads((tmp_path / name / "map.json").read_text())
+        assert record["closures"]["accepted"] == 2
+        poses[name] = read_tum(tmp_path / name / "poses.tum")[1]
+    assert np.allclose(poses["ray"], poses["here"], atol=1e-9)
