@@ -141,7 +141,8 @@ def test_a_manifest_of_pairs_on_worker_processes(clouds, tmp_path):
 
 
 def test_ray_registers_the_same_pairs(clouds, tmp_path):
-    """--ray (a local instance on loopback): the poses of local workers.
+    """
+    --ray (a local instance on loopback): the poses of local workers.
 
     Both register in worker processes of one thread each, so the numbers
     agree to the last digit (in this process, more BLAS threads may sum in

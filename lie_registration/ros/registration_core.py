@@ -326,7 +326,8 @@ class RegistrationCore:
         for key, msg in out.messages.items():
             self._pub[key].publish(msg)
         if self._tf is not None and tfs:
-            self._tf.sendTransform(tfs)
+            # one TFMessage; a lone transform as before the map side
+            self._tf.sendTransform(tfs if len(tfs) > 1 else tfs[0])
         if self._static_tf is not None and static is not None:
             self._static_tf.sendTransform(static)
         self._pub["diagnostics"].publish(diag)
