@@ -6,7 +6,8 @@ manifest.  Each drive goes through the odometry, loose scans are added as
 they are, and the loop closures are searched, registered and optimized
 (mapping/mapper.py).  The pairwise registrations of the closures run in
 this process, on ``--workers`` local processes or, with ``--ray``, as Ray
-tasks: the executors of ``lie-registration batch`` (apps/executors.py).
+tasks: the executors of ``lie-registration batch`` (apps/executors.py,
+apps/ray_executor.py).
 
 DIR gets the map files of mapping/mapfile.py (map.ply, poses.tum,
 poses.kitti, graph.g2o, places.npz), ``trajectory.png`` (the trajectory
@@ -94,7 +95,8 @@ def executor_runner(executor):
 
 
 def _executor(args):
-    from lie_registration.apps.executors import LocalProcesses, RayCluster
+    from lie_registration.apps.executors import LocalProcesses
+    from lie_registration.apps.ray_executor import RayCluster
     if args.ray is not None:
         return RayCluster(None if args.ray == "local" else args.ray,
                           workers=args.workers or None)

@@ -161,7 +161,8 @@ def _bag_drive(path: Path, topic: Optional[str], kind: str,
 
 
 def _manifest(path: Path, topic: Optional[str], kind: str) -> Input:
-    from lie_registration.apps.batch_tasks import ItemError, parse_initial
+    from lie_registration.registration.errors import RegistrationInputError
+    from lie_registration.registration.initial import parse_initial
     from lie_registration.apps.manifest import ManifestError, read_manifest
     from lie_registration.clouds.files import CloudFileError, read_cloud
     try:
@@ -190,7 +191,7 @@ def _manifest(path: Path, topic: Optional[str], kind: str) -> Input:
             continue
         try:
             initial = parse_initial(item.initial)
-        except ItemError as err:
+        except RegistrationInputError as err:
             out.skipped.append(f"row {item.row}: {err}")
             continue
         out.pairs.append((ends[0], ends[1], initial))
