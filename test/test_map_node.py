@@ -20,7 +20,7 @@ from lie_registration.mapping.mapper import MapBuilder
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.rosmsg import bags, messages
 from lie_registration.rosmsg.node_config import NodeConfig
-from lie_registration.rosmsg.pointcloud2 import to_pointcloud2
+from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
 from lie_registration.rosmsg.session import RegistrationSession
 
 pytest.importorskip("gtsam")
