@@ -19,8 +19,8 @@ import pytest
 
 PACKAGE = pathlib.Path(__file__).resolve().parents[1] / "lie_registration"
 RANK = {"_lazy": -1, "errors": -1, "estimation": 0, "clouds": 1,
-        "registration": 2,
-        "vision": 2, "rosmsg": 3, "ros": 4, "apps": 5}
+        "registration": 2, "vision": 2, "mapping": 3, "rosmsg": 4, "ros": 5,
+        "apps": 6}
 # ROS client library and the rosidl-generated message packages: what the
 # core must not need (rosbags' own message classes are not ROS 2).
 ROS_ONLY = ("rclpy", "rpyutils", "rosidl_runtime_py", "builtin_interfaces",
@@ -28,12 +28,6 @@ ROS_ONLY = ("rclpy", "rpyutils", "rosidl_runtime_py", "builtin_interfaces",
             "rcl_interfaces", "rosgraph_msgs", "nav_msgs", "stereo_msgs",
             "tf2_msgs", "tf2_ros")
 MAX_LINES = 400
-# Modules still over MAX_LINES, each in another engineer's hands, with the
-# length they may not grow past (the list goes once their splits land):
-# estimation/kernels.py (the one residual kernel), vision/bundle.py, and
-# rosmsg/session.py (sequential mode moves to rosmsg/sequential.py with
-# the odometry).
-OVER_MAX_LINES = {"lie_registration.rosmsg.session": 416}
 
 
 def _modules():
@@ -185,8 +179,7 @@ def test_require_names_the_extra():
 def test_modules_read_in_one_sitting(module, path):
     """No module grows past one sitting (a sign it holds two ideas)."""
     lines = path.read_text().count("\n")
-    limit = OVER_MAX_LINES.get(module, MAX_LINES)
-    assert lines <= limit, f"{module}: {lines} lines (at most {limit})"
+    assert lines <= MAX_LINES, f"{module}: {lines} lines (at most {MAX_LINES})"
 
 
 def _imported_modules(path: pathlib.Path, known):

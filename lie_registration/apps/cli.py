@@ -6,7 +6,8 @@ The ``lie-registration`` command: its subcommands, errors and exit status.
 node would; ``batch`` (apps/batch_command.py) many pairs or bags;
 ``reconstruct`` (apps/reconstruct.py) two images' matches into a cloud;
 ``odometry`` (apps/odometry.py) a bag or a directory of clouds into a
-trajectory;
+trajectory; ``map`` (apps/map.py) many clouds into one map with loop
+closures;
 ``demo`` (apps/demo.py) runs the node on a generated bag.  docs/cli.md
 describes each command, its outputs and what it does with an existing one.
 
@@ -31,7 +32,8 @@ from lie_registration.apps.signals import EXIT_INTERRUPTED, EXIT_TERMINATED
 def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser (all subcommands)."""
     from lie_registration.apps import (align, bag_command, batch_command,
-                                       demo, odometry, reconstruct)
+                                       demo, map as map_command, odometry,
+                                       reconstruct)
 
     parser = argparse.ArgumentParser(
         prog="lie-registration",
@@ -43,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True,
                                 metavar="COMMAND")
     for command in (align, bag_command, demo, reconstruct, batch_command,
-                    odometry):
+                    odometry, map_command):
         command.add_parser(sub)
     return parser
 

@@ -43,6 +43,7 @@ from lie_registration.registration.pipeline import register, RegistrationError
 from lie_registration.rosmsg.pointcloud2 import from_pointcloud2
 from lie_registration.rosmsg.pointcloud2_write import to_pointcloud2
 from lie_registration.rosmsg import messages
+from lie_registration.rosmsg.map_session import map_session_for
 from lie_registration.rosmsg.sequential import Sequence
 from lie_registration.rosmsg.sync import ApproximateTimePairer, stamp_to_ns
 from lie_registration.estimation.estimate import SimilarityEstimate
@@ -116,6 +117,7 @@ class RegistrationSession:
         self.unnamed_frames = 0
         self.worker_dropped = 0         # the node's worker queue
         self._warnings: list = []
+        self.map_session = map_session_for(config, types)   # or None
 
     # -- pairing ---------------------------------------------------------
     def add(self, index: int, msg) -> Optional[Tuple[Any, ...]]:
@@ -205,7 +207,19 @@ class RegistrationSession:
                             received)
         out.messages.update(self.sequence.messages(step, cloud, stamp))
         out.relative = step.motion
+        if self.map_session is not None:
+            out.messages.update(self._map_messages(cloud, step, stamp))
         return out
+
+    def _map_messages(self, cloud: Cloud, step, stamp: int) -> dict:
+        """Return the map side's messages for a frame (map_session.py)."""
+        if step.reset:
+            self.map_session.reset()
+        e = self.sequence.odometry.extrinsic
+        return self.map_session.step(
+            cloud, e.inverse() @ step.pose @ e,
+            e.inverse() @ step.motion @ e, step.status, stamp, e,
+            self.config.node.odom_frame, self.sequence.base_frame(cloud))
 
     def _note_derived(self, result) -> None:
         """Remember what register() derived; flag it when it changed."""
@@ -352,3 +366,5 @@ class RegistrationSession:
         self.pairer.reset()
         if self.sequence is not None:
             self.sequence.reset()
+        if self.map_session is not None:
+            self.map_session.reset()
