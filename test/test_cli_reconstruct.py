@@ -82,20 +82,6 @@ def test_reconstruct_errors_are_one_line(tmp_path, capsys, content, args,
     assert err.count("\n") == 1
 
 
-def test_a_repeated_match_is_refused(matches, tmp_path, capsys):
-    """Each match twice would halve F's variance: refused, nothing written."""
-    d, _ = matches
-    rows = np.loadtxt(d / "m.csv", delimiter=",", skiprows=1)
-    path = tmp_path / "twice.csv"
-    np.savetxt(path, np.vstack([rows, rows[:1]]), delimiter=",")
-    rc = main(["reconstruct", str(path), "--intrinsics", "600", "320", "240",
-               "-o", str(tmp_path / "o.ply")])
-    err = capsys.readouterr().err
-    assert rc == 1 and err.count("\n") == 1, err
-    assert "1 of 61 matches repeat another (matches 1, 61 are all " in err
-    assert [p.name for p in tmp_path.iterdir()] == ["twice.csv"]
-
-
 def test_reconstruct_checks_outputs_first_and_leaves_nothing(matches, capsys,
                                                              monkeypatch):
     """A bad output path fails before the work; a late failure leaves none."""

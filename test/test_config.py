@@ -161,7 +161,7 @@ def test_bad_files(tmp_path):
 
 
 def test_a_key_given_twice_is_refused_not_silently_the_last(tmp_path):
-    """PyYAML keeps the last of two equal keys; a parameter file may not."""
+    """A key given twice is refused (PyYAML would keep the last)."""
     twice = tmp_path / "twice.yaml"
     twice.write_text("/**:\n  ros__parameters:\n    preprocess:\n"
                      "      voxel_size: 0.2\n      voxel_size: 0.5\n")

@@ -274,12 +274,12 @@ def inputs():
     hp.write("msame.csv", "x1,y1,x2,y2\n" + "10,20,30,40\n" * 30)
     hp.case("inputs", "reconstruct: 30 copies of one match",
             ["reconstruct", "msame.csv"] + R[1:] + ["q2.ply"], 1,
-            "29 of 30 matches repeat another")
+            "only 1 distinct")
     good = (hp.D / "m.csv").read_text().splitlines()
     hp.write("mtwice.csv", "\n".join(good + good[1:]) + "\n")
     hp.case("inputs", "reconstruct: every match twice (F's variance halved)",
-            ["reconstruct", "mtwice.csv"] + R[1:] + ["q5.ply"], 1,
-            "40 of 80 matches repeat another")
+            ["reconstruct", "mtwice.csv"] + R[1:] + ["q5.ply"], 0,
+            "40 of 80 matches repeat an earlier")
     hp.case("inputs", "reconstruct: negative focal length",
             ["reconstruct", "m.csv", "--intrinsics", "-600", "320", "240",
              "-o", "q3.ply"], 1, "fx, fy > 0")

@@ -67,7 +67,7 @@ def run(args) -> int:
     from lie_registration.registration.odometry import Odometry
     from lie_registration.rosmsg.sequential import extrinsic
 
-    cfg = read_config(args, node=True)
+    cfg = read_config(args, node="bag")
     outputs = Outputs([args.input], args.overwrite)
     outputs.claim(args.output, "poses")
     if args.csv:

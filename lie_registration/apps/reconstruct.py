@@ -102,7 +102,6 @@ def _run(args) -> int:
             pose_uncertainty=not args.no_pose_uncertainty)
     except EpipolarInputError as err:
         raise ReconstructError(str(err)) from None
-    refuse_repeats(args.matches, x1, x2)
     axis, angle = so3.axis_angle(rec.rotation)
     if fe.duplicates:
         print(f"duplicates   {fe.duplicates} of {len(x1)} matches repeat an "
@@ -189,29 +188,6 @@ def read_matches(path: str):
         raise ReconstructError(f"{path}, line {line}: not 4 numbers x1 y1 "
                                f"x2 y2: {row}") from None
     return data[:, :2], data[:, 2:]
-
-
-def refuse_repeats(path: str, x1, x2) -> None:
-    """
-    Raise ReconstructError if a match is given twice.
-
-    A repeated match is one observation: counted twice it halves the
-    variance the fit reports for F (and 10 matches given 10 times look as
-    precise as 100).  Checked after the fit's own checks of the count, the
-    values and the intrinsics, so that those keep their messages.
-    """
-    data = np.column_stack([x1, x2])
-    _, first, inverse, count = np.unique(
-        data, axis=0, return_index=True, return_inverse=True,
-        return_counts=True)
-    if (count > 1).any():
-        group = int(np.flatnonzero(count > 1)[0])
-        rows = np.flatnonzero(inverse.ravel() == group)[:3] + 1
-        raise ReconstructError(
-            f"{path}: {int((count - 1).sum())} of {len(data)} matches repeat "
-            f"another (matches {', '.join(map(str, rows))} are all "
-            f"{' '.join(f'{v:g}' for v in data[first[group]])}); give each "
-            f"match once")
 
 
 def _numeric(row) -> bool:
