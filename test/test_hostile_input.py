@@ -13,7 +13,8 @@ import math
 import numpy as np
 import pytest
 
-from lie_registration import Cloud, register, RegistrationConfig
+from lie_registration import (Cloud, register, RegistrationConfig,
+                              RegistrationError)
 from lie_registration.apps import batch, batch_tasks
 from lie_registration.apps.align import summary
 from lie_registration.apps.cli import main
@@ -229,3 +230,10 @@ def test_the_summary_counts_mean_what_they_say():
     assert int(line.split()[1].rstrip(";")) == result.num_inliers
     assert paired <= of == result.num_source
     assert "inliers" not in summary(result)
+
+
+def test_points_at_1e300_m_give_their_distance_not_inf():
+    """The all-out-of-range message states the nearest distance (no overflow)."""
+    far = Cloud(np.full((50, 3), 1e300))
+    with pytest.raises(RegistrationError, match="nearest at 1.732e"):
+        register(far, far)

@@ -45,8 +45,8 @@ def range_filter(cloud: Cloud, cfg: RegistrationConfig
     keep = np.flatnonzero(inside_range(cloud.points, p.min_range,
                                        p.max_range))
     if len(cloud) and not len(keep):
-        rng2 = np.einsum("ij,ij->i", cloud.points, cloud.points)
-        near = float(np.sqrt(rng2.min()))
+        x, y, z = cloud.points.T             # hypot: no overflow at 1e300
+        near = float(np.hypot(np.hypot(x, y), z).min())
         raise RegistrationError(
             f"all {len(cloud)} points lie outside preprocess.min_range.."
             f"max_range = {p.min_range:g}..{p.max_range:g} m from the "
