@@ -82,10 +82,10 @@ def test_localization_in_a_saved_map(street, saved):
     assert session.map_session.mode == "localization"
     frames = _second(street)
     outs = _feed(session, types, frames)
-    assert outs[0] is None                       # the odometry's first cloud
     assert session.map_session.fixes == 1
     world_from_map = street[1][0].pose
-    for f, out in zip(frames[1:], outs[1:]):
+    odom_frame = session.config.node.odom_frame
+    for f, out in zip(frames, outs):
         pose = out.messages["map_pose"]
         assert pose.header.frame_id == "map"
         p = pose.pose.pose.position
@@ -95,7 +95,7 @@ def test_localization_in_a_saved_map(street, saved):
         cov = np.asarray(pose.pose.covariance).reshape(6, 6)
         assert np.all(np.linalg.eigvalsh(cov) > 0)
         tf = out.messages["map_tf"]
-        assert (tf.header.frame_id, tf.child_frame_id) == ("map", "odom")
+        assert (tf.header.frame_id, tf.child_frame_id) == ("map", odom_frame)
         # map <- odom composed with odom <- base is the base in the map.
         m = messages.estimate_from_messages(tf)
         odom = messages.estimate_from_messages(out.messages["transform"])
@@ -166,12 +166,14 @@ def test_the_node_publishes_map_pose_and_map_tf(street, saved):
         for k, f in enumerate(_second(street, 3)):
             pub.publish(to_pointcloud2(f.cloud, PointCloud2))
             end = time.monotonic() + 120
-            while len(got) < k and time.monotonic() < end:
+            while len(got) < k + 1 and time.monotonic() < end:
                 time.sleep(0.05)
-        assert len(got) == 2
+        # Every cloud gives a pose (the first too); a best-effort first
+        # message can be lost while discovery completes.
+        assert len(got) >= 2
         assert got[-1].header.frame_id == "map"
         pairs = {(t.header.frame_id, t.child_frame_id) for t in node._tf.sent}
-        assert ("map", "odom") in pairs
+        assert ("map", NodeConfig().node.odom_frame) in pairs
     finally:
         executor.shutdown()
         node.destroy_node()
