@@ -130,9 +130,15 @@ def test_incompatible_input_is_counted_and_named_on_diagnostics():
                  ("qos_overrides./points.subscription.reliability",
                   "reliable")], tf_broadcaster_factory=lambda node: None)
     try:
-        info = h.node.get_subscriptions_info_by_topic("/points")
-        assert [i.qos_profile.reliability for i in info
-                if i.node_name == "registration_node"] == [RELIABLE]
+        def ours():
+            # An earlier test's node of the same name can linger in the DDS
+            # graph of this process: the override shows as one reliable
+            # subscription among them (the incompatible event below
+            # proves it is this node's).
+            info = h.node.get_subscriptions_info_by_topic("/points")
+            return [i.qos_profile.reliability for i in info
+                    if i.node_name == "registration_node"]
+        assert _wait(lambda: RELIABLE in ours(), 10), ours()
         pub = h.helper.create_publisher(
             PointCloud2, "points", _profile(5, DurabilityPolicy.VOLATILE,
                                             BEST))
