@@ -405,15 +405,36 @@ def test_bad_bags_give_one_clear_line_and_leave_nothing(kind, message,
     assert os.listdir(outdir) == []
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root reads any file")
-def test_unreadable_bag(tmp_path, capsys):
+def test_unreadable_bag(tmp_path, capsys, monkeypatch):
     """A bag without read permission names the problem."""
     path = _small_pair_bag(tmp_path / "b", "sqlite3")
-    os.chmod(path / "metadata.yaml", 0)
+    meta = path / "metadata.yaml"
+    os.chmod(meta, 0)
+    if os.geteuid() == 0:
+        # Root reads a file whatever its mode: the kernel's refusal is
+        # played by the file system calls instead.
+        import builtins
+        import pathlib
+        real_open, real_path_open = builtins.open, pathlib.Path.open
+
+        def denied(name):
+            if os.path.abspath(str(name)) == str(meta):
+                raise PermissionError(13, "Permission denied", str(name))
+
+        def fake_open(file, *args, **kwargs):
+            denied(file)
+            return real_open(file, *args, **kwargs)
+
+        def fake_path_open(self, *args, **kwargs):
+            denied(self)
+            return real_path_open(self, *args, **kwargs)
+
+        monkeypatch.setattr(builtins, "open", fake_open)
+        monkeypatch.setattr(pathlib.Path, "open", fake_path_open)
     try:
         assert main(["bag", str(path), "-o", str(tmp_path / "o")]) == 1
     finally:
-        os.chmod(path / "metadata.yaml", 0o644)
+        os.chmod(meta, 0o644)
     assert "permission denied" in capsys.readouterr().err
 
 
