@@ -171,6 +171,19 @@ def _residual(rot9, s, tn3, c3, cp3, inv_l, l2, src, tgt, i, k, vs, vt, vi,
             wa, wb, wc, wd, we, wf, u0, u1, u2)
 
 
+@_inline
+def _pair_gradient(ma, mb, mc, md, me, mf, q0, q1, q2, u0, u1, u2, s):
+    """Return u x (q + s m), Eq. (19) / s, and q.u + s u.m, Eq. (21)."""
+    m0 = ma * u0 + mb * u1 + mc * u2
+    m1 = mb * u0 + md * u1 + me * u2
+    m2 = mc * u0 + me * u1 + mf * u2
+    y0 = q0 + s * m0
+    y1 = q1 + s * m1
+    y2 = q2 + s * m2
+    return (u1 * y2 - u2 * y1, u2 * y0 - u0 * y2, u0 * y1 - u1 * y0,
+            q0 * u0 + q1 * u1 + q2 * u2 + s * (u0 * m0 + u1 * m1 + u2 * m2))
+
+
 @jit
 def _cost_derivatives(rot9, tn3, s, src, tgt, c3, cp3, inv_l, l2, vs, vt,
                       psi, pti, vsi, vti, derivatives):
@@ -198,21 +211,15 @@ def _cost_derivatives(rot9, tn3, s, src, tgt, c3, cp3, inv_l, l2, vs, vt,
         wtrace += wa + wd + wf
         if not derivatives:
             continue
-        # m = R V0 R^T u; grad_w = s u x (q + s m)  (Eq. (19), W term in)
-        m0 = ma * u0 + mb * u1 + mc * u2
-        m1 = mb * u0 + md * u1 + me * u2
-        m2 = mc * u0 + me * u1 + mf * u2
-        y0 = q0 + s * m0
-        y1 = q1 + s * m1
-        y2 = q2 + s * m2
-        g0 += u1 * y2 - u2 * y1
-        g1 += u2 * y0 - u0 * y2
-        g2 += u0 * y1 - u1 * y0
+        r0, r1, r2, d6 = _pair_gradient(ma, mb, mc, md, me, mf, q0, q1,
+                                        q2, u0, u1, u2, s)
+        g0 += r0
+        g1 += r1
+        g2 += r2
         g3 -= u0                                    # Eq. (20)
         g4 -= u1
         g5 -= u2
-        g6 -= q0 * u0 + q1 * u1 + q2 * u2 + s * (
-            u0 * m0 + u1 * m1 + u2 * m2)            # Eq. (21) + dW/ds
+        g6 -= d6
         # H = sum J^T W J, J = [s A, -I, -q], A = [q]x (Eqs. (23)-(31));
         # X = W A column by column, then A^T X, -X^T, q x Wq, W, Wq, qWq.
         xa0 = wb * q2 - wc * q1

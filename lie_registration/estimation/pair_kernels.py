@@ -31,8 +31,9 @@ two (test/test_kernels.py):
 import numpy as np
 
 from lie_registration.estimation.kernels import (_c, _ci, _cofactors, _index,
-                                                 _points, _residual, _rotated9,
-                                                 _t3, _t9, jit)
+                                                 _pair_gradient, _points,
+                                                 _residual, _rotated9, _t3,
+                                                 _t9, jit)
 
 
 @jit
@@ -118,21 +119,16 @@ def _point_gradients(rot9, tn3, s, src, tgt, c3, cp3, inv_l, l2, vs, vt, psi,
                                          vsi[p], vti[p])
         if not ok:
             return p, out
-        m0 = ma * u0 + mb * u1 + mc * u2
-        m1 = mb * u0 + md * u1 + me * u2
-        m2 = mc * u0 + me * u1 + mf * u2
-        y0 = q0 + s * m0
-        y1 = q1 + s * m1
-        y2 = q2 + s * m2
+        r0, r1, r2, d6 = _pair_gradient(ma, mb, mc, md, me, mf, q0, q1,
+                                        q2, u0, u1, u2, s)
         g = groups[p]
-        out[0, g] += s * (u1 * y2 - u2 * y1)
-        out[1, g] += s * (u2 * y0 - u0 * y2)
-        out[2, g] += s * (u0 * y1 - u1 * y0)
+        out[0, g] += s * r0
+        out[1, g] += s * r1
+        out[2, g] += s * r2
         out[3, g] -= u0
         out[4, g] -= u1
         out[5, g] -= u2
-        out[6, g] -= (q0 * u0 + q1 * u1 + q2 * u2) + s * (
-            u0 * m0 + u1 * m1 + u2 * m2)
+        out[6, g] -= d6
     return -1, out
 
 
