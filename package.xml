@@ -12,7 +12,7 @@
   <maintainer email="maintainers@users.noreply.lieregistration.example">lie_registration maintainers</maintainer>
   <license>BSD-3-Clause</license>
 
-  <!-- Every key is in rosdep/keys.yaml with where it is defined (test/test_package_xml.py).
+  <!-- Every key is in rosdep/keys.yaml with where it is defined (test/project/test_package_xml.py).
        The *-pip keys go into a virtual environment (docs/node.md, "Install"). -->
   <exec_depend>rclpy</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>

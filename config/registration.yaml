@@ -1,7 +1,7 @@
 # lie_registration parameters: the node's ROS parameters
 #   ros2 run lie_registration registration_node --ros-args --params-file <this file>
 # and lie-registration --params-file (align reads the registration's sections).
-# Names are <section>.<field>; auto: derived from the data. test/test_node_config.py
+# Names are <section>.<field>; auto: derived from the data. test/rosmsg/test_node_config.py
 # keeps this file equal to the models (lie_registration/registration/config.py,
 # lie_registration/rosmsg/node_config.py); regenerate with
 #   python -c "from lie_registration.rosmsg.node_config import NodeConfig as C; print(C().to_yaml(), end='')"

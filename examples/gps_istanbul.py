@@ -4,7 +4,7 @@ GPS deformation near Istanbul: N&K Table 1 through Methods 1, 2 and 3.
 
 Prints the paper's Table 2 (t, s, rotation axis l, angle in degrees, J) as
 computed here, beside the printed values, and the ML estimate's standard
-deviations.  test/test_gps_table2.py explains where and why the columns
+deviations.  test/apps/test_datasets.py explains where and why the columns
 differ in their last digits.
 """
 

@@ -1,4 +1,4 @@
-"""Python API quick start: the README's, run as written by test/test_quickstart.py."""
+"""Python API quick start: the README's, run as written by test/project/test_quickstart.py."""
 
 import numpy as np
 from lie_registration import (estimate_similarity, closed_form_similarity,

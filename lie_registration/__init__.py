@@ -10,7 +10,7 @@ here imports rclpy::
                                   Cloud, register, RegistrationConfig,
                                   RegistrationResult, Odometry)
 
-The package's rooms, imports pointing down only (test/test_layout.py):
+The package's rooms, imports pointing down only (test/project/test_layout.py):
 apps -> ros -> rosmsg -> registration, vision -> clouds -> estimation.
 """
 

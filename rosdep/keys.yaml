@@ -1,6 +1,6 @@
 # Every rosdep key in package.xml: where it is defined, what it installs on
 # Ubuntu 24.04 (noble) and, for Python packages, the distribution setup.py
-# requires (test/test_package_xml.py checks package.xml, setup.py,
+# requires (test/project/test_package_xml.py checks package.xml, setup.py,
 # rosdep/lie_registration.yaml and docs/node.md against this table).
 #
 # Checked by hand against ros/rosdistro at the commit below: ROS packages in

@@ -3,7 +3,7 @@ The KCR lower bound on the covariance of any unbiased estimate of (w, t, s).
 
 Kanatani's bound (Kanatani 1996; N&K ref. [15]): ``V[theta] >= sigma^2
 (sum_a J_a^T W_a J_a)^-1`` at the true values.  The ML estimator attains it
-to first order (test/test_similarity_kcr.py); benchmarks compare with it.
+to first order (test/estimation/test_kcr.py); benchmarks compare with it.
 """
 
 import numpy as np

@@ -5,7 +5,7 @@ The estimator's work per Levenberg-Marquardt step is one pass over the
 point pairs; numpy makes it a dozen passes over (6, N) temporaries.  Each
 kernel here fuses one such pass and sits beside the numpy function it
 replaces, which stays callable and which the tests compare with (agreement
-to 1e-12 on random inputs, test/test_kernels.py):
+to 1e-12 on random inputs, test/project/test_kernel_twins.py):
 
 * ``cost_derivatives``: J (N&K Eq. (9)), its exact gradient (Eqs. (19)-(21)
   with the dW/ds term) and the Gauss-Newton Hessian (Eqs. (23)-(31)) in

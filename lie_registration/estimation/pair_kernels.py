@@ -7,7 +7,7 @@ whole clouds' arrays are read where they lie, nothing is gathered (the
 pipeline's pairs change every iteration; copying their points and
 covariances cost more than the passes themselves).  As in kernels.py, each
 kernel sits beside the numpy function it replaces and the tests compare the
-two (test/test_kernels.py):
+two (test/project/test_kernel_twins.py):
 
 * ``pair_moments``: the centroids of the paired points and the source's
   spread about its own, the normalization of problem.Problem; twin:

@@ -5,7 +5,7 @@ The pruning stage works on all n (n - 1) / 2 pairs of correspondences; in
 numpy that is ten passes over (n, n) arrays and a few greedy loops, about
 300 ms at n = 1000 here, three times the budget.  These loops compiled
 take a few ms.  Each kernel's numpy twin is named in its docstring
-(invariants.py, cliques.py) and test/test_robust_kernels.py checks that the
+(invariants.py, cliques.py) and test/estimation/test_robust_kernels.py checks that the
 two agree; ``COMPILED`` is False where numba is missing, and then the twins
 run.  Compilation is cached on disk (``cache=True``); ``warm_up`` compiles
 everything on a tiny problem (the node calls it at start).

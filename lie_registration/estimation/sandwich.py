@@ -4,7 +4,7 @@ Covariance of an estimate whose residuals are correlated: the sandwich.
 ``estimate_similarity`` reports ``sigma_hat^2 H^-1``, the ML covariance
 *given the pairs*: right when every residual e_a is an independent draw
 from its covariance, as with known correspondences (it attains the KCR
-bound, test/test_similarity_kcr.py).  Pairs found by nearest neighbours
+bound, test/estimation/test_kcr.py).  Pairs found by nearest neighbours
 between two samplings of a surface are not: neighbouring pairs share the
 same stretch of surface, the same sampling offsets and the same
 association errors, so their residuals are correlated over a few voxels

@@ -28,7 +28,7 @@ tangent to ours at X is the block diagonal Jacobian::
 The same J serves a BetweenFactor's measurement Z, whose error
 ``Log(Z^-1 X_i^-1 X_j)`` is the right perturbation of Z: a registration's
 covariance at its estimate Z becomes the factor's noise model.
-test/test_mapping_tangent.py checks J against central differences of the
+test/mapping/test_tangent.py checks J against central differences of the
 exact maps and the conversion against a Monte Carlo.
 """
 

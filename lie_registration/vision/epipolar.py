@@ -14,7 +14,7 @@ orthogonal and updated on the Lie algebra, ``U <- exp([w_U]x) U``,
 internal frame of matches.py (centred, common scale f0), where the pixel
 Sampson error is f0 times the internal one.
 
-Checked against central differences (test/test_fundamental_equations.py):
+Checked against central differences (test/vision/test_epipolar_equations.py):
 
 * Eq. (10.66) as printed writes ``Delta V = A(w_V) U``; it is
   ``A(w_V) V``, which is what Eqs. (10.67), (10.70) and (10.79) use.

@@ -19,7 +19,7 @@ time.  Each kernel fuses one pass:
 schur_kernels.py holds the reduced camera system's kernels.
 As in estimation/kernels.py: cached on disk, ``warm_up()`` compiles or
 loads them, ``LIE_REGISTRATION_KERNELS=numpy`` selects the twins, and
-test/test_vision_kernels.py compares each kernel with its twin.
+test/vision/test_kernels.py compares each kernel with its twin.
 """
 
 import time

@@ -8,7 +8,7 @@ Sampson error is ``J = 1/2 sum_a r_a^2`` with the residual in pixels::
 
 The denominator is the variance of ``(x_a, F x'_a)`` under unit pixel noise
 (divided by f0^2); Eq. (10.62) as printed has ``P_k F^T x'_a`` in its second
-term, a misprint (test/test_fundamental_equations.py shows it).  For
+term, a misprint (test/vision/test_epipolar_equations.py shows it).  For
 independent isotropic Gaussian noise of sigma pixels each r_a has variance
 sigma^2 to first order, so ``2 J / (N - 7)`` estimates sigma^2.
 

@@ -14,7 +14,7 @@ The Schur complement of schur.py, fused per point (kernels.py says why):
   problem is one call; twin: schur.ReducedSystem, its step,
   bundle_model.Model.update and Model.residuals.
 
-test/test_vision_kernels.py compares each with its twin.
+test/vision/test_kernels.py compares each with its twin.
 """
 
 import math

@@ -34,7 +34,7 @@ from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.errors import RegistrationInputError
 from lie_registration.registration.initial import parse_initial
-from test_bag import cloud_msg, write_bag
+from rosmsg.test_bags import cloud_msg, write_bag
 
 SMALL = {"beams": 16, "azimuth_steps": 300}
 VOXEL = 0.8
@@ -498,7 +498,7 @@ def test_ray_runs_the_same_code_on_loopback_only(scans, tmp_path,
     """A local Ray instance: the same numbers, a dead worker, 127.0.0.1."""
     d, truths = scans
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(
-        [str(Path(__file__).parent)] + sys.path))    # dying_task's module
+        [str(Path(__file__).parents[1])] + sys.path))  # dying_task: apps.test_batch
     man = write_manifest(d / "ray.csv", [
         "scan1_a.npz,scan1_b.pcd,,,one", "scan2_a.npz,scan2_b.pcd,,,two",
         "scan1_a.npz,scan1_b.pcd,identity,,dies", "nowhere.npz,x.pcd,,,bad"])

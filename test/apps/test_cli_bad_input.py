@@ -22,7 +22,7 @@ from lie_registration.clouds.files import (CloudFileError, read_cloud,
                                            write_cloud)
 from lie_registration.clouds.outputs import is_temporary
 from lie_registration.rosmsg import bags
-from test_bag import cloud_msg, SMALL, write_bag
+from rosmsg.test_bags import cloud_msg, SMALL, write_bag
 
 CLI = [sys.executable, "-m", "lie_registration.apps.cli"]
 

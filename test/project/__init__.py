@@ -1,1 +1,1 @@
-"""Tests of the project as a whole (linters, layout, packaging, public API, hostile input, tools)."""
+"""Tests of the project as a whole: linters, layout, packaging, public API, tools."""

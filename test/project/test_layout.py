@@ -17,7 +17,7 @@ import textwrap
 import numpy as np
 import pytest
 
-PACKAGE = pathlib.Path(__file__).resolve().parents[1] / "lie_registration"
+PACKAGE = pathlib.Path(__file__).resolve().parents[2] / "lie_registration"
 RANK = {"_lazy": -1, "errors": -1, "estimation": 0, "clouds": 1,
         "registration": 2, "vision": 2, "mapping": 3, "rosmsg": 4, "ros": 5,
         "apps": 6}

@@ -21,7 +21,7 @@ import re
 import pytest
 import yaml
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
 KEYS = yaml.safe_load(open(os.path.join(REPO, "rosdep", "keys.yaml")))
 OURS = yaml.safe_load(open(os.path.join(REPO, "rosdep",
                                         "lie_registration.yaml")))

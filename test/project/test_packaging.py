@@ -26,7 +26,7 @@ import time
 import pytest
 
 PACKAGE = "lie_registration"
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
 # Left out of the copy: VCS data, environments, earlier builds, caches.
 IGNORE = shutil.ignore_patterns(
     ".git", ".venv", "venv", "build", "install", "log", "__pycache__",

@@ -4,7 +4,7 @@ import os
 import subprocess
 import sys
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
 
 
 def test_tests_needing_shared_data_skip_without_it(tmp_path):
@@ -12,8 +12,8 @@ def test_tests_needing_shared_data_skip_without_it(tmp_path):
     env = dict(os.environ, LIE_REGISTRATION_SHARED_DATA=str(tmp_path / "no"))
     out = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider",
-         "test/test_cloud.py::test_reads_the_shared_kitti_scan",
-         "test/test_pipeline.py::test_real_kitti_pair_within_the_peer_"
+         "test/clouds/test_cloud.py::test_reads_the_shared_kitti_scan",
+         "test/registration/test_pipeline.py::test_real_kitti_pair_within_the_peer_"
          "tolerance"], cwd=REPO, env=env, capture_output=True, text=True,
         timeout=300)
     assert out.returncode == 0, out.stdout + out.stderr

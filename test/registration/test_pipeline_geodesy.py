@@ -3,7 +3,7 @@ Coordinates far from the origin: ECEF (6e6 m) and UTM-like offsets.
 
 The GPS stations of N&K Table 1 go through ``lie-registration align
 --correspondences index`` as CSV files with their covariances and give
-Method 3 of Table 2 (our ML column, see test_gps_table2.py).  Scans moved
+Method 3 of Table 2 (our ML column, see test/apps/test_datasets.py).  Scans moved
 to 4e6 m register as well as at the origin once ``preprocess.max_range``
 allows them (the estimator works in centred coordinates).
 """

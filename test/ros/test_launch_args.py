@@ -27,7 +27,7 @@ import yaml
 from lie_registration.rosmsg.node_config import NodeConfig
 from lie_registration.ros import launch_args as la
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
 LAUNCH = os.path.join(REPO, "launch", "registration.launch.py")
 RVIZ = os.path.join(REPO, "config", "registration.rviz")
 

@@ -25,7 +25,7 @@ from lie_registration.clouds.cloud import Cloud
 from lie_registration.ros.lifecycle_node import RegistrationLifecycleNode
 from lie_registration.ros.registration_core import RegistrationCore
 from lie_registration.ros.registration_node import RegistrationNode
-from test_node import _msg, RecordingBroadcaster
+from ros.test_registration_node import _msg, RecordingBroadcaster
 
 pytestmark = pytest.mark.ros
 SUCCESS, FAILURE = (TransitionCallbackReturn.SUCCESS,

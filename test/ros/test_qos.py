@@ -25,7 +25,7 @@ from lie_registration.clouds.cloud import Cloud
 from lie_registration.rosmsg import messages
 from lie_registration.rosmsg.qos_events import QosEvents
 from lie_registration.rosmsg.status import STATUS_NAME
-from test_node import _msg, Harness
+from ros.test_registration_node import _msg, Harness
 
 pytestmark = pytest.mark.ros
 BEST, RELIABLE = ReliabilityPolicy.BEST_EFFORT, ReliabilityPolicy.RELIABLE

@@ -23,7 +23,7 @@ from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.rosmsg import messages
 from lie_registration.rosmsg.status import STATUS_NAME
 from lie_registration.rosmsg.usage import wants_help
-from test_node import _msg, Harness, OUT, SMALL
+from ros.test_registration_node import _msg, Harness, OUT, SMALL
 
 pytestmark = pytest.mark.ros
 # Reliable inputs (a test's publisher and the node's subscriptions): the

@@ -15,7 +15,7 @@ from lie_registration.apps import bag, batch
 from lie_registration.apps.cli import main
 from lie_registration.clouds import simulate
 from lie_registration.rosmsg import bags
-from test_bag import cloud_msg, write_bag
+from rosmsg.test_bags import cloud_msg, write_bag
 
 SMALL = {"beams": 8, "azimuth_steps": 180}
 SOURCE, TARGET = "/source/points", "/target/points"
