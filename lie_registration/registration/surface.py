@@ -21,11 +21,10 @@ moves along the normal of its neighbourhood (the centroids within
 weighted by the inverse normal variances ``1 / n^T V_k n`` (for voxel means
 ``V / n``: each centroid counts by the points it stands for, so the mean is
 that of the points, whatever their density).  Its covariance is kept: the
-mean's variance along the normal, ``1 / sum w`` (``(I - n n^T) V (I - n
-n^T) + n n^T / sum w``, the kernels' third output), holds for independent
-neighbours, but neighbouring centroids share their neighbours, and the
-registration's covariance came out about twice too small in d^2 on the
-object and the room with it (bench_trust.py calibration).
+mean's variance along the normal, ``1 / sum w``, would hold for independent
+neighbours, but neighbouring centroids share their neighbours, and a
+registration covariance built on it comes out about twice too small in d^2
+on the object and the room (bench_trust.py calibration).
 Both clouds then sample the same thin surface (the source at ``voxel / s``:
 the neighbourhood is the same part of the scene), and nearest neighbours
 on it have no side to prefer: +0.02 %, -0.06 %, +0.02 % at s = 0.5, 1, 2
@@ -78,8 +77,8 @@ def surface_positions(points: np.ndarray, covariances: np.ndarray,
     nbr, d2 = index.knn(pts, min(K, len(pts)))
     run = (surface_kernels.surface_positions if kernels.enabled()
            else surface_positions_numpy)
-    moved, _, _ = run(pts, covs, nbr, d2, (RADIUS * voxel) ** 2,
-                      MIN_NEIGHBOURS, LINE_RATIO, CREASE, (0.1 * voxel) ** 2)
+    moved, _ = run(pts, covs, nbr, d2, (RADIUS * voxel) ** 2,
+                   MIN_NEIGHBOURS, LINE_RATIO, CREASE, (0.1 * voxel) ** 2)
     return moved, covs
 
 
@@ -115,7 +114,7 @@ def shell_thickness(points: np.ndarray, index: NeighbourIndex,
 def surface_positions_numpy(points, covs, neighbours, d2, radius2: float,
                             min_count: int, line_ratio: float,
                             crease: float, floor2: float):
-    """Numpy twin of surface_kernels.surface_positions: (points, covs, moved)."""
+    """Numpy twin of surface_kernels.surface_positions: (points, moved)."""
     inside = d2 <= radius2
     w0 = inside.astype(float)
     count = inside.sum(axis=1)
@@ -137,8 +136,4 @@ def surface_positions_numpy(points, covs, neighbours, d2, radius2: float,
     offset = np.einsum("nki,ni->nk", near - points[:, None, :], normal)
     delta = np.where(shell, np.einsum("nk,nk->n", w, offset) / wsum, 0.0)
     moved = points + delta[:, None] * normal
-    nn = normal[:, :, None] * normal[:, None, :]
-    proj = np.eye(3) - nn
-    out = np.einsum("nij,njk,nkl->nil", proj, covs, proj) + \
-        nn / wsum[:, None, None]
-    return moved, np.where(shell[:, None, None], out, covs), shell
+    return moved, shell

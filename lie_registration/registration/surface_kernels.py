@@ -20,7 +20,6 @@ def _surface_positions(points, covs, nbr, d2, r2, min_count, line_ratio,
                        crease, floor2):
     n, k = nbr.shape
     moved = points.copy()
-    out = covs.copy()
     shell = np.zeros(n, dtype=np.bool_)
     scatter = np.empty((3, 3))
     for i in range(n):
@@ -84,25 +83,14 @@ def _surface_positions(points, covs, nbr, d2, r2, min_count, line_ratio,
         delta = woff / wsum
         for a in range(3):
             moved[i, a] = points[i, a] + delta * nrm[a]
-        # (I - n n^T) V (I - n n^T) + n n^T / sum w
-        vn = np.empty(3)
-        for a in range(3):
-            vn[a] = (covs[i, a, 0] * nrm[0] + covs[i, a, 1] * nrm[1]
-                     + covs[i, a, 2] * nrm[2])
-        nvn = vn[0] * nrm[0] + vn[1] * nrm[1] + vn[2] * nrm[2]
-        for a in range(3):
-            for b in range(3):
-                out[i, a, b] = (covs[i, a, b] - nrm[a] * vn[b]
-                                - vn[a] * nrm[b]
-                                + nrm[a] * nrm[b] * (nvn + 1.0 / wsum))
-    return moved, out, shell
+    return moved, shell
 
 
 def surface_positions(points, covariances, neighbours, d2, radius2: float,
                       min_count: int, line_ratio: float, crease: float,
                       floor2: float):
     """
-    Return (moved points, covariances, moved mask): surface.py's step.
+    Return (moved points, moved mask): surface.py's step.
 
     ``neighbours`` / ``d2`` (N, K): each point's K nearest (itself first)
     and their squared distances; the neighbourhood is those within

@@ -64,8 +64,7 @@ def test_a_noisy_plane_is_thinned_and_its_covariances_say_so():
 
     Within reach of RADIUS voxels (the outer edge of a shell two voxels
     thick keeps part of its offset); centroids move along the plane's
-    normal; covariances are kept (the mean's variance along the normal is
-    the twin's third output, PSD and smaller).
+    normal; covariances are kept.
     """
     rng = np.random.default_rng(1)
     p = np.c_[rng.uniform(0, 0.2, (20000, 2)), SIGMA * rng.normal(
@@ -80,15 +79,6 @@ def test_a_noisy_plane_is_thinned_and_its_covariances_say_so():
     assert moved.mean() > 0.8
     assert np.median(np.abs(step[moved, 2]) / size[moved]) > 0.9
     assert out is covs or np.array_equal(out, covs)
-    index = surface.NeighbourIndex(c)
-    nbr, d2 = index.knn(c, min(surface.K, len(c)))
-    _, mean_covs, _ = surface.surface_positions_numpy(
-        c, covs, nbr, d2, (surface.RADIUS * VOXEL) ** 2,
-        surface.MIN_NEIGHBOURS, surface.LINE_RATIO, surface.CREASE,
-        (0.1 * VOXEL) ** 2)
-    assert np.all(np.linalg.eigvalsh(mean_covs) > -1e-18)
-    assert np.all(np.einsum("nii->n", mean_covs) <=
-                  np.einsum("nii->n", covs) * (1 + 1e-9))
 
 
 def test_noiseless_points_lines_and_sparse_clouds_stay():
@@ -162,7 +152,7 @@ def test_scale_on_a_range_scan_subsampled_unevenly(scale):
 
 
 def test_the_kernel_and_its_numpy_twin_agree():
-    """Compiled and numpy surface positions: same points, covariances."""
+    """Compiled and numpy surface positions: same points, same mask."""
     from lie_registration.registration import surface_kernels
     rng = np.random.default_rng(6)
     c, covs, _ = _voxels(_sphere(6000, rng))
@@ -171,9 +161,8 @@ def test_the_kernel_and_its_numpy_twin_agree():
     nbr, d2 = NeighbourIndex(c).knn(c, surface.K)
     args = (c, covs, nbr, d2, (surface.RADIUS * VOXEL) ** 2,
             surface.MIN_NEIGHBOURS, 0.05, surface.CREASE, (0.1 * VOXEL) ** 2)
-    m1, v1, s1 = surface_kernels.surface_positions(*args)
-    m2, v2, s2 = surface.surface_positions_numpy(*args)
+    m1, s1 = surface_kernels.surface_positions(*args)
+    m2, s2 = surface.surface_positions_numpy(*args)
     np.testing.assert_array_equal(s1, s2)
     assert s1.mean() > 0.5
     np.testing.assert_allclose(m1, m2, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(v1, v2, rtol=1e-9, atol=1e-20)
