@@ -52,6 +52,9 @@ def test_static_imports_match_the_lazy_table():
                     static[alias.name] = imp.module
     assert static == lie_registration._PUBLIC
     assert (PACKAGE / "py.typed").exists()
+    # Each static name resolves where it is imported from, without mypy.
+    for name, module in static.items():
+        assert hasattr(importlib.import_module(module), name), (module, name)
 
 
 def test_all_lists_every_public_name():

@@ -130,6 +130,9 @@ def test_ros2_run_finds_the_installed_files(workspace, installed_env,
          " as m; print(m.__file__)"], env=installed_env, cwd=workspace,
         stdout=subprocess.PIPE, text=True, check=True, timeout=30)
     assert where.stdout.strip().startswith(str(prefix)), where.stdout
+    # The installed copy ships the typed-package marker beside __init__.py.
+    installed = os.path.dirname(os.path.dirname(where.stdout.strip()))
+    assert os.path.isfile(os.path.join(installed, "py.typed")), installed
 
 
 @pytest.mark.slow
