@@ -1,53 +1,15 @@
 """
 rosbag2 bags through the registration, offline, without ROS or DDS.
 
-``process_bag(INPUT, OUTPUT, ...)`` (the ``lie-registration bag``
-command) reads the PointCloud2 topics of a rosbag2 bag (a directory with
-metadata.yaml, or a single ``.db3`` / ``.mcap`` storage file), pairs the
-clouds by exactly the node's rules and registers every pair with the
-same core (lie_registration.rosmsg.session.RegistrationSession, which the node
-runs too), and writes the node's output topics into a new bag:
-
-* ``/registration_node/transform`` (geometry_msgs/msg/TransformStamped),
-  ``/registration_node/pose`` (PoseWithCovarianceStamped),
-  ``/registration_node/scale`` (Vector3Stamped), ``/diagnostics``
-  (DiagnosticArray), ``/registration_node/aligned`` (PointCloud2, when
-  ``node.publish_aligned``) and ``/tf`` (tf2_msgs/msg/TFMessage, when
-  ``node.publish_tf``, as the node does where tf2_ros is importable);
-* every output of a pair has the source cloud's header stamp, and that
-  stamp is also its log (receive) time, so outputs are ordered by data
-  time.  The diagnostics carry that stamp too (the node stamps them with
-  its clock instead).
-
-Which topics: in pair mode (``node.mode``) the source topic is the
-PointCloud2 topic named ``source/points`` or ending in ``/source/points``,
-the target likewise ``target/points``; ``source_topic`` / ``target_topic``
-name them explicitly.  In sequential mode ``topic`` names the stream, by
-default the only PointCloud2 topic, or else the only one whose last name
-component is ``points``.  Clouds go into the pairing in the bag's log-time
-order, which is the order a replay delivers them.  Unlike a node that
-falls behind, nothing is dropped for want of time (the node's
-``worker_queue`` does not apply).
-
-Beside the bag: one CSV row per pair (``BAG_ROW_COLUMNS``, the published
-estimate: in sequential mode the accumulated pose with the pair's
-statistics) and ``OUTPUT.params.yaml``, the configuration used (also in
-the bag's metadata custom_data).  The three follow the output rule of
-clouds/outputs.py (an existing one only with ``overwrite``, never an
-input) and are written under hidden temporary names, renamed together
-when complete and removed on any failure, so a half-written output never
-carries its final name.
-
-Bad bags (missing, truncated, unreadable, without PointCloud2 topics)
-raise ``BagError`` with a one-line message that names the bag and the
-problem, and so does a bag where no pair registered (every pair failed:
-nothing is written; the message tallies the reasons).  A bad cloud inside
-a good bag does not: like the node, the pair fails (diagnostics ERROR, CSV
-status ``error``) and processing goes on; a message that does not
-deserialize at all (corrupt CDR) is skipped with an ERROR diagnostic and
-counted (``BagSummary.corrupt``), and so are clouds without a usable stamp
-and, in sequential mode, clouds older than the last one
-(``out_of_order``).
+``process_bag`` (the ``lie-registration bag`` command; docs/cli.md) pairs a
+bag's PointCloud2 messages by the node's rules, registers every pair with the
+node's core (rosmsg.session.RegistrationSession) and writes the node's output
+topics into a new bag, each output stamped with its source cloud's stamp (also
+its log time), with a CSV row per pair and OUTPUT.params.yaml beside it, all
+three under the output rule of clouds/outputs.py.  Clouds are fed in log-time
+order and nothing is dropped for want of time.  A bad bag, or one where no pair
+registered, raises ``BagError``; a bad cloud fails its pair and a corrupt
+message is skipped and counted, as on the node.
 """
 
 import contextlib

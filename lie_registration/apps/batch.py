@@ -1,42 +1,13 @@
 """
 ``lie-registration batch MANIFEST --output DIR``: many pairs or bags at once.
 
-The manifest (apps/manifest.py) lists cloud pairs or bags; every item is
-done by ``batch_tasks.run_item`` on local worker processes, Ray tasks or
-in this process (apps/executors.py), and leaves its result in DIR:
-
-    DIR/pairs/<id>.json      one per pair: the verdict and the full result
-    DIR/bags/<id>.json       one per bag, beside the bag's outputs:
-    DIR/bags/<id>/ <id>.csv <id>.params.yaml   (as ``lie-registration bag``)
-    DIR/results.csv          the table: one row per pair (every bag's pairs)
-    DIR/results.parquet      the same table, where pyarrow is importable
-    DIR/batch.params.yaml    the configuration used (--params-file, node)
-    DIR/batch.json           the run: executor, counts, times, memory
-
-Resumable: an item's key hashes its row, the sizes and times of its
-files, the configuration (threads aside) and the package version; a rerun
-skips every item whose result file carries its key and a verdict (ok,
-suspect, failed; a processed bag) and does the rest again (errors
-included: a file may have been fixed).  Result files are written
-atomically, an interrupted run (Ctrl-C, SIGTERM) stops its workers, which
-remove their temporary files, and a worker killed outright leaves at most
-a hidden temporary file that the next run removes; the table is written
-at the end of a run that was not interrupted.  DIR must be new, empty or
-an earlier batch's (apps/batch_dir.py: the batch never removes a file it
-did not make); a DIR made with another configuration is refused unless
-``--overwrite`` (which redoes every item).
-
-Failures never stop the batch: a pair whose verdict is "failed", a row
-whose files are missing or unreadable, a bad initial transform, a worker
-that died (its item retried once, alone) are recorded in the table with
-the reason, and every other item is still done: keeping going is the
-default, as ``make -k`` (there is no ``--keep-going`` flag to give).
-``--fail-fast`` stops feeding new items after the first error (not after a
-"failed" verdict), to catch a wrong path or a broken worker early.  Exit
-status: 0 when every row is ok or suspect, 3 when any row failed or has
-an error (or items were left by --fail-fast), 1 when the manifest, the
-options or DIR are refused (before any work), 130 / 143 on SIGINT /
-SIGTERM.
+Every item of the manifest (apps/manifest.py) is done by
+``batch_tasks.run_item`` on an executor (apps/executors.py) and leaves its
+JSON result in DIR/pairs or DIR/bags; the run writes DIR/results.csv (and
+.parquet where pyarrow is importable), DIR/batch.params.yaml and DIR/batch.json
+(docs/cli.md lists the layout and the exit statuses).  A rerun skips every item
+whose result file carries its key (``item_key``) and a verdict.  Failures are
+recorded against their row and never stop the batch unless ``--fail-fast``.
 """
 
 import dataclasses

@@ -1,33 +1,14 @@
 """
 What a batch run works through: the manifest, read and checked before any work.
 
-A manifest is one of
-
-* a CSV file of cloud pairs with a header naming its columns: ``source``
-  and ``target`` (cloud files: PLY, PCD, CSV, NPZ), optionally
-  ``initial`` (identity, centroid, 16 numbers of a 4x4 matrix row by row,
-  7 numbers ``x y z qx qy qz qw``, or a JSON file with a transform, as
-  ``align --initial`` takes), ``model`` (similarity, rigid, rotation) and
-  ``id`` (the name of the pair's result file);
-* a CSV file with a ``bag`` column (and optionally ``id``): rosbag2 bags,
-  each processed as ``lie-registration bag`` does;
-* a directory: every rosbag2 bag below it (a directory with
-  metadata.yaml, or a ``.mcap`` / ``.db3`` file outside such a directory),
-  or one bag directory itself.
-
-Relative paths are relative to the manifest's directory.  Blank lines and
-lines starting with ``#`` are skipped; line numbers are the file's (what
-an editor shows), so a message can point at the row.
-
-Structure is checked here, before any work: an unreadable file, no
-header, a missing or unknown column, a row with more or fewer fields than
-the header, an id that is not a file name or is used twice, no rows at
-all -- each raises ``ManifestError`` naming the file, line and field.
-What can only be known by reading the clouds (a missing or unreadable
-file, a bad initial transform, an unknown model) is the worker's business
-and is recorded against the row.  A row that repeats an earlier one (same
-source, target, initial and model) is kept as a duplicate of it, not run
-twice.
+A manifest is a CSV of cloud pairs (columns ``source``, ``target``, optional
+``initial``, ``model``, ``id``), a CSV with a ``bag`` column, or a directory of
+rosbag2 bags (docs/cli.md).  Relative paths are relative to the manifest;
+blank and ``#`` lines are skipped and line numbers are the file's.  Structure
+errors (unreadable file, header, columns, field counts, ids) raise
+``ManifestError`` naming file, line and field; what needs the clouds read is
+the worker's to record.  A row that repeats an earlier one is kept as its
+duplicate, not run twice.
 """
 
 import csv

@@ -1,43 +1,17 @@
 """
 Replay a rosbag2 bag onto live topics, with /clock, as ``ros2 bag play``.
 
-``ros2 run lie_registration bag_replay BAG [--rate R] [--clock [HZ]]
-[--loop] [--topics T ...]`` (also the ``bag_replay`` console script)
-publishes the bag's messages on their topics, through rclpy and DDS, on
-the bag's time schedule: a message recorded (received) at time ``t`` is
-published at wall time ``start + (t - t_first) / rate``, where
-``t_first`` is the receive time of the first message played.  The bag is
-read with rosbags (no rosbag2 needed) and the recorded CDR bytes are
-published as they are (rclpy publishes serialized messages), so what
-arrives is byte for byte what was recorded; each topic's message class
-(``sensor_msgs/msg/PointCloud2`` -> ``sensor_msgs.msg.PointCloud2``)
-must be importable, topics of other types are skipped with a warning.
-
-``--clock [HZ]`` also publishes rosgraph_msgs/Clock on ``/clock`` at HZ
-(default 100) per wall second, with bag time ``t_first + elapsed *
-rate``; the first tick, ``t_first``, goes out before the first message,
-so a node with ``use_sim_time`` follows bag time.  ``--loop`` starts
-over at the end (bag time jumps back, as with ``ros2 bag play
---loop``).  QoS: reliable, volatile, keep last ``--qos-depth`` (default
-10), except that a topic whose recorded publishers all offered
-best-effort or transient-local gets that (ros2 bag play adapts the same
-way); reliable publishers also serve best-effort subscribers such as
-the node's sensor-data subscriptions.  Options beyond ros2 bag play:
-``--wait-for-subscribers [S]`` waits up to S seconds until every topic
-played has a subscriber (the first messages are not lost to discovery),
-``--delay S`` sleeps before playing, and at the end the command waits up
-to ``--wait-for-all-acked S`` (default 5) seconds until reliable
-subscribers acknowledged everything (ros2 bag play's option of that name,
-on by default here) so the last messages are not lost as it exits.
-Large clouds between processes need Fast DDS's bigger shared-memory
-segment: the launch file's ``large_data:=true`` sets
-FASTRTPS_DEFAULT_PROFILES_FILE to config/fastdds_large_data.xml.
-
-``replay_through_node`` (ros/online.py) runs RegistrationNode in-process
-with a given RegistrationConfig, replays a bag into it with this class and
-collects its outputs: the online half of "the same bag through the node
-and through ``lie-registration bag`` gives the same numbers", and the
-demo's engine.
+The ``bag_replay`` command (docs/cli.md) reads the bag with rosbags and
+publishes the recorded CDR bytes unchanged on the bag's schedule: a message
+received at ``t`` goes out at wall time ``start + (t - t_first) / rate``.
+``--clock`` ticks bag time on /clock, sending ``t_first`` before the first
+message, so ``use_sim_time`` nodes follow it.  Each topic gets reliable,
+volatile, keep-last QoS unless all its recorded publishers offered best-effort
+or transient-local (as ros2 bag play adapts).  Beyond ros2 bag play:
+``--wait-for-subscribers`` and ``--delay`` before playing, and
+``--wait-for-all-acked`` at the end so the last messages are not lost.
+ros/online.py's ``replay_through_node`` plays a bag into an in-process node
+with this class.
 """
 
 import argparse

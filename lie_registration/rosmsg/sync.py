@@ -1,64 +1,28 @@
 """
 Pair messages from several topics by header stamp, without message_filters.
 
-message_filters is not available as a wheel, so this module re-implements
-the behaviour of its Python ``ApproximateTimeSynchronizer`` (ROS 2 Jazzy,
-ros2/message_filters branch ``jazzy`` at d3eecd6e,
-``src/message_filters/__init__.py``, last changed in 360fd3b8; the
-``rolling`` branch at 361e42c7 has the same algorithm).  Nothing here
-imports rclpy; lie_registration.rosmsg.session feeds it the node's messages.
+:class:`ApproximateTimePairer` behaves as message_filters' Python
+``ApproximateTimeSynchronizer`` (ROS 2 Jazzy), which is not available as a
+wheel.  Stamps are integer nanoseconds; the slop is truncated to them as
+``rclpy.duration.Duration(seconds=slop)`` does.
 
-Approximate-time semantics (what :class:`ApproximateTimePairer` does)
----------------------------------------------------------------------
-Stamps are integer nanoseconds (``sec * 10**9 + nanosec``); the slop is
-converted as ``rclpy.duration.Duration(seconds=slop)`` does it,
-``int(slop * 10**9)`` (truncation).
+1. Each input queues stamp -> message in insertion order; a repeated stamp
+   replaces the queued message in its place.
+2. Past ``queue_size`` the message with the smallest stamp is evicted (it may
+   be the one that just arrived).
+3. On an arrival, the candidates in every other queue are the stamps within
+   ``slop`` of the new one, sorted by distance (stable); a queue without one
+   means no match.
+4. The combinations are tried in ``itertools.product`` order and the first
+   whose spread is ``max - min < slop`` (strict) wins: the effective rule, so
+   with ``slop == 0`` nothing matches.
+5. Only the winning set leaves the queues; at most one set per arrival.
 
-1. Each input has a queue that maps stamp -> message and keeps insertion
-   order.  A message whose stamp is already in its queue *replaces* the
-   queued one, which keeps its place in that order (a Python dict).
-2. If the queue now holds more than ``queue_size`` messages, the one with
-   the **smallest stamp** is evicted (not the oldest arrival).  That can be
-   the message that just arrived; it then cannot match.
-3. Matching is tried only on an arrival, and only for sets that contain
-   the new message.  In every other queue, the candidates are the stamps
-   ``s`` with ``|s - t_new| <= slop`` (non-strict), sorted by
-   ``|s - t_new|``; equal distances keep queue insertion order (stable
-   sort).  If some queue has no candidate, there is no match.
-4. The candidate combinations are tried in ``itertools.product`` order
-   (the lowest-numbered other input varies slowest) and the **first** one
-   whose spread satisfies ``max - min < slop`` (**strict**) wins.  That is
-   not necessarily the set with the smallest spread.
-5. Only the messages of the winning set are removed from their queues;
-   older unmatched messages stay until they are evicted or matched later.
-   At most one set is produced per arrival.
-
-Consequences: since the spread of a set is at least each distance to the
-new stamp, the non-strict candidate test of step 3 never decides anything;
-the effective rule is ``max - min < slop``.  For two inputs a message pairs
-with the closest queued stamp of the other input if it is strictly closer
-than ``slop``.  With ``slop == 0`` nothing ever matches, not even equal
-stamps (the reference behaves the same way).
-
-A message without a usable ``header.stamp`` is the caller's to reject
-(``stamp_to_ns`` raises ``ValueError``); message_filters drops headerless
-messages unless ``allow_headerless``, which the node does not offer.
-
-Deliberate differences from the reference (none changes which sets match):
-
-* ``add`` returns the matched set instead of calling a callback with the
-  lock held (in the reference an exception in the callback leaves that
-  lock held for good); the caller acts on the set after the lock is gone.
-* Counters for diagnostics: messages dropped per input (evicted or
-  replaced by a duplicate stamp) and sets matched.
-* An optional bound on the bytes queued over all inputs (``max_bytes``,
-  with ``size_of(msg)``): past it the message with the smallest stamp of
-  all queues is evicted, as rule 2 does per queue, and counted in
-  ``dropped`` and ``dropped_for_memory``.  ``queue_size`` alone bounds
-  messages, not memory: ten 100 MB clouds are 1 GB.
-
-message_filters is not used even where it is importable: the behaviour
-would be the same, without the counters.
+Unlike the reference, ``add`` returns the set instead of calling back under
+the lock, drops are counted per input for diagnostics, and ``max_bytes``
+bounds the bytes queued over all inputs (past it the smallest stamp of all
+queues is evicted and counted in ``dropped_for_memory``).  Headerless
+messages are the caller's to reject (``stamp_to_ns`` raises ValueError).
 """
 
 import itertools
