@@ -88,12 +88,12 @@ def tls_weights(r2: np.ndarray, mu: float, c2: float) -> np.ndarray:
 
 def gnc_tls(res: Residuals, idx: np.ndarray, start: SimilarityEstimate,
             max_iterations: int = 100, inner_iterations: int = 5,
-            ) -> Tuple[SimilarityEstimate, np.ndarray, int]:
+            ) -> Tuple[SimilarityEstimate, np.ndarray]:
     """
     Run GNC-TLS on the pairs ``idx`` from ``start``.
 
     Returns (estimate, bool mask over ``idx`` of the pairs with weight 1 at
-    the end, GNC iterations).  Each weighted ML solve is warm-started at
+    the end).  Each weighted ML solve is warm-started at
     the previous estimate and limited to ``inner_iterations`` LM steps.
     """
     est = start
@@ -101,11 +101,10 @@ def gnc_tls(res: Residuals, idx: np.ndarray, start: SimilarityEstimate,
     c2 = res.c2
     big = float(r2.max()) if len(r2) else 0.0
     if 2.0 * big <= c2:           # every pair already inside: nothing to do
-        return est, r2 <= c2, 0
+        return est, r2 <= c2
     mu = c2 / (2.0 * big - c2)
     w = tls_weights(r2, mu, c2)
-    it = 0
-    for it in range(1, max_iterations + 1):
+    for _ in range(max_iterations):
         use = w > _MIN_WEIGHT
         if use.sum() < 3:
             break
@@ -117,23 +116,22 @@ def gnc_tls(res: Residuals, idx: np.ndarray, start: SimilarityEstimate,
         w = w_new
         if binary < 1e-6 and np.array_equal(w > 0.5, r2 <= c2):
             break
-    return est, r2 <= c2, it
+    return est, r2 <= c2
 
 
 def tls_refine(res: Residuals, start: SimilarityEstimate,
                inliers: np.ndarray, max_rounds: int = 10,
-               ) -> Tuple[SimilarityEstimate, np.ndarray, int]:
+               ) -> Tuple[SimilarityEstimate, np.ndarray]:
     """
     Alternate "inliers = r^2 <= c^2 over all pairs" and ML on the inliers.
 
     ``inliers`` (bool (N,)) is where ``start`` was fitted.  Every round
     lowers the TLS cost; stops when the inlier set repeats.  Returns
-    (estimate, inliers, rounds).
+    (estimate, inliers).
     """
     est = start
     seen = {inliers.tobytes()}
-    rounds = 0
-    for rounds in range(1, max_rounds + 1):
+    for _ in range(max_rounds):
         new = res.squared(est) <= res.c2
         if new.sum() < 3 or np.array_equal(new, inliers):
             break
@@ -143,4 +141,4 @@ def tls_refine(res: Residuals, start: SimilarityEstimate,
         if key in seen:
             break
         seen.add(key)
-    return est, inliers, rounds
+    return est, inliers

@@ -62,15 +62,12 @@ class RobustReport:
     """How the robust estimate was reached (for diagnostics, benchmarks)."""
 
     noise_bound: float = 0.0
-    pair_bound: float = 0.0           # kappa of the pair test (std devs)
     graph_size: int = 0               # correspondences in the graph
     candidates: List[float] = field(default_factory=list)   # scales tried
     scale: float = 1.0                # the winning candidate
     clique: int = 0                   # its clique size
     chance: float = 0.0               # a random clique's expected size
     scanned: bool = False             # whether the whole grid was scanned
-    gnc_iterations: int = 0
-    tls_rounds: int = 0
     timing: Dict[str, float] = field(default_factory=dict)
 
 
@@ -141,7 +138,7 @@ def _robust_estimate(source, target, source_cov, target_cov, model,
         absolute_covariance = noise_bound is None and (
             vs is not None or vt is not None)
     c, kappa, vs, vt = _bounds(noise_bound, vs, vt, n)
-    rep.noise_bound, rep.pair_bound = c, kappa
+    rep.noise_bound = c
     res = Residuals(src, tgt, vs, vt, model, c * c)
 
     # 1. pruning: scale candidates, consistency graph, clique
@@ -169,7 +166,7 @@ def _robust_estimate(source, target, source_cov, target_cov, model,
                    "needs 3")
             continue
         start = res.fit(clique, None)
-        est, keep, gnc_it = gnc_tls(res, clique, start)
+        est, keep = gnc_tls(res, clique, start)
         inliers = np.zeros(n, bool)
         inliers[clique[keep]] = True
         if inliers.sum() < 3:
@@ -177,11 +174,10 @@ def _robust_estimate(source, target, source_cov, target_cov, model,
                    f"of {len(clique)} fit one {model} within noise_bound "
                    f"{c:.4g}")
             continue
-        est, inliers, rounds = tls_refine(res, est, inliers)
+        est, inliers = tls_refine(res, est, inliers)
         if best is None or inliers.sum() > best[1].sum():
             best = (est, inliers)
             rep.scale, rep.clique, rep.chance = scale, len(clique), chance
-            rep.gnc_iterations, rep.tls_rounds = gnc_it, rounds
     if best is None:
         raise TooFewInliersError(why)
     est, inliers = best

@@ -124,21 +124,6 @@ def bundle_adjust(problem: BundleProblem, *, intrinsics=None,
     covariances are computed (threadpoolctl: OpenBLAS's own threads spin
     on a busy machine, even for an S of a few hundred unknowns).
     """
-    return _adjust(problem, intrinsics, gauge, max_iterations,
-                   function_tolerance, initial_damping, damping, behind,
-                   blas_threads)
-
-
-def _blas_threads(threads: int):
-    """Return a context that limits BLAS threads (one cached controller)."""
-    if not _BLAS:              # its look-up of the libraries takes ms
-        _BLAS.append(ThreadpoolController())
-    return _BLAS[0].limit(limits=threads, user_api="blas")
-
-
-def _adjust(problem, intrinsics, gauge, max_iterations, function_tolerance,
-            initial_damping, damping, behind, blas_threads) -> BundleResult:
-    """Run bundle_adjust's steps 1-6 (arguments as there)."""
     t0 = time.perf_counter()
     if not isinstance(problem, BundleProblem):
         raise BundleInputError(f"problem must be a BundleProblem, got "
@@ -146,6 +131,9 @@ def _adjust(problem, intrinsics, gauge, max_iterations, function_tolerance,
     if gauge not in GAUGES:
         raise BundleInputError(f"gauge must be one of {GAUGES}, got "
                                f"{gauge!r}")
+    if damping not in ("additive", "multiplicative"):
+        raise BundleInputError(f"damping must be 'additive' or "
+                               f"'multiplicative', got {damping!r}")
     try:
         names = cameras.check_intrinsics(intrinsics, problem.camera_model)
     except ValueError as err:
@@ -154,9 +142,6 @@ def _adjust(problem, intrinsics, gauge, max_iterations, function_tolerance,
     model = Model(prob, names, gauge)
     state = State(prob)
     t1 = time.perf_counter()
-    if damping not in ("additive", "multiplicative"):
-        raise BundleInputError(f"damping must be 'additive' or "
-                               f"'multiplicative', got {damping!r}")
     unknowns = (model.nc * prob.n_cameras - int(model.fixed.sum()) +
                 3 * prob.n_points -
                 ((6 if model.rig else 7) if gauge == "free" else 0))
@@ -177,6 +162,13 @@ def _adjust(problem, intrinsics, gauge, max_iterations, function_tolerance,
         timing=dict(setup=t_setup + t1 - t0,
                     total=time.perf_counter() - t0),
         _model=model, _state=state, _blas_threads=blas_threads)
+
+
+def _blas_threads(threads: int):
+    """Return a context that limits BLAS threads (one cached controller)."""
+    if not _BLAS:              # its look-up of the libraries takes ms
+        _BLAS.append(ThreadpoolController())
+    return _BLAS[0].limit(limits=threads, user_api="blas")
 
 
 def _creeping(change, last, cost, unknowns, n_free) -> bool:
@@ -208,7 +200,7 @@ def _sum_squares(res: np.ndarray) -> float:
 
 def _iterate(model, state, max_iterations, function_tolerance, damping,
              mode, unknowns, n_free):
-    """Run steps 1-6 from ``state``; return what _adjust reports."""
+    """Run steps 1-6 from ``state``; return what bundle_adjust reports."""
     t0 = time.perf_counter()
     res, parts = model.residuals(state)
     cost = _sum_squares(res)

@@ -100,11 +100,6 @@ class OdometryResult:
     steps: List[Dict] = field(default_factory=list)
     timing: Dict[str, float] = field(default_factory=dict)
 
-    def path_length(self) -> float:
-        """Return the length of the estimated path (m)."""
-        return float(np.sum(np.linalg.norm(np.diff(self.poses[:, :3, 3],
-                                                   axis=0), axis=1)))
-
 
 def stereo_odometry(tracks: StereoTracks, method: str = "ml", *,
                     sigma_px: float = 0.5, window: int = 5,
