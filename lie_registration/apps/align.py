@@ -1,14 +1,10 @@
 """
 ``lie-registration align SOURCE TARGET``: register two cloud files.
 
-Prints a short summary, writes the full result as JSON (``--json``, with
-the configuration used, also beside it as ``<name>.params.yaml``, a
-parameter file the node and ``--params-file`` accept) and the source
-mapped into the target frame (``--aligned``).  Outputs are claimed before
-any work (clouds/outputs.py: never an input, an existing one only with
-``--overwrite``) and written together at the end: a failure leaves none.
-Exit status 0 for a verdict "ok" or "suspect", 3 for "failed" (the JSON is
-still written; ``--aligned`` is not), 1 for bad input.
+Prints a summary and writes the result as JSON (``--json``, the configuration
+beside it as ``<name>.params.yaml``) and the source mapped into the target
+frame (``--aligned``), all under the output rule of clouds/outputs.py.  Exit
+status 0 for a verdict "ok" or "suspect", 3 for "failed", 1 for bad input.
 """
 
 import json

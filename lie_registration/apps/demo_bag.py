@@ -1,29 +1,15 @@
 """
 The demo's data: one simulated street seen by a LiDAR and a stereo rig.
 
-``write_demo_bag`` generates a rosbag2 bag (mcap) deterministically (fixed
-seeds, nothing downloaded): one simulated street (clouds/simulate.py's
-urban scene) seen by
-
-* a 16-beam spinning LiDAR: ``LIDAR_PAIRS`` pairs of scans from two poses
-  each, range-bearing noise with its covariances as the clouds' ``cov_*``
-  fields, 5 % spurious returns, and the target scan expressed in a frame
-  of another scale for some pairs (a map in other units, or a drifted
-  scale): truth ``target = s R source + t``;
-* a calibrated stereo rig (two cameras, ``StereoRig``): the scene's points
-  are projected into both images, the pixels get Gaussian noise, and the
-  points are triangulated optimally (stereo.triangulate) with their
-  first-order covariances (stereo.stereo, N&K Appendix A): strongly
-  anisotropic, long along the viewing ray.  The two reconstructions of
-  each pair differ by the rig's motion and by a scale, as two
-  monocular-like reconstructions do.
-
-Each pair is a cloud on ``/source/points`` and one on ``/target/points``
-with the same header stamp, one pair per second of bag time, received 30
-ms and 40 ms after the stamp; the truth of each pair is a JSON
-std_msgs/String on ``/demo/truth`` (``read_truth``).  The bag is written
-atomically and follows the output rule of clouds/outputs.py (an existing
-PATH only with ``overwrite``, and only if it is a bag).
+``write_demo_bag`` writes a rosbag2 bag (mcap) deterministically: pairs of
+16-beam LiDAR scans of clouds/simulate.py's urban scene with range-bearing
+covariances, 5 % spurious returns and, for some pairs, a target frame of
+another scale; and pairs of stereo reconstructions (points triangulated from
+noisy pixels with N&K Appendix A covariances) that differ by the rig's motion
+and a scale.  Each pair is a cloud on ``/source/points`` and one on
+``/target/points`` with one stamp, a pair per second of bag time, and its truth
+``target = s R source + t`` as JSON on ``/demo/truth`` (``read_truth``).
+The bag follows the output rule of clouds/outputs.py.
 """
 
 import json

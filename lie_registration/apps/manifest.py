@@ -11,13 +11,13 @@ the worker's to record.  A row that repeats an earlier one is kept as its
 duplicate, not run twice.
 """
 
-import csv
 import hashlib
 import os
 import re
 from dataclasses import dataclass, field
 from typing import List, Optional
 
+from lie_registration.apps.options import csv_rows
 from lie_registration.errors import LieRegistrationError
 
 PAIR_FIELDS = ("source", "target", "initial", "model", "id")
@@ -68,15 +68,8 @@ def read_manifest(path) -> Manifest:
         return _scan_bags(path)
     if not os.path.exists(path):
         raise ManifestError(f"{path}: no such manifest file or directory")
-    try:
-        with open(path, newline="", encoding="utf-8-sig") as f:
-            lines = list(_rows(path, f))
-    except UnicodeDecodeError as err:
-        raise ManifestError(f"{path}: not a UTF-8 text file (byte "
-                            f"{err.start}): a manifest is a CSV file or a "
-                            f"directory of bags") from None
-    except OSError as err:
-        raise ManifestError(f"{path}: cannot read: {err.strerror}") from None
+    lines = csv_rows(path, "a manifest is a CSV file or a directory of bags",
+                     ManifestError, comments=True)
     if not lines:
         raise ManifestError(f"{path}: empty manifest (expected a header "
                             f"line such as 'source,target')")
@@ -96,21 +89,6 @@ def read_manifest(path) -> Manifest:
         raise ManifestError(f"{path}: no rows below the header (line "
                             f"{line})")
     return _finish(path, kind, items)
-
-
-def _rows(path, f):
-    """Yield (line number, cells) of the non-blank, non-comment rows."""
-    reader = csv.reader(f)
-    try:
-        for cells in reader:
-            if not cells or all(not c.strip() for c in cells):
-                continue
-            if cells[0].lstrip().startswith("#"):
-                continue
-            yield reader.line_num, cells
-    except csv.Error as err:
-        raise ManifestError(f"{path}, line {reader.line_num}: not CSV: "
-                            f"{err}") from None
 
 
 def _check_header(path, line, header) -> str:

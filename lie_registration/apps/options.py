@@ -2,13 +2,14 @@
 What every ``lie-registration`` subcommand shares.
 
 Exit statuses, the user error (one line, exit 1), the help format, the
-version, the configuration options (``--params-file``, ``--set``) and
-``--overwrite``.  The subcommands (align, bag_command, batch_command,
-demo, reconstruct) import from here; apps/cli.py assembles them.
+version, the configuration options (``--params-file``, ``--set``),
+``--overwrite`` and the reading of a user's CSV file.  The subcommands
+import from here; apps/cli.py assembles them.
 """
 
 import argparse
-from typing import Dict, Iterable, Optional
+import csv
+from typing import Dict, Iterable, List, Optional, Tuple
 
 from lie_registration.errors import LieRegistrationError
 
@@ -107,3 +108,28 @@ def apply_sets(cfg, items: Optional[Iterable[str]]) -> None:
             raise CliError(f"--set {item}: the value is not valid YAML "
                            f"({problem})") from None
         cfg.set(name.strip(), value)
+
+
+def csv_rows(path, expected: str, error=CliError, comments: bool = False
+             ) -> List[Tuple[int, List[str]]]:
+    """
+    Return (line number, cells) of a CSV file's non-blank rows.
+
+    ``comments``: rows whose first cell starts with ``#`` are skipped too.
+    Every failure is ``error`` in one line naming the file (and the line).
+    """
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            reader = csv.reader(f)
+            try:
+                return [(reader.line_num, r) for r in reader
+                        if any(c.strip() for c in r) and not (
+                            comments and r[0].lstrip().startswith("#"))]
+            except csv.Error as err:
+                raise error(f"{path}, line {reader.line_num}: not CSV: "
+                            f"{err}") from None
+    except UnicodeDecodeError as err:
+        raise error(f"{path}: not a UTF-8 text file (byte {err.start}): "
+                    f"{expected}") from None
+    except OSError as err:
+        raise error(f"{path}: cannot read: {err.strerror}") from None

@@ -1,21 +1,12 @@
 """
 ``lie-registration reconstruct MATCHES.csv --intrinsics ... -o OUT.ply``.
 
-Reads pixel matches of two images (CSV columns ``x1 y1 x2 y2``, with or
-without that header; other columns are ignored), estimates F (Sampson
-error, LM on the Lie algebra; ``--robust`` for USAC inliers), the
-relative pose and the triangulated points with their covariances
-(lie_registration.vision.reconstruction), and writes them as a cloud
-(PLY/PCD with ``cov_*`` properties, or CSV/NPZ), in camera 1's frame with
-the baseline as unit length.  ``--json`` writes F, its covariance, the
-pose and the verdict.  Outputs follow clouds/outputs.py's rule (never
-the matches or an intrinsics file; an existing one only with
-``--overwrite``) and appear together at the end.  Exit status 1 for bad
-input or when no point could be reconstructed; a suspect result prints a
-warning and exits 0.
+Pixel matches of two images -> F (vision.epipolar) -> the relative pose and
+the triangulated points with their covariances (vision.reconstruction),
+written as a cloud in camera 1's frame with the baseline as unit length, and
+with ``--json`` F, its covariance, the pose and the verdict (docs/cli.md).
 """
 
-import csv
 import json
 import math
 import os
@@ -24,7 +15,8 @@ import sys
 import numpy as np
 
 from lie_registration.errors import MissingExtraError, require
-from lie_registration.apps.options import add_overwrite, HelpFormatter
+from lie_registration.apps.options import (add_overwrite, csv_rows,
+                                           HelpFormatter)
 from lie_registration.apps.options import CliError as ReconstructError
 
 MATCH_COLUMNS = ("x1", "y1", "x2", "y2")
@@ -147,20 +139,7 @@ def read_matches(path: str):
     other than x1 y1 x2 y2 are ignored); without one every row is the four
     numbers x1 y1 x2 y2.  Errors name the line.
     """
-    try:
-        with open(path, newline="", encoding="utf-8-sig") as f:
-            reader = csv.reader(f)
-            rows = [(reader.line_num, r) for r in reader
-                    if r and any(c.strip() for c in r)]
-    except UnicodeDecodeError as err:
-        raise ReconstructError(f"{path}: not a UTF-8 text file (byte "
-                               f"{err.start}); expected CSV x1,y1,x2,y2"
-                               ) from None
-    except csv.Error as err:
-        raise ReconstructError(f"{path}: not CSV: {err}") from None
-    except OSError as err:
-        raise ReconstructError(f"{path}: cannot read: {err.strerror}") \
-            from None
+    rows = csv_rows(path, "expected CSV x1,y1,x2,y2", ReconstructError)
     if not rows:
         raise ReconstructError(f"{path}: no matches")
     cols = list(range(4))

@@ -190,7 +190,7 @@ def _levenberg_marquardt(prob: Problem, model: str, free, r, tn, s,
         h = hessian[np.ix_(idx, idx)]
         dh = np.diag(np.diag(h))
         while True:
-            delta = _solve(h + c_damp * dh, -g)          # Step 3, Eq. (32)
+            delta = lm_solve(h + c_damp * dh, -g)          # Step 3, Eq. (32)
             step = np.zeros(7)
             step[idx] = delta
             r_new = so3.exp(step[:3]) @ r                # Step 4, Eq. (33)
@@ -247,7 +247,8 @@ def _last_hessian(prob: Problem, idx, hessian, r, s) -> np.ndarray:
     return pull_back_hessian(h_full, prob.parameter_jacobian(r, s))
 
 
-def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def lm_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Return the LM step ``a^-1 b``, by least squares where ``a`` is singular."""
     try:
         return np.linalg.solve(a, b)
     except np.linalg.LinAlgError:

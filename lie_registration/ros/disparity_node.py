@@ -1,21 +1,11 @@
 """
 disparity_node: stereo_msgs/DisparityImage -> PointCloud2 with covariances.
 
-``ros2 run lie_registration disparity_node --ros-args -r
-disparity:=/stereo/disparity -r camera_info:=/stereo/left/camera_info -r
-points:=/registration_node/points``: each disparity image becomes a
-PointCloud2 (x y z and the six float32 ``cov_*`` fields, in the
-disparity's frame and stamp) through the rectified-stereo model of
-lie_registration.rosmsg.disparity, so stereo_image_proc's disparity feeds
-registration_node (sequential mode: stereo odometry; pair mode: two rigs)
-with per-point covariances.  The latest CameraInfo is used (a disparity
-before any is counted and skipped).  Parameters: ``sigma_disparity``,
-``sigma_px``, ``max_relative_error``, ``stride`` (``--help`` lists them;
-a start-up value of the wrong type or out of range is one logged line and
-exit status 2); ``/diagnostics`` every second with the counters and any
-incompatible QoS.  QoS as image_pipeline's stereo nodes (ros/qos.py):
-inputs best effort, ``points`` reliable (keep last 5), each overridable
-with ``qos_overrides.<topic>.<subscription|publisher>.<policy>``.
+Each disparity image becomes a PointCloud2 (x y z and the six ``cov_*``
+fields, in the disparity's frame and stamp) through the rectified-stereo
+model of rosmsg/disparity.py, with the latest CameraInfo (a disparity before
+any is counted and skipped), so stereo_image_proc feeds registration_node
+with per-point covariances.  Parameters, QoS and diagnostics: docs/node.md.
 """
 
 import sys

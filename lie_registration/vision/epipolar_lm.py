@@ -12,6 +12,7 @@ epipolar.py's docstring lists the decisions where the section is silent.
 import numpy as np
 
 from lie_registration.estimation import so3
+from lie_registration.estimation.similarity import lm_solve
 from lie_registration.vision.epipolar_robust import magsac
 from lie_registration.vision.hartley import compose, rank_two
 from lie_registration.vision.sampson import sampson
@@ -106,7 +107,7 @@ def levenberg_marquardt(x1, x2, f0, f_start, max_iterations, ftol, xtol):
         hess = g_mat.T @ gn9 @ g_mat               # Eq. (10.77)
         scale = max(float(np.trace(hess)) / 7.0, 1e-300)
         while True:
-            step = _solve(hess + c_rel * scale * np.eye(7), -grad)  # Step 5
+            step = lm_solve(hess + c_rel * scale * np.eye(7), -grad)  # Step 5
             u_new = _rotate(step[:3], u)                           # Step 6
             v_new = _rotate(step[3:6], v)
             phi_new = phi + step[6]
@@ -135,10 +136,3 @@ def levenberg_marquardt(x1, x2, f0, f_start, max_iterations, ftol, xtol):
             break
         c_rel /= 10.0
     return fmat, cur.cost, iterations, converged, reason
-
-
-def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    try:
-        return np.linalg.solve(a, b)
-    except np.linalg.LinAlgError:
-        return np.linalg.lstsq(a, b, rcond=None)[0]
