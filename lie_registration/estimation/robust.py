@@ -44,7 +44,7 @@ from lie_registration.estimation.cliques import (chance_clique_size,
                                                  large_clique)
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.gnc import gnc_tls, Residuals, tls_refine
-from lie_registration.estimation.robust_kernels import one_blas_thread
+from lie_registration.estimation.threads import single_blas_thread
 from lie_registration.estimation.invariants import (consistency_graph,
                                                     pair_invariants,
                                                     scale_candidates,
@@ -116,7 +116,7 @@ def robust_estimate(source, target, source_cov=None, target_cov=None, *,
                     absolute_covariance: Optional[bool] = None,
                     first_candidates: int = 3):
     """Return (estimate, RobustReport); see robust_similarity."""
-    with one_blas_thread():
+    with single_blas_thread():
         return _robust_estimate(source, target, source_cov, target_cov,
                                 model, noise_bound, max_graph, seed,
                                 absolute_covariance, first_candidates)

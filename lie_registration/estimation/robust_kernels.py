@@ -18,23 +18,10 @@ try:
 except ImportError:          # pragma: no cover - numba is a dependency
     numba = None
 
+from lie_registration.estimation.threads import (  # noqa: F401
+    single_blas_thread as one_blas_thread)
+
 COMPILED = numba is not None
-_BLAS = None
-
-
-def one_blas_thread():
-    """
-    Return a context manager that holds BLAS to one thread (threadpoolctl).
-
-    Small products in loops (3x3 SVDs, (N, 9) x (9, 9)) measured up to
-    100x slower with OpenBLAS on two threads of this shared machine.  The
-    controller is built once (about 9 us per use after that).
-    """
-    global _BLAS
-    if _BLAS is None:
-        from threadpoolctl import ThreadpoolController
-        _BLAS = ThreadpoolController()
-    return _BLAS.limit(limits=1, user_api="blas")
 
 
 def _jit(fn):

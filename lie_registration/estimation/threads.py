@@ -57,6 +57,11 @@ def single_blas_thread():
             _local.limiter = None
 
 
+def blas_limit(threads: int):
+    """Return a context that holds every loaded BLAS at ``threads`` threads."""
+    return _blas().limit(limits=threads)
+
+
 def blas_threads() -> list:
     """Return the current thread count of each loaded BLAS library."""
     return [lib.num_threads for lib in _blas().lib_controllers]

@@ -35,8 +35,8 @@ in several pieces raises, naming them.
 import time
 from functools import cached_property
 import numpy as np
-from threadpoolctl import ThreadpoolController
 
+from lie_registration.estimation.threads import blas_limit
 from lie_registration.vision import cameras
 from lie_registration.vision.bundle_covariance import covariances
 from lie_registration.vision.bundle_model import Model, State
@@ -54,7 +54,6 @@ ROUNDING_FLOOR = 1e-12
 # near the end, stopped 5 steps early, 3e-9 above the minimum.)
 CREEP_RATIO = 0.9
 STOP_SHARE = 1e-4
-_BLAS = []                # the ThreadpoolController, made on first use
 
 
 class BundleResult:
@@ -79,7 +78,7 @@ class BundleResult:
 
     @cached_property
     def _covariances(self):
-        with _blas_threads(self._blas_threads):
+        with blas_limit(self._blas_threads):
             return covariances(self._model, self._state,
                                self.noise_level ** 2)
 
@@ -147,7 +146,7 @@ def bundle_adjust(problem: BundleProblem, *, intrinsics=None,
                 ((6 if model.rig else 7) if gauge == "free" else 0))
     m = prob.n_observations
     n_free = 2 * m - unknowns
-    with _blas_threads(blas_threads):
+    with blas_limit(blas_threads):
         out = _iterate(model, state, max_iterations, function_tolerance,
                        float(initial_damping), damping, unknowns, n_free)
     state, res, cost, history, iterations, converged, t_setup = out
@@ -162,13 +161,6 @@ def bundle_adjust(problem: BundleProblem, *, intrinsics=None,
         timing=dict(setup=t_setup + t1 - t0,
                     total=time.perf_counter() - t0),
         _model=model, _state=state, _blas_threads=blas_threads)
-
-
-def _blas_threads(threads: int):
-    """Return a context that limits BLAS threads (one cached controller)."""
-    if not _BLAS:              # its look-up of the libraries takes ms
-        _BLAS.append(ThreadpoolController())
-    return _BLAS[0].limit(limits=threads, user_api="blas")
 
 
 def _creeping(change, last, cost, unknowns, n_free) -> bool:
