@@ -53,13 +53,14 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Optional[List[str]] = None) -> int:
     """Run the command line; return the exit status."""
     from lie_registration.clouds.outputs import OutputError
+    from lie_registration.errors import MissingExtraError
 
     try:
         with signals.handlers():
             parser = build_parser()
             args = parser.parse_args(argv)
             return args.func(args)
-    except (CliError, OutputError) as err:
+    except (CliError, OutputError, MissingExtraError) as err:
         print(f"lie-registration: error: {err}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:

@@ -14,7 +14,7 @@ import sys
 
 import numpy as np
 
-from lie_registration.errors import MissingExtraError, require
+from lie_registration.errors import require
 from lie_registration.apps.options import (add_overwrite, csv_rows,
                                            HelpFormatter)
 from lie_registration.apps.options import CliError as ReconstructError
@@ -62,14 +62,6 @@ def add_parser(subparsers) -> None:
 
 def run(args) -> int:
     """Run the subcommand; return the exit status."""
-    try:
-        return _run(args)
-    except (ReconstructError, MissingExtraError) as err:
-        print(f"lie-registration: error: {err}", file=sys.stderr)
-        return 1
-
-
-def _run(args) -> int:
     require("cv2", "vision", "lie-registration reconstruct")
     from lie_registration.clouds.cloud import CloudError
     from lie_registration.clouds.files import write_cloud
