@@ -65,18 +65,16 @@ def _sym(rows) -> np.ndarray:
     return out
 
 
-def gps_istanbul(covariance_unit: float = 1.0,
-                 ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def gps_istanbul() -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """
     Return (points 1997, points 1998, covariances 1997, covariances 1998).
 
-    Points in metres (ECEF).  Covariances are the printed integer matrices
-    times ``covariance_unit``: 1.0 gives the normalized covariances that
-    reproduce the printed J values; 1e-8 gives absolute m^2.
+    Points in metres (ECEF).  Covariances are the printed integer matrices,
+    the normalized covariances that reproduce the printed J values (times
+    1e-8 they are absolute, m^2).
     """
-    return (np.array(_OCT_1997), np.array(_MAR_1998),
-            _sym(_COV_1997) * covariance_unit,
-            _sym(_COV_1998) * covariance_unit)
+    return (np.array(_OCT_1997), np.array(_MAR_1998), _sym(_COV_1997),
+            _sym(_COV_1998))
 
 
 def shared_data_dir() -> str:

@@ -170,13 +170,12 @@ def atomic(path) -> Iterator[Path]:
         raise
 
 
-def write_text(path: Path, text: str, *, sync: bool = True) -> None:
+def write_text(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` (usually a temporary); fsync it."""
     with open(path, "w", newline="") as f:
         f.write(text)
-        if sync:
-            f.flush()
-            os.fsync(f.fileno())
+        f.flush()
+        os.fsync(f.fileno())
 
 
 class Outputs:

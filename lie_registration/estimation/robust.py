@@ -51,6 +51,8 @@ from lie_registration.estimation.invariants import (consistency_graph,
                                                     scale_votes)
 
 DEFAULT_PROBABILITY = 0.999   # chi-square quantile of the default bound
+# Voted scales tried before the whole grid is scanned (_cliques).
+FIRST_CANDIDATES = 3
 
 
 class TooFewInliersError(EstimationInputError):
@@ -113,18 +115,16 @@ def robust_estimate(source, target, source_cov=None, target_cov=None, *,
                     model: str = "similarity",
                     noise_bound: Optional[float] = None,
                     max_graph: int = 2000, seed: int = 0,
-                    absolute_covariance: Optional[bool] = None,
-                    first_candidates: int = 3):
+                    absolute_covariance: Optional[bool] = None):
     """Return (estimate, RobustReport); see robust_similarity."""
     with single_blas_thread():
         return _robust_estimate(source, target, source_cov, target_cov,
                                 model, noise_bound, max_graph, seed,
-                                absolute_covariance, first_candidates)
+                                absolute_covariance)
 
 
 def _robust_estimate(source, target, source_cov, target_cov, model,
-                     noise_bound, max_graph, seed, absolute_covariance,
-                     first_candidates):
+                     noise_bound, max_graph, seed, absolute_covariance):
     t0 = time.perf_counter()
     check_model(model)
     src = as_points(source, "source")
@@ -151,7 +151,7 @@ def _robust_estimate(source, target, source_cov, target_cov, model,
                           None if not vs.any() else vs[graph],
                           None if not vt.any() else vt[graph], kappa)
     rep.timing["invariants"] = time.perf_counter() - t0
-    hypotheses = _cliques(inv, model, first_candidates, rep)
+    hypotheses = _cliques(inv, model, rep)
     rep.timing["pruning"] = time.perf_counter() - t0
 
     # 2. GNC-TLS on a clique, then TLS over all pairs; with several
@@ -235,11 +235,11 @@ def _bounds(noise_bound, vs, vt, n):
     return c, kappa, vs, vt
 
 
-def _cliques(inv, model, first, rep, keep: int = 3):
+def _cliques(inv, model, rep, keep: int = 3):
     """
     Return clique hypotheses [(graph indices, scale, chance size)].
 
-    Candidates are tried in the order of their votes; the first whose
+    The FIRST_CANDIDATES best voted scales are tried in order; the first whose
     clique is clearly above chance (more than twice the clique number of
     the rest of the graph as a random graph) is the one hypothesis.
     Otherwise the whole scale grid is scanned and the ``keep`` largest
@@ -254,7 +254,7 @@ def _cliques(inv, model, first, rep, keep: int = 3):
                                                   1e-300))
         return [_evaluate(inv, float(np.log(ratio)), 0.5, rep)]
     found = []
-    for log_s, _ in scale_candidates(votes)[:first]:
+    for log_s, _ in scale_candidates(votes)[:FIRST_CANDIDATES]:
         found.append(_evaluate(inv, log_s, votes.width, rep))
         if len(found[-1][0]) > 2.0 * found[-1][2]:
             return found[-1:]

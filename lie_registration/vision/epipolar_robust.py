@@ -43,10 +43,12 @@ INLIER_SIGMAS = 3.29
 MAX_LEVERAGE = 0.5
 LEVERAGE_RATIO = 7.0
 MIN_CHANCE_INLIERS = 0.1
+# OpenCV's USAC_MAGSAC: the confidence and the iteration limit it runs with.
+MAGSAC_CONFIDENCE = 0.9999
+MAGSAC_ITERATIONS = 10000
 
 
-def magsac(x1: np.ndarray, x2: np.ndarray, threshold: float,
-           confidence: float = 0.9999, max_iterations: int = 10000):
+def magsac(x1: np.ndarray, x2: np.ndarray, threshold: float):
     """
     Return OpenCV's USAC_MAGSAC F (our convention, or None) and inliers.
 
@@ -67,7 +69,7 @@ def magsac(x1: np.ndarray, x2: np.ndarray, threshold: float,
                                  f"pixels, got {threshold!r}")
     fmat, mask = cv2.findFundamentalMat(
         np.ascontiguousarray(x1), np.ascontiguousarray(x2), cv2.USAC_MAGSAC,
-        float(threshold), float(confidence), int(max_iterations))
+        float(threshold), MAGSAC_CONFIDENCE, MAGSAC_ITERATIONS)
     if mask is None or fmat is None or fmat.shape != (3, 3):
         return None, np.zeros(len(x1), dtype=bool)
     return fmat.T, mask.ravel().astype(bool)

@@ -20,7 +20,7 @@ cloud (source) is registered to frame k-1's (target) by
   held (gauge "camera0").
 
 Poses are camera-to-world (x right, y down, z forward), the first frame at
-``start_pose`` (default: the file's first pose).  Frame k's pose is
+the file's first pose.  Frame k's pose is
 ``pose[k-1] @ T`` with T mapping frame k's coordinates into frame k-1's.
 """
 
@@ -104,7 +104,6 @@ class OdometryResult:
 def stereo_odometry(tracks: StereoTracks, method: str = "ml", *,
                     sigma_px: float = 0.5, window: int = 5,
                     frames: Optional[np.ndarray] = None,
-                    start_pose: Optional[np.ndarray] = None,
                     min_disparity: float = 1.0) -> OdometryResult:
     """
     Track the left camera through the frames (module docstring).
@@ -121,8 +120,7 @@ def stereo_odometry(tracks: StereoTracks, method: str = "ml", *,
     if len(ids) < 2:
         raise OdometryInputError(f"need at least two frames, got {len(ids)}")
     t0 = time.perf_counter()
-    pose0 = tracks.pose(ids[0]) if start_pose is None else \
-        np.asarray(start_pose, float)
+    pose0 = tracks.pose(ids[0])
     views = [triangulate_frame(tracks, ids[0], sigma_px, min_disparity)]
     poses = [pose0]
     steps: List[Dict] = []
