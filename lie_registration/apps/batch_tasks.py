@@ -2,29 +2,16 @@
 The work of one batch item, as a worker process (or a Ray task) does it.
 
 ``run_item(item, settings)`` is the one function every executor runs, so a
-pair is registered by the same code whether the worker is a local process
-or a Ray task on another machine.  The worker reads the clouds itself
-(the item carries paths, never arrays), registers them with
-``register()`` (a bag: ``process_bag``, as ``lie-registration bag`` does)
-and writes the item's JSON result atomically: into a hidden temporary
-name beside it, then renamed, so a result file that exists is complete
-and an interrupted worker leaves none.  What goes wrong with one item is
-recorded in its result (status "error" and the reason), never raised: a
-missing or unreadable cloud, a bad initial transform, an unknown model, a
-registration that cannot run, memory beyond the worker's limit.
-
-Per pair the JSON is ``align --json``'s document (``RegistrationResult
-.to_dict()`` with source and target; ``align --initial`` reads it back)
-plus a ``batch`` section: the key that says which inputs and settings
-made it, the table rows, time, peak memory and host of the worker.
-
-Memory: each worker process holds one item at a time and, with
-``settings.memory_mb``, its data segment is capped (``RLIMIT_DATA``,
-Linux: heap and private mappings), so a runaway pair raises MemoryError,
-recorded against it, instead of taking the machine down.  KISS-ICP and
-the KD-tree use ``outer.threads`` (the batch sets it to ``--threads``),
-OpenMP and BLAS pools loaded by the worker ``settings.threads``
-(``register()`` itself holds BLAS at one thread in its small products).
+pair is registered by the same code on a local worker or a Ray task.  The
+worker reads the clouds itself (items carry paths, never arrays), registers
+them (a bag: ``process_bag``) and writes the item's JSON result atomically,
+so a result file that exists is complete.  What goes wrong with one item is
+recorded in its result (status "error" and the reason), never raised.  A
+pair's JSON is ``align --json``'s document plus a ``batch`` section (the key,
+the table rows, time, peak memory, host).  With ``settings.memory_mb`` the
+worker's data segment is capped (``RLIMIT_DATA``), so a runaway pair raises
+MemoryError, recorded against it, instead of taking the machine down; thread
+pools are held at ``settings.threads``.
 """
 
 import errno

@@ -1,28 +1,20 @@
 """
 Where batch items run: local worker processes, a Ray cluster, or in-process.
 
-Every executor runs the same function on each item (``batch_tasks
-.run_item``: the worker reads the clouds, registers, writes the result)
-and yields ``(item, value, failure)`` as items finish, in any order:
-``value`` is what the function returned, ``failure`` a one-line reason
-when the item produced nothing (its worker died).  Items are taken from
-the iterable only as workers free up, so the driver holds just the items
-in flight and can stop feeding (``--fail-fast``).  The engines do the
-scheduling; this module only chooses their options and turns their
+Every executor runs ``batch_tasks.run_item`` on each item and yields
+``(item, value, failure)`` as items finish, in any order (``failure``: a
+one-line reason when the worker died).  Items are taken from the iterable
+only as workers free up, so the driver can stop feeding (``--fail-fast``).
+The engines schedule; this module chooses their options and turns their
 failures into reasons:
 
-* ``LocalProcesses``: ``concurrent.futures.ProcessPoolExecutor`` with the
-  spawn context.  Each worker holds one item at a time and is replaced
-  after ``max_tasks_per_child`` items (what a long batch leaks or
-  fragments goes with it).  A worker that dies (SIGKILL, the kernel's
-  out-of-memory killer, a crash in native code) breaks the pool: the pool
-  is started again for the rest, and the items that were in flight are
-  retried one at a time in a fresh single-worker pool; one that kills its
-  worker again is recorded with that reason.  Workers ignore SIGINT (the
-  driver decides) and unwind on SIGTERM, so their temporary files go.
+* ``LocalProcesses``: ``ProcessPoolExecutor`` (spawn), a worker replaced
+  after ``max_tasks_per_child`` items.  A worker that dies breaks the pool:
+  the pool is started again and the items in flight are retried one at a
+  time in a fresh single-worker pool.  Workers ignore SIGINT (the driver
+  decides) and unwind on SIGTERM, so their temporary files go.
 * ``RayCluster`` (apps/ray_executor.py): Ray tasks.
-* ``InProcess`` (``--workers 0``): a plain loop in the driver, for
-  debugging; no memory bound and no isolation from crashes.
+* ``InProcess`` (``--workers 0``): a plain loop, for debugging.
 """
 
 import concurrent.futures as cf
