@@ -312,6 +312,15 @@ class _VoxelGroups:
         return self.group
 
 
+def occupied_voxels(points: np.ndarray, voxel_size: float) -> int:
+    """Return how many voxels of edge ``voxel_size`` the points occupy."""
+    if not len(points):
+        return 0
+    if kernels.enabled():
+        return kernels.voxel_count(points, voxel_size)
+    return len(np.unique(_voxel_keys(points, voxel_size), axis=0))
+
+
 def voxel_groups_numpy(points: np.ndarray, voxel_size: float):
     """
     Numpy twin of kernels.voxel_groups: (group, first, counts, sums).

@@ -113,10 +113,34 @@ def voxel_groups(points, voxel_size: float):
     """
     group, first, counts, sums, keys = _voxel_groups(
         _c(points), 1.0 / float(voxel_size))
-    order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
+    order = voxel_order(keys)
     rank = np.empty(len(order), dtype=np.int64)
     rank[order] = np.arange(len(order))
     return rank[group], first[order], counts[order], sums[order]
+
+
+def voxel_count(points, voxel_size: float) -> int:
+    """Return the number of voxels the (N, 3) points occupy (the hash grid)."""
+    return len(_voxel_groups(_c(points), 1.0 / float(voxel_size))[1])
+
+
+def voxel_order(keys: np.ndarray) -> np.ndarray:
+    """
+    Return the permutation that sorts (M, 3) integer keys lexicographically.
+
+    Keys spanning less than 2^21 per axis are packed into one int64
+    (21 bits an axis, as cloud._voxel_keys packs them): one sort of
+    distinct integers, the order np.lexsort of the columns gives, at a
+    third of its cost; wider clouds take the lexsort.
+    """
+    if not len(keys):
+        return np.zeros(0, dtype=np.int64)
+    lo = keys.min(axis=0)
+    span = keys.max(axis=0) - lo
+    if np.all(span < 2 ** 21):
+        k = keys - lo
+        return np.argsort((k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2])
+    return np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
 
 
 @jit

@@ -36,7 +36,7 @@ values filled in and what it chose, which the node logs and results carry.
 from typing import Dict, Optional, Tuple
 
 import numpy as np
-from lie_registration.clouds.cloud import Cloud
+from lie_registration.clouds.cloud import Cloud, occupied_voxels
 from lie_registration.clouds.neighbours import NeighbourIndex
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.errors import RegistrationError
@@ -99,8 +99,7 @@ def voxel_for(cloud: Cloud, span: Optional[float] = None) -> float:
     voxel = max(float(voxel), 1e-4)
     # A cloud denser near its sensor than far from it has more occupied
     # voxels than n (step / voxel)^2 says: count them, and widen once.
-    grid = Cloud.trusted(pts, None)
-    occupied = len(grid.voxel_downsample(voxel, "first"))
+    occupied = occupied_voxels(pts, voxel)
     if occupied > MAX_POINTS:
         voxel = voxel * np.sqrt(occupied / MAX_POINTS)
     return float(voxel)

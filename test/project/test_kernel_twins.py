@@ -18,6 +18,7 @@ from lie_registration.clouds import kernels as ck
 from lie_registration.clouds import shape_kernels as sk
 from lie_registration.clouds.cloud import (Cloud, group_sums_numpy,
                                            inside_range_numpy,
+                                           occupied_voxels,
                                            voxel_groups_numpy)
 from lie_registration.clouds.covariance import (
     neighbourhood_covariances_numpy, plane_covariances_numpy,
@@ -281,6 +282,31 @@ def test_check_covariances_same_messages_both_ways(rng, monkeypatch):
         messages.append(str(err.value))
     assert messages[0] == messages[1]
     assert "v[12345] is not positive semi-definite" in messages[0]
+
+
+def test_voxel_order_is_lexsort(rng):
+    """Packed keys sort as the columns do, wide keys take the lexsort."""
+    keys = np.unique(rng.integers(-2 ** 20, 2 ** 20, size=(3000, 3)), axis=0)
+    keys = keys[rng.permutation(len(keys))]
+    lex = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
+    np.testing.assert_array_equal(ck.voxel_order(keys), lex)
+    wide = keys * [4, 1, 1]                   # beyond 21 bits on x
+    np.testing.assert_array_equal(
+        ck.voxel_order(wide), np.lexsort((wide[:, 2], wide[:, 1],
+                                          wide[:, 0])))
+    assert len(ck.voxel_order(np.zeros((0, 3), dtype=np.int64))) == 0
+
+
+@pytest.mark.parametrize("voxel", [0.05, 0.5, 3.0])
+def test_occupied_voxels_match_numpy(voxel, rng, monkeypatch):
+    """The hash grid's count of voxels is the twin's count of unique keys."""
+    pts = rng.normal(size=(4000, 3)) * [20.0, 20.0, 2.0]
+    pts[:100] = pts[100:200]
+    compiled = occupied_voxels(pts, voxel)
+    assert compiled == len(voxel_groups_numpy(pts, voxel)[1])
+    monkeypatch.setattr(ek, "ENABLED", False)
+    assert occupied_voxels(pts, voxel) == compiled
+    assert occupied_voxels(pts[:0], voxel) == 0
 
 
 @pytest.mark.parametrize("voxel", [0.05, 0.5, 3.0])
