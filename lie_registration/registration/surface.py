@@ -67,8 +67,7 @@ def surface_positions(points: np.ndarray, covariances: np.ndarray,
     reuse.  Inputs are not modified; a cloud whose shell is thinner than
     THIN voxels (``shell_thickness``) is returned itself.
     """
-    pts = np.asarray(points, dtype=float)
-    covs = np.asarray(covariances, dtype=float)
+    pts, covs = _floats(points), _floats(covariances)
     if len(pts) < MIN_NEIGHBOURS:
         return pts, covs
     index = index if index is not None else NeighbourIndex(pts)
@@ -80,6 +79,19 @@ def surface_positions(points: np.ndarray, covariances: np.ndarray,
     moved, _ = run(pts, covs, nbr, d2, (RADIUS * voxel) ** 2,
                    MIN_NEIGHBOURS, LINE_RATIO, CREASE, (0.1 * voxel) ** 2)
     return moved, covs
+
+
+def _floats(values) -> np.ndarray:
+    """
+    Return ``values`` as a float64 array: the array itself when it is one.
+
+    ``np.asarray(a, dtype=float)`` returns a new view of a float64 array
+    whose dtype object is not numpy's own (arrays from numba kernels), and
+    the caller tells an unmoved cloud by identity (prepared.py).
+    """
+    if isinstance(values, np.ndarray) and values.dtype == np.float64:
+        return values
+    return np.asarray(values, dtype=float)
 
 
 def shell_thickness(points: np.ndarray, index: NeighbourIndex,
