@@ -199,7 +199,8 @@ def _register_pair(source, target, cfg, initial, front_end
         estimate=final, pairs=np.stack([prob.src_idx[pairs.source],
                                         prob.tgt_idx[pairs.target]], axis=1),
         num_inliers=len(pairs.source),
-        inlier_ratio=len(np.unique(pairs.source)) / len(prob.src),
+        inlier_ratio=np.count_nonzero(np.bincount(
+            pairs.source, minlength=len(prob.src))) / len(prob.src),
         outer_iterations=fit.iterations,
         converged=fit.state.converged and final.converged,
         stop_reason=fit.state.reason, timing=timing,
