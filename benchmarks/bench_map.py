@@ -27,8 +27,10 @@ pass, ending where it started: the start revisited at 299 m and 599 m).
    first drive's frame.
 
 ``--quick``: the block route at 2 m a frame, shorter second drive, two
-Monte Carlo drives, one timed run.  Drives are cast once into --cache
-(a temporary directory by default).
+Monte Carlo drives, one timed run.  ``--mc N`` and ``--second FRAMES``
+shrink the full plan (fewer Monte Carlo drives, a shorter second drive)
+where the whole of it cannot run.  Drives are cast once into --cache (a
+temporary directory by default), with their odometry.
 """
 
 import os
@@ -69,7 +71,8 @@ def _drives(cache, town, plan):
     names = {"first": make(0, plan["frames"])}
     for k in range(plan["mc"]):
         names[f"mc{k + 1}"] = make(100 + k, plan["frames"])
-    names["second"] = make(1, plan["second"], start=137.0, time0=50.0)
+    names[f"second-{plan['second']}"] = make(1, plan["second"], start=137.0,
+                                             time0=50.0)
     for name, dr in names.items():
         t0 = time.perf_counter()
         cache.cast(name, dr)
@@ -108,6 +111,8 @@ def closure_row(cache, steps, odo_seconds):
             "rejected_by_verdict": s.rejected_by_verdict,
             "rejected_by_graph": s.rejected_by_graph,
             "variance_factor": ours.solution.variance_factor,
+            "drift_rad_per_m": {str(k): v.tolist() for k, v in
+                                ours.solution.drift.items()},
             "voxel": voxel, "loops": len(loops)}
     return rows, info, ours
 
@@ -187,12 +192,13 @@ def _wrong_edge(builder, edge) -> bool:
                and o.task.source == edge.source for o in builder.outcomes)
 
 
-def calibration_row(cache, names, steps_of):
+def calibration_row(cache, names, steps_of, first):
     """Row 3: d^2 of the optimized poses over Monte Carlo drives."""
     from scipy.stats import chi2
     d2, per_drive = [], []
     for name in names:
-        b, _ = _map(cache, name, steps_of(name))
+        b = first if name == "first" else _map(cache, name,
+                                               steps_of(name))[0]
         v = md.pose_d2(b.poses, md.relative(cache.truth(name)))
         d2.extend(v)
         per_drive.append(float(np.median(v) / chi2.median(6)))
@@ -209,9 +215,10 @@ def localization_row(cache, ours, steps, directory):
         cache.cloud("first", 0)).preprocess.voxel_size)
     loc = Localizer(read_map(directory), _config())
     world = cache.truth("first")[0]
-    truth = cache.truth("second")
+    name = f"second-{len(steps)}"
+    truth = cache.truth(name)
     errors, first_fix, seconds = [], None, []
-    for k, (cloud, step) in enumerate(zip(cache.clouds("second"), steps)):
+    for k, (cloud, step) in enumerate(zip(cache.clouds(name), steps)):
         t0 = time.perf_counter()
         out = loc.localize(cloud, step.motion if k else None)
         seconds.append(time.perf_counter() - t0)
@@ -234,12 +241,13 @@ def merge_row(cache, steps_first, steps_second):
     """Row 5: both drives in one graph, the second placed by closures."""
     b = MapBuilder(_config())
     md.replay(b, cache, "first", steps_first)
-    md.replay(b, cache, "second", steps_second)
+    second = f"second-{len(steps_second)}"
+    md.replay(b, cache, second, steps_second)
     b.close_loops()
     n = len(steps_first)
     origin = cache.truth("first")[0]
     truth = np.concatenate([md.relative(cache.truth("first")),
-                            md.relative(cache.truth("second"), origin)])
+                            md.relative(cache.truth(second), origin)])
     first = md.trajectory_errors(b.poses[:n], truth[:n])
     second = md.trajectory_errors(b.poses[n:], truth[n:])
     s = b.stats
@@ -313,22 +321,28 @@ def main() -> None:
     parser = harness.arguments(__doc__.splitlines()[1], repeats=5)
     parser.add_argument("--cache", help="directory for the cast drives "
                         "(kept; default: a temporary one, removed)")
+    parser.add_argument("--mc", type=int, help="Monte Carlo drives "
+                        "besides the first (default: the plan's)")
+    parser.add_argument("--second", type=int, help="frames of the second "
+                        "drive (default: the plan's)")
     args = parser.parse_args()
-    plan = QUICK if args.quick else FULL
+    plan = dict(QUICK if args.quick else FULL)
+    for key in ("mc", "second"):
+        if getattr(args, key) is not None:
+            plan[key] = getattr(args, key)
     repeats = 1 if args.quick else args.repeats
     cache_dir = args.cache or tempfile.mkdtemp(prefix="bench_map.")
     try:
-        cache = md.DriveCache(os.path.join(cache_dir, "{route}-{frames}-"
-                                           "{speed:g}-{second}".format(**plan)))
+        cache = md.DriveCache(os.path.join(
+            cache_dir, "{route}-{frames}-{speed:g}".format(**plan)))
         town = streets.street_world(seed=0)
         names = _drives(cache, town, plan)
         steps, seconds = {}, {}
 
         def steps_of(name):
             if name not in steps:
-                t0 = time.perf_counter()
-                steps[name] = md.odometry_steps(cache, name, _config())
-                seconds[name] = time.perf_counter() - t0
+                steps[name], seconds[name] = md.odometry_steps(
+                    cache, name, _config())
             return steps[name]
         rows, info, ours = closure_row(cache, steps_of("first"), 0.0)
         rows["odometry"]["seconds"] = seconds["first"]
@@ -345,14 +359,14 @@ def main() -> None:
             "wrong": wrong_rows(cache, steps_of("first"), ours, rng)}
         print("wrong", result["wrong"], flush=True)
         mc = ["first"] + [n for n in names if n.startswith("mc")]
-        result["calibration"] = calibration_row(cache, mc, steps_of)
+        result["calibration"] = calibration_row(cache, mc, steps_of, ours)
         print("calibration", result["calibration"], flush=True)
         with tempfile.TemporaryDirectory() as saved:
             result["localization"] = localization_row(
-                cache, ours, steps_of("second"), saved)
+                cache, ours, steps_of(f"second-{plan['second']}"), saved)
         print("localization", result["localization"], flush=True)
         result["merge"] = merge_row(cache, steps_of("first"),
-                                    steps_of("second"))
+                                    steps_of(f"second-{plan['second']}"))
         result["odometry_seconds"] = seconds
     finally:
         if not args.cache:

@@ -6,9 +6,11 @@ The simulated drives of bench_map.py: cast once, kept on disk, replayed.
   frame) and the truth; ``clouds(name)`` yields the clouds again in order,
   ``truth(name)`` the world <- sensor poses.  Casting is the slow part
   (0.1-0.2 s a frame), and every method sees the same clouds.
-* ``odometry_steps(cache, name, config)``: the odometry of a drive, once;
-  ``replay(builder, cache, name, steps)`` adds it to a MapBuilder again,
-  so that closure variants share one odometry pass.
+* ``odometry_steps(cache, name, config)``: the odometry of a drive, once
+  (kept in the cache beside the frames, with the seconds it took, so that
+  a rerun on the same --cache skips it); ``replay(builder, cache, name,
+  steps)`` adds it to a MapBuilder again, so that closure variants share
+  one odometry pass.
 * ``trajectory_errors(poses, truth)``: the errors in one convention:
   positions relative to the first frame (the map frame), end-to-end
   position error, its share of the path length, RMS and largest position
@@ -17,6 +19,8 @@ The simulated drives of bench_map.py: cast once, kept on disk, replayed.
 """
 
 import os
+import pickle
+import time
 
 import numpy as np
 
@@ -70,16 +74,25 @@ class DriveCache:
             yield self.cloud(name, i)
 
 
-def odometry_steps(cache: DriveCache, name: str, config, frames=None):
-    """Return the odometry steps of a drive (mapping/mapper's odometry)."""
+def odometry_steps(cache: DriveCache, name: str, config):
+    """Return (steps, seconds): the odometry of a drive, computed once."""
     from lie_registration.mapping.mapper import make_odometry
+    path = os.path.join(cache._dir(name), "steps.pkl")
+    if os.path.exists(path):
+        with open(path, "rb") as f:
+            return pickle.load(f)
+    t0 = time.perf_counter()
     odometry = None
     steps = []
-    for cloud in cache.clouds(name, frames):
+    for cloud in cache.clouds(name):
         if odometry is None:
             odometry = make_odometry(config)
         steps.append(odometry.register_frame(cloud))
-    return steps
+    out = steps, time.perf_counter() - t0
+    with open(path + ".part", "wb") as f:
+        pickle.dump(out, f)
+    os.replace(path + ".part", path)
+    return out
 
 
 def replay(builder, cache: DriveCache, name: str, steps, frames=None) -> int:

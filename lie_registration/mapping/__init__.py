@@ -6,6 +6,7 @@ Many clouds to one map: pose graphs of registrations and loop closures.
 * graph.py: PoseGraph (nodes, odometry and loop edges), optimized by GTSAM
   with graduated non-convexity against wrong closures, and the marginal
   covariances; g2o files.
+* drift.py: the odometry's rotation drift per metre, one unknown per drive.
 * descriptors.py: the scan context place descriptor, vectorized.
 * scan_odometry.py: the odometry edges of a sequence (consecutive
   registrations).

@@ -7,6 +7,10 @@ cloud i's frame) with its covariance of ``(w, t, s)``; it says
 ``X_j = X_i S_i_j``, a BetweenFactorPose3 (``model="rigid"``) or a
 BetweenFactorSimilarity3 (``"similarity"``, for clouds whose scale drifts)
 whose noise model is that covariance in GTSAM's tangent (tangent.py).
+In a rigid graph each drive (a part joined by odometry edges) has an
+unknown rotation drift per metre that its odometry edges share, with a
+zero-mean prior (drift.py): the part of the odometry's error that grows
+with the path, which independent edges cannot hold.
 Edges are of two kinds: ``"odometry"`` (consecutive clouds of a sequence,
 trusted) and ``"loop"`` (closures, which may be wrong).
 
@@ -37,7 +41,7 @@ from typing import List, Optional
 import numpy as np
 
 from lie_registration.estimation.estimate import SimilarityEstimate
-from lie_registration.mapping import tangent
+from lie_registration.mapping import drift, tangent
 from lie_registration.mapping.tangent import GraphInputError
 
 KINDS = ("odometry", "loop")
@@ -74,6 +78,7 @@ class GraphSolution:
     error_final: float
     iterations: int
     redundancy: int = 0                    # kept equations - unknowns
+    drift: dict = field(default_factory=dict)  # drive's node -> rad/m
 
     @property
     def rejected(self) -> int:
@@ -138,28 +143,56 @@ class PoseGraph:
         return gtsam.noiseModel.Gaussian.Covariance(tangent.symmetric(c))
 
     def factor_graph(self, edges: Optional[List[Edge]] = None,
-                     anchors: Optional[List[int]] = None):
-        """Return (NonlinearFactorGraph, Values) of the edges and anchors."""
+                     anchors: Optional[List[int]] = None,
+                     drifts: bool = True):
+        """
+        Return (NonlinearFactorGraph, Values) of the edges and anchors.
+
+        ``drifts``: odometry edges of a rigid graph share their drive's
+        drift (drift.py; a Vector value per drive, keyed drift.key(first
+        node of the drive)); without, every edge is a BetweenFactor.
+        """
         import gtsam
         rigid = self.model == "rigid"
         between = (gtsam.BetweenFactorPose3 if rigid
                    else gtsam.BetweenFactorSimilarity3)
         prior = gtsam.PriorFactorPose3 if rigid else \
             gtsam.PriorFactorSimilarity3
+        edges = self.edges if edges is None else edges
+        drive = self.drives(edges) if rigid and drifts else None
         graph = gtsam.NonlinearFactorGraph()
-        for e in self.edges if edges is None else edges:
-            graph.add(between(e.target, e.source,
-                              tangent.to_gtsam(e.measurement, self.model),
-                              self.noise_model(e)))
+        values = gtsam.Values()
+        for e in edges:
+            z = tangent.to_gtsam(e.measurement, self.model)
+            if drive is None or e.kind != "odometry":
+                graph.add(between(e.target, e.source, z,
+                                  self.noise_model(e)))
+                continue
+            part = int(drive[e.target])
+            graph.add(drift.biased_between(e.target, e.source, part, z,
+                                           self.noise_model(e)))
+            if not values.exists(drift.key(part)):
+                values.insert(drift.key(part), np.zeros(3))
+        # After the edges: factor k is edge k (GNC's weights).
+        for part in sorted({int(drive[e.target]) for e in edges
+                            if drive is not None and e.kind == "odometry"}):
+            graph.add(drift.prior(part))
         sigma = gtsam.noiseModel.Isotropic.Sigma(tangent.dof(self.model),
                                                  ANCHOR_SIGMA)
         for a in anchors or []:
             graph.add(prior(a, tangent.to_gtsam(self.nodes[a], self.model),
                             sigma))
-        values = gtsam.Values()
         for i, node in enumerate(self.nodes):
             values.insert(i, tangent.to_gtsam(node, self.model))
         return graph, values
+
+    def drives(self, edges: Optional[List[Edge]] = None) -> np.ndarray:
+        """Return each node's drive: the first node joined by odometry."""
+        odo = [e for e in (self.edges if edges is None else edges)
+               if e.kind == "odometry"]
+        label = self.parts(odo)
+        _, first = np.unique(label, return_index=True)
+        return first[label]
 
     def parts(self, edges: Optional[List[Edge]] = None) -> np.ndarray:
         """Return the connected part (a label) of each node, by ``edges``."""
@@ -231,14 +264,16 @@ class PoseGraph:
         if not self.nodes:
             raise GraphInputError("the pose graph has no nodes")
         anchors = self.anchors()
-        values = self.factor_graph([], anchors)[1]
+        values = self.factor_graph(self.edges, anchors)[1]
         inlier = self.gate() if robust else np.ones(len(self.edges), bool)
         iterations = 0
         loops = [k for k, e in enumerate(self.edges)
                  if e.kind == "loop" and inlier[k]]
         if robust and loops:
             gated = [e for e, ok in zip(self.edges, inlier) if ok]
-            graph, _ = self.factor_graph(gated, anchors)
+            # GNC clones its factors (a CustomFactor cannot be): the
+            # drifts, a prior's width apart from zero, wait for step 2.
+            graph, _ = self.factor_graph(gated, anchors, drifts=False)
             loops = [k for k, e in enumerate(gated) if e.kind == "loop"]
             params = gtsam.GncLMParams()
             params.setLossType(gtsam.GncLossType.TLS)
@@ -246,7 +281,7 @@ class PoseGraph:
             params.setKnownInliers(known)
             gnc = gtsam.GncLMOptimizer(graph, values, params)
             gnc.setInlierCostThresholdsAtProbability(CLOSURE_PROBABILITY)
-            values = gnc.optimize()
+            values = self._with_drifts(gnc.optimize(), anchors)
             weights = np.asarray(gnc.getWeights())
             kept = np.flatnonzero(inlier)
             inlier[kept[loops]] = weights[loops] > 0.5
@@ -269,9 +304,20 @@ class PoseGraph:
                 value, None if covs is None else covs[i]))
         d = tangent.dof(self.model)
         redundancy = d * (len(kept) - len(self.nodes) + len(anchors))
+        rates = {int(p): np.asarray(values.atVector(drift.key(p)))
+                 for p in np.unique(self.drives(kept))
+                 if values.exists(drift.key(p))}
         return GraphSolution(poses, inlier, anchors, float(initial),
                              float(graph.error(values)), int(iterations),
-                             redundancy)
+                             redundancy, rates)
+
+    def _with_drifts(self, values, anchors):
+        """Return ``values`` with the drifts of factor_graph (at zero)."""
+        out = self.factor_graph(self.edges, anchors)[1]
+        for i in range(len(self.nodes)):
+            out.update(i, values.atPose3(i) if self.model == "rigid"
+                       else values.atSimilarity3(i))
+        return out
 
     # -- files -------------------------------------------------------------
     def write_g2o(self, path, poses: Optional[List[SimilarityEstimate]] = None,
@@ -281,7 +327,7 @@ class PoseGraph:
         if self.model != "rigid":
             raise GraphInputError("g2o files hold SE(3) graphs only "
                                   "(gtsam.writeG2o has no Sim(3) edge)")
-        graph, values = self.factor_graph(edges)
+        graph, values = self.factor_graph(edges, drifts=False)
         if poses is not None:
             values = gtsam.Values()
             for i, p in enumerate(poses):
