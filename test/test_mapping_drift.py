@@ -4,10 +4,10 @@ The odometry's drift per metre in the pose graph (mapping/drift.py).
 A level circular drive whose odometry edges all carry one rotation per
 metre, drawn per drive from the drift's prior, besides noise drawn from
 their stated covariance (the magnitudes of the ray-cast HDL-64 drives:
-about 5e-5 rad and a millimetre a step), closed at the start.  Loop
-closures cannot see the pitch part of that drift, so the pose
-covariances after optimization must hold it: with independent edges
-alone the median d^2 is about 5x chi-square here.
+about 5e-5 rad and a millimetre a step), and one stretch of every step,
+closed at the start.  Loop closures cannot see the pitch and the stretch,
+so the pose covariances after optimization must hold them: with
+independent edges alone the median d^2 is several times chi-square.
 """
 
 import numpy as np
@@ -34,21 +34,21 @@ def _circle(n, radius):
     return poses
 
 
-def _noisy(rng, truth: SimilarityEstimate, rate=np.zeros(3)):
-    """Return truth moved by ``rate`` per metre (body frame), plus noise."""
+def _noisy(rng, truth: SimilarityEstimate, rate=np.zeros(4)):
+    """Return truth turned by rate[:3]/m and stretched by rate[3], noisy."""
     length = np.linalg.norm(truth.translation)
     e = rng.normal(size=6) * SIGMA
     cov = np.zeros((7, 7))
     cov[:6, :6] = np.diag(SIGMA ** 2)
-    rotation = truth.rotation @ so3.exp(length * rate)
+    rotation = truth.rotation @ so3.exp(length * rate[:3])
     return SimilarityEstimate(rotation=so3.exp(-e[:3]) @ rotation,
-                              translation=truth.translation - e[3:],
-                              covariance=cov, model="rigid")
+                              translation=(1 + rate[3]) * truth.translation
+                              - e[3:], covariance=cov, model="rigid")
 
 
 def _drifting_loop(rng, n=60, radius=30.0):
     truth = _circle(n, radius)
-    rate = rng.normal(size=3) * drift.DRIFT_SIGMA
+    rate = rng.normal(size=4) * drift.DRIFT_SIGMA
     g = PoseGraph("rigid")
     pose = truth[0]
     g.add_node(pose)
@@ -88,7 +88,7 @@ def test_drift_factor_jacobians_are_the_central_differences():
     xj = gtsam.Pose3(gtsam.Rot3.Rodrigues(rng.normal(size=3)),
                      rng.normal(size=3))
     z = xi.between(xj).retract(0.01 * rng.normal(size=6))
-    b = 1e-3 * rng.normal(size=3)
+    b = 1e-3 * rng.normal(size=4)
     factor = drift.biased_between(0, 1, 7, z,
                                   gtsam.noiseModel.Unit.Create(6))
     values = gtsam.Values()
@@ -98,7 +98,7 @@ def test_drift_factor_jacobians_are_the_central_differences():
     jf = factor.linearize(values)
     a = jf.jacobian()[0]
     eps = 1e-6
-    for block, (k, dim) in enumerate(((0, 6), (1, 6), (drift.key(7), 3))):
+    for block, (k, dim) in enumerate(((0, 6), (1, 6), (drift.key(7), 4))):
         for c in range(dim):
             d = np.zeros(dim)
             d[c] = eps
@@ -113,9 +113,10 @@ def test_drift_factor_jacobians_are_the_central_differences():
             numeric = (errs[0] - errs[1]) / (2 * eps)
             col = 6 * min(block, 2) + c
             np.testing.assert_allclose(a[:, col], numeric, atol=1e-6)
-    # The drift's whole effect: a rotation of |t_Z| b on the measurement.
+    # The drift's whole effect: |t_Z| b_w turns, b_s stretches the step.
+    t = z.translation()
     np.testing.assert_allclose(
         factor.unwhitenedError(values),
         gtsam.Pose3.Logmap(z.between(xi.between(xj)))
-        + np.r_[np.linalg.norm(z.translation()) * b, np.zeros(3)],
-        atol=1e-12)
+        + np.r_[np.linalg.norm(t) * b[:3],
+                b[3] * z.rotation().matrix().T @ t], atol=1e-12)

@@ -1,36 +1,41 @@
 """
-The odometry's systematic drift: one unknown rotation rate per drive.
+The odometry's systematic drift: one unknown rate per drive.
 
 Registrations of consecutive scans err by more than their noise: the same
-small rotation per metre of travel, step after step (on ray-cast HDL-64
-drives a pitch of about 1e-5 rad/m, half a standard deviation a step, of
-one sign).  Independent edges cannot represent it: its error grows with
-the path, not with its square root.  Loop closures do not see it either.
-A constant body-frame pitch rate ``b`` on a level drive tilts the pose
+small rotation per metre of travel and the same stretch of the step, step
+after step (on ray-cast HDL-64 drives a pitch of about 1e-5 rad/m and a
+path 0.01-0.05 % too long, each a quarter to half a standard deviation a
+step, of one sign).  Independent edges cannot represent it: its error
+grows with the path, not with its square root, and loop closures do not
+see all of it.  A constant body-frame pitch rate ``b`` on a level drive tilts the pose
 at position p (from the drive's start) by ``b |p|`` about the horizontal
 normal to p and lifts it by ``b |p|^2 / 2``: a function of the position
 alone, the same at every visit of a place, so a closure between two
 visits measures no misclosure (the roll and yaw parts are seen, through
-the area and the heading swept).  What the closures cannot correct the covariances must carry.
+the area and the heading swept).  What the closures cannot correct, the
+covariances must carry.
 
-So each drive (a part of the graph joined by odometry edges, graph.py)
-gets an unknown ``b`` (rad/m, 3-vector, in the body frame) with a prior
-N(0, DRIFT_SIGMA^2 I), and each of its odometry edges ``Z`` of length
-``l = |t_Z|`` says ``Z = X_i^-1 X_j Exp(l [b; 0])``: its error is::
+A stretch of every step by the same share scales the whole map, and a
+scaled loop still closes.  So each drive (a part of the graph joined by
+odometry edges, graph.py) gets an unknown ``b = (b_w, b_s)``: a rotation
+rate (rad/m, body frame) and a stretch, with a zero-mean prior of sigma
+DRIFT_SIGMA, and each of its odometry edges ``Z`` (rotation R, translation
+t, length ``l = |t|``) says ``Z = X_i^-1 X_j Exp(L b)``, ``L = [[l I, 0],
+[0, R^T t]]``: its error is::
 
-    e = Log(Z^-1 X_i^-1 X_j) + l [b; 0]
+    e = Log(Z^-1 X_i^-1 X_j) + L b
 
-to first order in the small ``l b`` (``biased_between``, a
-gtsam.CustomFactor with the exact Jacobians of the first term and
-``l [I; 0]`` for b).  Where the closures observe b it is estimated and
+to first order in the small ``L b`` (``biased_between``, a
+gtsam.CustomFactor with the exact Jacobians of the first term and ``L``
+for b).  Where the closures observe b it is estimated and
 removed; where they do not, the marginals hold its prior.  Only rigid
 graphs carry it (GTSAM's Python Similarity3 has no Jacobians).
 """
 
 import numpy as np
 
-# Prior sigma (rad/m) of the odometry's rotation drift per metre.
-DRIFT_SIGMA = 1e-5
+# Prior sigmas of the drift: rotation per metre (rad/m, 3) and stretch.
+DRIFT_SIGMA = np.array([1e-5, 1e-5, 1e-5, 5e-4])
 
 
 def key(part: int) -> int:
@@ -43,9 +48,10 @@ def biased_between(target: int, source: int, part: int, measured,
                    noise):
     """Return the factor of an odometry edge with its drive's drift."""
     import gtsam
-    length = float(np.linalg.norm(measured.translation()))
-    lifted = np.zeros((6, 3))
-    lifted[:3] = length * np.eye(3)
+    t = np.asarray(measured.translation(), dtype=float)
+    lifted = np.zeros((6, 4))
+    lifted[:3, :3] = np.linalg.norm(t) * np.eye(3)
+    lifted[3:, 3] = measured.rotation().matrix().T @ t
 
     def error(this, values, jacobians):
         xi = values.atPose3(this.keys()[0])
@@ -68,5 +74,5 @@ def prior(part: int):
     """Return the zero-mean prior of a drive's drift (DRIFT_SIGMA)."""
     import gtsam
     return gtsam.PriorFactorVector(
-        key(part), np.zeros(3),
-        gtsam.noiseModel.Isotropic.Sigma(3, DRIFT_SIGMA))
+        key(part), np.zeros(len(DRIFT_SIGMA)),
+        gtsam.noiseModel.Diagonal.Sigmas(DRIFT_SIGMA))

@@ -8,9 +8,9 @@ cloud i's frame) with its covariance of ``(w, t, s)``; it says
 BetweenFactorSimilarity3 (``"similarity"``, for clouds whose scale drifts)
 whose noise model is that covariance in GTSAM's tangent (tangent.py).
 In a rigid graph each drive (a part joined by odometry edges) has an
-unknown rotation drift per metre that its odometry edges share, with a
-zero-mean prior (drift.py): the part of the odometry's error that grows
-with the path, which independent edges cannot hold.
+unknown drift (a rotation per metre and a stretch) that its odometry edges
+share, with a zero-mean prior (drift.py): the part of the odometry's error
+that grows with the path, which independent edges cannot hold.
 Edges are of two kinds: ``"odometry"`` (consecutive clouds of a sequence,
 trusted) and ``"loop"`` (closures, which may be wrong).
 
@@ -78,7 +78,7 @@ class GraphSolution:
     error_final: float
     iterations: int
     redundancy: int = 0                    # kept equations - unknowns
-    drift: dict = field(default_factory=dict)  # drive's node -> rad/m
+    drift: dict = field(default_factory=dict)  # drive's node -> (w, s)
 
     @property
     def rejected(self) -> int:
@@ -172,7 +172,8 @@ class PoseGraph:
             graph.add(drift.biased_between(e.target, e.source, part, z,
                                            self.noise_model(e)))
             if not values.exists(drift.key(part)):
-                values.insert(drift.key(part), np.zeros(3))
+                values.insert(drift.key(part),
+                              np.zeros(len(drift.DRIFT_SIGMA)))
         # After the edges: factor k is edge k (GNC's weights).
         for part in sorted({int(drive[e.target]) for e in edges
                             if drive is not None and e.kind == "odometry"}):

@@ -11,6 +11,7 @@ import pytest
 
 from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
+from lie_registration.mapping import drift, tangent
 from lie_registration.mapping.graph import PoseGraph
 from lie_registration.mapping.tangent import GraphInputError
 
@@ -68,7 +69,7 @@ def _position_errors(poses, truth):
 
 
 def test_a_two_node_graph_returns_the_edge_covariance():
-    """X1 = A Z with A fixed: its marginal is Z's covariance carried by A."""
+    """X1 = A Z, A fixed: its marginal is Z's (and the drift's) carried by A."""
     rng = np.random.default_rng(0)
     a = SimilarityEstimate(rotation=so3.exp([0.3, -0.2, 1.0]),
                            translation=np.array([4.0, -1.0, 2.0]),
@@ -83,7 +84,17 @@ def test_a_two_node_graph_returns_the_edge_covariance():
     g.add_node(a @ z)
     g.add_edge(0, 1, z)
     sol = g.optimize()
-    expected = (a @ z).covariance            # a's covariance is zero
+    # a's covariance is zero: Z's, plus its share of the drift's prior
+    # (mapping/drift.py: L diag(sigma^2) L^T in GTSAM's tangent at Z).
+    t = z.translation
+    lift = np.zeros((6, 4))
+    lift[:3, :3] = np.linalg.norm(t) * np.eye(3)
+    lift[3:, 3] = z.rotation.T @ t
+    c = tangent.covariance_to_gtsam(z) + \
+        lift @ np.diag(drift.DRIFT_SIGMA ** 2) @ lift.T
+    expected = (a @ SimilarityEstimate(
+        rotation=z.rotation, translation=z.translation, model="rigid",
+        covariance=tangent.covariance_from_gtsam(z, c))).covariance
     np.testing.assert_allclose(sol.poses[1].covariance, expected,
                                rtol=1e-4, atol=1e-10)
     np.testing.assert_allclose(sol.poses[1].matrix(), (a @ z).matrix(),
