@@ -235,7 +235,8 @@ class PoseGraph:
                  if part[self.edges[k].target] == part[self.edges[k].source]]
         if not loops:
             return keep
-        graph, values = self.factor_graph(odo, self.anchors(odo))
+        graph, values = self.factor_graph(odo, self.anchors(odo),
+                                          drifts=False)
         marg = gtsam.Marginals(graph, values)
         d = tangent.dof(self.model)
         bound = chi2.isf(GATE_TAIL, d)
@@ -265,7 +266,7 @@ class PoseGraph:
         if not self.nodes:
             raise GraphInputError("the pose graph has no nodes")
         anchors = self.anchors()
-        values = self.factor_graph(self.edges, anchors)[1]
+        values = self._with_drifts(None)
         inlier = self.gate() if robust else np.ones(len(self.edges), bool)
         iterations = 0
         loops = [k for k, e in enumerate(self.edges)
@@ -282,7 +283,7 @@ class PoseGraph:
             params.setKnownInliers(known)
             gnc = gtsam.GncLMOptimizer(graph, values, params)
             gnc.setInlierCostThresholdsAtProbability(CLOSURE_PROBABILITY)
-            values = self._with_drifts(gnc.optimize(), anchors)
+            values = self._with_drifts(gnc.optimize())
             weights = np.asarray(gnc.getWeights())
             kept = np.flatnonzero(inlier)
             inlier[kept[loops]] = weights[loops] > 0.5
@@ -312,12 +313,21 @@ class PoseGraph:
                              float(graph.error(values)), int(iterations),
                              redundancy, rates)
 
-    def _with_drifts(self, values, anchors):
-        """Return ``values`` with the drifts of factor_graph (at zero)."""
-        out = self.factor_graph(self.edges, anchors)[1]
-        for i in range(len(self.nodes)):
-            out.update(i, values.atPose3(i) if self.model == "rigid"
-                       else values.atSimilarity3(i))
+    def _with_drifts(self, values=None):
+        """Return the poses (``values`` or the nodes), the drifts at zero."""
+        import gtsam
+        out = gtsam.Values()
+        for i, node in enumerate(self.nodes):
+            if values is None:
+                out.insert(i, tangent.to_gtsam(node, self.model))
+            else:
+                out.insert(i, values.atPose3(i) if self.model == "rigid"
+                           else values.atSimilarity3(i))
+        odo = [e for e in self.edges if e.kind == "odometry"]
+        if self.model == "rigid" and odo:
+            for part in np.unique(self.drives(odo)[[e.target for e in odo]]):
+                out.insert(drift.key(int(part)),
+                           np.zeros(len(drift.DRIFT_SIGMA)))
         return out
 
     # -- files -------------------------------------------------------------
