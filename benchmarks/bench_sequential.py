@@ -18,9 +18,13 @@ arrival here minus the start of its publish()), p50 / p95 / max, and the
 node's own ``registration_ms`` from /diagnostics.  ``--load N`` runs N
 CPU-bound processes meanwhile (bench_node.py's busy loops): the "one more
 CPU-bound process" case is ``--load 1``.  Warm-up frames (the node warms
-up while the driver waits for the topics to match) are published first and
-not counted.  Prints a table, writes benchmarks/results/bench_sequential
-.json and publishes it to docs/speed.md and benchmarks/RESULTS.md
+up while the driver waits for the topics to match, then for its first
+odom) are published first and not counted.  The node's ``stages_ms``
+(rosmsg/session.py) give the budget of each frame: the wait in the worker
+queue, decoding, the registration's stages, the outputs, publishing, and
+``transport`` the rest of the latency (DDS both ways, the executor).
+Prints the tables, writes benchmarks/results/bench_sequential.json and
+publishes them to docs/speed.md and benchmarks/RESULTS.md
 (harness.report).  The drive is slower than peers.drive_scans' (0.5 m a
 frame) so that a hundred frames stay in the street.  Run it through
 tools/ros_env.sh (local discovery, a domain of its own).
@@ -42,6 +46,7 @@ from lie_registration.clouds import simulate
 
 PERIOD = 0.1                    # s: 10 Hz
 LOST_AFTER = 1.0                # s without its odom: the frame is lost
+WARM_UP_TIMEOUT = 180.0         # s for the node's first odom
 
 
 def frames(count: int, azimuth_steps: int = 1152, seed: int = 0):
@@ -81,6 +86,7 @@ class Driver:
         self.lock = threading.Lock()
         self.arrival = {}               # stamp -> arrival of its odom
         self.registration_ms = []
+        self.stages = {}                # stamp -> the frame's diagnostics
         self.subs = [
             self.node.create_subscription(
                 Odometry, "registration_node/odom", self._on_odom, 50),
@@ -106,6 +112,7 @@ class Driver:
                 with self.lock:
                     self.registration_ms.append(
                         float(values["registration_ms"]))
+                    self.stages[int(values["source_stamp_ns"])] = values
 
     def wait_matched(self, timeout=30.0) -> bool:
         """Wait until the node subscribes to points and publishes odom."""
@@ -141,10 +148,14 @@ def run(data, warmup: int, load: int) -> dict:
         for k in range(warmup):         # the chain starts, kernels load
             driver.pub.publish(with_stamp(data[k], base + k * 10 ** 8))
             time.sleep(0.5)
+        end = time.monotonic() + WARM_UP_TIMEOUT
+        while not driver.arrival and time.monotonic() < end:
+            time.sleep(0.1)             # compiling kernels: wait for them
         time.sleep(1.0)
         load_before = harness.load_average()
         with driver.lock:
             driver.registration_ms.clear()
+            driver.stages.clear()
         t0 = time.perf_counter()
         for k in range(warmup, len(data)):
             delay = t0 + (k - warmup) * PERIOD - time.perf_counter()
@@ -157,6 +168,7 @@ def run(data, warmup: int, load: int) -> dict:
         with driver.lock:
             arrival = dict(driver.arrival)
             reg = list(driver.registration_ms)
+            diags = dict(driver.stages)
     finally:
         driver.close()
         stop_process(node)
@@ -172,10 +184,53 @@ def run(data, warmup: int, load: int) -> dict:
     for name, values in (("latency_ms", latency),
                          ("registration_ms", reg)):
         if values:
-            out[name] = {"p50": float(np.percentile(values, 50)),
-                         "p95": float(np.percentile(values, 95)),
-                         "max": float(np.max(values))}
+            out[name] = _percentiles(values)
+    out["stages_ms"] = budget(published, arrival, diags)
     return out
+
+
+def _percentiles(values) -> dict:
+    return {"p50": float(np.percentile(values, 50)),
+            "p95": float(np.percentile(values, 95)),
+            "max": float(np.max(values))}
+
+
+def budget(published, arrival, diags) -> dict:
+    """
+    Return p50 / p95 / max of each stage of the frames that got an odom.
+
+    The node's stages come from its ``stages_ms`` on /diagnostics;
+    ``transport`` is the rest of the latency: DDS to the node and back,
+    the executor's hand-over (the end-to-end latency minus the node's own
+    ``latency_ms``, callback to outputs built).
+    """
+    stages = {}
+    for stamp, t in published.items():
+        values = diags.get(stamp)
+        if stamp not in arrival or values is None:
+            continue
+        for item in values.get("stages_ms", "").split():
+            name, ms = item.split("=")
+            stages.setdefault(name, []).append(float(ms))
+        stages.setdefault("transport", []).append(
+            1e3 * (arrival[stamp] - t) - float(values["latency_ms"]))
+    return {name: _percentiles(v) for name, v in stages.items()}
+
+
+def budget_table(rows) -> str:
+    """Return the stage budget of each run (p50 / p95 in ms)."""
+    names = []
+    for r in rows:
+        names += [n for n in r["stages_ms"] if n not in names]
+    lines = ["| stage | " + " | ".join(
+        f"{r['load_processes']} extra: p50 / p95 (ms)" for r in rows) + " |",
+        "|---|" + "---:|" * len(rows)]
+    for name in names:
+        cells = [r["stages_ms"].get(name) for r in rows]
+        lines.append(f"| {name} | " + " | ".join(
+            f"{c['p50']:.1f} / {c['p95']:.1f}" if c else "-"
+            for c in cells) + " |")
+    return "\n".join(lines)
 
 
 def table(rows) -> str:
@@ -212,7 +267,10 @@ def main(argv=None) -> int:
     rows = [run(data, args.warmup, load) for load in args.load]
     text = (f"registration_node, `node.mode:=sequential`, 64-beam scans of "
             f"{np.mean(points):,.0f} points at 10 Hz through DDS:\n\n"
-            f"{table(rows)}\n")
+            f"{table(rows)}\n\nWhere a frame's time goes (the node's "
+            f"``stages_ms`` on /diagnostics; ``transport``: the latency "
+            f"outside the node's callback-to-outputs):\n\n"
+            f"{budget_table(rows)}\n")
     harness.report("bench_sequential", args, {
         "points_mean": float(np.mean(points)), "period_s": PERIOD,
         "rows": rows}, text, "The node in sequential mode", "speed.md")

@@ -1,11 +1,12 @@
 """
 Every compiled kernel of the package, compiled into numba's disk cache.
 
-Eleven modules hold numba kernels: estimation/kernels.py,
+Twelve modules hold numba kernels: estimation/kernels.py,
 estimation/pair_kernels.py, estimation/check_kernels.py,
 estimation/robust_kernels.py, clouds/kernels.py, clouds/shape_kernels.py,
 registration/kernels.py, registration/surface_kernels.py,
-registration/map_kernels.py (the odometry's map) and bundle adjustment's
+registration/map_kernels.py and map_nearest.py (the odometry's map) and
+bundle adjustment's
 vision/kernels.py and vision/schur_kernels.py.  Each compiles with
 ``cache=True``, so numba keeps the machine code in the ``__pycache__``
 folder beside the source file (or, where that folder is not writable, in
@@ -34,11 +35,12 @@ from lie_registration.estimation import check_kernels, pair_kernels
 from lie_registration.estimation import kernels as estimation_kernels
 from lie_registration.estimation import robust_kernels
 from lie_registration.registration import kernels as registration_kernels
-from lie_registration.registration import map_kernels, surface_kernels
+from lie_registration.registration import (map_kernels, map_nearest,
+                                           surface_kernels)
 
 MODULES = (estimation_kernels, pair_kernels, check_kernels, robust_kernels,
            cloud_kernels, shape_kernels, registration_kernels,
-           surface_kernels, map_kernels)
+           surface_kernels, map_kernels, map_nearest)
 # vision/ is registration's peer room, which registration code does not
 # use: its kernel modules are named here and loaded only to be warmed.
 PEER_MODULES = ("lie_registration.vision.kernels",

@@ -24,14 +24,15 @@ of any length.  Coordinates are those of the odometry frame.
 
 No library does this with covariances: KISS-ICP's VoxelHashMap keeps
 points only, small_gicp's voxel maps expose no query from Python.  The
-kernels are in map_kernels.py; the ``*_numpy`` functions here are their
-twins (tests compare them).
+kernels are in map_kernels.py and map_nearest.py; the ``*_numpy``
+functions here are their twins (tests compare them).
 """
 
 import numpy as np
 
 from lie_registration.estimation import kernels as _switch
 from lie_registration.registration import map_kernels as kernels
+from lie_registration.registration import map_nearest
 from lie_registration.registration.correspondence import pair_shapes_from
 from lie_registration.registration.map_kernels import MapState as _State
 from lie_registration.registration.map_kernels import \
@@ -65,6 +66,7 @@ class LocalMap:
     def clear(self) -> None:
         """Forget every voxel."""
         self._s = _empty_state(self.voxel, self.capacity, 1024)
+        self.version = getattr(self, "version", 0) + 1   # of the voxels
 
     def __len__(self) -> int:
         """Return the number of live voxels."""
@@ -115,6 +117,7 @@ class LocalMap:
         else:
             added = insert_numpy(self._s, points, covariances, frame)
         self._refresh()
+        self.version += 1
         return added
 
     def spreads(self, voxels: np.ndarray) -> np.ndarray:
@@ -148,19 +151,31 @@ class LocalMap:
             s = self._s
             s.valid[~s.alive] = False
             self._rebuild()
+            self.version += 1
         return removed
 
-    def nearest(self, queries: np.ndarray, max_distance: float):
+    def nearest(self, queries: np.ndarray, max_distance: float,
+                cache=None, rows=None):
         """
         Return (voxel (Q,) or -1, squared distance (Q,)) of each query.
 
         The voxel is the valid one with the nearest mean within
         max_distance, among the voxels the query's ball touches (its cell
-        and at most one more each way).
+        and at most one more each way).  ``cache`` (``nearest_cache``) and
+        the queries' ``rows`` in it make repeated queries of the same
+        points cheaper (map_nearest.py), with the same answer.
         """
-        if _switch.ENABLED:
-            return kernels.nearest(self._s, queries, max_distance)
-        return nearest_numpy(self._s, queries, max_distance)
+        if not _switch.ENABLED:
+            return nearest_numpy(self._s, queries, max_distance)
+        if cache is not None and cache.version != self.version:
+            cache.nids[:] = -1          # the voxels changed: search again
+            cache.version = self.version
+        return map_nearest.nearest(self._s, queries, max_distance, cache,
+                                   rows)
+
+    def nearest_cache(self, rows: int):
+        """Return an empty cache for ``rows`` queries (``nearest``)."""
+        return map_nearest.nearest_cache(rows)
 
     @property
     def means(self) -> np.ndarray:
@@ -263,7 +278,7 @@ def remove_far_numpy(s: _State, origin, radius) -> int:
 
 
 def nearest_numpy(s: _State, queries, max_distance):
-    """Twin of kernels.nearest (the neighbours of kernels.reach, clipped)."""
+    """Twin of map_nearest.nearest (the neighbours of its reach, clipped)."""
     queries = np.asarray(queries, dtype=np.float64)
     q = len(queries)
     best = np.full(q, -1, np.int64)
@@ -271,7 +286,7 @@ def nearest_numpy(s: _State, queries, max_distance):
     if not q:
         return best, best_d2
     cell = np.floor(queries / s.voxel).astype(np.int64)
-    r = kernels.reach(max_distance, s.voxel)
+    r = map_nearest.reach(max_distance, s.voxel)
     lo = np.maximum(np.floor((queries - max_distance) / s.voxel), cell - r)
     hi = np.minimum(np.floor((queries + max_distance) / s.voxel), cell + r)
     limit = max_distance ** 2

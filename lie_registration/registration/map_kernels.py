@@ -14,12 +14,7 @@ covariances.  The kernels work on those arrays in place:
   (after removals, or when the table grew).
 * ``deskew``: each point moved by the twist scaled to its time; twin:
   ``deskew.deskew_numpy``.
-* ``nearest``: for each query the valid voxel whose mean is nearest,
-  among the voxels its ball of ``max_distance`` touches (at most the 27
-  around it, 125 for far distances: ``reach``); twin:
-  ``localmap.nearest_numpy``.  It reads one row of
-  ``cells`` per voxel (key, valid, mean: one cache line), since the
-  lookups of a query scatter over the map.
+* ``find_cell``: the voxel of a key (map_nearest.py searches with it).
 
 Keys hash with Teschner et al.'s spatial hash (KISS-ICP's), as in
 clouds/kernels.py; the table is open addressing with linear probing, kept
@@ -77,8 +72,6 @@ def empty_state(voxel: float, capacity: int, rows: int) -> "MapState":
                     np.zeros(rows, bool))
 
 
-# Pair distances beyond this many voxels search two cells each way.
-FAR_DISTANCE = 1.5
 # Upper-triangle order of the 3x3 sums: xx xy xz yy yz zz.
 _UPPER_A = (0, 0, 0, 1, 1, 2)
 _UPPER_B = (0, 1, 2, 1, 2, 2)
@@ -100,7 +93,7 @@ def _insert(table, cells, count, s1, s2, s3, dirty, alive, free, nfree,
         kx = np.int64(math.floor(points[i, 0] * inv_voxel))
         ky = np.int64(math.floor(points[i, 1] * inv_voxel))
         kz = np.int64(math.floor(points[i, 2] * inv_voxel))
-        g = _find_cell(table, cells, float(kx), float(ky), float(kz), mask)
+        g = find_cell(table, cells, float(kx), float(ky), float(kz), mask)
         if g < 0:
             if nfree > 0:
                 nfree -= 1
@@ -195,7 +188,7 @@ def rebuild(state):
 
 
 @jit
-def _find_cell(table, cells, kx, ky, kz, mask):
+def find_cell(table, cells, kx, ky, kz, mask):
     """Return the voxel of key (kx, ky, kz) from the cell rows, or -1."""
     h = _slot(np.int64(kx), np.int64(ky), np.int64(kz), mask)
     while True:
@@ -205,62 +198,6 @@ def _find_cell(table, cells, kx, ky, kz, mask):
         if cells[g, 0] == kx and cells[g, 1] == ky and cells[g, 2] == kz:
             return g
         h = (h + np.uint64(1)) & mask
-
-
-@jit
-def _nearest(table, cells, queries, inv_voxel, max_distance, reach, mask):
-    q = queries.shape[0]
-    best = np.full(q, -1, dtype=np.int64)
-    best_d2 = np.full(q, np.inf)
-    limit = max_distance * max_distance
-    for i in range(q):
-        x, y, z = queries[i, 0], queries[i, 1], queries[i, 2]
-        cx = math.floor(x * inv_voxel)
-        cy = math.floor(y * inv_voxel)
-        cz = math.floor(z * inv_voxel)
-        lo = (max(math.floor((x - max_distance) * inv_voxel), cx - reach),
-              max(math.floor((y - max_distance) * inv_voxel), cy - reach),
-              max(math.floor((z - max_distance) * inv_voxel), cz - reach))
-        hi = (min(math.floor((x + max_distance) * inv_voxel), cx + reach),
-              min(math.floor((y + max_distance) * inv_voxel), cy + reach),
-              min(math.floor((z + max_distance) * inv_voxel), cz + reach))
-        found = -1
-        found_d2 = np.inf
-        for kx in range(lo[0], hi[0] + 1):
-            for ky in range(lo[1], hi[1] + 1):
-                for kz in range(lo[2], hi[2] + 1):
-                    g = _find_cell(table, cells, float(kx), float(ky),
-                                   float(kz), mask)
-                    if g < 0 or cells[g, 3] == 0.0:
-                        continue
-                    d2 = ((cells[g, 4] - x) ** 2 + (cells[g, 5] - y) ** 2
-                          + (cells[g, 6] - z) ** 2)
-                    if d2 <= limit and d2 < found_d2:
-                        found, found_d2 = g, d2
-        if found >= 0:
-            best[i] = found
-            best_d2[i] = found_d2
-    return best, best_d2
-
-
-def nearest(state, queries, max_distance):
-    """Return (voxel (Q,) or -1, squared distance (Q,)) of each query."""
-    s = state
-    return _nearest(s.table, s.cells, _c(queries), 1.0 / s.voxel,
-                    float(max_distance), reach(max_distance, s.voxel),
-                    np.uint64(len(s.table) - 1))
-
-
-def reach(max_distance: float, voxel: float) -> int:
-    """
-    Return how many cells each way a query's search spans.
-
-    One (the 27 around it, KISS-ICP's search) while the pair distance is
-    within FAR_DISTANCE voxels; two (125) beyond: a frame that starts far
-    off (a turn's first sweep, 5 deg of yaw: 2 m at 25 m) finds its
-    surfaces there, where one cell each way left it crawling.
-    """
-    return 2 if max_distance > FAR_DISTANCE * voxel else 1
 
 
 @jit
@@ -307,7 +244,6 @@ def warm_up() -> float:
     insert(state, pts, np.tile(np.eye(3) * 1e-4, (16, 1, 1)))
     remove_far(state, np.zeros(3), 10.0)
     rebuild(state)
-    nearest(state, pts, 1.0)
     deskew(pts, np.zeros(16), np.array([0.0, 0.0, 0.1]), np.ones(3))
     return time.perf_counter() - t0
 

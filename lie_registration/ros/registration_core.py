@@ -333,6 +333,7 @@ class RegistrationCore:
             self._status.pair_done(out)
             static = session.static_tf
             session.static_tf = None
+        t0 = time.perf_counter()
         diag = out.messages.pop("diagnostics")
         diag.header.stamp = self.get_clock().now().to_msg()
         tfs = [t for t in (out.messages.pop("tf", None),
@@ -345,6 +346,7 @@ class RegistrationCore:
         if self._static_tf is not None and static is not None:
             self._static_tf.sendTransform(static)
         self._pub["diagnostics"].publish(diag)
+        session.publish_seconds = time.perf_counter() - t0
 
     def _publish_status(self) -> None:
         """Publish the steady status (every node.diagnostics_period)."""

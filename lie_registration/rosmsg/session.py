@@ -116,6 +116,9 @@ class RegistrationSession:
         self.nonfinite_dropped = 0
         self.unnamed_frames = 0
         self.worker_dropped = 0         # the node's worker queue
+        # The node's time to publish the last outcome; this job's stages.
+        self.publish_seconds = 0.0
+        self._stages: Dict[str, float] = {}
         self._warnings: list = []
         self.map_session = map_session_for(config, types)   # or None
 
@@ -149,8 +152,22 @@ class RegistrationSession:
         diagnostic, and the session goes on with the next job.
         """
         received = time.perf_counter() if received is None else received
+        self._stages = {"queue": time.perf_counter() - received}
         with single_blas_thread():      # see estimation/threads.py
             return self._process(job, received)
+
+    def _stage(self, name: str, since: float) -> float:
+        """Add the time since ``since`` to stage ``name``; return now."""
+        now = time.perf_counter()
+        self._stages[name] = self._stages.get(name, 0.0) + now - since
+        return now
+
+    def stage_text(self, result=None) -> str:
+        """Return the job's stages and ``result.timing`` as ``name=ms``."""
+        stages = dict(self._stages, publish_previous=self.publish_seconds)
+        stages.update(getattr(result, "timing", None) or {})
+        stages.pop("total", None)
+        return " ".join(f"{k}={1e3 * v:.1f}" for k, v in stages.items())
 
     def _process(self, job, received) -> Optional[Outcome]:
         self._warnings = []
@@ -159,9 +176,12 @@ class RegistrationSession:
         source_msg, target_msg = job
         stamp = stamp_to_ns(source_msg.header.stamp)
         try:
+            t0 = time.perf_counter()
             source = self._cloud(source_msg, "source")
             target = self._cloud(target_msg, "target")
+            t0 = self._stage("decode", t0)
             result = register(source, target, self.config)
+            self._stage("register", t0)
         except (CloudError, RegistrationError, ValueError) as err:
             self.failed += 1
             return self._failure(stamp, str(err))
@@ -191,24 +211,29 @@ class RegistrationSession:
         if last is not None and last._last_stamp is not None and \
                 stamp < last._last_stamp:
             self.out_of_order += 1
+        t0 = time.perf_counter()
         try:
             cloud = self._cloud(msg, "sensor")
         except CloudError as err:
             self.failed += 1
             return self._failure(stamp, str(err))
+        t0 = self._stage("decode", t0)
         step, why = self.sequence.register(cloud, stamp)
+        t0 = self._stage("register", t0)
         if step is None:
             self.failed += 1
             return self._failure(stamp, why)
         if step.status == "failed":
             return self._rejected(stamp, step)
+        extra = self.sequence.messages(step, cloud, stamp)
+        if self.map_session is not None:
+            extra.update(self._map_messages(cloud, step, stamp))
+        self._stage("outputs", t0)
         out = self._outcome(stamp, step, step.pose,
                             self.config.node.odom_frame, cloud, cloud,
                             received)
-        out.messages.update(self.sequence.messages(step, cloud, stamp))
+        out.messages.update(extra)
         out.relative = step.motion
-        if self.map_session is not None:
-            out.messages.update(self._map_messages(cloud, step, stamp))
         return out
 
     def _map_messages(self, cloud: Cloud, step, stamp: int) -> dict:
@@ -235,6 +260,7 @@ class RegistrationSession:
     def _outcome(self, stamp, result, published, parent, source, target,
                  received) -> Outcome:
         """Build the output messages of a successful registration."""
+        t0 = time.perf_counter()
         self.processed += 1
         self._note_derived(result)
         cfg = self.config
@@ -258,6 +284,8 @@ class RegistrationSession:
         values = messages.estimate_values(result)
         values["source_stamp_ns"] = str(stamp)
         values["latency_ms"] = f"{1e3 * (time.perf_counter() - received):.1f}"
+        self._stage("outputs", t0)
+        values["stages_ms"] = self.stage_text(result)
         values.update(self.counters())
         # The verdict's level and reasons, and what the messages showed
         # (NaN points dropped, empty frame ids) as warnings beside it.

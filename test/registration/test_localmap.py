@@ -1,5 +1,6 @@
 """
-The odometry's local map (registration/localmap.py, kernels.py).
+The odometry's local map (registration/localmap.py, map_kernels.py,
+map_nearest.py).
 
 The compiled kernels against their numpy twins, the nearest mean against
 a brute-force search, the bounds that keep the memory flat (points per
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 from lie_registration.estimation import kernels as switch
-from lie_registration.registration import map_kernels as kernels
+from lie_registration.registration import map_nearest
 from lie_registration.registration.localmap import LocalMap, MIN_POINTS
 
 
@@ -68,6 +69,32 @@ def test_nearest_is_the_nearest_valid_mean_within_reach(monkeypatch):
         brute[found], axis=1)])
 
 
+def test_the_cached_search_gives_the_uncached_answers(monkeypatch):
+    """Queries moving like a loop's, distances shrinking and growing."""
+    m = _build(np.random.default_rng(8), False, monkeypatch)
+    rng = np.random.default_rng(9)
+    base = rng.uniform(-7, 7, (500, 3))
+    cache = m.nearest_cache(len(base))
+    rows = np.arange(len(base))
+    hits = 0
+    for k, distance in enumerate((1.9, 1.5, 1.0, 0.6, 0.6, 1.2, 0.4, 0.9)):
+        queries = base + rng.normal(0.0, 0.1 / (k + 1), base.shape)
+        some = rows if k % 3 else rng.choice(rows, 120, replace=False)
+        got = m.nearest(queries[some], distance, cache, some)
+        want = m.nearest(queries[some], distance)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+        monkeypatch.setattr(switch, "ENABLED", False)
+        twin = m.nearest(queries[some], distance)
+        monkeypatch.setattr(switch, "ENABLED", True)
+        np.testing.assert_array_equal(got[0], twin[0])
+        hits += np.count_nonzero(cache.nids >= 0)
+        if k == 4:      # the map changes: the cache must not answer
+            pts, covs = _cloud(np.random.default_rng(10), 800, 7.0)
+            m.insert(pts, covs, 3)
+    assert hits > 0
+
+
 def test_a_voxel_keeps_its_first_points_only():
     m = LocalMap(1.0, MIN_POINTS + 2, 100.0)
     first = np.array([[0.2, 0.2, 0.2], [0.4, 0.2, 0.2], [0.2, 0.4, 0.2],
@@ -118,5 +145,5 @@ def test_bad_arguments_are_refused():
 
 
 def test_reach_is_two_cells_for_far_pair_distances():
-    assert kernels.reach(1.0, 1.0) == 1
-    assert kernels.reach(kernels.FAR_DISTANCE * 1.01, 1.0) == 2
+    assert map_nearest.reach(1.0, 1.0) == 1
+    assert map_nearest.reach(map_nearest.FAR_DISTANCE * 1.01, 1.0) == 2
