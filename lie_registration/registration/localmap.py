@@ -66,7 +66,6 @@ class LocalMap:
     def clear(self) -> None:
         """Forget every voxel."""
         self._s = _empty_state(self.voxel, self.capacity, 1024)
-        self.version = getattr(self, "version", 0) + 1   # of the voxels
 
     def __len__(self) -> int:
         """Return the number of live voxels."""
@@ -117,7 +116,6 @@ class LocalMap:
         else:
             added = insert_numpy(self._s, points, covariances, frame)
         self._refresh()
-        self.version += 1
         return added
 
     def spreads(self, voxels: np.ndarray) -> np.ndarray:
@@ -151,31 +149,19 @@ class LocalMap:
             s = self._s
             s.valid[~s.alive] = False
             self._rebuild()
-            self.version += 1
         return removed
 
-    def nearest(self, queries: np.ndarray, max_distance: float,
-                cache=None, rows=None):
+    def nearest(self, queries: np.ndarray, max_distance: float):
         """
         Return (voxel (Q,) or -1, squared distance (Q,)) of each query.
 
         The voxel is the valid one with the nearest mean within
         max_distance, among the voxels the query's ball touches (its cell
-        and at most one more each way).  ``cache`` (``nearest_cache``) and
-        the queries' ``rows`` in it make repeated queries of the same
-        points cheaper (map_nearest.py), with the same answer.
+        and at most one more each way; two for far distances).
         """
-        if not _switch.ENABLED:
-            return nearest_numpy(self._s, queries, max_distance)
-        if cache is not None and cache.version != self.version:
-            cache.nids[:] = -1          # the voxels changed: search again
-            cache.version = self.version
-        return map_nearest.nearest(self._s, queries, max_distance, cache,
-                                   rows)
-
-    def nearest_cache(self, rows: int):
-        """Return an empty cache for ``rows`` queries (``nearest``)."""
-        return map_nearest.nearest_cache(rows)
+        if _switch.ENABLED:
+            return map_nearest.nearest(self._s, queries, max_distance)
+        return nearest_numpy(self._s, queries, max_distance)
 
     @property
     def means(self) -> np.ndarray:

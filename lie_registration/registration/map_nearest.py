@@ -1,33 +1,35 @@
 """
-The local map's nearest-voxel search (numba), with a cache per query.
+The local map's nearest-voxel search (numba).
 
 ``nearest``: for each query the valid voxel whose mean is nearest, among
 the voxels its ball of ``max_distance`` touches (at most the 27 around
 it, 125 for far distances: ``reach``); twin: ``localmap.nearest_numpy``.
-It reads one row of ``cells`` per voxel (key, valid, mean: one cache
-line), since the lookups of a query scatter over the map.
 
-The associate-and-estimate loop asks for the same scan points again and
-again, each moved by less than a cell.  A ``NearestCache`` keeps each
-query's search box and the valid voxels in it (the map does not change
-within a frame): a later query of the same row whose box lies inside the
-cached one reads those voxels, keeps the ones inside its own box, in the
-same order, instead of hashing every cell, so it gets the same answer.
-The cache is of one map version (localmap.py invalidates it).
+A voxel's mean lies inside its cell, so a cell farther from the query
+than the best mean found so far cannot hold a nearer one.  The query's own
+cell is looked up first (on a surface it nearly always holds a mean);
+then only the cells of the box nearer than the best are hashed: a few of
+the 27 (or 125) instead of all, with the same answer (ties go to the
+first cell in the box's order, as in the twin).  Each lookup reads one row
+of ``cells`` (key, valid, mean: one cache line), since the lookups of a
+query scatter over the map.
 """
 
 import math
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
-from lie_registration.estimation.kernels import _c, _ci, jit
+from lie_registration.estimation.kernels import _c, jit
 from lie_registration.registration.map_kernels import (empty_state,
                                                        find_cell, insert)
 
 # Pair distances beyond this many voxels search two cells each way.
 FAR_DISTANCE = 1.5
+# A voxel's mean lies in its cell up to rounding (the key is the floor of
+# x / voxel, the mean the corner plus offsets): cells are widened by this
+# fraction of a voxel each way when they are ruled out by distance.
+SLACK = 1e-6
 
 
 @jit
@@ -45,123 +47,85 @@ def _box(x, y, z, inv_voxel, max_distance, reach):
 
 
 @jit
-def _search(table, cells, x, y, z, b, limit, mask, ids, row):
-    """
-    Return (voxel or -1, d2, valid voxels seen) of a query in box ``b``.
+def _gap(x, k, voxel):
+    """Return the squared distance from x to cell k's slab (slack: SLACK)."""
+    lo = k * voxel - SLACK * voxel
+    hi = (k + 1) * voxel + SLACK * voxel
+    d = lo - x if x < lo else (x - hi if x > hi else 0.0)
+    return d * d
 
-    With ``row >= 0`` the box's valid voxels go into ``ids[row]`` in
-    search order (as many as fit).
+
+@jit
+def _search(table, cells, x, y, z, b, limit, mask, voxel, own):
     """
-    found = -1
-    found_d2 = np.inf
-    seen = 0
+    Return (voxel or -1, d2) of the nearest valid mean in box ``b``.
+
+    The query's own cell ``own`` first; then a cell whose slab distance
+    (``_gap``) exceeds the best so far is not looked up.  Ties go to the
+    first cell in the box's (x, y, z) order, as without the pruning.
+    """
+    ny, nz = b[4] - b[1] + 1, b[5] - b[2] + 1
+    found, found_d2, found_at = -1, np.inf, 1 << 62
+    bound = limit
+    g = find_cell(table, cells, float(own[0]), float(own[1]),
+                  float(own[2]), mask)
+    if g >= 0 and cells[g, 3] != 0.0:
+        d2 = ((cells[g, 4] - x) ** 2 + (cells[g, 5] - y) ** 2
+              + (cells[g, 6] - z) ** 2)
+        if d2 <= limit:
+            found, found_d2 = g, d2
+            found_at = ((own[0] - b[0]) * ny + own[1] - b[1]) * nz + \
+                own[2] - b[2]
+            bound = d2
     for kx in range(b[0], b[3] + 1):
+        gx = _gap(x, kx, voxel)
+        if gx > bound:
+            continue
         for ky in range(b[1], b[4] + 1):
+            gy = gx + _gap(y, ky, voxel)
+            if gy > bound:
+                continue
             for kz in range(b[2], b[5] + 1):
+                if gy + _gap(z, kz, voxel) > bound or (
+                        kx == own[0] and ky == own[1] and kz == own[2]):
+                    continue
                 g = find_cell(table, cells, float(kx), float(ky),
                               float(kz), mask)
                 if g < 0 or cells[g, 3] == 0.0:
                     continue
-                if row >= 0 and seen < ids.shape[1]:
-                    ids[row, seen] = g
-                seen += 1
                 d2 = ((cells[g, 4] - x) ** 2 + (cells[g, 5] - y) ** 2
                       + (cells[g, 6] - z) ** 2)
-                if d2 <= limit and d2 < found_d2:
-                    found, found_d2 = g, d2
-    return found, found_d2, seen
+                at = ((kx - b[0]) * ny + ky - b[1]) * nz + kz - b[2]
+                if d2 <= limit and (d2 < found_d2 or (d2 == found_d2
+                                                      and at < found_at)):
+                    found, found_d2, found_at = g, d2, at
+                    bound = d2
+    return found, found_d2
 
 
 @jit
-def _nearest(table, cells, queries, inv_voxel, max_distance, reach, mask):
+def _nearest(table, cells, queries, voxel, max_distance, reach, mask):
     q = queries.shape[0]
     best = np.full(q, -1, dtype=np.int64)
     best_d2 = np.full(q, np.inf)
     limit = max_distance * max_distance
-    none = np.zeros((1, 1), np.int64)
+    inv_voxel = 1.0 / voxel
     for i in range(q):
         x, y, z = queries[i, 0], queries[i, 1], queries[i, 2]
         b = _box(x, y, z, inv_voxel, max_distance, reach)
-        best[i], best_d2[i], _ = _search(table, cells, x, y, z, b, limit,
-                                         mask, none, -1)
+        own = (math.floor(x * inv_voxel), math.floor(y * inv_voxel),
+               math.floor(z * inv_voxel))
+        best[i], best_d2[i] = _search(table, cells, x, y, z, b, limit,
+                                      mask, voxel, own)
     return best, best_d2
 
 
-@jit
-def _nearest_cached(table, cells, queries, rows, inv_voxel, max_distance,
-                    reach, mask, box, ids, nids):
-    q = queries.shape[0]
-    best = np.full(q, -1, dtype=np.int64)
-    best_d2 = np.full(q, np.inf)
-    limit = max_distance * max_distance
-    for i in range(q):
-        x, y, z = queries[i, 0], queries[i, 1], queries[i, 2]
-        b = _box(x, y, z, inv_voxel, max_distance, reach)
-        r = rows[i]
-        if nids[r] < 0 or box[r, 0] > b[0] or box[r, 1] > b[1] or \
-                box[r, 2] > b[2] or box[r, 3] < b[3] or box[r, 4] < b[4] \
-                or box[r, 5] < b[5]:
-            best[i], best_d2[i], seen = _search(table, cells, x, y, z, b,
-                                                limit, mask, ids, r)
-            nids[r] = seen if seen <= ids.shape[1] else -1
-            for a in range(6):
-                box[r, a] = b[a]
-            continue
-        found = -1
-        found_d2 = np.inf
-        for j in range(nids[r]):
-            g = ids[r, j]
-            if cells[g, 0] < b[0] or cells[g, 0] > b[3] or \
-                    cells[g, 1] < b[1] or cells[g, 1] > b[4] or \
-                    cells[g, 2] < b[2] or cells[g, 2] > b[5]:
-                continue
-            d2 = ((cells[g, 4] - x) ** 2 + (cells[g, 5] - y) ** 2
-                  + (cells[g, 6] - z) ** 2)
-            if d2 <= limit and d2 < found_d2:
-                found, found_d2 = g, d2
-        best[i], best_d2[i] = found, found_d2
-    return best, best_d2
-
-
-# Valid voxels a query's cached box keeps; a box with more is searched
-# again at every query (a ball of 2 cells each way on a surface holds
-# about 25).
-CACHED = 48
-
-
-@dataclass
-class NearestCache:
-    """Each query's last search box and its valid voxels (one map)."""
-
-    box: np.ndarray         # (n, 6) int64: lo, hi cell per axis
-    ids: np.ndarray         # (n, CACHED) the box's valid voxels
-    nids: np.ndarray        # (n,) how many; -1: none cached
-    version: int = -1       # the map's version the voxels are of
-
-
-def nearest_cache(rows: int) -> NearestCache:
-    """Return an empty cache for ``rows`` queries."""
-    return NearestCache(np.zeros((rows, 6), np.int64),
-                        np.zeros((rows, CACHED), np.int64),
-                        np.full(rows, -1, np.int64))
-
-
-def nearest(state, queries, max_distance, cache=None, rows=None):
-    """
-    Return (voxel (Q,) or -1, squared distance (Q,)) of each query.
-
-    With a ``cache`` (of the map as it is now) and each query's ``rows``
-    in it, a query whose search box lies inside the cached box of its row
-    reads the valid voxels kept there instead of hashing every cell:
-    the same voxels in the same order, so the same answer.
-    """
+def nearest(state, queries, max_distance):
+    """Return (voxel (Q,) or -1, squared distance (Q,)) of each query."""
     s = state
-    args = (1.0 / s.voxel, float(max_distance), reach(max_distance, s.voxel),
-            np.uint64(len(s.table) - 1))
-    if cache is None:
-        return _nearest(s.table, s.cells, _c(queries), *args)
-    return _nearest_cached(s.table, s.cells, _c(queries), _ci(rows), *args,
-                           cache.box, cache.ids, cache.nids)
+    return _nearest(s.table, s.cells, _c(queries), s.voxel,
+                    float(max_distance), reach(max_distance, s.voxel),
+                    np.uint64(len(s.table) - 1))
 
 
 def reach(max_distance: float, voxel: float) -> int:
@@ -183,5 +147,4 @@ def warm_up() -> float:
     state = empty_state(0.5, 4, 16)
     insert(state, pts, np.tile(np.eye(3) * 1e-4, (16, 1, 1)))
     nearest(state, pts, 1.0)
-    nearest(state, pts, 1.0, nearest_cache(16), np.arange(16))
     return time.perf_counter() - t0

@@ -90,10 +90,6 @@ class MapProblem:
         self.voxel = voxel
         self.absolute = scan.covariance_kind == "absolute"
         self.timing = {"association": 0.0, "estimation": 0.0}
-        # Every query is of a scan point (its row): the search boxes and
-        # their voxels are kept between the loop's iterations.
-        self.cache = lmap.nearest_cache(len(scan))
-        self.rows = np.arange(len(scan))
 
     def associate(self, est: SimilarityEstimate, max_distance: float,
                   inflation: float, mapped=None, subsets=(None, None)
@@ -114,9 +110,7 @@ class MapProblem:
             pts = est.apply(self.src.points[query]) if mapped is None \
                 else mapped[query]
             cov = self.src_cov[query]
-        voxel, _ = self.lmap.nearest(
-            pts, max_distance, self.cache,
-            self.rows if query is None else query)
+        voxel, _ = self.lmap.nearest(pts, max_distance)
         local = np.flatnonzero(voxel >= 0)
         pairs = Pairs(local, voxel[local])
         if np.isfinite(inflation) and len(local):

@@ -69,30 +69,25 @@ def test_nearest_is_the_nearest_valid_mean_within_reach(monkeypatch):
         brute[found], axis=1)])
 
 
-def test_the_cached_search_gives_the_uncached_answers(monkeypatch):
-    """Queries moving like a loop's, distances shrinking and growing."""
+def test_the_pruned_search_breaks_ties_as_the_twin(monkeypatch):
+    """Queries at means, on cell faces, equidistant from two means."""
     m = _build(np.random.default_rng(8), False, monkeypatch)
+    means, _ = m.gaussians()
     rng = np.random.default_rng(9)
-    base = rng.uniform(-7, 7, (500, 3))
-    cache = m.nearest_cache(len(base))
-    rows = np.arange(len(base))
-    hits = 0
-    for k, distance in enumerate((1.9, 1.5, 1.0, 0.6, 0.6, 1.2, 0.4, 0.9)):
-        queries = base + rng.normal(0.0, 0.1 / (k + 1), base.shape)
-        some = rows if k % 3 else rng.choice(rows, 120, replace=False)
-        got = m.nearest(queries[some], distance, cache, some)
-        want = m.nearest(queries[some], distance)
-        np.testing.assert_array_equal(got[0], want[0])
-        np.testing.assert_array_equal(got[1], want[1])
+    a, b = means[rng.choice(len(means), 300)], means[rng.choice(
+        len(means), 300)]
+    faces = rng.uniform(-7, 7, (300, 3))
+    faces[:, 0] = np.round(faces[:, 0] / m.voxel) * m.voxel
+    queries = np.concatenate([means[:200], 0.5 * (a + b), faces,
+                              rng.uniform(-7, 7, (600, 3))])
+    for distance in (0.2, 0.7, 1.3, 1.9, 3.0):
+        got = m.nearest(queries, distance)
         monkeypatch.setattr(switch, "ENABLED", False)
-        twin = m.nearest(queries[some], distance)
+        want = m.nearest(queries, distance)
         monkeypatch.setattr(switch, "ENABLED", True)
-        np.testing.assert_array_equal(got[0], twin[0])
-        hits += np.count_nonzero(cache.nids >= 0)
-        if k == 4:      # the map changes: the cache must not answer
-            pts, covs = _cloud(np.random.default_rng(10), 800, 7.0)
-            m.insert(pts, covs, 3)
-    assert hits > 0
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_allclose(got[1], want[1], rtol=1e-12)
+    assert np.all(m.nearest(means, 0.2)[1] == 0.0)
 
 
 def test_a_voxel_keeps_its_first_points_only():
