@@ -14,7 +14,8 @@ transitions), so the two run one implementation in five steps:
   reason), creates the ROS-free session (rosmsg/session.py), the
   publishers, the /tf broadcasters, the steady status timer and the
   worker thread, which warms up first (loads the compiled kernels,
-  registers two small scans) so the first real pair does not pay for it.
+  registers two small scans, then freezes what exists out of the garbage
+  collector's passes) so the first real pair does not pay for it.
 * ``activate``: subscribes to the inputs; ``deactivate`` unsubscribes and
   forgets the jobs and clouds waiting; ``cleanup`` stops the worker and
   destroys what ``configure`` created.
@@ -29,6 +30,7 @@ which the status on /diagnostics names.
 
 import collections
 import copy
+import gc
 import threading
 import time
 from typing import Callable, Optional
@@ -287,6 +289,10 @@ class RegistrationCore:
         kernel_cache.warm_up()
         loaded, compiled = kernel_cache.cache_counts()
         session.warm_up()
+        # What start-up made (modules, kernels, message classes) stays for
+        # good: out of the collector's generations, so that its passes
+        # during a frame walk only the frame's objects.
+        gc.freeze()
         warm.set()
         if not stop.is_set():
             self.get_logger().info(
