@@ -4,7 +4,7 @@ Node latency and rate: registration_node fed PointCloud2 pairs through DDS.
 
 The node runs as a process of its own (``python -m
 lie_registration.ros.registration_node``: default parameters, so pair
-mode, sensor-data (best-effort) QoS, worker queue 2), a fresh one per run,
+mode, sensor-data (best-effort) QoS, worker queue 1), a fresh one per run,
 on Fast DDS (rmw_fastrtps_cpp) on localhost.  A driver process publishes
 ``source/points`` and ``target/points`` (sensor-data QoS, as a LiDAR
 driver does) and subscribes to the node's ``~/transform``, ``~/pose``,
