@@ -198,3 +198,23 @@ def test_a_prior_from_tf_reaches_the_odometry(sweeps):
     session = RegistrationSession(cfg, types, prior_lookup=prior)
     _run(session, types, store, clouds[:3])
     assert [a[1] - a[0] for a in asked] == [100_000_000] * 2
+
+
+def test_each_frame_says_where_its_time_went(sweeps):
+    """stages_ms: the session's stages and the odometry's, within latency."""
+    clouds, _ = sweeps
+    session, types, store = _session()
+    session.publish_seconds = 0.002         # what the node measured last
+    outs = _run(session, types, store, clouds[:3])
+    for out in outs:
+        values = messages.status_values(out.messages["diagnostics"])
+        stages = {k: float(v) for k, v in (item.split("=") for item in
+                                           values["stages_ms"].split())}
+        assert {"queue", "decode", "register", "outputs",
+                "publish_previous", "preprocess", "map"} <= set(stages)
+        assert stages["publish_previous"] == pytest.approx(2.0)
+        own = stages["queue"] + stages["decode"] + stages["register"] + \
+            stages["outputs"]
+        assert 0.0 < own <= float(values["latency_ms"]) + 0.2
+        assert stages["preprocess"] + stages["map"] <= stages["register"]
+    assert "association" in values["stages_ms"]     # a registered frame
