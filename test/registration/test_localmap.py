@@ -1,6 +1,5 @@
 """
-The odometry's local map (registration/localmap.py, map_kernels.py,
-map_nearest.py).
+The odometry's local map: localmap.py, map_kernels.py, map_nearest.py.
 
 The compiled kernels against their numpy twins, the nearest mean against
 a brute-force search, the bounds that keep the memory flat (points per
