@@ -24,14 +24,15 @@ of any length.  Coordinates are those of the odometry frame.
 
 No library does this with covariances: KISS-ICP's VoxelHashMap keeps
 points only, small_gicp's voxel maps expose no query from Python.  The
-kernels are in map_kernels.py; the ``*_numpy`` functions here are their
-twins (tests compare them).
+kernels are in map_kernels.py and map_nearest.py; the ``*_numpy``
+functions here are their twins (tests compare them).
 """
 
 import numpy as np
 
 from lie_registration.estimation import kernels as _switch
 from lie_registration.registration import map_kernels as kernels
+from lie_registration.registration import map_nearest
 from lie_registration.registration.correspondence import pair_shapes_from
 from lie_registration.registration.map_kernels import MapState as _State
 from lie_registration.registration.map_kernels import \
@@ -156,10 +157,10 @@ class LocalMap:
 
         The voxel is the valid one with the nearest mean within
         max_distance, among the voxels the query's ball touches (its cell
-        and at most one more each way).
+        and at most one more each way; two for far distances).
         """
         if _switch.ENABLED:
-            return kernels.nearest(self._s, queries, max_distance)
+            return map_nearest.nearest(self._s, queries, max_distance)
         return nearest_numpy(self._s, queries, max_distance)
 
     @property
@@ -263,7 +264,7 @@ def remove_far_numpy(s: _State, origin, radius) -> int:
 
 
 def nearest_numpy(s: _State, queries, max_distance):
-    """Twin of kernels.nearest (the neighbours of kernels.reach, clipped)."""
+    """Twin of map_nearest.nearest (the neighbours of its reach, clipped)."""
     queries = np.asarray(queries, dtype=np.float64)
     q = len(queries)
     best = np.full(q, -1, np.int64)
@@ -271,7 +272,7 @@ def nearest_numpy(s: _State, queries, max_distance):
     if not q:
         return best, best_d2
     cell = np.floor(queries / s.voxel).astype(np.int64)
-    r = kernels.reach(max_distance, s.voxel)
+    r = map_nearest.reach(max_distance, s.voxel)
     lo = np.maximum(np.floor((queries - max_distance) / s.voxel), cell - r)
     hi = np.minimum(np.floor((queries + max_distance) / s.voxel), cell + r)
     limit = max_distance ** 2

@@ -14,7 +14,8 @@ transitions), so the two run one implementation in five steps:
   reason), creates the ROS-free session (rosmsg/session.py), the
   publishers, the /tf broadcasters, the steady status timer and the
   worker thread, which warms up first (loads the compiled kernels,
-  registers two small scans) so the first real pair does not pay for it.
+  registers two small scans, then freezes what exists out of the garbage
+  collector's passes) so the first real pair does not pay for it.
 * ``activate``: subscribes to the inputs; ``deactivate`` unsubscribes and
   forgets the jobs and clouds waiting; ``cleanup`` stops the worker and
   destroys what ``configure`` created.
@@ -29,6 +30,7 @@ which the status on /diagnostics names.
 
 import collections
 import copy
+import gc
 import threading
 import time
 from typing import Callable, Optional
@@ -287,6 +289,10 @@ class RegistrationCore:
         kernel_cache.warm_up()
         loaded, compiled = kernel_cache.cache_counts()
         session.warm_up()
+        # What start-up made (modules, kernels, message classes) stays for
+        # good: out of the collector's generations, so that its passes
+        # during a frame walk only the frame's objects.
+        gc.freeze()
         warm.set()
         if not stop.is_set():
             self.get_logger().info(
@@ -333,6 +339,7 @@ class RegistrationCore:
             self._status.pair_done(out)
             static = session.static_tf
             session.static_tf = None
+        t0 = time.perf_counter()
         diag = out.messages.pop("diagnostics")
         diag.header.stamp = self.get_clock().now().to_msg()
         tfs = [t for t in (out.messages.pop("tf", None),
@@ -345,6 +352,7 @@ class RegistrationCore:
         if self._static_tf is not None and static is not None:
             self._static_tf.sendTransform(static)
         self._pub["diagnostics"].publish(diag)
+        session.publish_seconds = time.perf_counter() - t0
 
     def _publish_status(self) -> None:
         """Publish the steady status (every node.diagnostics_period)."""

@@ -1,5 +1,5 @@
 """
-The odometry's local map (registration/localmap.py, kernels.py).
+The odometry's local map: localmap.py, map_kernels.py, map_nearest.py.
 
 The compiled kernels against their numpy twins, the nearest mean against
 a brute-force search, the bounds that keep the memory flat (points per
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from lie_registration.estimation import kernels as switch
-from lie_registration.registration import map_kernels as kernels
+from lie_registration.registration import map_nearest
 from lie_registration.registration.localmap import LocalMap, MIN_POINTS
 
 
@@ -68,6 +68,27 @@ def test_nearest_is_the_nearest_valid_mean_within_reach(monkeypatch):
         brute[found], axis=1)])
 
 
+def test_the_pruned_search_breaks_ties_as_the_twin(monkeypatch):
+    """Queries at means, on cell faces, equidistant from two means."""
+    m = _build(np.random.default_rng(8), False, monkeypatch)
+    means, _ = m.gaussians()
+    rng = np.random.default_rng(9)
+    a, b = means[rng.choice(len(means), 300)], means[rng.choice(
+        len(means), 300)]
+    faces = rng.uniform(-7, 7, (300, 3))
+    faces[:, 0] = np.round(faces[:, 0] / m.voxel) * m.voxel
+    queries = np.concatenate([means[:200], 0.5 * (a + b), faces,
+                              rng.uniform(-7, 7, (600, 3))])
+    for distance in (0.2, 0.7, 1.3, 1.9, 3.0):
+        got = m.nearest(queries, distance)
+        monkeypatch.setattr(switch, "ENABLED", False)
+        want = m.nearest(queries, distance)
+        monkeypatch.setattr(switch, "ENABLED", True)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_allclose(got[1], want[1], rtol=1e-12)
+    assert np.all(m.nearest(means, 0.2)[1] == 0.0)
+
+
 def test_a_voxel_keeps_its_first_points_only():
     m = LocalMap(1.0, MIN_POINTS + 2, 100.0)
     first = np.array([[0.2, 0.2, 0.2], [0.4, 0.2, 0.2], [0.2, 0.4, 0.2],
@@ -118,5 +139,5 @@ def test_bad_arguments_are_refused():
 
 
 def test_reach_is_two_cells_for_far_pair_distances():
-    assert kernels.reach(1.0, 1.0) == 1
-    assert kernels.reach(kernels.FAR_DISTANCE * 1.01, 1.0) == 2
+    assert map_nearest.reach(1.0, 1.0) == 1
+    assert map_nearest.reach(map_nearest.FAR_DISTANCE * 1.01, 1.0) == 2
