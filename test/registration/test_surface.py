@@ -101,10 +101,10 @@ def test_noiseless_points_lines_and_sparse_clouds_stay():
                            (len(plane), 3, 3))
     m, _ = surface.surface_positions(lidar, covs, VOXEL)
     assert m is lidar
-    # Voxel means come out of a numba kernel with a float64 dtype that is
-    # not numpy's own object: still returned themselves (no new tree).
+    # Voxel means come out of a numba kernel, whose float64 dtype may be
+    # another object than numpy's own: still returned themselves (no new
+    # tree).
     grid = Cloud(lidar).voxel_downsample(VOXEL / 4, "mean")
-    assert grid.points.dtype is not np.dtype(float)
     assert surface.surface_positions(grid.points, covs[:len(grid)],
                                      VOXEL)[0] is grid.points
     assert surface.shell_thickness(
