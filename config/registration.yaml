@@ -56,8 +56,8 @@
       publish_aligned: false
       # sequential mode: parent frame of the odometry (the base frame's pose at the first cloud); not odom, which wheel odometry or an EKF publishes
       odom_frame: odom_lidar
-      # pairs (clouds in sequential mode) waiting for the registration worker; the newest win, older ones are dropped and counted (pairs_dropped_by_worker)
-      worker_queue: 1
+      # pairs waiting for the registration worker; newest win, older ones are dropped and counted
+      worker_queue: 2
       # largest total size of the clouds waiting to be paired; beyond it the oldest are dropped and counted [MB]
       queue_megabytes: 256.0
       # period of the steady /diagnostics status with the counters (each pair also gets its own) [s]

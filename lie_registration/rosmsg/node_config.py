@@ -50,9 +50,8 @@ class NodeSection(Section):
         "odometry (the base frame's pose at the first cloud); not odom, "
         "which wheel odometry or an EKF publishes")
     worker_queue: Count = Field(
-        1, ge=1, le=1000, description="pairs (clouds in sequential mode) "
-        "waiting for the registration worker; the newest win, older ones "
-        "are dropped and counted (pairs_dropped_by_worker)")
+        2, ge=1, le=1000, description="pairs waiting for the registration "
+        "worker; newest win, older ones are dropped and counted")
     queue_megabytes: Number = Field(
         256.0, ge=1.0, le=1e5, json_schema_extra=unit("MB"),
         description="largest total size of the clouds waiting to be paired; "
