@@ -81,11 +81,6 @@ class GraphSolution:
     drift: dict = field(default_factory=dict)  # drive's node -> (w, s)
 
     @property
-    def rejected(self) -> int:
-        """Return the number of loop edges rejected as outliers."""
-        return int(np.sum(~self.inlier))
-
-    @property
     def variance_factor(self) -> float:
         """
         Return chi-square / redundancy of the kept edges (nan without).

@@ -20,10 +20,9 @@ directory (apps/map.py makes it appear only when complete);
 ``read_map(path)`` reads a directory (or its map.ply) back as a SavedMap.
 """
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Optional
+from typing import Dict
 
 import numpy as np
 
@@ -54,11 +53,6 @@ class SavedMap:
     contexts: np.ndarray          # (n, rings, sectors) scan contexts
     keyframes: np.ndarray         # (n,) bool
     voxel: float                  # the map's voxel (m)
-
-    def crop(self, centre, radius: float) -> Cloud:
-        """Return the map points within ``radius`` of ``centre``."""
-        d2 = np.sum((self.cloud.points - np.asarray(centre)) ** 2, axis=1)
-        return self.cloud.select(np.flatnonzero(d2 <= radius * radius))
 
 
 def stamps_of(builder) -> np.ndarray:
@@ -129,9 +123,3 @@ def read_map(path) -> SavedMap:
     return SavedMap(cloud, places["poses"], places["contexts"],
                     places["keyframes"].astype(bool),
                     float(places["voxel"]))
-
-
-def is_map_directory(path: Optional[str]) -> bool:
-    """Return whether ``path`` holds a map's cloud and places."""
-    return bool(path) and all(os.path.isfile(os.path.join(path, name))
-                              for name in (MAP_CLOUD, PLACES))
