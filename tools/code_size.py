@@ -62,6 +62,7 @@ MODULES = {
     "mapping/__init__.py": ("new", "mapping room"),
     "mapping/closures.py": ("new", "mapping room"),
     "mapping/descriptors.py": ("new", "mapping room"),
+    "mapping/drift.py": ("new", "mapping room: the drives' drift term"),
     "mapping/graph.py": ("new", "mapping room"),
     "mapping/localize.py": ("new", "mapping room"),
     "mapping/mapfile.py": ("new", "mapping room"),
@@ -91,6 +92,8 @@ MODULES = {
     "registration/deskew.py": ("new", "odometry stack (issue 21)"),
     "registration/localmap.py": ("new", "odometry stack (issue 21)"),
     "registration/map_kernels.py": ("new", "odometry stack (issue 21)"),
+    "registration/map_nearest.py": ("new", "odometry stack: map_kernels' "
+                                    "search, moved out of it (issue 20)"),
     "registration/motion.py": ("new", "odometry stack (issue 21)"),
     "registration/odometry.py": ("new", "odometry stack (issue 21)"),
     "registration/odometry_step.py": ("new", "odometry stack (issue 21)"),
