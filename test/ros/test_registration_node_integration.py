@@ -246,17 +246,15 @@ def test_pair_mode_tf_is_a_real_tfmessage_and_parameter_changes_log(
     assert "parameter refused: covariance.origin[1]" in err
 
 
-def test_sequential_node_refuses_a_base_frame_without_a_mount():
+def test_sequential_node_refuses_a_base_frame_without_a_mount(monkeypatch):
     """No tf2_ros, no node.sensor_to_base: an error, not a silent identity."""
     import rclpy
     from rclpy.parameter import Parameter
     from lie_registration.ros.registration_node import RegistrationNode
     pytest.importorskip("std_srvs.srv")
-    try:
-        import tf2_ros  # noqa: F401
-        pytest.skip("tf2_ros is importable: the mount comes from tf")
-    except ImportError:
-        pass
+    # Where tf2_ros is installed the mount would come from tf: the test
+    # plays a machine without it (``import tf2_ros`` raises ImportError).
+    monkeypatch.setitem(sys.modules, "tf2_ros", None)
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     try:
