@@ -17,6 +17,7 @@ from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.mapping import drift
 from lie_registration.mapping.graph import PoseGraph
+from mapping.test_graph import pose_d2
 
 gtsam = pytest.importorskip("gtsam")
 SIGMA = np.array([4.5e-5, 4.5e-5, 4.5e-5, 1e-3, 7.5e-4, 2.6e-4])
@@ -71,11 +72,8 @@ def test_pose_covariances_hold_the_drift():
         g, truth = _drifting_loop(rng)
         sol = g.optimize()
         assert set(sol.drift) == {0}
-        for k in range(5, len(truth), 5):
-            p, t = sol.poses[k], truth[k]
-            e = np.concatenate([so3.log(t.rotation @ p.rotation.T),
-                                t.translation - p.translation])
-            d2.append(e @ np.linalg.solve(p.covariance[:6, :6], e))
+        d2 += [pose_d2(sol.poses[k], truth[k])
+               for k in range(5, len(truth), 5)]
     ratio = np.median(d2) / chi2.median(6)
     assert 0.5 < ratio < 2.0, ratio
 

@@ -68,6 +68,13 @@ def _position_errors(poses, truth):
                      for p, t in zip(poses, truth)])
 
 
+def pose_d2(pose: SimilarityEstimate, truth: SimilarityEstimate) -> float:
+    """Return the pose error's d^2 against its marginal (rotation, translation)."""
+    e = np.concatenate([so3.log(truth.rotation @ pose.rotation.T),
+                        truth.translation - pose.translation])
+    return float(e @ np.linalg.solve(pose.covariance[:6, :6], e))
+
+
 def test_a_two_node_graph_returns_the_edge_covariance():
     """X1 = A Z, A fixed: its marginal is Z's (and the drift's) carried by A."""
     rng = np.random.default_rng(0)
@@ -122,11 +129,7 @@ def test_pose_covariances_are_calibrated():
     for _ in range(40):
         g, truth = _loop_graph(rng, n=30, loops=((0, 29), (3, 25)))
         sol = g.optimize()
-        for k in (10, 20, 29):
-            p, t = sol.poses[k], truth[k]
-            e = np.concatenate([so3.log(t.rotation @ p.rotation.T),
-                                t.translation - p.translation])
-            d2.append(e @ np.linalg.solve(p.covariance[:6, :6], e))
+        d2 += [pose_d2(sol.poses[k], truth[k]) for k in (10, 20, 29)]
     ratio = np.median(d2) / chi2.median(6)
     assert 0.8 < ratio < 1.25, ratio
 
