@@ -18,9 +18,6 @@ try:
 except ImportError:          # pragma: no cover - numba is a dependency
     numba = None
 
-from lie_registration.estimation.threads import (  # noqa: F401
-    single_blas_thread as one_blas_thread)
-
 COMPILED = numba is not None
 
 

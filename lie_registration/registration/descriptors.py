@@ -14,6 +14,7 @@ from typing import Optional
 import numpy as np
 
 from lie_registration.clouds.cloud import Cloud
+from lie_registration.estimation.threads import single_blas_thread
 
 ORIENT = True
 MAX_FEATURES = 6000      # at most this many descriptors per cloud are matched
@@ -103,8 +104,7 @@ def nearest_descriptors(a: np.ndarray, b: np.ndarray, block: int = 512):
     col_best = np.full(len(nb), np.inf, np.float32)
     col_arg = np.zeros(len(nb), np.int64)
     cols_all = np.arange(len(nb))
-    from lie_registration.estimation.robust_kernels import one_blas_thread
-    with one_blas_thread():
+    with single_blas_thread():
         for start in range(0, len(a), block):
             d2 = a32[start:start + block] @ bt
             d2 *= -2.0
