@@ -52,6 +52,19 @@ def sample_noise(rng: np.random.Generator, covs: np.ndarray) -> np.ndarray:
     return np.einsum("nij,nj->ni", chol, rng.normal(size=covs.shape[:-1]))
 
 
+def covariance_agreement(samples: np.ndarray, model: np.ndarray):
+    """
+    Return (relative Frobenius error, its sampling standard error).
+
+    The error is that of the samples' covariance S against the model V; for
+    n Gaussian samples ``E ||S - V||_F^2 = (||V||_F^2 + tr(V)^2) / n``, so a
+    model that holds gives an error of a few standard errors at most.
+    """
+    norm = np.linalg.norm(model)
+    err = np.linalg.norm(np.cov(samples.T) - model) / norm
+    return err, np.sqrt((norm ** 2 + np.trace(model) ** 2) / len(samples)) / norm
+
+
 def shared_data(*parts: str) -> str:
     """
     Return a path in ../shared/data, or skip the test saying why.
