@@ -74,8 +74,7 @@ class GraphSolution:
     poses: List[SimilarityEstimate]        # map <- node, covariance (w,t,s)
     inlier: np.ndarray                     # (edges,) bool: kept edges
     anchors: List[int]                     # the node fixed in each part
-    error_initial: float                   # 1/2 chi-square, kept edges
-    error_final: float
+    error_final: float                     # 1/2 chi-square, kept edges
     iterations: int
     redundancy: int = 0                    # kept equations - unknowns
     drift: dict = field(default_factory=dict)  # drive's node -> (w, s)
@@ -141,11 +140,12 @@ class PoseGraph:
                      anchors: Optional[List[int]] = None,
                      drifts: bool = True):
         """
-        Return (NonlinearFactorGraph, Values) of the edges and anchors.
+        Return (NonlinearFactorGraph, the nodes' Values) of edges, anchors.
 
         ``drifts``: odometry edges of a rigid graph share their drive's
-        drift (drift.py; a Vector value per drive, keyed drift.key(first
-        node of the drive)); without, every edge is a BetweenFactor.
+        drift (drift.py; a Vector per drive, keyed drift.key(first node of
+        the drive), whose values _with_drifts adds); without, every edge is
+        a BetweenFactor.
         """
         import gtsam
         rigid = self.model == "rigid"
@@ -166,9 +166,6 @@ class PoseGraph:
             part = int(drive[e.target])
             graph.add(drift.biased_between(e.target, e.source, part, z,
                                            self.noise_model(e)))
-            if not values.exists(drift.key(part)):
-                values.insert(drift.key(part),
-                              np.zeros(len(drift.DRIFT_SIGMA)))
         # After the edges: factor k is edge k (GNC's weights).
         for part in sorted({int(drive[e.target]) for e in edges
                             if drive is not None and e.kind == "odometry"}):
@@ -284,7 +281,6 @@ class PoseGraph:
             inlier[kept[loops]] = weights[loops] > 0.5
         kept = [e for e, ok in zip(self.edges, inlier) if ok]
         graph, _ = self.factor_graph(kept, anchors)
-        initial = graph.error(values) if kept else 0.0
         lm = gtsam.LevenbergMarquardtOptimizer(
             graph, values, gtsam.LevenbergMarquardtParams())
         values = lm.optimize()
@@ -304,9 +300,10 @@ class PoseGraph:
         rates = {int(p): np.asarray(values.atVector(drift.key(p)))
                  for p in np.unique(self.drives(kept))
                  if values.exists(drift.key(p))}
-        return GraphSolution(poses, inlier, anchors, float(initial),
-                             float(graph.error(values)), int(iterations),
-                             redundancy, rates)
+        return GraphSolution(poses=poses, inlier=inlier, anchors=anchors,
+                             error_final=float(graph.error(values)),
+                             iterations=int(iterations),
+                             redundancy=redundancy, drift=rates)
 
     def _with_drifts(self, values=None):
         """Return the poses (``values`` or the nodes), the drifts at zero."""

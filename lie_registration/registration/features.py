@@ -84,7 +84,6 @@ class GlobalStart:
     estimate: SimilarityEstimate
     matches: np.ndarray       # (M, 2) source / target cloud indices
     inliers: np.ndarray       # (M,) bool, which matches robust kept
-    scale_prior: float
     hypotheses: List[Tuple[float, int]] = field(default_factory=list)
     timing: Dict[str, float] = field(default_factory=dict)
 
@@ -160,8 +159,8 @@ def _global_start_at(source: Cloud, target: Cloud, cfg: RegistrationConfig,
         queue = scale_hypotheses(prior, SCALE_HYPOTHESES, SCALE_FACTOR)
     else:
         queue = [1.0]
-    out = GlobalStart(SimilarityEstimate(), np.zeros((0, 2), int),
-                      np.zeros(0, bool), prior,
+    out = GlobalStart(SimilarityEstimate(), matches=np.zeros((0, 2), int),
+                      inliers=np.zeros(0, bool),
                       timing={"target_features": time.perf_counter() - t0})
     fit = _Fitness(source, target, 2.0 * cfg.preprocess.voxel_size)
     found: List[_Hypothesis] = []

@@ -121,7 +121,6 @@ class PairProblem:
         self.tgt, self.tgt_idx = tgt.cloud, tgt.index
         self.tgt_cov = tgt.pair_cov
         self.source_voxel_scale = 1.0
-        self.prepared_source = src      # as first prepared (at the voxel)
         self._set_source(src)
         timing["association"] = time.perf_counter() - t0
         timing.setdefault("pair_model", 0.0)
