@@ -20,11 +20,11 @@ from dataclasses import dataclass, field
 from typing import List, Optional
 
 from lie_registration.clouds.cloud import Cloud
-from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.registration import defaults
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.errors import RegistrationError
+from lie_registration.registration.motion import scaled_motion
 
 
 @dataclass
@@ -83,7 +83,7 @@ class ScanToScan:
             self._front = KissFrontEnd(cfg)
         # Constant velocity across the frames since the last good one.
         gap = self.index - self._last_good
-        guess = _stretched(self._motion, gap)
+        guess = scaled_motion(self._motion, gap)
         try:
             result = register(cloud, self._last, cfg, initial=guess,
                               front_end=self._front)
@@ -102,18 +102,7 @@ class ScanToScan:
         motion = result.estimate
         self._front.update(guess, motion)
         self._pose = self._pose @ motion
-        self._motion = _stretched(motion, 1.0 / gap)
+        self._motion = scaled_motion(motion, 1.0 / gap)
         self._last, self._last_good = cloud, self.index
         return ScanStep(self._pose, motion, result.status,
                         list(result.reasons))
-
-
-def _stretched(motion: SimilarityEstimate, factor: float
-               ) -> SimilarityEstimate:
-    """Return the motion over ``factor`` times its time: exp(f log)."""
-    if factor == 1:
-        return motion
-    return SimilarityEstimate(
-        rotation=so3.exp(factor * so3.log(motion.rotation)),
-        translation=factor * motion.translation,
-        scale=float(motion.scale ** factor), model=motion.model)
