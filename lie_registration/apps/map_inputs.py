@@ -133,16 +133,8 @@ def _stamps(folder: Path, n: int) -> List[Optional[int]]:
 
 def _bag_drive(path: Path, topic: Optional[str], kind: str,
                out: Input) -> Drive:
-    from lie_registration.rosmsg.bags import (bag_topics, open_reader,
-                                              select_cloud_topics)
-    reader = open_reader(path)
-    try:
-        name = select_cloud_topics(bag_topics(reader), "sequential",
-                                   topic=topic, bag=str(path))[0]
-        count = sum(c.msgcount for c in reader.connections
-                    if c.topic == name)
-    finally:
-        reader.close()
+    from lie_registration.rosmsg.bags import cloud_stream, open_reader
+    name, count = cloud_stream(path, topic)
 
     def clouds():
         from lie_registration.rosmsg.bags import iter_messages

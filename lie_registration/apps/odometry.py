@@ -179,20 +179,12 @@ def _stamps(path: Path, n: int, rate: float) -> np.ndarray:
 
 
 def _bag(path: Path, topic, cfg) -> _Frames:
-    from lie_registration.rosmsg.bags import (bag_topics, iter_messages,
-                                              open_reader,
-                                              select_cloud_topics, typestore)
+    from lie_registration.rosmsg.bags import (cloud_stream, iter_messages,
+                                              open_reader, typestore)
     from lie_registration.rosmsg.pointcloud2 import from_pointcloud2
     from lie_registration.rosmsg.sync import stamp_to_ns
 
-    reader = open_reader(path)
-    try:
-        (name,) = select_cloud_topics(bag_topics(reader), "sequential",
-                                      topic=topic, bag=str(path))
-        count = sum(c.msgcount for c in reader.connections
-                    if c.topic == name)
-    finally:
-        reader.close()
+    name, count = cloud_stream(path, topic)
 
     def items():
         store = typestore()

@@ -162,6 +162,18 @@ def select_cloud_topics(topics: Mapping[str, str], mode: str, *,
                    f"it with --topic")
 
 
+def cloud_stream(path, topic: Optional[str] = None) -> Tuple[str, int]:
+    """Return the bag's sequential-mode cloud topic and its message count."""
+    reader = open_reader(path)
+    try:
+        (name,) = select_cloud_topics(bag_topics(reader), "sequential",
+                                      topic=topic, bag=str(path))
+        return name, sum(c.msgcount for c in reader.connections
+                         if c.topic == name)
+    finally:
+        reader.close()
+
+
 def iter_raw(reader, topics: Sequence[str]
              ) -> Iterator[Tuple[Any, int, bytes]]:
     """
