@@ -246,31 +246,49 @@ def _cloud_qos(reliable):
     return qos_profile_sensor_data
 
 
-class Harness:
-    """Publishers and output subscribers in an rclpy context of their own."""
+class RosDriver:
+    """A node in an rclpy context of its own (the benchmark's side)."""
 
-    def __init__(self, reliable=False):
-        """Create the context, node, publishers and an executor thread."""
+    def __init__(self, name):
+        """Create the context and the node; ``spin`` starts it."""
         import rclpy
-        from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
-        from sensor_msgs.msg import PointCloud2
         self.rclpy = rclpy
         self.context = rclpy.Context()
         rclpy.init(context=self.context,
                    signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node("bench_node_driver",
-                                      context=self.context)
-        self.pub = [self.node.create_publisher(PointCloud2, topic,
-                                               _cloud_qos(reliable))
-                    for topic in ("source/points", "target/points")]
-        self.subs = []
-        self.cond = threading.Condition()
+        self.node = rclpy.create_node(name, context=self.context)
+
+    def spin(self):
+        """Spin the node in an executor thread."""
+        from rclpy.executors import SingleThreadedExecutor
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self.executor.spin,
                                        daemon=True)
         self.thread.start()
+
+    def close(self):
+        """Stop and join the executor, then shut the context down."""
+        self.executor.shutdown()
+        self.thread.join()
+        self.node.destroy_node()
+        self.rclpy.try_shutdown(context=self.context)
+
+
+class Harness(RosDriver):
+    """Publishers and output subscribers in an rclpy context of their own."""
+
+    def __init__(self, reliable=False):
+        """Create the context, node, publishers and an executor thread."""
+        from sensor_msgs.msg import PointCloud2
+        super().__init__("bench_node_driver")
+        self.pub = [self.node.create_publisher(PointCloud2, topic,
+                                               _cloud_qos(reliable))
+                    for topic in ("source/points", "target/points")]
+        self.subs = []
+        self.cond = threading.Condition()
+        self.spin()
 
     def listen(self, prefix, outputs, diagnostics):
         """Subscribe to ``prefix/<output>`` (and /diagnostics); reset."""
@@ -332,13 +350,6 @@ class Harness:
         self.pub[0].publish(source)
         self.pub[1].publish(target)
         return start, time.perf_counter()
-
-    def close(self):
-        """Stop and join the executor, then shut the context down."""
-        self.executor.shutdown()
-        self.thread.join()
-        self.node.destroy_node()
-        self.rclpy.try_shutdown(context=self.context)
 
 
 def start_process(argv, log):

@@ -39,7 +39,7 @@ import time
 import numpy as np
 
 import harness
-from bench_node import (_cloud_qos, serialize, start_load,
+from bench_node import (_cloud_qos, RosDriver, serialize, start_load,
                         start_process, stop_load, stop_process, with_stamp)
 
 from lie_registration.clouds import simulate
@@ -64,23 +64,15 @@ def frames(count: int, azimuth_steps: int = 1152, seed: int = 0):
     return out, points
 
 
-class Driver:
+class Driver(RosDriver):
     """A publisher of ``points`` and a subscriber of the node's odometry."""
 
     def __init__(self):
         """Create a context, the node, and an executor thread."""
-        import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from nav_msgs.msg import Odometry
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.signals import SignalHandlerOptions
         from sensor_msgs.msg import PointCloud2
-        self.rclpy = rclpy
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context,
-                   signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node("bench_sequential_driver",
-                                      context=self.context)
+        super().__init__("bench_sequential_driver")
         self.pub = self.node.create_publisher(PointCloud2, "points",
                                               _cloud_qos(False))
         self.lock = threading.Lock()
@@ -92,11 +84,7 @@ class Driver:
                 Odometry, "registration_node/odom", self._on_odom, 50),
             self.node.create_subscription(
                 DiagnosticArray, "/diagnostics", self._on_diag, 50)]
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self.executor.spin,
-                                       daemon=True)
-        self.thread.start()
+        self.spin()
 
     def _on_odom(self, msg):
         now = time.perf_counter()
@@ -123,13 +111,6 @@ class Driver:
                 return True
             time.sleep(0.05)
         return False
-
-    def close(self):
-        """Stop the executor and shut the context down."""
-        self.executor.shutdown()
-        self.thread.join()
-        self.node.destroy_node()
-        self.rclpy.try_shutdown(context=self.context)
 
 
 def run(data, warmup: int, load: int) -> dict:
