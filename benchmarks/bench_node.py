@@ -79,7 +79,8 @@ import time
 
 import numpy as np
 
-from lie_registration.clouds import simulate
+import peers
+
 from lie_registration.estimation import so3
 from lie_registration.clouds.neighbours import NeighbourIndex
 from lie_registration.registration.correspondence import (
@@ -143,18 +144,6 @@ def _percentiles(values):
 
 
 # -- data ------------------------------------------------------------------
-def make_frames(beams, azimuth_steps, frames, seed=0):
-    """Return (clouds, poses): scans along a drive through one scene."""
-    scene = simulate.urban_scene(seed)
-    rng = np.random.default_rng(seed)
-    poses = [simulate.pose(0.01 * k, (-6.0 + 1.0 * k, 0.05 * k, 1.8))
-             for k in range(frames)]
-    clouds = [simulate.lidar_scan(scene, p, rng, beams=beams,
-                                  azimuth_steps=azimuth_steps,
-                                  frame_id="lidar") for p in poses]
-    return clouds, poses
-
-
 def serialize(cloud, frame_id):
     """Return the CDR bytes of the cloud as a float32 PointCloud2."""
     from rclpy.serialization import serialize_message
@@ -177,7 +166,8 @@ class Pairs:
 
     def __init__(self, beams, azimuth_steps, frames):
         """Simulate the frames and serialize them."""
-        clouds, poses = make_frames(beams, azimuth_steps, frames)
+        clouds, poses = peers.drive_scans(frames, beams=beams,
+                                          azimuth_steps=azimuth_steps)
         self.points = [len(c) for c in clouds]
         self.source = [serialize(c, "lidar") for c in clouds[1:]]
         self.target = [serialize(c, "lidar_previous") for c in clouds[:-1]]
