@@ -367,13 +367,8 @@ def report(name: str, args, payload: dict, text: str,
 
 def pyplot():
     """Return matplotlib.pyplot on the Agg backend, None without it."""
-    try:
-        import matplotlib
-    except ImportError:
-        return None
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
+    from lie_registration.apps.map_plot import pyplot
+    return pyplot()
 
 
 def save_figure(fig, name: str, args, dpi: int = 110,

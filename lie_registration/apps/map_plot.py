@@ -11,7 +11,8 @@ matplotlib nothing is written (``plot_trajectory`` returns False).
 import numpy as np
 
 
-def _pyplot():
+def pyplot():
+    """Return matplotlib.pyplot on the Agg backend, None without it."""
     try:
         import matplotlib
     except ImportError:
@@ -23,7 +24,7 @@ def _pyplot():
 
 def plot_trajectory(builder, path) -> bool:
     """Write the plot of a MapBuilder's trajectories; whether it did."""
-    plt = _pyplot()
+    plt = pyplot()
     if plt is None:
         return False
     after = np.array([p.translation for p in builder.poses])
