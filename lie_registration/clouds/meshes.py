@@ -32,10 +32,9 @@ from lie_registration.clouds import covariance
 from lie_registration.clouds.cloud import Cloud
 from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
+from lie_registration.estimation.sym3 import Covs, Points
 
 KINDS = ("object", "indoor")
-Points = np.ndarray   # (N, 3)
-Covs = np.ndarray     # (N, 3, 3)
 
 
 def _o3d():

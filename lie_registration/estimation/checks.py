@@ -13,9 +13,7 @@ import numpy as np
 
 from lie_registration.errors import LieRegistrationError
 from lie_registration.estimation import check_kernels, kernels
-
-Points = np.ndarray   # (N, 3)
-Covs = np.ndarray     # (N, 3, 3)
+from lie_registration.estimation.sym3 import Covs, Points
 
 MODELS: Dict[str, Tuple[int, ...]] = {
     "rotation": (0, 1, 2),

@@ -13,10 +13,7 @@ import numpy as np
 from lie_registration.estimation.checks import as_points, check_pair
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.problem import finish, Problem
-from lie_registration.estimation.sym3 import centroid
-
-Mat3 = np.ndarray     # (3, 3)
-Points = np.ndarray   # (N, 3)
+from lie_registration.estimation.sym3 import centroid, Mat3, Points
 
 
 def svd_rotation(source: Points, target: Points) -> Mat3:

@@ -19,11 +19,7 @@ import numpy as np
 from lie_registration.estimation import so3
 from lie_registration.estimation.checks import (check_transform,
                                                 EstimationInputError)
-
-Mat3 = np.ndarray     # (3, 3)
-Vec3 = np.ndarray     # (3,)
-Points = np.ndarray   # (N, 3)
-Covs = np.ndarray     # (N, 3, 3)
+from lie_registration.estimation.sym3 import Covs, Mat3, Points, Vec3
 
 
 @dataclass

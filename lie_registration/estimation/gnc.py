@@ -31,10 +31,7 @@ import numpy as np
 
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.similarity import estimate_similarity
-from lie_registration.estimation.sym3 import mahalanobis2
-
-Points = np.ndarray   # (N, 3)
-Covs = np.ndarray     # (N, 3, 3)
+from lie_registration.estimation.sym3 import Covs, mahalanobis2, Points
 
 GNC_FACTOR = 1.4          # mu <- 1.4 mu (the GNC paper's choice)
 _MIN_WEIGHT = 1e-6        # a weight below this drops the pair from the LS

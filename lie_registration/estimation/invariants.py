@@ -36,10 +36,7 @@ from lie_registration.estimation.robust_kernels import (COMPILED,
                                                         log_votes_kernel,
                                                         pair_lengths_kernel,
                                                         vote_counts_kernel)
-from lie_registration.estimation.sym3 import SYM6
-
-Points = np.ndarray   # (N, 3)
-Covs = np.ndarray     # (N, 3, 3)
+from lie_registration.estimation.sym3 import Covs, Points, SYM6
 
 _MIN_LOG_TOLERANCE = 1e-9     # a vote's half-width is never below this
 

@@ -23,13 +23,9 @@ from lie_registration.estimation import degeneracy, kernels, pair_kernels, so3
 from lie_registration.estimation.checks import MODELS
 from lie_registration.estimation.estimate import (pull_back_hessian,
                                                   SimilarityEstimate)
-from lie_registration.estimation.sym3 import (centroid, cross, FULL9, inv_sym,
-                                              kron6, SYM6, sym_matvec)
-
-Mat3 = np.ndarray     # (3, 3)
-Vec3 = np.ndarray     # (3,)
-Points = np.ndarray   # (N, 3)
-Covs = np.ndarray     # (N, 3, 3)
+from lie_registration.estimation.sym3 import (centroid, Covs, cross, FULL9,
+                                              inv_sym, kron6, Mat3, Points,
+                                              SYM6, sym_matvec, Vec3)
 
 
 def _jacobian_basis() -> np.ndarray:
