@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.typesys import get_typestore, Stores
-from rosmsg.test_pointfields import (_Bare, BLOCKS, block_size, CLASSES,
+from rosmsg.test_pointfields import (Bare, BLOCKS, block_size, CLASSES,
                                      FLAVOURS, NUMPY_TYPE, random_values,
                                      RB_CLOUD, RB_FIELD, RB_HEADER, RB_TIME,
                                      spd, TS, unpack)
@@ -92,7 +92,7 @@ def test_write_read_round_trip(cloud, flavour, dtype, layout, block):
 
 
 # ---------------------------------------------------------------------------
-# Writing
+# Specific behaviour
 # ---------------------------------------------------------------------------
 
 @pytest.mark.parametrize("flavour", FLAVOURS)
@@ -176,7 +176,7 @@ def test_write_converts_attribute_byte_order_and_refuses_other_classes():
     back = from_pointcloud2(msg).attributes
     assert back["a"].dtype == np.uint16 and back["b"].dtype == np.float64
     with pytest.raises(TypeError, match="neither an rclpy"):
-        to_pointcloud2(cloud, _Bare)
+        to_pointcloud2(cloud, Bare)
     with pytest.raises(TypeError, match=r"Header\.header"):
         to_pointcloud2(cloud, RB_HEADER)
 

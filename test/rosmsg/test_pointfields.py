@@ -231,7 +231,7 @@ def test_malformed_messages_are_named(flavour, case):
         from_pointcloud2(_xyz_msg(flavour, **kwargs))
 
 
-class _Bare:
+class Bare:
     """An object with arbitrary attributes."""
 
     def __init__(self, **kw):
@@ -240,11 +240,11 @@ class _Bare:
 
 @pytest.mark.parametrize("change,pattern", [
     (dict(header=None), r"no header.frame_id"),
-    (dict(header=_Bare(frame_id=3, stamp=_Bare(sec=0, nanosec=0))),
+    (dict(header=Bare(frame_id=3, stamp=Bare(sec=0, nanosec=0))),
      r"frame_id must be a string"),
-    (dict(header=_Bare(frame_id="", stamp=_Bare(sec="1", nanosec=0))),
+    (dict(header=Bare(frame_id="", stamp=Bare(sec="1", nanosec=0))),
      r"header.stamp.sec must be an integer"),
-    (dict(header=_Bare(frame_id="", stamp=_Bare(sec=1, nanosec=-1))),
+    (dict(header=Bare(frame_id="", stamp=Bare(sec=1, nanosec=-1))),
      r"header.stamp.nanosec must be >= 0"),
     (dict(fields=None), r"fields must be a sequence"),
     (dict(fields=[1]), r"fields\[0\] is not a PointField"),
@@ -263,7 +263,7 @@ def test_malformed_members_are_named(change, pattern):
         setattr(msg, name, value)
     with pytest.raises(CloudFormatError, match=pattern):
         from_pointcloud2(msg)
-    assert not hasattr(_Bare(), "header")
+    assert not hasattr(Bare(), "header")
 
 
 def test_not_a_message():
