@@ -34,6 +34,7 @@ from typing import List
 import numpy as np
 import scipy.linalg
 
+from lie_registration.clouds import covariance
 from lie_registration.estimation import so3
 from lie_registration.estimation.checks import MODELS
 from lie_registration.estimation.estimate import SimilarityEstimate
@@ -125,7 +126,7 @@ def local_shapes(points: np.ndarray, rows: np.ndarray) -> np.ndarray:
     the scan's voxel the neighbours span several of a spinning sensor's
     rings, so a wall is a plane, not the line of one ring.
     """
-    from lie_registration.clouds import covariance, kernels, shape_kernels
+    from lie_registration.clouds import kernels, shape_kernels
     from lie_registration.clouds.neighbours import NeighbourIndex
     k = min(SHAPE_K, len(points))
     nbr, _ = NeighbourIndex(points).knn(points[rows], k)
@@ -152,15 +153,15 @@ def geometric_covariance(terms, rotation: np.ndarray, shapes: np.ndarray,
     facades facing along it, car bodies, trunks and poles do not.
     """
     idx = np.asarray(MODELS[model])
-    values, vectors = np.linalg.eigh(shapes)
-    normal = rotation @ vectors[:, :, 0].T           # (3, n), odom frame
+    values = covariance.eigenvalues3(shapes)
+    normal = covariance.smallest_eigenvector(shapes)[0] @ rotation.T
     plane = (values[:, 0] < THIN * values[:, 1]) & \
         (values[:, 1] >= THIN * values[:, 2])
-    cov = np.linalg.inv(terms.weight)
-    gain = plane / np.einsum("in,nij,jn->n", normal, cov, normal)
-    w = gain[:, None, None] * normal.T[:, :, None] * normal.T[:, None, :]
-    h = terms.scale * np.einsum("nji,njk,nkl->il", terms.jacobian, w,
-                                terms.jacobian)
+    gain = plane / np.einsum("ni,nij,nj->n", normal, terms.covariance,
+                             normal)
+    # sum_a J_a^T (g_a n_a n_a^T) J_a as the outer products of J_a^T n_a.
+    u = np.einsum("nji,nj->ni", terms.jacobian, normal)
+    h = terms.scale * (u.T * gain) @ u
     out = np.zeros((7, 7))
     out[np.ix_(idx, idx)] = np.linalg.pinv(h[np.ix_(idx, idx)],
                                            rcond=1e-12, hermitian=True)

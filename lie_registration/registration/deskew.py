@@ -186,8 +186,8 @@ def deskew_covariance(terms, estimate: SimilarityEstimate, tau: np.ndarray,
                                                         p.shape + (3,))], 2)
     rm = np.einsum("ij,njk->nik", estimate.scale * estimate.rotation, move)
     a = tau[terms.source] / dt
-    g = terms.scale * np.einsum("n,nji,njk,nkl->il", a, terms.jacobian,
-                                terms.weight, rm)
+    jw = np.matmul(terms.jacobian.transpose(0, 2, 1), terms.weight)
+    g = terms.scale * np.einsum("n,nil->il", a, np.matmul(jw, rm))
     idx = np.flatnonzero(np.diag(stiffness))
     resp = np.linalg.inv(stiffness[np.ix_(idx, idx)]) @ g[idx]
     out = np.zeros((7, 7))

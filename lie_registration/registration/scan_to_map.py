@@ -248,6 +248,7 @@ class PairTerms:
     scale: float            # pairs / sample: sums scale to all pairs
     jacobian: np.ndarray    # (n, 3, 7) d e / d(w, t, s), e = m - (sRp + t)
     weight: np.ndarray      # (n, 3, 3) (s^2 R V R^T + V_voxel)^-1
+    covariance: np.ndarray  # (n, 3, 3) s^2 R V R^T + V_voxel
     points: np.ndarray      # (n, 3) the scan points (sensor frame)
 
 
@@ -274,6 +275,5 @@ def pair_terms(reg: MapRegistration, scan: Cloud, lmap: LocalMap,
     jac[:, :, 3:6] = -np.eye(3)
     if est.model == "similarity":
         jac[:, :, 6] = -q
-    weight = np.linalg.inv(est.apply_covariances(scan.covariances[si])
-                           + lmap.covariances[ti])
-    return PairTerms(si, ti, scale, jac, weight, p)
+    cov = est.apply_covariances(scan.covariances[si]) + lmap.covariances[ti]
+    return PairTerms(si, ti, scale, jac, np.linalg.inv(cov), cov, p)
