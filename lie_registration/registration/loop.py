@@ -135,15 +135,15 @@ class LoopState:
 
 
 def associate_and_estimate(prob, current, max_distance, max_iterations,
-                           gated=False) -> LoopState:
+                           gated=False, confirm=2) -> LoopState:
     """
     Alternate symmetric nearest-neighbour pairs, gating and one LM step.
 
     The pair distance starts at KISS-ICP's 3 sigma and follows 3x the RMS
     residual down to ``DISTANCE_FLOOR`` voxels.  The first association is
     not gated unless ``gated`` (``current`` then carries sigma_hat).  Stops
-    when the pair set and the estimate stop changing (or the estimate twice
-    in a row).
+    when the pair set and the estimate stop changing (or the estimate
+    ``confirm`` times in a row).
     """
     cfg, timing = prob.cfg, prob.timing
     floor = DISTANCE_FLOOR * prob.voxel
@@ -191,7 +191,7 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
             state.converged, state.reason = True, ("pairs and estimate "
                                                    "unchanged")
             break
-        if stable >= 2:
+        if stable >= confirm:
             state.converged, state.reason = True, (
                 "estimate unchanged (pair set still changes at the gate "
                 "boundary)")

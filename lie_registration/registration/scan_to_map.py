@@ -43,6 +43,13 @@ from lie_registration.registration.localmap import LocalMap
 # Iterations of the associate-and-estimate loop (a frame starts from the
 # constant-velocity prediction, a few voxels off at most).
 MAX_ITERATIONS = 30
+# The loop first runs on every COARSE_STRIDE-th scan point (scans of at
+# least COARSE_STRIDE * COARSE_POINTS points) until one small step, then on
+# all of them from there with the loop's own stopping rule: the early
+# iterations only bring the frame into its basin, and the fixed point is
+# that of all the points.
+COARSE_STRIDE = 4
+COARSE_POINTS = 500
 # sigma_hat (absolute covariances) above which a frame is suspect.  The
 # voxels' pair covariances model where a partner lies on the surface, not
 # an exact noise: the benchmark drives give 0.95-1.1, a chi-square test
@@ -151,8 +158,21 @@ def align_to_map(scan: Cloud, lmap: LocalMap, guess: SimilarityEstimate,
     """
     t0 = time.perf_counter()
     prob = MapProblem(scan, lmap, cfg, voxel)
-    state = loop.associate_and_estimate(prob, guess, max_distance,
-                                        MAX_ITERATIONS)
+    start, gated, used = guess, False, 0
+    if len(scan) >= COARSE_STRIDE * COARSE_POINTS:
+        # The approach on every COARSE_STRIDE-th point (the scan is in
+        # voxel order: an even thinning), until its first small step.
+        coarse = MapProblem(scan.select(np.arange(0, len(scan),
+                                                  COARSE_STRIDE)),
+                            lmap, cfg, voxel)
+        first = loop.associate_and_estimate(coarse, guess, max_distance,
+                                            MAX_ITERATIONS, confirm=1)
+        start, gated, used = first.estimate, True, first.iterations
+        max_distance = first.max_distance
+        for key, value in coarse.timing.items():
+            prob.timing[key] += value
+    state = loop.associate_and_estimate(prob, start, max_distance,
+                                        max(1, MAX_ITERATIONS - used), gated)
     final = loop.estimate_on(prob, state.pairs, state.estimate)
     return Alignment(prob, state, final, guess,
                      dict(prob.timing, loop=time.perf_counter() - t0))
