@@ -5,7 +5,7 @@ Compiled kernels of a point's neighbourhood shape (numba), each with a twin.
   k-neighbourhood (given as indices from a KD-tree); twin:
   ``covariance.neighbourhood_covariances_numpy``.
 * ``neighbourhood_normals``: the same covariance and the unit eigenvector of
-  its smallest eigenvalue (closed form, as ``covariance.smallest_eigenvector``)
+  its smallest eigenvalue (closed form, as ``estimation.sym3.smallest_eigenvector``)
   with the trace; twin: those two numpy functions in turn.
   ``plane_covariances``: GICP's plane form from the normals; twin:
   ``covariance.plane_covariances_numpy``.
@@ -151,7 +151,7 @@ def neighbourhood_normals(points, neighbours):
 
     The normal is the eigenvector of the smallest eigenvalue of the
     neighbourhood covariance (``neighbourhood_covariances``), by the closed
-    form of ``covariance.smallest_eigenvector``; the trace is the total
+    form of ``estimation.sym3.smallest_eigenvector``; the trace is the total
     spread.
     """
     return _neighbourhood_normals(_c(points), _ci(neighbours))

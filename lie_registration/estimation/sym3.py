@@ -7,6 +7,8 @@ operation then works on every point at once (no Python loop over points).
 ``inv_sym`` inverts by cofactors, ``sym_matvec`` multiplies, ``kron6``
 maps ``vec(V)`` to the entries of ``R V R^T``; ``mahalanobis2`` is
 ``e^T V^-1 e`` for (M, 3) residuals and (M, 3, 3) covariances.
+``eigenvalues3`` and ``smallest_eigenvector`` take (N, 3, 3) stacks: the
+closed form of the characteristic cubic, without LAPACK's per-matrix cost.
 """
 
 import numpy as np
@@ -83,3 +85,80 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([a[1] * b[2] - a[2] * b[1],
                      a[2] * b[0] - a[0] * b[2],
                      a[0] * b[1] - a[1] * b[0]])
+
+
+_EYE = np.eye(3)
+
+
+def _cubic(a: np.ndarray):
+    """
+    Return (q, p, phi) of stacked symmetric 3x3: ``l = q + 2 p cos(phi + 2 pi k / 3)``.
+
+    The trigonometric solution of the characteristic cubic (k = 0 the
+    largest eigenvalue, k = 1 the smallest).
+    """
+    q = np.trace(a, axis1=1, axis2=2) / 3.0
+    off = a[:, 0, 1] ** 2 + a[:, 0, 2] ** 2 + a[:, 1, 2] ** 2
+    diag = ((a[:, 0, 0] - q) ** 2 + (a[:, 1, 1] - q) ** 2
+            + (a[:, 2, 2] - q) ** 2)
+    p = np.sqrt((diag + 2.0 * off) / 6.0)
+    safe = np.where(p > 0, p, 1.0)
+    b = (a - q[:, None, None] * _EYE) / safe[:, None, None]
+    det = (b[:, 0, 0] * (b[:, 1, 1] * b[:, 2, 2] - b[:, 1, 2] * b[:, 1, 2])
+           - b[:, 0, 1] * (b[:, 0, 1] * b[:, 2, 2] - b[:, 1, 2] * b[:, 0, 2])
+           + b[:, 0, 2] * (b[:, 0, 1] * b[:, 1, 2] - b[:, 1, 1] * b[:, 0, 2]))
+    return q, p, np.arccos(np.clip(det / 2.0, -1.0, 1.0)) / 3.0
+
+
+def eigenvalues3(covs: np.ndarray) -> np.ndarray:
+    """
+    Return the (N, 3) eigenvalues of stacked symmetric 3x3, ascending.
+
+    Closed form (``_cubic``), without LAPACK's per-matrix overhead
+    (``np.linalg.eigvalsh`` is ten times slower on thousands of 3x3); at
+    a double eigenvalue good to about 1e-8 of the largest.
+    """
+    q, p, phi = _cubic(covs)
+    largest = q + 2.0 * p * np.cos(phi)
+    smallest = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    return np.stack([smallest, 3.0 * q - largest - smallest, largest],
+                    axis=1)
+
+
+def smallest_eigenvector(covs: np.ndarray):
+    """
+    Return (unit eigenvector of the smallest eigenvalue, trace) per matrix.
+
+    Vectorized closed form for symmetric 3x3: the smallest eigenvalue by
+    the trigonometric solution of the characteristic cubic, the vector as
+    the largest cross product of two rows of ``C - lambda I`` (which span
+    the plane orthogonal to it).  Where the two smallest eigenvalues
+    coincide (a line, or isotropic spread) any vector orthogonal to the
+    dominant row is an eigenvector, and one such is returned.
+    """
+    a = covs
+    q, p, phi = _cubic(a)
+    smallest = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    m = a - smallest[:, None, None] * _EYE
+    rows = (m[:, 0], m[:, 1], m[:, 2])
+    cands = np.stack([np.cross(rows[0], rows[1]), np.cross(rows[0], rows[2]),
+                      np.cross(rows[1], rows[2])], axis=1)
+    norms = np.linalg.norm(cands, axis=2)
+    best = np.argmax(norms, axis=1)
+    vec = cands[np.arange(len(a)), best]
+    size = norms[np.arange(len(a)), best]
+    scale = np.max(np.abs(m.reshape(-1, 9)), axis=1)
+    weak = ~(size > 1e-10 * np.maximum(scale, 1e-300) ** 2)
+    if np.any(weak):
+        # rank(C - lambda I) <= 1: orthogonal to its dominant row.
+        mw = m[weak]
+        row = mw[np.arange(len(mw)), np.argmax(np.linalg.norm(mw, axis=2),
+                                               axis=1)]
+        helper = np.where(np.abs(row[:, :1]) < 0.9, [[1.0, 0.0, 0.0]],
+                          [[0.0, 1.0, 0.0]])
+        alt = np.cross(row, helper)
+        alt_norm = np.linalg.norm(alt, axis=1)
+        alt = np.where(alt_norm[:, None] > 0, alt, [[0.0, 0.0, 1.0]])
+        vec[weak] = alt
+    vec /= np.linalg.norm(vec, axis=1, keepdims=True)
+    return vec, 3.0 * q

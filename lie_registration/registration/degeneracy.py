@@ -34,8 +34,7 @@ from typing import List
 import numpy as np
 import scipy.linalg
 
-from lie_registration.clouds import covariance
-from lie_registration.estimation import so3
+from lie_registration.estimation import so3, sym3
 from lie_registration.estimation.checks import MODELS
 from lie_registration.estimation.estimate import SimilarityEstimate
 
@@ -126,7 +125,7 @@ def local_shapes(points: np.ndarray, rows: np.ndarray) -> np.ndarray:
     the scan's voxel the neighbours span several of a spinning sensor's
     rings, so a wall is a plane, not the line of one ring.
     """
-    from lie_registration.clouds import kernels, shape_kernels
+    from lie_registration.clouds import covariance, kernels, shape_kernels
     from lie_registration.clouds.neighbours import NeighbourIndex
     k = min(SHAPE_K, len(points))
     nbr, _ = NeighbourIndex(points).knn(points[rows], k)
@@ -153,8 +152,8 @@ def geometric_covariance(terms, rotation: np.ndarray, shapes: np.ndarray,
     facades facing along it, car bodies, trunks and poles do not.
     """
     idx = np.asarray(MODELS[model])
-    values = covariance.eigenvalues3(shapes)
-    normal = covariance.smallest_eigenvector(shapes)[0] @ rotation.T
+    values = sym3.eigenvalues3(shapes)
+    normal = sym3.smallest_eigenvector(shapes)[0] @ rotation.T
     plane = (values[:, 0] < THIN * values[:, 1]) & \
         (values[:, 1] >= THIN * values[:, 2])
     gain = plane / np.einsum("ni,nij,nj->n", normal, terms.covariance,

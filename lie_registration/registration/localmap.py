@@ -151,16 +151,21 @@ class LocalMap:
             self._rebuild()
         return removed
 
-    def nearest(self, queries: np.ndarray, max_distance: float):
+    def nearest(self, queries: np.ndarray, max_distance: float,
+                cache=None, rows=None):
         """
         Return (voxel (Q,) or -1, squared distance (Q,)) of each query.
 
         The voxel is the valid one with the nearest mean within
         max_distance, among the voxels the query's ball touches (its cell
         and at most one more each way; two for far distances).
+        ``cache`` (map_nearest.SearchCache) and ``rows`` (the queries'
+        numbers in it): answered from earlier look-ups where that is exact
+        (the map must not have changed since).
         """
         if _switch.ENABLED:
-            return map_nearest.nearest(self._s, queries, max_distance)
+            return map_nearest.nearest(self._s, queries, max_distance,
+                                       cache, rows)
         return nearest_numpy(self._s, queries, max_distance)
 
     @property

@@ -13,6 +13,16 @@ the 27 (or 125) instead of all, with the same answer (ties go to the
 first cell in the box's order, as in the twin).  Each lookup reads one row
 of ``cells`` (key, valid, mean: one cache line), since the lookups of a
 query scatter over the map.
+
+``SearchCache`` keeps, per query of a registration (the map does not
+change during one), the nearest mean of the cube of cells its search
+spans and a lower bound on the distance of every other mean there
+(``_cube``: the cells within MARGIN voxels beyond the nearest are
+searched too).  A query that stays in its cell and moves by delta keeps
+its nearest while ``2 delta`` is below the bound's lead; then one
+distance answers it, the same answer as the search (``nearest``), which
+runs for the others.  The loop's last iterations and the uncertainty's
+association move the queries by millimetres: most are answered so.
 """
 
 import math
@@ -24,6 +34,11 @@ from lie_registration.estimation.kernels import _c, jit
 from lie_registration.registration.map_kernels import (empty_state,
                                                        find_cell, insert)
 
+# A looked-up query also bounds the means within this many voxels beyond
+# its nearest (SearchCache): the room it may move and keep its answer.
+MARGIN = 0.25
+# Rounding room (voxels) of a kept answer's lead over the others.
+EPSILON = 1e-9
 # Pair distances beyond this many voxels search two cells each way.
 FAR_DISTANCE = 1.5
 # A voxel's mean lies in its cell up to rounding (the key is the floor of
@@ -56,6 +71,16 @@ def _gap(x, k, voxel):
 
 
 @jit
+def _mean_d2(table, cells, kx, ky, kz, mask, x, y, z):
+    """Return (the valid voxel of cell k or -1, its mean's d2 from x)."""
+    g = find_cell(table, cells, float(kx), float(ky), float(kz), mask)
+    if g < 0 or cells[g, 3] == 0.0:
+        return -1, np.inf
+    return g, ((cells[g, 4] - x) ** 2 + (cells[g, 5] - y) ** 2
+               + (cells[g, 6] - z) ** 2)
+
+
+@jit
 def _search(table, cells, x, y, z, b, limit, mask, voxel, own):
     """
     Return (voxel or -1, d2) of the nearest valid mean in box ``b``.
@@ -67,11 +92,8 @@ def _search(table, cells, x, y, z, b, limit, mask, voxel, own):
     ny, nz = b[4] - b[1] + 1, b[5] - b[2] + 1
     found, found_d2, found_at = -1, np.inf, 1 << 62
     bound = limit
-    g = find_cell(table, cells, float(own[0]), float(own[1]),
-                  float(own[2]), mask)
-    if g >= 0 and cells[g, 3] != 0.0:
-        d2 = ((cells[g, 4] - x) ** 2 + (cells[g, 5] - y) ** 2
-              + (cells[g, 6] - z) ** 2)
+    g, d2 = _mean_d2(table, cells, own[0], own[1], own[2], mask, x, y, z)
+    if g >= 0:
         if d2 <= limit:
             found, found_d2 = g, d2
             found_at = ((own[0] - b[0]) * ny + own[1] - b[1]) * nz + \
@@ -89,12 +111,9 @@ def _search(table, cells, x, y, z, b, limit, mask, voxel, own):
                 if gy + _gap(z, kz, voxel) > bound or (
                         kx == own[0] and ky == own[1] and kz == own[2]):
                     continue
-                g = find_cell(table, cells, float(kx), float(ky),
-                              float(kz), mask)
-                if g < 0 or cells[g, 3] == 0.0:
+                g, d2 = _mean_d2(table, cells, kx, ky, kz, mask, x, y, z)
+                if g < 0:
                     continue
-                d2 = ((cells[g, 4] - x) ** 2 + (cells[g, 5] - y) ** 2
-                      + (cells[g, 6] - z) ** 2)
                 at = ((kx - b[0]) * ny + ky - b[1]) * nz + kz - b[2]
                 if d2 <= limit and (d2 < found_d2 or (d2 == found_d2
                                                       and at < found_at)):
@@ -111,21 +130,140 @@ def _nearest(table, cells, queries, voxel, max_distance, reach, mask):
     limit = max_distance * max_distance
     inv_voxel = 1.0 / voxel
     for i in range(q):
-        x, y, z = queries[i, 0], queries[i, 1], queries[i, 2]
-        b = _box(x, y, z, inv_voxel, max_distance, reach)
-        own = (math.floor(x * inv_voxel), math.floor(y * inv_voxel),
-               math.floor(z * inv_voxel))
+        x, y, z, b, own = _query(queries, i, inv_voxel, max_distance, reach)
         best[i], best_d2[i] = _search(table, cells, x, y, z, b, limit,
                                       mask, voxel, own)
     return best, best_d2
 
 
-def nearest(state, queries, max_distance):
-    """Return (voxel (Q,) or -1, squared distance (Q,)) of each query."""
+@jit
+def _query(queries, i, inv_voxel, max_distance, reach):
+    """Return query i's coordinates, its box (``_box``) and its own cell."""
+    x, y, z = queries[i, 0], queries[i, 1], queries[i, 2]
+    own = (math.floor(x * inv_voxel), math.floor(y * inv_voxel),
+           math.floor(z * inv_voxel))
+    return x, y, z, _box(x, y, z, inv_voxel, max_distance, reach), own
+
+
+def nearest(state, queries, max_distance, cache=None, rows=None):
+    """
+    Return (voxel (Q,) or -1, squared distance (Q,)) of each query.
+
+    ``cache``: a SearchCache of the registration's queries, ``rows`` the
+    queries' numbers in it (None: 0..Q-1); the answers are the same.
+    """
     s = state
-    return _nearest(s.table, s.cells, _c(queries), s.voxel,
-                    float(max_distance), reach(max_distance, s.voxel),
-                    np.uint64(len(s.table) - 1))
+    mask = np.uint64(len(s.table) - 1)
+    r = reach(max_distance, s.voxel)
+    if cache is None:
+        return _nearest(s.table, s.cells, _c(queries), s.voxel,
+                        float(max_distance), r, mask)
+    rows = (np.arange(len(queries)) if rows is None
+            else np.ascontiguousarray(rows, dtype=np.int64))
+    c = cache
+    return _nearest_cached(s.table, s.cells, _c(queries), rows, s.voxel,
+                           float(max_distance), r, mask, MARGIN * s.voxel,
+                           c.base, c.key, c.found, c.found_d, c.bound)
+
+
+class SearchCache:
+    """Each query's last look-up: where, its cell and reach, its answer."""
+
+    def __init__(self, num_queries: int):
+        """Room for queries 0..num_queries-1, none looked up yet."""
+        self.base = np.zeros((num_queries, 3))
+        self.key = np.full((num_queries, 4), -1, dtype=np.int64)
+        self.found = np.full(num_queries, -1, dtype=np.int64)
+        self.found_d = np.full(num_queries, np.inf)
+        self.bound = np.zeros(num_queries)
+
+
+@jit
+def _cube(table, cells, x, y, z, own, r, mask, voxel, margin):
+    """
+    Return (nearest valid voxel of the cube or -1, its d2, bound).
+
+    The cube: the cells within ``r`` of ``own``, own first, ties to the
+    first in the box's order (as ``_search``).  ``bound``: no other valid
+    mean of the cube is nearer than it (the second nearest of the cells
+    looked at, or nearest + margin: a cell is skipped when its slab lies
+    beyond that).
+    """
+    n = 2 * r + 1
+    found, found_d, found_d2, found_at = -1, np.inf, np.inf, 1 << 62
+    second = np.inf
+    for pass_ in range(2):
+        for kx in range(own[0] - r, own[0] + r + 1):
+            gx = _gap(x, kx, voxel)
+            for ky in range(own[1] - r, own[1] + r + 1):
+                gy = gx + _gap(y, ky, voxel)
+                for kz in range(own[2] - r, own[2] + r + 1):
+                    is_own = kx == own[0] and ky == own[1] and kz == own[2]
+                    if is_own != (pass_ == 0):
+                        continue
+                    reach_ = found_d + margin
+                    if gy + _gap(z, kz, voxel) > reach_ * reach_:
+                        continue
+                    g, d2 = _mean_d2(table, cells, kx, ky, kz, mask, x, y,
+                                     z)
+                    if g < 0:
+                        continue
+                    at = ((kx - own[0] + r) * n + ky - own[1] + r) * n + \
+                        kz - own[2] + r
+                    if d2 < found_d2 or (d2 == found_d2 and at < found_at):
+                        second = min(second, found_d)
+                        found, found_d2, found_at = g, d2, at
+                        found_d = math.sqrt(d2)
+                    else:
+                        second = min(second, math.sqrt(d2))
+    return found, found_d, min(second, found_d + margin)
+
+
+@jit
+def _in_box(cells, g, b):
+    return (b[0] <= cells[g, 0] <= b[3] and b[1] <= cells[g, 1] <= b[4]
+            and b[2] <= cells[g, 2] <= b[5])
+
+
+@jit
+def _nearest_cached(table, cells, queries, rows, voxel, max_distance,
+                    reach_, mask, margin, base, key, found, found_d, bound):
+    q = queries.shape[0]
+    best = np.full(q, -1, dtype=np.int64)
+    best_d2 = np.full(q, np.inf)
+    limit = max_distance * max_distance
+    inv_voxel = 1.0 / voxel
+    for i in range(q):
+        x, y, z, b, own = _query(queries, i, inv_voxel, max_distance,
+                                 reach_)
+        k = rows[i]
+        same = (key[k, 3] == reach_ and key[k, 0] == own[0]
+                and key[k, 1] == own[1] and key[k, 2] == own[2])
+        delta = math.sqrt((x - base[k, 0]) ** 2 + (y - base[k, 1]) ** 2
+                          + (z - base[k, 2]) ** 2)
+        if not (same and (found[k] < 0 or 2.0 * delta + EPSILON * voxel
+                          < bound[k] - found_d[k])):
+            g, d, lead = _cube(table, cells, x, y, z, own, reach_, mask,
+                               voxel, margin)
+            base[k, 0], base[k, 1], base[k, 2] = x, y, z
+            key[k, 0], key[k, 1], key[k, 2], key[k, 3] = \
+                own[0], own[1], own[2], reach_
+            found[k], found_d[k], bound[k] = g, d, lead
+        g = found[k]
+        if g < 0:
+            continue
+        d2 = ((cells[g, 4] - x) ** 2 + (cells[g, 5] - y) ** 2
+              + (cells[g, 6] - z) ** 2)
+        if d2 > limit:
+            continue                # every other mean is farther still
+        if _in_box(cells, g, b):
+            best[i], best_d2[i] = g, d2
+            continue
+        # Within the distance but in a cell the search leaves out (a mean
+        # rounded onto the box's face): the search decides.
+        best[i], best_d2[i] = _search(table, cells, x, y, z, b, limit,
+                                      mask, voxel, own)
+    return best, best_d2
 
 
 def reach(max_distance: float, voxel: float) -> int:

@@ -70,7 +70,7 @@ NOISE_VOXELS = 2.0
 INITIAL_THRESHOLD_VOXELS = 2.0
 # The stiffness of association is measured on every this many frames and
 # carried over between them (scan_to_map.carried_stiffness).
-STIFFNESS_EVERY = 5
+STIFFNESS_EVERY = 10
 # A time gap this many times the last one (clouds skipped) starts from
 # KISS-ICP's alignment, as the second cloud of a sequence does.
 GAP = 1.5

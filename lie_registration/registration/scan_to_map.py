@@ -34,7 +34,8 @@ from lie_registration.clouds.cloud import Cloud
 from lie_registration.estimation import so3
 from lie_registration.estimation.checks import MODELS
 from lie_registration.estimation.estimate import SimilarityEstimate
-from lie_registration.registration import defaults, loop, pipeline, verdict
+from lie_registration.registration import (defaults, loop, map_nearest,
+                                           pipeline, verdict)
 from lie_registration.registration.association import Pairs
 from lie_registration.registration.correspondence import (gate,
                                                           GATING_PROBABILITY)
@@ -86,8 +87,16 @@ class _Points:
 class MapProblem:
     """A scan and the map, as the pipeline's stages read a cloud pair."""
 
-    def __init__(self, scan: Cloud, lmap: LocalMap, cfg, voxel: float):
-        """Pair ``scan`` (sensor frame, covariances) with ``lmap``."""
+    def __init__(self, scan: Cloud, lmap: LocalMap, cfg, voxel: float,
+                 cached: bool = True):
+        """
+        Pair ``scan`` (sensor frame, covariances) with ``lmap``.
+
+        ``cached``: keep each scan point's last search of the map
+        (map_nearest.SearchCache) for the associations of all the scan's
+        points; worth it where they move by millimetres between them
+        (the loop's last iterations, the uncertainty), not for the approach.
+        """
         self.src = scan
         self.src_cov = scan.covariances
         self.lmap = lmap
@@ -97,6 +106,8 @@ class MapProblem:
         self.voxel = voxel
         self.absolute = scan.covariance_kind == "absolute"
         self.timing = {"association": 0.0, "estimation": 0.0}
+        # The map stays as it is while the scan registers.
+        self.cache = map_nearest.SearchCache(len(scan)) if cached else None
 
     def associate(self, est: SimilarityEstimate, max_distance: float,
                   inflation: float, mapped=None, subsets=(None, None)
@@ -117,7 +128,8 @@ class MapProblem:
             pts = est.apply(self.src.points[query]) if mapped is None \
                 else mapped[query]
             cov = self.src_cov[query]
-        voxel, _ = self.lmap.nearest(pts, max_distance)
+        voxel, _ = self.lmap.nearest(pts, max_distance, self.cache
+                                     if query is None else None)
         local = np.flatnonzero(voxel >= 0)
         pairs = Pairs(local, voxel[local])
         if np.isfinite(inflation) and len(local):
@@ -164,7 +176,7 @@ def align_to_map(scan: Cloud, lmap: LocalMap, guess: SimilarityEstimate,
         # voxel order: an even thinning), until its first small step.
         coarse = MapProblem(scan.select(np.arange(0, len(scan),
                                                   COARSE_STRIDE)),
-                            lmap, cfg, voxel)
+                            lmap, cfg, voxel, cached=False)
         first = loop.associate_and_estimate(coarse, guess, max_distance,
                                             MAX_ITERATIONS, confirm=1)
         start, gated, used = first.estimate, True, first.iterations

@@ -22,7 +22,8 @@ from lie_registration.clouds.cloud import (Cloud, group_sums_numpy,
                                            voxel_groups_numpy)
 from lie_registration.clouds.covariance import (
     neighbourhood_covariances_numpy, plane_covariances_numpy,
-    range_bearing_numpy, smallest_eigenvector)
+    range_bearing_numpy)
+from lie_registration.estimation.sym3 import smallest_eigenvector
 from lie_registration.clouds.neighbours import NeighbourIndex
 from lie_registration.estimation import check_kernels, checks, pair_kernels
 from lie_registration.estimation import kernels as ek

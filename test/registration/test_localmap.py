@@ -89,6 +89,39 @@ def test_the_pruned_search_breaks_ties_as_the_twin(monkeypatch):
     assert np.all(m.nearest(means, 0.2)[1] == 0.0)
 
 
+def test_kept_searches_give_the_searchs_answers(monkeypatch):
+    """
+    A kept search answers as a fresh search does, bit for bit.
+
+    Queries that move, shrink and widen their distance (one and two cells
+    each way), a subset at a time, ties at midpoints and queries at means.
+    """
+    m = _build(np.random.default_rng(10), False, monkeypatch)
+    means, _ = m.gaussians()
+    rng = np.random.default_rng(11)
+    a, b = means[rng.choice(len(means), 200)], means[rng.choice(
+        len(means), 200)]
+    queries = np.concatenate([0.5 * (a + b), means[:200],
+                              rng.uniform(-7, 7, (1600, 3))])
+    cache = map_nearest.SearchCache(len(queries))
+    kept = 0
+    for it in range(24):
+        queries = queries + rng.normal(0.0, (0.1, 0.01, 0.001)[it % 3], 3)
+        distance = (0.3, 0.9, 1.3, 1.9)[it % 4]
+        rows = None if it % 5 else np.sort(rng.choice(len(queries), 500,
+                                                      replace=False))
+        q = queries if rows is None else queries[rows]
+        before = cache.base.copy()
+        got = m.nearest(q, distance, cache, rows)
+        want = m.nearest(q, distance)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+        asked = np.arange(len(queries)) if rows is None else rows
+        kept += np.count_nonzero(np.all(cache.base[asked] == before[asked],
+                                        axis=1))
+    assert kept > 5 * len(queries)        # many answers from the cache
+
+
 def test_a_voxel_keeps_its_first_points_only():
     m = LocalMap(1.0, MIN_POINTS + 2, 100.0)
     first = np.array([[0.2, 0.2, 0.2], [0.4, 0.2, 0.2], [0.2, 0.4, 0.2],

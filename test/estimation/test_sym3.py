@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from lie_registration.clouds import covariance as cov
+from lie_registration.estimation import sym3
 
 
 def test_eigenvalues3_match_lapack_on_planes_lines_and_balls(rng):
@@ -20,7 +20,7 @@ def test_eigenvalues3_match_lapack_on_planes_lines_and_balls(rng):
         np.tile([1e-4, 1e-4, 1.0], (100, 1)),           # a line
         np.tile([2.0, 2.0, 2.0], (100, 1))])            # a ball
     covs = np.einsum("nij,nj,nkj->nik", q, spectra, q)
-    got = cov.eigenvalues3(covs)
+    got = sym3.eigenvalues3(covs)
     want = np.linalg.eigvalsh(covs)
     np.testing.assert_allclose(got, want, rtol=0, atol=3e-8)
     general = np.abs(got[:300] - want[:300]).max()
