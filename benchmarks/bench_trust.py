@@ -12,8 +12,9 @@ target sampled and noised independently (never the same points moved):
   A result is right when rotation < 2 deg, translation < 2 % of the extent
   and scale < 1 %.  Targets: >= 95 % of wrong results not "ok", <= 5 % of
   right results "failed".
-* ``calibration``: >= 100 Monte Carlo trials per cloud kind with a fixed
-  true transform and a new sampling and noise each trial: the median
+* ``calibration``: >= 100 Monte Carlo trials per cloud kind (the street
+  scanned with 16 and with 64 beams) with a fixed true transform and a
+  new sampling and noise each trial: the median
   Mahalanobis d^2 of the error under ``estimate.covariance`` (7 dof) and
   under the node's PoseWithCovariance (6 dof, ROS order) against the
   chi-square median (target: within [0.5, 2] x).
@@ -56,6 +57,9 @@ from lie_registration.registration.pipeline import (register,
 from lie_registration.rosmsg.messages import pose_covariance, ROS_ORDER
 
 KINDS = ("object", "indoor", "street", "kitti")
+# The simulated street kinds and their scanners' beams (calibration: the
+# 64-beam street draws the 16-beam one's poses).
+STREETS = {"street": 16, "street64": 64}
 RIGHT = {"rotation_deg": 2.0, "translation": 0.02, "scale": 0.01}
 
 
@@ -74,8 +78,8 @@ class Kitti:
         self.extent = float(np.linalg.norm(np.ptp(self.target.points, 0)))
 
 
-def street_pair(rng, seed: int):
-    """Two simulated 16-beam scans of one street, poses 1-2 m apart."""
+def street_pair(rng, seed: int, beams: int = 16):
+    """Two simulated scans of one street (16 beams), poses 1-2 m apart."""
     yaw = rng.uniform(-0.1, 0.1)
     tgt_pose = simulate.pose(yaw, (rng.uniform(1.0, 2.0),
                                    rng.uniform(-0.4, 0.4), 1.8),
@@ -84,7 +88,7 @@ def street_pair(rng, seed: int):
                              (rng.uniform(-0.3, 0.3), 0.0, 1.8))
     src, tgt, truth = simulate.lidar_pair(seed, source_pose=src_pose,
                                           target_pose=tgt_pose,
-                                          outlier_fraction=0.05)
+                                          outlier_fraction=0.05, beams=beams)
     return src, tgt, truth
 
 
@@ -113,8 +117,8 @@ def make_case(kind: str, rng, truth_motion: SimilarityEstimate,
         if not keep_covariances:
             src, tgt = Cloud(src.points), Cloud(tgt.points)
         return src, tgt, truth_motion, extent, SimilarityEstimate()
-    if kind == "street":
-        src, tgt, truth = street_pair(rng, seed)
+    if kind in STREETS:
+        src, tgt, truth = street_pair(rng, seed, STREETS[kind])
         src, tgt = Cloud(src.points), Cloud(tgt.points)
         extent = 100.0
     else:
@@ -227,8 +231,9 @@ def basin_summary(records) -> dict:
 def calibration(runs: int, kitti: Kitti, seed: int = 200) -> dict:
     """Monte Carlo of the reported covariances (module doc)."""
     out = {}
-    for kind in ("object", "indoor", "street"):
-        rng = np.random.default_rng(seed + KINDS.index(kind))
+    for kind in ("object", "indoor", "street", "street64"):
+        rng = np.random.default_rng(seed + KINDS.index(
+            "street" if kind in STREETS else kind))
         noise = 0.003
         ext = (meshes.extent(_MESHES.setdefault(kind, meshes.mesh(kind)))
                if kind in meshes.KINDS else 100.0)

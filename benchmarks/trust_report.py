@@ -6,7 +6,8 @@ calibration, scale, accuracy) in the harness's units, for harness.report.
 """
 
 KIND_NAMES = {"object": "object", "indoor": "room",
-              "street": "street (simulated)", "kitti": "KITTI pair",
+              "street": "street (simulated, 16 beams)",
+              "street64": "street (simulated, 64 beams)", "kitti": "KITTI pair",
               "all": "**all**"}
 
 

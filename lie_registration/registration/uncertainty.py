@@ -23,10 +23,14 @@ by 4-50x on sampled surfaces (measured: benchmarks/bench_trust.py):
 2. **Residuals are correlated.**  Neighbouring pairs share a stretch of
    surface and its sampling; the spread of ``sum_a psi_a`` is measured by
    grouping the pairs in cells of a coarse grid over the target and taking
-   ``B = C/(C-1) sum_c G_c G_c^T`` (estimation/sandwich.py).
+   ``B = C/(C-1) sum_c G_c G_c^T`` (estimation/sandwich.py), plus what
+   the tilt of the pair model's fitted normals adds where pairs reach
+   across a sparse sampling (the rings of a spinning LiDAR).
 
-The covariance is ``A^-1 B A^-T``: the sandwich of an M-estimator with the
-association inside its estimating equation.  It is what ``estimate.
+The covariance is ``A^-1 B A^-T + b b^T``: the sandwich of an M-estimator
+with the association inside its estimating equation, and the square of
+the displacement b by the pull of the pairs' along-surface offsets, a bias
+no spread shows (both terms: sampling_terms.py).  It is what ``estimate.
 covariance`` and the node's PoseWithCovariance carry; the ML covariance
 given the pairs stays in ``RegistrationResult.covariance_given_pairs``.
 When A is not positive definite the estimate is not a stable fixed point
@@ -43,6 +47,8 @@ from lie_registration.estimation import so3
 from lie_registration.estimation.checks import MODELS
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.sandwich import pair_gradients
+from lie_registration.registration.sampling_terms import (
+    held_displacement, SamplingTerms, TILT_CELL)
 
 # Stiffness left by re-association is floored at this fraction of H's.
 MIN_STIFFNESS = 0.01
@@ -67,6 +73,7 @@ class Uncertainty:
     stable: bool                     # A's symmetric part positive definite
     stiffness_ratio: float           # min eig of L^-1 A L^-T, H = L L^T
     newton_step: np.ndarray          # (7,) -A^-1 g: to the fixed point
+    bias: Optional[np.ndarray] = None  # (7,) sampling_terms' b, in the cov
 
 
 def grid_groups(points: np.ndarray, cell: float) -> np.ndarray:
@@ -139,7 +146,11 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
     labels = grid_groups(target[pairs[1]], cell)
     count = int(labels.max()) + 1 if len(labels) else 0
     sums = gradient(estimate, pairs, labels, count)[idx]
-    meat = (sums @ sums.T) * (count / max(count - 1.0, 1.0))
+    terms = SamplingTerms(source, target, source_cov, target_cov, estimate,
+                          pairs)
+    tilt = grid_groups(target[pairs[1]], TILT_CELL * voxel)
+    meat = (sums @ sums.T) * (count / max(count - 1.0, 1.0)) + \
+        terms.tilt_meat(tilt, count and int(tilt.max()) + 1)[np.ix_(idx, idx)]
     h = hessian[np.ix_(idx, idx)]
     if stiffness is not None:
         stiff = stiffness
@@ -157,11 +168,14 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
     stable = ratio > 0
     a_inv = np.linalg.inv(a)
     cov = np.zeros((7, 7))
+    bias = _bias(terms, a, idx, _steps(source, estimate, voxel))
     sub = a_inv @ meat @ a_inv
-    cov[np.ix_(idx, idx)] = 0.5 * (sub + sub.T)
+    cov[np.ix_(idx, idx)] = 0.5 * (sub + sub.T) + np.outer(bias, bias)
     newton = np.zeros(7)
     newton[idx] = -a_inv @ sums.sum(axis=1)
-    return Uncertainty(cov, stiff, count, stable, ratio, newton)
+    bias_full = np.zeros(7)
+    bias_full[idx] = bias
+    return Uncertainty(cov, stiff, count, stable, ratio, newton, bias_full)
 
 
 def _stiffness(source, target, estimate, associate, gradient, idx, voxel,
@@ -177,11 +191,7 @@ def _stiffness(source, target, estimate, associate, gradient, idx, voxel,
     # The loss of stiffness is a ratio on the ungated subsample, applied to
     # the H of the gated pairs.
     base = associate(estimate, subsets, False)
-    # Steps: half a voxel of motion at the source's RMS radius.
-    radius = float(np.sqrt(np.mean(np.sum(source ** 2, axis=1))))
-    radius = max(radius * estimate.scale, voxel)
-    steps = np.array([0.5 * voxel / radius] * 3 + [0.5 * voxel] * 3
-                     + [0.5 * voxel * estimate.scale / radius])
+    steps = _steps(source, estimate, voxel)
     a_sub = np.zeros((7, 7))
     h_sub = np.zeros((7, 7))
 
@@ -210,6 +220,27 @@ def _stiffness(source, target, estimate, associate, gradient, idx, voxel,
         loss = np.linalg.lstsq(h_sub[sub], a_sub[sub], rcond=None)[0]
     stiff[sub] = hessian[sub] @ loss
     return stiff
+
+
+def _steps(source, estimate, voxel) -> np.ndarray:
+    """Return (7,) steps of half a voxel of motion at the source's radius."""
+    radius = float(np.sqrt(np.mean(np.sum(source ** 2, axis=1))))
+    radius = max(radius * estimate.scale, voxel)
+    return np.array([0.5 * voxel / radius] * 3 + [0.5 * voxel] * 3
+                    + [0.5 * voxel * estimate.scale / radius])
+
+
+def _bias(terms: SamplingTerms, a: np.ndarray, idx: np.ndarray,
+          steps: np.ndarray) -> np.ndarray:
+    """Return the along-surface offsets' displacement of the estimate."""
+    along = np.zeros((len(idx), len(idx)))
+    for col, k in enumerate(idx):
+        step = np.zeros(7)
+        step[k] = steps[k]
+        along[:, col] = (terms.along_gradient(perturbed(terms.est, step))
+                         - terms.along_gradient(perturbed(terms.est, -step))
+                         )[idx] / (2.0 * steps[k])
+    return held_displacement(a, along, terms.along_gradient(terms.est)[idx])
 
 
 def regularized(a: np.ndarray, h: np.ndarray):

@@ -1,0 +1,76 @@
+"""What a sparse sampling adds to the covariance (registration/sampling_terms)."""
+
+import numpy as np
+from scipy.stats import chi2
+
+from lie_registration import RegistrationConfig, register
+from lie_registration.clouds import simulate
+from lie_registration.clouds.cloud import Cloud
+from lie_registration.estimation import so3
+from lie_registration.registration import sampling_terms
+
+
+def test_tilt_sd_is_the_fitted_planes_prediction_variance():
+    """Monte Carlo of dn . u for a plane fitted to k noisy points."""
+    rng = np.random.default_rng(3)
+    k, sigma, trials = 10, 0.01, 4000
+    base = rng.uniform(-1.0, 1.0, size=(k, 2)) * [0.5, 0.1]   # anisotropic
+    u = np.array([0.3, 0.25, 0.0])          # reaches across the short axis
+    got, want = [], []
+    for _ in range(trials):
+        pts = np.c_[base, rng.normal(size=k) * sigma]
+        d = pts - pts.mean(axis=0)
+        values, vectors = np.linalg.eigh(d.T @ d / k)
+        n = vectors[:, 0] * np.sign(vectors[2, 0])
+        got.append(n @ u)                  # the normal residual of u
+        want.append(sampling_terms.tilt_sd(values[None], vectors[None],
+                                           np.array([True]), u[None], k)[0])
+    # The neighbourhood's normal spread l0 estimates sigma^2 (k - 3) / k.
+    ratio = np.var(got) / (np.mean(np.square(want)) * k / (k - 3))
+    assert abs(ratio - 1.0) < 0.1, ratio
+    # A line has no normal in the pair model: no term.
+    line = sampling_terms.tilt_sd(np.array([[0.0, 1e-6, 1.0]]),
+                                  np.eye(3)[None], np.array([False]),
+                                  u[None], k)
+    assert line[0] == 0.0
+
+
+def test_held_displacement_solves_the_held_stiffness():
+    """b = (A - H_in)^-1 F, and no displacement where nothing holds it."""
+    a = np.diag([4.0, 3.0])
+    along = np.diag([1.0, 1.0])
+    force = np.array([3.0, 4.0])
+    np.testing.assert_allclose(
+        sampling_terms.held_displacement(a, along, force), [1.0, 2.0])
+    assert not sampling_terms.held_displacement(
+        a, np.diag([5.0, 1.0]), force).any()
+
+
+def _street(i, rng):
+    yaw = rng.uniform(-0.1, 0.1)
+    target = simulate.pose(yaw, (rng.uniform(1.0, 2.0),
+                                 rng.uniform(-0.4, 0.4), 1.8))
+    source = simulate.pose(rng.uniform(-0.05, 0.05),
+                           (rng.uniform(-0.3, 0.3), 0.0, 1.8))
+    src, tgt, truth = simulate.lidar_pair(
+        100 + i, source_pose=source, target_pose=target,
+        outlier_fraction=0.05)
+    return Cloud(src.points), Cloud(tgt.points), truth
+
+
+def test_16_beam_street_covariance_is_calibrated():
+    """Median d^2 within [0.5, 2] x chi-square's on 16-beam street scans."""
+    rng = np.random.default_rng(7)
+    d2, d2_no_bias, pitch = [], [], []
+    for i in range(6):
+        src, tgt, truth = _street(i, rng)
+        est = register(src, tgt, RegistrationConfig()).estimate
+        err = np.r_[so3.log(truth.rotation @ est.rotation.T),
+                    truth.translation - est.translation,
+                    truth.scale - est.scale]
+        d2.append(err @ np.linalg.solve(est.covariance, err))
+        pitch.append(err[1] / np.sqrt(est.covariance[1, 1]))
+    ratio = np.median(d2) / chi2.median(7)
+    assert 0.5 <= ratio <= 2.0, (ratio, d2)
+    # No standardized pitch error beyond what 6 draws of N(0, 1) reach.
+    assert np.max(np.abs(pitch)) < 3.5, pitch
