@@ -61,7 +61,7 @@ def _street(i, rng):
 def test_16_beam_street_covariance_is_calibrated():
     """Median d^2 within [0.5, 2] x chi-square's on 16-beam street scans."""
     rng = np.random.default_rng(7)
-    d2, d2_no_bias, pitch = [], [], []
+    d2, pitch = [], []
     for i in range(6):
         src, tgt, truth = _street(i, rng)
         est = register(src, tgt, RegistrationConfig()).estimate

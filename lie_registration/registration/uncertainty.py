@@ -232,15 +232,20 @@ def _steps(source, estimate, voxel) -> np.ndarray:
 
 def _bias(terms: SamplingTerms, a: np.ndarray, idx: np.ndarray,
           steps: np.ndarray) -> np.ndarray:
-    """Return the along-surface offsets' displacement of the estimate."""
+    """
+    Return the along-surface offsets' displacement of the estimate.
+
+    H_in by forward differences: with the pairs fixed the along-surface
+    gradient is linear in t and, over half a voxel, in w and s.
+    """
+    force = terms.along_gradient(terms.est)[idx]
     along = np.zeros((len(idx), len(idx)))
     for col, k in enumerate(idx):
         step = np.zeros(7)
         step[k] = steps[k]
-        along[:, col] = (terms.along_gradient(perturbed(terms.est, step))
-                         - terms.along_gradient(perturbed(terms.est, -step))
-                         )[idx] / (2.0 * steps[k])
-    return held_displacement(a, along, terms.along_gradient(terms.est)[idx])
+        along[:, col] = (terms.along_gradient(perturbed(terms.est, step))[idx]
+                         - force) / steps[k]
+    return held_displacement(a, along, force)
 
 
 def regularized(a: np.ndarray, h: np.ndarray):
