@@ -208,24 +208,8 @@ def basin(runs: int, kitti: Kitti, seed: int = 100) -> dict:
             records.append(rec)
             print(f"{kind:7s} {i:3d} {rec['status']:8s} right={rec['right']}"
                   f" {rec.get('errors', '')}", flush=True)
-    return {"records": records, "summary": basin_summary(records)}
-
-
-def basin_summary(records) -> dict:
-    """Count the results against the targets, per kind and in all."""
-    out = {}
-    for kind in KINDS + ("all",):
-        rs = [r for r in records if kind == "all" or r["kind"] == kind]
-        wrong = [r for r in rs if not r["right"]]
-        right = [r for r in rs if r["right"]]
-        out[kind] = {
-            "runs": len(rs), "right": len(right), "wrong": len(wrong),
-            "wrong_not_ok": sum(r["status"] != "ok" for r in wrong),
-            "right_failed": sum(r["status"] in ("failed", "error")
-                                for r in right),
-            "right_ok": sum(r["status"] == "ok" for r in right),
-            "converged_wrong": sum(r.get("converged", False) for r in wrong)}
-    return out
+    return {"records": records, "summary": trust_report.basin_summary(
+        records, KINDS)}
 
 
 def calibration(runs: int, kitti: Kitti, seed: int = 200) -> dict:
@@ -258,7 +242,8 @@ def calibration(runs: int, kitti: Kitti, seed: int = 200) -> dict:
             given = rec["result"].covariance_given_pairs[np.ix_(free, free)]
             dg.append(float(e[free] @ np.linalg.solve(given, e[free])))
             rows.append({"d2": d7[-1], "d2_pose": d6[-1],
-                         "d2_given_pairs": dg[-1],
+                         "d2_given_pairs": dg[-1], "error": e.tolist(),
+                         "sd": np.sqrt(np.diag(cov)).tolist(),
                          "errors": rec["errors"], "status": rec["status"]})
             print(f"{kind:7s} {i:3d} d2 {d7[-1]:7.2f} pose {d6[-1]:7.2f} "
                   f"{rec['status']}", flush=True)
@@ -269,7 +254,7 @@ def calibration(runs: int, kitti: Kitti, seed: int = 200) -> dict:
                      "median_d2_pose": float(np.median(d6)),
                      "median_d2_given_pairs": float(np.median(dg)),
                      "chi2_median_pose": float(chi2.median(6)),
-                     "rows": rows}
+                     "axes": trust_report.axes(rows), "rows": rows}
     return out
 
 

@@ -5,6 +5,9 @@ bench_trust.py measures; this formats one Markdown table per study (basin,
 calibration, scale, accuracy) in the harness's units, for harness.report.
 """
 
+import numpy as np
+
+AXES = ("w1", "w2", "w3", "t1", "t2", "t3", "s")
 KIND_NAMES = {"object": "object", "indoor": "room",
               "street": "street (simulated, 16 beams)",
               "street64": "street (simulated, 64 beams)", "kitti": "KITTI pair",
@@ -31,16 +34,62 @@ def basin_table(data: dict) -> str:
 def calibration_table(data: dict) -> str:
     """Return the median d^2 against the chi-square median, per kind."""
     lines = ["| clouds | runs | median d^2, 7 dof (x chi-square median) | "
-             "node pose, 6 dof | given-pairs covariance, 7 dof |",
-             "|---|---:|---:|---:|---:|"]
+             "node pose, 6 dof | given-pairs covariance, 7 dof | "
+             "largest mean error / its sd x sqrt(n) | largest RMS error / "
+             "reported sd |", "|---|---:|---:|---:|---:|---:|---:|"]
     for kind, v in data.items():
         lines.append(
             f"| {KIND_NAMES.get(kind, kind)} | {v['runs']} | "
             f"{v['median_d2']:.2f} ({v['median_d2'] / v['chi2_median']:.2f}x)"
             f" | {v['median_d2_pose']:.2f} "
             f"({v['median_d2_pose'] / v['chi2_median_pose']:.2f}x) | "
-            f"{v['median_d2_given_pairs']:.1f} |")
+            f"{v['median_d2_given_pairs']:.1f} | {_worst(v, 'bias')} | "
+            f"{_worst(v, 'rms_over_sd')} |")
     return "\n".join(lines)
+
+
+def _worst(v: dict, key: str) -> str:
+    vals = v.get("axes", {}).get(key, {})
+    if not vals:
+        return ""
+    axis = max(vals, key=lambda a: abs(vals[a]))
+    return f"{vals[axis]:+.1f} ({axis})"
+
+
+def basin_summary(records, kinds) -> dict:
+    """Count the results against the targets, per kind and in all."""
+    out = {}
+    for kind in tuple(kinds) + ("all",):
+        rs = [r for r in records if kind == "all" or r["kind"] == kind]
+        wrong = [r for r in rs if not r["right"]]
+        right = [r for r in rs if r["right"]]
+        out[kind] = {
+            "runs": len(rs), "right": len(right), "wrong": len(wrong),
+            "wrong_not_ok": sum(r["status"] != "ok" for r in wrong),
+            "right_failed": sum(r["status"] in ("failed", "error")
+                                for r in right),
+            "right_ok": sum(r["status"] == "ok" for r in right),
+            "converged_wrong": sum(r.get("converged", False) for r in wrong)}
+    return out
+
+
+def axes(rows) -> dict:
+    """
+    Per axis of (w, t, s): the mean error against its spread, and coverage.
+
+    ``bias``: mean / sd * sqrt(n), the mean error's t statistic (a bias of
+    the same sign in every trial shows as |bias| >> 1); ``rms_over_sd``:
+    the RMS error over the median reported standard deviation.
+    """
+    err = np.array([r["error"] for r in rows])
+    sd = np.median(np.array([r["sd"] for r in rows]), axis=0)
+    spread = err.std(axis=0, ddof=1) if len(err) > 1 else np.full(7, np.nan)
+    live = sd > 0
+    return {"bias": {a: float(m / d * np.sqrt(len(err))) for a, m, d, ok in
+                     zip(AXES, err.mean(axis=0), spread, live) if ok},
+            "rms_over_sd": {a: float(q / d) for a, q, d, ok in
+                            zip(AXES, np.sqrt((err ** 2).mean(axis=0)), sd,
+                                live) if ok}}
 
 
 def scale_table(data: dict) -> str:

@@ -7,6 +7,8 @@ from lie_registration import RegistrationConfig, register
 from lie_registration.clouds import simulate
 from lie_registration.clouds.cloud import Cloud
 from lie_registration.estimation import so3
+from lie_registration.estimation.estimate import SimilarityEstimate
+from lie_registration.estimation.sandwich import pair_gradients
 from lie_registration.registration import sampling_terms
 
 
@@ -33,6 +35,28 @@ def test_tilt_sd_is_the_fitted_planes_prediction_variance():
                                   np.eye(3)[None], np.array([False]),
                                   u[None], k)
     assert line[0] == 0.0
+
+
+def test_along_gradient_is_the_along_surface_residuals_share():
+    """All of the gradient for offsets along a plane, none across it."""
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(-1.0, 1.0, size=(400, 2))
+    tilt = so3.exp([0.3, -0.2, 0.1])
+    source = np.c_[xy, np.zeros(400)] @ tilt.T      # an exact plane
+    normal = tilt[:, 2]
+    cov = np.tile(np.diag([0.01, 0.01, 1e-5]), (400, 1, 1))
+    cov = tilt @ cov @ tilt.T
+    pairs = (np.arange(400), np.arange(400))
+    est = SimilarityEstimate()
+    for shift, share in ((tilt @ [0.03, -0.02, 0.0], 1.0),
+                         (0.01 * normal, 0.0)):
+        target = source + shift
+        terms = sampling_terms.SamplingTerms(source, target, cov, cov, est,
+                                             pairs)
+        full = pair_gradients(source, target, cov, cov, est, pairs,
+                              np.zeros(400, dtype=np.int64), 1)[:, 0]
+        np.testing.assert_allclose(terms.along_gradient(est), share * full,
+                                   atol=0.02 * np.abs(full).max())
 
 
 def test_held_displacement_solves_the_held_stiffness():
