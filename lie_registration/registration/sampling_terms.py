@@ -15,7 +15,8 @@ sparsely and unevenly (the rings of a spinning LiDAR, seen from two places):
    scans, with a noise-free scan too).  No spread of the gradient shows a
    bias, but the pull is measured: ``F = sum_a J_a^T W_a P_a r_a``, the
    gradient of the residuals' along-surface parts (``P_a = I - n n^T``,
-   the target's normal; the whole residual on a line, one ring alone).
+   the target's normal; nothing on a line, one ring alone, whose surface
+   the pair model does not know).
    The normal residuals hold the estimate against it with the stiffness
    ``A - H_in`` (A the fixed point's, H_in the along-surface parts' own),
    so the estimate is displaced by ``b = (A - H_in)^-1 F`` (on simulated
@@ -109,9 +110,11 @@ class SamplingTerms:
         _, vectors, plane = self.target_planes
         n = vectors[:, :, 0]
         r = self.residuals(est)
-        across = np.where(plane, np.einsum("ni,ni->n", n, r), 0.0)
-        # Moving q by -n (n . r) leaves r's along-surface part P r.
-        return self._gradient(est, self.q - n * across[:, None])[:, 0]
+        # Moving q by -n (n . r) leaves r's along-surface part P r; a line
+        # (no surface known) keeps none.
+        across = np.where(plane[:, None],
+                          n * np.einsum("ni,ni->n", n, r)[:, None], r)
+        return self._gradient(est, self.q - across)[:, 0]
 
     def tilt_meat(self, labels: np.ndarray, count: int) -> np.ndarray:
         """
