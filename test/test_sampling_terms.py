@@ -60,14 +60,14 @@ def test_along_gradient_is_the_along_surface_residuals_share():
 
 
 def test_held_displacement_solves_the_held_stiffness():
-    """b = (A - H_in)^-1 F, and no displacement where nothing holds it."""
+    """b = (A - H_in)^-1 F, the held fraction floored at HELD_FLOOR."""
     a = np.diag([4.0, 3.0])
-    along = np.diag([1.0, 1.0])
     force = np.array([3.0, 4.0])
-    np.testing.assert_allclose(
-        sampling_terms.held_displacement(a, along, force), [1.0, 2.0])
-    assert not sampling_terms.held_displacement(
-        a, np.diag([5.0, 1.0]), force).any()
+    np.testing.assert_allclose(sampling_terms.held_displacement(
+        a, np.diag([1.0, 1.0]), force), [1.0, 2.0])
+    floor = sampling_terms.HELD_FLOOR
+    np.testing.assert_allclose(sampling_terms.held_displacement(
+        a, np.diag([3.9, 0.0]), force), [3.0 / (4.0 * floor), 4.0 / 3.0])
 
 
 def _street(i, rng):

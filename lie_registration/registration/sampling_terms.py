@@ -48,6 +48,9 @@ from lie_registration.registration.degeneracy import local_shapes
 # The normals' tilt is taken as shared within cells of this many voxels:
 # about the width of a PAIR_K neighbourhood of centroids a voxel apart.
 TILT_CELL = 4.0
+# The along-surface parts' share of a direction's stiffness counts at most
+# up to 1 - HELD_FLOOR (held_displacement).
+HELD_FLOOR = 0.5
 
 
 def plane_shapes(points: np.ndarray, rows: np.ndarray):
@@ -146,12 +149,18 @@ class SamplingTerms:
 def held_displacement(stiffness: np.ndarray, along: np.ndarray,
                       force: np.ndarray) -> np.ndarray:
     """
-    Return b = (A - H_in)^-1 F (module doc, 1.), zero if not held.
+    Return b = (A - H_in)^-1 F (module doc, 1.).
 
     ``stiffness`` A, ``along`` H_in (the along-surface gradient's slope,
-    pairs fixed) and ``force`` F on the free parameters.
+    pairs fixed) and ``force`` F on the free parameters.  In A's metric
+    the held fraction of each direction's stiffness is kept within
+    [HELD_FLOOR, 1]: where the along-surface parts carry most of the
+    stiffness the linear hold is no longer a measure of the pull.
     """
-    held = stiffness - 0.5 * (along + along.T)
-    if not np.all(np.linalg.eigvalsh(0.5 * (held + held.T)) > 0):
-        return np.zeros(len(force))
-    return np.linalg.solve(held, force)
+    chol = np.linalg.cholesky(stiffness)
+    inv = np.linalg.inv(chol)
+    held = inv @ (stiffness - 0.5 * (along + along.T)) @ inv.T
+    values, vectors = np.linalg.eigh(0.5 * (held + held.T))
+    values = np.clip(values, HELD_FLOOR, 1.0)
+    whitened = (vectors / values) @ vectors.T
+    return inv.T @ whitened @ (inv @ force)
