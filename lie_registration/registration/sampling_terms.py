@@ -18,11 +18,10 @@ sparsely and unevenly (the rings of a spinning LiDAR, seen from two places):
    the target's normal; nothing on a line, one ring alone, whose surface
    the pair model does not know).
    The normal residuals hold the estimate against it with the stiffness
-   ``A - H_in`` (A the fixed point's, H_in the along-surface parts' own),
-   so the estimate is displaced by ``b = (A - H_in)^-1 F`` (on simulated
-   16-beam scans b predicts the pitch error with correlation 0.76 and
-   slope 1.1).  Its square ``b b^T`` is added to the covariance: the mean
-   squared error of a biased estimate.
+   ``A - H_in`` (A the fixed point's, H_in the along-surface parts' own,
+   at least HELD_FLOOR of A's), so the estimate is displaced by ``b =
+   (A - H_in)^-1 F``.  Its square ``b b^T`` is added to the covariance:
+   the mean squared error of a biased estimate.
 2. **The tilt of the fitted normals** (``tilt_meat``).  A normal fitted to
    k noisy points is tilted by ``dn`` of covariance ``l0 S^-1`` (``S = k
    C`` the in-plane scatter of the neighbourhood, ``l0`` its spread along
