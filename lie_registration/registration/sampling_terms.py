@@ -118,6 +118,15 @@ class SamplingTerms:
                           n * np.einsum("ni,ni->n", n, r)[:, None], r)
         return self._gradient(est, self.q - across)[:, 0]
 
+    def along_rms(self) -> float:
+        """Return the RMS along-surface offset of the plane pairs (m)."""
+        _, vectors, plane = self.target_planes
+        n = vectors[plane, :, 0]
+        r = self.residuals(self.est)[plane]
+        along = r - n * np.einsum("ni,ni->n", n, r)[:, None]
+        return float(np.sqrt(np.mean(np.sum(along ** 2, axis=1)))) \
+            if len(r) else 0.0
+
     def tilt_meat(self, labels: np.ndarray, count: int) -> np.ndarray:
         """
         Return the (7, 7) meat of the normals' tilt (module doc, 2.).

@@ -245,7 +245,16 @@ def _bias(terms: SamplingTerms, a: np.ndarray, idx: np.ndarray,
         step[k] = steps[k]
         along[:, col] = (terms.along_gradient(perturbed(terms.est, step))[idx]
                          - force) / steps[k]
-    return held_displacement(a, along, force)
+    bias = held_displacement(a, along, force)
+    # No pull by offsets of some size moves the points further than that:
+    # b's motion at the source's radius (steps: radius = t / w step) is
+    # bounded by the RMS along-surface offset (a nearly free direction
+    # would otherwise turn a small pull into a large b).
+    radius = steps[3] / steps[0]
+    motion = np.linalg.norm(bias * np.r_[[radius] * 3, [1.0] * 3,
+                                         [radius]][idx])
+    bound = terms.along_rms()
+    return bias * min(1.0, bound / motion) if motion > 0 else bias
 
 
 def regularized(a: np.ndarray, h: np.ndarray):
