@@ -195,39 +195,90 @@ def _eigenvalues3(a):
 
 
 @jit
-def _pair_shapes(points, nbr, base2, line_ratio, eps):
+def _pair_shapes(points, nbr, base2, line_ratio, eps, planes):
     covs = _neighbourhood_covariances(points, nbr)
     n = covs.shape[0]
     out = np.empty((n, 3, 3))
+    m = n if planes else 0
+    normals = np.zeros((m, 3))
+    tilts = np.zeros((m, 3, 3))
     for i in range(n):
-        _, l2, l1 = _eigenvalues3(covs[i])
+        l0, l2, l1 = _eigenvalues3(covs[i])
         sd2 = max(base2, l1)
         if l2 < line_ratio * l1:
             for a in range(3):
                 for b in range(3):
                     out[i, a, b] = sd2 if a == b else 0.0
             continue
-        normal, _ = _smallest_eigenvector(covs[i])
+        normal, trace = _smallest_eigenvector(covs[i])
         for a in range(3):
             for b in range(3):
                 eye = 1.0 if a == b else 0.0
                 out[i, a, b] = (eye - (1.0 - eps) * normal[a] * normal[b]) \
                     * sd2
-    return out
+        if planes and trace > 0.0:
+            _plane_tilt(covs[i], l0, normal, trace, float(nbr.shape[1]),
+                        normals, tilts, i)
+    return out, normals, tilts
 
 
 def pair_shapes(points, neighbours, base2: float, line_ratio: float,
-                eps: float):
+                eps: float, planes: bool = False):
     """
     Return the pair model's covariances (registration/correspondence.py).
 
     From each point's neighbourhood covariance (eigenvalues l3 <= l2 <=
     l1, closed form): ``max(base2, l1) (I - (1 - eps) n n^T)`` with n the
     normal, or ``max(base2, l1) I`` where ``l2 < line_ratio l1`` (a line);
-    twin: ``correspondence.pair_shapes_numpy``.
+    twin: ``correspondence.pair_shapes_numpy``.  ``planes``: return
+    (covariances, (normals, tilt covariances)) of the fitted planes from
+    the same eigenvalues (``_plane_tilt``; twin:
+    ``correspondence.plane_tilts_numpy``).
     """
-    return _pair_shapes(_c(points), _ci(neighbours), float(base2),
-                        float(line_ratio), float(eps))
+    out, normals, tilts = _pair_shapes(_c(points), _ci(neighbours),
+                                       float(base2), float(line_ratio),
+                                       float(eps), bool(planes))
+    return (out, (normals, tilts)) if planes else out
+
+
+@jit
+def _plane_tilt(c, l0, v, trace, k, normals, tilts, i):
+    """
+    Write plane i's normal and the covariance of its tilt.
+
+    The normal ``v`` signed so that its largest component is positive, and
+    ``l0 S^+ / k``: l0 the smallest eigenvalue of the covariance ``c`` of
+    the k points, S^+ the inverse of its in-plane part
+    (registration/sampling_terms.py, 2.).
+    """
+    big = 0
+    for j in range(3):
+        if abs(v[j]) > abs(v[big]):
+            big = j
+    sign = 1.0 if v[big] >= 0.0 else -1.0
+    x, y, z = sign * v[0], sign * v[1], sign * v[2]
+    normals[i, 0], normals[i, 1], normals[i, 2] = x, y, z
+    # (C + (tr - l0) n n^T)^-1 - n n^T / tr: the in-plane inverse.
+    lift = trace - l0
+    a00 = c[0, 0] + lift * x * x
+    a01 = c[0, 1] + lift * x * y
+    a02 = c[0, 2] + lift * x * z
+    a11 = c[1, 1] + lift * y * y
+    a12 = c[1, 2] + lift * y * z
+    a22 = c[2, 2] + lift * z * z
+    i00 = a11 * a22 - a12 * a12
+    i01 = a02 * a12 - a01 * a22
+    i02 = a01 * a12 - a02 * a11
+    det = a00 * i00 + a01 * i01 + a02 * i02
+    f = max(l0, 0.0) / k
+    g = f / det
+    h = f / trace
+    tilts[i, 0, 0] = g * i00 - h * x * x
+    tilts[i, 1, 1] = g * (a00 * a22 - a02 * a02) - h * y * y
+    tilts[i, 2, 2] = g * (a00 * a11 - a01 * a01) - h * z * z
+    tilts[i, 0, 1] = tilts[i, 1, 0] = g * i01 - h * x * y
+    tilts[i, 0, 2] = tilts[i, 2, 0] = g * i02 - h * x * z
+    tilts[i, 1, 2] = tilts[i, 2, 1] = g * (a01 * a02 - a00 * a12) - h * y * z
 
 
 def warm_up() -> float:
@@ -239,6 +290,7 @@ def warm_up() -> float:
     normal, _ = neighbourhood_normals(pts, nbr)
     plane_covariances(normal, np.zeros(8, dtype=bool), 1e-3, 1.0)
     pair_shapes(pts, nbr, 0.01, 0.05, 1e-3)
+    pair_shapes(pts, nbr, 0.01, 0.05, 1e-3, True)
     return time.perf_counter() - t0
 
 

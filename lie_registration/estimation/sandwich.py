@@ -61,7 +61,7 @@ def point_gradients(ev: Evaluation, s: float) -> np.ndarray:
 
 def pair_gradients(source, target, source_cov, target_cov,
                    estimate: SimilarityEstimate, pairs=None, groups=None,
-                   count: int = 0) -> np.ndarray:
+                   count: int = 0, cov_pairs=None) -> np.ndarray:
     """
     Return the (7, K) gradients ``dJ_a/d(w, t, s)`` at ``estimate``.
 
@@ -76,9 +76,13 @@ def pair_gradients(source, target, source_cov, target_cov,
     None: pair a is point a of equal-length arrays.  ``groups`` None: one
     column a pair (K = N); else pair a is added to column ``groups[a]`` of
     K = ``count`` (sums by group, as a sandwich's cells need).
+    ``cov_pairs`` = (si, ti) with ``pairs`` None: the points are given per
+    pair, the covariances are whole clouds' (pair a's are
+    ``source_cov[si[a]]``, ``target_cov[ti[a]]``).
     """
     prob = Problem(np.asarray(source, float), np.asarray(target, float),
-                   source_cov, target_cov, centre=False, cov_index=pairs,
+                   source_cov, target_cov, centre=False,
+                   cov_index=pairs if cov_pairs is None else cov_pairs,
                    point_index=pairs)
     r, s = estimate.rotation, estimate.scale
     tn = prob.to_normalized(r, estimate.translation, s)

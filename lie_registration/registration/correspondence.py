@@ -27,7 +27,7 @@ Pairs are gated by their Mahalanobis distance under the current W
 """
 
 import functools
-from typing import Optional
+from typing import Optional, Tuple
 
 import numpy as np
 from scipy.stats import chi2
@@ -195,7 +195,8 @@ def _rigid(est: SimilarityEstimate) -> np.ndarray:
 
 def surface_covariances(points: np.ndarray, spacing: float, spread: float,
                         k: int, adaptive: bool = True,
-                        index: Optional[NeighbourIndex] = None) -> np.ndarray:
+                        index: Optional[NeighbourIndex] = None,
+                        planes: bool = False):
     """
     Covariance of the along-surface offset of a nearest-neighbour pair.
 
@@ -211,7 +212,9 @@ def surface_covariances(points: np.ndarray, spacing: float, spread: float,
     through a line has an arbitrary normal, which biased the street scans'
     pitch by 0.9 of its standard deviation.  ``index``: a NeighbourIndex
     over these points to reuse (the target's, built for the association
-    anyway).
+    anyway).  ``planes`` (adaptive only): return (covariances, the fitted
+    planes' (normals, tilt covariances), zero for lines), which the
+    uncertainty's sampling terms read (registration/sampling_terms.py).
     """
     base = spread * spacing
     pts = np.asarray(points, dtype=float)
@@ -221,13 +224,19 @@ def surface_covariances(points: np.ndarray, spacing: float, spread: float,
         return covariance.local_shape(pts, k, 1e-3, True, index, base ** 2)
     if len(pts) < 3:
         local = covariance.surface(pts, k=k, min_eigenvalue_ratio=1e-6)
-        return pair_shapes_from(local, base ** 2)
+        out = pair_shapes_from(local, base ** 2)
+        return (out, (np.zeros((len(pts), 3)), np.zeros_like(out))) \
+            if planes else out
     index = index if index is not None else NeighbourIndex(pts)
     nbr, _ = index.knn(pts, min(k, len(pts)))
     if cloud_kernels.enabled():
         return shape_kernels.pair_shapes(pts, nbr, base ** 2, LINE_RATIO,
-                                         PLANE_EPSILON)
-    return pair_shapes_numpy(pts, nbr, base ** 2)
+                                         PLANE_EPSILON, planes)
+    local = covariance.neighbourhood_covariances_numpy(pts, nbr)
+    out = pair_shapes_from(local, base ** 2)
+    if not planes:
+        return out
+    return out, plane_tilts_numpy(local, nbr.shape[1])
 
 
 def pair_shapes_numpy(points: np.ndarray, neighbours: np.ndarray,
@@ -235,6 +244,28 @@ def pair_shapes_numpy(points: np.ndarray, neighbours: np.ndarray,
     """Twin of clouds.shape_kernels.pair_shapes: the pair model from neighbours."""
     return pair_shapes_from(
         covariance.neighbourhood_covariances_numpy(points, neighbours), base2)
+
+
+def plane_tilts_numpy(covs: np.ndarray, k) -> Tuple[np.ndarray, np.ndarray]:
+    """
+    Twin of clouds.shape_kernels.pair_shapes' planes (numpy's eigh).
+
+    The planes' (normals, tilt covariances) from the covariances ``covs``
+    of their ``k`` points (registration/sampling_terms.py, 2.).
+    """
+    values, vectors = np.linalg.eigh(covs)
+    normal = vectors[:, :, 0]
+    big = np.argmax(np.abs(normal), axis=1)
+    normal = normal * np.sign(normal[np.arange(len(normal)), big])[:, None]
+    inplane = np.einsum("nij,nkj->nik",
+                        vectors[:, :, 1:] / np.where(
+                            values[:, None, 1:] > 0, values[:, None, 1:],
+                            1.0), vectors[:, :, 1:])
+    f = np.maximum(values[:, 0], 0.0) / np.broadcast_to(k, len(covs))
+    plane = (values[:, 1] >= LINE_RATIO * values[:, 2]) & (
+        values.sum(axis=1) > 0)
+    return (np.where(plane[:, None], normal, 0.0),
+            np.where(plane[:, None, None], f[:, None, None] * inplane, 0.0))
 
 
 def pair_shapes_from(local: np.ndarray, base2: float) -> np.ndarray:

@@ -117,10 +117,9 @@ def weak_directions(geometric: np.ndarray, covariance: np.ndarray,
                 else median, d)
 
 
-def local_shapes(points: np.ndarray, rows: np.ndarray,
-                 k: int = SHAPE_K) -> np.ndarray:
+def local_shapes(points: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """
-    Return the (n, 3, 3) covariance of the k (SHAPE_K) nearest scan points.
+    Return the (n, 3, 3) covariance of the SHAPE_K nearest scan points.
 
     For the scan points ``rows`` of the (downsampled) scan ``points``: at
     the scan's voxel the neighbours span several of a spinning sensor's
@@ -128,7 +127,7 @@ def local_shapes(points: np.ndarray, rows: np.ndarray,
     """
     from lie_registration.clouds import covariance, kernels, shape_kernels
     from lie_registration.clouds.neighbours import NeighbourIndex
-    k = min(k, len(points))
+    k = min(SHAPE_K, len(points))
     nbr, _ = NeighbourIndex(points).knn(points[rows], k)
     if kernels.enabled():
         return shape_kernels.neighbourhood_covariances(points, nbr)

@@ -368,7 +368,7 @@ def _association_covariance(prob, est, associate, cell, stiffness=None):
         return association_covariance(
             prob.src.points, prob.tgt.points, prob.src_cov, prob.tgt_cov,
             est, associate, voxel=prob.voxel, cell=cell,
-            hessian=est.hessian, stiffness=stiffness)
+            hessian=est.hessian, stiffness=stiffness, planes=prob.planes)
     except EstimationInputError:
         return None
 

@@ -34,6 +34,7 @@ from lie_registration.registration.correspondence import (
     surface_covariances)
 from lie_registration.registration.errors import RegistrationError
 from lie_registration.registration.preprocess import preprocess
+from lie_registration.registration.sampling_terms import array_planes
 from lie_registration.registration.surface import surface_positions
 
 
@@ -46,6 +47,9 @@ class PreparedCloud:
     tree: NeighbourIndex
     pair_cov: np.ndarray        # (N, 3, 3) covariances + pair model
     key: tuple = ()             # the settings that shaped it
+    # (normals, tilt covariances) of the pair model's planes (None
+    # without one): the uncertainty's sampling terms read them.
+    planes: Optional[tuple] = None
 
 
 def settings_key(cfg: RegistrationConfig, voxel: float) -> tuple:
@@ -79,11 +83,13 @@ def prepare(cloud: Cloud, index: np.ndarray, cfg: RegistrationConfig,
                               stamp=cloud.stamp,
                               covariance_kind=cloud.covariance_kind)
         tree = tree_for(moved, cfg)
-    pair_cov = cloud.covariances
+    pair_cov, planes = cloud.covariances, None
     if PAIR_MODEL == "surface":
-        pair_cov = pair_cov + surface_covariances(
-            cloud.points, spacing, SURFACE_SPREAD, PAIR_K, index=tree)
-    return PreparedCloud(cloud, index, tree, pair_cov, key)
+        pair, planes = surface_covariances(
+            cloud.points, spacing, SURFACE_SPREAD, PAIR_K, index=tree,
+            planes=True)
+        pair_cov = pair_cov + pair
+    return PreparedCloud(cloud, index, tree, pair_cov, key, planes)
 
 
 def kept_target(front_end, target: Cloud, key: tuple
@@ -130,6 +136,9 @@ class PairProblem:
     def _set_source(self, src: PreparedCloud) -> None:
         self.src, self.src_idx = src.cloud, src.index
         self.src_cov = src.pair_cov
+        # The pair models' planes (sampling_terms.Planes).
+        self.planes = (array_planes(src.planes),
+                       array_planes(self.target.planes))
         self.assoc = SymmetricAssociator(src.tree, self.target.tree)
 
     def revoxelize_source(self, scale: float) -> bool:

@@ -37,12 +37,13 @@ sparsely and unevenly (the rings of a spinning LiDAR, seen from two places):
    normal in the pair model and no such term.
 """
 
+from typing import Callable, Optional, Tuple
+
 import numpy as np
 
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.sandwich import pair_gradients
-from lie_registration.registration.correspondence import LINE_RATIO, PAIR_K
-from lie_registration.registration.degeneracy import local_shapes
+
 
 # The normals' tilt is taken as shared within cells of this many voxels:
 # about the width of a PAIR_K neighbourhood of centroids a voxel apart.
@@ -52,105 +53,144 @@ TILT_CELL = 4.0
 HELD_FLOOR = 0.5
 
 
-def plane_shapes(points: np.ndarray, rows: np.ndarray):
-    """
-    Return the pair model's planes at ``points[rows]``.
-
-    :returns: (eigenvalues (n, 3) ascending, eigenvectors (n, 3, 3) as
-        columns, (n,) True where the neighbourhood is a plane, not a line)
-        of the PAIR_K-neighbourhood covariances.
-    """
-    unique, inverse = np.unique(rows, return_inverse=True)
-    values, vectors = np.linalg.eigh(local_shapes(points, unique, PAIR_K))
-    values, vectors = values[inverse], vectors[inverse]
-    return values, vectors, values[:, 1] >= LINE_RATIO * values[:, 2]
+# (rows, tilts=True) -> the planes a cloud's pair model fitted at those
+# points, (normals, tilt covariances) as correspondence.surface_covariances
+# gives them (zero for lines), or the normals alone.
+Planes = Callable[..., object]
 
 
-def tilt_sd(values: np.ndarray, vectors: np.ndarray, plane: np.ndarray,
-            offsets: np.ndarray, k: int = PAIR_K) -> np.ndarray:
+def array_planes(planes: Optional[Tuple[np.ndarray, np.ndarray]]
+                 ) -> Optional[Planes]:
+    """Return the Planes of a cloud's (normals, tilts) arrays (None: None)."""
+    if planes is None:
+        return None
+    normals, tilts = planes
+
+    def read(rows, with_tilts=True):
+        return (normals[rows], np.take(tilts, rows, axis=0)) if with_tilts \
+            else normals[rows]
+    return read
+
+
+def tilt_sd(tilts: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """
     Return the sd of ``dn . u`` (module doc, 2.): zero for lines.
 
-    ``values``, ``vectors``, ``plane``: plane_shapes of the points whose
-    normals tilt; ``offsets`` (n, 3): each pair's offset ``u`` in their
-    frame and units; ``k``: the points the normals were fitted to.
+    ``tilts``: the covariances of the normals' tilt (Planes);
+    ``offsets`` (n, 3): each pair's offset ``u`` in their frame and units.
     """
-    var = np.zeros(len(offsets))
-    for j in (1, 2):
-        along = np.einsum("ni,ni->n", offsets, vectors[:, :, j])
-        var += along ** 2 / (k * np.maximum(values[:, j], 1e-300))
-    return np.where(plane, np.sqrt(np.maximum(values[:, 0], 0.0) * var),
-                    0.0)
+    var = np.sum((tilts @ offsets[:, :, None])[:, :, 0] * offsets, axis=1)
+    return np.sqrt(np.maximum(var, 0.0))
 
 
 class SamplingTerms:
     """The pairs of a fixed point with their planes: the two terms."""
 
     def __init__(self, source, target, source_cov, target_cov,
-                 estimate: SimilarityEstimate, pairs):
-        """Gather the pairs (source rows, target rows) and their planes."""
-        si, ti = (np.asarray(p) for p in pairs)
+                 estimate: SimilarityEstimate, pairs,
+                 planes: Tuple[Optional[Planes], Optional[Planes]]):
+        """
+        Gather the pairs (source rows, target rows) and the target normals.
+
+        ``planes``: the (source, target) Planes of their pair models; None
+        for a cloud without one (no fitted normal: no tilt; no target
+        planes: no along-surface pull either).
+        """
         self.est = estimate
-        self.p, self.q = source[si], target[ti]
-        self.vs, self.vt = source_cov[si], target_cov[ti]
-        self.target_planes = plane_shapes(target, ti)
-        self.source_planes = plane_shapes(source, si)
+        self.covs = (source_cov, target_cov)
+        self.planes = planes
+        rows = tuple(np.asarray(p) for p in pairs)
+        self._pairs(rows, source[rows[0]], target[rows[1]],
+                    None if planes[1] is None else
+                    planes[1](rows[1], False))
+
+    def _pairs(self, rows, p, q, normals) -> None:
+        self.rows, self.p, self.q = rows, p, q
+        self.surface = None
+        if normals is not None:
+            # The pairs whose target has a plane; a line (no surface known,
+            # n = 0) has no along-surface part.
+            on = np.flatnonzero(normals.any(axis=1))
+            self.surface = (p[on], q[on], normals[on],
+                            tuple(r[on] for r in rows))
+
+    def subset(self, rows: np.ndarray) -> "SamplingTerms":
+        """Return the terms of the pairs ``rows`` alone."""
+        out = object.__new__(SamplingTerms)
+        out.est, out.covs, out.planes = self.est, self.covs, self.planes
+        normals = None if self.planes[1] is None else \
+            self.planes[1](self.rows[1][rows], False)
+        out._pairs(tuple(r[rows] for r in self.rows), self.p[rows],
+                   self.q[rows], normals)
+        return out
 
     def residuals(self, est: SimilarityEstimate) -> np.ndarray:
         """Return q - (s R p + t) of every pair at ``est``."""
         return self.q - (est.scale * self.p @ est.rotation.T
                          + est.translation)
 
-    def _gradient(self, est, target, labels=None, count=1) -> np.ndarray:
-        if labels is None:
-            labels = np.zeros(len(target), dtype=np.int64)
-        return pair_gradients(self.p, target, self.vs, self.vt, est, None,
-                              labels, count)
+    def _along(self, est: SimilarityEstimate):
+        """Return the plane pairs' (along-surface residuals, targets)."""
+        p, q, n, _ = self.surface
+        r = q - (est.scale * p @ est.rotation.T + est.translation)
+        across = n * np.sum(n * r, axis=1)[:, None]
+        return r - across, q - across
 
     def along_gradient(self, est: SimilarityEstimate) -> np.ndarray:
         """Return (7,) the gradient of the residuals' along-surface parts."""
-        _, vectors, plane = self.target_planes
-        n = vectors[:, :, 0]
-        r = self.residuals(est)
-        # Moving q by -n (n . r) leaves r's along-surface part P r; a line
-        # (no surface known) keeps none.
-        across = np.where(plane[:, None],
-                          n * np.einsum("ni,ni->n", n, r)[:, None], r)
-        return self._gradient(est, self.q - across)[:, 0]
+        if self.surface is None or not len(self.surface[0]):
+            return np.zeros(7)
+        # Moving q by -n (n . r) leaves r's along-surface part P r.
+        p, _, _, rows = self.surface
+        return pair_gradients(p, self._along(est)[1], *self.covs, est, None,
+                              np.zeros(len(p), dtype=np.int64), 1,
+                              cov_pairs=rows)[:, 0]
 
     def along_rms(self) -> float:
         """Return the RMS along-surface offset of the plane pairs (m)."""
-        _, vectors, plane = self.target_planes
-        n = vectors[plane, :, 0]
-        r = self.residuals(self.est)[plane]
-        along = r - n * np.einsum("ni,ni->n", n, r)[:, None]
-        return float(np.sqrt(np.mean(np.sum(along ** 2, axis=1)))) \
-            if len(r) else 0.0
+        if self.surface is None or not len(self.surface[0]):
+            return 0.0
+        along = self._along(self.est)[0]
+        return float(np.sqrt(np.mean(np.sum(along ** 2, axis=1))))
 
-    def tilt_meat(self, labels: np.ndarray, count: int) -> np.ndarray:
+    def tilt_meat(self, labels: np.ndarray, count: int,
+                  fraction: float = 1.0) -> np.ndarray:
         """
         Return the (7, 7) meat of the normals' tilt (module doc, 2.).
 
         ``labels``: each pair's cell of TILT_CELL voxels (of ``count``).
+        ``fraction``: these pairs' share of all, drawn at random: the
+        cells' sums are scaled to all pairs and the part their sampling
+        adds, ``(1/f) (1/f - 1) sum_a d_a d_a^T`` for pairs' responses
+        d_a, taken off (the meat of all pairs, in expectation).
         """
         est = self.est
         r, s = est.rotation, est.scale
         resid = self.residuals(est)
-        vt, et, pt = self.target_planes
-        vs, es, ps = self.source_planes
-        sd_t = tilt_sd(vt, et, pt, resid)
-        sd_s = tilt_sd(vs, es, ps, resid @ r / s)
-        # The source's normal error moves r by s R (dn_s . u_s) n_s: as a
-        # shift of the target point, which the gradient is linear in.
-        shifts = (et[:, :, 0] * sd_t[:, None],
-                  (es[:, :, 0] @ r.T) * (s * sd_s)[:, None])
         meat = np.zeros((7, 7))
-        for shift in shifts:
-            plus, minus = (self._gradient(est, self.q + sign * shift,
-                                          labels, count)
+        # The target's normal error moves r by n_t (dn_t . u), the
+        # source's by s R (dn_s . u_s) n_s: as a shift of the target
+        # point, which the gradient is linear in.  Each cloud's normals
+        # tilt independently of the other's.
+        for side, offsets, lift in ((1, resid, lambda n: n),
+                                    (0, resid @ r / s,
+                                     lambda n: s * n @ r.T)):
+            if self.planes[side] is None:
+                continue
+            normal, tilts = self.planes[side](self.rows[side])
+            shift = lift(normal) * tilt_sd(tilts, offsets)[:, None]
+            plus, minus = (pair_gradients(self.p, self.q + sign * shift,
+                                          *self.covs, est,
+                                          cov_pairs=self.rows)
                            for sign in (1.0, -1.0))
-            cells = 0.5 * (plus - minus)
-            meat += cells @ cells.T
+            each = 0.5 * (plus - minus)
+            cells = np.stack([np.bincount(labels, weights=row,
+                                          minlength=count)
+                              for row in each]) / fraction
+            meat += cells @ cells.T - (each @ each.T) * (
+                (1.0 / fraction - 1.0) / fraction)
+        values, vectors = np.linalg.eigh(0.5 * (meat + meat.T))
+        meat = (vectors * np.maximum(values, 0.0)) @ vectors.T
         return meat * (count / max(count - 1.0, 1.0))
 
 

@@ -86,6 +86,12 @@ class MapProblem:
         self.lmap = lmap
         self.tgt = _Points(lmap.means)
         self.tgt_cov = lmap.covariances
+        # No sampling terms (sampling_terms.py): the scan has no pair
+        # model, and the map's voxel means, accumulated over frames taken
+        # from many places, carry no one scan's ring pattern to pull the
+        # estimate; each voxel's plane is fitted to its own points, not
+        # shared with overlapping neighbourhoods.
+        self.planes = (None, None)
         self.cfg = cfg
         self.voxel = voxel
         self.absolute = scan.covariance_kind == "absolute"
@@ -230,7 +236,8 @@ def judge(prob: MapProblem, est: SimilarityEstimate, state, unc,
         ev["groups"] = float(unc.groups)
     else:
         suspect.append("no covariance by association could be computed")
-    verdict.precision_evidence(est, extent, ev, failed, suspect)
+    verdict.precision_evidence(est, extent, ev, failed, suspect,
+                               None if unc is None else unc.spread)
     verdict.limits_evidence(prob.cfg, est, state, True, state.iterations,
                             guess.scale, ev, suspect)
     if prob.absolute and est.noise_level > MAX_NOISE_LEVEL:

@@ -67,13 +67,16 @@ RETRY_FACTOR = 4
 class Uncertainty:
     """The covariance of a registration and what went into it."""
 
-    covariance: np.ndarray           # (7, 7) A^-1 B A^-T of (w, t, s)
+    covariance: np.ndarray           # (7, 7) A^-1 B A^-T + b b^T, (w, t, s)
     stiffness: np.ndarray            # (7, 7) A, re-associated
     groups: int                      # cells the pairs fell into
     stable: bool                     # A's symmetric part positive definite
     stiffness_ratio: float           # min eig of L^-1 A L^-T, H = L L^T
     newton_step: np.ndarray          # (7,) -A^-1 g: to the fixed point
     bias: Optional[np.ndarray] = None  # (7,) sampling_terms' b, in the cov
+    # (7, 7) A^-1 B A^-T alone: the spread of the fit, what the verdict's
+    # precision test judges (verdict.precision_evidence).
+    spread: Optional[np.ndarray] = None
 
 
 def grid_groups(points: np.ndarray, cell: float) -> np.ndarray:
@@ -107,8 +110,8 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
                            associate: Callable, *, voxel: float,
                            cell: float, hessian: np.ndarray,
                            queries: int = 1500, seed: int = 0,
-                           stiffness: Optional[np.ndarray] = None
-                           ) -> Uncertainty:
+                           stiffness: Optional[np.ndarray] = None,
+                           planes=(None, None)) -> Uncertainty:
     """
     Return the covariance of a fixed point of association (module doc).
 
@@ -132,6 +135,8 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
         stiffness measured on the subsample and applied to all pairs.
     :param stiffness: A measured before (at an estimate this one is a
         Newton step from); None measures it here.
+    :param planes: the (source, target) sampling_terms.Planes of the
+        clouds' pair models (None: a cloud without one).
     :returns: Uncertainty.
     """
     idx = np.asarray(MODELS[estimate.model])
@@ -146,11 +151,20 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
     labels = grid_groups(target[pairs[1]], cell)
     count = int(labels.max()) + 1 if len(labels) else 0
     sums = gradient(estimate, pairs, labels, count)[idx]
-    terms = SamplingTerms(source, target, source_cov, target_cov, estimate,
-                          pairs)
-    tilt = grid_groups(target[pairs[1]], TILT_CELL * voxel)
-    meat = (sums @ sums.T) * (count / max(count - 1.0, 1.0)) + \
-        terms.tilt_meat(tilt, count and int(tilt.max()) + 1)[np.ix_(idx, idx)]
+    meat = (sums @ sums.T) * (count / max(count - 1.0, 1.0))
+    terms = part = None
+    if any(p is not None for p in planes):
+        # The sampling terms: F on all pairs, the rest on a random
+        # subsample of the stiffness's size (sampling_terms.py).
+        terms = SamplingTerms(source, target, source_cov, target_cov,
+                              estimate, pairs, planes)
+        rows = np.random.default_rng(seed).permutation(len(pairs[0]))[
+            :2 * queries]
+        part = terms if len(rows) == len(pairs[0]) else terms.subset(rows)
+        tilt = grid_groups(target[part.rows[1]], TILT_CELL * voxel)
+        meat = meat + part.tilt_meat(
+            tilt, count and int(tilt.max()) + 1,
+            len(rows) / max(len(pairs[0]), 1))[np.ix_(idx, idx)]
     h = hessian[np.ix_(idx, idx)]
     if stiffness is not None:
         stiff = stiffness
@@ -168,14 +182,18 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
     stable = ratio > 0
     a_inv = np.linalg.inv(a)
     cov = np.zeros((7, 7))
-    bias = _bias(terms, a, idx, _steps(source, estimate, voxel))
+    bias = np.zeros(len(idx)) if terms is None else \
+        _bias(terms, part, a, idx, _steps(source, estimate, voxel))
     sub = a_inv @ meat @ a_inv
-    cov[np.ix_(idx, idx)] = 0.5 * (sub + sub.T) + np.outer(bias, bias)
+    cov[np.ix_(idx, idx)] = 0.5 * (sub + sub.T)
+    spread = cov.copy()
+    cov[np.ix_(idx, idx)] += np.outer(bias, bias)
     newton = np.zeros(7)
     newton[idx] = -a_inv @ sums.sum(axis=1)
     bias_full = np.zeros(7)
     bias_full[idx] = bias
-    return Uncertainty(cov, stiff, count, stable, ratio, newton, bias_full)
+    return Uncertainty(cov, stiff, count, stable, ratio, newton, bias_full,
+                       spread)
 
 
 def _stiffness(source, target, estimate, associate, gradient, idx, voxel,
@@ -230,21 +248,26 @@ def _steps(source, estimate, voxel) -> np.ndarray:
                     + [0.5 * voxel * estimate.scale / radius])
 
 
-def _bias(terms: SamplingTerms, a: np.ndarray, idx: np.ndarray,
-          steps: np.ndarray) -> np.ndarray:
+def _bias(terms: SamplingTerms, part: SamplingTerms, a: np.ndarray,
+          idx: np.ndarray, steps: np.ndarray) -> np.ndarray:
     """
     Return the along-surface offsets' displacement of the estimate.
 
-    H_in by forward differences: with the pairs fixed the along-surface
-    gradient is linear in t and, over half a voxel, in w and s.
+    F on all pairs ``terms`` (a sum whose parts cancel: a subsample's
+    would be mostly its own noise); H_in, a sum of positive parts like H,
+    on the random subsample ``part`` scaled to all, by forward
+    differences: with the pairs fixed the along-surface gradient is
+    linear in t and, over half a voxel, in w and s.
     """
     force = terms.along_gradient(terms.est)[idx]
+    base = force if part is terms else part.along_gradient(terms.est)[idx]
     along = np.zeros((len(idx), len(idx)))
     for col, k in enumerate(idx):
         step = np.zeros(7)
         step[k] = steps[k]
-        along[:, col] = (terms.along_gradient(perturbed(terms.est, step))[idx]
-                         - force) / steps[k]
+        along[:, col] = (part.along_gradient(perturbed(terms.est, step))[idx]
+                         - base) / steps[k]
+    along *= len(terms.p) / max(len(part.p), 1)
     bias = held_displacement(a, along, force)
     # No pull by offsets of some size moves the points further than that:
     # b's motion at the source's radius (steps: radius = t / w step) is

@@ -17,9 +17,16 @@ estimate into ``RegistrationResult.evidence``:
 * **stability** (evidence only): how much of the stiffness re-association
   leaves (uncertainty.py); it is below zero where a direction is nearly
   free, which the precision test below judges by its consequence;
-* **precision**: the standard deviations of the honest covariance against
-  the tolerances of a right result (2 deg, 2 % of the extent, 1 % scale):
-  an estimate that cannot be told from a wrong one is not "ok";
+* **precision**: the standard deviations of the fit's spread against the
+  tolerances of a right result (2 deg, 2 % of the extent, 1 % scale):
+  an estimate that cannot be told from a wrong one is not "ok".  The
+  spread is the reported covariance without its bias term ``b b^T``
+  (``Uncertainty.spread``, sampling_terms.py): b is the pull of the
+  pairs' along-surface offsets, the same in every trial, which the fit
+  cannot see and no other pose would fit better; it is bounded by their
+  RMS along-surface offset, which the residual test judges.  Judged with
+  b, a right estimate on sparse or nearly free geometry would be called
+  unusable for a bias of a fraction of a voxel, not for an imprecise fit;
 * **conditioning**: a rank-deficient Hessian (collinear points, a plane,
   a corridor) and absurd point covariances (larger than the cloud);
 * **limits**: iteration limits, a scale that never settled, a scale
@@ -123,7 +130,8 @@ def judge(prob, est: SimilarityEstimate, state, unc, scale_settled: bool,
         ev["groups"] = float(unc.groups)
     else:
         suspect.append("no covariance by association could be computed")
-    precision_evidence(est, span, ev, failed, suspect)
+    precision_evidence(est, span, ev, failed, suspect,
+                       None if unc is None else unc.spread)
     alt, ev["ambiguity"] = ambiguity.alternative(
         prob.src.points, prob.assoc.forward.index, est, voxel)
     if alt is not None:
@@ -165,9 +173,15 @@ def overlap_evidence(fit_s: float, fit_t: Optional[float], ev, failed,
 
 
 def precision_evidence(est: SimilarityEstimate, span: float, ev, failed,
-                       suspect) -> None:
-    """Judge the standard deviations against a right result's tolerances."""
-    sd = est.standard_deviations
+                       suspect, spread: Optional[np.ndarray] = None) -> None:
+    """
+    Judge the standard deviations against a right result's tolerances.
+
+    Those of ``spread``, the fit's (module doc), where given; else those
+    of ``est.covariance``.
+    """
+    sd = est.standard_deviations if spread is None else np.sqrt(
+        np.maximum(np.diag(spread), 0.0))
     ev["sd_rotation_deg"] = float(np.degrees(np.linalg.norm(sd[:3])))
     ev["sd_translation"] = float(np.linalg.norm(sd[3:6]))
     ev["sd_scale"] = float(sd[6] / est.scale)

@@ -10,13 +10,14 @@ from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.sandwich import pair_gradients
 from lie_registration.registration import sampling_terms
+from lie_registration.registration.correspondence import plane_tilts_numpy
 
 
 def test_tilt_sd_is_the_fitted_planes_prediction_variance():
     """Monte Carlo of dn . u for a plane fitted to k noisy points."""
     rng = np.random.default_rng(3)
     k, sigma, trials = 10, 0.01, 4000
-    base = rng.uniform(-1.0, 1.0, size=(k, 2)) * [0.5, 0.1]   # anisotropic
+    base = rng.uniform(-1.0, 1.0, size=(k, 2)) * [0.5, 0.2]   # anisotropic
     u = np.array([0.3, 0.25, 0.0])          # reaches across the short axis
     got, want = [], []
     for _ in range(trials):
@@ -25,16 +26,16 @@ def test_tilt_sd_is_the_fitted_planes_prediction_variance():
         values, vectors = np.linalg.eigh(d.T @ d / k)
         n = vectors[:, 0] * np.sign(vectors[2, 0])
         got.append(n @ u)                  # the normal residual of u
-        want.append(sampling_terms.tilt_sd(values[None], vectors[None],
-                                           np.array([True]), u[None], k)[0])
+        _, tilts = plane_tilts_numpy((d.T @ d / k)[None], k)
+        want.append(sampling_terms.tilt_sd(tilts, u[None])[0])
     # The neighbourhood's normal spread l0 estimates sigma^2 (k - 3) / k.
     ratio = np.var(got) / (np.mean(np.square(want)) * k / (k - 3))
     assert abs(ratio - 1.0) < 0.1, ratio
     # A line has no normal in the pair model: no term.
-    line = sampling_terms.tilt_sd(np.array([[0.0, 1e-6, 1.0]]),
-                                  np.eye(3)[None], np.array([False]),
-                                  u[None], k)
-    assert line[0] == 0.0
+    normal, tilts = plane_tilts_numpy(
+        np.diag([1.0, 1e-6, 1e-8])[None], k)
+    assert not normal.any()
+    assert sampling_terms.tilt_sd(tilts, u[None])[0] == 0.0
 
 
 def test_along_gradient_is_the_along_surface_residuals_share():
@@ -48,11 +49,13 @@ def test_along_gradient_is_the_along_surface_residuals_share():
     cov = tilt @ cov @ tilt.T
     pairs = (np.arange(400), np.arange(400))
     est = SimilarityEstimate()
+    planes = sampling_terms.array_planes((np.tile(normal, (400, 1)),
+                                          np.zeros((400, 3, 3))))
     for shift, share in ((tilt @ [0.03, -0.02, 0.0], 1.0),
                          (0.01 * normal, 0.0)):
         target = source + shift
         terms = sampling_terms.SamplingTerms(source, target, cov, cov, est,
-                                             pairs)
+                                             pairs, (None, planes))
         full = pair_gradients(source, target, cov, cov, est, pairs,
                               np.zeros(400, dtype=np.int64), 1)[:, 0]
         np.testing.assert_allclose(terms.along_gradient(est), share * full,
