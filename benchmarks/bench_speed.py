@@ -23,7 +23,8 @@ sequential mode does (the last source prepared is the next target; no
 peer).  Errors in harness's convention beside the times.
 
 The stage budget: the median seconds of each stage of
-``RegistrationResult.timing`` and its share of the total, per case.
+``RegistrationResult.timing`` and its share of the total, per case, with
+the uncertainty's sampling terms (``sampling_terms``, a part of it).
 ``--before FILE`` prints the stage budget of an earlier run (its JSON)
 beside this one's.  ``--curve``: the error against the number of points
 the ML stage sees, registering the KITTI pair and the 64-beam pair at a
@@ -48,6 +49,8 @@ from lie_registration.registration.pipeline import register
 VOXELS = (0.1, 0.137, 0.18, 0.25, 0.35, 0.5)
 STAGES = ("preprocess", "pair_model", "kiss_icp", "association",
           "estimation", "uncertainty", "verdict")
+# Parts of a stage, shown beside it (not in "other"'s sum).
+PARTS = ("sampling_terms",)
 
 
 def drive(frames: int, azimuth_steps: int):
@@ -124,7 +127,7 @@ def stage_budget(results) -> dict:
     """Median seconds of each stage and its share of the median total."""
     total = float(np.median([r.timing["total"] for r in results]))
     out = {"total_ms": 1e3 * total}
-    for stage in STAGES:
+    for stage in STAGES + PARTS:
         v = float(np.median([r.timing.get(stage, 0.0) for r in results]))
         out[stage] = {"ms": 1e3 * v, "share": v / total}
     named = sum(out[s]["ms"] for s in STAGES)
@@ -158,15 +161,17 @@ def cases_table(rows) -> str:
 def budget_table(rows, before=None) -> str:
     """Return the stage budget (ms and share), with an earlier run's."""
     old = {r["case"]: r["stages"] for r in (before or {}).get("rows", [])}
-    head = "| case | " + " | ".join(STAGES + ("other", "total")) + " |"
-    lines = [head, "|---|" + "---:|" * (len(STAGES) + 2)]
+    columns = STAGES + PARTS + ("other",)
+    head = "| case | " + " | ".join(STAGES + tuple(
+        f"({p} of uncertainty)" for p in PARTS) + ("other", "total")) + " |"
+    lines = [head, "|---|" + "---:|" * (len(columns) + 1)]
     for r in rows:
         for label, st in (("before", old.get(r["case"])),
                           ("", r["stages"])):
             if st is None:
                 continue
             cells = [f"{st[s]['ms']:.1f} ({100 * st[s]['share']:.0f} %)"
-                     for s in STAGES + ("other",)]
+                     if s in st else "-" for s in columns]
             name = r["case"] + (f", {label}" if label else "")
             lines.append(f"| {name} | " + " | ".join(cells)
                          + f" | {st['total_ms']:.1f} |")

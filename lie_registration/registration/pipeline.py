@@ -85,7 +85,7 @@ class RegistrationResult:
     outer_iterations: int
     converged: bool
     stop_reason: str
-    timing: Dict[str, float]          # seconds per stage
+    timing: Dict[str, float]          # seconds per stage (and parts)
     num_source: int                   # points after preprocessing
     num_target: int
     initial: SimilarityEstimate       # where the ML stage started
@@ -321,6 +321,9 @@ def _uncertainty(prob, fit: Fit):
     cell = verdict.cell_size(prob.tgt.points, prob.voxel)
     out = fixed_point_uncertainty(prob, fit.state, fit.final, cell)
     prob.timing["uncertainty"] = time.perf_counter() - t0
+    # Of which the sampling terms (uncertainty.py), Newton polish included.
+    prob.timing["sampling_terms"] = 0.0 if out[1] is None else \
+        out[1].terms_seconds
     return out
 
 
@@ -354,8 +357,11 @@ def fixed_point_uncertainty(prob, state, final: SimilarityEstimate,
         if len(pairs.source) >= min_pairs(prob.cfg):
             state.pairs = pairs
             final = estimate_on(prob, pairs, step)
+            first = unc.terms_seconds
             unc = _association_covariance(prob, final, associate, cell,
                                           unc.stiffness)
+            if unc is not None:
+                unc.terms_seconds += first
     given_pairs = final.covariance.copy()
     if unc is not None:
         final.covariance = unc.covariance

@@ -6,7 +6,7 @@ plane of its PAIR_K nearest neighbours: loose along it, tight along its
 normal.  Two things it leaves out matter where the clouds are sampled
 sparsely and unevenly (the rings of a spinning LiDAR, seen from two places):
 
-1. **The pull of the along-surface offsets** (``association_bias``).  A
+1. **The pull of the along-surface offsets** (``along_gradient``).  A
    query's nearest neighbour on another scan's rings is offset along the
    surface by up to half the ring spacing, and the offsets of two ring
    patterns taken from different places do not average out: their weight
@@ -35,6 +35,17 @@ sparsely and unevenly (the rings of a spinning LiDAR, seen from two places):
    gradient it causes is summed in cells of TILT_CELL voxels and added to
    the sandwich's meat, once for each cloud's normals.  Lines have no
    normal in the pair model and no such term.
+
+The planes are those the pair model fitted when the clouds were prepared
+(each normal and ``l0 S^+ / k`` from the same eigenvalues: Planes), so no
+neighbourhood is searched again.  F, a sum whose parts cancel, is taken on
+all pairs; ``H_in`` (a stiffness, like A) and the tilt's meat on a random
+subsample of the stiffness's size, scaled to all pairs (the meat less
+what the subsampling adds to it: ``tilt_meat``).
+
+b is left out of what the verdict judges (``Uncertainty.spread``,
+verdict.py): it is a pull the fit cannot see, not a spread of poses that
+fit equally well.
 """
 
 from typing import Callable, Optional, Tuple
@@ -43,7 +54,6 @@ import numpy as np
 
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.sandwich import pair_gradients
-
 
 # The normals' tilt is taken as shared within cells of this many voxels:
 # about the width of a PAIR_K neighbourhood of centroids a voxel apart.

@@ -38,6 +38,7 @@ of the association (a slope of the cost, not a basin): reported for the
 verdict.
 """
 
+import time
 from dataclasses import dataclass
 from typing import Callable, Optional
 
@@ -77,6 +78,7 @@ class Uncertainty:
     # (7, 7) A^-1 B A^-T alone: the spread of the fit, what the verdict's
     # precision test judges (verdict.precision_evidence).
     spread: Optional[np.ndarray] = None
+    terms_seconds: float = 0.0       # the sampling terms' share of the time
 
 
 def grid_groups(points: np.ndarray, cell: float) -> np.ndarray:
@@ -153,6 +155,7 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
     sums = gradient(estimate, pairs, labels, count)[idx]
     meat = (sums @ sums.T) * (count / max(count - 1.0, 1.0))
     terms = part = None
+    t0 = time.perf_counter()
     if any(p is not None for p in planes):
         # The sampling terms: F on all pairs, the rest on a random
         # subsample of the stiffness's size (sampling_terms.py).
@@ -165,6 +168,7 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
         meat = meat + part.tilt_meat(
             tilt, count and int(tilt.max()) + 1,
             len(rows) / max(len(pairs[0]), 1))[np.ix_(idx, idx)]
+    seconds = time.perf_counter() - t0
     h = hessian[np.ix_(idx, idx)]
     if stiffness is not None:
         stiff = stiffness
@@ -182,8 +186,10 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
     stable = ratio > 0
     a_inv = np.linalg.inv(a)
     cov = np.zeros((7, 7))
+    t0 = time.perf_counter()
     bias = np.zeros(len(idx)) if terms is None else \
         _bias(terms, part, a, idx, _steps(source, estimate, voxel))
+    seconds += time.perf_counter() - t0
     sub = a_inv @ meat @ a_inv
     cov[np.ix_(idx, idx)] = 0.5 * (sub + sub.T)
     spread = cov.copy()
@@ -193,7 +199,7 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
     bias_full = np.zeros(7)
     bias_full[idx] = bias
     return Uncertainty(cov, stiff, count, stable, ratio, newton, bias_full,
-                       spread)
+                       spread, seconds)
 
 
 def _stiffness(source, target, estimate, associate, gradient, idx, voxel,
