@@ -9,8 +9,9 @@ from lie_registration.clouds.cloud import Cloud
 from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.sandwich import pair_gradients
-from lie_registration.registration import sampling_terms
+from lie_registration.registration import sampling_terms, verdict
 from lie_registration.registration.correspondence import plane_tilts_numpy
+from lie_registration.registration.uncertainty import grid_groups
 
 
 def test_tilt_sd_is_the_fitted_planes_prediction_variance():
@@ -101,3 +102,44 @@ def test_16_beam_street_covariance_is_calibrated():
     assert 0.5 <= ratio <= 2.0, (ratio, d2)
     # No standardized pitch error beyond what 6 draws of N(0, 1) reach.
     assert np.max(np.abs(pitch)) < 3.5, pitch
+
+
+def test_tilt_meat_of_a_subsample_is_all_pairs_meat_on_average():
+    """Cells scaled by 1/f, less the part the subsampling adds."""
+    rng = np.random.default_rng(11)
+    n = 3000
+    source = np.c_[rng.uniform(-5.0, 5.0, size=(n, 2)), np.zeros(n)]
+    target = source + np.c_[rng.normal(size=(n, 2)) * 0.05,
+                            rng.normal(size=n) * 0.01]
+    cov = np.tile(np.diag([0.01, 0.01, 1e-4]), (n, 1, 1))
+    tilts = np.zeros((n, 3, 3))
+    tilts[:, :2, :2] = np.diag([0.02, 0.05])
+    planes = sampling_terms.array_planes((np.tile([0.0, 0.0, 1.0], (n, 1)),
+                                          tilts))
+    terms = sampling_terms.SamplingTerms(
+        source, target, cov, cov, SimilarityEstimate(),
+        (np.arange(n), np.arange(n)), (planes, planes))
+    labels = grid_groups(target, 2.0)
+    count = int(labels.max()) + 1
+    full = terms.tilt_meat(labels, count)
+    draws = []
+    for _ in range(40):
+        rows = rng.permutation(n)[:n // 4]
+        draws.append(terms.subset(rows).tilt_meat(labels[rows], count, 0.25))
+    mean = np.mean(draws, axis=0)
+    # The tilt of a z-plane's normals moves w1, w2, t3 (and s).
+    seen = np.diag(full) > 1e-3 * np.diag(full).max()
+    assert seen[[0, 1, 5]].all() and not seen[[2, 3, 4]].any()
+    ratio = np.diag(mean)[seen] / np.diag(full)[seen]
+    assert np.all(np.abs(ratio - 1.0) < 0.1), ratio
+
+
+def test_the_verdict_judges_the_spread_without_the_pull():
+    """A b of 3 deg in rotation: "failed" with it, "ok" on the spread."""
+    spread = np.diag([1e-6] * 6 + [1e-8])
+    bias = np.r_[np.radians(3.0), np.zeros(6)]
+    est = SimilarityEstimate(covariance=spread + np.outer(bias, bias))
+    for given, failed in ((None, 1), (spread, 0)):
+        ev, bad, doubtful = {}, [], []
+        verdict.precision_evidence(est, 10.0, ev, bad, doubtful, given)
+        assert len(bad) == failed and not doubtful, (bad, doubtful)
