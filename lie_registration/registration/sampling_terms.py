@@ -107,61 +107,58 @@ class SamplingTerms:
         planes: no along-surface pull either).
         """
         self.est = estimate
+        self.clouds = (source, target)
         self.covs = (source_cov, target_cov)
         self.planes = planes
-        rows = tuple(np.asarray(p) for p in pairs)
-        self._pairs(rows, source[rows[0]], target[rows[1]],
-                    None if planes[1] is None else
-                    planes[1](rows[1], False))
+        self._pairs(tuple(np.asarray(p) for p in pairs))
 
-    def _pairs(self, rows, p, q, normals) -> None:
-        self.rows, self.p, self.q = rows, p, q
+    def _pairs(self, rows) -> None:
+        self.rows = rows
         self.surface = None
-        if normals is not None:
+        if self.planes[1] is not None:
             # The pairs whose target has a plane; a line (no surface known,
             # n = 0) has no along-surface part.
-            on = np.flatnonzero(normals.any(axis=1))
-            self.surface = (p[on], q[on], normals[on],
-                            tuple(r[on] for r in rows))
+            normals = self.planes[1](rows[1], False)
+            plane = normals.any(axis=1)
+            on = tuple(r[plane] for r in rows)
+            self.surface = (self.clouds[0][on[0]], self.clouds[1][on[1]],
+                            normals[plane], on)
 
     def subset(self, rows: np.ndarray) -> "SamplingTerms":
         """Return the terms of the pairs ``rows`` alone."""
         out = object.__new__(SamplingTerms)
-        out.est, out.covs, out.planes = self.est, self.covs, self.planes
-        normals = None if self.planes[1] is None else \
-            self.planes[1](self.rows[1][rows], False)
-        out._pairs(tuple(r[rows] for r in self.rows), self.p[rows],
-                   self.q[rows], normals)
+        out.est, out.clouds, out.covs, out.planes = (
+            self.est, self.clouds, self.covs, self.planes)
+        out._pairs(tuple(r[rows] for r in self.rows))
         return out
 
-    def residuals(self, est: SimilarityEstimate) -> np.ndarray:
-        """Return q - (s R p + t) of every pair at ``est``."""
-        return self.q - (est.scale * self.p @ est.rotation.T
-                         + est.translation)
-
     def _along(self, est: SimilarityEstimate):
-        """Return the plane pairs' (along-surface residuals, targets)."""
-        p, q, n, _ = self.surface
+        """Return the plane pairs' (along-surface residuals, gradient)."""
+        p, q, n, rows = self.surface
         r = q - (est.scale * p @ est.rotation.T + est.translation)
         across = n * np.sum(n * r, axis=1)[:, None]
-        return r - across, q - across
+        # Moving q by -n (n . r) leaves r's along-surface part P r.
+        return r - across, pair_gradients(
+            p, q - across, *self.covs, est, None,
+            np.zeros(len(p), dtype=np.int64), 1, cov_pairs=rows)[:, 0]
 
     def along_gradient(self, est: SimilarityEstimate) -> np.ndarray:
         """Return (7,) the gradient of the residuals' along-surface parts."""
         if self.surface is None or not len(self.surface[0]):
             return np.zeros(7)
-        # Moving q by -n (n . r) leaves r's along-surface part P r.
-        p, _, _, rows = self.surface
-        return pair_gradients(p, self._along(est)[1], *self.covs, est, None,
-                              np.zeros(len(p), dtype=np.int64), 1,
-                              cov_pairs=rows)[:, 0]
+        return self._along(est)[1]
 
-    def along_rms(self) -> float:
-        """Return the RMS along-surface offset of the plane pairs (m)."""
+    def pull(self):
+        """
+        Return (F, b's bound) at the estimate.
+
+        F: along_gradient; the bound: the plane pairs' RMS along-surface
+        offset (m).
+        """
         if self.surface is None or not len(self.surface[0]):
-            return 0.0
-        along = self._along(self.est)[0]
-        return float(np.sqrt(np.mean(np.sum(along ** 2, axis=1))))
+            return np.zeros(7), 0.0
+        along, force = self._along(self.est)
+        return force, float(np.sqrt(np.mean(np.sum(along ** 2, axis=1))))
 
     def tilt_meat(self, labels: np.ndarray, count: int,
                   fraction: float = 1.0) -> np.ndarray:
@@ -176,7 +173,8 @@ class SamplingTerms:
         """
         est = self.est
         r, s = est.rotation, est.scale
-        resid = self.residuals(est)
+        p, q = (c[i] for c, i in zip(self.clouds, self.rows))
+        resid = q - (s * p @ r.T + est.translation)
         meat = np.zeros((7, 7))
         # The target's normal error moves r by n_t (dn_t . u), the
         # source's by s R (dn_s . u_s) n_s: as a shift of the target
@@ -189,7 +187,7 @@ class SamplingTerms:
                 continue
             normal, tilts = self.planes[side](self.rows[side])
             shift = lift(normal) * tilt_sd(tilts, offsets)[:, None]
-            plus, minus = (pair_gradients(self.p, self.q + sign * shift,
+            plus, minus = (pair_gradients(p, q + sign * shift,
                                           *self.covs, est,
                                           cov_pairs=self.rows)
                            for sign in (1.0, -1.0))

@@ -265,7 +265,10 @@ def _bias(terms: SamplingTerms, part: SamplingTerms, a: np.ndarray,
     differences: with the pairs fixed the along-surface gradient is
     linear in t and, over half a voxel, in w and s.
     """
-    force = terms.along_gradient(terms.est)[idx]
+    force, bound = terms.pull()
+    if not bound > 0:
+        return np.zeros(len(idx))           # no offsets, no pull
+    force = force[idx]
     base = force if part is terms else part.along_gradient(terms.est)[idx]
     along = np.zeros((len(idx), len(idx)))
     for col, k in enumerate(idx):
@@ -273,7 +276,7 @@ def _bias(terms: SamplingTerms, part: SamplingTerms, a: np.ndarray,
         step[k] = steps[k]
         along[:, col] = (part.along_gradient(perturbed(terms.est, step))[idx]
                          - base) / steps[k]
-    along *= len(terms.p) / max(len(part.p), 1)
+    along *= len(terms.surface[0]) / max(len(part.surface[0]), 1)
     bias = held_displacement(a, along, force)
     # No pull by offsets of some size moves the points further than that:
     # b's motion at the source's radius (steps: radius = t / w step) is
@@ -282,7 +285,6 @@ def _bias(terms: SamplingTerms, part: SamplingTerms, a: np.ndarray,
     radius = steps[3] / steps[0]
     motion = np.linalg.norm(bias * np.r_[[radius] * 3, [1.0] * 3,
                                          [radius]][idx])
-    bound = terms.along_rms()
     return bias * min(1.0, bound / motion) if motion > 0 else bias
 
 
