@@ -29,8 +29,7 @@ from lie_registration.estimation import kernels as ek
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.problem import Problem
 from lie_registration.registration.correspondence import (
-    LINE_RATIO, pair_distances, pair_shapes_numpy, Pairs, PLANE_EPSILON,
-    plane_tilts_numpy)
+    LINE_RATIO, pair_distances, pair_shapes_numpy, Pairs, PLANE_EPSILON)
 
 TIGHT = 1e-12
 
@@ -388,14 +387,6 @@ def test_pair_shapes_match_numpy(rng):
             _close(sk.pair_shapes(pts, nbr, base2, LINE_RATIO,
                                   PLANE_EPSILON),
                    pair_shapes_numpy(pts, nbr, base2))
-        # The fitted planes the sampling terms read, from the same pass.
-        _, (normal, tilt) = sk.pair_shapes(pts, nbr, 0.01, LINE_RATIO,
-                                           PLANE_EPSILON, True)
-        n2, t2 = plane_tilts_numpy(neighbourhood_covariances_numpy(pts, nbr),
-                                   10)
-        np.testing.assert_array_equal(normal.any(axis=1), n2.any(axis=1))
-        _close(normal, n2, rtol=1e-8)
-        _close(tilt, t2, rtol=1e-8)
 
 
 @pytest.mark.parametrize("backend", ["small_gicp", "scipy"])

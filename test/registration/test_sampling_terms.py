@@ -4,13 +4,17 @@ import numpy as np
 from scipy.stats import chi2
 
 from lie_registration import RegistrationConfig, register
-from lie_registration.clouds import simulate
+from lie_registration.clouds import shape_kernels, simulate
 from lie_registration.clouds.cloud import Cloud
+from lie_registration.clouds.covariance import \
+    neighbourhood_covariances_numpy
+from lie_registration.clouds.neighbours import NeighbourIndex
 from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.sandwich import pair_gradients
 from lie_registration.registration import sampling_terms, verdict
-from lie_registration.registration.correspondence import plane_tilts_numpy
+from lie_registration.registration.correspondence import (
+    LINE_RATIO, PAIR_K, plane_tilts_numpy, PLANE_EPSILON)
 from lie_registration.registration.uncertainty import grid_groups
 
 
@@ -143,3 +147,22 @@ def test_the_verdict_judges_the_spread_without_the_pull():
         ev, bad, doubtful = {}, [], []
         verdict.precision_evidence(est, 10.0, ev, bad, doubtful, given)
         assert len(bad) == failed and not doubtful, (bad, doubtful)
+
+
+def test_the_pair_model_kernel_gives_the_planes_of_the_numpy_twin():
+    """Normals and tilts from the pair-shape pass: planes, lines, blobs."""
+    rng = np.random.default_rng(13)
+    for pts in (rng.normal(size=(400, 3)) * [1.0, 1.0, 0.01],
+                np.c_[np.linspace(0, 10, 200), np.zeros((200, 2))]
+                + rng.normal(size=(200, 3)) * 1e-4,
+                rng.normal(size=(300, 3))):
+        nbr, _ = NeighbourIndex(pts).knn(pts, PAIR_K)
+        _, (normal, tilt) = shape_kernels.pair_shapes(
+            pts, nbr, 0.01, LINE_RATIO, PLANE_EPSILON, True)
+        twin_n, twin_t = plane_tilts_numpy(
+            neighbourhood_covariances_numpy(pts, nbr), PAIR_K)
+        np.testing.assert_array_equal(normal.any(axis=1),
+                                      twin_n.any(axis=1))
+        np.testing.assert_allclose(normal, twin_n, atol=1e-8)
+        np.testing.assert_allclose(tilt, twin_t,
+                                   atol=1e-8 * np.abs(twin_t).max())
