@@ -78,7 +78,7 @@ class Uncertainty:
     # (7, 7) A^-1 B A^-T alone: the spread of the fit, what the verdict's
     # precision test judges (verdict.precision_evidence).
     spread: Optional[np.ndarray] = None
-    terms_seconds: float = 0.0       # the sampling terms' share of the time
+    terms_seconds: float = 0.0       # seconds the sampling terms took
 
 
 def grid_groups(points: np.ndarray, cell: float) -> np.ndarray:

@@ -68,7 +68,7 @@ def test_along_gradient_is_the_along_surface_residuals_share():
 
 
 def test_held_displacement_solves_the_held_stiffness():
-    """b = (A - H_in)^-1 F, the held fraction floored at HELD_FLOOR."""
+    """The displacement b = (A - H_in)^-1 F, the held part floored."""
     a = np.diag([4.0, 3.0])
     force = np.array([3.0, 4.0])
     np.testing.assert_allclose(sampling_terms.held_displacement(
