@@ -23,10 +23,14 @@ by 4-50x on sampled surfaces (measured: benchmarks/bench_trust.py):
 2. **Residuals are correlated.**  Neighbouring pairs share a stretch of
    surface and its sampling; the spread of ``sum_a psi_a`` is measured by
    grouping the pairs in cells of a coarse grid over the target and taking
-   ``B = C/(C-1) sum_c G_c G_c^T`` (estimation/sandwich.py).
+   ``B = C/(C-1) sum_c G_c G_c^T`` (estimation/sandwich.py), plus what
+   the tilt of the pair model's fitted normals adds where pairs reach
+   across a sparse sampling (the rings of a spinning LiDAR).
 
-The covariance is ``A^-1 B A^-T``: the sandwich of an M-estimator with the
-association inside its estimating equation.  It is what ``estimate.
+The covariance is ``A^-1 B A^-T + b b^T``: the sandwich of an M-estimator
+with the association inside its estimating equation, and the square of
+the displacement b by the pull of the pairs' along-surface offsets, a bias
+no spread shows (both terms: sampling_terms.py).  It is what ``estimate.
 covariance`` and the node's PoseWithCovariance carry; the ML covariance
 given the pairs stays in ``RegistrationResult.covariance_given_pairs``.
 When A is not positive definite the estimate is not a stable fixed point
@@ -34,6 +38,7 @@ of the association (a slope of the cost, not a basin): reported for the
 verdict.
 """
 
+import time
 from dataclasses import dataclass
 from typing import Callable, Optional
 
@@ -43,6 +48,8 @@ from lie_registration.estimation import so3
 from lie_registration.estimation.checks import MODELS
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.sandwich import pair_gradients
+from lie_registration.registration.sampling_terms import (
+    held_displacement, SamplingTerms, TILT_CELL)
 
 # Stiffness left by re-association is floored at this fraction of H's.
 MIN_STIFFNESS = 0.01
@@ -61,12 +68,17 @@ RETRY_FACTOR = 4
 class Uncertainty:
     """The covariance of a registration and what went into it."""
 
-    covariance: np.ndarray           # (7, 7) A^-1 B A^-T of (w, t, s)
+    covariance: np.ndarray           # (7, 7) A^-1 B A^-T + b b^T, (w, t, s)
     stiffness: np.ndarray            # (7, 7) A, re-associated
     groups: int                      # cells the pairs fell into
     stable: bool                     # A's symmetric part positive definite
     stiffness_ratio: float           # min eig of L^-1 A L^-T, H = L L^T
     newton_step: np.ndarray          # (7,) -A^-1 g: to the fixed point
+    bias: Optional[np.ndarray] = None  # (7,) sampling_terms' b, in the cov
+    # (7, 7) A^-1 B A^-T alone: the spread of the fit, what the verdict's
+    # precision test judges (verdict.precision_evidence).
+    spread: Optional[np.ndarray] = None
+    terms_seconds: float = 0.0       # seconds the sampling terms took
 
 
 def grid_groups(points: np.ndarray, cell: float) -> np.ndarray:
@@ -100,8 +112,8 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
                            associate: Callable, *, voxel: float,
                            cell: float, hessian: np.ndarray,
                            queries: int = 1500, seed: int = 0,
-                           stiffness: Optional[np.ndarray] = None
-                           ) -> Uncertainty:
+                           stiffness: Optional[np.ndarray] = None,
+                           planes=(None, None)) -> Uncertainty:
     """
     Return the covariance of a fixed point of association (module doc).
 
@@ -125,6 +137,8 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
         stiffness measured on the subsample and applied to all pairs.
     :param stiffness: A measured before (at an estimate this one is a
         Newton step from); None measures it here.
+    :param planes: the (source, target) sampling_terms.Planes of the
+        clouds' pair models (None: a cloud without one).
     :returns: Uncertainty.
     """
     idx = np.asarray(MODELS[estimate.model])
@@ -140,6 +154,21 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
     count = int(labels.max()) + 1 if len(labels) else 0
     sums = gradient(estimate, pairs, labels, count)[idx]
     meat = (sums @ sums.T) * (count / max(count - 1.0, 1.0))
+    terms = part = None
+    t0 = time.perf_counter()
+    if any(p is not None for p in planes):
+        # The sampling terms: F on all pairs, the rest on a random
+        # subsample of the stiffness's size (sampling_terms.py).
+        terms = SamplingTerms(source, target, source_cov, target_cov,
+                              estimate, pairs, planes)
+        rows = np.random.default_rng(seed).permutation(len(pairs[0]))[
+            :2 * queries]
+        part = terms if len(rows) == len(pairs[0]) else terms.subset(rows)
+        tilt = grid_groups(target[part.rows[1]], TILT_CELL * voxel)
+        meat = meat + part.tilt_meat(
+            tilt, count and int(tilt.max()) + 1,
+            len(rows) / max(len(pairs[0]), 1))[np.ix_(idx, idx)]
+    seconds = time.perf_counter() - t0
     h = hessian[np.ix_(idx, idx)]
     if stiffness is not None:
         stiff = stiffness
@@ -157,11 +186,20 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
     stable = ratio > 0
     a_inv = np.linalg.inv(a)
     cov = np.zeros((7, 7))
+    t0 = time.perf_counter()
+    bias = np.zeros(len(idx)) if terms is None else \
+        _bias(terms, part, a, idx, _steps(source, estimate, voxel))
+    seconds += time.perf_counter() - t0
     sub = a_inv @ meat @ a_inv
     cov[np.ix_(idx, idx)] = 0.5 * (sub + sub.T)
+    spread = cov.copy()
+    cov[np.ix_(idx, idx)] += np.outer(bias, bias)
     newton = np.zeros(7)
     newton[idx] = -a_inv @ sums.sum(axis=1)
-    return Uncertainty(cov, stiff, count, stable, ratio, newton)
+    bias_full = np.zeros(7)
+    bias_full[idx] = bias
+    return Uncertainty(cov, stiff, count, stable, ratio, newton, bias_full,
+                       spread, seconds)
 
 
 def _stiffness(source, target, estimate, associate, gradient, idx, voxel,
@@ -177,11 +215,7 @@ def _stiffness(source, target, estimate, associate, gradient, idx, voxel,
     # The loss of stiffness is a ratio on the ungated subsample, applied to
     # the H of the gated pairs.
     base = associate(estimate, subsets, False)
-    # Steps: half a voxel of motion at the source's RMS radius.
-    radius = float(np.sqrt(np.mean(np.sum(source ** 2, axis=1))))
-    radius = max(radius * estimate.scale, voxel)
-    steps = np.array([0.5 * voxel / radius] * 3 + [0.5 * voxel] * 3
-                     + [0.5 * voxel * estimate.scale / radius])
+    steps = _steps(source, estimate, voxel)
     a_sub = np.zeros((7, 7))
     h_sub = np.zeros((7, 7))
 
@@ -210,6 +244,48 @@ def _stiffness(source, target, estimate, associate, gradient, idx, voxel,
         loss = np.linalg.lstsq(h_sub[sub], a_sub[sub], rcond=None)[0]
     stiff[sub] = hessian[sub] @ loss
     return stiff
+
+
+def _steps(source, estimate, voxel) -> np.ndarray:
+    """Return (7,) steps of half a voxel of motion at the source's radius."""
+    radius = float(np.sqrt(np.mean(np.sum(source ** 2, axis=1))))
+    radius = max(radius * estimate.scale, voxel)
+    return np.array([0.5 * voxel / radius] * 3 + [0.5 * voxel] * 3
+                    + [0.5 * voxel * estimate.scale / radius])
+
+
+def _bias(terms: SamplingTerms, part: SamplingTerms, a: np.ndarray,
+          idx: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """
+    Return the along-surface offsets' displacement of the estimate.
+
+    F on all pairs ``terms`` (a sum whose parts cancel: a subsample's
+    would be mostly its own noise); H_in, a sum of positive parts like H,
+    on the random subsample ``part`` scaled to all, by forward
+    differences: with the pairs fixed the along-surface gradient is
+    linear in t and, over half a voxel, in w and s.
+    """
+    force, bound = terms.pull()
+    if not bound > 0:
+        return np.zeros(len(idx))           # no offsets, no pull
+    force = force[idx]
+    base = force if part is terms else part.along_gradient(terms.est)[idx]
+    along = np.zeros((len(idx), len(idx)))
+    for col, k in enumerate(idx):
+        step = np.zeros(7)
+        step[k] = steps[k]
+        along[:, col] = (part.along_gradient(perturbed(terms.est, step))[idx]
+                         - base) / steps[k]
+    along *= len(terms.surface[0]) / max(len(part.surface[0]), 1)
+    bias = held_displacement(a, along, force)
+    # No pull by offsets of some size moves the points further than that:
+    # b's motion at the source's radius (steps: radius = t / w step) is
+    # bounded by the RMS along-surface offset (a nearly free direction
+    # would otherwise turn a small pull into a large b).
+    radius = steps[3] / steps[0]
+    motion = np.linalg.norm(bias * np.r_[[radius] * 3, [1.0] * 3,
+                                         [radius]][idx])
+    return bias * min(1.0, bound / motion) if motion > 0 else bias
 
 
 def regularized(a: np.ndarray, h: np.ndarray):
