@@ -92,6 +92,8 @@ MODULES = {
     "registration/deskew.py": ("new", "odometry stack (issue 21)"),
     "registration/localmap.py": ("new", "odometry stack (issue 21)"),
     "registration/map_kernels.py": ("new", "odometry stack (issue 21)"),
+    "registration/sampling_terms.py": ("new", "issue 23: the covariance's "
+                                        "sampling terms on sparse scans"),
     "registration/map_nearest.py": ("new", "odometry stack: map_kernels' "
                                     "search, moved out of it (issue 20)"),
     "registration/motion.py": ("new", "odometry stack (issue 21)"),
