@@ -39,6 +39,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import fundamental_report  # noqa: E402
 import harness  # noqa: E402
 
 from lie_registration import estimate_similarity  # noqa: E402
@@ -87,11 +88,6 @@ METHODS = {
 }
 
 
-def _timed(fn, *a):
-    out, wall, _ = harness.timed(fn, *a)
-    return out, wall
-
-
 def _ratio(errors, kcr_frame):
     e = np.array(errors)
     return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))
@@ -116,7 +112,7 @@ def bench_kcr(trials, rng):
         for _ in range(trials):
             y1, y2 = scene.noisy(rng, 1.0)
             for m, fn in METHODS.items():
-                f, dt = _timed(fn, y1, y2)
+                f, dt, _ = harness.timed(fn, y1, y2)
                 times[m].append(dt)
                 e = fundamental_error(transform_fundamental(
                     f, PAPER_FRAME, PAPER_FRAME)[0], truth)
@@ -183,7 +179,7 @@ def bench_real(repeats=5):
         times = {m: [] for m in methods}
         for _ in range(repeats):
             for m, fn in methods.items():
-                f, dt = _timed(fn, x1, x2)
+                f, dt, _ = harness.timed(fn, x1, x2)
                 times[m].append(dt)
                 row["rms_px"][m] = (sampson_rms(f, x1, x2) if f is not None
                                     else float("nan"))
@@ -320,94 +316,6 @@ def bench_register(trials, rng):
             "mean_z2_with_pose_error": float(np.mean(z_full))}
 
 
-def _tables(res) -> str:
-    """Return the sections' Markdown tables."""
-    out = []
-    for row in res.get("kcr", []):
-        names = list(row["rms_over_kcr"])
-        out += [f"Monte Carlo, {row['scene']}: {row['trials']} trials, 100 "
-                f"points, sigma 1 px (sqrt tr KCR "
-                f"{row['sqrt_trace_kcr']:.2g}); ours: mean d^2 "
-                f"{row['ours_mean_d2']:.2f} (7 expected), sigma_hat "
-                f"{row['ours_mean_sigma_hat']:.3f}, reported trace / KCR "
-                f"{row['ours_reported_trace_over_kcr']:.3f}", "",
-                harness.markdown_table(
-                    [{"method": n, "rms": row["rms_over_kcr"][n],
-                      "ms": row["median_ms"][n]} for n in names],
-                    ["method", "rms", "ms"],
-                    ["method", "RMS error / KCR", "median ms"]), ""]
-    if res.get("real"):
-        names = list(res["real"][0]["rms_px"])
-        out += ["Balbianello (Bundler file of the gtsam wheel), every pair "
-                "of views: Sampson RMS (px) / median ms", "",
-                harness.markdown_table(
-                    [dict(pair=r["pair"], points=r["points"],
-                          **{n: f"{r['rms_px'][n]:.4f} / "
-                             f"{r['median_ms'][n]:.2f}" for n in names})
-                     for r in res["real"]], ["pair", "points"] + names), ""]
-    if res.get("outliers"):
-        rows = res["outliers"]
-        names = [k for k in rows[0]["rms_over_clean_kcr"]]
-        out += [f"Random matches added (the 20 deg dome, {rows[0]['trials']} "
-                "trials a rate): RMS error of F over the clean KCR bound, "
-                "over the clean fit's, and the Sampson RMS on the true "
-                "matches over the clean fit's (wrong matches kept per "
-                "trial):", "",
-                harness.markdown_table(
-                    [dict(outliers=f"{100 * r['outlier_fraction']:.0f} %",
-                          **{n: (f"{r['rms_over_clean_kcr'][n]:.3f}; "
-                                 f"{r['error_over_clean_fit'][n]:.3f}; "
-                                 f"{r['sampson_over_clean_fit'][n]:.4f}"
-                                 + (f" ({r['outliers_kept'][n]:.2f})"
-                                    if n in r["outliers_kept"] else ""))
-                             for n in names}) for r in rows],
-                    ["outliers"] + names), ""]
-    if res.get("cloud"):
-        c = res["cloud"]
-        out += [f"Two-view clouds, {c['trials']} trials, {c['points']} "
-                f"points: Monte Carlo spread over the reported covariance",
-                "", harness.markdown_table(
-                    [dict(kind=k, trace=c[k]["median_trace_ratio"],
-                          band="{:.2f}-{:.2f}".format(
-                              *c[k]["trace_ratio_5_95"]),
-                          d2=c[k]["mean_d2_over_3"])
-                     for k in ("with pose share", "Appendix A alone")],
-                    ["kind", "trace", "band", "d2"],
-                    ["covariances", "spread / reported trace (median)",
-                     "5-95 %", "mean d^2 / 3"]), ""]
-    if res.get("register"):
-        r = res["register"]
-        out += [f"Registration to a LiDAR's metric cloud, {r['trials']} "
-                f"trials, baseline {r['baseline_m']:.3f} m: RMS scale error "
-                f"{100 * r['rms_relative_scale_error']:.2f} % (Appendix-A "
-                f"weights "
-                f"{100 * r['rms_relative_scale_error_appendix_a_weights']:.2f}"
-                f" %, closed form "
-                f"{100 * r['rms_relative_scale_error_closed_form']:.2f} %); "
-                f"reported sd {100 * r['mean_reported_relative_sd']:.2f} %; "
-                f"mean z^2: the estimator's sd "
-                f"{r['mean_z2_estimator_sd']:.1f}, with the pose error "
-                f"{r['mean_z2_with_pose_error']:.2f}."]
-    return "\n".join(out)
-
-
-def _plot(res, args):
-    plt = harness.pyplot()
-    rows = res.get("outliers")
-    if plt is None or not rows:
-        return None
-    fig, ax = plt.subplots(figsize=(6, 4))
-    fr = [100 * r["outlier_fraction"] for r in rows]
-    for k in rows[0]["rms_over_clean_kcr"]:
-        ax.plot(fr, [r["rms_over_clean_kcr"].get(k, np.nan) for r in rows],
-                "o-", label=k)
-    ax.axhline(1.0, color="grey", lw=0.8)
-    ax.set_xlabel("random matches added (%)")
-    ax.set_ylabel("RMS error of F / KCR bound (clean)")
-    ax.legend()
-    return harness.save_figure(fig, "bench_fundamental", args)
-
-
 def main() -> None:
     """Run the sections; print, publish and store the tables."""
     parser = harness.arguments(__doc__.splitlines()[1])
@@ -435,9 +343,9 @@ def main() -> None:
         res["cloud"] = bench_cloud(args.trials, rng)
     if "register" in args.sections:
         res["register"] = bench_register(args.register_trials, rng)
-    res["figure"] = _plot(res, args)
+    res["figure"] = fundamental_report.plot(res, args)
     res["load_average"] = harness.load_average()
-    harness.report("bench_fundamental", args, res, _tables(res),
+    harness.report("bench_fundamental", args, res, fundamental_report.tables(res),
                    "Two views", "two-views.md")
 
 

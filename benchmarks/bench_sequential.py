@@ -16,7 +16,7 @@ Per run: the frames that got an ``~/odom`` (a frame's odometry has its
 stamp; the first frame only starts the chain), the latency of each (its
 arrival here minus the start of its publish()), p50 / p95 / max, and the
 node's own ``registration_ms`` from /diagnostics.  ``--load N`` runs N
-CPU-bound processes meanwhile (bench_node.py's busy loops): the "one more
+CPU-bound processes meanwhile (node_driver.py's busy loops): the "one more
 CPU-bound process" case is ``--load 1``.  Warm-up frames (the node warms
 up while the driver waits for the topics to match, then for its first
 odom) are published first and not counted.  The node's ``stages_ms``
@@ -39,8 +39,8 @@ import time
 import numpy as np
 
 import harness
-from bench_node import (_cloud_qos, RosDriver, serialize, start_load,
-                        start_process, stop_load, stop_process, with_stamp)
+from node_driver import (cloud_qos, RosDriver, serialize, start_load,
+                         start_process, stop_load, stop_process, with_stamp)
 
 from lie_registration.clouds import simulate
 
@@ -74,7 +74,7 @@ class Driver(RosDriver):
         from sensor_msgs.msg import PointCloud2
         super().__init__("bench_sequential_driver")
         self.pub = self.node.create_publisher(PointCloud2, "points",
-                                              _cloud_qos(False))
+                                              cloud_qos(False))
         self.lock = threading.Lock()
         self.arrival = {}               # stamp -> arrival of its odom
         self.registration_ms = []

@@ -5,7 +5,7 @@ Soak: registration_node fed 100k-point pairs at 10 Hz for ten minutes.
 Memory must stay flat.  The node runs as a process of its own (default
 parameters: pair mode, best-effort QoS, worker queue 2, pairing queues
 bounded by ``node.queue_megabytes``); the driver (this process, through
-benchmarks/bench_node.py's Harness) first sends a burst of ``--burst``
+benchmarks/node_driver.py's Harness) first sends a burst of ``--burst``
 pairs as fast as DDS takes them (a burst is what would fill unbounded
 queues and leave the memory high), then pairs at 10 Hz for ``--minutes``.
 Every ``--sample`` seconds it reads the node's RSS from
@@ -26,7 +26,7 @@ import time
 import numpy as np
 
 import harness
-from bench_node import Harness, Pairs, SIZES, start_process, stop_process
+from node_driver import Harness, Pairs, SIZES, start_process, stop_process
 
 
 def rss_mb(pid: int) -> float:
