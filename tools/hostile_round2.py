@@ -2,9 +2,10 @@
 """
 The second hostile-input pass: the pydantic configuration, odd clouds, outputs.
 
-New cases beside tools/hostile_pass.py's (whose machinery, inputs and
-checks they share: exit status, one line and no traceback on stderr, no
-input changed or removed, no temporary left): parameter files and
+New cases beside tools/hostile_pass.py's (tools/hostile_harness.py holds
+the machinery, inputs and checks they share: exit status, one line and no
+traceback on stderr, no input changed or removed, no temporary left):
+parameter files and
 ``--set`` values and the nodes' ROS parameters of the configuration
 (retired names refused naming what replaced them, ``auto``, out of range,
 wrong types), clouds with NaN, inf, huge, duplicate or no points, files
@@ -16,13 +17,12 @@ Run from the repository: ``.venv/bin/python tools/hostile_round2.py``
 """
 
 import argparse
-import json
 import shutil
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import hostile_pass as hp  # noqa: E402
+import hostile_harness as hp  # noqa: E402
 
 A = ["align", "s.npz", "t.npz", "--voxel-size", "1"]
 N = hp.PY + ["-m", "lie_registration.ros.registration_node"]
@@ -317,13 +317,7 @@ def main():
     for name, run in groups.items():
         if args.only in (None, name):
             run()
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(hp.RESULTS, f, indent=1)
-    n = len(hp.RESULTS)
-    bad = [r for r in hp.RESULTS if r["outcome"] != "clean"]
-    print(f"{n} cases: {n - len(bad)} clean, {len(bad)} defects")
-    shutil.rmtree(hp.D.parent, ignore_errors=True)
+    hp.finish(args.json)
 
 
 if __name__ == "__main__":
