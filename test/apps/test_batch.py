@@ -4,9 +4,8 @@ lie-registration batch: many pairs or bags, local processes or Ray, resumable.
 The clouds are simulated street scans written as files (independent scans
 of one scene, known similarities); the batch must reproduce the truths,
 record every bad row with its reason, survive workers that die, resume
-without redoing complete results, leave no partial file when interrupted,
-refuse a malformed manifest before any work, and run the same code on a
-local Ray instance that listens on loopback only.
+without redoing complete results and record a worker over its memory
+limit.  The helpers here serve the other batch tests too.
 """
 
 import csv
@@ -14,45 +13,24 @@ import json
 import os
 import resource
 import signal
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from lie_registration.apps import (batch, batch_dir, batch_tasks, ray_executor,
-                                   manifest)
+from lie_registration.apps import batch
 from lie_registration.apps.batch_tasks import run_item
 from lie_registration.apps.cli import main
 from lie_registration.clouds import simulate
-from lie_registration.clouds.files import write_cloud
 from lie_registration.clouds.outputs import is_temporary
 from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.registration.config import RegistrationConfig
-from lie_registration.registration.errors import RegistrationInputError
-from lie_registration.registration.initial import parse_initial
 from rosmsg.test_bags import cloud_msg, write_bag
 
-SMALL = {"beams": 16, "azimuth_steps": 300}
 VOXEL = 0.8
 HEADER = "source,target,initial,model,id"
-
-
-@pytest.fixture(scope="module")
-def scans(tmp_path_factory):
-    """Three scan pairs as files (NPZ source, PCD target) and their truths."""
-    d = tmp_path_factory.mktemp("scans")
-    truths = []
-    for seed in range(3):
-        src, tgt, truth = simulate.lidar_pair(seed, scale=1 + 0.02 * seed,
-                                              **SMALL)
-        write_cloud(src, d / f"scan{seed}_a.npz")
-        write_cloud(tgt, d / f"scan{seed}_b.pcd")
-        truths.append(truth)
-    return d, truths
 
 
 def config() -> RegistrationConfig:
@@ -242,50 +220,6 @@ def test_rerun_skips_complete_results(scans, tmp_path):
     assert {float(r["scale"]) for r in table(out)} == {1.0}
 
 
-@pytest.mark.parametrize("text, message", [
-    ("", "empty manifest"),
-    ("# only a comment\n\n", "empty manifest"),
-    ("a,b\n1,2\n", "no 'source' and 'target' columns"),
-    ("source,target,intial\na,b,c\n", "unknown column 'intial'"),
-    ("source\na\n", "no 'target' column"),
-    ("source,target,source\na,b,c\n", "column 'source' appears twice"),
-    ("source,target\na,b\nc\n", "line 3: 1 fields, the header has 2"),
-    ("source,target\n", "no rows below the header"),
-    ("source,target,id\na,b,x\nc,d,x\n", "id 'x' is already used by line 2"),
-    ("source,target,id\na,b,../up\n", "id '../up' is not a file name"),
-    ("bag,source\nx,y\n", "unknown column 'source' for a bag manifest"),
-    (b"source,target\n\xff\xfe,b\n", "not a UTF-8 text file"),
-])
-def test_malformed_manifest_is_refused_before_any_work(tmp_path, capsys,
-                                                       text, message):
-    """One line, exit 1, and no output directory."""
-    path = tmp_path / "m.csv"
-    if isinstance(text, bytes):
-        path.write_bytes(text)
-    else:
-        path.write_text(text)
-    with pytest.raises(manifest.ManifestError, match=message):
-        manifest.read_manifest(path)
-    rc = main(["batch", str(path), "--output", str(tmp_path / "out"),
-               "--workers", "0"])
-    err = capsys.readouterr().err
-    assert rc == 1 and message.split("'")[0] in err
-    assert len(err.strip().splitlines()) == 1
-    assert not (tmp_path / "out").exists()
-
-
-@pytest.mark.parametrize("where, message", [
-    ("missing", "no such manifest file or directory"),
-    ("nobags", "no rosbag2 bags below it"),
-])
-def test_missing_manifest_or_no_bags(tmp_path, where, message):
-    """A manifest that is not there, a directory with no bag."""
-    (tmp_path / "nobags").mkdir()
-    (tmp_path / "nobags" / "notes.txt").write_text("x")
-    with pytest.raises(manifest.ManifestError, match=message):
-        manifest.read_manifest(tmp_path / where)
-
-
 def test_cli_exit_status_report_and_fail_fast(scans, tmp_path, capsys):
     """0 when every row is ok, 3 when one is not; --fail-fast stops feeding."""
     d, _ = scans
@@ -309,98 +243,6 @@ def test_cli_exit_status_report_and_fail_fast(scans, tmp_path, capsys):
     assert [r["status"] for r in table(tmp_path / "c")] == ["error"]
     assert main(args + ["-o", str(tmp_path / "d"), "--threads", "0"]) == 1
     assert "--threads must be at least 1" in capsys.readouterr().err
-
-
-def test_a_directory_in_use_is_refused(scans, tmp_path):
-    """Two batches never write the same directory at once."""
-    d, _ = scans
-    man = write_manifest(d / "one.csv", ["scan1_a.npz,scan1_b.pcd,,,"])
-    out = tmp_path / "out"
-    out.mkdir()
-    with batch_dir.Lock(str(out)):
-        with pytest.raises(batch_dir.BatchError, match="another batch is "
-                           f"writing here \\(pid {os.getpid()}\\)"):
-            batch.run_batch(man, out, workers=0, progress=False)
-
-
-def test_a_terminated_run_leaves_no_partial_files(scans, tmp_path):
-    """SIGTERM: the results written stand, nothing half-written; rerun."""
-    d, _ = scans
-    lines = [f"scan{k % 2}_a.npz,scan{k % 2}_b.pcd,{start},,{k}"
-             for k, start in enumerate(["", "", "identity", "identity"])]
-    man = write_manifest(d / "many.csv", lines)
-    out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "lie_registration.apps.cli", "batch",
-           str(man), "-o", str(out), "--workers", "1", "--set",
-           f"preprocess.voxel_size={VOXEL}"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while not list((out / "pairs").glob("*.json")) and proc.poll() is None:
-        assert time.monotonic() < deadline
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 143, err
-    assert "rerun the same command to go on" in err
-    assert not leftovers(out)
-    assert not (out / "results.csv").exists()
-    done = sorted((out / "pairs").glob("*.json"))
-    assert 1 <= len(done) < 4
-    for path in done:
-        assert json.loads(path.read_text())["status"] == "ok"
-    s = batch.run_batch(man, out, config=config(), workers=0,
-                        progress=False)
-    assert s.skipped == len(done) and s.ran == 4 - len(done)
-    assert s.counts == {"ok": 4}
-
-
-def interrupted_task(item, settings):
-    """run_item, but Ctrl-C arrives while writing the second result."""
-    if item.id == "second":
-        real = batch_tasks.os.replace
-
-        def replace(src, dst):
-            raise KeyboardInterrupt
-        batch_tasks.os.replace = replace
-        try:
-            return run_item(item, settings)
-        finally:
-            batch_tasks.os.replace = real
-    return run_item(item, settings)
-
-
-def test_ctrl_c_while_a_result_is_written(scans, tmp_path):
-    """No temporary file, no table; the first result stands."""
-    d, _ = scans
-    man = write_manifest(d / "two.csv", ["scan1_a.npz,scan1_b.pcd,,,first",
-                                         "scan2_a.npz,scan2_b.pcd,,,second"])
-    out = tmp_path / "out"
-    with pytest.raises(KeyboardInterrupt):
-        batch.run_batch(man, out, config=config(), workers=0,
-                        progress=False, task=interrupted_task)
-    assert [p.name for p in (out / "pairs").iterdir()] == ["first.json"]
-    assert not leftovers(out) and not (out / "results.csv").exists()
-
-
-def test_a_signal_wrapped_by_c_code_leaves_no_result(
-        scans, tmp_path, monkeypatch):
-    """SIGTERM as numba's SystemError's cause: the worker unwinds, no file."""
-    def pair(item, settings):
-        try:
-            raise SystemExit(143)
-        except SystemExit as err:
-            raise SystemError("returned a result with an exception set") \
-                from err
-    monkeypatch.setattr(batch_tasks, "_run_pair", pair)
-    d, _ = scans
-    man = write_manifest(d / "one.csv", ["scan1_a.npz,scan1_b.pcd,,,one"])
-    out = tmp_path / "out"
-    with pytest.raises(SystemExit):
-        batch.run_batch(man, out, config=config(), workers=0,
-                        progress=False)
-    assert not list((out / "pairs").glob("*.json"))
-    assert not leftovers(out) and not (out / "results.csv").exists()
 
 
 def test_a_worker_over_its_memory_limit_records_the_pair(tmp_path):
@@ -455,82 +297,9 @@ def test_bags_in_a_directory_one_row_per_pair(tmp_path):
     assert (s.ran, s.skipped) == (1, 2)
 
 
-@pytest.mark.parametrize("spec, expect", [
-    ("", None), ("identity", "identity"), ("centroid", "centroid"),
-    ("1 0 0 1  0 1 0 2  0 0 1 3  0 0 0 1", [1.0, 2.0, 3.0]),
-    ("1;2;3;0;0;0;1", [1.0, 2.0, 3.0]),
-])
-def test_initial_cells(spec, expect):
-    """Keywords, a 4x4 matrix, x y z qx qy qz qw."""
-    got = parse_initial(spec)
-    if expect is None or isinstance(expect, str):
-        assert got == expect
-    else:
-        assert np.allclose(got.translation, expect)
-        assert np.allclose(got.rotation, np.eye(3))
-
-
-@pytest.mark.parametrize("spec, message", [
-    ("1 2 3 0 0 0 2", "has norm 2, not 1"),
-    ("1 2 3 nan 0 0 1", "'nan' is not a finite number"),
-    ("nan 0 0 0 0 0 1", "'nan' is not a finite number"),
-    (" ".join(["nan"] * 16), "initial '[nan ]+': 'nan' is not a finite"),
-    ("0 0 0 0  0 0 0 0  0 0 0 0  0 0 0 1", "determinant 0"),
-    ("1 2 3", "3 numbers; expected 16"),
-    ("no/such.json", "initial no/such.json: cannot read"),
-])
-def test_bad_initial_cells(spec, message):
-    """A bad transform names what is wrong."""
-    with pytest.raises(RegistrationInputError, match=message):
-        parse_initial(spec)
-
-
 def test_without_pyarrow_only_the_csv(monkeypatch, tmp_path):
     """Parquet is written only where pyarrow imports."""
     monkeypatch.setitem(sys.modules, "pyarrow", None)
     assert batch.write_parquet([{"row": 1}], ("row",), str(tmp_path / "t")) \
         is None
     assert list(tmp_path.iterdir()) == []
-
-
-def test_ray_runs_the_same_code_on_loopback_only(scans, tmp_path,
-                                                 monkeypatch):
-    """A local Ray instance: the same numbers, a dead worker, 127.0.0.1."""
-    d, truths = scans
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(
-        [str(Path(__file__).parents[1])] + sys.path))  # dying_task: apps.test_batch
-    man = write_manifest(d / "ray.csv", [
-        "scan1_a.npz,scan1_b.pcd,,,one", "scan2_a.npz,scan2_b.pcd,,,two",
-        "scan1_a.npz,scan1_b.pcd,identity,,dies", "nowhere.npz,x.pcd,,,bad"])
-    out = tmp_path / "ray"
-    s = batch.run_batch(man, out, config=config(), ray="local", workers=2,
-                        task=dying_task, progress=False)
-    rows = {r["id"]: r for r in table(out)}
-    assert rows["one"]["status"] == rows["two"]["status"] == "ok"
-    assert_near(estimate_of(rows["two"]), truths[2])
-    assert "worker process died" in rows["dies"]["error"]
-    assert "no such file" in rows["bad"]["error"]
-    ex = s.executor
-    assert ex["kind"] == "ray" and ex["cpus"] == 2
-    assert ex["listening"] and ex["loopback_only"], ex["listening"]
-    assert ex["init_seconds"] > 0
-    local = batch.run_batch(man, tmp_path / "here", config=config(),
-                            workers=0, progress=False)
-    assert local.counts["ok"] >= 1
-    here = {r["id"]: r for r in table(tmp_path / "here")}
-    assert np.allclose(estimate_of(here["one"]).matrix(),
-                       estimate_of(rows["one"]).matrix(), atol=1e-12)
-
-
-def test_loopback_rule():
-    """What counts as listening on loopback only."""
-    assert ray_executor._loopback("127.0.0.1:5")
-    assert ray_executor._loopback("::ffff:127.0.0.1:5")
-    assert ray_executor._loopback("::1:5")
-    assert not ray_executor._loopback("0.0.0.0:5")
-    assert not ray_executor._loopback(":::5")
-    assert not ray_executor._loopback("192.0.2.2:5")
-    assert ray_executor._loopback_address("127.0.0.1:6379")
-    assert ray_executor._loopback_address("ray://localhost:10001")
-    assert not ray_executor._loopback_address("auto")
-    assert not ray_executor._loopback_address("head.example:6379")

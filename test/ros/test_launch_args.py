@@ -1,24 +1,19 @@
 """
 launch/registration.launch.py and config/registration.rviz.
 
-No ``launch`` / ``launch_ros`` wheel exists, so the launch file runs here
-against recording stand-ins of their classes, with the names and the
-checks of Jazzy's launch 3.4 / launch_ros 0.26 that matter here (a
-DeclareLaunchArgument default outside its choices is refused; substitutions
-perform in a context): it must declare every argument with a description,
-start the installed executables with the installed parameter and RViz
-files, give each launch argument to its parameter with the type the node
-declares (rclpy refuses another type at start), follow the topics and the
-namespace in RViz, play a bag with sim time, set the DDS profile, and
-bring the lifecycle node up.  What only a real ROS install exercises
-(ros2 launch itself, processes starting, RViz drawing) is said in
-docs/limits.md and docs/node.md.
+The launch file runs against the recording stand-ins of conftest.py: it
+must declare every argument with a description, start the installed
+executables with the installed parameter and RViz files, give each launch
+argument to its parameter with the type the node declares (rclpy refuses
+another type at start), refuse a bad argument in one line and follow the
+topics and the namespace in RViz (test_launch_args_processes.py: the bag
+player, the DDS profile, the lifecycle node).  What only a real ROS
+install exercises (ros2 launch itself, processes starting, RViz drawing)
+is said in docs/limits.md and docs/node.md.
 """
 
 import ast
-import importlib.util
 import os
-import sys
 import types
 
 import pytest
@@ -26,101 +21,9 @@ import yaml
 
 from lie_registration.rosmsg.node_config import NodeConfig
 from lie_registration.ros import launch_args as la
+from ros.conftest import DeclareLaunchArgument, REPO
 
-REPO = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
-LAUNCH = os.path.join(REPO, "launch", "registration.launch.py")
 RVIZ = os.path.join(REPO, "config", "registration.rviz")
-
-
-class Recorded:
-    """Any launch class: remembers how it was built."""
-
-    def __init__(self, *args, **kwargs):
-        """Record the arguments."""
-        self.args, self.kwargs = args, kwargs
-
-    def __repr__(self):
-        """Show the class and arguments."""
-        return f"{type(self).__name__}{self.args}{self.kwargs}"
-
-
-class DeclareLaunchArgument(Recorded):
-    """launch's check: a plain default must be one of the choices."""
-
-    def __init__(self, name, **kwargs):
-        """Refuse what Jazzy's DeclareLaunchArgument refuses."""
-        super().__init__(name, **kwargs)
-        choices, default = kwargs.get("choices"), kwargs.get("default_value")
-        if choices is not None:
-            if not choices:
-                raise RuntimeError("Provided choices arg is empty")
-            if isinstance(default, str) and default not in choices:
-                raise RuntimeError(f"default {default!r} not in {choices}")
-
-
-class LaunchConfiguration(Recorded):
-    """Performs to the context's value of the argument."""
-
-    def perform(self, context):
-        """Return the value the launch was given (or its default)."""
-        return context.launch_configurations[self.args[0]]
-
-
-class PathJoinSubstitution(Recorded):
-    """Joins performed parts."""
-
-    def perform(self, context):
-        """Return the joined path."""
-        return os.path.join(*[p.perform(context) if hasattr(p, "perform")
-                              else p for p in self.args[0]])
-
-
-class FindPackageShare(Recorded):
-    """The package's share directory: the repository here."""
-
-    def perform(self, context):
-        """Return the share directory (files laid out as in the repo)."""
-        return REPO
-
-
-def _stub_modules():
-    names = {
-        "launch": ["LaunchDescription"],
-        "launch.actions": ["OpaqueFunction", "EmitEvent",
-                           "RegisterEventHandler"],
-        "launch.events": [],
-        "launch.substitutions": [],
-        "launch_ros": [],
-        "launch_ros.actions": ["Node", "LifecycleNode"],
-        "launch_ros.event_handlers": ["OnStateTransition"],
-        "launch_ros.events": [],
-        "launch_ros.events.lifecycle": ["ChangeState"],
-        "launch_ros.substitutions": [],
-    }
-    mods = {}
-    for mod, classes in names.items():
-        m = types.ModuleType(mod)
-        for cls in classes:
-            setattr(m, cls, type(cls, (Recorded,), {}))
-        mods[mod] = m
-    mods["launch.actions"].DeclareLaunchArgument = DeclareLaunchArgument
-    mods["launch.substitutions"].LaunchConfiguration = LaunchConfiguration
-    mods["launch.substitutions"].PathJoinSubstitution = PathJoinSubstitution
-    mods["launch_ros.substitutions"].FindPackageShare = FindPackageShare
-    mods["launch.events"].matches_action = lambda action: ("matches", action)
-    return mods
-
-
-@pytest.fixture
-def launch(monkeypatch):
-    """Return the launch module, loaded against the stand-ins."""
-    for name, module in _stub_modules().items():
-        monkeypatch.setitem(sys.modules, name, module)
-    spec = importlib.util.spec_from_file_location("registration_launch",
-                                                  LAUNCH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _declared(launch):
@@ -292,87 +195,6 @@ def test_rviz_follows_the_topics_mode_namespace_and_frame(launch,
     assert dict(reg.kwargs["remappings"])["points"] == "lidar/points"
 
 
-def test_a_bag_is_played_into_the_inputs_with_sim_time(launch, tmp_path):
-    """bag:=PATH starts bag_replay with /clock; sim time is on everywhere."""
-    nodes = _nodes(_run(launch, tmp_path, mode="sequential",
-                        points_topic="/ouster/points", bag="/data/run1",
-                        rate="2.0"))
-    bag = nodes["bag_replay"]
-    assert bag.kwargs["executable"] in set(_entry_points())
-    args = bag.kwargs["arguments"]
-    assert args[0] == "/data/run1" and "--clock" in args
-    assert args[args.index("--rate") + 1] == "2.0"
-    assert args[args.index("--topics") + 1:] == ["/ouster/points"]
-    # bag_replay's own parser accepts the command line.
-    from lie_registration.ros.replay import build_parser
-    opts = build_parser().parse_args(args)
-    assert opts.clock and opts.topics == ["/ouster/points"]
-    assert nodes["registration_node"].kwargs["parameters"][1][
-        "use_sim_time"] is True
-    assert nodes["rviz2"].kwargs["parameters"] == [{"use_sim_time": True}]
-    nodes = _nodes(_run(launch, tmp_path / "b", bag="/data/run1",
-                        use_sim_time="false"))
-    assert nodes["registration_node"].kwargs["parameters"][1][
-        "use_sim_time"] is False
-
-
-def test_large_data_profile_for_every_process_and_not_loopback(launch,
-                                                               tmp_path):
-    """large_data:=true: the installed profile, which is not confined."""
-    nodes = _nodes(_run(launch, tmp_path, large_data="true", bag="/b"))
-    profile = os.path.join(REPO, "config", "fastdds_large_data.xml")
-    for node in nodes.values():
-        assert node.kwargs["additional_env"] == {
-            "FASTRTPS_DEFAULT_PROFILES_FILE": profile}
-    text = open(profile).read()
-    body = text[text.index("<profiles"):]
-    assert "<segment_size>16777216</segment_size>" in body
-    assert "interfaceWhiteList" not in body and "127.0.0.1" not in body
-    loopback = open(os.path.join(REPO, "tools", "fastdds_loopback.xml")).read()
-    assert "<address>127.0.0.1</address>" in loopback
-    # The installed profile is the loopback one (which every test here runs
-    # Fast DDS with) less its interface list: the same elements otherwise.
-    import xml.etree.ElementTree as ET
-
-    def shape(path, drop=()):
-        root = ET.parse(path).getroot()
-        return sorted(e.tag.split("}")[-1] + "=" + (e.text or "").strip()
-                      for e in root.iter() if e.tag.split("}")[-1]
-                      not in drop and "transport_id" not in e.tag
-                      and "profile" not in e.tag)
-    strip = ("interfaceWhiteList", "address")
-    assert shape(profile) == shape(os.path.join(
-        REPO, "tools", "fastdds_loopback.xml"), strip)
-    assert "fastdds_loopback.xml" in open(
-        os.path.join(REPO, "tools", "ros_env.sh")).read()
-
-
-def test_lifecycle_node_is_configured_then_activated(launch, tmp_path):
-    """lifecycle:=true: the managed node, configure, then on inactive activate."""
-    lifecycle_msgs = pytest.importorskip("lifecycle_msgs.msg")
-    Transition = lifecycle_msgs.Transition
-    actions = _run(launch, tmp_path, lifecycle="true", rviz="false")
-    kinds = [type(a).__name__ for a in actions]
-    assert kinds == ["RegisterEventHandler", "LifecycleNode", "EmitEvent"]
-    handler, node, configure = actions
-    assert node.kwargs["executable"] == "registration_lifecycle_node"
-    assert node.kwargs["executable"] in set(_entry_points())
-    assert node.kwargs["name"] == "registration_node"
-    assert "namespace" in node.kwargs      # required by LifecycleNode
-    event = configure.kwargs["event"]
-    assert event.kwargs["transition_id"] == Transition.TRANSITION_CONFIGURE
-    assert event.kwargs["lifecycle_node_matcher"] == ("matches", node)
-    on_inactive = handler.args[0]
-    assert on_inactive.kwargs["goal_state"] == "inactive"
-    assert on_inactive.kwargs["target_lifecycle_node"] is node
-    (activate,) = on_inactive.kwargs["entities"]
-    assert activate.kwargs["event"].kwargs["transition_id"] == \
-        Transition.TRANSITION_ACTIVATE
-    actions = _run(launch, tmp_path / "b", lifecycle="true", rviz="false",
-                   autostart="false")
-    assert [type(a).__name__ for a in actions] == ["LifecycleNode"]
-
-
 def test_rviz_config_shows_both_clouds_aligned_frames_and_odometry():
     """The RViz file is YAML with the displays the launch file sets."""
     doc = yaml.safe_load(open(RVIZ))
@@ -382,34 +204,3 @@ def test_rviz_config_shows_both_clouds_aligned_frames_and_odometry():
     classes = {d["Class"] for d in displays}
     assert "rviz_default_plugins/TF" in classes
     assert doc["Visualization Manager"]["Global Options"]["Fixed Frame"]
-
-
-def test_setup_installs_launch_and_rviz_files():
-    """setup.py's data_files carry launch/ and the .rviz file."""
-    text = open(os.path.join(REPO, "setup.py")).read()
-    assert '"/launch", glob("launch/*.launch.py")' in text
-    assert 'glob("config/*.rviz")' in text
-
-
-def test_launch_helpers_import_with_system_packages_only():
-    """ros2 launch runs the system Python: no pip key may be needed there."""
-    import subprocess
-    import textwrap
-    code = textwrap.dedent("""
-        import sys
-        BLOCKED = ("open3d", "kiss_icp", "rosbags", "small_gicp", "numba",
-                   "scipy", "cv2")
-
-        class Refuse:
-            def find_spec(self, name, path=None, target=None):
-                if name.split(".")[0] in BLOCKED:
-                    raise ImportError(name + " is blocked for this test")
-
-        sys.meta_path.insert(0, Refuse())
-        from lie_registration.ros import launch_args as la
-        print(la.node_parameters({"model": "rigid", "mode": "pair"}))
-    """)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True,
-                         text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    assert "'estimation.model': 'rigid'" in out.stdout

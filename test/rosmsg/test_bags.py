@@ -1,18 +1,18 @@
 """
-Offline bag processing: round trip against the truth, the rules, bad bags.
+Offline bag processing: round trip against the truth, the rules, outputs.
 
 The demo generator writes the input; ``lie-registration bag`` (and
 process_bag) must reproduce the known similarities, write the node's
 topics with the source stamps, one CSV row per pair and the parameters,
-and refuse bad bags with one line, leaving nothing half-written.
+and leave nothing half-written when interrupted; test_bags_damage.py
+feeds it damaged and unreadable bags.  The bag helpers here serve the
+other tests that write bags.
 """
 
 import csv
 import dataclasses
 import os
-import re
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -314,138 +314,3 @@ def test_an_interrupted_run_leaves_nothing(demo_bag, tmp_path, monkeypatch):
         bag.process_bag(demo_bag[0], tmp_path / "out",
                         csv_path=tmp_path / "out.csv", progress=False)
     assert os.listdir(tmp_path) == []
-
-
-def _small_pair_bag(path, storage):
-    src, tgt, _ = simulate.lidar_pair(2, beams=4, azimuth_steps=90)
-    stamp = 7 * 10 ** 9
-    return write_bag(path, [
-        ("/source/points", bags.POINTCLOUD2, stamp, cloud_msg(src, stamp)),
-        ("/target/points", bags.POINTCLOUD2, stamp + 1,
-         cloud_msg(tgt, stamp))], storage)
-
-
-def _truncate(path, fraction):
-    for f in Path(path).iterdir():
-        if f.suffix in (".db3", ".mcap"):
-            data = f.read_bytes()
-            f.write_bytes(data[:int(len(data) * fraction)])
-    return path
-
-
-def _bad_bag(kind, d):
-    """Build the bad input ``kind`` in directory d; return its path."""
-    if kind == "missing":
-        return d / "nothing"
-    if kind == "truncated sqlite3":
-        return _truncate(_small_pair_bag(d / "b", "sqlite3"), 0.5)
-    if kind == "truncated mcap":
-        return _truncate(_small_pair_bag(d / "b", "mcap"), 0.9)
-    if kind == "no metadata":
-        b = _small_pair_bag(d / "b", "sqlite3")
-        (b / "metadata.yaml").unlink()
-        return b
-    if kind == "no clouds":
-        store = bags.typestore()
-        return write_bag(d / "b", [("/chatter", STRING, 1, store.types[
-            STRING](data="hi"))])
-    if kind == "truncated message":
-        from rosbags.rosbag2 import Writer
-        raw = bags.typestore().serialize_cdr(cloud_msg(
-            simulate.lidar_pair(2, beams=4, azimuth_steps=90)[0], 5),
-            bags.POINTCLOUD2)
-        with Writer(d / "b", version=9) as w:
-            c = w.add_connection("/source/points", bags.POINTCLOUD2,
-                                 typestore=bags.typestore())
-            t = w.add_connection("/target/points", bags.POINTCLOUD2,
-                                 typestore=bags.typestore())
-            w.write(c, 5, raw)
-            w.write(t, 6, raw[:len(raw) // 3])
-        return d / "b"
-    if kind == "not a bag":
-        (d / "b.mcap").write_text("this is not an mcap file\n")
-        return d / "b.mcap"
-    if kind == "other file":
-        (d / "b.bag").write_text("rosbag1?\n")
-        return d / "b.bag"
-    raise AssertionError(kind)
-
-
-@pytest.mark.parametrize("kind,message", [
-    ("missing", r"nothing: no such bag \(expected a rosbag2 directory or a "
-     r"\.db3 / \.mcap file\)"),
-    ("truncated sqlite3", r"b: cannot read the bag \(truncated or "
-     r"corrupt\?\): .*malformed"),
-    ("truncated mcap", r"b: cannot read the bag \(truncated or corrupt\?\)"),
-    ("no metadata", r"b: not a rosbag2 bag \(no metadata.yaml; an "
-     r"interrupted recording\? its storage file .*b\.db3 can be read "
-     r"directly\)"),
-    ("no clouds", r"b: no sensor_msgs/msg/PointCloud2 topic \(topics: "
-     r"/chatter \(std_msgs/msg/String\)\)"),
-    ("truncated message", r"b: no pair formed from 1 clouds .*1 corrupt "
-     r"message skipped\): nothing written"),
-    ("not a bag", r"b\.mcap: cannot read the bag \(truncated or corrupt\?"),
-    ("other file", r"b\.bag: not a rosbag2 bag \(expected a directory"),
-])
-def test_bad_bags_give_one_clear_line_and_leave_nothing(kind, message,
-                                                        tmp_path, capsys):
-    """Each bad input: exit 1, one line naming it, no output of any kind."""
-    src = tmp_path / "in"
-    src.mkdir()
-    path = _bad_bag(kind, src)
-    outdir = tmp_path / "results"
-    outdir.mkdir()
-    rc = main(["bag", str(path), "--output", str(outdir / "out"), "--csv",
-               str(outdir / "out.csv")])
-    err = capsys.readouterr().err.strip()
-    assert rc == 1
-    assert len(err.splitlines()) == 1, err
-    assert err.startswith("lie-registration: error: ")
-    assert re.search(message, err), err
-    assert os.listdir(outdir) == []
-
-
-def test_unreadable_bag(tmp_path, capsys, monkeypatch):
-    """A bag without read permission names the problem."""
-    path = _small_pair_bag(tmp_path / "b", "sqlite3")
-    meta = path / "metadata.yaml"
-    os.chmod(meta, 0)
-    if os.geteuid() == 0:
-        # Root reads a file whatever its mode: the kernel's refusal is
-        # played by the file system calls instead.
-        import builtins
-        import pathlib
-        real_open, real_path_open = builtins.open, pathlib.Path.open
-
-        def denied(name):
-            if os.path.abspath(str(name)) == str(meta):
-                raise PermissionError(13, "Permission denied", str(name))
-
-        def fake_open(file, *args, **kwargs):
-            denied(file)
-            return real_open(file, *args, **kwargs)
-
-        def fake_path_open(self, *args, **kwargs):
-            denied(self)
-            return real_path_open(self, *args, **kwargs)
-
-        monkeypatch.setattr(builtins, "open", fake_open)
-        monkeypatch.setattr(pathlib.Path, "open", fake_path_open)
-    try:
-        assert main(["bag", str(path), "-o", str(tmp_path / "o")]) == 1
-    finally:
-        os.chmod(meta, 0o644)
-    assert "permission denied" in capsys.readouterr().err
-
-
-def test_atomic_writer_removes_a_failed_bag(tmp_path):
-    """An exception inside the writer leaves neither bag nor temp dir."""
-    store = bags.typestore()
-    with pytest.raises(RuntimeError):
-        with bags.AtomicBagWriter(tmp_path / "x", "mcap") as out:
-            out.write("/c", STRING, 1, store.types[STRING](data="a"))
-            assert len(os.listdir(tmp_path)) == 1       # the hidden temp
-            assert not (tmp_path / "x").exists()
-            raise RuntimeError("boom")
-    assert os.listdir(tmp_path) == []
-    shutil.rmtree(tmp_path / "x", ignore_errors=True)

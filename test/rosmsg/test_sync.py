@@ -4,8 +4,9 @@ Tests of lie_registration.rosmsg.sync, the message_filters-style pairing.
 The expected behaviour is that of message_filters' Python
 ApproximateTimeSynchronizer (ros2/message_filters, jazzy,
 src/message_filters/__init__.py), as summarised in the sync module
-docstring.  ``ModelSync`` below restates those rules as a brute-force
-search and is compared with the implementation on random arrivals.
+docstring: pairing, the slop, three inputs, bad arguments, threads.
+test_sync_model.py compares it with a brute-force model on random
+arrivals, test_sync_queues.py checks its queues.
 """
 
 import itertools
@@ -13,8 +14,6 @@ import random
 import threading
 from types import SimpleNamespace
 
-from hypothesis import given, settings
-from hypothesis import strategies as st
 from lie_registration.rosmsg.sync import ApproximateTimePairer, stamp_to_ns
 import pytest
 
@@ -31,69 +30,6 @@ class Msg:
 
     def __repr__(self):
         return "Msg(%r)" % (self.name,)
-
-
-class ModelSync:
-    """
-    Brute-force restatement of the message_filters approximate-time rules.
-
-    Queues are lists of [stamp, msg] in insertion order.  On an arrival,
-    every combination of one queued message per other input is examined;
-    the valid ones (each stamp within slop of the new one, spread < slop)
-    are ranked by (distance to the new stamp, insertion position) per other
-    input, lowest input first, and the best one is taken.
-    """
-
-    def __init__(self, num_inputs, queue_size, slop_ns):
-        self.queues = [[] for _ in range(num_inputs)]
-        self.queue_size = queue_size
-        self.slop_ns = slop_ns
-        self.dropped = [0] * num_inputs
-        self.matched = 0
-
-    def add(self, index, stamp, msg):
-        queue = self.queues[index]
-        for entry in queue:
-            if entry[0] == stamp:
-                entry[1] = msg
-                self.dropped[index] += 1
-                break
-        else:
-            queue.append([stamp, msg])
-        if len(queue) > self.queue_size:
-            smallest = min(queue, key=lambda e: e[0])
-            queue.remove(smallest)
-            self.dropped[index] += 1
-        if not any(e[0] == stamp for e in queue):
-            return None
-        others = [j for j in range(len(self.queues)) if j != index]
-        best_key, best = None, None
-        for positions in itertools.product(*[range(len(self.queues[j])) for j in others]):
-            stamps = {index: stamp}
-            key = []
-            for j, pos in zip(others, positions):
-                s = self.queues[j][pos][0]
-                stamps[j] = s
-                key.append((abs(s - stamp), pos))
-            values = list(stamps.values())
-            if any(abs(v - stamp) > self.slop_ns for v in values):
-                continue
-            if max(values) - min(values) >= self.slop_ns:
-                continue
-            if best_key is None or tuple(key) < best_key:
-                best_key, best = tuple(key), stamps
-        if best is None:
-            return None
-        out = []
-        for j in range(len(self.queues)):
-            entry = next(e for e in self.queues[j] if e[0] == best[j])
-            self.queues[j].remove(entry)
-            out.append(entry[1])
-        self.matched += 1
-        return tuple(out)
-
-    def pending(self):
-        return tuple(len(q) for q in self.queues)
 
 
 # ---------------------------------------------------------------- basics
@@ -214,100 +150,6 @@ def test_slop_conversion_matches_rclpy_duration():
         assert ApproximateTimePairer(slop=slop).slop_ns == Duration(seconds=slop).nanoseconds
 
 
-# ---------------------------------------------------------------- queues
-
-
-def test_overflow_evicts_smallest_stamp_not_oldest_arrival():
-    """queue_size overflow drops the smallest stamp and counts it."""
-    pairer = ApproximateTimePairer(2, queue_size=2, slop=0.01)
-    pairer.add(0, 3 * S, "s3")
-    pairer.add(0, 1 * S, "s1")
-    pairer.add(0, 2 * S, "s2")     # third: evicts stamp 1 (arrived second)
-    assert pairer.dropped == (1, 0)
-    assert pairer.pending() == (2, 0)
-    assert pairer.add(1, 1 * S, "t1") is None     # s1 is gone
-    assert pairer.add(1, 3 * S, "t3") == ("s3", "t3")
-    assert pairer.add(1, 2 * S, "t2") == ("s2", "t2")
-    assert pairer.dropped == (1, 0)
-    assert pairer.pending() == (0, 1)
-
-
-def test_new_message_evicted_at_once_cannot_match():
-    """A new message older than a full queue is evicted itself, unmatched."""
-    pairer = ApproximateTimePairer(2, queue_size=2, slop=0.1)
-    pairer.add(1, 0, "t0")
-    pairer.add(0, 5 * S, "s5")
-    pairer.add(0, 6 * S, "s6")
-    assert pairer.add(0, 0, "s0") is None          # would pair with t0
-    assert pairer.dropped == (1, 0)
-    assert pairer.pending() == (2, 1)
-
-
-def test_dropped_counts_per_input():
-    """Each input counts its own evictions."""
-    pairer = ApproximateTimePairer(2, queue_size=3, slop=0.001)
-    for k in range(10):
-        pairer.add(0, k * S, k)
-    for k in range(5):
-        pairer.add(1, k * S + 500 * MS, k)
-    assert pairer.dropped == (7, 2)
-    assert pairer.pending() == (3, 3)
-    assert pairer.matched == 0
-
-
-def test_duplicate_stamp_replaces_and_counts():
-    """A second message with a queued stamp replaces the first."""
-    pairer = ApproximateTimePairer(2, queue_size=3, slop=0.1)
-    pairer.add(0, S, "first")
-    assert pairer.add(0, S, "second") is None
-    assert pairer.dropped == (1, 0)
-    assert pairer.pending() == (1, 0)
-    assert pairer.add(1, S, "t") == ("second", "t")
-    assert pairer.pending() == (0, 0)
-
-
-def test_duplicate_full_queue_does_not_evict():
-    """Replacing a duplicate does not grow the queue, so nothing else goes."""
-    pairer = ApproximateTimePairer(2, queue_size=2, slop=0.1)
-    pairer.add(0, 1 * S, "a")
-    pairer.add(0, 2 * S, "b")
-    pairer.add(0, 1 * S, "a2")
-    assert pairer.dropped == (1, 0)
-    assert pairer.add(1, 1 * S, "t") == ("a2", "t")
-
-
-def test_equal_distance_tie_goes_to_earlier_insertion():
-    """Two candidates at the same distance: the first inserted wins."""
-    pairer = ApproximateTimePairer(2, queue_size=5, slop=0.1)
-    pairer.add(1, S + 30 * MS, "late")
-    pairer.add(1, S - 30 * MS, "early")
-    assert pairer.add(0, S, "s") == ("s", "late")
-
-    pairer = ApproximateTimePairer(2, queue_size=5, slop=0.1)
-    pairer.add(1, S - 30 * MS, "early")
-    pairer.add(1, S + 30 * MS, "late")
-    assert pairer.add(0, S, "s") == ("s", "early")
-
-
-def test_replaced_duplicate_keeps_its_insertion_place():
-    """A replaced stamp keeps its original place in the tie order (dict semantics)."""
-    pairer = ApproximateTimePairer(2, queue_size=5, slop=0.1)
-    pairer.add(1, S - 30 * MS, "early")
-    pairer.add(1, S + 30 * MS, "late")
-    pairer.add(1, S - 30 * MS, "early2")
-    assert pairer.add(0, S, "s") == ("s", "early2")
-
-
-def test_re_added_stamp_goes_to_the_end():
-    """A stamp matched (removed) and queued again counts as a new insertion."""
-    pairer = ApproximateTimePairer(2, queue_size=5, slop=0.1)
-    pairer.add(1, S - 30 * MS, "early")
-    pairer.add(1, S + 30 * MS, "late")
-    assert pairer.add(0, S - 30 * MS, "x") == ("x", "early")
-    pairer.add(1, S - 30 * MS, "early-again")
-    assert pairer.add(0, S, "s") == ("s", "late")
-
-
 # ---------------------------------------------------------------- 3 inputs
 
 
@@ -350,51 +192,6 @@ def test_three_inputs_missing_candidate_in_one_queue():
     pairer.add(1, 2 * S, "b")
     assert pairer.add(2, S, "c") is None
     assert pairer.add(1, S, "b1") == ("a", "b1", "c")
-
-
-# ---------------------------------------------------------------- model
-
-
-@st.composite
-def scenarios(draw):
-    """Draw an input count, queue size, slop (ms) and an arrival sequence."""
-    num_inputs = draw(st.integers(2, 3))
-    queue_size = draw(st.integers(1, 4))
-    slop_ms = draw(st.integers(0, 6))
-    arrivals = draw(st.lists(
-        st.tuples(st.integers(0, num_inputs - 1), st.integers(0, 20)),
-        min_size=1, max_size=40))
-    return num_inputs, queue_size, slop_ms, arrivals
-
-
-@settings(max_examples=400, deadline=None)
-@given(scenarios())
-def test_matches_brute_force_model(scenario):
-    """Random arrivals: same sets, same counters, same queue sizes as the model."""
-    num_inputs, queue_size, slop_ms, arrivals = scenario
-    pairer = ApproximateTimePairer(num_inputs, queue_size, slop=slop_ms / 1000.0)
-    model = ModelSync(num_inputs, queue_size, slop_ms * MS)
-    for k, (index, t_ms) in enumerate(arrivals):
-        msg = (index, t_ms, k)
-        assert pairer.add(index, t_ms * MS, msg) == model.add(index, t_ms * MS, msg)
-        assert pairer.pending() == model.pending()
-    assert pairer.dropped == tuple(model.dropped)
-    assert pairer.matched == model.matched
-
-
-@settings(max_examples=200, deadline=None)
-@given(st.lists(st.tuples(st.integers(0, 1), st.integers(0, 10 ** 10)), max_size=60),
-       st.integers(1, 5), st.integers(0, 3 * 10 ** 9))
-def test_matches_model_on_nanosecond_stamps(arrivals, queue_size, slop_ns):
-    """Wide ns-resolution stamps and slops, two inputs, against the model."""
-    pairer = ApproximateTimePairer(2, queue_size, slop=slop_ns / 1e9)
-    model = ModelSync(2, queue_size, pairer.slop_ns)
-    for k, (index, stamp) in enumerate(arrivals):
-        got = pairer.add(index, stamp, k)
-        assert got == model.add(index, stamp, k)
-        if got is not None:
-            assert abs(stamp - arrivals[got[1 - index]][1]) < pairer.slop_ns
-    assert pairer.dropped == tuple(model.dropped)
 
 
 # ---------------------------------------------------------------- misc
@@ -493,29 +290,3 @@ def test_stamp_to_ns_rclpy_types():
     msg = TimeMsg(sec=1700000000, nanosec=123456789)
     assert stamp_to_ns(msg) == Time.from_msg(msg).nanoseconds == 1700000000123456789
     assert stamp_to_ns(Time(seconds=2, nanoseconds=7)) == 2 * S + 7
-
-
-def test_byte_bound_evicts_the_oldest_clouds_over_all_inputs():
-    """max_bytes bounds memory: the smallest stamps go first, counted."""
-    NS = 10 ** 9
-    p = ApproximateTimePairer(2, queue_size=100, slop=0.01, max_bytes=350,
-                              size_of=len)
-    for k in range(5):                      # 5 x 100 bytes, never matching
-        assert p.add(0, k * NS, b"x" * 100) is None
-    assert p.queued_bytes == 300 and p.pending() == (3, 0)
-    assert p.dropped_for_memory == 2 and p.dropped == (2, 0)
-    assert p.add(1, 10 * NS, b"y" * 100) is None     # evicts stamp 2 of 0
-    assert p.pending() == (2, 1) and p.queued_bytes == 300
-    # Stamp 3 makes room for it, then the match frees both of its bytes.
-    assert p.add(1, 4 * NS, b"z" * 100) is not None
-    assert p.queued_bytes == 100 and p.dropped_for_memory == 4
-    p.reset()
-    assert p.queued_bytes == 0
-
-
-def test_a_single_cloud_larger_than_the_bound_stays_queued():
-    """The bound never evicts the only message queued."""
-    p = ApproximateTimePairer(2, queue_size=10, slop=0.01, max_bytes=10,
-                              size_of=len)
-    assert p.add(0, 10 ** 9, b"x" * 100) is None
-    assert p.pending() == (1, 0) and p.dropped_for_memory == 0

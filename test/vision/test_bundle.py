@@ -1,14 +1,16 @@
-"""Bundle adjustment (Sec. 10.8): derivatives, recovery, covariances, input."""
+"""
+Bundle adjustment (Sec. 10.8): recovery, real data, input, rigs, stopping.
+
+The model's derivatives are in test_bundle_model.py, the covariances in
+test_bundle_covariance.py; the helpers here serve all three.
+"""
 
 import numpy as np
 import pytest
-from scipy import stats
 
 from lie_registration.estimation import so3
 from lie_registration.vision import BundleProblem, cameras
 from lie_registration.vision.bundle import BundleInputError, bundle_adjust
-from lie_registration.vision.bundle_model import Model as _Model
-from lie_registration.vision.bundle_model import State as _State
 from lie_registration.vision.bundle_screen import screen as _screen
 from lie_registration.vision.bundle_covariance import _gauge_null_space
 
@@ -56,128 +58,6 @@ def perturbed(prob, rng, angle=0.01, shift=0.02, keep_gauge=True):
                                 points=pts)
 
 
-def test_printed_eq_10_88_against_central_differences(rng):
-    """
-    Eq. (10.88): dP = K R^T (A(dw)^T | -A(dw)^T t) for R <- exp(A(dw)) R.
-
-    The middle expression is printed with A(w_k) where A(dw_k) is meant;
-    the final matrix is right.
-    """
-    k = np.array([[600.0, 0, 300], [0, 600, 200], [0, 0, 600]])
-    r = so3.exp(rng.normal(size=3))
-    t = rng.normal(size=3)
-
-    def camera(rot):
-        return k @ rot.T @ np.column_stack([np.eye(3), -t])
-
-    h = 1e-6
-    for i in range(3):
-        dw = np.zeros(3)
-        dw[i] = h
-        num = (camera(so3.exp(dw) @ r) - camera(so3.exp(-dw) @ r)) / (2 * h)
-        w1, w2, w3 = np.eye(3)[i]
-        t1, t2, t3 = t
-        printed = k @ r.T @ np.array([
-            [0, w3, -w2, w2 * t3 - w3 * t2],
-            [-w3, 0, w1, w3 * t1 - w1 * t3],
-            [w2, -w1, 0, w1 * t2 - w2 * t1]])
-        np.testing.assert_allclose(num, printed, atol=1e-6 * 600)
-
-
-def _jacobians(model, state):
-    res, _ = model.residuals(state)
-    c = model.cam
-    parts = cameras.project(
-        state.rw[c], state.center[c], state.intr[c, 0], state.intr[c, 1],
-        state.intr[c, 2], state.intr[c, 3:5], state.points[model.pt],
-        model.sign, model.offsets)[1]
-    return res, cameras.jacobians(state.rw[c], state.intr[c, 0],
-                                  state.intr[c, 1], state.intr[c, 2],
-                                  model.sign, parts, model.intrinsics)
-
-
-@pytest.mark.parametrize("camera_model,intrinsics", [
-    ("bal", ("focal", "k1", "k2")),
-    ("pinhole", ("focal", "k1", "k2", "principal_point"))])
-def test_jacobians_against_central_differences(rng, camera_model,
-                                               intrinsics):
-    """Every camera and point column against a central difference."""
-    prob, _ = make_problem(rng, 3, 8, camera_model, 0.5, k=(0.05, -0.01))
-    model = _Model(prob, intrinsics, "free")
-    state = _State(prob)
-    _, (j_cam, j_pt) = _jacobians(model, state)
-    h = 1e-6
-    for cam in range(3):
-        for col in range(model.nc):
-            d = np.zeros((3, model.nc))
-            d[cam, col] = h
-            zero = np.zeros_like(state.points)
-            plus, _ = model.residuals(model.update(state, d, zero))
-            minus, _ = model.residuals(model.update(state, -d, zero))
-            sel = model.cam == cam
-            np.testing.assert_allclose((plus - minus)[sel] / (2 * h),
-                                       j_cam[sel][:, :, col], rtol=1e-5,
-                                       atol=1e-5)
-    for axis in range(3):
-        d = np.zeros_like(state.points)
-        d[:, axis] = h
-        zero = np.zeros((3, model.nc))
-        plus, _ = model.residuals(model.update(state, zero, d))
-        minus, _ = model.residuals(model.update(state, zero, -d))
-        np.testing.assert_allclose((plus - minus) / (2 * h),
-                                   j_pt[:, :, axis], rtol=1e-5, atol=1e-5)
-
-
-def test_pinhole_jacobian_is_eq_10_86_bracket(rng):
-    """For the paper's K, dx/dw is f0 (r dp - p dr) / r^2 with (10.88)."""
-    prob, _ = make_problem(rng, 2, 5, "pinhole", 0.0)
-    model = _Model(prob, (), "free")
-    state = _State(prob)
-    _, (j_cam, _) = _jacobians(model, state)
-    f0 = 500.0                            # K = diag(f, f, f0) with u0, v0
-    kmat = np.array([[500.0, 0, 320 * f0 / f0], [0, 500, 240], [0, 0, 1]])
-    m = 3
-    c = prob.camera_index[m]
-    r_cw = state.rw[c].T
-    t = state.center[c]
-    xh = np.append(prob.points[prob.point_index[m]], 1.0)
-    pqr = kmat @ r_cw.T @ np.column_stack([np.eye(3), -t]) @ xh
-    for i in range(3):
-        dw = np.eye(3)[i]
-        dcam = kmat @ r_cw.T @ np.column_stack(
-            [so3.hat(dw).T, -so3.hat(dw).T @ t])          # Eq. (10.88)
-        dp = dcam @ xh
-        bracket = (pqr[2] * dp[:2] - pqr[:2] * dp[2]) / pqr[2] ** 2
-        np.testing.assert_allclose(j_cam[m, :, i], bracket, rtol=1e-9)
-
-
-def test_gradient_and_gauss_newton_matrix(rng):
-    """J^T e is half the gradient of E (Eq. (10.86)) along every unknown."""
-    prob, _ = make_problem(rng, 3, 6, "bal", 1.0, k=(0.05, 0.0))
-    res, parts = None, None
-    model = _Model(prob, ("focal", "k1"), "free")
-    state = _State(prob)
-    res, parts = model.residuals(state)
-    normal = model.linearize(state, res, parts)
-    h = 1e-6
-    d = np.zeros((3, model.nc))
-    d[2, 4] = h
-    zero = np.zeros_like(state.points)
-
-    def cost(delta_c, delta_p):
-        r, _ = model.residuals(model.update(state, delta_c, delta_p))
-        return 0.5 * np.sum(r * r)
-
-    assert (cost(d, zero) - cost(-d, zero)) / (2 * h) == pytest.approx(
-        normal.g_c[2, 4], rel=1e-6)
-    dp = np.zeros_like(state.points)
-    dp[4, 1] = h
-    zc = np.zeros_like(d)
-    assert (cost(zc, dp) - cost(zc, -dp)) / (2 * h) == pytest.approx(
-        normal.g_p[4, 1], rel=1e-6)
-    assert np.all(np.linalg.eigvalsh(normal.v) > 0)
-
-
 @pytest.mark.parametrize("camera_model", ["bal", "pinhole"])
 def test_noise_free_recovery(rng, camera_model):
     """From a perturbed start, noise-free data are fitted exactly."""
@@ -196,73 +76,16 @@ def test_noise_free_recovery(rng, camera_model):
     assert free.rms_reprojection_error < 1e-6
 
 
-def _dense_covariance(ba, gauge):
-    """Invert the full J^T J (or its bordered free form): the reference."""
-    model, state = ba._model, ba._state
-    res, (j_cam, j_pt) = _jacobians(model, state)
-    cams, pts, nc = ba.problem.n_cameras, ba.problem.n_points, model.nc
-    jac = np.zeros((2 * len(res), cams * nc + 3 * pts))
-    for m, (c, p) in enumerate(zip(model.cam, model.pt)):
-        jac[2 * m:2 * m + 2, c * nc:(c + 1) * nc] = j_cam[m]
-        jac[2 * m:2 * m + 2, cams * nc + 3 * p:cams * nc + 3 * p + 3] = \
-            j_pt[m]
-    n = jac.shape[1]
-    if gauge == "paper":
-        basis = np.eye(n)
-        basis[nc + 3:nc + 6, nc + 3:nc + 6] = model.basis
-        keep = [i for i in range(n) if not (i < 6 or i == nc + 5)]
-        jg = (jac @ basis)[:, keep]
-        sig = np.zeros((n, n))
-        sig[np.ix_(keep, keep)] = np.linalg.inv(jg.T @ jg)
-        return basis @ sig @ basis.T
-    n_c, n_p = _gauge_null_space(state, cams, nc, pts)
-    null = np.vstack([n_c.reshape(-1, 7), n_p.reshape(-1, 7)])
-    assert np.abs(jac @ null).max() < 1e-9 * np.abs(jac).max()
-    a = null.copy()
-    a[:cams * nc] = 0.0
-    bordered = np.block([[jac.T @ jac, a], [a.T, np.zeros((7, 7))]])
-    return np.linalg.inv(bordered)[:n, :n]
-
-
-@pytest.mark.parametrize("gauge", ["paper", "free"])
-def test_covariances_match_dense_inverse(rng, gauge):
-    """Schur-complement blocks equal the blocks of the dense inverse."""
-    prob, _ = make_problem(rng, 4, 20, "pinhole", 0.5)
-    ba = bundle_adjust(prob, gauge=gauge, intrinsics=("focal",))
-    sig = _dense_covariance(ba, gauge) * ba.noise_level ** 2
-    cams, nc = ba.problem.n_cameras, ba._model.nc
-    off = cams * nc
-    for p in range(0, 20, 7):
-        np.testing.assert_allclose(
-            ba.point_covariances[p],
-            sig[off + 3 * p:off + 3 * p + 3, off + 3 * p:off + 3 * p + 3],
-            rtol=1e-7, atol=1e-14)
-    for c in range(cams):
-        np.testing.assert_allclose(
-            ba.camera_covariances[c],
-            sig[c * nc:(c + 1) * nc, c * nc:(c + 1) * nc], rtol=1e-7,
-            atol=1e-14)
-    if gauge == "paper":
-        assert np.all(ba.camera_covariances[0][:6, :6] == 0)
-    cloud = ba.cloud()
-    assert cloud.covariances.shape == (20, 3, 3)
-    assert np.all(np.linalg.eigvalsh(cloud.covariances) > 0)
-
-
-def test_point_covariance_monte_carlo(rng):
-    """Point errors against the reported covariance (small Monte Carlo)."""
-    _, truth = make_problem(rng, 4, 15, "pinhole", 0.0)
-    d2 = []
-    for _ in range(40):
-        noisy = truth.with_parameters()
-        noisy.observations = truth.observations + rng.normal(
-            scale=0.5, size=truth.observations.shape)
-        ba = bundle_adjust(noisy)
-        err = ba.problem.points - truth.points
-        d2.append(np.einsum("pi,pij,pj->p", err,
-                            np.linalg.inv(ba.point_covariances), err))
-    ratio = np.median(np.concatenate(d2)) / stats.chi2.median(3)
-    assert 0.75 < ratio < 1.33
+def _jacobians(model, state):
+    res, _ = model.residuals(state)
+    c = model.cam
+    parts = cameras.project(
+        state.rw[c], state.center[c], state.intr[c, 0], state.intr[c, 1],
+        state.intr[c, 2], state.intr[c, 3:5], state.points[model.pt],
+        model.sign, model.offsets)[1]
+    return res, cameras.jacobians(state.rw[c], state.intr[c, 0],
+                                  state.intr[c, 1], state.intr[c, 2],
+                                  model.sign, parts, model.intrinsics)
 
 
 def test_real_bundler_problem():
