@@ -182,6 +182,19 @@ def test_modules_read_in_one_sitting(module, path):
     assert lines <= MAX_LINES, f"{module}: {lines} lines (at most {MAX_LINES})"
 
 
+SCRIPTS = sorted(p for folder in ("benchmarks", "tools", "test")
+                 for p in (PACKAGE.parent / folder).rglob("*.py"))
+
+
+@pytest.mark.parametrize("path", SCRIPTS,
+                         ids=[str(p.relative_to(PACKAGE.parent)) for p in SCRIPTS])
+def test_scripts_and_tests_read_in_one_sitting(path):
+    """Benchmarks, tools and test files stay as short as modules."""
+    lines = path.read_text().count("\n")
+    assert lines <= MAX_LINES, \
+        f"{path.relative_to(PACKAGE.parent)}: {lines} lines (at most {MAX_LINES})"
+
+
 def _imported_modules(path: pathlib.Path, known):
     """Yield the package's modules a file imports (``from a import b`` too)."""
     tree = ast.parse(path.read_text(), str(path))
