@@ -54,6 +54,10 @@ DISTANCE_FLOOR = 2.0
 KISS_ROUNDS = 4
 ROUND_ITERATIONS = 5
 RESCALE_THRESHOLD = 0.005
+# The source is voxelized at voxel / s at the scale of the round that
+# settled it, and again (REVOXELIZATIONS times at most) while the loop's
+# scale ends elsewhere (prepared.REVOXEL_TOLERANCE).
+REVOXELIZATIONS = 2
 
 
 @dataclass
@@ -114,6 +118,17 @@ def settle(prob, start: SimilarityEstimate, front) -> Fit:
         # The scale has settled: go on where the trial round stopped, with
         # its pair distance and its gate (no fresh ungated association).
         state = loop(state.estimate, max(1, OUTER_ITERATIONS - total),
+                     state.max_distance, gated=True)
+        total += state.iterations
+    # The round's scale is a few percent from the loop's final one (it
+    # settled within RESCALE_THRESHOLD a round, not at the fixed point):
+    # a source voxelized 4 % finer than the target, relative to the scene,
+    # is 4 % denser and biased the scale by -0.2 % on the scanned object.
+    for _ in range(REVOXELIZATIONS if similarity else 0):
+        if not prob.revoxelize_source(state.estimate.scale):
+            break
+        state = loop(state.estimate, max(ROUND_ITERATIONS,
+                                         OUTER_ITERATIONS - total),
                      state.max_distance, gated=True)
         total += state.iterations
     t0 = time.perf_counter()

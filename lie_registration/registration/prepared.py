@@ -37,6 +37,11 @@ from lie_registration.registration.preprocess import preprocess
 from lie_registration.registration.sampling_terms import array_planes
 from lie_registration.registration.surface import surface_positions
 
+# The source's voxel stays while the scale is within this of the one it
+# was voxelized at (a relative voxel 0.5 % off biases the scale by about
+# 0.02 %, measured on the scanned object of benchmarks/trust_scans.py).
+REVOXEL_TOLERANCE = 0.005
+
 
 @dataclass
 class PreparedCloud:
@@ -142,8 +147,13 @@ class PairProblem:
         self.assoc = SymmetricAssociator(src.tree, self.target.tree)
 
     def revoxelize_source(self, scale: float) -> bool:
-        """Voxelize the source at voxel / scale; False if nothing changed."""
-        if abs(scale / self.source_voxel_scale - 1.0) < 0.02:
+        """
+        Voxelize the source at voxel / scale; False if nothing changed.
+
+        Nothing changes while ``scale`` is within REVOXEL_TOLERANCE of the
+        scale the source was voxelized at.
+        """
+        if abs(scale / self.source_voxel_scale - 1.0) < REVOXEL_TOLERANCE:
             return False
         t0 = time.perf_counter()
         self.source_voxel_scale = scale

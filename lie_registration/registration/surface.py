@@ -30,11 +30,19 @@ the neighbourhood is the same part of the scene), and nearest neighbours
 on it have no side to prefer: +0.02 %, -0.06 %, +0.02 % at s = 0.5, 1, 2
 on that scan.  RADIUS reaches across a shell as thick as the noise allows
 at the coarse voxels users set (1.5 voxels left -0.07 % to -0.10 %).
-Neighbourhoods of fewer than MIN_NEIGHBOURS centroids, lines (one ring of
-a spinning LiDAR: ``l2 < LINE_RATIO l1``) and creases (a normal spread
-beyond CREASE times what the noise explains) stay where they are; a cloud
+Neighbourhoods of fewer than MIN_NEIGHBOURS centroids and lines (one ring
+of a spinning LiDAR: ``l2 < LINE_RATIO l1``) stay where they are; a cloud
 whose shell is thinner than THIN voxels (a LiDAR scan at its voxel: its
-noise is centimetres, its voxel decimetres) is returned as it is.
+noise is centimetres, its voxel decimetres) is returned as it is.  Every
+other neighbourhood moves, whatever its spread along the normal (an
+edge, a curved patch, two faces of a thin slab within reach): a rule that
+left the widely spread ones alone would decide by the centroids' own
+variances ``V / n``, which shrink with the density, so the denser cloud
+would keep more of its shell than the sparser one, the very bias this
+step removes (-0.5 % of scale on the scanned object at a voxel of
+extent / 40, where the noise's shell is a voxel thick; +0.08 % moving
+every neighbourhood), and the slab of a floor, its faces merged or not by
+where the voxel grid cuts them, would stay as the grid left it.
 """
 
 from typing import Optional, Tuple
@@ -48,10 +56,6 @@ from lie_registration.registration.correspondence import LINE_RATIO
 RADIUS = 2.5          # voxels: the neighbourhood a centroid is moved within
 K = 60                # at most this many neighbours
 MIN_NEIGHBOURS = 6    # fewer: the normal is not known well enough
-# A neighbourhood whose spread along its normal exceeds this many times the
-# mean normal variance of its centroids (plus a tenth of a voxel squared,
-# what sampling a curved patch leaves) is a crease or an edge: left alone.
-CREASE = 4.0
 THIN = 0.15           # a shell thinner than this many voxels stays
 PROBE = 400           # points whose neighbourhoods measure the shell
 
@@ -77,7 +81,7 @@ def surface_positions(points: np.ndarray, covariances: np.ndarray,
     run = (surface_kernels.surface_positions if kernels.enabled()
            else surface_positions_numpy)
     moved, _ = run(pts, covs, nbr, d2, (RADIUS * voxel) ** 2,
-                   MIN_NEIGHBOURS, LINE_RATIO, CREASE, (0.1 * voxel) ** 2)
+                   MIN_NEIGHBOURS, LINE_RATIO)
     return moved, covs
 
 
@@ -125,8 +129,7 @@ def shell_thickness(points: np.ndarray, index: NeighbourIndex,
 
 
 def surface_positions_numpy(points, covs, neighbours, d2, radius2: float,
-                            min_count: int, line_ratio: float,
-                            crease: float, floor2: float):
+                            min_count: int, line_ratio: float):
     """Numpy twin of surface_kernels.surface_positions: (points, moved)."""
     inside = d2 <= radius2
     w0 = inside.astype(float)
@@ -142,10 +145,8 @@ def surface_positions_numpy(points, covs, neighbours, d2, radius2: float,
                                normal), 1e-300)
     w = w0 / var
     wsum = np.maximum(w.sum(axis=1), 1e-300)
-    mean_var = np.einsum("nk,nk->n", w0, var) / np.maximum(count, 1)
     shell = ((count >= min_count)
-             & ~(values[:, 1] < line_ratio * values[:, 2])
-             & ~(values[:, 0] > crease * (mean_var + floor2)))
+             & ~(values[:, 1] < line_ratio * values[:, 2]))
     offset = np.einsum("nki,ni->nk", near - points[:, None, :], normal)
     delta = np.where(shell, np.einsum("nk,nk->n", w, offset) / wsum, 0.0)
     moved = points + delta[:, None] * normal

@@ -16,8 +16,7 @@ from lie_registration.estimation.kernels import _c, _ci, jit
 
 
 @jit
-def _surface_positions(points, covs, nbr, d2, r2, min_count, line_ratio,
-                       crease, floor2):
+def _surface_positions(points, covs, nbr, d2, r2, min_count, line_ratio):
     n, k = nbr.shape
     moved = points.copy()
     shell = np.zeros(n, dtype=np.bool_)
@@ -56,13 +55,12 @@ def _surface_positions(points, covs, nbr, d2, r2, min_count, line_ratio,
         for a in range(3):
             for b in range(3):
                 scatter[a, b] /= cnt
-        l0, l1, l2 = _eigenvalues3(scatter)
+        _, l1, l2 = _eigenvalues3(scatter)
         if l1 < line_ratio * l2:
             continue
         nrm, _ = _smallest_eigenvector(scatter)
         wsum = 0.0
         woff = 0.0
-        vsum = 0.0
         for c in range(k):
             if d2[i, c] <= r2:
                 j = nbr[i, c]
@@ -76,9 +74,6 @@ def _surface_positions(points, covs, nbr, d2, r2, min_count, line_ratio,
                        + (points[j, 2] - points[i, 2]) * nrm[2])
                 wsum += 1.0 / var
                 woff += off / var
-                vsum += var
-        if l0 > crease * (vsum / cnt + floor2):
-            continue
         shell[i] = True
         delta = woff / wsum
         for a in range(3):
@@ -87,8 +82,7 @@ def _surface_positions(points, covs, nbr, d2, r2, min_count, line_ratio,
 
 
 def surface_positions(points, covariances, neighbours, d2, radius2: float,
-                      min_count: int, line_ratio: float, crease: float,
-                      floor2: float):
+                      min_count: int, line_ratio: float):
     """
     Return (moved points, moved mask): surface.py's step.
 
@@ -98,8 +92,7 @@ def surface_positions(points, covariances, neighbours, d2, radius2: float,
     """
     return _surface_positions(
         _c(points), _c(covariances), _ci(neighbours), _c(d2),
-        float(radius2), int(min_count), float(line_ratio), float(crease),
-        float(floor2))
+        float(radius2), int(min_count), float(line_ratio))
 
 
 def warm_up() -> float:
@@ -108,6 +101,5 @@ def warm_up() -> float:
     pts = np.random.default_rng(0).normal(size=(8, 3))
     cand = np.tile(np.arange(4), (8, 1))
     covs = np.broadcast_to(np.eye(3), (8, 3, 3))
-    surface_positions(pts, covs, cand, np.zeros((8, 4)), 1.0, 3, 0.05, 4.0,
-                      0.0)
+    surface_positions(pts, covs, cand, np.zeros((8, 4)), 1.0, 3, 0.05)
     return time.perf_counter() - t0

@@ -123,15 +123,20 @@ def _scan(views=6):
     return np.concatenate(out)
 
 
-@pytest.mark.parametrize("scale", [0.5, 2.0])
-def test_scale_on_a_range_scan_subsampled_unevenly(scale):
+@pytest.mark.parametrize("scale, across", [(0.5, 60), (2.0, 60),
+                                           (0.7, 30), (1.3, None)])
+def test_scale_on_a_range_scan_subsampled_unevenly(scale, across):
     """
     Scale on a range scan subsampled 70 % and 50 %: within 0.15 %.
 
     The object seen from six places, independent subsamples, noise 1 % of
-    the extent, an explicit voxel of extent / 60: the median of six scale
-    errors (it was -0.24 % at s = 1; benchmarks/bench_trust.py measures the
-    0.1 % target on more runs).
+    the extent, a voxel of extent / ``across`` (None: the derived one,
+    about extent / 40): the median of six scale errors
+    (benchmarks/bench_trust.py measures the 0.1 % target on more runs).
+    At the coarse voxels the noise's shell is a voxel thick and spreads the
+    centroids of a neighbourhood widely along its normal: every such
+    neighbourhood must move, or the denser cloud keeps more of its shell
+    (surface.py); and the source is voxelized at the final scale.
     """
     points = _scan()
     ext = meshes.extent(meshes.mesh("object"))
@@ -146,7 +151,8 @@ def test_scale_on_a_range_scan_subsampled_unevenly(scale):
             sigma / scale
         tgt = b + rng.normal(size=b.shape) * sigma
         cfg = RegistrationConfig()
-        cfg.set("preprocess.voxel_size", ext / 60)
+        if across:
+            cfg.set("preprocess.voxel_size", ext / across)
         res = register(
             Cloud(src, np.broadcast_to(np.eye(3) * (sigma / scale) ** 2,
                                        (len(src), 3, 3))),
@@ -166,7 +172,7 @@ def test_the_kernel_and_its_numpy_twin_agree():
     covs = covs + np.einsum("nij,nkj->nik", a, a)       # anisotropic
     nbr, d2 = NeighbourIndex(c).knn(c, surface.K)
     args = (c, covs, nbr, d2, (surface.RADIUS * VOXEL) ** 2,
-            surface.MIN_NEIGHBOURS, 0.05, surface.CREASE, (0.1 * VOXEL) ** 2)
+            surface.MIN_NEIGHBOURS, 0.05)
     m1, s1 = surface_kernels.surface_positions(*args)
     m2, s2 = surface.surface_positions_numpy(*args)
     np.testing.assert_array_equal(s1, s2)
