@@ -38,9 +38,11 @@ from lie_registration.registration.sampling_terms import array_planes
 from lie_registration.registration.surface import surface_positions
 
 # The source's voxel stays while the scale is within this of the one it
-# was voxelized at (a relative voxel 0.5 % off biases the scale by about
-# 0.02 %, measured on the scanned object of benchmarks/trust_scans.py).
-REVOXEL_TOLERANCE = 0.005
+# was voxelized at: the trial rounds' scale, 3-5 % off, is caught; closer
+# (a LiDAR pair at s = 1.02) a new voxel grid moves the estimate more
+# than the relative voxel's bias (about 0.04 % of scale per 1 % of voxel
+# on the scanned object of benchmarks/trust_scans.py).
+REVOXEL_TOLERANCE = 0.02
 
 
 @dataclass
