@@ -219,10 +219,10 @@ def _preprocess(source, target, cfg, front_end):
     (sequential mode), or None.
     """
     voxel = cfg.preprocess.voxel_size
-    src = preprocess(source, cfg, voxel)
+    src = preprocess(source, cfg, voxel, return_counts=True)
     kept = kept_target(front_end, target, settings_key(cfg, voxel))
-    tgt = ((kept.cloud, kept.index) if kept is not None
-           else preprocess(target, cfg, voxel))
+    tgt = ((kept.cloud, kept.index, kept.counts) if kept is not None
+           else preprocess(target, cfg, voxel, return_counts=True))
     check_size(src[0], "source")
     check_size(tgt[0], "target")
     return src, tgt, kept
@@ -241,15 +241,16 @@ def _start(initial, src, tgt, cfg, timing):
 def _pair_problem(source, src, tgt, kept, cfg, front_end, timing
                   ) -> PairProblem:
     """Both clouds in a local frame, with their trees and pair models."""
-    (src, src_idx), (tgt, tgt_idx) = src, tgt
+    (src, src_idx, src_n), (tgt, tgt_idx, tgt_n) = src, tgt
     voxel = cfg.preprocess.voxel_size
     frame = LocalFrame.for_clouds(src, tgt)
     t0 = time.perf_counter()
     if kept is None or np.any(frame.target):
-        kept = prepare(frame.cloud(tgt, "target"), tgt_idx, cfg, voxel)
+        kept = prepare(frame.cloud(tgt, "target"), tgt_idx, cfg, voxel,
+                       counts=tgt_n)
     prepared = prepare(frame.cloud(src, "source"), src_idx, cfg, voxel,
                        settings_key(cfg, voxel)
-                       if not np.any(frame.source) else ())
+                       if not np.any(frame.source) else (), src_n)
     timing["pair_model"] = time.perf_counter() - t0
     problem = PairProblem(source, prepared, kept, cfg, voxel, timing, frame)
     if front_end is not None:

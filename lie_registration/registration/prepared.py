@@ -57,6 +57,7 @@ class PreparedCloud:
     # (normals, tilt covariances) of the pair model's planes (None
     # without one): the uncertainty's sampling terms read them.
     planes: Optional[tuple] = None
+    counts: Optional[np.ndarray] = None     # points a voxel mean stands for
 
 
 def settings_key(cfg: RegistrationConfig, voxel: float) -> tuple:
@@ -74,17 +75,19 @@ def tree_for(points: np.ndarray, cfg: RegistrationConfig) -> NeighbourIndex:
 
 
 def prepare(cloud: Cloud, index: np.ndarray, cfg: RegistrationConfig,
-            spacing: float, key: tuple = ()) -> PreparedCloud:
+            spacing: float, key: tuple = (),
+            counts: Optional[np.ndarray] = None) -> PreparedCloud:
     """
     Tree and pair model of a preprocessed cloud (in its local frame).
 
     The centroids are first moved onto the surface they sample
     (surface.py: the noisy shell that biases nearest neighbours thinned),
-    ``spacing`` being the voxel the cloud was sampled at.
+    ``spacing`` being the voxel the cloud was sampled at and ``counts``
+    the input points of each voxel mean (preprocess).
     """
     tree = tree_for(cloud.points, cfg)
     moved, covs = surface_positions(cloud.points, cloud.covariances,
-                                    spacing, tree)
+                                    spacing, tree, counts)
     if moved is not cloud.points:
         cloud = Cloud.trusted(moved, covs, frame_id=cloud.frame_id,
                               stamp=cloud.stamp,
@@ -96,7 +99,7 @@ def prepare(cloud: Cloud, index: np.ndarray, cfg: RegistrationConfig,
             cloud.points, spacing, SURFACE_SPREAD, PAIR_K, index=tree,
             planes=True)
         pair_cov = pair_cov + pair
-    return PreparedCloud(cloud, index, tree, pair_cov, key, planes)
+    return PreparedCloud(cloud, index, tree, pair_cov, key, planes, counts)
 
 
 def kept_target(front_end, target: Cloud, key: tuple
@@ -160,10 +163,11 @@ class PairProblem:
         t0 = time.perf_counter()
         self.source_voxel_scale = scale
         spacing = self.voxel / scale
-        src, idx = preprocess(self.source_raw, self.cfg, spacing)
+        src, idx, counts = preprocess(self.source_raw, self.cfg, spacing,
+                                      return_counts=True)
         check_size(src, "source")
         self._set_source(prepare(self.frame.cloud(src, "source"), idx,
-                                 self.cfg, spacing))
+                                 self.cfg, spacing, counts=counts))
         self.timing["pair_model"] += time.perf_counter() - t0
         return True
 

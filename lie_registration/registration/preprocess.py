@@ -56,8 +56,8 @@ def range_filter(cloud: Cloud, cfg: RegistrationConfig
 
 
 def preprocess(cloud: Cloud, cfg: RegistrationConfig, voxel: float,
-               downsample: bool = True, range_filter_: bool = True
-               ) -> Tuple[Cloud, np.ndarray]:
+               downsample: bool = True, range_filter_: bool = True,
+               return_counts: bool = False) -> Tuple[Cloud, np.ndarray]:
     """
     Range-filter, fill covariances, voxel-downsample (``voxel`` in m).
 
@@ -71,7 +71,9 @@ def preprocess(cloud: Cloud, cfg: RegistrationConfig, voxel: float,
     covariance of a mean of n points whose model covariances are alike
     (they vary slowly across a voxel), without evaluating the model at
     every input point.  Attributes (intensity, ring...) are not carried:
-    registration reads points and covariances only.
+    registration reads points and covariances only.  ``return_counts``
+    adds a third array: per point, how many input points its covariance
+    averages (a voxel mean's count, else 1; surface.py).
     """
     cloud = Cloud.trusted(cloud.points, cloud.covariances, cloud.frame_id,
                           cloud.stamp, cloud.covariance_kind)
@@ -80,15 +82,24 @@ def preprocess(cloud: Cloud, cfg: RegistrationConfig, voxel: float,
     else:
         out, keep = cloud, np.arange(len(cloud))
     if not downsample or not len(out):
-        return fill_covariances(out, cfg), keep
+        out = fill_covariances(out, cfg)
+        return _with_counts(out, keep, np.ones(len(out)), return_counts)
     mode = DOWNSAMPLE
     if mode == "mean" and out.covariances is None:
         out, kept, counts = out.voxel_downsample(
             voxel, "mean", return_index=True, return_counts=True)
         model = covariance.model_from_config(cfg.covariance.model_spec())
         covs = model(out.points) / counts[:, None, None]
-        return out.with_covariances(covs, kind=cfg.covariance.kind), \
-            keep[kept]
+        return _with_counts(
+            out.with_covariances(covs, kind=cfg.covariance.kind),
+            keep[kept], counts, return_counts)
     out = fill_covariances(out, cfg)
-    out, kept = out.voxel_downsample(voxel, mode, return_index=True)
-    return out, keep[kept]
+    out, kept, counts = out.voxel_downsample(voxel, mode, return_index=True,
+                                             return_counts=True)
+    if mode != "mean":
+        counts = np.ones(len(out))      # a measured point, its own noise
+    return _with_counts(out, keep[kept], counts, return_counts)
+
+
+def _with_counts(cloud, index, counts, return_counts):
+    return (cloud, index, counts) if return_counts else (cloud, index)

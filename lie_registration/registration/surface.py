@@ -33,16 +33,33 @@ at the coarse voxels users set (1.5 voxels left -0.07 % to -0.10 %).
 Neighbourhoods of fewer than MIN_NEIGHBOURS centroids and lines (one ring
 of a spinning LiDAR: ``l2 < LINE_RATIO l1``) stay where they are; a cloud
 whose shell is thinner than THIN voxels (a LiDAR scan at its voxel: its
-noise is centimetres, its voxel decimetres) is returned as it is.  Every
-other neighbourhood moves, whatever its spread along the normal (an
-edge, a curved patch, two faces of a thin slab within reach): a rule that
-left the widely spread ones alone would decide by the centroids' own
-variances ``V / n``, which shrink with the density, so the denser cloud
-would keep more of its shell than the sparser one, the very bias this
-step removes (-0.5 % of scale on the scanned object at a voxel of
-extent / 40, where the noise's shell is a voxel thick; +0.08 % moving
-every neighbourhood), and the slab of a floor, its faces merged or not by
-where the voxel grid cuts them, would stay as the grid left it.
+noise is centimetres, its voxel decimetres) is returned as it is.
+
+A crease moves no farther than its points' noise.  An edge is not a noisy
+shell: moving its centroids onto the plane fitted across it rounds it
+inward by a fraction of a voxel however little noise there is, by an
+amount that depends on how the voxel grid cuts the edge.  On the simulated
+box object at a coarse voxel (16 across it, the boxes 3-4 voxels tall)
+85 % of the neighbourhoods are creases, and moving them shrank each cloud
+by 0.21-0.24 voxel (3.4-3.8 % of its mean radius); the source's boxes
+parallel to its grid, the target's turned, the two shrank unequally and
+the scale came out 0.19 % low (5 seeds; 0.03 % with neither grid
+parallel).  Left where they are, a noisy crease keeps its shell and its
+bias (-0.27 % at extent / 30 on the scanned object); moved at most the
+noise ``sqrt(count n^T V n)`` of its own points, it sheds the shell and
+is rounded by no more than that.  A crease is a neighbourhood (i) spread
+along its normal beyond CREASE times the noise of its points (``n^T V n``
+of a voxel mean times its count: the points' own noise, the same in a
+dense cloud and a sparse one; plus a tenth of a voxel squared, what
+sampling a curved patch leaves) and (ii) whose centroids' normals
+disagree with its own (mean ``|n_j^T n|`` below COHERENT).  (i) alone
+would keep the two faces of a thin slab apart (a floor 0.75 voxel thick,
+both faces sampled, which the grid merges in some voxels and not in
+others); their normals agree, and they merge onto the mid-plane in both
+clouds alike.  A rule on the centroids' own variances ``V / n`` instead
+of the points' would keep more of the denser cloud's shell than of the
+sparser one's, the very bias this step removes (-0.7 % of scale on the
+scanned object at its derived voxel).
 """
 
 from typing import Optional, Tuple
@@ -56,20 +73,25 @@ from lie_registration.registration.correspondence import LINE_RATIO
 RADIUS = 2.5          # voxels: the neighbourhood a centroid is moved within
 K = 60                # at most this many neighbours
 MIN_NEIGHBOURS = 6    # fewer: the normal is not known well enough
+CREASE = 4.0          # spread beyond this many times the points' noise
+COHERENT = 0.95       # mean |cos| of the normals of one surface or a slab
 THIN = 0.15           # a shell thinner than this many voxels stays
 PROBE = 400           # points whose neighbourhoods measure the shell
 
 
 def surface_positions(points: np.ndarray, covariances: np.ndarray,
-                      voxel: float, index: Optional[NeighbourIndex] = None
+                      voxel: float, index: Optional[NeighbourIndex] = None,
+                      counts: Optional[np.ndarray] = None
                       ) -> Tuple[np.ndarray, np.ndarray]:
     """
     Return (points moved onto the surface, their covariances) (module doc).
 
-    ``covariances`` (N, 3, 3) of the points (absolute or normalized: only
-    their ratios weigh), returned as they are; ``index`` a NeighbourIndex over the points to
-    reuse.  Inputs are not modified; a cloud whose shell is thinner than
-    THIN voxels (``shell_thickness``) is returned itself.
+    ``covariances`` (N, 3, 3) of the points, returned as they are;
+    ``index`` a NeighbourIndex over the points to reuse; ``counts`` per
+    point the number of measured points a voxel mean stands for (None:
+    one each), so that ``counts * covariances`` is the points' noise.
+    Inputs are not modified; a cloud whose shell is thinner than THIN
+    voxels (``shell_thickness``) is returned itself.
     """
     pts, covs = _floats(points), _floats(covariances)
     if len(pts) < MIN_NEIGHBOURS:
@@ -80,8 +102,11 @@ def surface_positions(points: np.ndarray, covariances: np.ndarray,
     nbr, d2 = index.knn(pts, min(K, len(pts)))
     run = (surface_kernels.surface_positions if kernels.enabled()
            else surface_positions_numpy)
-    moved, _ = run(pts, covs, nbr, d2, (RADIUS * voxel) ** 2,
-                   MIN_NEIGHBOURS, LINE_RATIO)
+    counts = (np.ones(len(pts)) if counts is None
+              else np.asarray(counts, dtype=float))
+    moved, _ = run(pts, covs, counts, nbr, d2, (RADIUS * voxel) ** 2,
+                   MIN_NEIGHBOURS, LINE_RATIO, CREASE, (0.1 * voxel) ** 2,
+                   COHERENT)
     return moved, covs
 
 
@@ -128,8 +153,10 @@ def shell_thickness(points: np.ndarray, index: NeighbourIndex,
     return float(np.sqrt(max(np.median(values[plane, 0]), 0.0)))
 
 
-def surface_positions_numpy(points, covs, neighbours, d2, radius2: float,
-                            min_count: int, line_ratio: float):
+def surface_positions_numpy(points, covs, counts, neighbours, d2,
+                            radius2: float, min_count: int,
+                            line_ratio: float, crease: float, floor2: float,
+                            coherent: float):
     """Numpy twin of surface_kernels.surface_positions: (points, moved)."""
     inside = d2 <= radius2
     w0 = inside.astype(float)
@@ -140,14 +167,24 @@ def surface_positions_numpy(points, covs, neighbours, d2, radius2: float,
     scatter = np.einsum("nki,nkj->nij", dev, dev) / \
         np.maximum(count, 1)[:, None, None]
     values, vectors = np.linalg.eigh(scatter)          # ascending
-    normal = vectors[:, :, 0]
+    known = count >= min_count
+    normal = np.where(known[:, None], vectors[:, :, 0], 0.0)
     var = np.maximum(np.einsum("ni,nkij,nj->nk", normal, covs[neighbours],
                                normal), 1e-300)
     w = w0 / var
     wsum = np.maximum(w.sum(axis=1), 1e-300)
-    shell = ((count >= min_count)
-             & ~(values[:, 1] < line_ratio * values[:, 2]))
+    noise = np.einsum("nk,nk->n", w0, var * counts[neighbours]) / \
+        np.maximum(count, 1)
+    told = w0 * known[neighbours]
+    agree = np.einsum("nk,nk->n", told, np.abs(np.einsum(
+        "nki,ni->nk", normal[neighbours], normal)))
+    crease_ = ((values[:, 0] > crease * (noise + floor2))
+               & (agree < coherent * told.sum(axis=1)))
+    plane = known & ~(values[:, 1] < line_ratio * values[:, 2])
     offset = np.einsum("nki,ni->nk", near - points[:, None, :], normal)
-    delta = np.where(shell, np.einsum("nk,nk->n", w, offset) / wsum, 0.0)
+    delta = np.where(plane, np.einsum("nk,nk->n", w, offset) / wsum, 0.0)
+    reach = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", normal, covs,
+                                         normal), 0.0) * counts)
+    delta = np.where(crease_, np.clip(delta, -reach, reach), delta)
     moved = points + delta[:, None] * normal
-    return moved, shell
+    return moved, plane & ~crease_

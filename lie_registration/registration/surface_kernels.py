@@ -16,10 +16,13 @@ from lie_registration.estimation.kernels import _c, _ci, jit
 
 
 @jit
-def _surface_positions(points, covs, nbr, d2, r2, min_count, line_ratio):
+def _normals(points, nbr, d2, r2, min_count, line_ratio):
+    """Per point: the neighbourhood's normal, its spread, known, a plane."""
     n, k = nbr.shape
-    moved = points.copy()
-    shell = np.zeros(n, dtype=np.bool_)
+    normals = np.zeros((n, 3))
+    spread = np.zeros(n)
+    known = np.zeros(n, dtype=np.bool_)     # MIN_NEIGHBOURS or more
+    plane = np.zeros(n, dtype=np.bool_)     # known and not a line
     scatter = np.empty((3, 3))
     for i in range(n):
         cnt = 0
@@ -55,12 +58,33 @@ def _surface_positions(points, covs, nbr, d2, r2, min_count, line_ratio):
         for a in range(3):
             for b in range(3):
                 scatter[a, b] /= cnt
-        _, l1, l2 = _eigenvalues3(scatter)
-        if l1 < line_ratio * l2:
-            continue
+        l0, l1, l2 = _eigenvalues3(scatter)
         nrm, _ = _smallest_eigenvector(scatter)
+        normals[i] = nrm
+        spread[i] = l0
+        known[i] = True
+        plane[i] = l1 >= line_ratio * l2
+    return normals, spread, known, plane
+
+
+@jit
+def _surface_positions(points, covs, counts, nbr, d2, r2, min_count,
+                       line_ratio, crease, floor2, coherent):
+    n, k = nbr.shape
+    normals, spread, known, plane = _normals(points, nbr, d2, r2,
+                                             min_count, line_ratio)
+    moved = points.copy()
+    shell = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        if not plane[i]:
+            continue
+        nrm = normals[i]
         wsum = 0.0
         woff = 0.0
+        noise = 0.0
+        cnt = 0
+        agree = 0.0
+        told = 0
         for c in range(k):
             if d2[i, c] <= r2:
                 j = nbr[i, c]
@@ -74,15 +98,32 @@ def _surface_positions(points, covs, nbr, d2, r2, min_count, line_ratio):
                        + (points[j, 2] - points[i, 2]) * nrm[2])
                 wsum += 1.0 / var
                 woff += off / var
-        shell[i] = True
+                noise += var * counts[j]
+                cnt += 1
+                if known[j]:
+                    agree += abs(normals[j, 0] * nrm[0]
+                                 + normals[j, 1] * nrm[1]
+                                 + normals[j, 2] * nrm[2])
+                    told += 1
         delta = woff / wsum
+        if (spread[i] > crease * (noise / cnt + floor2)
+                and agree < coherent * told):
+            own = 0.0
+            for a in range(3):
+                for b in range(3):
+                    own += nrm[a] * covs[i, a, b] * nrm[b]
+            reach = np.sqrt(max(own, 0.0) * counts[i])
+            delta = min(max(delta, -reach), reach)
+        else:
+            shell[i] = True
         for a in range(3):
             moved[i, a] = points[i, a] + delta * nrm[a]
     return moved, shell
 
 
-def surface_positions(points, covariances, neighbours, d2, radius2: float,
-                      min_count: int, line_ratio: float):
+def surface_positions(points, covariances, counts, neighbours, d2,
+                      radius2: float, min_count: int, line_ratio: float,
+                      crease: float, floor2: float, coherent: float):
     """
     Return (moved points, moved mask): surface.py's step.
 
@@ -91,8 +132,9 @@ def surface_positions(points, covariances, neighbours, d2, radius2: float,
     ``radius2``.  Twin: ``surface.surface_positions_numpy``.
     """
     return _surface_positions(
-        _c(points), _c(covariances), _ci(neighbours), _c(d2),
-        float(radius2), int(min_count), float(line_ratio))
+        _c(points), _c(covariances), _c(counts), _ci(neighbours), _c(d2),
+        float(radius2), int(min_count), float(line_ratio), float(crease),
+        float(floor2), float(coherent))
 
 
 def warm_up() -> float:
@@ -101,5 +143,6 @@ def warm_up() -> float:
     pts = np.random.default_rng(0).normal(size=(8, 3))
     cand = np.tile(np.arange(4), (8, 1))
     covs = np.broadcast_to(np.eye(3), (8, 3, 3))
-    surface_positions(pts, covs, cand, np.zeros((8, 4)), 1.0, 3, 0.05)
+    surface_positions(pts, covs, np.ones(8), cand, np.zeros((8, 4)), 1.0, 3,
+                      0.05, 4.0, 0.0, 0.95)
     return time.perf_counter() - t0

@@ -47,7 +47,7 @@ def test_the_voxel_shell_depends_on_density_and_the_surface_not():
         for _ in range(6):
             p = _sphere(n, rng)
             c, covs, counts = _voxels(p)
-            m, _ = surface.surface_positions(c, covs, VOXEL)
+            m, _ = surface.surface_positions(c, covs, VOXEL, counts=counts)
             r0.append(_radius(c))
             r1.append(_radius(m))
             rp.append(_radius(p))
@@ -69,8 +69,8 @@ def test_a_noisy_plane_is_thinned_and_its_covariances_say_so():
     rng = np.random.default_rng(1)
     p = np.c_[rng.uniform(0, 0.2, (20000, 2)), SIGMA * rng.normal(
         size=20000)]
-    c, covs, _ = _voxels(p)
-    m, out = surface.surface_positions(c, covs, VOXEL)
+    c, covs, counts = _voxels(p)
+    m, out = surface.surface_positions(c, covs, VOXEL, counts=counts)
     assert np.std(m[:, 2]) < 0.8 * np.std(c[:, 2])
     assert abs(np.mean(m[:, 2])) < 3e-4
     step = m - c
@@ -163,18 +163,71 @@ def test_scale_on_a_range_scan_subsampled_unevenly(scale, across):
     assert abs(np.median(errors)) < 0.0015, errors
 
 
+def _box_surface(n, side, rng):
+    """Points on the faces of the cube [0, side]^3, uniform by area."""
+    p = rng.uniform(0.0, side, (n, 3))
+    axis = rng.integers(0, 3, n)
+    p[np.arange(n), axis] = side * rng.integers(0, 2, n)
+    return p
+
+
+def test_creases_move_no_farther_than_their_noise_and_slabs_merge():
+    """
+    A cube at a coarse voxel keeps its size; a thin slab's faces merge.
+
+    The cube is 8 voxels on a side, its noise a fiftieth of a voxel: nearly
+    every neighbourhood straddles an edge.  Moved onto the planes fitted
+    across the edges its centroids would round the cube by a fifth of a
+    voxel; a crease moves at most its points' noise.  The two faces of a
+    slab 0.6 voxel thick share their normal: both merge onto the mid-plane.
+    """
+    rng = np.random.default_rng(7)
+    sigma = 0.02 * VOXEL
+    p = _box_surface(30000, 8 * VOXEL, rng) + sigma * rng.normal(
+        size=(30000, 3))
+    c, covs, counts = _voxels(p, sigma)
+    nbr, d2 = NeighbourIndex(c).knn(c, surface.K)
+    args = (c, covs, counts, nbr, d2, (surface.RADIUS * VOXEL) ** 2,
+            surface.MIN_NEIGHBOURS, 0.05)
+    m, shell = surface.surface_positions_numpy(
+        *args, surface.CREASE, (0.1 * VOXEL) ** 2, surface.COHERENT)
+    np.testing.assert_allclose(
+        m, surface.surface_positions(c, covs, VOXEL, counts=counts)[0],
+        rtol=0, atol=1e-12)
+    centre = np.full(3, 4 * VOXEL)
+    assert abs(_radius(c - centre) - _radius(m - centre)) < 0.02 * VOXEL
+    assert shell.mean() < 0.5
+    step = np.linalg.norm(m - c, axis=1)
+    assert np.all(step[~shell] <= sigma * (1 + 1e-9))
+    every, _ = surface.surface_positions_numpy(*args, np.inf, 0.0,
+                                               surface.COHERENT)
+    assert _radius(c - centre) - _radius(every - centre) > 0.15 * VOXEL
+    xy = rng.uniform(0.0, 40 * VOXEL, (40000, 2))
+    z = 0.6 * VOXEL * rng.integers(0, 2, 40000) + sigma * rng.normal(
+        size=40000)
+    c, covs, counts = _voxels(np.c_[xy, z], sigma)
+    m, _ = surface.surface_positions(c, covs, VOXEL, counts=counts)
+    inner = np.all((c[:, :2] > 3 * VOXEL) & (c[:, :2] < 37 * VOXEL), axis=1)
+    assert np.median(np.abs(c[inner, 2] - 0.3 * VOXEL)) > 0.2 * VOXEL
+    assert np.median(np.abs(m[inner, 2] - 0.3 * VOXEL)) < 0.05 * VOXEL
+
+
 def test_the_kernel_and_its_numpy_twin_agree():
     """Compiled and numpy surface positions: same points, same mask."""
     from lie_registration.registration import surface_kernels
     rng = np.random.default_rng(6)
-    c, covs, _ = _voxels(_sphere(6000, rng))
+    box = _box_surface(6000, 0.04, rng) + 0.1
+    parts = [_voxels(_sphere(6000, rng)),
+             _voxels(box + 1e-4 * rng.normal(size=box.shape), 1e-4)]
+    c, covs, counts = (np.concatenate(x) for x in zip(*parts))
     a = rng.normal(size=(len(c), 3, 3)) * 1e-4
     covs = covs + np.einsum("nij,nkj->nik", a, a)       # anisotropic
     nbr, d2 = NeighbourIndex(c).knn(c, surface.K)
-    args = (c, covs, nbr, d2, (surface.RADIUS * VOXEL) ** 2,
-            surface.MIN_NEIGHBOURS, 0.05)
+    args = (c, covs, counts.astype(float), nbr, d2,
+            (surface.RADIUS * VOXEL) ** 2, surface.MIN_NEIGHBOURS, 0.05,
+            surface.CREASE, (0.1 * VOXEL) ** 2, surface.COHERENT)
     m1, s1 = surface_kernels.surface_positions(*args)
     m2, s2 = surface.surface_positions_numpy(*args)
     np.testing.assert_array_equal(s1, s2)
-    assert s1.mean() > 0.5
+    assert 0.3 < s1.mean() < 0.95              # creases among them
     np.testing.assert_allclose(m1, m2, rtol=0, atol=1e-12)
