@@ -38,11 +38,12 @@ from lie_registration.registration.sampling_terms import array_planes
 from lie_registration.registration.surface import surface_positions
 
 # The source's voxel stays while the scale is within this of the one it
-# was voxelized at: the trial rounds' scale, 3-5 % off, is caught; closer
-# (a LiDAR pair at s = 1.02) a new voxel grid moves the estimate more
-# than the relative voxel's bias (about 0.04 % of scale per 1 % of voxel
-# on the scanned object of benchmarks/trust_scans.py).
-REVOXEL_TOLERANCE = 0.02
+# was voxelized at: a source voxelized 2 % finer than the target, relative
+# to the scene, is denser and biased the scale on the scanned object of
+# benchmarks/trust_scans.py (+0.12 % at s = 0.7 and the derived voxel;
+# +0.02 % at 1 %); nearer than 0.5 % a new grid moves the estimate more
+# than that bias (a LiDAR pair at s = 1.02 by 0.12 %).
+REVOXEL_TOLERANCE = 0.01
 
 
 @dataclass
