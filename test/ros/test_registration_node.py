@@ -214,6 +214,8 @@ def test_sequential_mode_accumulates_odometry(harness):
         # wait for this cloud's outputs before the next cloud (the worker
         # keeps only the newest jobs: this test wants all of them)
         h.wait_for("transform", k + 1)
+    for key in ("scale", "pose"):       # published after the transform
+        h.wait_for(key, 4)
     assert len(h.got["transform"]) == 4
     first_inv = np.linalg.inv(poses[0])
     for k, tr in enumerate(h.got["transform"]):
