@@ -5,8 +5,10 @@ The pipeline's robust paths: index pairs with outliers, a global fallback.
   ``estimation.robust``: robust_similarity on the given pairs (its inliers
   become the result's pairs);
 * ``global_fallback``: ``outer.fallback: global``: when a
-  registration's verdict is "failed" (or it raised RegistrationError),
-  register again from a global start (features.py) and report that one,
+  registration's verdict is "failed", it did not converge (the loop's
+  iteration limit: no fixed point of association, as from a start far
+  off), or it raised RegistrationError, register again from a global
+  start (features.py) and report that one,
   its stop_reason saying why.  The node and the CLI (``--fallback
   global``) use it through the configuration.
 """
@@ -37,6 +39,8 @@ def global_fallback(register_from, initial, cfg):
     """
     Register from ``initial``; when that fails, again from a global start.
 
+    A result that did not converge counts as failed here.
+
     The pipeline's fallback stage: ``register_from(start)`` runs the
     stages of one registration from a start (pipeline.py).  The result
     from the global start is returned unless it failed too, in which case
@@ -46,9 +50,10 @@ def global_fallback(register_from, initial, cfg):
     first, why = None, ""
     try:
         first = register_from(initial)
-        if first.status != "failed":
+        if first.status != "failed" and first.converged:
             return first
-        why = "; ".join(first.reasons)
+        why = "; ".join(first.reasons) if first.status == "failed" else \
+            f"not converged: {first.stop_reason}"
     except RegistrationError as err:
         why = str(err)
     if initial_kind(initial, cfg) == "global":
@@ -67,6 +72,6 @@ def global_fallback(register_from, initial, cfg):
         first.reasons.append("global fallback failed too: "
                              + "; ".join(again.reasons))
         return first
-    again.stop_reason = (f"after a failed local registration ({why}), from "
+    again.stop_reason = (f"after a local registration that failed ({why}), from "
                          f"a global start: {again.stop_reason}")
     return again
