@@ -74,7 +74,6 @@ class Uncertainty:
     stable: bool                     # A's symmetric part positive definite
     stiffness_ratio: float           # min eig of L^-1 A L^-T, H = L L^T
     newton_step: np.ndarray          # (7,) -A^-1 g: to the fixed point
-    bias: Optional[np.ndarray] = None  # (7,) sampling_terms' b, in the cov
     # (7, 7) A^-1 B A^-T alone: the spread of the fit, what the verdict's
     # precision test judges (verdict.precision_evidence).
     spread: Optional[np.ndarray] = None
@@ -196,10 +195,8 @@ def association_covariance(source: np.ndarray, target: np.ndarray,
     cov[np.ix_(idx, idx)] += np.outer(bias, bias)
     newton = np.zeros(7)
     newton[idx] = -a_inv @ sums.sum(axis=1)
-    bias_full = np.zeros(7)
-    bias_full[idx] = bias
-    return Uncertainty(cov, stiff, count, stable, ratio, newton, bias_full,
-                       spread, seconds)
+    return Uncertainty(cov, stiff, count, stable, ratio, newton, spread,
+                       seconds)
 
 
 def _stiffness(source, target, estimate, associate, gradient, idx, voxel,
