@@ -123,20 +123,6 @@ def _search(table, cells, x, y, z, b, limit, mask, voxel, own):
 
 
 @jit
-def _nearest(table, cells, queries, voxel, max_distance, reach, mask):
-    q = queries.shape[0]
-    best = np.full(q, -1, dtype=np.int64)
-    best_d2 = np.full(q, np.inf)
-    limit = max_distance * max_distance
-    inv_voxel = 1.0 / voxel
-    for i in range(q):
-        x, y, z, b, own = _query(queries, i, inv_voxel, max_distance, reach)
-        best[i], best_d2[i] = _search(table, cells, x, y, z, b, limit,
-                                      mask, voxel, own)
-    return best, best_d2
-
-
-@jit
 def _query(queries, i, inv_voxel, max_distance, reach):
     """Return query i's coordinates, its box (``_box``) and its own cell."""
     x, y, z = queries[i, 0], queries[i, 1], queries[i, 2]
@@ -153,17 +139,18 @@ def nearest(state, queries, max_distance, cache=None, rows=None):
     queries' numbers in it (None: 0..Q-1); the answers are the same.
     """
     s = state
-    mask = np.uint64(len(s.table) - 1)
-    r = reach(max_distance, s.voxel)
+    c = _NO_CACHE if cache is None else cache
     if cache is None:
-        return _nearest(s.table, s.cells, _c(queries), s.voxel,
-                        float(max_distance), r, mask)
-    rows = (np.arange(len(queries)) if rows is None
-            else np.ascontiguousarray(rows, dtype=np.int64))
-    c = cache
-    return _nearest_cached(s.table, s.cells, _c(queries), rows, s.voxel,
-                           float(max_distance), r, mask, MARGIN * s.voxel,
-                           c.base, c.key, c.found, c.found_d, c.bound)
+        rows = c.found                  # not read without a cache
+    elif rows is None:
+        rows = np.arange(len(queries))
+    else:
+        rows = np.ascontiguousarray(rows, dtype=np.int64)
+    return _nearest(s.table, s.cells, _c(queries), rows, s.voxel,
+                    float(max_distance), reach(max_distance, s.voxel),
+                    np.uint64(len(s.table) - 1), MARGIN * s.voxel,
+                    cache is not None, c.base, c.key, c.found, c.found_d,
+                    c.bound)
 
 
 class SearchCache:
@@ -176,6 +163,9 @@ class SearchCache:
         self.found = np.full(num_queries, -1, dtype=np.int64)
         self.found_d = np.full(num_queries, np.inf)
         self.bound = np.zeros(num_queries)
+
+
+_NO_CACHE = SearchCache(0)
 
 
 @jit
@@ -226,8 +216,9 @@ def _in_box(cells, g, b):
 
 
 @jit
-def _nearest_cached(table, cells, queries, rows, voxel, max_distance,
-                    reach_, mask, margin, base, key, found, found_d, bound):
+def _nearest(table, cells, queries, rows, voxel, max_distance, reach_,
+             mask, margin, cached, base, key, found, found_d, bound):
+    """Return each query's search, or its kept answer (``cached``)."""
     q = queries.shape[0]
     best = np.full(q, -1, dtype=np.int64)
     best_d2 = np.full(q, np.inf)
@@ -236,6 +227,10 @@ def _nearest_cached(table, cells, queries, rows, voxel, max_distance,
     for i in range(q):
         x, y, z, b, own = _query(queries, i, inv_voxel, max_distance,
                                  reach_)
+        if not cached:
+            best[i], best_d2[i] = _search(table, cells, x, y, z, b, limit,
+                                          mask, voxel, own)
+            continue
         k = rows[i]
         same = (key[k, 3] == reach_ and key[k, 0] == own[0]
                 and key[k, 1] == own[1] and key[k, 2] == own[2])
