@@ -92,46 +92,52 @@ def _trig(a):
 
 
 @jit
-def _smallest_eigenvector(a):
-    """Return the unit eigenvector of the smallest eigenvalue, and 3 q."""
-    q, p, phi = _trig(a)
-    smallest = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
-    m = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            m[i, j] = a[i, j] - (smallest if i == j else 0.0)
-    best = -1.0
-    vec = np.zeros(3)
-    for i, j in ((0, 1), (0, 2), (1, 2)):
-        cx = m[i, 1] * m[j, 2] - m[i, 2] * m[j, 1]
-        cy = m[i, 2] * m[j, 0] - m[i, 0] * m[j, 2]
-        cz = m[i, 0] * m[j, 1] - m[i, 1] * m[j, 0]
+def _cross(a0, a1, a2, b0, b1, b2):
+    """Return the cross product of (a0, a1, a2) and (b0, b1, b2)."""
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+
+
+@jit
+def _smallest_vector(a, smallest):
+    """
+    Return (x, y, z): the unit eigenvector of the eigenvalue ``smallest``.
+
+    The largest of the cross products of two rows of ``a - smallest I``
+    (scalars only: no array is allocated per matrix).
+    """
+    m00 = a[0, 0] - smallest
+    m11 = a[1, 1] - smallest
+    m22 = a[2, 2] - smallest
+    m01, m02, m12 = a[0, 1], a[0, 2], a[1, 2]
+    m10, m20, m21 = a[1, 0], a[2, 0], a[2, 1]
+    # Rows (0, 1), (0, 2), (1, 2) in turn; the first largest is kept.
+    x, y, z = _cross(m00, m01, m02, m10, m11, m12)
+    best = math.sqrt(x * x + y * y + z * z)
+    for cx, cy, cz in (_cross(m00, m01, m02, m20, m21, m22),
+                       _cross(m10, m11, m12, m20, m21, m22)):
         size = math.sqrt(cx * cx + cy * cy + cz * cz)
         if size > best:
-            best = size
-            vec[0], vec[1], vec[2] = cx, cy, cz
-    scale = 0.0
-    for i in range(3):
-        for j in range(3):
-            scale = max(scale, abs(m[i, j]))
+            best, x, y, z = size, cx, cy, cz
+    scale = max(abs(m00), abs(m01), abs(m02), abs(m10), abs(m11), abs(m12),
+                abs(m20), abs(m21), abs(m22))
     if not best > 1e-10 * max(scale, 1e-300) ** 2:
         # rank(C - lambda I) <= 1: orthogonal to its dominant row.
-        row = 0
-        norm = -1.0
-        for i in range(3):
-            size = math.sqrt(m[i, 0] ** 2 + m[i, 1] ** 2 + m[i, 2] ** 2)
-            if size > norm:
-                norm = size
-                row = i
-        x, y, z = m[row, 0], m[row, 1], m[row, 2]
-        if abs(x) < 0.9:                    # row x (1, 0, 0)
-            vec[0], vec[1], vec[2] = 0.0, z, -y
+        r0, r1, r2 = m00, m01, m02
+        norm = math.sqrt(m00 ** 2 + m01 ** 2 + m02 ** 2)
+        size = math.sqrt(m10 ** 2 + m11 ** 2 + m12 ** 2)
+        if size > norm:
+            norm, r0, r1, r2 = size, m10, m11, m12
+        size = math.sqrt(m20 ** 2 + m21 ** 2 + m22 ** 2)
+        if size > norm:
+            norm, r0, r1, r2 = size, m20, m21, m22
+        if abs(r0) < 0.9:                   # row x (1, 0, 0)
+            x, y, z = 0.0, r2, -r1
         else:                               # row x (0, 1, 0)
-            vec[0], vec[1], vec[2] = -z, 0.0, x
-        if not math.sqrt(vec[0] ** 2 + vec[1] ** 2 + vec[2] ** 2) > 0:
-            vec[0], vec[1], vec[2] = 0.0, 0.0, 1.0
-    size = math.sqrt(vec[0] ** 2 + vec[1] ** 2 + vec[2] ** 2)
-    return vec / size, 3.0 * q
+            x, y, z = -r2, 0.0, r0
+        if not math.sqrt(x * x + y * y + z * z) > 0:
+            x, y, z = 0.0, 0.0, 1.0
+    size = math.sqrt(x * x + y * y + z * z)
+    return x / size, y / size, z / size
 
 
 @jit
@@ -141,7 +147,10 @@ def _neighbourhood_normals(points, nbr):
     normals = np.empty((n, 3))
     traces = np.empty(n)
     for i in range(n):
-        normals[i], traces[i] = _smallest_eigenvector(covs[i])
+        q, p, phi = _trig(covs[i])
+        normals[i, 0], normals[i, 1], normals[i, 2] = _smallest_vector(
+            covs[i], q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0))
+        traces[i] = 3.0 * q
     return normals, traces
 
 
@@ -203,21 +212,30 @@ def _pair_shapes(points, nbr, base2, line_ratio, eps, planes):
     normals = np.zeros((m, 3))
     tilts = np.zeros((m, 3, 3))
     for i in range(n):
-        l0, l2, l1 = _eigenvalues3(covs[i])
+        c = covs[i]
+        q, p, phi = _trig(c)
+        l1 = q + 2.0 * p * math.cos(phi)
+        l0 = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+        l2 = 3.0 * q - l1 - l0
         sd2 = max(base2, l1)
         if l2 < line_ratio * l1:
             for a in range(3):
                 for b in range(3):
                     out[i, a, b] = sd2 if a == b else 0.0
             continue
-        normal, trace = _smallest_eigenvector(covs[i])
-        for a in range(3):
-            for b in range(3):
-                eye = 1.0 if a == b else 0.0
-                out[i, a, b] = (eye - (1.0 - eps) * normal[a] * normal[b]) \
-                    * sd2
-        if planes and trace > 0.0:
-            _plane_tilt(covs[i], l0, normal, trace, float(nbr.shape[1]),
+        x, y, z = _smallest_vector(c, l0)
+        w = 1.0 - eps
+        out[i, 0, 0] = (1.0 - w * x * x) * sd2
+        out[i, 1, 1] = (1.0 - w * y * y) * sd2
+        out[i, 2, 2] = (1.0 - w * z * z) * sd2
+        out[i, 0, 1] = (0.0 - w * x * y) * sd2
+        out[i, 1, 0] = (0.0 - w * y * x) * sd2
+        out[i, 0, 2] = (0.0 - w * x * z) * sd2
+        out[i, 2, 0] = (0.0 - w * z * x) * sd2
+        out[i, 1, 2] = (0.0 - w * y * z) * sd2
+        out[i, 2, 1] = (0.0 - w * z * y) * sd2
+        if planes and q > 0.0:
+            _plane_tilt(c, l0, x, y, z, 3.0 * q, float(nbr.shape[1]),
                         normals, tilts, i)
     return out, normals, tilts
 
@@ -242,21 +260,22 @@ def pair_shapes(points, neighbours, base2: float, line_ratio: float,
 
 
 @jit
-def _plane_tilt(c, l0, v, trace, k, normals, tilts, i):
+def _plane_tilt(c, l0, vx, vy, vz, trace, k, normals, tilts, i):
     """
     Write plane i's normal and the covariance of its tilt.
 
-    The normal ``v`` signed so that its largest component is positive, and
-    ``l0 S^+ / k``: l0 the smallest eigenvalue of the covariance ``c`` of
-    the k points, S^+ the inverse of its in-plane part
+    The normal ``(vx, vy, vz)`` signed so that its largest component is
+    positive, and ``l0 S^+ / k``: l0 the smallest eigenvalue of the
+    covariance ``c`` of the k points, S^+ the inverse of its in-plane part
     (registration/sampling_terms.py, 2.).
     """
-    big = 0
-    for j in range(3):
-        if abs(v[j]) > abs(v[big]):
-            big = j
-    sign = 1.0 if v[big] >= 0.0 else -1.0
-    x, y, z = sign * v[0], sign * v[1], sign * v[2]
+    big = vx
+    if abs(vy) > abs(big):
+        big = vy
+    if abs(vz) > abs(big):
+        big = vz
+    sign = 1.0 if big >= 0.0 else -1.0
+    x, y, z = sign * vx, sign * vy, sign * vz
     normals[i, 0], normals[i, 1], normals[i, 2] = x, y, z
     # (C + (tr - l0) n n^T)^-1 - n n^T / tr: the in-plane inverse.
     lift = trace - l0

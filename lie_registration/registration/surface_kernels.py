@@ -11,7 +11,7 @@ import time
 import numpy as np
 
 from lie_registration.clouds.shape_kernels import (_eigenvalues3,
-                                                   _smallest_eigenvector)
+                                                   _smallest_vector)
 from lie_registration.estimation.kernels import _c, _ci, jit
 
 
@@ -59,8 +59,8 @@ def _normals(points, nbr, d2, r2, min_count, line_ratio):
             for b in range(3):
                 scatter[a, b] /= cnt
         l0, l1, l2 = _eigenvalues3(scatter)
-        nrm, _ = _smallest_eigenvector(scatter)
-        normals[i] = nrm
+        normals[i, 0], normals[i, 1], normals[i, 2] = _smallest_vector(
+            scatter, l0)
         spread[i] = l0
         known[i] = True
         plane[i] = l1 >= line_ratio * l2
