@@ -137,20 +137,35 @@ def shell_thickness(points: np.ndarray, index: NeighbourIndex,
     """
     probe = points[::max(1, len(points) // PROBE)]
     nbr, d2 = index.knn(probe, min(K, len(points)))
-    inside = d2 <= (RADIUS * voxel) ** 2
+    run = (surface_kernels.plane_spreads if kernels.enabled()
+           else plane_spreads_numpy)
+    spread = run(points, nbr, d2, (RADIUS * voxel) ** 2, MIN_NEIGHBOURS,
+                 LINE_RATIO)
+    if not len(spread):
+        return 0.0
+    return float(np.sqrt(max(np.median(spread), 0.0)))
+
+
+def plane_spreads_numpy(points, neighbours, d2, radius2: float,
+                        min_count: int, line_ratio: float) -> np.ndarray:
+    """
+    Return the smallest eigenvalue of each neighbourhood that is a plane.
+
+    The neighbourhood of row i: its ``neighbours`` within ``radius2``; a
+    plane has ``min_count`` points or more and is not a line.  Twin of
+    surface_kernels.plane_spreads.
+    """
+    inside = d2 <= radius2
     count = inside.sum(axis=1)
     w = inside.astype(float)[:, :, None]
-    near = points[nbr]
+    near = points[neighbours]
     # Batched matrix products (BLAS), not einsum: the same sums, 5x faster.
-    mean = np.sum(w * near, axis=1) / count[:, None]
+    mean = np.sum(w * near, axis=1) / np.maximum(count, 1)[:, None]
     dev = (near - mean[:, None, :]) * w
     values = np.linalg.eigvalsh(np.matmul(dev.transpose(0, 2, 1), dev)
-                                / count[:, None, None])
-    plane = (count >= MIN_NEIGHBOURS) & (values[:, 1] >=
-                                         LINE_RATIO * values[:, 2])
-    if not plane.any():
-        return 0.0
-    return float(np.sqrt(max(np.median(values[plane, 0]), 0.0)))
+                                / np.maximum(count, 1)[:, None, None])
+    plane = (count >= min_count) & (values[:, 1] >= line_ratio * values[:, 2])
+    return values[plane, 0]
 
 
 def surface_positions_numpy(points, covs, counts, neighbours, d2,

@@ -137,6 +137,21 @@ def surface_positions(points, covariances, counts, neighbours, d2,
         float(floor2), float(coherent))
 
 
+def plane_spreads(points, neighbours, d2, radius2: float, min_count: int,
+                  line_ratio: float) -> np.ndarray:
+    """
+    Return the smallest eigenvalue of each neighbourhood that is a plane.
+
+    As ``_normals`` finds them (rows of ``neighbours`` / ``d2`` within
+    ``radius2``, ``min_count`` points or more, not a line).  Twin:
+    ``surface.plane_spreads_numpy``.
+    """
+    _, spread, _, plane = _normals(_c(points), _ci(neighbours), _c(d2),
+                                   float(radius2), int(min_count),
+                                   float(line_ratio))
+    return spread[plane]
+
+
 def warm_up() -> float:
     """Compile (or load from the disk cache) the kernel; return seconds."""
     t0 = time.perf_counter()
@@ -145,4 +160,5 @@ def warm_up() -> float:
     covs = np.broadcast_to(np.eye(3), (8, 3, 3))
     surface_positions(pts, covs, np.ones(8), cand, np.zeros((8, 4)), 1.0, 3,
                       0.05, 4.0, 0.0, 0.95)
+    plane_spreads(pts, cand, np.zeros((8, 4)), 1.0, 3, 0.05)
     return time.perf_counter() - t0

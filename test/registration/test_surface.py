@@ -231,3 +231,22 @@ def test_the_kernel_and_its_numpy_twin_agree():
     np.testing.assert_array_equal(s1, s2)
     assert 0.3 < s1.mean() < 0.95              # creases among them
     np.testing.assert_allclose(m1, m2, rtol=0, atol=1e-12)
+
+
+def test_plane_spreads_and_the_numpy_twin_agree():
+    """The shell's probe: planes' smallest spreads; lines and few dropped."""
+    from lie_registration.registration import surface_kernels
+    rng = np.random.default_rng(7)
+    plane = np.c_[rng.uniform(0, 1, (800, 2)), 0.01 * rng.normal(size=800)]
+    line = np.c_[np.linspace(5, 6, 200), np.zeros((200, 2))] + \
+        1e-4 * rng.normal(size=(200, 3))
+    lone = np.array([[50.0, 50.0, 50.0]])
+    pts = np.concatenate([plane, line, lone])
+    nbr, d2 = NeighbourIndex(pts).knn(pts, surface.K)
+    args = (pts, nbr, d2, 0.1 ** 2, surface.MIN_NEIGHBOURS, 0.05)
+    a = surface_kernels.plane_spreads(*args)
+    b = surface.plane_spreads_numpy(*args)
+    assert len(a) == len(b)
+    assert 780 <= len(a) <= 800                # the plane's rows alone
+    np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(np.sqrt(np.median(a)), 0.01, rtol=0.2)
