@@ -43,7 +43,6 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from lie_registration.clouds.cloud import Cloud
-from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
 from lie_registration.estimation.threads import single_blas_thread
 from lie_registration.registration import defaults, degeneracy
@@ -60,6 +59,7 @@ from lie_registration.registration.preprocess import (fill_covariances,
 from lie_registration.registration.scan_to_map import (align_to_map, finish,
                                                        MapRegistration,
                                                        pair_terms)
+from lie_registration.registration.odometry_map import MapFrames
 from lie_registration.registration.sweeps import DEVIATIONS, spread, Sweeps
 
 # Derived voxels: the map's is the scan's extent over this, the scan's half
@@ -101,7 +101,7 @@ def odometry_voxels(cfg: RegistrationConfig, cloud: Cloud):
     return 0.5 * cell, cell
 
 
-class Odometry(Sweeps):
+class Odometry(Sweeps, MapFrames):
     """Scan-to-map odometry with a covariance per frame (module doc)."""
 
     def __init__(self, config: Optional[RegistrationConfig] = None,
@@ -144,6 +144,9 @@ class Odometry(Sweeps):
         self._last_mid = 0.0
         self._previous: Optional[MapRegistration] = None
         self._since_stiffness = STIFFNESS_EVERY
+        # What the last accepted frame left for flush(): (its alignment if
+        # a stiffness is due, else None; the scan, its pose, its index).
+        self._pending = None
         self._start = None          # the first cloud, times, middle
         # Recent deviations of the motion from the prediction, (w, v) per
         # frame: the spread of a sweep's motion around the one deskewing
@@ -155,8 +158,8 @@ class Odometry(Sweeps):
         self._first_stamp: Optional[int] = None
 
     def register_frame(self, cloud: Cloud, timestamps=None,
-                       prior: Optional[SimilarityEstimate] = None
-                       ) -> OdometryStep:
+                       prior: Optional[SimilarityEstimate] = None,
+                       defer: bool = False) -> OdometryStep:
         """
         Register the next cloud of the sequence (module docstring).
 
@@ -167,11 +170,19 @@ class Odometry(Sweeps):
         :param prior: the base's motion ``previous <- current`` from
             another source, with its (7, 7) covariance of (w, t, s); all
             zero: as uncertain as the constant-velocity guess.
+        :param defer: leave the frame's map update, and the stiffness
+            measurement when one is due, for ``flush`` (the node runs it
+            after its outputs are out); the next frame flushes first.
         :returns: OdometryStep.  A bad cloud or a registration that cannot
             run is a "failed" step; nothing is raised for them.
         """
         with single_blas_thread():      # see estimation/threads.py
-            return self._frame(cloud, timestamps, prior)
+            seconds = self.flush()
+            step = self._frame(cloud, timestamps, prior)
+            step.timing["deferred"] = seconds
+            if not defer:
+                step.timing["deferred"] += self.flush()
+            return step
 
     def _frame(self, cloud, timestamps, prior) -> OdometryStep:
         t_start = time.perf_counter()
@@ -264,8 +275,7 @@ class Odometry(Sweeps):
                 scan.points, self.map.gaussians()[0], guess,
                 max(self._start_sigma, self._front.sigma)), self.model)
             timing["kiss_icp"] = time.perf_counter() - t0
-        carry = self._previous if self._since_stiffness < STIFFNESS_EVERY \
-            else None
+        carry = self._previous          # None: nothing measured yet
         try:
             aligned = align_to_map(scan, self.map, guess,
                                    3.0 * self._front.sigma, self._cfg,
@@ -302,8 +312,9 @@ class Odometry(Sweeps):
         self._since_stiffness = 0 if carry is None else \
             self._since_stiffness + 1
         self._previous = reg
+        due = carry is not None and self._since_stiffness > STIFFNESS_EVERY
         return self._accept(scan, est, guess, stamp, mid, dt, reg, status,
-                            reasons, timing)
+                            reasons, timing, aligned if due else None)
 
     def _prediction(self, dt, prior):
         """Return (guess, its covariance, what it is) for this frame."""
@@ -322,8 +333,12 @@ class Odometry(Sweeps):
                 "constant-velocity prediction")
 
     def _accept(self, scan, est, guess, stamp, mid, dt, reg, status,
-                reasons, timing) -> OdometryStep:
-        """Chain an accepted registration: threshold, motion, map."""
+                reasons, timing, due) -> OdometryStep:
+        """
+        Chain an accepted registration: threshold, motion, map (flush).
+
+        ``due``: the alignment whose stiffness flush measures, or None.
+        """
         self._front.update(guess, bare(est))
         self._deviations.append(np.concatenate(twist(bare(guess).inverse()
                                                      @ bare(est))))
@@ -340,45 +355,9 @@ class Odometry(Sweeps):
         step_out = self._back.inverse() @ motion @ back
         self._back = back
         self._last_stamp, self._last_mid, self._last_dt = stamp, mid, dt
-        self._insert(scan, est, timing)
+        self._pending = (due, scan, est, self._record(est))
         return self._step(self._pose @ back, step_out, status, reasons,
                           stamp, reg, timing)
-
-    def _map_covariance(self, est, reg) -> np.ndarray:
-        """
-        Return the covariance of the map's frame where the scan met it.
-
-        A voxel sits where the frames that filled it put it: it carries
-        their pose error (rotation ``dw``, translation ``dt``), which here,
-        ``d`` away from that frame, is ``(dw, dt - [d]x dw)``.  The scan
-        registers to the pairs' voxels, so the map's frame under
-        it has the pair-weighted mean of those frames' covariances (mostly
-        old voxels: the error grows with how fast the map renews, not with
-        the frames).
-        """
-        frames, counts = np.unique(self.map.frames(reg.pairs.target),
-                                   return_counts=True)
-        out = np.zeros((7, 7))
-        for j, weight in zip(frames, counts / counts.sum()):
-            where, cov = self._history.get(int(j), self._history[min(
-                self._history)])
-            g = np.eye(7)
-            g[3:6, :3] = -so3.hat(est.translation - where)
-            out += weight * (g @ cov @ g.T)
-        return out
-
-    def _insert(self, scan: Cloud, pose: SimilarityEstimate, timing) -> None:
-        t0 = time.perf_counter()
-        self.map.insert(pose.apply(scan.points),
-                        pose.apply_covariances(scan.covariances), self.index)
-        self.map.remove_far(pose.translation)
-        self._history[self.index] = (np.array(pose.translation, float),
-                                     self._pose.covariance.copy())
-        oldest = self.map.oldest()
-        for j in [j for j in self._history if j < oldest]:
-            del self._history[j]
-        self.index += 1
-        timing["map"] = time.perf_counter() - t0
 
     # -- outputs -----------------------------------------------------------
     def _base(self, est: SimilarityEstimate) -> SimilarityEstimate:

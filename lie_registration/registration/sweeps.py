@@ -113,6 +113,7 @@ class Sweeps:
 
     def _begin(self, first, first_times, first_mid, motion, dt, timing):
         """Start the map from the first sweep deskewed with ``motion``."""
+        self._pending = None            # the frame is registered again
         self.map.clear()
         self._history.clear()
         self.index = 0

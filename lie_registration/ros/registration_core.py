@@ -309,6 +309,8 @@ class RegistrationCore:
             try:
                 out = session.process(job, received)
                 self._publish(session, out)
+                if session.sequence is not None:
+                    session.sequence.finish()   # the frame's deferred work
             except Exception as err:    # the node must not die on a pair
                 self._report_error(f"unexpected failure: {err!r}")
 

@@ -94,6 +94,7 @@ class Sequence:
         self._told_parent = False
         self._last_stamp: Optional[int] = None
         self._last_dt = 0.0
+        self._finish_seconds = 0.0      # the last finish(), reported next
 
     def note_parent(self, parent: str, child: str) -> None:
         """Remember a static transform parent -> child seen on /tf_static."""
@@ -136,13 +137,21 @@ class Sequence:
                 and stamp > self._last_stamp:
             prior = self.prior_lookup(self._last_stamp, stamp)
         resets = self.odometry.resets
-        step = self.odometry.register_frame(cloud, prior=prior)
+        # The map update (and a due stiffness) waits for finish(), which
+        # the node runs once the outputs are out: not in the latency.
+        step = self.odometry.register_frame(cloud, prior=prior, defer=True)
+        step.timing["finish_previous"] = self._finish_seconds
         self.resets += self.odometry.resets - resets
         if step.status != "failed":
             if self._last_stamp is not None and stamp > self._last_stamp:
                 self._last_dt = (stamp - self._last_stamp) * 1e-9
             self._last_stamp = stamp
         return step, None
+
+    def finish(self) -> None:
+        """Do the last frame's deferred work (Odometry.flush), if any."""
+        if self.odometry is not None:
+            self._finish_seconds = self.odometry.flush()
 
     def _mount(self, cloud: Cloud, stamp: int):
         """Return base <- sensor (None: the sensor is the base) or why not."""

@@ -16,6 +16,7 @@ from lie_registration import Odometry, RegistrationConfig
 from lie_registration.clouds import drive, lidar, streets
 from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import SimilarityEstimate
+from lie_registration.registration import odometry
 from lie_registration.registration.deskew import without_times
 
 FRAMES = 24
@@ -103,6 +104,32 @@ def test_deskewing_halves_the_drift_of_a_distorted_drive(town):
         _, steps = _run(clouds if on else [without_times(c) for c in clouds])
         errors.append(np.mean(_position_errors(steps, truth)[1:]))
     assert errors[0] < 0.5 * errors[1]
+
+
+def test_deferred_frames_give_the_same_steps_and_wait_for_flush(
+        street, monkeypatch):
+    """defer: the map and a due stiffness wait for flush(); nothing else."""
+    monkeypatch.setattr(odometry, "STIFFNESS_EVERY", 2)    # two due frames
+    _, clouds = street
+    _, inline = _run(clouds[:8])
+    odom = Odometry(RegistrationConfig())
+    deferred = []
+    for i, c in enumerate(clouds[:8]):
+        before = len(odom.map) if odom.map is not None else 0
+        deferred.append(odom.register_frame(c, defer=True))
+        if i >= 2:                      # the second sweep begins the map again
+            assert len(odom.map) == before
+        waited = odom.flush()
+        assert odom.flush() == 0.0      # once
+        if i >= 2:
+            assert waited > 0.0 and len(odom.map) > before
+    for a, b in zip(inline, deferred):
+        assert a.status == b.status
+        np.testing.assert_array_equal(a.pose.matrix(), b.pose.matrix())
+    # A due frame's own covariance has the stiffness carried from before;
+    # the frames after it, the one measured on it, as inline.
+    np.testing.assert_array_equal(inline[-1].pose.covariance,
+                                  deferred[-1].pose.covariance)
 
 
 def test_time_that_jumps_back_resets_and_the_same_stamp_is_skipped(street):

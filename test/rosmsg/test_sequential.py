@@ -50,10 +50,12 @@ def _session(**values):
 
 
 def _run(session, types, store, clouds, **kw):
+    """Process the clouds in turn, each frame finished as the node does."""
     outs = []
     for cloud in clouds:
         msg = to_pointcloud2(cloud, types.PointCloud2, typestore=store, **kw)
         outs.append(session.process(session.add(0, msg)))
+        session.sequence.finish()
     return outs
 
 
@@ -210,11 +212,13 @@ def test_each_frame_says_where_its_time_went(sweeps):
         values = messages.status_values(out.messages["diagnostics"])
         stages = {k: float(v) for k, v in (item.split("=") for item in
                                            values["stages_ms"].split())}
-        assert {"queue", "decode", "register", "outputs",
-                "publish_previous", "preprocess", "map"} <= set(stages)
+        assert {"queue", "decode", "register", "outputs", "publish_previous",
+                "finish_previous", "preprocess"} <= set(stages)
         assert stages["publish_previous"] == pytest.approx(2.0)
         own = stages["queue"] + stages["decode"] + stages["register"] + \
             stages["outputs"]
         assert 0.0 < own <= float(values["latency_ms"]) + 0.2
-        assert stages["preprocess"] + stages["map"] <= stages["register"]
+        assert stages["preprocess"] <= stages["register"]
+    # The map update waits for finish(): its time shows on the next frame.
+    assert stages["finish_previous"] > 0.0
     assert "association" in values["stages_ms"]     # a registered frame
