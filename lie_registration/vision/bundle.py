@@ -103,7 +103,7 @@ class BundleResult:
 def bundle_adjust(problem: BundleProblem, *, intrinsics=None,
                   gauge: str = "paper", max_iterations: int = 100,
                   function_tolerance: float = 1e-10,
-                  initial_damping: float = 1e-4, damping: str = "additive",
+                  initial_damping: float = 1e-5, damping: str = "additive",
                   behind: str = "raise", blas_threads: int = 1
                   ) -> BundleResult:
     """
@@ -115,7 +115,16 @@ def bundle_adjust(problem: BundleProblem, *, intrinsics=None,
     when ``|E~ - E| <= function_tolerance * E`` (step 6) or after
     ``max_iterations`` accepted steps; ``initial_damping`` is step 1's c,
     added to the diagonal (``damping="additive"``, Eq. (10.90)) or
-    multiplying it (``"multiplicative"``, Marquardt; schur.py).
+    multiplying it (``"multiplicative"``, Marquardt; schur.py); the
+    paper calls its 1e-4 empirical (for E in units of f0^2); with E in
+    pixels the default is 1e-5, where GTSAM's LM starts too.
+    Step 6's test looks back: it bounds the gain of the step just taken,
+    while the minimum lies about ``dE rho / (1 - rho)`` lower still (rho
+    the ratio of the last two gains).  So when that test ends the
+    iterations, one final trial at the current c follows, kept only when
+    it lowers E: it shrinks that remainder by the factor rho for the price
+    of one step, so the result does not end a step short of an LM that
+    stops by the same test.
     It also stops when the RMS residual is at the rounding level of the
     pixel coordinates (ROUNDING_FLOOR), and when LM creeps along a valley
     to a gain that is statistically negligible (``_creeping``).
@@ -199,20 +208,15 @@ def _iterate(model, state, max_iterations, function_tolerance, damping,
     history = [cost]
     floor = len(res) * (ROUNDING_FLOOR * max(
         float(np.max(np.abs(model.obs))), 1.0)) ** 2
-    converged, iterations, last = cost <= floor, 0, np.inf
+    converged, iterations, last, settled = cost <= floor, 0, np.inf, False
     t_setup = time.perf_counter() - t0
     while iterations < max_iterations and not converged:
         normal = model.linearize(state, res, parts)          # step 2
-        while True:                                          # steps 3-5
-            trial, t_res, t_cost = model.trial(state, normal, damping, mode)
-            if np.isfinite(t_cost) and t_cost <= cost:
-                break
-            damping *= 10.0
-            if damping > 1e16:
-                break
-        if damping > 1e16:          # no step lowers E: a stationary point
+        step = _lm_step(model, state, normal, cost, damping, mode)
+        if step is None:            # no step lowers E: a stationary point
             converged = True
             break
+        trial, t_res, t_cost, damping = step                 # steps 3-5
         iterations += 1                                      # step 6
         change = cost - t_cost
         state, res, cost = trial, t_res, t_cost
@@ -223,8 +227,36 @@ def _iterate(model, state, max_iterations, function_tolerance, damping,
         # fair prediction, was measured: 9 against 5 iterations on
         # Balbianello, 52 against 13 on dubrovnik-3-7-18.)
         damping = max(damping / 10.0, 1e-12)
-        converged = (change <= function_tolerance * max(cost, 1e-300)
-                     or cost <= floor
+        settled = change <= function_tolerance * max(cost, 1e-300)
+        converged = (settled or cost <= floor
                      or _creeping(change, last, cost, unknowns, n_free))
         last = change
+    if settled and cost > floor and iterations < max_iterations:
+        # The final step (bundle_adjust's docstring): one trial at the
+        # current c, kept only when it lowers E.
+        step = _lm_step(model, state, model.linearize(state, res, parts),
+                        cost, damping, mode, retry=False)
+        if step is not None and step[2] < cost:
+            state, res, cost = step[:3]
+            model.moved_basis(state)
+            iterations += 1
+            history.append(cost)
     return state, res, cost, history, iterations, converged, t_setup
+
+
+def _lm_step(model, state, normal, cost, damping, mode, retry=True):
+    """
+    Return steps 3-5's (state, residuals, E, c) of a trial that lowers E.
+
+    The damping c is multiplied by 10 after each trial that does not lower
+    E (step 5); None when c passes 1e16 (no step lowers E) or, with
+    ``retry`` False, when the first trial does not lower E.
+    """
+    while damping <= 1e16:
+        trial, t_res, t_cost = model.trial(state, normal, damping, mode)
+        if np.isfinite(t_cost) and t_cost <= cost:
+            return trial, t_res, t_cost, damping
+        if not retry:
+            return None
+        damping *= 10.0
+    return None

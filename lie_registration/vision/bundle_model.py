@@ -30,8 +30,14 @@ class State:
     """Camera and point unknowns during the iterations."""
 
     def __init__(self, prob: BundleProblem):
-        """Start from a screened problem (world-to-camera in the file)."""
-        self.rw = prob.rotations.copy()               # world to camera
+        """
+        Start from a screened problem (world-to-camera in the file).
+
+        The rotations start on SO(3): a file's are rotations to its printed
+        digits only (Bundler's, 8e-12 off orthonormal), and the updates
+        ``exp([dw]x) R`` would carry that shear along as if it were data.
+        """
+        self.rw = so3.project(prob.rotations)         # world to camera
         self.center = prob.camera_centers()
         self.intr = np.column_stack([prob.focal, prob.k1, prob.k2,
                                      prob.principal_point])

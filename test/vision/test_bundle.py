@@ -100,6 +100,9 @@ def test_real_bundler_problem():
     assert ba.rms_reprojection_error < ba.initial_rms
     assert ba.rms_reprojection_error == pytest.approx(0.420319, abs=1e-6)
     assert np.all(np.diff(ba.history) <= 0)
+    # The file's rotations are orthonormal to 8e-12 only; ours are rotations.
+    rot = ba.problem.rotations
+    assert np.abs(rot @ np.swapaxes(rot, 1, 2) - np.eye(3)).max() < 1e-14
     free = bundle_adjust(prob, gauge="free")
     assert free.rms_reprojection_error == pytest.approx(
         ba.rms_reprojection_error, rel=1e-9)
@@ -275,3 +278,41 @@ def test_the_creep_rule_stops_only_a_slow_creep_at_a_negligible_gain():
     assert not _creeping(1.0, 1.0 / 0.975, cost, unknowns, n_free)
     # More unknowns than equations: no sigma_hat, no statistical stop.
     assert not _creeping(0.028, 0.028 / 0.975, cost, unknowns, -3)
+
+
+def _extended_cost(prob):
+    """Return E of a "bal" problem evaluated in extended precision."""
+    ld = np.longdouble
+    c, p = prob.camera_index, prob.point_index
+    cam = np.einsum("mij,mj->mi", prob.rotations[c].astype(ld),
+                    prob.points[p].astype(ld)) + prob.translations[c]
+    xy = -cam[:, :2] / cam[:, 2:]
+    r2 = np.sum(xy * xy, axis=1)
+    scale = prob.focal[c] * (1 + prob.k1[c] * r2 + prob.k2[c] * r2 * r2)
+    return np.sum((scale[:, None] * xy - prob.observations) ** 2)
+
+
+def test_the_stopping_rule_ends_at_the_minimum_not_a_step_short():
+    """
+    A street with 1 px noise ends at its minimum to the rounding of E.
+
+    The reference minimum: LM run on with no tolerance until E stops
+    moving, both costs evaluated in extended precision.  Step 6's test
+    alone stops 2.2e-13 of E above it (the last step gained 1.1e-11 of E;
+    the remainder is that gain times rho / (1 - rho)); the final step
+    takes it to the rounding of a float64 E (5e-15 here).
+    """
+    from lie_registration.vision.simulate import street_views
+    start, _ = street_views(10, np.random.default_rng(10),
+                            points_per_camera=10)
+    ba = bundle_adjust(start)
+    ref = bundle_adjust(start, function_tolerance=0.0, max_iterations=60)
+    assert ref.iterations > ba.iterations
+    e_min = _extended_cost(ref.problem)
+    assert (_extended_cost(ba.problem) - e_min) / e_min < 2e-14
+    assert ba.converged and ba.history[-1] < ba.history[-2]
+    assert ba.iterations == len(ba.history) - 1
+    # Step 6's test alone (the final step cut off by the step limit).
+    short = bundle_adjust(start, max_iterations=ba.iterations - 1)
+    assert (_extended_cost(short.problem) - e_min) / e_min > 1e-13
+    assert short.iterations == ba.iterations - 1
