@@ -27,8 +27,17 @@ All in one process, methods interleaved (harness.compare), each call whole
 Writes benchmarks/results/bench_bundle.json (and .png), publishes the
 tables to docs/bundle-adjustment.md and benchmarks/RESULTS.md.
 ``--quick``: fewer problems, sizes and trials, nothing published.
+``--sizes``: the streets to run; ``--sizes 1000 --add`` runs that street
+alone and adds its row to the results of a run at the same commit (GTSAM's
+100 steps there take minutes: a timing run of its own), e.g.::
+
+    flock /work/notes/bench.lock python benchmarks/bench_bundle.py \
+        --sizes 10 30 100 300
+    flock /work/notes/bench.lock python benchmarks/bench_bundle.py \
+        --sizes 1000 --add
 """
 
+import json
 import os
 import sys
 import tempfile
@@ -329,21 +338,55 @@ def _plot(rows, args):
     harness.save_figure(fig, "bench_bundle", args)
 
 
+def _earlier_run(args) -> dict:
+    """Return the results file of a run at this commit (for ``--add``)."""
+    path = os.path.join(harness.RESULTS_DIR,
+                        f"{harness.result_name('bench_bundle', args)}.json")
+    try:
+        with open(path, encoding="utf-8") as f:
+            old = json.load(f)
+    except FileNotFoundError:
+        sys.exit(f"--add: no {path}; run without --add first")
+    head = harness.machine()["commit"]
+    if old["machine"]["commit"] != head:
+        sys.exit(f"--add: {path} is of commit {old['machine']['commit'][:7]}"
+                 f", not {head[:7]}; run without --add first")
+    return old
+
+
 def main() -> None:
     """Run the sections, print and publish the tables."""
     parser = harness.arguments(__doc__.splitlines()[1])
     parser.add_argument("--trials", type=int, default=200,
                         help="Monte Carlo instances")
+    parser.add_argument("--sizes", nargs="+", type=int, default=None,
+                        help="street sizes (cameras; default: all, "
+                        "--quick: the three smallest)")
+    parser.add_argument("--add", action="store_true",
+                        help="run the streets of --sizes only and add their "
+                        "rows to the results of a run at this commit (a row "
+                        "of GTSAM's minutes runs under a lock of its own)")
     args = parser.parse_args()
     repeats = 3 if args.quick else args.repeats
+    sizes = args.sizes or (SIZES[:3] if args.quick else SIZES)
     warm_up()
-    rng = np.random.default_rng(0)
-    real = real_problems(repeats, args.quick)
-    scale = streets(SIZES[:3] if args.quick else SIZES, repeats)
-    mc = monte_carlo(20 if args.quick else args.trials, rng)
+    extra = {}
+    if args.add:
+        old = _earlier_run(args)
+        real, mc = old["real"], old["monte_carlo"]
+        extra["added_to"] = dict(arguments=old["arguments"],
+                                 machine=old["machine"])
+        scale = sorted([r for r in old["streets"] if r["cameras"] not in
+                        sizes] + streets(sizes, repeats),
+                       key=lambda r: r["cameras"])
+    else:
+        real = real_problems(repeats, args.quick)
+        scale = streets(sizes, repeats)
+        mc = monte_carlo(20 if args.quick else args.trials,
+                         np.random.default_rng(0))
     _plot(scale, args)
     harness.report("bench_bundle", args,
-                   dict(real=real, streets=scale, monte_carlo=mc),
+                   dict(real=real, streets=scale, monte_carlo=mc, **extra),
                    _tables(real, scale, mc), "Bundle adjustment",
                    "bundle-adjustment.md")
 
