@@ -17,26 +17,43 @@ shell holds more voxels than the inner one.
 
 ``surface_positions`` removes the cause, the noisy shell: each centroid
 moves along the normal of its neighbourhood (the centroids within
-``RADIUS`` voxels, at most ``K``) to the neighbourhood's mean offset
-weighted by the inverse normal variances ``1 / n^T V_k n`` (for voxel means
-``V / n``: each centroid counts by the points it stands for, so the mean is
-that of the points, whatever their density).  Its covariance is kept: the
-mean's variance along the normal, ``1 / sum w``, would hold for independent
-neighbours, but neighbouring centroids share their neighbours, and a
-registration covariance built on it comes out about twice too small in d^2
-on the object and the room (bench_trust.py calibration).
-Both clouds then sample the same thin surface (the source at ``voxel / s``:
-the neighbourhood is the same part of the scene), and nearest neighbours
-on it have no side to prefer: +0.02 %, -0.06 %, +0.02 % at s = 0.5, 1, 2
-on that scan.  RADIUS reaches across a shell as thick as the noise allows
-at the coarse voxels users set (1.5 voxels left -0.07 % to -0.10 %).
+``RADIUS`` voxels, at most ``K``) to the height at itself of the quadric
+``c + a u + b v + p u^2 + q u v + r v^2`` fitted to the neighbours'
+normal offsets, in tangent coordinates ``(u, v)``, by least squares
+weighted by the inverse normal variances ``1 / n^T V_k n`` (for voxel
+means ``V / n``: each centroid counts by the points it stands for, so the
+fit is that of the points, whatever their density).  A plane, the mean
+offset alone, would leave every centroid below a convex surface by the
+sag of its neighbourhood, ``E[rho^2] / (2 R)``: ``RADIUS^2 voxel^2 /
+(4 R)``, 3 % of the size of the scanned object of
+benchmarks/trust_scans.py at extent / 30, whose tubes and spheres are one
+to three voxels in radius.  Two clouds shrunk alike leave the scale
+alone, but theirs was not alike: the denser cloud's neighbourhoods hold
+more centroids off to its side, and 3 % of shrinkage, a thirtieth of it
+unequal, was -0.1 % of scale at s = 0.5, 1 and 2 alike (the pipeline is
+scale-equivariant, the bias was not one of s); the sag grows as
+voxel^2 / R, so extent / 60 kept a quarter of it.  The quadric's height
+carries no sag to second order (0.9 % of shrinkage left at extent / 30,
+where the features are as small as the neighbourhood).  It needs
+MIN_QUADRIC neighbours spread around the centroid: where the height's
+variance exceeds POORLY_SPREAD times the plane mean's (neighbours bunched
+to one side), the mean offset stands.  The covariance is kept: the
+height's variance would hold for independent neighbours, but
+neighbouring centroids share their neighbours, and a registration
+covariance built on it comes out about twice too small in d^2 on the
+object and the room (bench_trust.py calibration).  Both clouds then
+sample the same thin surface (the source at ``voxel / s``: the
+neighbourhood is the same part of the scene), and nearest neighbours on
+it have no side to prefer.  RADIUS reaches across a shell as thick as the
+noise allows at the coarse voxels users set (1.5 voxels left -0.07 % to
+-0.10 %).
 Neighbourhoods of fewer than MIN_NEIGHBOURS centroids and lines (one ring
 of a spinning LiDAR: ``l2 < LINE_RATIO l1``) stay where they are; a cloud
 whose shell is thinner than THIN voxels (a LiDAR scan at its voxel: its
 noise is centimetres, its voxel decimetres) is returned as it is.
 
 A crease moves no farther than its points' noise.  An edge is not a noisy
-shell: moving its centroids onto the plane fitted across it rounds it
+shell: moving its centroids onto the surface fitted across it rounds it
 inward by a fraction of a voxel however little noise there is, by an
 amount that depends on how the voxel grid cuts the edge.  On the simulated
 box object at a coarse voxel (16 across it, the boxes 3-4 voxels tall)
@@ -77,6 +94,9 @@ CREASE = 4.0          # spread beyond this many times the points' noise
 COHERENT = 0.95       # mean |cos| of the normals of one surface or a slab
 THIN = 0.15           # a shell thinner than this many voxels stays
 PROBE = 400           # points whose neighbourhoods measure the shell
+MIN_QUADRIC = 12      # fewer neighbours: the plane's mean offset, no quadric
+POORLY_SPREAD = 20.0  # the quadric's height this much less sure: the plane
+RIDGE = 1e-12         # relative diagonal load of the quadric's normal equations
 
 
 def surface_positions(points: np.ndarray, covariances: np.ndarray,
@@ -106,7 +126,7 @@ def surface_positions(points: np.ndarray, covariances: np.ndarray,
               else np.asarray(counts, dtype=float))
     moved, _ = run(pts, covs, counts, nbr, d2, (RADIUS * voxel) ** 2,
                    MIN_NEIGHBOURS, LINE_RATIO, CREASE, (0.1 * voxel) ** 2,
-                   COHERENT)
+                   COHERENT, (MIN_QUADRIC, POORLY_SPREAD, RIDGE))
     return moved, covs
 
 
@@ -171,7 +191,7 @@ def plane_spreads_numpy(points, neighbours, d2, radius2: float,
 def surface_positions_numpy(points, covs, counts, neighbours, d2,
                             radius2: float, min_count: int,
                             line_ratio: float, crease: float, floor2: float,
-                            coherent: float):
+                            coherent: float, quadric=None):
     """Numpy twin of surface_kernels.surface_positions: (points, moved)."""
     inside = d2 <= radius2
     w0 = inside.astype(float)
@@ -196,10 +216,58 @@ def surface_positions_numpy(points, covs, counts, neighbours, d2,
     crease_ = ((values[:, 0] > crease * (noise + floor2))
                & (agree < coherent * told.sum(axis=1)))
     plane = known & ~(values[:, 1] < line_ratio * values[:, 2])
-    offset = np.einsum("nki,ni->nk", near - points[:, None, :], normal)
+    rel = near - points[:, None, :]
+    offset = np.einsum("nki,ni->nk", rel, normal)
     delta = np.where(plane, np.einsum("nk,nk->n", w, offset) / wsum, 0.0)
+    if quadric is not None:
+        fewest, poorly, ridge = quadric
+        delta = np.where(plane & (count >= fewest), _quadric_offsets(
+            rel, normal, offset, w, wsum, delta, radius2, poorly, ridge),
+            delta)
     reach = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", normal, covs,
                                          normal), 0.0) * counts)
     delta = np.where(crease_, np.clip(delta, -reach, reach), delta)
     moved = points + delta[:, None] * normal
     return moved, plane & ~crease_
+
+
+def tangent_basis(normal: np.ndarray):
+    """
+    Return two unit vectors (N, 3) that complete each unit normal (N, 3).
+
+    ``t1 = n x e / |n x e|`` with ``e`` the axis least aligned with ``n``,
+    ``t2 = n x t1``: any basis of the tangent plane serves the quadric
+    (its quadratic terms span every rotation of the plane).
+    """
+    axis = np.eye(3)[np.argmin(np.abs(normal), axis=1)]
+    t1 = np.cross(normal, axis)
+    t1 /= np.maximum(np.linalg.norm(t1, axis=1, keepdims=True), 1e-300)
+    return t1, np.cross(normal, t1)
+
+
+def _quadric_offsets(rel, normal, offset, w, wsum, plane_delta,
+                     radius2: float, poorly: float, ridge: float
+                     ) -> np.ndarray:
+    """
+    Per point: the height at itself of the quadric fitted to its neighbours.
+
+    Weighted least squares (weights ``w``, zero outside the neighbourhood)
+    of the neighbours' normal offsets on ``c + a u + b v + p u^2 + q u v
+    + r v^2`` in tangent coordinates scaled by the radius; returns ``c``,
+    or ``plane_delta`` where ``c``'s variance exceeds ``poorly`` times
+    the plane mean's ``1 / wsum`` (neighbours too bunched to fit a
+    curvature); ``ridge`` loads the normal equations' diagonal relative to
+    their first entry.  The kernel does the same in _surface_positions.
+    """
+    t1, t2 = tangent_basis(normal)
+    scale = 1.0 / np.sqrt(radius2)
+    u = np.einsum("nki,ni->nk", rel, t1) * scale
+    v = np.einsum("nki,ni->nk", rel, t2) * scale
+    design = np.stack([np.ones_like(u), u, v, u * u, u * v, v * v], axis=2)
+    normal_eq = np.einsum("nk,nka,nkb->nab", w, design, design)
+    normal_eq += np.eye(6) * (ridge * normal_eq[:, :1, :1])
+    rhs = np.stack([np.einsum("nk,nka,nk->na", w, design, offset),
+                    np.broadcast_to(np.eye(6)[0], (len(w), 6))], axis=2)
+    sol = np.linalg.solve(normal_eq, rhs)
+    good = sol[:, 0, 1] * wsum <= poorly
+    return np.where(good, sol[:, 0, 0], plane_delta)

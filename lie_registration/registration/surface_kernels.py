@@ -68,17 +68,37 @@ def _normals(points, nbr, d2, r2, min_count, line_ratio):
 
 
 @jit
+def _tangents(nrm):
+    """Two unit vectors completing the unit normal (surface.tangent_basis)."""
+    axis = 0
+    for a in range(1, 3):
+        if abs(nrm[a]) < abs(nrm[axis]):
+            axis = a
+    e = np.zeros(3)
+    e[axis] = 1.0
+    t1 = np.cross(nrm, e)
+    t1 /= max(np.sqrt(t1[0] ** 2 + t1[1] ** 2 + t1[2] ** 2), 1e-300)
+    return t1, np.cross(nrm, t1)
+
+
+@jit
 def _surface_positions(points, covs, counts, nbr, d2, r2, min_count,
-                       line_ratio, crease, floor2, coherent):
+                       line_ratio, crease, floor2, coherent, min_quadric,
+                       poorly_spread, ridge):
     n, k = nbr.shape
     normals, spread, known, plane = _normals(points, nbr, d2, r2,
                                              min_count, line_ratio)
     moved = points.copy()
     shell = np.zeros(n, dtype=np.bool_)
+    scale = 1.0 / np.sqrt(r2)
+    phi = np.empty(6)
     for i in range(n):
         if not plane[i]:
             continue
         nrm = normals[i]
+        t1, t2 = _tangents(nrm)
+        normal_eq = np.zeros((6, 6))
+        rhs = np.zeros((6, 2))
         wsum = 0.0
         woff = 0.0
         noise = 0.0
@@ -93,9 +113,20 @@ def _surface_positions(points, covs, counts, nbr, d2, r2, min_count,
                     for b in range(3):
                         var += nrm[a] * covs[j, a, b] * nrm[b]
                 var = max(var, 1e-300)
-                off = ((points[j, 0] - points[i, 0]) * nrm[0]
-                       + (points[j, 1] - points[i, 1]) * nrm[1]
-                       + (points[j, 2] - points[i, 2]) * nrm[2])
+                off = u = v = 0.0
+                for a in range(3):
+                    rel = points[j, a] - points[i, a]
+                    off += rel * nrm[a]
+                    u += rel * t1[a]
+                    v += rel * t2[a]
+                u *= scale
+                v *= scale
+                phi[0], phi[1], phi[2] = 1.0, u, v
+                phi[3], phi[4], phi[5] = u * u, u * v, v * v
+                for a in range(6):
+                    rhs[a, 0] += phi[a] * off / var
+                    for b in range(6):
+                        normal_eq[a, b] += phi[a] * phi[b] / var
                 wsum += 1.0 / var
                 woff += off / var
                 noise += var * counts[j]
@@ -106,6 +137,14 @@ def _surface_positions(points, covs, counts, nbr, d2, r2, min_count,
                                  + normals[j, 2] * nrm[2])
                     told += 1
         delta = woff / wsum
+        if cnt >= min_quadric:
+            load = ridge * normal_eq[0, 0]
+            for a in range(6):
+                normal_eq[a, a] += load
+            rhs[0, 1] = 1.0
+            sol = np.linalg.solve(normal_eq, rhs)
+            if sol[0, 1] * wsum <= poorly_spread:
+                delta = sol[0, 0]
         if (spread[i] > crease * (noise / cnt + floor2)
                 and agree < coherent * told):
             own = 0.0
@@ -123,18 +162,24 @@ def _surface_positions(points, covs, counts, nbr, d2, r2, min_count,
 
 def surface_positions(points, covariances, counts, neighbours, d2,
                       radius2: float, min_count: int, line_ratio: float,
-                      crease: float, floor2: float, coherent: float):
+                      crease: float, floor2: float, coherent: float,
+                      quadric=None):
     """
     Return (moved points, moved mask): surface.py's step.
 
     ``neighbours`` / ``d2`` (N, K): each point's K nearest (itself first)
     and their squared distances; the neighbourhood is those within
-    ``radius2``.  Twin: ``surface.surface_positions_numpy``.
+    ``radius2``.  ``quadric``: (fewest neighbours, poorly spread, ridge)
+    of the quadric fit, None for the plane's mean offset alone.  Twin:
+    ``surface.surface_positions_numpy``.
     """
+    fewest, poorly, ridge = (quadric if quadric is not None
+                             else (np.iinfo(np.int64).max, 0.0, 0.0))
     return _surface_positions(
         _c(points), _c(covariances), _c(counts), _ci(neighbours), _c(d2),
         float(radius2), int(min_count), float(line_ratio), float(crease),
-        float(floor2), float(coherent))
+        float(floor2), float(coherent), int(fewest), float(poorly),
+        float(ridge))
 
 
 def plane_spreads(points, neighbours, d2, radius2: float, min_count: int,
@@ -159,6 +204,6 @@ def warm_up() -> float:
     cand = np.tile(np.arange(4), (8, 1))
     covs = np.broadcast_to(np.eye(3), (8, 3, 3))
     surface_positions(pts, covs, np.ones(8), cand, np.zeros((8, 4)), 1.0, 3,
-                      0.05, 4.0, 0.0, 0.95)
+                      0.05, 4.0, 0.0, 0.95, (3, 20.0, 1e-12))
     plane_spreads(pts, cand, np.zeros((8, 4)), 1.0, 3, 0.05)
     return time.perf_counter() - t0

@@ -11,6 +11,7 @@ from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.pipeline import register
 
 R, SIGMA, VOXEL = 0.03, 0.003, 0.005
+QUADRIC = (surface.MIN_QUADRIC, surface.POORLY_SPREAD, surface.RIDGE)
 
 
 def _sphere(n, rng, sigma=SIGMA):
@@ -178,7 +179,8 @@ def test_creases_move_no_farther_than_their_noise_and_slabs_merge():
     The cube is 8 voxels on a side, its noise a fiftieth of a voxel: nearly
     every neighbourhood straddles an edge.  Moved onto the planes fitted
     across the edges its centroids would round the cube by a fifth of a
-    voxel; a crease moves at most its points' noise.  The two faces of a
+    voxel, onto the quadrics by a fortieth; a crease moves at most its
+    points' noise.  The two faces of a
     slab 0.6 voxel thick share their normal: both merge onto the mid-plane.
     """
     rng = np.random.default_rng(7)
@@ -190,7 +192,7 @@ def test_creases_move_no_farther_than_their_noise_and_slabs_merge():
     args = (c, covs, counts, nbr, d2, (surface.RADIUS * VOXEL) ** 2,
             surface.MIN_NEIGHBOURS, 0.05)
     m, shell = surface.surface_positions_numpy(
-        *args, surface.CREASE, (0.1 * VOXEL) ** 2, surface.COHERENT)
+        *args, surface.CREASE, (0.1 * VOXEL) ** 2, surface.COHERENT, QUADRIC)
     np.testing.assert_allclose(
         m, surface.surface_positions(c, covs, VOXEL, counts=counts)[0],
         rtol=0, atol=1e-12)
@@ -199,9 +201,10 @@ def test_creases_move_no_farther_than_their_noise_and_slabs_merge():
     assert shell.mean() < 0.5
     step = np.linalg.norm(m - c, axis=1)
     assert np.all(step[~shell] <= sigma * (1 + 1e-9))
-    every, _ = surface.surface_positions_numpy(*args, np.inf, 0.0,
-                                               surface.COHERENT)
-    assert _radius(c - centre) - _radius(every - centre) > 0.15 * VOXEL
+    rounded = [_radius(c - centre) - _radius(surface.surface_positions_numpy(
+        *args, np.inf, 0.0, surface.COHERENT, quadric)[0] - centre)
+        for quadric in (None, QUADRIC)]
+    assert rounded[0] > 0.15 * VOXEL and abs(rounded[1]) < 0.05 * VOXEL
     xy = rng.uniform(0.0, 40 * VOXEL, (40000, 2))
     z = 0.6 * VOXEL * rng.integers(0, 2, 40000) + sigma * rng.normal(
         size=40000)
@@ -225,12 +228,17 @@ def test_the_kernel_and_its_numpy_twin_agree():
     nbr, d2 = NeighbourIndex(c).knn(c, surface.K)
     args = (c, covs, counts.astype(float), nbr, d2,
             (surface.RADIUS * VOXEL) ** 2, surface.MIN_NEIGHBOURS, 0.05,
-            surface.CREASE, (0.1 * VOXEL) ** 2, surface.COHERENT)
+            surface.CREASE, (0.1 * VOXEL) ** 2, surface.COHERENT, QUADRIC)
     m1, s1 = surface_kernels.surface_positions(*args)
     m2, s2 = surface.surface_positions_numpy(*args)
     np.testing.assert_array_equal(s1, s2)
     assert 0.3 < s1.mean() < 0.95              # creases among them
     np.testing.assert_allclose(m1, m2, rtol=0, atol=1e-12)
+    plane = surface_kernels.surface_positions(*args[:-1])[0]
+    np.testing.assert_allclose(
+        plane, surface.surface_positions_numpy(*args[:-1])[0], rtol=0,
+        atol=1e-12)
+    assert np.abs(plane - m1).max() > 0.1 * VOXEL     # the quadric's doing
 
 
 def test_plane_spreads_and_the_numpy_twin_agree():
@@ -250,3 +258,43 @@ def test_plane_spreads_and_the_numpy_twin_agree():
     assert 780 <= len(a) <= 800                # the plane's rows alone
     np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(np.sqrt(np.median(a)), 0.01, rtol=0.2)
+
+
+def _moved_radius(n, radius, sigma, rng, quadric):
+    """Mean radius of a sphere's voxel means moved onto the surface."""
+    d = rng.normal(size=(n, 3))
+    p = radius * d / np.linalg.norm(d, axis=1, keepdims=True) + \
+        sigma * rng.normal(size=(n, 3))
+    c, covs, counts = _voxels(p, max(sigma, 0.05 * VOXEL))
+    nbr, d2 = NeighbourIndex(c).knn(c, surface.K)
+    m, _ = surface.surface_positions_numpy(
+        c, covs, counts.astype(float), nbr, d2,
+        (surface.RADIUS * VOXEL) ** 2, surface.MIN_NEIGHBOURS, 0.05,
+        surface.CREASE, (0.1 * VOXEL) ** 2, surface.COHERENT, quadric)
+    return _radius(m)
+
+
+@pytest.mark.parametrize("radius, sigma", [(4 * VOXEL, 0.0),
+                                           (3 * VOXEL, 0.3 * VOXEL)])
+def test_the_quadric_leaves_no_sag_on_a_sphere_a_few_voxels_round(radius,
+                                                                  sigma):
+    """
+    Centroids land on a small sphere, not below it, at any density.
+
+    A plane fitted to the centroids within RADIUS voxels lies below a
+    sphere of R = 3-4 voxels by its neighbourhood's sag (about
+    ``RADIUS^2 voxel^2 / (4 R)``, a third of a voxel and more): the
+    shrinkage that, unequal in two clouds of different densities, biased
+    the scale at coarse voxels.  The quadric's height has no sag to second
+    order: within a sixtieth of a voxel of the sphere without noise, an
+    eighth with noise 0.3 voxel, whether 4 or 16 points fall in a voxel.
+    """
+    rng = np.random.default_rng(11)
+    n = int(3000 * (radius / (3 * VOXEL)) ** 2)
+    tol = 0.125 * VOXEL if sigma else VOXEL / 60
+    plane = _moved_radius(n, radius, sigma, rng, None)
+    assert plane < radius - 0.25 * VOXEL
+    fitted = [_moved_radius(k * n, radius, sigma, rng, QUADRIC)
+              for k in (1, 4)]
+    assert all(abs(r - radius) < tol for r in fitted), fitted
+    assert abs(fitted[1] - fitted[0]) < 0.05 * VOXEL
