@@ -250,7 +250,7 @@ def test_failed_verdict_falls_back_to_a_global_start(clouds):
 
 @pytest.fixture(scope="module")
 def room_third():
-    """A third of the closed room (along x) and the whole room, resampled."""
+    """Return a third of the closed room (along x) and the whole room."""
     rng = np.random.default_rng(11)
     mesh = meshes.mesh("indoor")
     a, b = meshes.sample(mesh, 40000, rng), meshes.sample(mesh, 40000, rng)
