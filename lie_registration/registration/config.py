@@ -196,7 +196,7 @@ RETIRED = {name: text for name, text in [
           ("mutual", "MUTUAL", True),
           ("ratio", "RATIO", 1.0),
           ("max_matches", "MAX_MATCHES", 3000),
-          ("match_sigma", "MATCH_SIGMA", 0.4),
+          ("match_sigma", "MATCH_SIGMA", 0.25),
           ("scale_hypotheses", "SCALE_HYPOTHESES", 2),
           ("scale_factor", "SCALE_FACTOR", 1.25))],
 ]}

@@ -22,11 +22,11 @@ A global start without an initial guess, scale included: FPFH matches.
    spacing, so each side's covariance gets ``(MATCH_SIGMA * voxel)^2 I``
    added to the sensor's (absolute covariances; normalized ones are left
    out, their scale being unknown);
-4. each hypothesis whose consistent set is above chance is refined by
-   trimmed ICP on the feature centroids (``_Check.refine``: pair distance
-   from 3 feature voxels down to one) and scored by its *fitness*, the
-   fraction of source points that land on the target; the fittest wins
-   (the search and its stopping rule: global_start's docstring).
+4. among the hypotheses whose consistent set is clearly above chance, the
+   one under which most source points land on the target wins (the
+   search and its stopping rule: global_start's docstring);
+5. ``refine``: trimmed ICP on the feature centroids, pair distance from 3
+   feature voxels down to one.
 
 The result is a start for the local ML registration (pipeline.py), not
 the final estimate.  Points whose FPFH cannot be computed (no neighbour
@@ -64,20 +64,12 @@ ABOVE_CHANCE = 2.5
 # hints at the scale: its estimate's scale is tried next (features made at
 # a scale 10 % off match too poorly to pass, but their consistent few
 # estimate the scale; a fragment's spread ratio to the whole misleads).
-# Such a hypothesis is a candidate too, ranked by its refined fitness.
-# CONFIRMED: a fitness that shows the clouds related without a clearly
-# consistent set: on a third of a room against the whole room right starts
-# reached 0.70-1.0 and wrong ones (the fragment turned onto the room's
-# other end, its scale off) at most 0.82.
 FOLLOW = 1.5
-CONFIRMED = 0.9
 # The steps' settings (module docstring; radii and sigma in voxels).
 NORMAL_RADIUS, FEATURE_RADIUS, MAX_NEIGHBOURS = 2.0, 5.0, 100
-# MATCH_SIGMA: the other grid's voxel centroid lies anywhere in a voxel
-# (1/sqrt(12) of it along each axis), and a descriptor's nearest match is
-# often the next centroid along a wall: 0.4 voxel kept 2-3 times the
-# consistent matches of 0.25 on the room third at 1.4 times the chance.
-MUTUAL, RATIO, MAX_MATCHES, MATCH_SIGMA = True, 1.0, 3000, 0.4
+# MATCH_SIGMA: the other grid's voxel centroid lies anywhere in a voxel,
+# 1/sqrt(12) of it along each axis.
+MUTUAL, RATIO, MAX_MATCHES, MATCH_SIGMA = True, 1.0, 3000, 0.25
 SCALE_HYPOTHESES, SCALE_FACTOR = 2, 1.25
 
 
@@ -127,20 +119,16 @@ def global_start(source: Cloud, target: Cloud,
     """
     Find S_target_source from FPFH matches, with scale (module docstring).
 
-    Each scale hypothesis whose robust estimate has at least FOLLOW times
-    the clique a random graph of that density would have (robust.py) is
-    refined (trimmed ICP on the feature centroids) and scored by its
-    *fitness*: the fraction of source points that land within two voxels
-    of a target point (a check of the whole clouds, not of the features,
-    which repeat on walls and floors).  The clouds count as related when
-    one such set is clearly above chance (ABOVE_CHANCE times that clique)
-    or one fitness reaches CONFIRMED; the fittest of them all is the
-    start.  A hypothesis whose estimate's scale differs from it by more
-    than 3 % is followed by one at the estimated scale (better matched
-    features); the search stops at a hypothesis with three times the
-    chance clique and a CONFIRMED fitness.  The fittest, not the most
-    consistent: the largest consistent set may be the fragment turned onto
-    a part of the scene that repeats it, which the refined fit tells apart.
+    Each scale hypothesis whose robust estimate is clearly above chance is
+    scored by its *fitness*: the fraction of source points that land within
+    two voxels of a target point (a check of the whole clouds, not of the
+    features, which repeat on walls and floors).  "Above chance": at least
+    ABOVE_CHANCE times the clique a random graph of that density would
+    have (robust.py).  A hypothesis whose estimate's scale differs from it by
+    more than 3 % is followed by one at the estimated scale (better matched
+    features), also one below the bar with FOLLOW times the chance clique;
+    the search stops at a hypothesis that its own estimate
+    confirms with three times the chance clique.  The fittest wins.
 
     :param source: the (preprocessed) source cloud.
     :param target: the (preprocessed) target cloud.
@@ -174,11 +162,9 @@ def _global_start_at(source: Cloud, target: Cloud, cfg: RegistrationConfig,
     out = GlobalStart(SimilarityEstimate(), matches=np.zeros((0, 2), int),
                       inliers=np.zeros(0, bool),
                       timing={"target_features": time.perf_counter() - t0})
-    check = _Check(source, target, voxel, 2.0 * cfg.preprocess.voxel_size,
-                   cfg.estimation.model)
+    fit = _Fitness(source, target, 2.0 * cfg.preprocess.voxel_size)
     found: List[_Hypothesis] = []
     tried: List[float] = []
-    related = False
     why = "no scale hypothesis was tried"
     while queue and len(tried) < 2 * SCALE_HYPOTHESES + 3:
         s = queue.pop(0)
@@ -189,25 +175,23 @@ def _global_start_at(source: Cloud, target: Cloud, cfg: RegistrationConfig,
         out.hypotheses.append((s, 0 if h is None else h.inliers))
         if h is None:
             continue
-        if h.inliers < max(MIN_INLIERS, FOLLOW * h.chance) \
+        if h.inliers < max(MIN_INLIERS, ABOVE_CHANCE * h.chance) \
                 or h.estimate.degenerate:
             why = (f"scale {s:.3g}: {h.inliers} consistent matches, chance "
                    f"{h.chance:.1f}")
+            if h.inliers >= max(MIN_INLIERS, FOLLOW * h.chance) and not \
+                    h.estimate.degenerate and \
+                    abs(np.log(h.estimate.scale / s)) > 0.03:
+                queue.insert(0, h.estimate.scale)  # a hint of the scale
             continue
+        h.fitness = fit(h.estimate)
+        found.append(h)
         if abs(np.log(h.estimate.scale / s)) > 0.03:
             queue.insert(0, h.estimate.scale)     # follow its scale
-        h.estimate = check.refine(h.estimate)
-        h.fitness = check.fitness(h.estimate)
-        found.append(h)
-        if h.inliers >= ABOVE_CHANCE * h.chance or h.fitness >= CONFIRMED:
-            related = True
-        else:
-            why = (f"scale {s:.3g}: {h.inliers} consistent matches, chance "
-                   f"{h.chance:.1f}, fitness {h.fitness:.2f}")
-        if h.inliers >= 3.0 * h.chance and h.fitness >= CONFIRMED:
+        elif h.inliers >= 3.0 * h.chance:
             break                                 # confirmed, clearly
     out.timing["total"] = time.perf_counter() - t0
-    if not related:
+    if not found:
         raise GlobalStartError(
             f"global start failed: no scale hypothesis "
             f"({', '.join(f'{s:.3g}' for s in tried)}) gave a consistent "
@@ -215,6 +199,8 @@ def _global_start_at(source: Cloud, target: Cloud, cfg: RegistrationConfig,
     best = max(found, key=lambda h: (h.fitness, h.inliers))
     out.estimate, out.matches = best.estimate, best.pairs
     out.inliers = best.estimate.inliers
+    out.estimate = refine(best.estimate, source, target, voxel,
+                          cfg.estimation.model)
     out.timing["total"] = time.perf_counter() - t0
     return out
 
@@ -232,6 +218,44 @@ def feature_voxel(cfg: RegistrationConfig, target: Cloud) -> float:
     """
     return max(cfg.preprocess.voxel_size,
                defaults.extent(target.points) / FEATURE_ACROSS)
+
+
+def refine(est: SimilarityEstimate, source: Cloud, target: Cloud,
+           voxel: float, model: str, rounds: int = 10) -> SimilarityEstimate:
+    """
+    Tighten a start by trimmed ICP on the feature voxel centroids.
+
+    Nearest target centroid of each mapped source centroid within a
+    distance that starts at 3 feature voxels and shrinks by 0.7 per round
+    down to one voxel; ML (isotropic) on those pairs.  Pairs beyond the
+    distance are left out, so the parts outside a partial overlap do not
+    pull (the robust start is good to a few degrees on the room fragment;
+    this brings it to a fraction of one, which the local stage then
+    keeps).  Returns ``est`` unchanged when too few pairs form.
+    """
+    src, _ = source.voxel_downsample(voxel, "mean", return_index=True)
+    tgt, _ = target.voxel_downsample(voxel, "mean", return_index=True)
+    tree = cKDTree(tgt.points)
+    limit = 3.0 * voxel
+    current = est
+    for _ in range(rounds):
+        d, j = tree.query(current.apply(src.points), k=1,
+                          distance_upper_bound=limit)
+        ok = np.isfinite(d)
+        if ok.sum() < MIN_FEATURES:
+            break
+        try:
+            current = estimate_similarity(src.points[ok], tgt.points[j[ok]],
+                                          model=model, initial=current,
+                                          max_iterations=20,
+                                          statistics=False)
+        except EstimationInputError:
+            break
+        limit = max(voxel, 0.7 * limit)
+    out = copy.copy(est)
+    out.rotation, out.translation = current.rotation, current.translation
+    out.scale = current.scale
+    return out
 
 
 def _hypothesis(source, target, tgt_f, s, voxel, cfg, why):
@@ -259,64 +283,23 @@ def _hypothesis(source, target, tgt_f, s, voxel, cfg, why):
                        ), why
 
 
-class _Check:
-    """A candidate's refinement on the feature centroids and its fitness."""
+class _Fitness:
+    """Fraction of (a sample of) source points near the target under S."""
 
-    def __init__(self, source: Cloud, target: Cloud, voxel: float,
-                 distance: float, model: str, sample: int = 3000):
+    def __init__(self, source: Cloud, target: Cloud, distance: float,
+                 sample: int = 3000):
         step = max(1, len(source) // sample)
         self.points = source.points[::step]
         self.target = target.points
         self.distance = distance
-        self.voxel, self.model = voxel, model
-        self.src = source.voxel_downsample(voxel, "mean").points
-        self.tgt = target.voxel_downsample(voxel, "mean").points
-        self._trees = {}
+        self._tree = None
 
-    def _tree(self, name: str) -> cKDTree:
-        if name not in self._trees:
-            self._trees[name] = cKDTree(getattr(self, name))
-        return self._trees[name]
-
-    def fitness(self, est: SimilarityEstimate) -> float:
-        """Return the fraction of sampled source points near the target."""
-        d, _ = self._tree("target").query(est.apply(self.points), k=1,
-                                          distance_upper_bound=self.distance)
+    def __call__(self, est: SimilarityEstimate) -> float:
+        if self._tree is None:
+            self._tree = cKDTree(self.target)
+        d, _ = self._tree.query(est.apply(self.points), k=1,
+                                distance_upper_bound=self.distance)
         return float(np.mean(np.isfinite(d)))
-
-    def refine(self, est: SimilarityEstimate, rounds: int = 10
-               ) -> SimilarityEstimate:
-        """
-        Tighten a start by trimmed ICP on the feature voxel centroids.
-
-        Nearest target centroid of each mapped source centroid within a
-        distance that starts at 3 feature voxels and shrinks by 0.7 per
-        round down to one voxel; ML (isotropic) on those pairs.  Pairs
-        beyond the distance are left out, so the parts outside a partial
-        overlap do not pull (the robust start is good to a few degrees on
-        the room fragment; this brings it to a fraction of one, which the
-        local stage then keeps).  Returns ``est`` unchanged when too few
-        pairs form.
-        """
-        limit = 3.0 * self.voxel
-        current = est
-        for _ in range(rounds):
-            d, j = self._tree("tgt").query(current.apply(self.src), k=1,
-                                           distance_upper_bound=limit)
-            ok = np.isfinite(d)
-            if ok.sum() < MIN_FEATURES:
-                break
-            try:
-                current = estimate_similarity(
-                    self.src[ok], self.tgt[j[ok]], model=self.model,
-                    initial=current, max_iterations=20, statistics=False)
-            except EstimationInputError:
-                break
-            limit = max(self.voxel, 0.7 * limit)
-        out = copy.copy(est)
-        out.rotation, out.translation = current.rotation, current.translation
-        out.scale = current.scale
-        return out
 
 
 def _features(cloud: Cloud, voxel: float, name: str) -> Features:

@@ -47,18 +47,12 @@ def test_align_writes_json_params_and_aligned_cloud(pair_files, capsys):
     assert params.preprocess.voxel_size == 0.5
     aligned = read_cloud(d / "aligned.ply")
     assert len(aligned) == len(read_cloud(d / "source.ply"))
-    # The JSON is a valid --initial for the next run.  A rigid model on
-    # these clouds, 1.1 apart in scale, is not judged "ok": its local
-    # registration fails the verdict, and what the global start then finds
-    # is "suspect" (low overlap) or fails too (exit 3).
+    # The JSON is a valid --initial for the next run.  (A rigid model on
+    # these clouds, 1.1 apart in scale, fails its verdict: exit 3.)
     assert main(["align", str(d / "source.ply"), str(d / "target.ply"),
                  "--initial", str(out)]) == 0
-    capsys.readouterr()
-    rc = main(["align", str(d / "source.ply"), str(d / "target.ply"),
-               "--initial", str(out), "--model", "rigid"])
-    verdict = [line.split()[1] for line in capsys.readouterr().out
-               .splitlines() if line.startswith("verdict")]
-    assert rc == 3 or (rc, verdict) == (0, ["suspect"]), (rc, verdict)
+    assert main(["align", str(d / "source.ply"), str(d / "target.ply"),
+                 "--initial", str(out), "--model", "rigid"]) == 3
 
 
 def test_covariance_model_options_for_clouds_without_covariances(

@@ -246,39 +246,3 @@ def test_failed_verdict_falls_back_to_a_global_start(clouds):
         assert "global start" in res.stop_reason
         assert meshes.pose_errors(res.estimate, truth, EXTENT)[0] < 1.0
         assert res.status != "failed"
-
-
-@pytest.fixture(scope="module")
-def room_third():
-    """Return a third of the closed room (along x) and the whole room."""
-    rng = np.random.default_rng(11)
-    mesh = meshes.mesh("indoor")
-    a, b = meshes.sample(mesh, 40000, rng), meshes.sample(mesh, 40000, rng)
-    lo, hi = a[:, 0].min(), a[:, 0].max()
-    a = a[a[:, 0] <= lo + (hi - lo) / 3.0]
-    out = []
-    for p in (a, b):
-        covs = meshes.anisotropic_covariances(len(p), rng, 0.002, 0.008)
-        out.append(Cloud(meshes.noisy(p, covs, rng), covs))
-    return out, meshes.extent(mesh)
-
-
-@pytest.mark.parametrize("rotvec, translation, scale", [
-    # two of bench_global.py's motions that the old rule (the largest
-    # consistent set) missed there: no set above chance, and the fragment
-    # turned onto the room's far end; on this sampling it misses the second
-    ([0.915071, 1.554606, 1.646062], [1.200727, 2.002835, 1.844069], 1.0),
-    ([1.438099, 0.767765, 2.09383], [-6.22631, 2.05201, -4.072952],
-     1.854651)])
-def test_a_third_of_the_room_finds_its_place_in_the_whole(
-        room_third, rotvec, translation, scale):
-    """Partial overlap: the fittest refined candidate, not the largest set."""
-    (source, whole), extent = room_third
-    truth = SimilarityEstimate(rotation=so3.exp(np.array(rotvec)),
-                               translation=translation, scale=scale)
-    cfg = RegistrationConfig()
-    cfg.set("preprocess.voxel_size", 0.05)
-    cfg.set("preprocess.max_range", 1e5)
-    res = register(source, whole.transformed(truth), cfg, initial="global")
-    rot, tra, sc = meshes.pose_errors(res.estimate, truth, extent)
-    assert rot < 1.0 and tra < 0.01 and sc < 0.01, (rot, tra, sc)
