@@ -65,6 +65,11 @@ ABOVE_CHANCE = 2.5
 # a scale 10 % off match too poorly to pass, but their consistent few
 # estimate the scale; a fragment's spread ratio to the whole misleads).
 FOLLOW = 1.5
+# When no set is above chance, one of those weaker ones still stands if,
+# refined, it puts this fraction of the source on the target: on a third
+# of a room against the whole room, right starts reached 0.70-1.0 and
+# wrong ones (the fragment turned onto the other end) at most 0.82.
+CONFIRMED = 0.9
 # The steps' settings (module docstring; radii and sigma in voxels).
 NORMAL_RADIUS, FEATURE_RADIUS, MAX_NEIGHBOURS = 2.0, 5.0, 100
 # MATCH_SIGMA: the other grid's voxel centroid lies anywhere in a voxel,
@@ -164,6 +169,7 @@ def _global_start_at(source: Cloud, target: Cloud, cfg: RegistrationConfig,
                       timing={"target_features": time.perf_counter() - t0})
     fit = _Fitness(source, target, 2.0 * cfg.preprocess.voxel_size)
     found: List[_Hypothesis] = []
+    weak: List[_Hypothesis] = []        # FOLLOW times chance, not ABOVE
     tried: List[float] = []
     why = "no scale hypothesis was tried"
     while queue and len(tried) < 2 * SCALE_HYPOTHESES + 3:
@@ -180,9 +186,10 @@ def _global_start_at(source: Cloud, target: Cloud, cfg: RegistrationConfig,
             why = (f"scale {s:.3g}: {h.inliers} consistent matches, chance "
                    f"{h.chance:.1f}")
             if h.inliers >= max(MIN_INLIERS, FOLLOW * h.chance) and not \
-                    h.estimate.degenerate and \
-                    abs(np.log(h.estimate.scale / s)) > 0.03:
-                queue.insert(0, h.estimate.scale)  # a hint of the scale
+                    h.estimate.degenerate:
+                weak.append(h)
+                if abs(np.log(h.estimate.scale / s)) > 0.03:
+                    queue.insert(0, h.estimate.scale)  # a hint of the scale
             continue
         h.fitness = fit(h.estimate)
         found.append(h)
@@ -190,19 +197,38 @@ def _global_start_at(source: Cloud, target: Cloud, cfg: RegistrationConfig,
             queue.insert(0, h.estimate.scale)     # follow its scale
         elif h.inliers >= 3.0 * h.chance:
             break                                 # confirmed, clearly
+    if found:
+        best = max(found, key=lambda h: (h.fitness, h.inliers))
+        best.estimate = refine(best.estimate, source, target, voxel,
+                               cfg.estimation.model)
+    else:
+        best = _confirmed(weak, fit, source, target, voxel,
+                          cfg.estimation.model)
     out.timing["total"] = time.perf_counter() - t0
-    if not found:
+    if best is None:
         raise GlobalStartError(
             f"global start failed: no scale hypothesis "
             f"({', '.join(f'{s:.3g}' for s in tried)}) gave a consistent "
             f"set of feature matches clearly above chance (last: {why})")
-    best = max(found, key=lambda h: (h.fitness, h.inliers))
     out.estimate, out.matches = best.estimate, best.pairs
     out.inliers = best.estimate.inliers
-    out.estimate = refine(best.estimate, source, target, voxel,
-                          cfg.estimation.model)
-    out.timing["total"] = time.perf_counter() - t0
     return out
+
+
+def _confirmed(weak, fit, source, target, voxel, model):
+    """
+    Return the fittest weak hypothesis, refined, if its fitness confirms it.
+
+    Used only when no consistent set is clearly above chance: each set of
+    FOLLOW times the chance clique is refined (``refine``) and the fittest
+    stands if at least CONFIRMED of the source lands on the target; else
+    None.
+    """
+    for h in weak:
+        h.estimate = refine(h.estimate, source, target, voxel, model)
+        h.fitness = fit(h.estimate)
+    best = max(weak, key=lambda h: h.fitness, default=None)
+    return best if best is not None and best.fitness >= CONFIRMED else None
 
 
 def feature_voxel(cfg: RegistrationConfig, target: Cloud) -> float:

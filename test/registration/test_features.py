@@ -138,6 +138,26 @@ def test_too_few_features_is_a_clear_error():
         register(sparse, sparse, cfg, initial="global")
 
 
+def test_a_weak_set_stands_only_when_its_fit_confirms_it(clouds,
+                                                         monkeypatch):
+    """No set clearly above chance: the fittest weak one, if CONFIRMED."""
+    truth = SimilarityEstimate(rotation=so3.exp([0.0, 2.5, 0.5]),
+                               translation=np.array([0.3, -0.1, 0.05]))
+    src, _ = preprocess(clouds[0], _config("rigid"))
+    tgt, _ = preprocess(clouds[1].transformed(truth), _config("rigid"))
+    strong = features.global_start(src, tgt, _config("rigid"))
+    # the same consistent set, now below the bar but above FOLLOW's
+    monkeypatch.setattr(features, "ABOVE_CHANCE", 1e9)
+    weak = features.global_start(src, tgt, _config("rigid"))
+    assert weak.hypotheses == strong.hypotheses
+    assert meshes.pose_errors(weak.estimate, truth, EXTENT)[0] < 1.0
+    np.testing.assert_allclose(weak.estimate.matrix(),
+                               strong.estimate.matrix(), atol=1e-9)
+    monkeypatch.setattr(features, "CONFIRMED", 1.01)    # no fit can
+    with pytest.raises(features.GlobalStartError, match="above chance"):
+        features.global_start(src, tgt, _config("rigid"))
+
+
 def test_unrelated_clouds_fail_with_the_reason(clouds):
     """Matches that agree on nothing: no start, and the error says why."""
     rng = np.random.default_rng(4)
