@@ -254,6 +254,11 @@ def test_bad_messages_interleaved_with_good_ones(harness):
     h.pubs["target/points"].publish(_msg(tgt, 8_000_000_000))
     h.wait_for("transform", 1)
     assert h.got["transform"][0].header.stamp.sec == 8
+    # the pair's status is published after its transform: wait for it
+    end = time.monotonic() + 10
+    while time.monotonic() < end and messages.status_values(
+            h.got["diag"][-1]).get("pairs_registered") != "1":
+        time.sleep(0.02)
     values = messages.status_values(h.got["diag"][-1])
     assert values["pairs_failed"] == "1" and values["pairs_registered"] == "1"
 
