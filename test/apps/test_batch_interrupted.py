@@ -16,6 +16,7 @@ import pytest
 
 from lie_registration.apps import batch, batch_dir, batch_tasks
 from lie_registration.apps.batch_tasks import run_item
+from lie_registration.clouds.outputs import is_temporary
 from apps.test_batch import config, leftovers, VOXEL, write_manifest
 
 
@@ -44,7 +45,7 @@ def test_a_terminated_run_leaves_no_partial_files(scans, tmp_path):
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
-    while not list((out / "pairs").glob("*.json")) and proc.poll() is None:
+    while not results(out) and proc.poll() is None:     # a result, whole
         assert time.monotonic() < deadline
         time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)
@@ -53,7 +54,7 @@ def test_a_terminated_run_leaves_no_partial_files(scans, tmp_path):
     assert "rerun the same command to go on" in err
     assert not leftovers(out)
     assert not (out / "results.csv").exists()
-    done = sorted((out / "pairs").glob("*.json"))
+    done = results(out)
     assert 1 <= len(done) < 4
     for path in done:
         assert json.loads(path.read_text())["status"] == "ok"
@@ -61,6 +62,12 @@ def test_a_terminated_run_leaves_no_partial_files(scans, tmp_path):
                         progress=False)
     assert s.skipped == len(done) and s.ran == 4 - len(done)
     assert s.counts == {"ok": 4}
+
+
+def results(out) -> list:
+    """Return the pair results written whole (not their hidden temporaries)."""
+    return sorted(p for p in (out / "pairs").glob("*.json")
+                  if not is_temporary(p.name))
 
 
 def interrupted_task(item, settings):
