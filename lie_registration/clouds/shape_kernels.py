@@ -147,9 +147,9 @@ def _neighbourhood_normals(points, nbr):
     normals = np.empty((n, 3))
     traces = np.empty(n)
     for i in range(n):
-        q, p, phi = _trig(covs[i])
+        smallest, _, _, q = _eigen_mean3(covs[i])
         normals[i, 0], normals[i, 1], normals[i, 2] = _smallest_vector(
-            covs[i], q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0))
+            covs[i], smallest)
         traces[i] = 3.0 * q
     return normals, traces
 
@@ -197,10 +197,17 @@ def plane_covariances(normal, flat, ratio: float, scale: float):
 @jit
 def _eigenvalues3(a):
     """Return the eigenvalues (smallest, middle, largest) of a symmetric 3x3."""
+    smallest, middle, largest, _ = _eigen_mean3(a)
+    return smallest, middle, largest
+
+
+@jit
+def _eigen_mean3(a):
+    """Return ``_eigenvalues3(a)`` and their mean q (the trace is 3 q)."""
     q, p, phi = _trig(a)
     largest = q + 2.0 * p * math.cos(phi)
     smallest = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
-    return smallest, 3.0 * q - largest - smallest, largest
+    return smallest, 3.0 * q - largest - smallest, largest, q
 
 
 @jit
@@ -213,10 +220,7 @@ def _pair_shapes(points, nbr, base2, line_ratio, eps, planes):
     tilts = np.zeros((m, 3, 3))
     for i in range(n):
         c = covs[i]
-        q, p, phi = _trig(c)
-        l1 = q + 2.0 * p * math.cos(phi)
-        l0 = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
-        l2 = 3.0 * q - l1 - l0
+        l0, l2, l1, q = _eigen_mean3(c)         # smallest, middle, largest
         sd2 = max(base2, l1)
         if l2 < line_ratio * l1:
             for a in range(3):
