@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 
-from lie_registration.clouds.shape_kernels import (_eigenvalues3,
+from lie_registration.clouds.shape_kernels import (_cross, _eigenvalues3,
                                                    _smallest_vector)
 from lie_registration.estimation.kernels import _c, _ci, jit
 
@@ -68,17 +68,19 @@ def _normals(points, nbr, d2, r2, min_count, line_ratio):
 
 
 @jit
-def _tangents(nrm):
-    """Two unit vectors completing the unit normal (surface.tangent_basis)."""
+def _tangents(nrm, t1, t2):
+    """Fill t1, t2: unit vectors completing the normal (tangent_basis)."""
     axis = 0
     for a in range(1, 3):
         if abs(nrm[a]) < abs(nrm[axis]):
             axis = a
-    e = np.zeros(3)
-    e[axis] = 1.0
-    t1 = np.cross(nrm, e)
-    t1 /= max(np.sqrt(t1[0] ** 2 + t1[1] ** 2 + t1[2] ** 2), 1e-300)
-    return t1, np.cross(nrm, t1)
+    e0, e1 = (1.0 if axis == 0 else 0.0), (1.0 if axis == 1 else 0.0)
+    t1[0], t1[1], t1[2] = _cross(nrm[0], nrm[1], nrm[2], e0, e1,
+                                 1.0 - e0 - e1)
+    size = max(np.sqrt(t1[0] ** 2 + t1[1] ** 2 + t1[2] ** 2), 1e-300)
+    for a in range(3):
+        t1[a] /= size
+    t2[0], t2[1], t2[2] = _cross(nrm[0], nrm[1], nrm[2], t1[0], t1[1], t1[2])
 
 
 @jit
@@ -92,13 +94,15 @@ def _surface_positions(points, covs, counts, nbr, d2, r2, min_count,
     shell = np.zeros(n, dtype=np.bool_)
     scale = 1.0 / np.sqrt(r2)
     phi = np.empty(6)
+    t1, t2 = np.empty(3), np.empty(3)
+    normal_eq, rhs = np.empty((6, 6)), np.empty((6, 2))
     for i in range(n):
         if not plane[i]:
             continue
         nrm = normals[i]
-        t1, t2 = _tangents(nrm)
-        normal_eq = np.zeros((6, 6))
-        rhs = np.zeros((6, 2))
+        _tangents(nrm, t1, t2)
+        normal_eq[:, :] = 0.0
+        rhs[:, :] = 0.0
         wsum = 0.0
         woff = 0.0
         noise = 0.0
