@@ -177,11 +177,11 @@ class Odometry(Sweeps, MapFrames):
             run is a "failed" step; nothing is raised for them.
         """
         with single_blas_thread():      # see estimation/threads.py
-            seconds = self.flush()
+            self.flush()                # the last frame's, if still due
             step = self._frame(cloud, timestamps, prior)
-            step.timing["deferred"] = seconds
-            if not defer:
-                step.timing["deferred"] += self.flush()
+            if not defer:               # added to _begin's, if any
+                step.timing["map"] = step.timing.get("map", 0.0) + \
+                    self.flush()
             return step
 
     def _frame(self, cloud, timestamps, prior) -> OdometryStep:
