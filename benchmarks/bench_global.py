@@ -246,7 +246,7 @@ def _ours(scene, target):
         res = register(scene.source, target, scene.cfg, initial="global")
     except RegistrationError as err:
         return None, str(err)
-    return res.estimate, ""
+    return res.estimate, res.status
 
 
 def run_scene(scene, runs, scaled, rng, methods):
@@ -282,9 +282,17 @@ def summarize(out):
             "median_s": float(np.median([s for _, s, _ in runs])),
             "median_errors_success": (np.median(good, axis=0).tolist()
                                       if len(good) else None),
+            "wrong_ok": sum(w == "ok" for (_, _, w), k in zip(runs, ok)
+                            if not k),
             "failures": [[list(e), w] for (e, _, w), k in zip(runs, ok)
                          if not k][:5]}
     return rows
+
+
+def _wrong_ok(name, row) -> str:
+    """Our wrong results that the verdict passed as "ok", if any."""
+    return f" ({row['wrong_ok']} wrong \"ok\")" if name == "ours" and \
+        row["wrong_ok"] else ""
 
 
 def table(results) -> str:
@@ -293,8 +301,9 @@ def table(results) -> str:
                    key=lambda n: (n != "ours", n))
     cells = [{"cloud": cloud, **{
         n: "-" if rows.get(n) is None else
-        f"{rows[n]['success']}/{rows[n]['runs']}, "
-        f"{rows[n]['median_s']:.2f} s" for n in names}}
+        f"{rows[n]['success']}/{rows[n]['runs']}"
+        f"{_wrong_ok(n, rows[n])}, {rows[n]['median_s']:.2f} s"
+        for n in names}}
         for cloud, rows in results.items()]
     return harness.markdown_table(cells, ["cloud", *names])
 
@@ -340,8 +349,9 @@ def main() -> None:
         starts = starts_study(2 if args.quick else args.starts, rng)
     text = "" if not rigid else (
         f"{args.runs} random motions per cloud (any rotation); cells: "
-        f"successes / runs, median wall time per run from the raw "
-        f"clouds.\n\nRigid set (s = 1)\n\n{table(rigid)}\n\n"
+        f"successes / runs (ours: with the wrong results our verdict "
+        f"passed as \"ok\", if any), median wall time per run from the "
+        f"raw clouds.\n\nRigid set (s = 1)\n\n{table(rigid)}\n\n"
         f"Similarity set (s in [0.5, 2])\n\n{table(scaled)}")
     if starts is not None:
         runs = len(starts["rows"]["small_gicp GICP"])

@@ -13,7 +13,9 @@ A global start without an initial guess, scale included: FPFH matches.
    clouds.  The hypotheses are ``s0 * SCALE_FACTOR^k``, ``k = 0, +-1,
    ..., +-SCALE_HYPOTHESES``, nearest first, with ``s0`` the ratio of the
    clouds' RMS spreads about their centroids (exact for two views of one whole
-   object, rough for scans); model "rigid" / "rotation": s = 1 only;
+   object, rough for scans), and, if none of those gives a start, the
+   half steps between them, ``s0 * SCALE_FACTOR^(k + 1/2)``; model
+   "rigid" / "rotation": s = 1 only;
 2. matches (descriptors.py): nearest neighbours in feature space, kept
    when mutual (``MUTUAL``) and when the nearest is clearly nearer than the
    second (Lowe's ``RATIO``), at most ``MAX_MATCHES`` by that ratio;
@@ -133,7 +135,10 @@ def global_start(source: Cloud, target: Cloud,
     more than 3 % is followed by one at the estimated scale (better matched
     features), also one below the bar with FOLLOW times the chance clique;
     the search stops at a hypothesis that its own estimate
-    confirms with three times the chance clique.  The fittest wins.
+    confirms with three times the chance clique.  The fittest wins.  When
+    no set stands (none above chance, no weaker one confirmed by its fit:
+    ``_confirmed``), the same search runs on the half steps between the
+    hypotheses before the start gives up.
 
     :param source: the (preprocessed) source cloud.
     :param target: the (preprocessed) target cloud.
@@ -167,52 +172,87 @@ def _global_start_at(source: Cloud, target: Cloud, cfg: RegistrationConfig,
     out = GlobalStart(SimilarityEstimate(), matches=np.zeros((0, 2), int),
                       inliers=np.zeros(0, bool),
                       timing={"target_features": time.perf_counter() - t0})
-    fit = _Fitness(source, target, 2.0 * cfg.preprocess.voxel_size)
-    found: List[_Hypothesis] = []
-    weak: List[_Hypothesis] = []        # FOLLOW times chance, not ABOVE
-    tried: List[float] = []
-    why = "no scale hypothesis was tried"
-    while queue and len(tried) < 2 * SCALE_HYPOTHESES + 3:
-        s = queue.pop(0)
-        if any(abs(np.log(s / t)) < 0.02 for t in tried):
-            continue
-        tried.append(s)
-        h, why = _hypothesis(source, target, tgt_f, s, voxel, cfg, why)
-        out.hypotheses.append((s, 0 if h is None else h.inliers))
-        if h is None:
-            continue
-        if h.inliers < max(MIN_INLIERS, ABOVE_CHANCE * h.chance) \
-                or h.estimate.degenerate:
-            why = (f"scale {s:.3g}: {h.inliers} consistent matches, chance "
-                   f"{h.chance:.1f}")
-            if h.inliers >= max(MIN_INLIERS, FOLLOW * h.chance) and not \
-                    h.estimate.degenerate:
-                weak.append(h)
-                if abs(np.log(h.estimate.scale / s)) > 0.03:
-                    queue.insert(0, h.estimate.scale)  # a hint of the scale
-            continue
-        h.fitness = fit(h.estimate)
-        found.append(h)
-        if abs(np.log(h.estimate.scale / s)) > 0.03:
-            queue.insert(0, h.estimate.scale)     # follow its scale
-        elif h.inliers >= 3.0 * h.chance:
-            break                                 # confirmed, clearly
-    if found:
-        best = max(found, key=lambda h: (h.fitness, h.inliers))
-        best.estimate = refine(best.estimate, source, target, voxel,
-                               cfg.estimation.model)
-    else:
-        best = _confirmed(weak, fit, source, target, voxel,
-                          cfg.estimation.model)
+    search = _Search(source, target, tgt_f, voxel, cfg, out)
+    best = search.run(queue)
+    if best is None and len(queue) > 1:
+        # the grid's half steps: features 10 % off the scale rarely match
+        # well enough, and a fragment's spread ratio to the whole misses
+        # the scale by 20-40 %, often between two hypotheses
+        best = search.run([prior * SCALE_FACTOR ** k for k in
+                           _half_steps(SCALE_HYPOTHESES)])
     out.timing["total"] = time.perf_counter() - t0
     if best is None:
         raise GlobalStartError(
             f"global start failed: no scale hypothesis "
-            f"({', '.join(f'{s:.3g}' for s in tried)}) gave a consistent "
-            f"set of feature matches clearly above chance (last: {why})")
+            f"({', '.join(f'{s:.3g}' for s in search.tried)}) gave a "
+            f"consistent set of feature matches clearly above chance "
+            f"(last: {search.why})")
     out.estimate, out.matches = best.estimate, best.pairs
     out.inliers = best.estimate.inliers
     return out
+
+
+def _half_steps(count: int) -> List[float]:
+    """Return 1/2, -1/2, 3/2, -3/2, ... (|k| < count): between the grid's."""
+    return [sign * (k + 0.5) for k in range(count) for sign in (1, -1)]
+
+
+class _Search:
+    """The scale hypotheses tried so far, the sets they gave, the choice."""
+
+    def __init__(self, source, target, tgt_f, voxel, cfg, out):
+        self.source, self.target, self.tgt_f = source, target, tgt_f
+        self.voxel, self.cfg, self.out = voxel, cfg, out
+        self.fit = _Fitness(source, target, 2.0 * cfg.preprocess.voxel_size)
+        self.tried: List[float] = []
+        self.why = "no scale hypothesis was tried"
+
+    def run(self, queue: List[float]) -> Optional[_Hypothesis]:
+        """
+        Try the queue's scales (and the ones their estimates hint at).
+
+        At most len(queue) + 2 hypotheses; returns the chosen one, refined,
+        or None (global_start's docstring).
+        """
+        found: List[_Hypothesis] = []
+        weak: List[_Hypothesis] = []        # FOLLOW times chance, not ABOVE
+        queue, budget = list(queue), len(queue) + 2
+        while queue and budget > 0:
+            s = queue.pop(0)
+            if any(abs(np.log(s / t)) < 0.02 for t in self.tried):
+                continue
+            budget -= 1
+            self.tried.append(s)
+            h, self.why = _hypothesis(self.source, self.target, self.tgt_f,
+                                      s, self.voxel, self.cfg, self.why)
+            self.out.hypotheses.append((s, 0 if h is None else h.inliers))
+            if h is None:
+                continue
+            hint = abs(np.log(h.estimate.scale / s)) > 0.03
+            if h.inliers < max(MIN_INLIERS, ABOVE_CHANCE * h.chance) \
+                    or h.estimate.degenerate:
+                self.why = (f"scale {s:.3g}: {h.inliers} consistent "
+                            f"matches, chance {h.chance:.1f}")
+                if h.inliers >= max(MIN_INLIERS, FOLLOW * h.chance) and \
+                        not h.estimate.degenerate:
+                    weak.append(h)
+                    if hint:
+                        queue.insert(0, h.estimate.scale)
+                continue
+            h.fitness = self.fit(h.estimate)
+            found.append(h)
+            if hint:
+                queue.insert(0, h.estimate.scale)     # follow its scale
+            elif h.inliers >= 3.0 * h.chance:
+                break                                 # confirmed, clearly
+        model = self.cfg.estimation.model
+        if found:
+            best = max(found, key=lambda h: (h.fitness, h.inliers))
+            best.estimate = refine(best.estimate, self.source, self.target,
+                                   self.voxel, model)
+            return best
+        return _confirmed(weak, self.fit, self.source, self.target,
+                          self.voxel, model)
 
 
 def _confirmed(weak, fit, source, target, voxel, model):

@@ -158,6 +158,35 @@ def test_a_weak_set_stands_only_when_its_fit_confirms_it(clouds,
         features.global_start(src, tgt, _config("rigid"))
 
 
+def test_half_steps_follow_when_the_grid_gives_no_start(clouds,
+                                                        monkeypatch):
+    """Prior 1.25^0.5 off and only s within 2 % matches: the half step."""
+    truth = SimilarityEstimate(rotation=so3.exp([0.0, 2.5, 0.5]),
+                               translation=np.array([0.3, -0.1, 0.05]),
+                               scale=1.4)
+    src, _ = preprocess(clouds[0], _config())
+    tgt, _ = preprocess(clouds[1].transformed(truth), _config())
+    off = np.sqrt(features.SCALE_FACTOR)
+    spread, hypothesis = features.spread, features._hypothesis
+    monkeypatch.setattr(features, "spread", lambda p: spread(p) * (
+        off if p is tgt.points else 1.0))
+
+    def near_truth_only(source, target, tgt_f, s, *rest):
+        if abs(np.log(s / 1.4)) > 0.02:
+            return None, f"scale {s:.3g}: made to fail"
+        return hypothesis(source, target, tgt_f, s, *rest)
+
+    monkeypatch.setattr(features, "_hypothesis", near_truth_only)
+    g = features.global_start(src, tgt, _config())
+    tried = [s for s, _ in g.hypotheses]
+    prior = 1.4 * off
+    np.testing.assert_allclose(tried[:5], features.scale_hypotheses(
+        prior, features.SCALE_HYPOTHESES, features.SCALE_FACTOR), rtol=0.01)
+    np.testing.assert_allclose(tried[5:7], [prior * off, 1.4], rtol=0.01)
+    assert meshes.pose_errors(g.estimate, truth, EXTENT)[0] < 1.0
+    assert features._half_steps(2) == [0.5, -0.5, 1.5, -1.5]
+
+
 def test_unrelated_clouds_fail_with_the_reason(clouds):
     """Matches that agree on nothing: no start, and the error says why."""
     rng = np.random.default_rng(4)
