@@ -101,12 +101,18 @@ def spread(points: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((points - c) ** 2, axis=1))))
 
 
-def scale_hypotheses(prior: float, count: int, factor: float
-                     ) -> List[float]:
-    """Return prior * factor^k, k = 0, 1, -1, 2, -2, ... (|k| <= count)."""
-    out = [prior]
+def scale_hypotheses(prior: float, count: int, factor: float,
+                     half: bool = False) -> List[float]:
+    """
+    Return prior * factor^k, nearest first: k = 0, 1, -1, ..., -count.
+
+    With ``half``, the steps between those: k = 1/2, -1/2, ...,
+    -(count - 1/2).
+    """
+    out = [] if half else [prior]
     for k in range(1, count + 1):
-        out += [prior * factor ** k, prior / factor ** k]
+        e = k - 0.5 * half
+        out += [prior * factor ** e, prior / factor ** e]
     return out
 
 
@@ -137,8 +143,9 @@ def global_start(source: Cloud, target: Cloud,
     the search stops at a hypothesis that its own estimate
     confirms with three times the chance clique.  The fittest wins.  When
     no set stands (none above chance, no weaker one confirmed by its fit:
-    ``_confirmed``), the same search runs on the half steps between the
-    hypotheses before the start gives up.
+    ``_confirmed``), the search runs again with features at the
+    registration's voxel, then on the half steps between the hypotheses
+    at both voxels, before the start gives up.
 
     :param source: the (preprocessed) source cloud.
     :param target: the (preprocessed) target cloud.
@@ -148,39 +155,47 @@ def global_start(source: Cloud, target: Cloud,
         consistent set of matches at any scale hypothesis.
     """
     cfg = config or RegistrationConfig()
+    t0 = time.perf_counter()
     voxel = feature_voxel(cfg, target)
-    try:
-        return _global_start_at(source, target, cfg, voxel)
-    except GlobalStartError:
-        if voxel <= cfg.preprocess.voxel_size:
-            raise
     # a cloud too sparse or too small for the coarse features: the
     # registration's voxel, as fine as the clouds were prepared at
-    return _global_start_at(source, target, cfg, cfg.preprocess.voxel_size)
+    voxels = [voxel] + [cfg.preprocess.voxel_size] * (
+        voxel > cfg.preprocess.voxel_size)
+    prior = spread(target.points) / max(spread(source.points), 1e-300)
+    queues = [[1.0]]
+    if cfg.estimation.model == "similarity":
+        # then the grid's half steps: features 10 % off the scale rarely
+        # match well enough, and a fragment's spread ratio to the whole
+        # misses the scale by 20-40 %, often between two hypotheses
+        queues = [scale_hypotheses(prior, SCALE_HYPOTHESES, SCALE_FACTOR),
+                  scale_hypotheses(prior, SCALE_HYPOTHESES, SCALE_FACTOR,
+                                   half=True)]
+    targets: Dict[float, Features] = {}
+    for queue in queues:
+        for v in voxels:
+            try:
+                out = _global_start_at(source, target, cfg, v, queue,
+                                       targets)
+            except GlobalStartError as err:
+                failure = err
+                continue
+            out.timing["total"] = time.perf_counter() - t0
+            return out
+    raise failure
 
 
 def _global_start_at(source: Cloud, target: Cloud, cfg: RegistrationConfig,
-                     voxel: float) -> GlobalStart:
-    """Return global_start's result with features at ``voxel``."""
+                     voxel: float, queue: List[float],
+                     targets: Dict[float, Features]) -> GlobalStart:
+    """Return global_start's result from ``queue``, features at ``voxel``."""
     t0 = time.perf_counter()
-    tgt_f = _features(target, voxel, "target")
-    prior = spread(target.points) / max(spread(source.points), 1e-300)
-    if cfg.estimation.model == "similarity":
-        queue = scale_hypotheses(prior, SCALE_HYPOTHESES, SCALE_FACTOR)
-    else:
-        queue = [1.0]
+    if voxel not in targets:
+        targets[voxel] = _features(target, voxel, "target")
     out = GlobalStart(SimilarityEstimate(), matches=np.zeros((0, 2), int),
                       inliers=np.zeros(0, bool),
                       timing={"target_features": time.perf_counter() - t0})
-    search = _Search(source, target, tgt_f, voxel, cfg, out)
+    search = _Search(source, target, targets[voxel], voxel, cfg, out)
     best = search.run(queue)
-    if best is None and len(queue) > 1:
-        # the grid's half steps: features 10 % off the scale rarely match
-        # well enough, and a fragment's spread ratio to the whole misses
-        # the scale by 20-40 %, often between two hypotheses
-        best = search.run([prior * SCALE_FACTOR ** k for k in
-                           _half_steps(SCALE_HYPOTHESES)])
-    out.timing["total"] = time.perf_counter() - t0
     if best is None:
         raise GlobalStartError(
             f"global start failed: no scale hypothesis "
@@ -190,11 +205,6 @@ def _global_start_at(source: Cloud, target: Cloud, cfg: RegistrationConfig,
     out.estimate, out.matches = best.estimate, best.pairs
     out.inliers = best.estimate.inliers
     return out
-
-
-def _half_steps(count: int) -> List[float]:
-    """Return 1/2, -1/2, 3/2, -3/2, ... (|k| < count): between the grid's."""
-    return [sign * (k + 0.5) for k in range(count) for sign in (1, -1)]
 
 
 class _Search:

@@ -86,9 +86,11 @@ def test_feature_voxel_is_a_50th_of_the_extent(clouds):
 
 
 def test_scale_hypotheses_and_spread():
-    """Hypotheses prior * factor^k, nearest first; spread: RMS radius."""
+    """Hypotheses prior * factor^k, nearest first, or the half steps."""
     assert features.scale_hypotheses(2.0, 2, 2.0) == [2.0, 4.0, 1.0, 8.0,
                                                       0.5]
+    np.testing.assert_allclose(features.scale_hypotheses(
+        2.0, 2, 4.0, half=True), [4.0, 1.0, 16.0, 0.25])
     pts = np.array([[1.0, 0, 0], [-1.0, 0, 0]])
     assert features.spread(pts) == pytest.approx(1.0)
 
@@ -160,7 +162,7 @@ def test_a_weak_set_stands_only_when_its_fit_confirms_it(clouds,
 
 def test_half_steps_follow_when_the_grid_gives_no_start(clouds,
                                                         monkeypatch):
-    """Prior 1.25^0.5 off and only s within 2 % matches: the half step."""
+    """Prior 1.25^0.5 off, only s within 2 % matches: the grid fails."""
     truth = SimilarityEstimate(rotation=so3.exp([0.0, 2.5, 0.5]),
                                translation=np.array([0.3, -0.1, 0.05]),
                                scale=1.4)
@@ -178,13 +180,9 @@ def test_half_steps_follow_when_the_grid_gives_no_start(clouds,
 
     monkeypatch.setattr(features, "_hypothesis", near_truth_only)
     g = features.global_start(src, tgt, _config())
-    tried = [s for s, _ in g.hypotheses]
-    prior = 1.4 * off
-    np.testing.assert_allclose(tried[:5], features.scale_hypotheses(
-        prior, features.SCALE_HYPOTHESES, features.SCALE_FACTOR), rtol=0.01)
-    np.testing.assert_allclose(tried[5:7], [prior * off, 1.4], rtol=0.01)
+    tried = [s for s, _ in g.hypotheses]     # of the search that found it
+    np.testing.assert_allclose(tried, [1.4 * off ** 2, 1.4], rtol=0.01)
     assert meshes.pose_errors(g.estimate, truth, EXTENT)[0] < 1.0
-    assert features._half_steps(2) == [0.5, -0.5, 1.5, -1.5]
 
 
 def test_unrelated_clouds_fail_with_the_reason(clouds):
