@@ -150,7 +150,8 @@ class LoopState:
 
 
 def associate_and_estimate(prob, current, max_distance, max_iterations,
-                           gated=False, confirm=2) -> LoopState:
+                           gated=False, confirm=2,
+                           drift=True) -> LoopState:
     """
     Alternate symmetric nearest-neighbour pairs, gating and one LM step.
 
@@ -158,7 +159,11 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
     residual down to ``DISTANCE_FLOOR`` voxels.  The first association is
     not gated unless ``gated`` (``current`` then carries sigma_hat).  Stops
     when the pair set and the estimate stop changing (or the estimate
-    ``confirm`` times in a row).
+    ``confirm`` times in a row).  With ``drift``, those small steps must
+    also add up to a small change: a steady creep of steps each within a
+    standard deviation (the edge pairs of a partial overlap pulling it
+    along a wall) is not a fixed point, and runs on to the iteration
+    limit, which the verdict and the global fallback see.
     """
     cfg, timing = prob.cfg, prob.timing
     floor = DISTANCE_FLOOR * prob.voxel
@@ -187,8 +192,7 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
                        prob.tgt_cov, cfg, *_best_start(current, pairs, cfg),
                        prob.absolute, 1, statistics=False, pairs=(si, ti))
         timing["estimation"] += time.perf_counter() - t0
-        change = _change(est, current)
-        within = _in_sd(est, current) <= PRECISION_TOLERANCE
+        state_before = current
         same = prev is not None and _same_pairs(prev, pairs)
         prev = pairs
         # The next estimate: Anderson's extrapolation of the plain steps
@@ -198,15 +202,16 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
         max_distance = float(np.clip(3.0 * rms, floor, max_distance))
         state = LoopState(est, pairs, iteration, False,
                           "outer iteration limit", max_distance)
-        small = within or (change[0] <= ROTATION_TOLERANCE
-                           and change[1] <= TRANSLATION_TOLERANCE * prob.voxel
-                           and change[2] <= SCALE_TOLERANCE)
+        small = _small(est, state_before, prob.voxel)
         stable = stable + 1 if small else 0
+        if stable == 1:
+            anchor = state_before
         if small and same:
             state.converged, state.reason = True, ("pairs and estimate "
                                                    "unchanged")
             break
-        if stable >= confirm:
+        if stable >= confirm and (not drift
+                                  or _small(est, anchor, prob.voxel)):
             state.converged, state.reason = True, (
                 "estimate unchanged (pair set still changes at the gate "
                 "boundary)")
@@ -273,6 +278,16 @@ def _change(a: SimilarityEstimate, b: SimilarityEstimate):
     return (float(so3.angle(a.rotation @ b.rotation.T)),
             float(np.linalg.norm(a.translation - b.translation)),
             abs(a.scale - b.scale))
+
+
+def _small(est: SimilarityEstimate, previous: SimilarityEstimate,
+           voxel: float) -> bool:
+    """Whether the change from ``previous`` is within the loop's tolerances."""
+    change = _change(est, previous)
+    return _in_sd(est, previous) <= PRECISION_TOLERANCE or (
+        change[0] <= ROTATION_TOLERANCE
+        and change[1] <= TRANSLATION_TOLERANCE * voxel
+        and change[2] <= SCALE_TOLERANCE)
 
 
 def _in_sd(est: SimilarityEstimate, previous: SimilarityEstimate) -> float:

@@ -189,8 +189,11 @@ def align_to_map(scan: Cloud, lmap: LocalMap, guess: SimilarityEstimate,
         max_distance = first.max_distance
         for key, value in coarse.timing.items():
             prob.timing[key] += value
+    # drift=False: the map's loop keeps its rule until bench_odometry has
+    # measured the drift test on drives
     state = loop.associate_and_estimate(prob, start, max_distance,
-                                        max(1, MAX_ITERATIONS - used), gated)
+                                        max(1, MAX_ITERATIONS - used), gated,
+                                        drift=False)
     final = loop.estimate_on(prob, state.pairs, state.estimate)
     return Alignment(prob, state, final, guess,
                      dict(prob.timing, loop=time.perf_counter() - t0))
