@@ -171,11 +171,12 @@ def global_start(source: Cloud, target: Cloud,
                   scale_hypotheses(prior, SCALE_HYPOTHESES, SCALE_FACTOR,
                                    half=True)]
     targets: Dict[float, Features] = {}
+    fit = _Fitness(source, target, 2.0 * cfg.preprocess.voxel_size)  # 1 tree
     for queue in queues:
         for v in voxels:
             try:
                 out = _global_start_at(source, target, cfg, v, queue,
-                                       targets)
+                                       targets, fit)
             except GlobalStartError as err:
                 failure = err
                 continue
@@ -186,7 +187,7 @@ def global_start(source: Cloud, target: Cloud,
 
 def _global_start_at(source: Cloud, target: Cloud, cfg: RegistrationConfig,
                      voxel: float, queue: List[float],
-                     targets: Dict[float, Features]) -> GlobalStart:
+                     targets: Dict[float, Features], fit) -> GlobalStart:
     """Return global_start's result from ``queue``, features at ``voxel``."""
     t0 = time.perf_counter()
     if voxel not in targets:
@@ -194,7 +195,7 @@ def _global_start_at(source: Cloud, target: Cloud, cfg: RegistrationConfig,
     out = GlobalStart(SimilarityEstimate(), matches=np.zeros((0, 2), int),
                       inliers=np.zeros(0, bool),
                       timing={"target_features": time.perf_counter() - t0})
-    search = _Search(source, target, targets[voxel], voxel, cfg, out)
+    search = _Search(source, target, targets[voxel], voxel, cfg, out, fit)
     best = search.run(queue)
     if best is None:
         raise GlobalStartError(
@@ -210,10 +211,9 @@ def _global_start_at(source: Cloud, target: Cloud, cfg: RegistrationConfig,
 class _Search:
     """The scale hypotheses tried so far, the sets they gave, the choice."""
 
-    def __init__(self, source, target, tgt_f, voxel, cfg, out):
+    def __init__(self, source, target, tgt_f, voxel, cfg, out, fit):
         self.source, self.target, self.tgt_f = source, target, tgt_f
-        self.voxel, self.cfg, self.out = voxel, cfg, out
-        self.fit = _Fitness(source, target, 2.0 * cfg.preprocess.voxel_size)
+        self.voxel, self.cfg, self.out, self.fit = voxel, cfg, out, fit
         self.tried: List[float] = []
         self.why = "no scale hypothesis was tried"
 
