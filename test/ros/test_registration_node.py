@@ -91,6 +91,27 @@ class Harness:
             time.sleep(0.02)
         assert len(self.got[key]) >= count, (key, len(self.got[key]))
 
+    def wait_outputs(self, count):
+        """Wait for ``count`` transforms, poses and scales (three topics)."""
+        for key in ("transform", "pose", "scale"):
+            self.wait_for(key, count)
+
+    def wait_status(self, key, value=None, timeout=10.0):
+        """
+        The newest /diagnostics status holding ``key`` (equal to ``value``).
+
+        A pair's status goes out after its transform, on its own topic, so
+        it may arrive after the outputs a test waited for.
+        """
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for d in reversed(self.got["diag"]):
+                values = messages.status_values(d)
+                if key in values and value in (None, values[key]):
+                    return d, values
+            time.sleep(0.02)
+        raise AssertionError(f"no status with {key}={value} on /diagnostics")
+
     def close(self):
         """Shut down; the node's worker must be gone afterwards."""
         self.node.wait_ready(60)     # a worker still warming up is left
@@ -157,7 +178,7 @@ def test_pair_mode_outputs_match_truth_within_reported_uncertainty(harness):
     stamp = 1_700_000_000_250_000_000
     h.pubs["target/points"].publish(_msg(tgt, stamp + 1_000_000))
     h.pubs["source/points"].publish(_msg(src, stamp))
-    h.wait_for("scale", 1)
+    h.wait_outputs(1)
     tr, pose, scale = h.got["transform"][0], h.got["pose"][0], \
         h.got["scale"][0]
     for m in (tr, pose, scale):
@@ -170,10 +191,10 @@ def test_pair_mode_outputs_match_truth_within_reported_uncertainty(harness):
     cov6 = np.asarray(pose.pose.covariance).reshape(6, 6)
     assert err @ np.linalg.solve(cov6, err) < chi2.ppf(0.999, 6)
     assert scale.vector.x == scale.vector.y == scale.vector.z
-    values = messages.status_values(h.got["diag"][-1])
+    diag, values = h.wait_status("scale_sd")
     s_sd = float(values["scale_sd"])
     assert abs(scale.vector.x - truth.scale) < 4 * s_sd
-    assert messages.status_level(h.got["diag"][-1]) == messages.OK
+    assert messages.status_level(diag) == messages.OK
     for key in ("cost_J", "sigma_hat", "inliers", "outer_iterations",
                 "latency_ms", "pairs_dropped_by_worker",
                 "clouds_unpaired_dropped"):
@@ -190,7 +211,7 @@ def test_pair_mode_lidar_scans_with_kiss_icp_correspondences(harness):
     h.wait_matched(["source/points", "target/points"])
     h.pubs["source/points"].publish(_msg(src, 5_000_000_000))
     h.pubs["target/points"].publish(_msg(tgt, 5_020_000_000))   # 20 ms slop
-    h.wait_for("scale", 1)
+    h.wait_outputs(1)
     est = _estimate(h)
     assert so3.angle(est.rotation @ truth.rotation.T) < 5e-3
     assert np.linalg.norm(est.translation - truth.translation) < 0.1
@@ -254,12 +275,7 @@ def test_bad_messages_interleaved_with_good_ones(harness):
     h.pubs["target/points"].publish(_msg(tgt, 8_000_000_000))
     h.wait_for("transform", 1)
     assert h.got["transform"][0].header.stamp.sec == 8
-    # the pair's status is published after its transform: wait for it
-    end = time.monotonic() + 10
-    while time.monotonic() < end and messages.status_values(
-            h.got["diag"][-1]).get("pairs_registered") != "1":
-        time.sleep(0.02)
-    values = messages.status_values(h.got["diag"][-1])
+    _, values = h.wait_status("pairs_registered", "1")
     assert values["pairs_failed"] == "1" and values["pairs_registered"] == "1"
 
 
