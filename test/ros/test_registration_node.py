@@ -98,7 +98,7 @@ class Harness:
 
     def wait_status(self, key, value=None, timeout=10.0):
         """
-        The newest /diagnostics status holding ``key`` (equal to ``value``).
+        Return (message, values) of the newest status with ``key`` (= value).
 
         A pair's status goes out after its transform, on its own topic, so
         it may arrive after the outputs a test waited for.
