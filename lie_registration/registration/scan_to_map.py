@@ -189,9 +189,9 @@ def align_to_map(scan: Cloud, lmap: LocalMap, guess: SimilarityEstimate,
         max_distance = first.max_distance
         for key, value in coarse.timing.items():
             prob.timing[key] += value
-    # drift=False, the per-step rule: with the drift test bench_odometry
-    # --quick gave the same drift (64-beam 0.063 %, 16-beam 0.495 -> 0.478
-    # %), step errors 0.15-0.2 mm larger, the 16-beam pose d2 6.5 -> 7.5
+    # drift=False, the per-step rule: with the drift test, bench_odometry
+    # --quick gave the same drift (64-beam 0.063 %; 16-beam 0.495 %, then
+    # 0.478 %), step errors 0.15-0.2 mm larger, 16-beam pose d2 6.5 -> 7.5
     state = loop.associate_and_estimate(prob, start, max_distance,
                                         max(1, MAX_ITERATIONS - used), gated,
                                         drift=False)
