@@ -238,22 +238,22 @@ class _Search:
             self.out.hypotheses.append((s, 0 if h is None else h.inliers))
             if h is None:
                 continue
-            hint = abs(np.log(h.estimate.scale / s)) > 0.03
-            if h.inliers < max(MIN_INLIERS, ABOVE_CHANCE * h.chance) \
-                    or h.estimate.degenerate:
+            usable = not h.estimate.degenerate
+            strong = usable and h.inliers >= max(MIN_INLIERS,
+                                                 ABOVE_CHANCE * h.chance)
+            if strong:
+                h.fitness = self.fit(h.estimate)
+                found.append(h)
+            else:
                 self.why = (f"scale {s:.3g}: {h.inliers} consistent "
                             f"matches, chance {h.chance:.1f}")
-                if h.inliers >= max(MIN_INLIERS, FOLLOW * h.chance) and \
-                        not h.estimate.degenerate:
-                    weak.append(h)
-                    if hint:
-                        queue.insert(0, h.estimate.scale)
-                continue
-            h.fitness = self.fit(h.estimate)
-            found.append(h)
-            if hint:
+                if not (usable and h.inliers >= max(MIN_INLIERS,
+                                                    FOLLOW * h.chance)):
+                    continue
+                weak.append(h)
+            if abs(np.log(h.estimate.scale / s)) > 0.03:
                 queue.insert(0, h.estimate.scale)     # follow its scale
-            elif h.inliers >= 3.0 * h.chance:
+            elif strong and h.inliers >= 3.0 * h.chance:
                 break                                 # confirmed, clearly
         model = self.cfg.estimation.model
         if found:

@@ -192,9 +192,12 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
                        prob.tgt_cov, cfg, *_best_start(current, pairs, cfg),
                        prob.absolute, 1, statistics=False, pairs=(si, ti))
         timing["estimation"] += time.perf_counter() - t0
-        state_before = current
         same = prev is not None and _same_pairs(prev, pairs)
         prev = pairs
+        small = _small(est, current, prob.voxel)
+        stable = stable + 1 if small else 0
+        if stable == 1:
+            anchor = current          # where the run of small steps began
         # The next estimate: Anderson's extrapolation of the plain steps
         # (anderson.py), the plain step where it is refused.
         current = accel.step(current, est) or est
@@ -202,10 +205,6 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
         max_distance = float(np.clip(3.0 * rms, floor, max_distance))
         state = LoopState(est, pairs, iteration, False,
                           "outer iteration limit", max_distance)
-        small = _small(est, state_before, prob.voxel)
-        stable = stable + 1 if small else 0
-        if stable == 1:
-            anchor = state_before
         if small and same:
             state.converged, state.reason = True, ("pairs and estimate "
                                                    "unchanged")
