@@ -30,6 +30,14 @@ class Features:
     descriptors: np.ndarray   # (M, 33)
     voxel: float
 
+    def match_covariances(self, idx: np.ndarray, sigma: float
+                          ) -> np.ndarray:
+        """Return centroids' covariances (absolute) plus sigma^2 I of a match."""
+        out = np.broadcast_to(np.eye(3) * sigma ** 2, (len(idx), 3, 3)).copy()
+        if self.covariances is not None:
+            out += self.covariances[idx]
+        return out
+
 
 def fpfh(cloud: Cloud, voxel: float, normal_radius: float,
          feature_radius: float, max_nn: int = 100) -> Features:

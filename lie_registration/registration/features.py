@@ -13,9 +13,10 @@ A global start without an initial guess, scale included: FPFH matches.
    clouds.  The hypotheses are ``s0 * SCALE_FACTOR^k``, ``k = 0, +-1,
    ..., +-SCALE_HYPOTHESES``, nearest first, with ``s0`` the ratio of the
    clouds' RMS spreads about their centroids (exact for two views of one whole
-   object, rough for scans), and, if none of those gives a start, the
-   half steps between them, ``s0 * SCALE_FACTOR^(k + 1/2)``; model
-   "rigid" / "rotation": s = 1 only;
+   object, rough for scans), and, if none of those gives a start that
+   puts the source wholly on the target (``WHOLLY``), the half steps
+   between them, ``s0 * SCALE_FACTOR^(k + 1/2)``; model "rigid" /
+   "rotation": s = 1 only;
 2. matches (descriptors.py): nearest neighbours in feature space, kept
    when mutual (``MUTUAL``) and when the nearest is clearly nearer than the
    second (Lowe's ``RATIO``), at most ``MAX_MATCHES`` by that ratio;
@@ -26,9 +27,10 @@ A global start without an initial guess, scale included: FPFH matches.
    out, their scale being unknown);
 4. among the hypotheses whose consistent set is clearly above chance, the
    one under which most source points land on the target wins (the
-   search and its stopping rule: global_start's docstring);
-5. ``refine``: trimmed ICP on the feature centroids, pair distance from 3
-   feature voxels down to one.
+   search and its stopping rule: global_start's docstring; the fit:
+   start_fit.py);
+5. ``refine`` (start_fit.py): trimmed ICP on the feature centroids, pair
+   distance from 3 feature voxels down to one.
 
 The result is a start for the local ML registration (pipeline.py), not
 the final estimate.  Points whose FPFH cannot be computed (no neighbour
@@ -37,22 +39,20 @@ within the radius: all-zero histograms) are left out; fewer than
 trustworthy consistent set raise GlobalStartError with the reason.
 """
 
-import copy
 import time
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Tuple
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from lie_registration.errors import LieRegistrationError
 from lie_registration.clouds.cloud import Cloud
 from lie_registration.estimation.checks import EstimationInputError
 from lie_registration.estimation.estimate import SimilarityEstimate
-from lie_registration.estimation.similarity import estimate_similarity
 from lie_registration.registration import defaults
 from lie_registration.registration.config import RegistrationConfig
 from lie_registration.registration.descriptors import Features, fpfh, match
+from lie_registration.registration.start_fit import Fitness, refine
 
 MIN_FEATURES = 10        # usable FPFH points needed in each cloud
 MIN_INLIERS = 6          # below this, a consistent set proves little
@@ -72,6 +72,14 @@ FOLLOW = 1.5
 # of a room against the whole room, right starts reached 0.70-1.0 and
 # wrong ones (the fragment turned onto the other end) at most 0.82.
 CONFIRMED = 0.9
+# A start found on the grid of scale hypotheses that puts less than this
+# of the source on the target, refined, gives way to one of the half steps
+# that puts more (global_start): on the room third, a start turned onto
+# another corner at a scale between the grid's fitted 0.75 and the right
+# one of the half steps 0.996; on two fragments of a room, whose true pose
+# fits 0.83, starts slid along a wall reached 0.9 (0.95 and 0.98 kept all
+# the fragments' runs on three sequences of motions, 0.9 lost 6 of 30).
+WHOLLY = 0.98
 # The steps' settings (module docstring; radii and sigma in voxels).
 NORMAL_RADIUS, FEATURE_RADIUS, MAX_NEIGHBOURS = 2.0, 5.0, 100
 # MATCH_SIGMA: the other grid's voxel centroid lies anywhere in a voxel,
@@ -145,7 +153,12 @@ def global_start(source: Cloud, target: Cloud,
     no set stands (none above chance, no weaker one confirmed by its fit:
     ``_confirmed``), the search runs again with features at the
     registration's voxel, then on the half steps between the hypotheses
-    at both voxels, before the start gives up.
+    at both voxels, before the start gives up.  A start that stands but,
+    refined, puts less than WHOLLY of the source on the target is not
+    final: the half steps are searched at its voxel too, and their start
+    wins if it puts at least WHOLLY there (a fragment whose scale lies
+    between two hypotheses, turned onto a part of the scene it resembles
+    at the wrong one); else the first stands.
 
     :param source: the (preprocessed) source cloud.
     :param target: the (preprocessed) target cloud.
@@ -171,9 +184,12 @@ def global_start(source: Cloud, target: Cloud,
                   scale_hypotheses(prior, SCALE_HYPOTHESES, SCALE_FACTOR,
                                    half=True)]
     targets: Dict[float, Features] = {}
-    fit = _Fitness(source, target, 2.0 * cfg.preprocess.voxel_size)  # 1 tree
+    fit = Fitness(source, target, 2.0 * cfg.preprocess.voxel_size)  # 1 tree
+    first = None                    # (start, its voxel)
     for queue in queues:
         for v in voxels:
+            if first is not None and v != first[1]:
+                continue            # the half steps at the start's voxel
             try:
                 out = _global_start_at(source, target, cfg, v, queue,
                                        targets, fit)
@@ -181,8 +197,12 @@ def global_start(source: Cloud, target: Cloud,
                 failure = err
                 continue
             out.timing["total"] = time.perf_counter() - t0
-            return out
-    raise failure
+            if fit(out.estimate) >= WHOLLY:
+                return out
+            first = first or (out, v)
+    if first is None:
+        raise failure
+    return first[0]
 
 
 def _global_start_at(source: Cloud, target: Cloud, cfg: RegistrationConfig,
@@ -296,44 +316,6 @@ def feature_voxel(cfg: RegistrationConfig, target: Cloud) -> float:
                defaults.extent(target.points) / FEATURE_ACROSS)
 
 
-def refine(est: SimilarityEstimate, source: Cloud, target: Cloud,
-           voxel: float, model: str, rounds: int = 10) -> SimilarityEstimate:
-    """
-    Tighten a start by trimmed ICP on the feature voxel centroids.
-
-    Nearest target centroid of each mapped source centroid within a
-    distance that starts at 3 feature voxels and shrinks by 0.7 per round
-    down to one voxel; ML (isotropic) on those pairs.  Pairs beyond the
-    distance are left out, so the parts outside a partial overlap do not
-    pull (the robust start is good to a few degrees on the room fragment;
-    this brings it to a fraction of one, which the local stage then
-    keeps).  Returns ``est`` unchanged when too few pairs form.
-    """
-    src, _ = source.voxel_downsample(voxel, "mean", return_index=True)
-    tgt, _ = target.voxel_downsample(voxel, "mean", return_index=True)
-    tree = cKDTree(tgt.points)
-    limit = 3.0 * voxel
-    current = est
-    for _ in range(rounds):
-        d, j = tree.query(current.apply(src.points), k=1,
-                          distance_upper_bound=limit)
-        ok = np.isfinite(d)
-        if ok.sum() < MIN_FEATURES:
-            break
-        try:
-            current = estimate_similarity(src.points[ok], tgt.points[j[ok]],
-                                          model=model, initial=current,
-                                          max_iterations=20,
-                                          statistics=False)
-        except EstimationInputError:
-            break
-        limit = max(voxel, 0.7 * limit)
-    out = copy.copy(est)
-    out.rotation, out.translation = current.rotation, current.translation
-    out.scale = current.scale
-    return out
-
-
 def _hypothesis(source, target, tgt_f, s, voxel, cfg, why):
     """Features at scale s, matches, robust estimate; (None, why) if none."""
     # numba loads with robust.py: not at pipeline import (start-up time)
@@ -349,33 +331,14 @@ def _hypothesis(source, target, tgt_f, s, voxel, cfg, why):
     try:
         est, rep = robust_estimate(
             src_f.points[a], tgt_f.points[b],
-            _match_covs(src_f, a, MATCH_SIGMA * voxel / s),
-            _match_covs(tgt_f, b, MATCH_SIGMA * voxel),
+            src_f.match_covariances(a, MATCH_SIGMA * voxel / s),
+            tgt_f.match_covariances(b, MATCH_SIGMA * voxel),
             model=cfg.estimation.model)
     except EstimationInputError as err:
         return None, f"scale {s:.3g}: {err}"
     return _Hypothesis(s, est, int(est.inliers.sum()), rep.chance,
                        np.stack([src_f.index[a], tgt_f.index[b]], axis=1)
                        ), why
-
-
-class _Fitness:
-    """Fraction of (a sample of) source points near the target under S."""
-
-    def __init__(self, source: Cloud, target: Cloud, distance: float,
-                 sample: int = 3000):
-        step = max(1, len(source) // sample)
-        self.points = source.points[::step]
-        self.target = target.points
-        self.distance = distance
-        self._tree = None
-
-    def __call__(self, est: SimilarityEstimate) -> float:
-        if self._tree is None:
-            self._tree = cKDTree(self.target)
-        d, _ = self._tree.query(est.apply(self.points), k=1,
-                                distance_upper_bound=self.distance)
-        return float(np.mean(np.isfinite(d)))
 
 
 def _features(cloud: Cloud, voxel: float, name: str) -> Features:
@@ -388,12 +351,3 @@ def _features(cloud: Cloud, voxel: float, name: str) -> Features:
             f"voxels); at least {MIN_FEATURES} are needed: the cloud is "
             "too sparse for the feature voxel")
     return feats
-
-
-def _match_covs(feats: Features, idx: np.ndarray, sigma: float
-                ) -> np.ndarray:
-    """Centroid covariances (absolute ones) plus the match offset sigma^2 I."""
-    out = np.broadcast_to(np.eye(3) * sigma ** 2, (len(idx), 3, 3)).copy()
-    if feats.covariances is not None:
-        out += feats.covariances[idx]
-    return out

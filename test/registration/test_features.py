@@ -160,18 +160,29 @@ def test_a_weak_set_stands_only_when_its_fit_confirms_it(clouds,
         features.global_start(src, tgt, _config("rigid"))
 
 
-def test_half_steps_follow_when_the_grid_gives_no_start(clouds,
-                                                        monkeypatch):
-    """Prior 1.25^0.5 off, only s within 2 % matches: the grid fails."""
+def _between_hypotheses(clouds, monkeypatch):
+    """
+    Return (truth, source, target) at s = 1.4, the prior a half step off.
+
+    The target's spread is read SCALE_FACTOR^0.5 too large, so the grid of
+    hypotheses misses 1.4 and its half steps hold it.
+    """
     truth = SimilarityEstimate(rotation=so3.exp([0.0, 2.5, 0.5]),
                                translation=np.array([0.3, -0.1, 0.05]),
                                scale=1.4)
     src, _ = preprocess(clouds[0], _config())
     tgt, _ = preprocess(clouds[1].transformed(truth), _config())
-    off = np.sqrt(features.SCALE_FACTOR)
-    spread, hypothesis = features.spread, features._hypothesis
+    spread = features.spread
     monkeypatch.setattr(features, "spread", lambda p: spread(p) * (
-        off if p is tgt.points else 1.0))
+        np.sqrt(features.SCALE_FACTOR) if p is tgt.points else 1.0))
+    return truth, src, tgt
+
+
+def test_half_steps_follow_when_the_grid_gives_no_start(clouds,
+                                                        monkeypatch):
+    """Prior 1.25^0.5 off, only s within 2 % matches: the grid fails."""
+    truth, src, tgt = _between_hypotheses(clouds, monkeypatch)
+    hypothesis = features._hypothesis
 
     def near_truth_only(source, target, tgt_f, s, *rest):
         if abs(np.log(s / 1.4)) > 0.02:
@@ -181,8 +192,45 @@ def test_half_steps_follow_when_the_grid_gives_no_start(clouds,
     monkeypatch.setattr(features, "_hypothesis", near_truth_only)
     g = features.global_start(src, tgt, _config())
     tried = [s for s, _ in g.hypotheses]     # of the search that found it
-    np.testing.assert_allclose(tried, [1.4 * off ** 2, 1.4], rtol=0.01)
+    np.testing.assert_allclose(tried, [1.4 * features.SCALE_FACTOR, 1.4],
+                               rtol=0.01)
     assert meshes.pose_errors(g.estimate, truth, EXTENT)[0] < 1.0
+
+
+def test_a_start_partly_off_the_target_gives_way_to_one_wholly_on_it(
+        clouds, monkeypatch):
+    """The grid's start puts part of the source off the target: half steps."""
+    truth, src, tgt = _between_hypotheses(clouds, monkeypatch)
+    hypothesis = features._hypothesis
+    turn = so3.exp([0.0, 0.0, 2.1])
+
+    def grid_turned(source, target, tgt_f, s, *rest):
+        # On the grid (1.4 off by a half step) a strong set whose pose is
+        # turned; on the half steps the true one near 1.4, nothing else.
+        h, why = hypothesis(source, target, tgt_f, 1.4, *rest)
+        near = abs(np.log(s / 1.4)) < 0.02
+        if h is None or (not near and s not in grid):
+            return None, f"scale {s:.3g}: made to fail"
+        if not near:
+            h.estimate.rotation = h.estimate.rotation @ turn
+            h.estimate.scale = s
+        return h, why
+
+    grid = features.scale_hypotheses(    # what global_start will try
+        features.spread(tgt.points) / features.spread(src.points),
+        features.SCALE_HYPOTHESES, features.SCALE_FACTOR)
+    monkeypatch.setattr(features, "_hypothesis", grid_turned)
+    fit = features.Fitness(src, tgt, 2.0 * _config().preprocess.voxel_size)
+    g = features.global_start(src, tgt, _config())
+    assert meshes.pose_errors(g.estimate, truth, EXTENT)[0] < 1.0
+    assert fit(g.estimate) >= features.WHOLLY
+    assert g.hypotheses[-1][0] == pytest.approx(1.4, rel=0.01)
+    # No start can be wholly on the target: the grid's, the first, stands.
+    monkeypatch.setattr(features, "WHOLLY", 1.01)
+    first = features.global_start(src, tgt, _config())
+    assert meshes.pose_errors(first.estimate, truth, EXTENT)[0] > 20.0
+    assert fit(first.estimate) < fit(g.estimate)
+    assert first.hypotheses[0][0] == pytest.approx(grid[0], rel=1e-9)
 
 
 def test_unrelated_clouds_fail_with_the_reason(clouds):
