@@ -26,11 +26,13 @@ The stage budget: the median seconds of each stage of
 ``RegistrationResult.timing`` and its share of the total, per case, with
 the uncertainty's sampling terms (``sampling_terms``, a part of it).
 ``--before FILE`` prints the stage budget of an earlier run (its JSON)
-beside this one's.  ``--curve``: the error against the number of points
-the ML stage sees, registering the KITTI pair and the 64-beam pair at a
-range of voxels (what the derived voxel trades).  Writes
-benchmarks/results/bench_speed.json and publishes the tables to
-docs/speed.md and benchmarks/RESULTS.md (harness.report).
+beside this one's.  Writes benchmarks/results/bench_speed.json and
+publishes the tables to docs/speed.md and benchmarks/RESULTS.md
+(harness.report).  ``--curve`` instead: the error against the number of
+points the ML stage sees, registering the KITTI pair and the 64-beam pair
+at a range of voxels (what the derived voxel trades), as a section of its
+own (results/bench_speed_curve.json), which the run without it leaves as
+it is.
 """
 
 import json
@@ -224,9 +226,17 @@ def main(argv=None) -> int:
     p.add_argument("--before", help="an earlier bench_speed.json whose "
                    "stage budget to print beside this one's")
     p.add_argument("--curve", action="store_true",
-                   help="also the error against the ML stage's points")
+                   help="instead: the error against the ML stage's points")
     args = p.parse_args(argv)
     repeats = 3 if args.quick else args.repeats
+    if args.curve:
+        rows = curve(VOXELS, repeats)
+        harness.report("bench_speed_curve", args, {"curve": rows},
+                       f"Medians of {repeats} runs, one thread, the voxel "
+                       f"set.\n\n{curve_table(rows)}\n",
+                       "Error against the points of the ML stage", "speed.md",
+                       "bench_speed.py --curve")
+        return 0
     rows = []
     pair = harness.kitti_pair()
     if pair is not None:
@@ -247,10 +257,6 @@ def main(argv=None) -> int:
             f"{cases_table(rows)}\n\nStage budget, ms (share of the "
             f"total):\n\n{budget_table(rows, before)}\n")
     payload = {"repeats": repeats, "rows": rows}
-    if args.curve:
-        payload["curve"] = curve(VOXELS, repeats)
-        text += ("\nError against the points of the ML stage (voxel set, "
-                 f"one thread):\n\n{curve_table(payload['curve'])}\n")
     harness.report("bench_speed", args, payload, text,
                    "register() beside small_gicp, stage budget", "speed.md")
     return 0

@@ -345,12 +345,15 @@ def result_name(name: str, args) -> str:
 
 
 def report(name: str, args, payload: dict, text: str,
-           heading: Optional[str] = None, docs: Optional[str] = None) -> str:
+           heading: Optional[str] = None, docs: Optional[str] = None,
+           command: Optional[str] = None) -> str:
     """
     Print ``text``, write the JSON; publish ``text`` as section ``name``.
 
     To RESULTS.md and docs/<docs>, headed "heading (benchmarks/name.py)"
-    where new; not on --quick or --no-publish.  Returns the JSON's path.
+    where new (``command``: what follows benchmarks/ instead, for a section
+    of a script's option); not on --quick or --no-publish.  Returns the
+    JSON's path.
     """
     print(text)
     path = write_json(result_name(name, args),
@@ -358,7 +361,7 @@ def report(name: str, args, payload: dict, text: str,
     if not (args.quick or args.no_publish):
         pages = [RESULTS_MD] + ([os.path.join(ROOT, "docs", docs)]
                                 if docs else [])
-        head = f"{heading or name} (`benchmarks/{name}.py`)"
+        head = f"{heading or name} (`benchmarks/{command or name + '.py'}`)"
         for page in pages:
             publish(page, name, text, head, DOCS.get(os.path.basename(page)))
     print(f"wrote {path}")

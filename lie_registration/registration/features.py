@@ -13,9 +13,9 @@ A global start without an initial guess, scale included: FPFH matches.
    clouds.  The hypotheses are ``s0 * SCALE_FACTOR^k``, ``k = 0, +-1,
    ..., +-SCALE_HYPOTHESES``, nearest first, with ``s0`` the ratio of the
    clouds' RMS spreads about their centroids (exact for two views of one whole
-   object, rough for scans), and, if none of those gives a start that
-   puts the source wholly on the target (``WHOLLY``), the half steps
-   between them, ``s0 * SCALE_FACTOR^(k + 1/2)``; model "rigid" /
+   object, rough for scans), and, if none of those gives a clear start or
+   one that puts the source wholly on the target (``WHOLLY``), the half
+   steps between them, ``s0 * SCALE_FACTOR^(k + 1/2)``; model "rigid" /
    "rotation": s = 1 only;
 2. matches (descriptors.py): nearest neighbours in feature space, kept
    when mutual (``MUTUAL``) and when the nearest is clearly nearer than the
@@ -72,13 +72,17 @@ FOLLOW = 1.5
 # of a room against the whole room, right starts reached 0.70-1.0 and
 # wrong ones (the fragment turned onto the other end) at most 0.82.
 CONFIRMED = 0.9
-# A start found on the grid of scale hypotheses that puts less than this
-# of the source on the target, refined, gives way to one of the half steps
-# that puts more (global_start): on the room third, a start turned onto
-# another corner at a scale between the grid's fitted 0.75 and the right
-# one of the half steps 0.996; on two fragments of a room, whose true pose
-# fits 0.83, starts slid along a wall reached 0.9 (0.95 and 0.98 kept all
-# the fragments' runs on three sequences of motions, 0.9 lost 6 of 30).
+# The search stops at a set this many times the chance clique: its pose is
+# clear.
+CLEARLY = 3.0
+# A start found on the grid of scale hypotheses whose set is not clear and
+# that puts less than this of the source on the target, refined, gives way
+# to one of the half steps that puts more (global_start): on the room
+# third, a start turned onto another corner at a scale between the grid's
+# (2.7 times chance) fitted 0.75 and the right one of the half steps 0.996;
+# on two fragments of a room, whose true pose fits 0.83, starts slid along
+# a wall reached 0.9 (0.95 and 0.98 kept all the fragments' runs on three
+# sequences of motions, 0.9 lost 6 of 30).
 WHOLLY = 0.98
 # The steps' settings (module docstring; radii and sigma in voxels).
 NORMAL_RADIUS, FEATURE_RADIUS, MAX_NEIGHBOURS = 2.0, 5.0, 100
@@ -101,6 +105,7 @@ class GlobalStart:
     inliers: np.ndarray       # (M,) bool, which matches robust kept
     hypotheses: List[Tuple[float, int]] = field(default_factory=list)
     timing: Dict[str, float] = field(default_factory=dict)
+    clear: bool = False       # its set CLEARLY times the chance clique
 
 
 def spread(points: np.ndarray) -> float:
@@ -153,12 +158,13 @@ def global_start(source: Cloud, target: Cloud,
     no set stands (none above chance, no weaker one confirmed by its fit:
     ``_confirmed``), the search runs again with features at the
     registration's voxel, then on the half steps between the hypotheses
-    at both voxels, before the start gives up.  A start that stands but,
-    refined, puts less than WHOLLY of the source on the target is not
-    final: the half steps are searched at its voxel too, and their start
-    wins if it puts at least WHOLLY there (a fragment whose scale lies
-    between two hypotheses, turned onto a part of the scene it resembles
-    at the wrong one); else the first stands.
+    at both voxels, before the start gives up.  A start that stands but
+    is not clear (CLEARLY times chance) and, refined, puts less than
+    WHOLLY of the source on the target is not final: the half steps are
+    searched at its voxel too, and their start wins if it puts at least
+    WHOLLY there (a fragment whose scale lies between two hypotheses,
+    turned onto a part of the scene it resembles at the wrong one); else
+    the first stands.
 
     :param source: the (preprocessed) source cloud.
     :param target: the (preprocessed) target cloud.
@@ -197,7 +203,7 @@ def global_start(source: Cloud, target: Cloud,
                 failure = err
                 continue
             out.timing["total"] = time.perf_counter() - t0
-            if fit(out.estimate) >= WHOLLY:
+            if (first is None and out.clear) or fit(out.estimate) >= WHOLLY:
                 return out
             first = first or (out, v)
     if first is None:
@@ -225,6 +231,7 @@ def _global_start_at(source: Cloud, target: Cloud, cfg: RegistrationConfig,
             f"(last: {search.why})")
     out.estimate, out.matches = best.estimate, best.pairs
     out.inliers = best.estimate.inliers
+    out.clear = best.inliers >= CLEARLY * best.chance
     return out
 
 
@@ -273,7 +280,7 @@ class _Search:
                 weak.append(h)
             if abs(np.log(h.estimate.scale / s)) > 0.03:
                 queue.insert(0, h.estimate.scale)     # follow its scale
-            elif strong and h.inliers >= 3.0 * h.chance:
+            elif strong and h.inliers >= CLEARLY * h.chance:
                 break                                 # confirmed, clearly
         model = self.cfg.estimation.model
         if found:

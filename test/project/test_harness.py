@@ -131,6 +131,14 @@ def test_report_publishes_to_results_and_a_new_docs_page(
     harness.report("bench_x", _args(no_publish=True), {}, "new",
                    docs="speed.md")
     assert "new" not in open(tmp_path / "docs" / "speed.md").read()
+    # A script option's section of its own: headed by the command, and
+    # the script's other section left as it was.
+    harness.report("bench_x_curve", _args(), {}, "| c |\n|---|\n| 2 |",
+                   heading="C", docs="speed.md", command="bench_x.py --c")
+    page = open(tmp_path / "docs" / "speed.md").read()
+    assert "## C (`benchmarks/bench_x.py --c`)\n" in page
+    assert "| 1 |" in page and "| 2 |" in page
+    assert os.path.exists(tmp_path / "results" / "bench_x_curve.json")
 
 
 def test_to_estimate_round_trip_and_reflection():

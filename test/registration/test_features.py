@@ -197,16 +197,21 @@ def test_half_steps_follow_when_the_grid_gives_no_start(clouds,
     assert meshes.pose_errors(g.estimate, truth, EXTENT)[0] < 1.0
 
 
-def test_a_start_partly_off_the_target_gives_way_to_one_wholly_on_it(
-        clouds, monkeypatch):
-    """The grid's start puts part of the source off the target: half steps."""
+@pytest.mark.parametrize("times_chance", [2.7, 3.5])
+def test_a_start_not_clear_and_partly_off_the_target_gives_way(
+        clouds, monkeypatch, times_chance):
+    """
+    A grid start not clear, part of the source off: the half steps' wins.
+
+    The grid (1.4 off by a half step) gives a strong set ``times_chance``
+    times the chance clique whose pose is turned; the half steps the true
+    one near 1.4.  A clear set (3.5 times chance) stands as it is.
+    """
     truth, src, tgt = _between_hypotheses(clouds, monkeypatch)
     hypothesis = features._hypothesis
     turn = so3.exp([0.0, 0.0, 2.1])
 
     def grid_turned(source, target, tgt_f, s, *rest):
-        # On the grid (1.4 off by a half step) a strong set whose pose is
-        # turned; on the half steps the true one near 1.4, nothing else.
         h, why = hypothesis(source, target, tgt_f, 1.4, *rest)
         near = abs(np.log(s / 1.4)) < 0.02
         if h is None or (not near and s not in grid):
@@ -214,6 +219,7 @@ def test_a_start_partly_off_the_target_gives_way_to_one_wholly_on_it(
         if not near:
             h.estimate.rotation = h.estimate.rotation @ turn
             h.estimate.scale = s
+            h.chance = h.inliers / times_chance
         return h, why
 
     grid = features.scale_hypotheses(    # what global_start will try
@@ -222,14 +228,18 @@ def test_a_start_partly_off_the_target_gives_way_to_one_wholly_on_it(
     monkeypatch.setattr(features, "_hypothesis", grid_turned)
     fit = features.Fitness(src, tgt, 2.0 * _config().preprocess.voxel_size)
     g = features.global_start(src, tgt, _config())
-    assert meshes.pose_errors(g.estimate, truth, EXTENT)[0] < 1.0
-    assert fit(g.estimate) >= features.WHOLLY
+    turned = meshes.pose_errors(g.estimate, truth, EXTENT)[0] > 20.0
+    if times_chance >= features.CLEARLY:
+        assert turned and g.clear and fit(g.estimate) < features.WHOLLY
+        assert g.hypotheses[0][0] == pytest.approx(grid[0], rel=1e-9)
+        return
+    assert not turned and fit(g.estimate) >= features.WHOLLY
     assert g.hypotheses[-1][0] == pytest.approx(1.4, rel=0.01)
     # No start can be wholly on the target: the grid's, the first, stands.
     monkeypatch.setattr(features, "WHOLLY", 1.01)
     first = features.global_start(src, tgt, _config())
     assert meshes.pose_errors(first.estimate, truth, EXTENT)[0] > 20.0
-    assert fit(first.estimate) < fit(g.estimate)
+    assert not first.clear and fit(first.estimate) < fit(g.estimate)
     assert first.hypotheses[0][0] == pytest.approx(grid[0], rel=1e-9)
 
 
