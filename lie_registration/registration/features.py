@@ -81,8 +81,8 @@ CLEARLY = 3.0
 # third, a start turned onto another corner at a scale between the grid's
 # (2.7 times chance) fitted 0.75 and the right one of the half steps 0.996;
 # on two fragments of a room, whose true pose fits 0.83, starts slid along
-# a wall reached 0.9 (0.95 and 0.98 kept all the fragments' runs on three
-# sequences of motions, 0.9 lost 6 of 30).
+# a wall reached 0.9 (0.98 kept all the fragments' runs on three sequences
+# of motions, 0.95 on the one tried, 0.9 lost 6 of its 30).
 WHOLLY = 0.98
 # The steps' settings (module docstring; radii and sigma in voxels).
 NORMAL_RADIUS, FEATURE_RADIUS, MAX_NEIGHBOURS = 2.0, 5.0, 100
@@ -208,6 +208,7 @@ def global_start(source: Cloud, target: Cloud,
             first = first or (out, v)
     if first is None:
         raise failure
+    first[0].timing["total"] = time.perf_counter() - t0
     return first[0]
 
 
