@@ -106,6 +106,7 @@ class GlobalStart:
     hypotheses: List[Tuple[float, int]] = field(default_factory=list)
     timing: Dict[str, float] = field(default_factory=dict)
     clear: bool = False       # its set CLEARLY times the chance clique
+    fitness: float = 0.0      # share of the source it puts on the target
 
 
 def spread(points: np.ndarray) -> float:
@@ -136,7 +137,7 @@ class _Hypothesis:
     inliers: int
     chance: float
     pairs: np.ndarray         # (M, 2) cloud indices of the matches
-    fitness: float = 0.0
+    fitness: float = 0.0      # of its estimate (refined, once chosen)
 
 
 def global_start(source: Cloud, target: Cloud,
@@ -203,7 +204,7 @@ def global_start(source: Cloud, target: Cloud,
                 failure = err
                 continue
             out.timing["total"] = time.perf_counter() - t0
-            if (first is None and out.clear) or fit(out.estimate) >= WHOLLY:
+            if (first is None and out.clear) or out.fitness >= WHOLLY:
                 return out
             first = first or (out, v)
     if first is None:
@@ -233,6 +234,7 @@ def _global_start_at(source: Cloud, target: Cloud, cfg: RegistrationConfig,
     out.estimate, out.matches = best.estimate, best.pairs
     out.inliers = best.estimate.inliers
     out.clear = best.inliers >= CLEARLY * best.chance
+    out.fitness = best.fitness
     return out
 
 
@@ -288,6 +290,7 @@ class _Search:
             best = max(found, key=lambda h: (h.fitness, h.inliers))
             best.estimate = refine(best.estimate, self.source, self.target,
                                    self.voxel, model)
+            best.fitness = self.fit(best.estimate)
             return best
         return _confirmed(weak, self.fit, self.source, self.target,
                           self.voxel, model)
