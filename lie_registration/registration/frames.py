@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lie_registration.clouds.cloud import Cloud
+from lie_registration.clouds.kernels import bounds, means
 from lie_registration.estimation import so3
 from lie_registration.estimation.estimate import (pull_back_hessian,
                                                   SimilarityEstimate)
@@ -41,8 +42,9 @@ class LocalFrame:
         """Centroid offsets when the clouds are far from their origins."""
         offsets = []
         for cloud in (source, target):
-            centre = cloud.points.mean(axis=0)
-            span = float(np.linalg.norm(np.ptp(cloud.points, axis=0)))
+            lo, hi = bounds(cloud.points)
+            centre = means(cloud.points)
+            span = float(np.linalg.norm(hi - lo))
             far = np.linalg.norm(centre) > FAR * max(span, 1e-12)
             offsets.append(centre if far else np.zeros(3))
         return cls(*offsets)

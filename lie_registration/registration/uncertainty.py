@@ -44,6 +44,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from lie_registration.clouds.kernels import bounds
 from lie_registration.estimation import so3
 from lie_registration.estimation.checks import MODELS
 from lie_registration.estimation.estimate import SimilarityEstimate
@@ -85,8 +86,9 @@ def grid_groups(points: np.ndarray, cell: float) -> np.ndarray:
     keys = np.floor(np.asarray(points) / cell).astype(np.int64)
     if not len(keys):
         return np.zeros(0, dtype=np.int64)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
+    lo, hi = bounds(keys)
+    keys -= lo
+    span = hi - lo + 1
     packed = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
     if np.prod(span.astype(float)) <= 8.0 * len(packed):
         # The rank of each occupied cell, as np.unique's inverse numbers

@@ -43,6 +43,18 @@ def test_voxel_order_is_lexsort(rng):
     assert len(ck.voxel_order(np.zeros((0, 3), dtype=np.int64))) == 0
 
 
+def test_column_bounds_and_means_are_numpy_axis_0(rng):
+    """Column bounds and means are numpy's axis-0 reductions (int, float)."""
+    pts = rng.normal(size=(5000, 3)) * [30.0, 5.0, 1e6]
+    keys = np.floor(pts / 0.3).astype(np.int64)
+    for values in (pts, keys):
+        lo, hi = ck.bounds(values)
+        np.testing.assert_array_equal(lo, values.min(axis=0))
+        np.testing.assert_array_equal(hi, values.max(axis=0))
+        assert lo.dtype == values.dtype
+    np.testing.assert_allclose(ck.means(pts), pts.mean(axis=0), rtol=1e-13)
+
+
 @pytest.mark.parametrize("voxel", [0.05, 0.5, 3.0])
 def test_occupied_voxels_match_numpy(voxel, rng, monkeypatch):
     """The hash grid's count of voxels is the twin's count of unique keys."""
