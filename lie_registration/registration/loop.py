@@ -58,6 +58,18 @@ RESCALE_THRESHOLD = 0.005
 # settled it, and again (REVOXELIZATIONS times at most) while the loop's
 # scale ends elsewhere (prepared.REVOXEL_TOLERANCE).
 REVOXELIZATIONS = 2
+# The approach, the first round (ROUND_ITERATIONS at most), queries every
+# COARSE_STRIDE-th point of each cloud (clouds of at least COARSE_STRIDE *
+# COARSE_POINTS points, in voxel order: an even thinning) against the
+# whole other cloud, until its first small step; the loop then goes on
+# with every point and its own stopping rule: the early iterations only
+# bring the clouds into their basin, and the fixed point is that of all
+# the points.  Not after a global start: good to about a voxel on a
+# partial overlap (bench_global's fragments), its first round is no
+# approach but the search for the basin; thinned, that round lost 4 of
+# bench_global's 300 starts (seed 11) that every point brought home.
+COARSE_STRIDE = 4
+COARSE_POINTS = 500
 
 
 @dataclass
@@ -71,7 +83,7 @@ class Fit:
     scale_settled: bool
 
 
-def settle(prob, start: SimilarityEstimate, front) -> Fit:
+def settle(prob, start: SimilarityEstimate, front, approach=True) -> Fit:
     """
     KISS-ICP from ``start``, the loop until the pairs settle, the ML solve.
 
@@ -79,7 +91,8 @@ def settle(prob, start: SimilarityEstimate, front) -> Fit:
     runs again on the rescaled source, and so on until the scale settles
     (a scale error of 20 % moves points 30 m away by 6 m, beyond the
     nearest-neighbour basin of a single rigid start).  ``front`` is the
-    KissFrontEnd (correspondence.py).
+    KissFrontEnd (correspondence.py).  ``approach``: the first round on
+    thinned queries (COARSE_STRIDE); a global start leaves it out.
     """
     cfg, timing = prob.cfg, prob.timing
 
@@ -91,32 +104,40 @@ def settle(prob, start: SimilarityEstimate, front) -> Fit:
         timing["kiss_icp"] += time.perf_counter() - t0
         return pose
 
-    def loop(guess, max_iterations, max_distance=None, gated=False):
+    def loop(guess, max_iterations, max_distance=None, gated=False,
+             subsets=(None, None)):
         return associate_and_estimate(
             prob, guess,
             3.0 * front.sigma if max_distance is None else max_distance,
-            max_iterations, gated)
+            max_iterations, gated, confirm=1 if subsets[0] is not None
+            else 2, subsets=subsets)
 
     current = kiss_pose = kiss(start)
     total, state = 0, None
     similarity = cfg.estimation.model == "similarity"
-    for _ in range(KISS_ROUNDS - 1 if similarity else 0):
-        trial = loop(current, ROUND_ITERATIONS)
+    coarse = (coarse_subsets(len(prob.src.points), len(prob.tgt.points))
+              if approach else (None, None))
+    for _ in range(KISS_ROUNDS - 1 if similarity
+                   else int(coarse[0] is not None)):
+        trial = loop(current, ROUND_ITERATIONS, subsets=coarse)
         total += trial.iterations
         moved = abs(trial.estimate.scale - current.scale)
-        if moved <= RESCALE_THRESHOLD * current.scale:
+        if not similarity or moved <= RESCALE_THRESHOLD * current.scale:
             state = trial
             break
-        current = kiss(trial.estimate)
+        # A scale still moving: KISS-ICP starts again from the rescaled
+        # source, and the rounds after the approach see every point.
+        current, coarse = kiss(trial.estimate), (None, None)
     scale_settled = state is not None or not similarity
     if state is not None and prob.revoxelize_source(state.estimate.scale):
         current, state = state.estimate, None   # new source: associate anew
     if state is None:
         state = loop(current, max(1, OUTER_ITERATIONS - total))
         total += state.iterations
-    elif not state.converged:
+    elif coarse[0] is not None or not state.converged:
         # The scale has settled: go on where the trial round stopped, with
-        # its pair distance and its gate (no fresh ungated association).
+        # its pair distance and its gate (no fresh ungated association),
+        # on every point.
         state = loop(state.estimate, max(1, OUTER_ITERATIONS - total),
                      state.max_distance, gated=True)
         total += state.iterations
@@ -151,7 +172,7 @@ class LoopState:
 
 def associate_and_estimate(prob, current, max_distance, max_iterations,
                            gated=False, confirm=2,
-                           drift=True) -> LoopState:
+                           drift=True, subsets=(None, None)) -> LoopState:
     """
     Alternate symmetric nearest-neighbour pairs, gating and one LM step.
 
@@ -163,7 +184,8 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
     also add up to a small change: a steady creep of steps each within a
     standard deviation (the edge pairs of a partial overlap pulling it
     along a wall) is not a fixed point, and runs on to the iteration
-    limit, which the verdict and the global fallback see.
+    limit, which the verdict and the global fallback see.  ``subsets``:
+    (source, target) rows that query (prob.associate), None: all.
     """
     cfg, timing = prob.cfg, prob.timing
     floor = DISTANCE_FLOOR * prob.voxel
@@ -177,7 +199,8 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
     for iteration in range(1, max_iterations + 1):
         t0 = time.perf_counter()
         pairs = prob.associate(current, max_distance,
-                               gate_inflation(est, prob.absolute))
+                               gate_inflation(est, prob.absolute),
+                               subsets=subsets)
         timing["association"] += time.perf_counter() - t0
         if len(pairs.source) < min_pairs(cfg):
             raise RegistrationError(
@@ -220,6 +243,14 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
             state.reason = hopeless
             break
     return state
+
+
+def coarse_subsets(num_source: int, num_target: int) -> tuple:
+    """Return the approach's query rows of each cloud, (None, None): all."""
+    if min(num_source, num_target) < COARSE_STRIDE * COARSE_POINTS:
+        return None, None
+    return (np.arange(0, num_source, COARSE_STRIDE),
+            np.arange(0, num_target, COARSE_STRIDE))
 
 
 def _best_start(current, pairs: Pairs, cfg):

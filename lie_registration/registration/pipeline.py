@@ -186,7 +186,8 @@ def _register_pair(source, target, cfg, initial, front_end
     timing["preprocess"] = time.perf_counter() - t_start
     prob = _pair_problem(source, src, tgt, kept, cfg, front_end, timing)
     front = front_end or KissFrontEnd(cfg)
-    fit = settle(prob, prob.frame.to_local(start), front)
+    fit = settle(prob, prob.frame.to_local(start), front,
+                 approach=initial_kind(initial, cfg) != "global")
     final, unc, given_pairs = _uncertainty(prob, fit)
     t0 = time.perf_counter()
     status, reasons, evidence, alternative = verdict.judge(

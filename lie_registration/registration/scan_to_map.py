@@ -44,13 +44,8 @@ from lie_registration.registration.localmap import LocalMap
 # Iterations of the associate-and-estimate loop (a frame starts from the
 # constant-velocity prediction, a few voxels off at most).
 MAX_ITERATIONS = 30
-# The loop first runs on every COARSE_STRIDE-th scan point (scans of at
-# least COARSE_STRIDE * COARSE_POINTS points) until one small step, then on
-# all of them from there with the loop's own stopping rule: the early
-# iterations only bring the frame into its basin, and the fixed point is
-# that of all the points.
-COARSE_STRIDE = 4
-COARSE_POINTS = 500
+# The loop first runs on every loop.COARSE_STRIDE-th scan point until one
+# small step, then on all of them (loop.py, the approach).
 # sigma_hat (absolute covariances) above which a frame is suspect.  The
 # voxels' pair covariances model where a partner lies on the surface, not
 # an exact noise: the benchmark drives give 0.95-1.1, a chi-square test
@@ -177,11 +172,11 @@ def align_to_map(scan: Cloud, lmap: LocalMap, guess: SimilarityEstimate,
     t0 = time.perf_counter()
     prob = MapProblem(scan, lmap, cfg, voxel)
     start, gated, used = guess, False, 0
-    if len(scan) >= COARSE_STRIDE * COARSE_POINTS:
+    if len(scan) >= loop.COARSE_STRIDE * loop.COARSE_POINTS:
         # The approach on every COARSE_STRIDE-th point (the scan is in
         # voxel order: an even thinning), until its first small step.
         coarse = MapProblem(scan.select(np.arange(0, len(scan),
-                                                  COARSE_STRIDE)),
+                                                  loop.COARSE_STRIDE)),
                             lmap, cfg, voxel, cached=False)
         first = loop.associate_and_estimate(coarse, guess, max_distance,
                                             MAX_ITERATIONS, confirm=1)

@@ -37,6 +37,8 @@ def test_a_creep_from_the_truth_is_not_a_fixed_point(slabs, monkeypatch):
     assert not res.converged and res.status != "ok", res.stop_reason
     assert "iteration limit" in res.stop_reason
     # the rule before: each step within a standard deviation, "ok" 0.5 m off
+    # (every point from the first round on: the path it was measured on)
+    monkeypatch.setattr(loop, "COARSE_POINTS", 10 ** 9)
     run = loop.associate_and_estimate
     monkeypatch.setattr(loop, "associate_and_estimate",
                         lambda *a, **k: run(*a, **{"drift": False, **k}))
