@@ -15,6 +15,7 @@ that every stage shares.
 
 import time
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 
@@ -245,12 +246,17 @@ def associate_and_estimate(prob, current, max_distance, max_iterations,
     return state
 
 
+def approach_rows(num_points: int) -> Optional[np.ndarray]:
+    """Return the approach's query rows of a cloud, None: too small to thin."""
+    if num_points < COARSE_STRIDE * COARSE_POINTS:
+        return None
+    return np.arange(0, num_points, COARSE_STRIDE)
+
+
 def coarse_subsets(num_source: int, num_target: int) -> tuple:
     """Return the approach's query rows of each cloud, (None, None): all."""
-    if min(num_source, num_target) < COARSE_STRIDE * COARSE_POINTS:
-        return None, None
-    return (np.arange(0, num_source, COARSE_STRIDE),
-            np.arange(0, num_target, COARSE_STRIDE))
+    rows = (approach_rows(num_source), approach_rows(num_target))
+    return rows if all(r is not None for r in rows) else (None, None)
 
 
 def _best_start(current, pairs: Pairs, cfg):

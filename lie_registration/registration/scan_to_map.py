@@ -172,12 +172,12 @@ def align_to_map(scan: Cloud, lmap: LocalMap, guess: SimilarityEstimate,
     t0 = time.perf_counter()
     prob = MapProblem(scan, lmap, cfg, voxel)
     start, gated, used = guess, False, 0
-    if len(scan) >= loop.COARSE_STRIDE * loop.COARSE_POINTS:
+    rows = loop.approach_rows(len(scan))
+    if rows is not None:
         # The approach on every COARSE_STRIDE-th point (the scan is in
         # voxel order: an even thinning), until its first small step.
-        coarse = MapProblem(scan.select(np.arange(0, len(scan),
-                                                  loop.COARSE_STRIDE)),
-                            lmap, cfg, voxel, cached=False)
+        coarse = MapProblem(scan.select(rows), lmap, cfg, voxel,
+                            cached=False)
         first = loop.associate_and_estimate(coarse, guess, max_distance,
                                             MAX_ITERATIONS, confirm=1)
         start, gated, used = first.estimate, True, first.iterations
